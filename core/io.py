@@ -1,0 +1,307 @@
+"""Reading scans and models, writing point clouds with extra properties.
+
+Readers are looked up by suffix in :data:`READERS`, so new formats (STEP
+lands in :mod:`core.cad`) slot in with :func:`register_reader`. Every
+problem with a file is raised as :class:`core.errors.InputError` whose
+message names the file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import os
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from core.atomic import atomic_path
+from core.errors import InputError, UnsupportedFormatError
+from core.types import Geometry, PointCloud
+
+logger = logging.getLogger(__name__)
+
+Reader = Callable[[Path], Geometry]
+READERS: dict[str, Reader] = {}
+
+#: Suffixes read as triangle meshes by trimesh.
+MESH_SUFFIXES = (".stl", ".obj", ".off", ".3mf")
+CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".csv", ".txt", ".pts")
+
+
+def register_reader(suffixes: tuple[str, ...], reader: Reader) -> None:
+    """Make ``reader`` handle files ending in any of ``suffixes``."""
+    for suffix in suffixes:
+        READERS[suffix.lower()] = reader
+
+
+def read_geometry(path: str | Path) -> Geometry:
+    """Read a scan or a model, whichever the file holds.
+
+    A PLY with faces is a mesh unless it says it is a range image
+    (``obj_info is_mesh 0`` or a ``range_grid`` element, as the Stanford
+    scans do); then its vertices are a point cloud.
+
+    Raises
+    ------
+    InputError
+        Missing, unreadable, unknown format, empty or non-finite.
+    """
+    path = Path(path)
+    _check_readable(path)
+    reader = READERS.get(path.suffix.lower())
+    if reader is None:
+        known = ", ".join(sorted(READERS))
+        raise UnsupportedFormatError(f"unknown format {path.suffix or '(no suffix)'!r} (known: {known})", path)
+    try:
+        geometry = reader(path)
+    except InputError:
+        raise
+    except (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError) as exc:
+        raise InputError(f"unreadable {path.suffix[1:].upper()} file ({_short(exc)})", path) from exc
+    _validate(geometry, path)
+    return geometry
+
+
+def read_cloud(path: str | Path) -> PointCloud:
+    """Read any file as a point cloud: a scan as it is, a mesh as its vertices."""
+    geometry = read_geometry(path)
+    if geometry.cloud is not None:
+        return geometry.cloud
+    assert geometry.mesh is not None
+    mesh = geometry.mesh
+    return PointCloud(points=np.asarray(mesh.vertices, dtype=np.float64),
+                      normals=np.asarray(mesh.vertex_normals, dtype=np.float64), source=Path(path))
+
+
+def read_mesh(path: str | Path) -> trimesh.Trimesh:
+    """Read a file that must hold a triangle mesh (a PLY range image counts)."""
+    path = Path(path)
+    geometry = read_geometry(path)
+    if geometry.mesh is not None:
+        return geometry.mesh
+    raw = geometry.meta.get("faces")
+    if raw is not None and len(raw):
+        assert geometry.cloud is not None
+        return trimesh.Trimesh(geometry.cloud.points, raw, process=False)
+    raise InputError("holds a point cloud, not a mesh", path)
+
+
+def require_points(cloud: PointCloud, minimum: int, what: str = "registration") -> None:
+    """Raise :class:`InputError` when ``cloud`` has fewer than ``minimum`` points."""
+    if len(cloud) < minimum:
+        raise InputError(f"only {len(cloud)} points, {what} needs at least {minimum}", cloud.source)
+
+
+# -- readers -----------------------------------------------------------------
+
+def _read_ply(path: Path) -> Geometry:
+    from plyfile import PlyData, PlyParseError
+
+    try:
+        ply = PlyData.read(str(path))
+    except PlyParseError as exc:
+        raise InputError(f"unreadable PLY file ({_short(exc)})", path) from exc
+    names = [el.name for el in ply.elements]
+    if "vertex" not in names:
+        raise InputError("PLY file has no vertex element", path)
+    vertex = ply["vertex"].data
+    props = vertex.dtype.names or ()
+    if not {"x", "y", "z"} <= set(props):
+        raise InputError("PLY vertex element lacks x, y or z", path)
+    points = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(np.float64)
+    normals = None
+    if {"nx", "ny", "nz"} <= set(props):
+        normals = np.column_stack([vertex["nx"], vertex["ny"], vertex["nz"]]).astype(np.float64)
+    extra = {p: np.asarray(vertex[p]) for p in props if p not in ("x", "y", "z", "nx", "ny", "nz")}
+    faces = None
+    if "face" in names and ply["face"].count > 0:
+        face_el = ply["face"].data
+        key = "vertex_indices" if "vertex_indices" in face_el.dtype.names else face_el.dtype.names[0]
+        faces = _triangulate([np.asarray(f) for f in face_el[key]])
+    range_image = "range_grid" in names or any(
+        " ".join(str(c).split()) == "is_mesh 0" for c in ply.obj_info)
+    if faces is not None and len(faces) and not range_image:
+        if faces.max(initial=-1) >= len(points) or faces.min(initial=0) < 0:
+            raise InputError("PLY face refers to a vertex that does not exist", path)
+        mesh = trimesh.Trimesh(points, faces, process=False)
+        return Geometry(path=path, mesh=mesh)
+    cloud = PointCloud(points=points, normals=normals, fields=extra, source=path)
+    return Geometry(path=path, cloud=cloud, meta={"faces": faces} if faces is not None else {})
+
+
+def _triangulate(polygons: list[np.ndarray]) -> np.ndarray:
+    tris: list[list[int]] = []
+    for poly in polygons:
+        for i in range(1, len(poly) - 1):
+            tris.append([int(poly[0]), int(poly[i]), int(poly[i + 1])])
+    return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+
+
+def _read_pcd(path: Path) -> Geometry:
+    import open3d as o3d
+
+    with quiet_open3d():
+        pcd = o3d.io.read_point_cloud(str(path), format="pcd")
+    points = np.asarray(pcd.points, dtype=np.float64)
+    if len(points) == 0:
+        head = path.read_bytes()[:64]
+        if not head.lstrip().startswith((b"#", b"VERSION", b"FIELDS")):
+            raise InputError("unreadable PCD file (no PCD header)", path)
+    normals = np.asarray(pcd.normals, dtype=np.float64) if pcd.has_normals() else None
+    return Geometry(path=path, cloud=PointCloud(points=points, normals=normals, source=path))
+
+
+def _read_text_points(path: Path) -> Geometry:
+    text = path.read_text(errors="replace")
+    rows: list[list[float]] = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith(("#", "//")):
+            continue
+        parts = line.replace(",", " ").replace(";", " ").split()
+        try:
+            values = [float(p) for p in parts]
+        except ValueError:
+            if not rows:  # a header line such as "x,y,z"
+                continue
+            raise InputError(f"line {lineno} is not numbers: {line[:40]!r}", path) from None
+        if len(values) < 3:
+            raise InputError(f"line {lineno} has {len(values)} values, need x y z", path)
+        rows.append(values)
+    if not rows:
+        return Geometry(path=path, cloud=PointCloud(points=np.zeros((0, 3)), source=path))
+    width = min(len(r) for r in rows)
+    data = np.array([r[:width] for r in rows], dtype=np.float64)
+    normals = data[:, 3:6] if width >= 6 else None
+    return Geometry(path=path, cloud=PointCloud(points=data[:, :3], normals=normals, source=path))
+
+
+def _read_trimesh(path: Path) -> Geometry:
+    with contextlib.redirect_stdout(io.StringIO()):
+        loaded = trimesh.load(str(path), force="mesh", process=False)
+    if not isinstance(loaded, trimesh.Trimesh):
+        raise InputError("holds no triangle mesh", path)
+    return Geometry(path=path, mesh=loaded)
+
+
+def _read_step(path: Path) -> Geometry:
+    # OCP is heavy and optional: import it only when a STEP file is read.
+    from core.cad.step import read_step_geometry
+
+    return read_step_geometry(path)
+
+
+register_reader((".ply",), _read_ply)
+register_reader((".step", ".stp"), _read_step)
+register_reader((".pcd",), _read_pcd)
+register_reader((".xyz", ".csv", ".txt", ".pts"), _read_text_points)
+register_reader(MESH_SUFFIXES, _read_trimesh)
+
+
+# -- checks -------------------------------------------------------------------
+
+def _check_readable(path: Path) -> None:
+    if not path.exists():
+        raise InputError("no such file", path)
+    if path.is_dir():
+        raise InputError("is a directory, not a file", path)
+    if not os.access(path, os.R_OK):
+        raise InputError("not readable (permission denied)", path)
+    if path.stat().st_size == 0:
+        raise InputError("empty file", path)
+
+
+def _validate(geometry: Geometry, path: Path) -> None:
+    if geometry.mesh is not None:
+        mesh = geometry.mesh
+        if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
+            raise InputError("mesh has no triangles", path)
+        if not np.isfinite(mesh.vertices).all():
+            raise InputError("mesh has NaN or infinite vertex coordinates", path)
+        return
+    if geometry.cloud is not None:
+        points = geometry.cloud.points
+        if len(points) == 0:
+            raise InputError("no points", path)
+        bad = ~np.isfinite(points).all(axis=1)
+        if bad.any():
+            raise InputError(f"{int(bad.sum())} points have NaN or infinite coordinates", path)
+
+
+def _short(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text[:120]
+
+
+@contextlib.contextmanager
+def quiet_open3d():
+    """Keep Open3D (which prints warnings on stdout) and friends quiet."""
+    import open3d as o3d
+
+    previous = o3d.utility.get_verbosity_level()
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+    finally:
+        o3d.utility.set_verbosity_level(previous)
+
+
+# -- writers ------------------------------------------------------------------
+
+def write_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | None = None,
+              properties: Mapping[str, np.ndarray] | None = None, *, binary: bool = True) -> Path:
+    """Write a point cloud PLY with extra per-point scalar properties.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    normals : (n, 3) float, optional
+        Written as ``nx ny nz``.
+    properties : mapping of name to (n,) array, optional
+        Floats are written as ``float``, integers as ``int`` (both open in
+        CloudCompare as scalar fields and in MeshLab as vertex quality).
+
+    The file is written under a temporary name and renamed into place.
+    """
+    from plyfile import PlyData, PlyElement
+
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (n, 3), got {points.shape}")
+    n = len(points)
+    columns: list[tuple[str, str, np.ndarray]] = [
+        ("x", "f4", points[:, 0]), ("y", "f4", points[:, 1]), ("z", "f4", points[:, 2])]
+    if normals is not None:
+        normals = np.asarray(normals, dtype=np.float64).reshape(n, 3)
+        columns += [("nx", "f4", normals[:, 0]), ("ny", "f4", normals[:, 1]), ("nz", "f4", normals[:, 2])]
+    for name, values in (properties or {}).items():
+        values = np.asarray(values).reshape(-1)
+        if len(values) != n:
+            raise ValueError(f"property {name!r} has {len(values)} values for {n} points")
+        if np.issubdtype(values.dtype, np.integer) or values.dtype == bool:
+            columns.append((name, "i4", values.astype(np.int32)))
+        else:
+            columns.append((name, "f4", values.astype(np.float32)))
+    data = np.empty(n, dtype=[(name, dt) for name, dt, _ in columns])
+    for name, _, values in columns:
+        data[name] = values
+    element = PlyElement.describe(data, "vertex")
+    with atomic_path(path) as tmp:
+        PlyData([element], text=not binary).write(str(tmp))
+    return Path(path)
+
+
+def write_mesh(path: str | Path, mesh: trimesh.Trimesh) -> Path:
+    """Write a mesh in the format its suffix names (STL, OBJ, OFF, PLY, 3MF)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (*MESH_SUFFIXES, ".ply"):
+        raise UnsupportedFormatError(f"cannot write meshes as {suffix or '(no suffix)'!r}", path)
+    with atomic_path(path) as tmp:
+        mesh.export(str(tmp), file_type=suffix[1:])
+    return path

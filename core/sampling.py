@@ -1,0 +1,108 @@
+"""Turning a model into points (the paper's step 1) and measuring clouds."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from core.types import PointCloud
+
+
+@dataclass(frozen=True)
+class MeshSample:
+    """Points drawn from a mesh surface.
+
+    Attributes
+    ----------
+    points : (n, 3) float64
+    normals : (n, 3) float64
+        The normal of the face each point lies on.
+    face_index : (n,) int64
+        The face each point lies on.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    face_index: np.ndarray
+
+    def as_cloud(self) -> PointCloud:
+        return PointCloud(points=self.points, normals=self.normals, fields={"face_id": self.face_index})
+
+
+def sample_mesh(mesh: trimesh.Trimesh, *, density: float | None = None, count: int | None = None,
+                seed: int = 0) -> MeshSample:
+    """Area-weighted uniform random points on a mesh's surface.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    density : float, optional
+        Points per unit area (the mesh's own units squared).
+    count : int, optional
+        Exact number of points. Give exactly one of ``density`` and ``count``.
+    seed : int
+        Same seed, same mesh: same points.
+
+    Returns
+    -------
+    MeshSample
+    """
+    if (density is None) == (count is None):
+        raise ValueError("give exactly one of density and count")
+    areas = np.asarray(mesh.area_faces, dtype=np.float64)
+    total = float(areas.sum())
+    if total <= 0:
+        raise ValueError("mesh has zero surface area")
+    if density is not None:
+        if not density > 0:
+            raise ValueError(f"density must be positive, got {density}")
+        count = max(1, round(density * total))
+    assert count is not None
+    if count <= 0:
+        raise ValueError(f"count must be positive, got {count}")
+    rng = np.random.default_rng(seed)
+    cumulative = np.cumsum(areas)
+    face = np.searchsorted(cumulative, rng.random(count) * total, side="right")
+    face = np.minimum(face, len(areas) - 1)
+    tri = np.asarray(mesh.triangles, dtype=np.float64)[face]
+    # Uniform barycentric coordinates: reflect samples that fall outside the triangle.
+    u, v = rng.random(count), rng.random(count)
+    outside = u + v > 1.0
+    u[outside], v[outside] = 1.0 - u[outside], 1.0 - v[outside]
+    points = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
+    normals = np.asarray(mesh.face_normals, dtype=np.float64)[face]
+    return MeshSample(points=points, normals=normals, face_index=face.astype(np.int64))
+
+
+def point_spacing(points: np.ndarray, *, sample: int = 2000, seed: int = 0) -> float:
+    """Median distance from a point to its nearest neighbour.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    sample : int
+        At most this many query points are used, so it is cheap on big clouds.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) < 2:
+        return 0.0
+    tree = cKDTree(points)
+    rng = np.random.default_rng(seed)
+    query = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
+    dist, _ = tree.query(query, k=2)
+    return float(np.median(dist[:, 1]))
+
+
+def bounding_diagonal(points: np.ndarray) -> float:
+    """Length of the axis-aligned bounding box's diagonal of ``(n, 3)`` points."""
+    points = np.asarray(points)
+    return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+
+
+def density_for_spacing(spacing: float) -> float:
+    """Points per unit area that give a mean nearest-neighbour gap of ``spacing``."""
+    # A Poisson disc on a surface: mean NN gap ~ 0.5 / sqrt(density).
+    return 0.25 / max(spacing, 1e-12) ** 2

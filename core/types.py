@@ -1,0 +1,79 @@
+"""Plain data carried between the core's functions."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+
+@dataclass(frozen=True)
+class PointCloud:
+    """A scan or a sampled model.
+
+    Attributes
+    ----------
+    points : (n, 3) float64
+        Coordinates in the file's own units.
+    normals : (n, 3) float64 or None
+        Unit normals when the source had them (sampled meshes always do).
+    fields : mapping of str to (n,) arrays
+        Extra per-point properties (``view``, ``laser``, ``face_id``...).
+    source : Path or None
+        The file it was read from, for error messages.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray | None = None
+    fields: Mapping[str, np.ndarray] = field(default_factory=dict)
+    source: Path | None = None
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def subset(self, index: np.ndarray) -> PointCloud:
+        """The points selected by a boolean mask or an index array."""
+        return PointCloud(
+            points=self.points[index],
+            normals=None if self.normals is None else self.normals[index],
+            fields={k: v[index] for k, v in self.fields.items()},
+            source=self.source,
+        )
+
+    def transformed(self, transform: np.ndarray) -> PointCloud:
+        """This cloud moved by a ``(4, 4)`` rigid transform."""
+        rot = transform[:3, :3]
+        pts = self.points @ rot.T + transform[:3, 3]
+        nrm = None if self.normals is None else self.normals @ rot.T
+        return PointCloud(points=pts, normals=nrm, fields=dict(self.fields), source=self.source)
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """What a file held: a point cloud, a triangle mesh, or (later) a B-rep.
+
+    Exactly one of ``cloud`` and ``mesh`` is set, except for B-rep models,
+    which set ``brep`` (an ``OCP`` shape) and ``mesh`` (its triangulation).
+    """
+
+    path: Path | None
+    cloud: PointCloud | None = None
+    mesh: trimesh.Trimesh | None = None
+    brep: Any = None
+    meta: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def kind(self) -> str:
+        """``"brep"``, ``"mesh"`` or ``"cloud"``."""
+        if self.brep is not None:
+            return "brep"
+        return "mesh" if self.mesh is not None else "cloud"
+
+    @property
+    def is_model(self) -> bool:
+        """True for a computer model (mesh or B-rep), False for a scan."""
+        return self.kind != "cloud"

@@ -1,0 +1,1 @@
+"""The station: daemon, CLI, configuration, version history, systemd glue."""

@@ -1,0 +1,1 @@
+"""Sub-commands of ``station``: one module each, discovered by :mod:`station.cli`."""
