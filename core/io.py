@@ -20,6 +20,7 @@ import trimesh
 
 from core.atomic import atomic_path
 from core.errors import InputError, UnsupportedFormatError
+from core.ply_ascii import is_ascii_ply, read_ascii_ply
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -99,6 +100,35 @@ def require_points(cloud: PointCloud, minimum: int, what: str = "registration") 
 # -- readers -----------------------------------------------------------------
 
 def _read_ply(path: Path) -> Geometry:
+    if is_ascii_ply(path):
+        ascii_ply = read_ascii_ply(path)
+        names, obj_info = list(ascii_ply.elements), list(ascii_ply.obj_info)
+        vertex, polygons = ascii_ply.vertex, ascii_ply.faces
+        if "vertex" not in names:
+            raise InputError("PLY file has no vertex element", path)
+    else:
+        names, obj_info, vertex, polygons = _read_binary_ply(path)
+    props = tuple(vertex)
+    if not {"x", "y", "z"} <= set(props):
+        raise InputError("PLY vertex element lacks x, y or z", path)
+    points = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(np.float64)
+    normals = None
+    if {"nx", "ny", "nz"} <= set(props):
+        normals = np.column_stack([vertex["nx"], vertex["ny"], vertex["nz"]]).astype(np.float64)
+    extra = {p: np.asarray(vertex[p]) for p in props if p not in ("x", "y", "z", "nx", "ny", "nz")}
+    faces = _triangulate(polygons) if polygons else None
+    range_image = "range_grid" in names or any(" ".join(str(c).split()) == "is_mesh 0" for c in obj_info)
+    if faces is not None and len(faces):
+        if faces.max(initial=-1) >= len(points) or faces.min(initial=0) < 0:
+            raise InputError("PLY face refers to a vertex that does not exist", path)
+        if not range_image:
+            return Geometry(path=path, mesh=trimesh.Trimesh(points, faces, process=False))
+    cloud = PointCloud(points=points, normals=normals, fields=extra, source=path)
+    return Geometry(path=path, cloud=cloud, meta={"faces": faces} if faces is not None else {})
+
+
+def _read_binary_ply(path: Path) -> tuple[list[str], list[str], dict[str, np.ndarray],
+                                          list[np.ndarray] | None]:
     from plyfile import PlyData, PlyParseError
 
     try:
@@ -108,32 +138,25 @@ def _read_ply(path: Path) -> Geometry:
     names = [el.name for el in ply.elements]
     if "vertex" not in names:
         raise InputError("PLY file has no vertex element", path)
-    vertex = ply["vertex"].data
-    props = vertex.dtype.names or ()
-    if not {"x", "y", "z"} <= set(props):
-        raise InputError("PLY vertex element lacks x, y or z", path)
-    points = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(np.float64)
-    normals = None
-    if {"nx", "ny", "nz"} <= set(props):
-        normals = np.column_stack([vertex["nx"], vertex["ny"], vertex["nz"]]).astype(np.float64)
-    extra = {p: np.asarray(vertex[p]) for p in props if p not in ("x", "y", "z", "nx", "ny", "nz")}
-    faces = None
+    data = ply["vertex"].data
+    vertex = {p: np.asarray(data[p]) for p in data.dtype.names or ()
+              if np.asarray(data[p]).dtype != object}
+    polygons = None
     if "face" in names and ply["face"].count > 0:
         face_el = ply["face"].data
         key = "vertex_indices" if "vertex_indices" in face_el.dtype.names else face_el.dtype.names[0]
-        faces = _triangulate([np.asarray(f) for f in face_el[key]])
-    range_image = "range_grid" in names or any(
-        " ".join(str(c).split()) == "is_mesh 0" for c in ply.obj_info)
-    if faces is not None and len(faces) and not range_image:
-        if faces.max(initial=-1) >= len(points) or faces.min(initial=0) < 0:
-            raise InputError("PLY face refers to a vertex that does not exist", path)
-        mesh = trimesh.Trimesh(points, faces, process=False)
-        return Geometry(path=path, mesh=mesh)
-    cloud = PointCloud(points=points, normals=normals, fields=extra, source=path)
-    return Geometry(path=path, cloud=cloud, meta={"faces": faces} if faces is not None else {})
+        column = face_el[key]
+        if column.dtype != object:  # plyfile may hand back a fixed-size (n, k) table
+            polygons = list(np.asarray(column).reshape(len(column), -1))
+        else:
+            polygons = [np.asarray(f) for f in column]
+    return names, [str(c) for c in ply.obj_info], vertex, polygons
 
 
 def _triangulate(polygons: list[np.ndarray]) -> np.ndarray:
+    sizes = {len(p) for p in polygons}
+    if sizes == {3}:
+        return np.asarray(polygons, dtype=np.int64).reshape(-1, 3)
     tris: list[list[int]] = []
     for poly in polygons:
         for i in range(1, len(poly) - 1):
