@@ -1,0 +1,146 @@
+"""Calibration of a laser-line turntable scanner, as plain data.
+
+Everything is expressed in the **camera frame** (x right, y down, z along
+the optical axis, millimetres), because that is where the camera rays live:
+
+- :class:`CameraIntrinsics`: a pinhole camera (no lens distortion; a real
+  camera's frames are undistorted before they reach the optics).
+- :class:`LaserPlane`: the plane a line laser sweeps, ``normal . x = distance_mm``.
+- :class:`TurntableAxis`: a point on the axis at the table's surface and the
+  axis direction pointing up, away from the table.
+
+The **turntable frame** (the frame scans are reported in) is derived from
+these: origin at the axis point, ``z`` along the axis, ``y`` pointing from
+the axis away from the camera (horizontally), ``x = y x z``. At angle 0 the
+turntable frame is the world frame of the bench.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64).reshape(3)
+    norm = float(np.linalg.norm(v))
+    if not norm > 0 or not np.isfinite(norm):
+        raise ValueError(f"cannot normalise {v}")
+    return v / norm
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """A pinhole camera: focal lengths and principal point in pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """``(3, 3)`` float64: the camera matrix K."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class LaserPlane:
+    """``normal . x = distance_mm`` in the camera frame; ``normal`` is a unit (3,) vector."""
+
+    normal: np.ndarray
+    distance_mm: float
+
+    @classmethod
+    def through(cls, point: np.ndarray, normal: np.ndarray) -> LaserPlane:
+        n = _unit(normal)
+        return cls(normal=n, distance_mm=float(n @ np.asarray(point, dtype=np.float64)))
+
+    def angle_to_deg(self, other: LaserPlane) -> float:
+        """Angle between the two planes' normals (sign-free), in degrees."""
+        c = abs(float(self.normal @ other.normal))
+        return float(np.degrees(np.arccos(min(1.0, c))))
+
+
+@dataclass(frozen=True)
+class TurntableAxis:
+    """The turntable's rotation axis in the camera frame.
+
+    Attributes
+    ----------
+    origin_mm : (3,) float64
+        Where the axis meets the table's top surface.
+    direction : (3,) float64
+        Unit vector pointing up (away from the table).
+    """
+
+    origin_mm: np.ndarray
+    direction: np.ndarray
+
+    def distance_to_mm(self, point: np.ndarray) -> float:
+        """Distance from ``point`` ((3,) camera frame) to the axis line."""
+        d = np.asarray(point, dtype=np.float64) - self.origin_mm
+        return float(np.linalg.norm(d - (d @ self.direction) * self.direction))
+
+
+@dataclass(frozen=True)
+class ScannerCalibration:
+    """Camera, lasers (by laser number, 1-based) and turntable axis."""
+
+    camera: CameraIntrinsics
+    lasers: Mapping[int, LaserPlane]
+    axis: TurntableAxis
+
+    def camera_from_turntable(self) -> np.ndarray:
+        """``(4, 4)`` rigid transform taking turntable-frame points (angle 0) to the camera frame."""
+        z = _unit(self.axis.direction)
+        # Horizontal direction from the camera centre (the camera frame's origin) to the axis.
+        away = self.axis.origin_mm - (self.axis.origin_mm @ z) * z
+        y = _unit(away)
+        x = np.cross(y, z)
+        transform = np.eye(4)
+        transform[:3, :3] = np.column_stack([x, y, z])
+        transform[:3, 3] = self.axis.origin_mm
+        return transform
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "camera": {k: getattr(self.camera, k) for k in ("fx", "fy", "cx", "cy", "width", "height")},
+            "lasers": {str(n): {"normal": [float(v) for v in p.normal], "distance_mm": float(p.distance_mm)}
+                       for n, p in sorted(self.lasers.items())},
+            "axis": {"origin_mm": [float(v) for v in self.axis.origin_mm],
+                     "direction": [float(v) for v in self.axis.direction]},
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ScannerCalibration:
+        """Build from :meth:`to_dict`'s layout; raises ``ValueError``/``KeyError`` naming the key."""
+        cam = data["camera"]
+        camera = CameraIntrinsics(fx=float(cam["fx"]), fy=float(cam["fy"]), cx=float(cam["cx"]),
+                                  cy=float(cam["cy"]), width=int(cam["width"]), height=int(cam["height"]))
+        if not (camera.fx > 0 and camera.fy > 0 and camera.width > 0 and camera.height > 0):
+            raise ValueError("camera: focal lengths and size must be positive")
+        lasers = {}
+        for key, plane in dict(data["lasers"]).items():
+            normal = _unit(np.asarray(plane["normal"], dtype=np.float64))
+            lasers[int(key)] = LaserPlane(normal=normal, distance_mm=float(plane["distance_mm"]))
+        if not lasers:
+            raise ValueError("lasers: at least one laser plane is needed")
+        ax = data["axis"]
+        origin = np.asarray(ax["origin_mm"], dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(origin)):
+            raise ValueError("axis.origin_mm: not finite")
+        axis = TurntableAxis(origin_mm=origin, direction=_unit(np.asarray(ax["direction"])))
+        return cls(camera=camera, lasers=lasers, axis=axis)
+
+    def digest(self) -> str:
+        """A short hash of the calibration, recorded with each scan."""
+        text = json.dumps(self.to_dict(), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
