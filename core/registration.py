@@ -35,6 +35,7 @@ from scipy.spatial import cKDTree
 from core.candidates import Candidate, fpfh_candidate, pca_candidates
 from core.errors import InputError, RegistrationError
 from core.icp import IcpStage, PoseScore, downsample, robust_icp, rotation_angle_deg, score_pose
+from core.io import quiet_open3d
 from core.normals import estimate_normals
 from core.sampling import bounding_diagonal, density_for_spacing, point_spacing, sample_mesh
 from core.types import Geometry, PointCloud
@@ -164,6 +165,13 @@ def register(source: PointCloud, target: PointCloud, *, seed: int = 0,
         No pose lays enough of the source onto the target.
     """
     started = time.perf_counter()
+    # Open3D prints warnings (RANSAC's "too few correspondences") on stdout.
+    with quiet_open3d():
+        return _register(source, target, seed, exclude_source, init, started)
+
+
+def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source: np.ndarray | None,
+              init: np.ndarray | None, started: float) -> Registration:
     src_points, src_normals = _usable(source, exclude_source, "source")
     tgt_points, tgt_normals = _usable(target, None, "target")
     scales = _scales(src_points, tgt_points)

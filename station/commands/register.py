@@ -1,0 +1,70 @@
+"""``station register SOURCE TARGET [--json] [--seed S] [-o ALIGNED.ply]``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from core.io import read_geometry, write_mesh, write_ply
+from core.registration import Registration, register_geometry
+from core.types import Geometry
+from station.output import print_json, stdout_reserved
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "register", help="align SOURCE onto TARGET from any pose",
+        description="Find the rigid transform that lays SOURCE (a scan or a model) onto TARGET, "
+                    "from any starting pose, including upside down. Models are sampled at a "
+                    "density matched to the other input.")
+    p.add_argument("source", help="scan or model to move (PLY, PCD, XYZ, CSV, STL, OBJ, OFF, 3MF, STEP)")
+    p.add_argument("target", help="scan or model that stays put")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    p.add_argument("--seed", type=int, default=0, help="seed for the feature-matching step (default 0)")
+    p.add_argument("-o", "--output", help="write the aligned SOURCE here (PLY)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    with stdout_reserved() as stdout:
+        source = read_geometry(args.source)
+        target = read_geometry(args.target)
+        result = register_geometry(source, target, seed=args.seed)
+        if args.output:
+            _write_aligned(args.output, source, result.transform)
+        if args.json:
+            print_json(stdout, {"source": str(args.source), "target": str(args.target),
+                                **result.to_dict()})
+        else:
+            stdout.write(_human(result))
+            stdout.flush()
+    if args.output:
+        print(f"wrote the aligned source to {args.output}", file=sys.stderr)
+    return 0
+
+
+def _write_aligned(path: str, source: Geometry, transform: np.ndarray) -> None:
+    if source.mesh is not None:
+        mesh = source.mesh.copy()
+        mesh.apply_transform(transform)
+        write_mesh(path, mesh)
+        return
+    assert source.cloud is not None
+    moved = source.cloud.transformed(transform)
+    write_ply(path, moved.points, moved.normals, dict(moved.fields))
+
+
+def _human(result: Registration) -> str:
+    rows = "\n".join("    " + "  ".join(f"{v: .6g}" for v in row) for row in result.transform)
+    lines = [
+        "transform (source -> target):", rows,
+        f"rmse {result.rmse:.4g}   fitness {result.fitness:.1%}   inlier distance "
+        f"{result.inlier_distance:.3g}   candidate {result.candidate}   {result.seconds:.2f} s",
+    ]
+    if result.ambiguous and result.ambiguity is not None:
+        lines.append(
+            f"WARNING: ambiguous: another pose {result.ambiguity['rotation_deg']:.0f}° away scores "
+            f"{result.ambiguity['score_ratio']:.0%} as well (symmetric part?): check the alignment")
+    return "\n".join(lines) + "\n"
