@@ -1,0 +1,199 @@
+"""Delta solids: the material one changed region removed or added, and the booleans.
+
+For a removed region the delta is the space that is *outside* the new
+(scanned) surface within the region's footprint; for an added region it is
+the space *inside* it. Subtracting (or adding) it with manifold3d changes
+the model only where the delta reaches it, so every triangle away from the
+change is kept exactly, sharp edges included, and the new surface meets the
+old one along an exact intersection curve: no seam, no hole.
+
+The delta is extracted as a level set (manifold3d's marching tetrahedra,
+which always returns a manifold) of one field on a grid around the region::
+
+    s(x) = w(x) * scan(x) + (1 - w(x)) * (model(x) -/+ lift)
+
+where ``scan`` and ``model`` are signed distances (positive inside) to the
+scanned patch and to the old model, and ``w`` is the footprint weight of
+:func:`core.patch.footprint_weight`. Outside the footprint the field is the
+model dilated (for removal) or eroded (for addition) by ``lift``, so the
+delta cannot touch the model there even with the grid's interpolation
+error; inside the footprint it is the scan. ``lift`` is a couple of grid
+cells: the price is that the last ``lift`` of depth at a region's rim,
+where the change fades out, is not carried over.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import manifold3d
+import numpy as np
+import trimesh
+
+from core.patch import SurfacePatch, footprint_weight
+
+logger = logging.getLogger(__name__)
+
+#: Grid cells by which the model is dilated/eroded outside a footprint.
+LIFT_CELLS = 1.5
+#: At most this many grid points per region (about 1.5 s of level set here).
+MAX_GRID_POINTS = 1_500_000
+
+
+class ModelField:
+    """Signed distance (positive inside) and closest points of a watertight mesh."""
+
+    def __init__(self, mesh: trimesh.Trimesh) -> None:
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.mesh = mesh
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(
+            o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+            o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+        self._face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
+
+    def _tensor(self, points: np.ndarray) -> Any:  # an Open3D tensor
+        return self._o3d.core.Tensor(np.asarray(points, dtype=np.float32).reshape(-1, 3))
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """``(n,)`` signed distance of ``(n, 3)`` points, positive inside."""
+        sd = self._scene.compute_signed_distance(self._tensor(points)).numpy()
+        return -sd.astype(np.float64)
+
+    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closest surface points ``(n, 3)`` and outward normals there ``(n, 3)``."""
+        result = self._scene.compute_closest_points(self._tensor(points))
+        feet = result["points"].numpy().astype(np.float64)
+        face = result["primitive_ids"].numpy().astype(np.int64)
+        return feet, self._face_normals[face]
+
+
+@dataclass(frozen=True)
+class DeltaSpec:
+    """Where and how finely to build one region's delta solid.
+
+    Attributes
+    ----------
+    kind : str
+        ``"removed"`` or ``"added"``.
+    region_feet : (r, 3) float64
+        Closest model points of the region's scan points (the footprint).
+    lower, upper : (3,) float64
+        Corners of the grid box.
+    cell : float
+        Grid spacing (model units).
+    full_radius, band : float
+        Footprint weight: 1 within ``full_radius`` of a foot point, falling to
+        0 over ``band`` further.
+    reach : float
+        How far from the old surface the delta may extend (deeper than the
+        region's largest depth), so a nearest-plane guess on the far side of
+        a thin part can never cut through it.
+    """
+
+    kind: str
+    region_feet: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    cell: float
+    full_radius: float
+    band: float
+    reach: float
+
+
+def delta_solid(spec: DeltaSpec, patch: SurfacePatch, model: ModelField) -> manifold3d.Manifold:
+    """The region's delta as a closed manifold solid (possibly empty).
+
+    Returns
+    -------
+    manifold3d.Manifold
+        Removed material to subtract, or added material to unite.
+    """
+    if spec.kind not in ("removed", "added"):
+        raise ValueError(f"kind must be 'removed' or 'added', got {spec.kind!r}")
+    axes = [np.arange(lo - spec.cell, hi + 2 * spec.cell, spec.cell)
+            for lo, hi in zip(spec.lower, spec.upper, strict=True)]
+    shape = tuple(len(a) for a in axes)
+    if int(np.prod(shape)) > MAX_GRID_POINTS:
+        raise ValueError(f"delta grid {shape} exceeds {MAX_GRID_POINTS} points; use a coarser cell")
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    values = _delta_field(spec, patch, model, grid).reshape(shape)
+    # Outside the box the delta is empty, so the level set closes at the box.
+    values[[0, -1], :, :] = values[:, [0, -1], :] = values[:, :, [0, -1]] = -spec.cell
+    if not (values > 0).any():
+        return manifold3d.Manifold()
+    sampler = _TrilinearSampler(axes, values)
+    bounds = [*(a[0] for a in axes), *(a[-1] for a in axes)]
+    solid = manifold3d.Manifold.level_set(sampler, bounds, spec.cell)
+    logger.debug("%s delta: grid %s, %d triangles, volume %.4g", spec.kind, shape,
+                 solid.num_tri(), solid.volume())
+    return solid
+
+
+def _delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
+                 grid: np.ndarray) -> np.ndarray:
+    """The delta's field at grid points: positive inside the delta solid."""
+    model_sd = model.signed_distance(grid)
+    feet, _ = model.closest(grid)
+    weight = footprint_weight(feet, spec.region_feet, full_radius=spec.full_radius, band=spec.band)
+    lift = LIFT_CELLS * spec.cell
+    inside = weight > 0
+    scan_sd = np.zeros(len(grid))
+    scan_sd[inside] = patch.signed_distance(grid[inside])
+    if spec.kind == "removed":
+        # New material = scan inside the footprint, the model dilated outside.
+        new_sd = weight * scan_sd + (1.0 - weight) * (model_sd + lift)
+        field = -new_sd
+        # Never deeper than the region's reach below the old surface.
+        return np.minimum(field, spec.reach - model_sd)
+    new_sd = weight * scan_sd + (1.0 - weight) * (model_sd - lift)
+    return np.minimum(new_sd, spec.reach + model_sd)
+
+
+class _TrilinearSampler:
+    """A callable ``f(x, y, z)`` interpolating a regular grid (for ``level_set``)."""
+
+    def __init__(self, axes: list[np.ndarray], values: np.ndarray) -> None:
+        self.origin = [float(a[0]) for a in axes]
+        self.step = float(axes[0][1] - axes[0][0])
+        self.n = [len(a) for a in axes]
+        # Plain Python floats: level_set calls back once per grid point, and
+        # list indexing is several times faster than numpy scalar access.
+        self.flat = values.ravel().tolist()
+        self.stride = (self.n[1] * self.n[2], self.n[2])
+
+    def __call__(self, x: float, y: float, z: float) -> float:
+        fx = (x - self.origin[0]) / self.step
+        fy = (y - self.origin[1]) / self.step
+        fz = (z - self.origin[2]) / self.step
+        i, j, k = int(fx), int(fy), int(fz)
+        nx, ny, nz = self.n
+        if i < 0 or j < 0 or k < 0 or i >= nx - 1 or j >= ny - 1 or k >= nz - 1:
+            return -self.step
+        tx, ty, tz = fx - i, fy - j, fz - k
+        sx, sy = self.stride
+        base = i * sx + j * sy + k
+        v = self.flat
+        c00 = v[base] * (1 - tz) + v[base + 1] * tz
+        c01 = v[base + sy] * (1 - tz) + v[base + sy + 1] * tz
+        c10 = v[base + sx] * (1 - tz) + v[base + sx + 1] * tz
+        c11 = v[base + sx + sy] * (1 - tz) + v[base + sx + sy + 1] * tz
+        c0 = c00 * (1 - ty) + c01 * ty
+        c1 = c10 * (1 - ty) + c11 * ty
+        return c0 * (1 - tx) + c1 * tx
+
+
+def apply_delta(model: manifold3d.Manifold, delta: manifold3d.Manifold,
+                kind: str) -> manifold3d.Manifold:
+    """Subtract a removed region's delta from the model, or unite an added one."""
+    if delta.is_empty():
+        return model
+    if kind == "removed":
+        return model - delta
+    if kind == "added":
+        return model + delta
+    raise ValueError(f"kind must be 'removed' or 'added', got {kind!r}")

@@ -1,0 +1,152 @@
+"""Surface patches: the scanned (new) surface near one changed region, as a field.
+
+A changed region is a set of scan points that left the model's surface.
+Instead of triangulating those points (ball pivoting leaves holes and
+seams), the patch is an implicit surface: the signed distance to the scan
+surface estimated from oriented scan points (Hoppe et al., "Surface
+reconstruction from unorganized points", 1992, with Gaussian weights over
+the ``k`` nearest points so scanner noise averages out). The delta solid
+(:mod:`core.delta`) blends this field with the model's own signed distance,
+so only the region's footprint takes the scanned shape.
+
+The footprint is measured on the *old* surface: every region point has a
+foot point (its closest point on the model), and a query point belongs to
+the region when its own foot point lies near the region's foot points. That
+covers the whole carved-out (or glued-on) volume, however deep, without
+spilling sideways onto the unchanged surface.
+
+Convention here: signed distances are positive INSIDE the material.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+logger = logging.getLogger(__name__)
+
+#: Scan points averaged for each value of the field; with Gaussian weights
+#: this divides the scanner's noise by roughly sqrt(k / 2).
+FIELD_NEIGHBOURS = 16
+#: Fewer region points than this cannot describe a surface.
+MIN_PATCH_POINTS = 12
+
+
+@dataclass(frozen=True)
+class SurfacePatch:
+    """Oriented scan points around one changed region.
+
+    Attributes
+    ----------
+    points : (m, 3) float64
+        Scan points in the model's frame: the region's points and the
+        unchanged points around them (the rim that keeps the patch
+        continuous with the kept surface).
+    normals : (m, 3) float64
+        Unit normals facing out of the material.
+    spacing : float
+        Typical distance between neighbouring scan points (model units).
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    spacing: float
+    tree: cKDTree = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.points.ndim != 2 or self.points.shape[1] != 3:
+            raise ValueError(f"points must be (m, 3), got {self.points.shape}")
+        if self.normals.shape != self.points.shape:
+            raise ValueError(f"normals must match points {self.points.shape}, got {self.normals.shape}")
+        if len(self.points) < MIN_PATCH_POINTS:
+            raise ValueError(f"a patch needs at least {MIN_PATCH_POINTS} points, got {len(self.points)}")
+        if not self.spacing > 0:
+            raise ValueError(f"spacing must be positive, got {self.spacing}")
+        object.__setattr__(self, "tree", cKDTree(self.points))
+
+    def signed_distance(self, query: np.ndarray, *, k: int = FIELD_NEIGHBOURS) -> np.ndarray:
+        """Signed distance from ``query`` to the scanned surface, positive inside.
+
+        Parameters
+        ----------
+        query : (q, 3) float
+        k : int
+            Scan points averaged per query point.
+
+        Returns
+        -------
+        distance : (q,) float64
+            The Gaussian-weighted mean of the distances to the tangent
+            planes of the ``k`` nearest scan points.
+        """
+        query = np.asarray(query, dtype=np.float64).reshape(-1, 3)
+        k = int(min(k, len(self.points)))
+        dist, index = self.tree.query(query, k=k)
+        dist = dist.reshape(len(query), k)
+        index = index.reshape(len(query), k)
+        # The bandwidth grows with the distance to the nearest point, so far
+        # queries (the middle of a deep carve) still average several planes.
+        bandwidth = 2.0 * self.spacing + dist[:, :1]
+        weight = np.exp(-((dist**2 - dist[:, :1] ** 2) / bandwidth**2))
+        offset = self.points[index] - query[:, None, :]
+        plane = np.einsum("qkj,qkj->qk", offset, self.normals[index])
+        return (weight * plane).sum(axis=1) / weight.sum(axis=1)
+
+
+def footprint_weight(query_feet: np.ndarray, region_feet: np.ndarray, *,
+                     full_radius: float, band: float) -> np.ndarray:
+    """How much each query point belongs to a region, from 1 inside to 0 outside.
+
+    Parameters
+    ----------
+    query_feet : (q, 3) float
+        Closest points on the model of the query points.
+    region_feet : (r, 3) float
+        Closest points on the model of the region's scan points.
+    full_radius : float
+        Within this distance of a region foot point the weight is 1.
+    band : float
+        Over this further distance the weight falls smoothly to 0.
+
+    Returns
+    -------
+    weight : (q,) float64 in [0, 1]
+    """
+    if not band > 0:
+        raise ValueError(f"band must be positive, got {band}")
+    gap, _ = cKDTree(np.asarray(region_feet, dtype=np.float64)).query(
+        np.asarray(query_feet, dtype=np.float64), k=1, distance_upper_bound=full_radius + band)
+    t = np.clip((np.asarray(gap) - full_radius) / band, 0.0, 1.0)  # inf beyond the bound -> 1
+    # Smoothstep, so the blended surface has no crease where the weight ends.
+    return 1.0 - t * t * (3.0 - 2.0 * t)
+
+
+def orient_like_model(points: np.ndarray, normals: np.ndarray, model_normals: np.ndarray,
+                      unchanged: np.ndarray) -> np.ndarray:
+    """Flip a patch's normals as a whole so its unchanged points face like the model.
+
+    Parameters
+    ----------
+    points : (m, 3) float
+    normals : (m, 3) float
+        Consistently oriented among themselves, but perhaps all inward.
+    model_normals : (m, 3) float
+        Outward normal of the model at each point's foot point.
+    unchanged : (m,) bool
+        Points that lie on the old surface (their normals are comparable).
+
+    Returns
+    -------
+    normals : (m, 3) float64
+    """
+    normals = np.asarray(normals, dtype=np.float64)
+    if not np.any(unchanged):
+        return normals
+    agree = np.einsum("ij,ij->i", normals[unchanged], model_normals[unchanged])
+    if np.count_nonzero(agree > 0) < np.count_nonzero(agree < 0):
+        logger.debug("patch of %d points had inward normals; flipped", len(points))
+        return -normals
+    return normals

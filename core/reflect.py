@@ -1,0 +1,303 @@
+"""Reflecting detected changes into a mesh model (the paper's step 5, printable).
+
+The paper cut the changed faces out and ball-pivoted a patch in, which
+leaves holes and seams. Here each changed region becomes a closed *delta*
+solid (:mod:`core.delta`: the scanned surface of the region, closed
+against the old surface) and is subtracted from (material removed) or
+united with (material added) the model by manifold3d. So:
+
+- unchanged areas keep the model's own triangles and sharp edges;
+- the new surface meets the old one along an exact intersection curve;
+- the result is a closed, consistently oriented, manifold volume;
+- a region the scan did not see is never a region, so it stays untouched;
+- no region at all returns the input mesh object itself.
+
+Flow: repair the model (``core.repair``) → detect changes against it
+(``core.changes``, unless given) → one delta per region → booleans →
+checks.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from core.delta import MAX_GRID_POINTS, DeltaSpec, ModelField, apply_delta, delta_solid
+from core.errors import ReflectionError
+from core.patch import MIN_PATCH_POINTS, SurfacePatch, orient_like_model
+from core.sampling import point_spacing
+from core.types import Geometry, PointCloud
+
+logger = logging.getLogger(__name__)
+
+#: Footprint weight is 1 within this many scan spacings of a region's foot points...
+FULL_RADIUS_SPACINGS = 2.5
+#: ...and falls to 0 over this many more.
+BAND_SPACINGS = 3.0
+#: The delta may reach this many spacings deeper than the region's deepest point.
+REACH_SPACINGS = 4.0
+#: Unchanged scan points within this many spacings of the box are patch rim.
+RIM_SPACINGS = 4.0
+
+
+@dataclass(frozen=True)
+class RegionAction:
+    """What was done with one changed region.
+
+    Attributes
+    ----------
+    id : int
+    kind : str
+        ``"removed"`` or ``"added"``.
+    points : int
+        Scan points in the region.
+    area : float
+        Region area (model units squared), as change detection measured it.
+    volume_change : float
+        Model volume after minus before this region's boolean (units cubed).
+    action : str
+        ``"subtracted"``, ``"united"`` or ``"skipped"``.
+    reason : str
+        Why it was skipped (empty otherwise).
+    """
+
+    id: int
+    kind: str
+    points: int
+    area: float
+    volume_change: float
+    action: str
+    reason: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"id": self.id, "kind": self.kind, "points": self.points, "area": self.area,
+                "volume_change": self.volume_change, "action": self.action, "reason": self.reason}
+
+
+@dataclass(frozen=True)
+class MeshReflection:
+    """The updated model and how it came about.
+
+    Attributes
+    ----------
+    mesh : trimesh.Trimesh
+        The updated model in the model's frame and units (the input object
+        itself when nothing changed).
+    changed : bool
+        True when at least one region was applied.
+    regions : tuple of RegionAction
+    repairs : tuple of str
+        Repair steps applied to the input model before the booleans.
+    checks : dict
+        :func:`core.repair.mesh_checks` of ``mesh``.
+    changes : ChangeResult or None
+        The change detection the reflection was based on.
+    """
+
+    mesh: trimesh.Trimesh
+    changed: bool
+    regions: tuple[RegionAction, ...]
+    repairs: tuple[str, ...]
+    checks: Mapping[str, Any]
+    changes: Any = field(default=None, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "changed": self.changed,
+            "regions": [r.to_dict() for r in self.regions],
+            "repairs": list(self.repairs),
+            "checks": dict(self.checks),
+        }
+        if self.changes is not None and hasattr(self.changes, "transform"):
+            out["transform"] = np.asarray(self.changes.transform).tolist()
+            lod = getattr(self.changes, "level_of_detection", None)
+            out["level_of_detection"] = None if lod is None else float(lod)
+        return out
+
+
+def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud, *, changes: Any = None,
+                 seed: int = 0, tolerance: float | None = None) -> MeshReflection:
+    """Carry the changes a scan shows into a mesh model.
+
+    Parameters
+    ----------
+    model : trimesh.Trimesh
+        The previous version's model (repaired first if it needs it).
+    scan : PointCloud
+        The modified object scanned in any pose.
+    changes : ChangeResult, optional
+        Change detection already run against this model; computed when None.
+    seed : int
+        For the change detection's random choices.
+    tolerance : float, optional
+        Passed to change detection (smallest change to report, model units).
+
+    Returns
+    -------
+    MeshReflection
+
+    Raises
+    ------
+    InputError
+        The model cannot be repaired into a volume.
+    RegistrationError
+        The scan does not match the model (a different object).
+    ReflectionError
+        A region's boolean failed or the result is not a closed volume.
+    """
+    from core.repair import mesh_checks, repair_mesh
+
+    repaired = repair_mesh(model)
+    if changes is None:
+        from core.changes import detect_changes
+
+        changes = detect_changes(Geometry(path=None, mesh=repaired.mesh), scan,
+                                 tolerance=tolerance, seed=seed)
+    labels = np.asarray(changes.region)
+    kinds = {int(r.id): str(r.kind) for r in changes.regions}
+    areas = {int(r.id): float(r.area) for r in changes.regions}
+    if not kinds:
+        return MeshReflection(mesh=model, changed=False, regions=(), repairs=repaired.steps,
+                              checks=mesh_checks(model), changes=changes)
+    normals = getattr(changes, "aligned_normals", None)
+    mesh, actions = apply_regions(repaired.mesh, np.asarray(changes.aligned_points), normals,
+                                  labels, kinds, areas=areas)
+    applied = any(a.action != "skipped" for a in actions)
+    if not applied:
+        return MeshReflection(mesh=model, changed=False, regions=tuple(actions),
+                              repairs=repaired.steps, checks=mesh_checks(model), changes=changes)
+    checks = mesh_checks(mesh)
+    if not (checks["watertight"] and checks["winding_consistent"] and checks["manifold"]):
+        raise ReflectionError(f"the updated model is not a closed manifold volume ({checks})")
+    return MeshReflection(mesh=mesh, changed=True, regions=tuple(actions),
+                          repairs=repaired.steps, checks=checks, changes=changes)
+
+
+def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray | None,
+                  labels: np.ndarray, kinds: Mapping[int, str], *,
+                  areas: Mapping[int, float] | None = None,
+                  spacing: float | None = None) -> tuple[trimesh.Trimesh, list[RegionAction]]:
+    """Apply labelled scan regions to a watertight mesh with manifold3d booleans.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        Watertight, outward-facing, manifold (as :func:`core.repair.repair_mesh` returns).
+    points : (n, 3) float
+        The whole scan, aligned into the model's frame.
+    normals : (n, 3) float or None
+        Unit normals of the scan points (estimated when None); their global
+        sign is fixed per region against the model.
+    labels : (n,) int
+        Region id of each scan point, -1 for none.
+    kinds : mapping of int to str
+        ``"removed"`` or ``"added"`` per region id.
+    areas : mapping of int to float, optional
+        Region areas to report.
+    spacing : float, optional
+        Scan point spacing; measured when None.
+
+    Returns
+    -------
+    mesh : trimesh.Trimesh
+        The updated model (the input object when every region was skipped).
+    actions : list of RegionAction
+    """
+    from core.repair import from_manifold, to_manifold
+
+    points = np.asarray(points, dtype=np.float64)
+    labels = np.asarray(labels)
+    if labels.shape != (len(points),):
+        raise ValueError(f"labels must be ({len(points)},), got {labels.shape}")
+    finite = np.isfinite(points).all(axis=1)
+    if normals is None:
+        normals = _estimate_normals(points, finite)
+    normals = np.asarray(normals, dtype=np.float64)
+    spacing = float(spacing) if spacing else point_spacing(points[finite])
+    if not spacing > 0:
+        raise ReflectionError("scan points have no spacing (all coincide)")
+    model = ModelField(mesh)
+    solid = to_manifold(mesh)
+    actions: list[RegionAction] = []
+    for region_id, kind in sorted(kinds.items()):
+        mask = (labels == region_id) & finite
+        area = float((areas or {}).get(region_id, float("nan")))
+        count = int(mask.sum())
+        if count < MIN_PATCH_POINTS:
+            actions.append(RegionAction(region_id, kind, count, area, 0.0, "skipped",
+                                        f"only {count} scan points"))
+            continue
+        spec, patch = _region_delta_inputs(kind, mask, points, normals, finite, model, spacing)
+        delta = delta_solid(spec, patch, model)
+        before = solid.volume()
+        updated = apply_delta(solid, delta, kind)
+        if updated.status().name != "NoError":
+            raise ReflectionError(f"boolean for region {region_id} failed ({updated.status().name})")
+        change = updated.volume() - before
+        if delta.is_empty() or abs(change) <= 0.0:
+            actions.append(RegionAction(region_id, kind, count, area, 0.0, "skipped",
+                                        "delta solid does not reach the model"))
+            continue
+        solid = updated
+        verb = "subtracted" if kind == "removed" else "united"
+        logger.info("region %d (%s): %s, volume change %.4g", region_id, kind, verb, change)
+        actions.append(RegionAction(region_id, kind, count, area, float(change), verb))
+    if all(a.action == "skipped" for a in actions):
+        return mesh, actions
+    updated = from_manifold(solid)
+    # Own, writable copies: manifold3d hands out read-only arrays, which
+    # manifold3d itself then refuses to take back as an operand.
+    return trimesh.Trimesh(np.array(updated.vertices), np.array(updated.faces),
+                           process=False), actions
+
+
+def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                         finite: np.ndarray, model: ModelField,
+                         spacing: float) -> tuple[DeltaSpec, SurfacePatch]:
+    """The grid box, footprint and oriented patch points for one region."""
+    region_points = points[mask]
+    feet, _ = model.closest(region_points)
+    depth = float(np.abs(model.signed_distance(region_points)).max())
+    full_radius = FULL_RADIUS_SPACINGS * spacing
+    band = BAND_SPACINGS * spacing
+    both = np.vstack([region_points, feet])
+    cell = spacing
+    margin = full_radius + band + 2.0 * cell
+    lower, upper = both.min(axis=0) - margin, both.max(axis=0) + margin
+    # Keep the grid bounded: big regions get a coarser cell.
+    cells = float(np.prod((upper - lower) / cell + 3.0))
+    if cells > MAX_GRID_POINTS:
+        cell *= (cells / (0.9 * MAX_GRID_POINTS)) ** (1.0 / 3.0)
+        margin = full_radius + band + 2.0 * cell
+        lower, upper = both.min(axis=0) - margin, both.max(axis=0) + margin
+    rim = RIM_SPACINGS * spacing
+    near = finite & np.all((points >= lower - rim) & (points <= upper + rim), axis=1)
+    patch_points, patch_normals = points[near], normals[near]
+    # The rim's points lie on the old surface, so the model says which way is out.
+    _, model_normals = model.closest(patch_points)
+    unchanged = ~mask[near] & (np.abs(model.signed_distance(patch_points)) < 2.0 * spacing)
+    patch_normals = orient_like_model(patch_points, patch_normals, model_normals, unchanged)
+    patch = SurfacePatch(points=patch_points, normals=patch_normals, spacing=spacing)
+    spec = DeltaSpec(kind=kind, region_feet=feet, lower=lower, upper=upper, cell=cell,
+                     full_radius=full_radius, band=band, reach=depth + REACH_SPACINGS * spacing)
+    return spec, patch
+
+
+def _estimate_normals(points: np.ndarray, finite: np.ndarray) -> np.ndarray:
+    from core.normals import estimate_normals
+
+    normals = np.zeros_like(points)
+    normals[finite] = estimate_normals(points[finite])
+    return normals
+
+
+def region_summary(actions: Sequence[RegionAction]) -> dict[str, float]:
+    """Total volume removed and added over applied regions (units cubed)."""
+    removed = sum(-a.volume_change for a in actions if a.action == "subtracted")
+    added = sum(a.volume_change for a in actions if a.action == "united")
+    return {"removed_volume": float(removed), "added_volume": float(added)}
