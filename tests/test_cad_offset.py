@@ -1,0 +1,64 @@
+"""Per-face offsets keep the solid valid and every other face in place."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from core.cad import parts
+from core.cad.faces import describe_faces
+from core.cad.offset import offset_faces
+
+
+def _face(shape, kind: str, normal_z: float | None = None) -> int:
+    for info in describe_faces(shape):
+        if info.kind != kind:
+            continue
+        if normal_z is None or abs(info.params["normal"][2] - normal_z) < 1e-9:
+            return info.face_id
+    raise AssertionError(f"no {kind} face")
+
+
+@pytest.mark.parametrize(("kind", "normal_z", "distance_mm", "volume_change_mm3"), [
+    # A hole filed wider by 2.3 mm (material removed: negative offset).
+    ("cylinder", None, -2.3, -math.pi * (7.3**2 - 5.0**2) * 10.0),
+    # The top face sanded down by 1.0 mm.
+    ("plane", 1.0, -1.0, None),
+    # The bottom face built up by 0.8 mm.
+    ("plane", -1.0, 0.8, None),
+    # The hole narrowed by 0.5 mm (material added on the wall).
+    ("cylinder", None, 0.5, math.pi * (5.0**2 - 4.5**2) * 10.0),
+])
+def test_one_face_moves_the_rest_stay(kind, normal_z, distance_mm, volume_change_mm3) -> None:
+    shape = parts.holder(hole_radius_mm=5.0, thickness_mm=10.0)
+    face_id = _face(shape, kind, normal_z)
+    before = describe_faces(shape)
+    result = offset_faces(shape, {face_id: distance_mm})
+    assert parts.is_valid(result.shape)
+    after = describe_faces(result.shape)
+    assert len(after) == len(before)
+    moved = after[result.matches[face_id]]
+    if kind == "cylinder":
+        # A hole (concave): removing material grows the radius.
+        assert moved.params["radius_mm"] == pytest.approx(5.0 - distance_mm, abs=1e-9)
+    else:
+        assert moved.params["offset_mm"] == pytest.approx(before[face_id].params["offset_mm"] + distance_mm, abs=1e-9)
+    for fid, deviation in result.deviation_mm.items():
+        assert deviation < 0.01, f"face {fid} moved {deviation} mm"
+    if volume_change_mm3 is None:
+        area = before[face_id].area_mm2
+        volume_change_mm3 = area * distance_mm
+    assert parts.volume_mm3(result.shape) - parts.volume_mm3(shape) == pytest.approx(volume_change_mm3, rel=1e-6)
+
+
+def test_two_faces_at_once_and_bad_face_id() -> None:
+    shape = parts.holder()
+    hole, top = _face(shape, "cylinder"), _face(shape, "plane", 1.0)
+    result = offset_faces(shape, {hole: -1.5, top: -0.5})
+    assert parts.is_valid(result.shape)
+    assert max(result.deviation_mm.values()) < 0.01
+    with pytest.raises(ValueError):
+        offset_faces(shape, {99: 1.0})
+    unchanged = offset_faces(shape, {hole: 0.0})
+    assert unchanged.shape is shape
