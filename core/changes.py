@@ -1,0 +1,371 @@
+"""What changed between a reference (previous scan or model) and a new scan.
+
+The paper's step 4, made trustworthy:
+
+1. Align the scan to the reference with the registration core (or take the
+   alignment given), then refine the pose on the *stable* part only, so the
+   change itself cannot pull the fit: align, detect, re-align without the
+   changed points, detect again.
+2. Signed distances, negative inside the old surface (material removed):
+   against a mesh (or a B-rep's triangulation) the point-to-surface
+   distance, smoothed over each point's neighbourhood; against a scan the
+   normal-directed cylinder comparison of :mod:`core.m3c2`.
+3. **Coverage is not change**: a scan point where the reference has no data
+   gets NaN, never a label.
+4. The threshold is the level of detection (:mod:`core.noise`) from each
+   input's measured noise and the registration error, unless a tolerance
+   is given; changed points are grouped into regions (:mod:`core.regions`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from core.errors import InputError
+from core.m3c2 import compare_clouds
+from core.mesh_distance import MeshDistance, mesh_distances
+from core.noise import (
+    MEDIAN_EFFICIENCY,
+    Z95,
+    neighbourhood_radius,
+    plane_fit_noise,
+)
+from core.regions import Region, area_per_point, group_regions
+from core.sampling import bounding_diagonal, sample_mesh
+from core.types import Geometry, PointCloud
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["ChangeResult", "Region", "detect_changes"]
+
+#: Points an averaging neighbourhood should hold: the cylinder radius is
+#: the distance that holds this many, so noise averages by sqrt(12).
+NEIGHBOURHOOD_POINTS = 12
+#: Surfaces are looked for this far along the normal, as a fraction of
+#: the object's size: deeper carves than that are not expected.
+MAX_DEPTH_FRACTION = 0.2
+#: A region's footprint must cover this many independent neighbourhoods
+#: (discs of the cylinder radius): smaller clusters are what noise makes.
+MIN_REGION_DISCS = 2.0
+MIN_SCAN_POINTS = 50
+#: When the stable-part refinement moves no point by more than this
+#: fraction of the LoD, the second detection pass would change nothing.
+REFINE_SKIP_FRACTION = 0.1
+#: The stable-part ICP uses at most this many scan points.
+REFINE_MAX_POINTS = 30_000
+
+
+@dataclass(frozen=True)
+class ChangeResult:
+    """Everything :func:`detect_changes` found.
+
+    Attributes
+    ----------
+    transform : (4, 4) float64
+        SCAN to REFERENCE, refined on the stable part.
+    rmse : float
+        RMS of the distances over unchanged points with data.
+    fitness : float
+        Fraction of scan points the reference has data for.
+    level_of_detection : float
+        Median threshold a distance had to pass (the tolerance when given).
+    units : str or None
+    noise : dict
+        ``sigma_reference``, ``sigma_scan``, ``registration_error``,
+        ``radius`` (averaging scale), ``tolerance_given``.
+    aligned_points, aligned_normals : (n, 3) float64
+        Scan points in the reference frame, in input order.
+    distance : (n,) float64
+        Signed, NaN where the reference has no data.
+    region : (n,) int64
+        Region id, -1 for unchanged or no data.
+    regions : tuple of Region
+    registration : object
+        The registration core's result for the initial alignment (None when
+        a transform was given).
+    seconds : float
+    """
+
+    transform: np.ndarray
+    rmse: float
+    fitness: float
+    level_of_detection: float
+    units: str | None
+    noise: dict[str, Any]
+    aligned_points: np.ndarray
+    aligned_normals: np.ndarray
+    distance: np.ndarray
+    region: np.ndarray
+    regions: tuple[Region, ...]
+    registration: Any = None
+    seconds: float = 0.0
+    reference_kind: str = field(default="cloud")
+
+    @property
+    def no_data(self) -> np.ndarray:
+        """(n,) bool: scan points the reference has no data for."""
+        return np.isnan(self.distance)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The content of ``changes.json``."""
+        reg = self.registration
+        counts = {"scan": len(self.distance), "no_data": int(self.no_data.sum()),
+                  "changed": int((self.region >= 0).sum())}
+        return {
+            "transform": np.asarray(self.transform).tolist(),
+            "rmse": float(self.rmse),
+            "fitness": float(self.fitness),
+            "level_of_detection": float(self.level_of_detection),
+            "units": self.units,
+            "reference_kind": self.reference_kind,
+            "noise": dict(self.noise),
+            "points": counts,
+            "regions": [r.to_dict() for r in self.regions],
+            "registration": reg.to_dict() if hasattr(reg, "to_dict") else None,
+            "seconds": float(self.seconds),
+        }
+
+
+def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | None = None,
+                   seed: int = 0, registration: Any = None,
+                   transform: np.ndarray | None = None) -> ChangeResult:
+    """Find material removed and added between ``reference`` and ``scan``.
+
+    Parameters
+    ----------
+    reference : Geometry
+        The previous scan (cloud) or model (mesh; a B-rep's ``mesh``).
+    scan : PointCloud
+        The new scan, in any pose.
+    tolerance : float, optional
+        Fixed threshold in data units, replacing the level of detection.
+    seed : int
+        Passed to the registration.
+    registration : Registration, optional
+        An alignment already computed (its ``.transform`` maps SCAN to
+        REFERENCE); skips the registration core.
+    transform : (4, 4) float, optional
+        A known SCAN to REFERENCE pose, e.g. ground truth in tests.
+
+    Returns
+    -------
+    ChangeResult
+
+    Raises
+    ------
+    InputError
+        Too few points, a bad tolerance, an unusable reference.
+    RegistrationError
+        From the registration core, when no alignment can be trusted.
+    """
+    started = time.perf_counter()
+    if tolerance is not None and not (np.isfinite(tolerance) and tolerance > 0):
+        raise InputError(f"tolerance must be a positive number, got {tolerance}")
+    if len(scan) < MIN_SCAN_POINTS:
+        raise InputError(f"only {len(scan)} points, change detection needs at least {MIN_SCAN_POINTS}",
+                         scan.source)
+    scan_normals = outward_normals(scan)
+    mesh = reference.mesh if reference.kind in ("mesh", "brep") else None
+    if mesh is None and reference.cloud is None:
+        raise InputError("reference holds neither a cloud nor a mesh", reference.path)
+    if mesh is None:
+        assert reference.cloud is not None
+        ref_cloud = reference.cloud
+        if len(ref_cloud) < MIN_SCAN_POINTS:
+            raise InputError(f"only {len(ref_cloud)} points, too few to compare against",
+                             reference.path)
+        ref_points = np.asarray(ref_cloud.points, dtype=np.float64)
+        ref_normals = outward_normals(ref_cloud)
+    else:
+        # A dense sample of the model stands in for it in registration
+        # and in the pose refinement; distances use the surface itself.
+        sample = sample_mesh(mesh, count=int(min(max(len(scan), 20_000), 200_000)), seed=seed)
+        ref_points, ref_normals = sample.points, sample.normals
+    reference_cloud = PointCloud(points=ref_points, normals=ref_normals, source=reference.path)
+
+    reg_result = registration
+    if transform is not None:
+        pose = np.asarray(transform, dtype=np.float64).reshape(4, 4)
+    elif registration is not None:
+        pose = np.asarray(registration.transform, dtype=np.float64)
+    else:
+        from core.registration import register
+
+        moving = PointCloud(points=scan.points, normals=scan_normals, source=scan.source)
+        reg_result = register(moving, reference_cloud, seed=seed)
+        pose = np.asarray(reg_result.transform, dtype=np.float64)
+
+    scan_points = np.asarray(scan.points, dtype=np.float64)
+    radius = max(neighbourhood_radius(scan_points, NEIGHBOURHOOD_POINTS, seed=seed),
+                 neighbourhood_radius(ref_points, NEIGHBOURHOOD_POINTS, seed=seed)
+                 if mesh is None else 0.0)
+    sigma_scan = plane_fit_noise(scan_points, seed=seed)
+    sigma_ref = 0.0 if mesh is not None else plane_fit_noise(ref_points, seed=seed)
+    max_depth = MAX_DEPTH_FRACTION * bounding_diagonal(ref_points)
+    ref_tree = cKDTree(ref_points) if mesh is None else None
+    mesh_query = MeshDistance(mesh) if mesh is not None else None
+
+    # Pass 1 on the initial pose; refine on the stable part; pass 2 unless
+    # the refinement moved nothing by more than a small part of the LoD.
+    for attempt in range(2):
+        points = scan_points @ pose[:3, :3].T + pose[:3, 3]
+        normals = scan_normals @ pose[:3, :3].T
+        tree = cKDTree(points)
+        if mesh_query is not None:
+            distance, n_ref, n_scan, cos_ref = mesh_distances(
+                mesh_query, points, normals, tree, radius, NEIGHBOURHOOD_POINTS)
+        else:
+            cmp = compare_clouds(points, normals, ref_points, ref_normals, radius=radius,
+                                 max_depth=max_depth, expected_count=NEIGHBOURHOOD_POINTS,
+                                 scan_tree=tree, reference_tree=ref_tree)
+            distance, n_ref, n_scan, cos_ref = cmp.distance, cmp.n_reference, cmp.n_scan, cmp.cos_reference
+        lod, reg_error = _threshold(distance, sigma_ref, n_ref, sigma_scan, n_scan, tolerance)
+        changed = np.abs(np.nan_to_num(distance)) > lod
+        if attempt == 1:
+            break
+        stable = _stable(points, distance, changed, radius, tree)
+        kernel = max(3.0 * float(np.hypot(sigma_scan, sigma_ref)), float(np.nanmedian(lod)))
+        step = refine_on_stable(points[stable], normals[stable], ref_points, ref_normals,
+                                max_distance=radius, kernel=kernel, seed=seed)
+        moved = _largest_motion(step, points[stable]) if stable.any() else 0.0
+        pose = step @ pose
+        if moved < REFINE_SKIP_FRACTION * float(np.nanmedian(lod)):
+            points = points @ step[:3, :3].T + step[:3, 3]
+            normals = normals @ step[:3, :3].T
+            break
+
+    # Distances along the scan normal (cylinders) are projected onto the
+    # old surface's normal; closest-point distances already are along it.
+    # Footprints carry the signed cosine so that overhangs, seen from
+    # below, subtract what their top side added.
+    cos_signed = np.nan_to_num(cos_ref, nan=1.0)
+    footprint = area_per_point(points, tree=tree) * cos_signed
+    depth = np.nan_to_num(distance) * (1.0 if mesh_query is not None else np.abs(cos_signed))
+    labels, regions = group_regions(points, distance, changed, footprint, depth,
+                                    link_radius=radius, min_area=MIN_REGION_DISCS * np.pi * radius**2)
+    has_data = ~np.isnan(distance)
+    calm = has_data & (labels < 0) & ~changed
+    rmse = float(np.sqrt(np.mean(distance[calm] ** 2))) if calm.any() else float("nan")
+    lod_value = float(tolerance) if tolerance is not None else float(np.nanmedian(
+        np.where(has_data, lod, np.nan))) if has_data.any() else float("nan")
+    noise = {"sigma_reference": sigma_ref, "sigma_scan": sigma_scan, "registration_error": reg_error,
+             "radius": radius, "max_depth": max_depth, "tolerance_given": tolerance is not None}
+    units = reference.meta.get("units") if reference.meta else None
+    seconds = time.perf_counter() - started
+    logger.info("changes: %d regions, LoD %.4g, %d of %d points without reference data, %.2f s",
+                len(regions), lod_value, int((~has_data).sum()), len(distance), seconds)
+    return ChangeResult(transform=pose, rmse=rmse, fitness=float(has_data.mean()),
+                        level_of_detection=lod_value, units=units, noise=noise,
+                        aligned_points=points, aligned_normals=normals, distance=distance,
+                        region=labels, regions=regions, registration=reg_result, seconds=seconds,
+                        reference_kind=reference.kind)
+
+
+def _threshold(distance: np.ndarray, sigma_ref: float, n_ref: np.ndarray, sigma_scan: float,
+               n_scan: np.ndarray, tolerance: float | None) -> tuple[np.ndarray, float]:
+    """Per-point level of detection and the registration error it includes.
+
+    The registration error is what the spread of the distances over the
+    quiet part of the cloud has beyond what the noise predicts (a residual
+    misalignment shows as a spatially varying bias), plus their offset.
+    """
+    spread = MEDIAN_EFFICIENCY * np.sqrt(sigma_ref**2 / np.maximum(n_ref, 1)
+                                         + sigma_scan**2 / np.maximum(n_scan, 1))
+    has = ~np.isnan(distance)
+    reg_error = 0.0
+    if has.sum() >= 10:
+        d = distance[has]
+        expected = float(np.median(spread[has]))
+        # Robust statistics over the part within a generous band: the
+        # change itself must not count as misalignment.
+        quiet = d[np.abs(d - np.median(d)) <= 6.0 * max(expected, 1e-300)]
+        if len(quiet) >= 10:
+            centre = float(np.median(quiet))
+            observed = 1.4826 * float(np.median(np.abs(quiet - centre)))
+            reg_error = float(np.sqrt(max(observed**2 - expected**2, 0.0))) + abs(centre)
+    if tolerance is not None:
+        return np.full(len(distance), float(tolerance)), reg_error
+    return Z95 * spread + reg_error, reg_error
+
+
+def _stable(points: np.ndarray, distance: np.ndarray, changed: np.ndarray, radius: float,
+            tree: cKDTree) -> np.ndarray:
+    """Points with data that are neither changed nor within ``radius`` of a change."""
+    stable = ~np.isnan(distance) & ~changed
+    idx = np.flatnonzero(changed)
+    if len(idx):
+        near = tree.query_ball_point(points[idx], r=radius, workers=-1, return_sorted=False)
+        touched = np.unique(np.concatenate([np.asarray(n, dtype=np.int64) for n in near]))
+        stable[touched] = False
+    return stable
+
+
+def outward_normals(cloud: PointCloud) -> np.ndarray:
+    """The cloud's unit normals, estimated and oriented outward when it has none.
+
+    Returns
+    -------
+    normals : (n, 3) float64
+    """
+    if cloud.normals is not None and len(cloud.normals) == len(cloud):
+        normals = np.asarray(cloud.normals, dtype=np.float64)
+        norm = np.linalg.norm(normals, axis=1, keepdims=True)
+        if np.all(np.isfinite(normals)) and np.all(norm > 0):
+            return normals / norm
+    from core.normals import estimate_normals
+
+    return estimate_normals(np.asarray(cloud.points, dtype=np.float64), k=16)
+
+
+def refine_on_stable(points: np.ndarray, normals: np.ndarray, ref_points: np.ndarray,
+                     ref_normals: np.ndarray, *, max_distance: float, kernel: float,
+                     seed: int = 0) -> np.ndarray:
+    """Point-to-plane ICP of the stable scan points onto the reference.
+
+    Parameters
+    ----------
+    points, normals : (n, 3) float
+        Stable scan points already in the reference frame.
+    ref_points, ref_normals : (m, 3) float
+    max_distance : float
+        Pairs farther apart are not the same surface.
+    kernel : float
+        Tukey width: residuals beyond it carry no weight.
+
+    Returns
+    -------
+    step : (4, 4) float64
+        The correction to apply after the current pose (identity when there
+        are too few stable points to trust a fit).
+    """
+    import open3d as o3d
+
+    if len(points) < MIN_SCAN_POINTS:
+        return np.eye(4)
+    if len(points) > REFINE_MAX_POINTS:
+        keep = np.random.default_rng(seed).choice(len(points), REFINE_MAX_POINTS, replace=False)
+        points, normals = points[keep], normals[keep]
+    reg = o3d.pipelines.registration
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    source.normals = o3d.utility.Vector3dVector(normals)
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref_points))
+    target.normals = o3d.utility.Vector3dVector(ref_normals)
+    result = reg.registration_icp(
+        source, target, float(max_distance), np.eye(4),
+        reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=float(kernel))),
+        reg.ICPConvergenceCriteria(relative_fitness=1e-8, relative_rmse=1e-8, max_iteration=40))
+    if len(result.correspondence_set) < MIN_SCAN_POINTS:
+        return np.eye(4)
+    return np.asarray(result.transformation, dtype=np.float64)
+
+
+def _largest_motion(step: np.ndarray, points: np.ndarray) -> float:
+    """Largest displacement ``step`` (4, 4) gives any of ``points`` (n, 3)."""
+    moved = points @ step[:3, :3].T + step[:3, 3] - points
+    return float(np.sqrt(np.max(np.einsum("ij,ij->i", moved, moved))))

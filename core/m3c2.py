@@ -1,0 +1,252 @@
+"""Normal-directed comparison of a scan with a reference scan (after M3C2).
+
+For every scan point ``p`` with outward normal ``n`` the reference surface
+is looked for along the line ``p + t n`` with a *true cylinder* query: a
+reference point ``q`` belongs to the cylinder when its distance to the line
+is at most ``radius`` and its axial coordinate ``t = (q - p) . n`` lies in
+the segment searched. A k-nearest-neighbour patch is not enough: on the
+tilted wall of a carve the foot of the normal line lies far from the
+nearest points (FINDINGS, "Change detection").
+
+The search starts at ``t = 0`` and walks outward in both directions, one
+segment at a time, and each direction stops at the first surface it meets:
+
+* reference points facing the same way as ``p`` (normal compatibility):
+  found, the distance is the median axial offset there;
+* reference points facing away (the opposite wall of a hole, the back of a
+  thin plate) or points of the scan itself (the line would pass through
+  the scan's own surface, e.g. across a hole): blocked, no data that way.
+
+Where neither direction finds a compatible surface within ``max_depth``
+the reference has no data for that point: coverage, not change.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+logger = logging.getLogger(__name__)
+
+#: Reference normals within this angle of the scan normal are compatible.
+#: Wide enough for the tilted walls of a carve, narrow enough to reject a
+#: face at right angles (a side face at an edge) and the opposite wall.
+COMPATIBLE_ANGLE_DEG = 75.0
+#: At most this many segments are walked in each direction.
+MAX_STEPS = 24
+#: Points per vectorised query, bounding the (m, k, 3) temporaries.
+CHUNK = 20_000
+
+
+@dataclass(frozen=True)
+class CylinderComparison:
+    """Per scan point results of :func:`compare_clouds`.
+
+    Attributes
+    ----------
+    distance : (n,) float64
+        Signed distance along the scan normal from the reference surface to
+        the scan surface (positive: the scan lies outside, material added);
+        NaN where the reference has no data.
+    n_reference, n_scan : (n,) int64
+        Points the median used on each side (0 where no data).
+    cos_reference : (n,) float64
+        Cosine between the scan normal and the mean reference normal at the
+        hit: projects distances and areas onto the old surface.
+    """
+
+    distance: np.ndarray
+    n_reference: np.ndarray
+    n_scan: np.ndarray
+    cos_reference: np.ndarray
+
+
+def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
+                   reference_points: np.ndarray, reference_normals: np.ndarray, *,
+                   radius: float, max_depth: float, min_count: int = 3,
+                   expected_count: int = 12,
+                   scan_tree: cKDTree | None = None,
+                   reference_tree: cKDTree | None = None) -> CylinderComparison:
+    """Signed scan-to-reference distances by cylinders along the scan normals.
+
+    Parameters
+    ----------
+    scan_points, scan_normals : (n, 3) float
+        Scan in the reference frame, unit normals facing outward.
+    reference_points, reference_normals : (m, 3) float
+        Reference cloud, unit normals facing outward.
+    radius : float
+        Cylinder radius (data units), the averaging scale.
+    max_depth : float
+        How far along each normal a surface is looked for.
+    min_count : int
+        Reference points needed in a segment to call it a surface.
+    expected_count : int
+        About how many points a disc of ``radius`` holds; sizes the queries.
+
+    Returns
+    -------
+    CylinderComparison
+    """
+    scan_points = np.asarray(scan_points, dtype=np.float64)
+    scan_normals = np.asarray(scan_normals, dtype=np.float64)
+    reference_points = np.asarray(reference_points, dtype=np.float64)
+    reference_normals = np.asarray(reference_normals, dtype=np.float64)
+    n = len(scan_points)
+    scan_tree = scan_tree if scan_tree is not None else cKDTree(scan_points)
+    reference_tree = reference_tree if reference_tree is not None else cKDTree(reference_points)
+    cos_min = float(np.cos(np.radians(COMPATIBLE_ANGLE_DEG)))
+    # The segment length grows for deep searches so the walk stays short.
+    step = max(radius, max_depth / MAX_STEPS)
+    k_query = max(int(2.5 * expected_count), 16)
+
+    shared = (scan_points, scan_normals, reference_points, reference_normals, reference_tree,
+              radius, cos_min, k_query)
+    scan_offset, n_scan = _scan_side(np.arange(n), scan_points, scan_normals, scan_tree,
+                                     radius, cos_min, k_query)
+
+    distance = np.full(n, np.nan)
+    n_reference = np.zeros(n, dtype=np.int64)
+    cos_reference = np.full(n, np.nan)
+    everyone = np.arange(n)
+    # The first window spans a whole step either side of the point: most
+    # points lie on an unchanged surface and are settled here.
+    t0, count0, _, cos0 = _measure(everyone, 0.0, step, *shared)
+    ok = count0 >= min_count
+    distance[ok] = scan_offset[ok] - t0[ok]
+    n_reference[ok], cos_reference[ok] = count0[ok], cos0[ok]
+
+    # Walk outward only for points with nothing near t = 0.
+    hit_t = np.full(n, np.nan)
+    open_dirs = {+1.0: np.flatnonzero(~ok), -1.0: np.flatnonzero(~ok)}
+    block_count = max(min_count, expected_count // 4)
+    steps = int(np.ceil(max_depth / step))
+    for k in range(1, steps + 1):
+        for sign in (+1.0, -1.0):
+            idx = open_dirs[sign]
+            idx = idx[np.isnan(hit_t[idx])]
+            if len(idx) == 0:
+                open_dirs[sign] = idx
+                continue
+            centre_t = sign * k * step
+            found, n_ok, n_away, _ = _measure(idx, centre_t, step / 2.0, *shared)
+            (blocked_scan,) = _scan_crossing(idx, centre_t, step, scan_points, scan_normals,
+                                             scan_tree, radius, k_query, block_count)
+            hit = n_ok >= min_count
+            hit_t[idx[hit]] = found[hit]
+            blocked = ~hit & ((n_away >= min_count) | blocked_scan)
+            open_dirs[sign] = idx[~hit & ~blocked]
+
+    # Re-measure each far hit with a window centred on it, so a surface
+    # that straddled two segments is not cut in half.
+    hit = np.flatnonzero(~np.isnan(hit_t))
+    if len(hit):
+        t_ref, count, _, cos_ref = _measure(hit, hit_t[hit], step, *shared)
+        good = count >= min_count
+        distance[hit[good]] = scan_offset[hit[good]] - t_ref[good]
+        n_reference[hit[good]] = count[good]
+        cos_reference[hit[good]] = cos_ref[good]
+    n_scan = np.where(np.isnan(distance), 0, n_scan)
+    logger.debug("cylinder comparison: %d of %d points have reference data (radius %.4g, depth %.4g)",
+                 int(np.count_nonzero(~np.isnan(distance))), n, radius, max_depth)
+    return CylinderComparison(distance=distance, n_reference=n_reference, n_scan=n_scan,
+                              cos_reference=cos_reference)
+
+
+def _cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length: float,
+                      points: np.ndarray, normals: np.ndarray, other: np.ndarray,
+                      tree: cKDTree, radius: float, k_query: int):
+    """Neighbours of the segments' centres and whether each lies in the cylinder.
+
+    Returns ``(nbr, t, inside)``: ``(m, k)`` neighbour indices (``len(other)``
+    for none), their axial coordinates relative to ``points[idx]`` and a
+    mask of those inside ``radius`` of the axis within ``half_length`` of
+    ``centre_t``.
+    """
+    p = points[idx]
+    nrm = normals[idx]
+    centre_t = np.broadcast_to(np.asarray(centre_t, dtype=np.float64), (len(idx),))
+    centres = p + centre_t[:, None] * nrm
+    ball = float(np.hypot(radius, half_length))
+    dist, nbr = tree.query(centres, k=k_query, distance_upper_bound=ball, workers=-1)
+    valid = np.isfinite(dist)
+    safe = np.where(valid, nbr, 0)
+    v = other[safe] - p[:, None, :]                       # (m, k, 3)
+    t = np.einsum("mkj,mj->mk", v, nrm)
+    lateral2 = np.einsum("mkj,mkj->mk", v, v) - t * t
+    inside = valid & (lateral2 <= radius * radius) & (np.abs(t - centre_t[:, None]) <= half_length)
+    return safe, t, inside
+
+
+def _measure_chunk(idx, centre_t, half_length, scan_points, scan_normals, reference_points,
+                   reference_normals, reference_tree, radius, cos_min, k_query):
+    """Compatible reference points in one cylinder segment per point.
+
+    Returns ``(t, n_compatible, n_facing_away, cos_reference)``: the median
+    axial offset of the compatible points (NaN if none), their count, the
+    count of in-cylinder points facing away, and the cosine between the
+    scan normal and the compatible points' mean normal.
+    """
+    nbr, t, inside = _cylinder_members(idx, centre_t, half_length, scan_points, scan_normals,
+                                       reference_points, reference_tree, radius, k_query)
+    ref_n = reference_normals[nbr]
+    cos = np.einsum("mkj,mj->mk", ref_n, scan_normals[idx])
+    compatible = inside & (cos > cos_min)
+    n_ok = compatible.sum(axis=1)
+    n_away = (inside & ~compatible).sum(axis=1)
+    mean_n = np.einsum("mk,mkj->mj", compatible.astype(np.float64), ref_n)
+    norm = np.linalg.norm(mean_n, axis=1)
+    cos_ref = np.einsum("mj,mj->m", mean_n, scan_normals[idx]) / np.maximum(norm, 1e-300)
+    return _masked_median(t, compatible), n_ok, n_away, np.clip(cos_ref, 0.0, 1.0)
+
+
+def _scan_crossing_chunk(idx, centre_t, step, scan_points, scan_normals, scan_tree, radius, k_query,
+                   block_count) -> np.ndarray:
+    """True where the scan's own surface crosses the segment (the line leaves free space)."""
+    _, _, inside = _cylinder_members(idx, centre_t, step / 2.0, scan_points, scan_normals,
+                                     scan_points, scan_tree, radius, k_query)
+    return inside.sum(axis=1) >= block_count
+
+
+def _scan_side_chunk(idx, scan_points, scan_normals, scan_tree, radius, cos_min, k_query):
+    """Median axial offset of each scan point's own compatible neighbours within ``radius``."""
+    nbr, t, inside = _cylinder_members(idx, 0.0, radius, scan_points, scan_normals,
+                                       scan_points, scan_tree, radius, k_query)
+    cos = np.einsum("mkj,mj->mk", scan_normals[nbr], scan_normals[idx])
+    use = inside & (cos > cos_min)
+    # Every point is its own neighbour, so the median always exists.
+    return np.nan_to_num(_masked_median(t, use)), np.maximum(use.sum(axis=1), 1)
+
+
+def _chunked(func, per_point_args: int = 1):
+    """Run ``func(idx, *args)`` over slices of ``idx`` to bound the (m, k, 3) temporaries.
+
+    The first ``per_point_args`` arguments after ``idx`` are sliced with it
+    when they are arrays (a per-point ``centre_t``); the rest are shared.
+    """
+    def run(idx, *args):
+        parts = []
+        for start in range(0, max(len(idx), 1), CHUNK):
+            sl = slice(start, start + CHUNK)
+            head = [a[sl] if isinstance(a, np.ndarray) else a for a in args[:per_point_args]]
+            parts.append(func(idx[sl], *head, *args[per_point_args:]))
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(len(parts[0])))
+    return run
+
+
+_measure = _chunked(_measure_chunk)
+_scan_crossing = _chunked(lambda *a: (_scan_crossing_chunk(*a),))
+_scan_side = _chunked(_scan_side_chunk, per_point_args=0)
+
+
+def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Row-wise median of ``values`` where ``mask`` holds; NaN for empty rows."""
+    filled = np.where(mask, values, np.nan)
+    out = np.full(len(values), np.nan)
+    rows = mask.any(axis=1)
+    if rows.any():
+        out[rows] = np.nanmedian(filled[rows], axis=1)
+    return out

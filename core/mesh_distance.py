@@ -1,0 +1,145 @@
+"""Signed distances from scan points to a triangle mesh, for change detection.
+
+Negative inside the old surface (material removed), positive outside
+(added). Open3D's ``RaycastingScene`` finds the closest points; the sign
+comes from ray-parity occupancy on a watertight mesh and from the face
+normal otherwise. A point whose closest surface point lies on an open
+border of the mesh, off to the side, is beyond what the model covers:
+no data. Raw distances are then smoothed by the median over each point's
+neighbourhood on the scan, so that noise averages out as it does in the
+scan-to-scan comparison.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+logger = logging.getLogger(__name__)
+
+#: Scan neighbours whose normals differ by more than this are another
+#: surface (the other side of an edge) and are not averaged with.
+SMOOTH_ANGLE_DEG = 60.0
+
+
+class MeshDistance:
+    """A mesh prepared for repeated closest-point queries.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        Faces oriented outward.
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh) -> None:
+        import open3d as o3d
+
+        self.mesh = mesh
+        self.vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        self.faces = np.asarray(mesh.faces, dtype=np.int64)
+        self.face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
+        self.watertight = bool(mesh.is_watertight)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
+                                 o3d.core.Tensor(self.faces.astype(np.uint32)))
+        # Faces with an edge used once lie on an open border.
+        edges = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        _, inverse, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+        border_edge = counts[inverse.reshape(-1)] == 1
+        self.border_face = border_edge.reshape(-1, 3).any(axis=1)
+
+    def signed(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Signed distance, closest face and a "beyond the border" mask.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+
+        Returns
+        -------
+        distance : (n,) float64
+        face : (n,) int64
+        beyond_border : (n,) bool
+        """
+        import open3d as o3d
+
+        query = o3d.core.Tensor(np.asarray(points, dtype=np.float32))
+        ans = self.scene.compute_closest_points(query)
+        closest = ans["points"].numpy().astype(np.float64)
+        face = ans["primitive_ids"].numpy().astype(np.int64)
+        offset = points - closest
+        length = np.linalg.norm(offset, axis=1)
+        along = np.einsum("ij,ij->i", offset, self.face_normals[face])
+        if self.watertight:
+            # Parity of ray crossings is right at edges and corners, where a
+            # single face normal can give the wrong side.
+            inside = self.scene.compute_occupancy(query, nsamples=3).numpy() > 0.5
+            sign = np.where(inside, -1.0, 1.0)
+            beyond = np.zeros(len(points), dtype=bool)
+        else:
+            sign = np.where(along < 0, -1.0, 1.0)
+            lateral = np.sqrt(np.maximum(length**2 - along**2, 0.0))
+            beyond = self.border_face[face] & (lateral > 0.5 * length)
+        return sign * length, face, beyond
+
+
+def mesh_distances(query: MeshDistance, points: np.ndarray, normals: np.ndarray, tree: cKDTree,
+                   radius: float, expected_count: int):
+    """Smoothed signed scan-to-mesh distances.
+
+    Parameters
+    ----------
+    query : MeshDistance
+    points, normals : (n, 3) float
+        Scan in the mesh's frame, outward unit normals.
+    tree : cKDTree
+        Over ``points``.
+    radius : float
+        Neighbourhood radius of the median.
+    expected_count : int
+        About how many points lie within ``radius``.
+
+    Returns
+    -------
+    distance : (n,) float64
+        NaN beyond the mesh's borders.
+    n_reference : (n,) float64
+        Infinite: the model is exact, it adds no noise.
+    n_scan : (n,) int64
+        Scan points in each median.
+    cos_reference : (n,) float64
+        Signed cosine between scan normal and the closest face's normal.
+    """
+    raw, face, beyond = query.signed(points)
+    raw = np.where(beyond, np.nan, raw)
+    smooth, count = _neighbourhood_median(points, normals, raw, tree, radius, expected_count)
+    cos_ref = np.clip(np.einsum("ij,ij->i", normals, query.face_normals[face]), -1.0, 1.0)
+    smooth[beyond] = np.nan
+    return smooth, np.full(len(points), np.inf), count, cos_ref
+
+
+def _neighbourhood_median(points, normals, values, tree, radius, expected_count, chunk=20_000):
+    """Median of ``values`` over each point's same-facing neighbours within ``radius``."""
+    n = len(points)
+    out = np.full(n, np.nan)
+    count = np.zeros(n, dtype=np.int64)
+    cos_min = float(np.cos(np.radians(SMOOTH_ANGLE_DEG)))
+    k = int(min(max(4 * expected_count, 16), n))
+    for start in range(0, n, chunk):
+        sl = slice(start, min(n, start + chunk))
+        dist, nbr = tree.query(points[sl], k=k, distance_upper_bound=radius, workers=-1)
+        valid = np.isfinite(dist)
+        safe = np.where(valid, nbr, 0)
+        same_side = np.einsum("mkj,mj->mk", normals[safe], normals[sl]) > cos_min
+        vals = values[safe]
+        use = valid & same_side & ~np.isnan(vals)
+        rows = use.any(axis=1)
+        block = np.full(len(dist), np.nan)
+        if rows.any():
+            block[rows] = np.nanmedian(np.where(use, vals, np.nan)[rows], axis=1)
+        out[sl] = block
+        count[sl] = use.sum(axis=1)
+    return out, np.maximum(count, 1)
