@@ -25,15 +25,15 @@ from core.calibration import CameraIntrinsics, LaserPlane, ScannerCalibration, T
 MIN_RAY_PLANE_COS = 0.05
 
 
-def stripe_peaks(diff: np.ndarray, *, threshold: float, half_window_px: int = 3
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def stripe_peaks(diff: np.ndarray, *, threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The laser stripe's sub-pixel column in each image row.
 
     For each row, the brightest column of ``diff`` is found; rows whose peak
-    is below ``threshold`` give nothing. The sub-pixel column is the centroid
-    of the intensities above half the peak within ``half_window_px`` of it
-    (a weighted centre of mass, which on a symmetric stripe profile is its
-    centre, and ignores the sensor noise floor beside the stripe).
+    is below ``threshold`` give nothing. The sub-pixel offset is the vertex
+    of a parabola through the logarithms of the peak and its two neighbours
+    (the "Gaussian three-point" estimator), which is exact for a Gaussian
+    stripe profile; a plain centre of mass is biased by up to a tenth of a
+    pixel when the stripe is only a couple of pixels wide.
 
     Parameters
     ----------
@@ -41,7 +41,6 @@ def stripe_peaks(diff: np.ndarray, *, threshold: float, half_window_px: int = 3
         Laser-on minus laser-off frame.
     threshold : float
         Minimum peak intensity (the frame's units) for a row to count.
-    half_window_px : int
 
     Returns
     -------
@@ -57,21 +56,18 @@ def stripe_peaks(diff: np.ndarray, *, threshold: float, half_window_px: int = 3
     h, w = img.shape
     argmax = np.argmax(img, axis=1)
     peak = img[np.arange(h), argmax]
-    keep = peak >= threshold
-    rows = np.nonzero(keep)[0]
-    if rows.size == 0:
-        return rows.astype(np.int64), np.zeros(0), np.zeros(0)
-    offsets = np.arange(-half_window_px, half_window_px + 1)
-    cols = argmax[rows, None] + offsets[None, :]                      # (m, k)
-    inside = (cols >= 0) & (cols < w)
-    values = img[rows[:, None], np.clip(cols, 0, w - 1)]
-    # Only the stripe itself: above half its peak, inside the frame.
-    weights = np.where(inside, values - 0.5 * peak[rows, None], 0.0)
-    weights = np.clip(weights, 0.0, None)
-    total = weights.sum(axis=1)
-    sub = (weights * cols).sum(axis=1) / np.where(total > 0, total, 1.0)
-    sub = np.where(total > 0, sub, argmax[rows].astype(np.float64))
-    return rows.astype(np.int64), sub, peak[rows]
+    rows = np.nonzero(peak >= threshold)[0]
+    centre = argmax[rows]
+    left = img[rows, np.clip(centre - 1, 0, w - 1)]
+    right = img[rows, np.clip(centre + 1, 0, w - 1)]
+    # Noise can push a neighbour to or below zero; the floor keeps the logarithm finite.
+    floor = 1e-3 * peak[rows]
+    lnl, ln0, lnr = (np.log(np.maximum(v, floor)) for v in (left, peak[rows], right))
+    curvature = lnl - 2.0 * ln0 + lnr
+    offset = np.where(curvature < 0, 0.5 * (lnl - lnr) / np.where(curvature < 0, curvature, -1.0), 0.0)
+    at_edge = (centre == 0) | (centre == w - 1)
+    offset = np.where(at_edge, 0.0, np.clip(offset, -0.5, 0.5))
+    return rows.astype(np.int64), centre + offset, peak[rows]
 
 
 def pixel_rays(cols: np.ndarray, rows: np.ndarray, camera: CameraIntrinsics) -> np.ndarray:
@@ -156,8 +152,7 @@ def camera_to_turntable(points_cam: np.ndarray, calibration: ScannerCalibration,
 
 
 def triangulate_view(diff: np.ndarray, calibration: ScannerCalibration, laser: int, angle_deg: float,
-                     *, threshold: float, half_window_px: int = 3
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     *, threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One laser's stripe in one frame difference to turntable-frame points.
 
     Returns
@@ -169,7 +164,7 @@ def triangulate_view(diff: np.ndarray, calibration: ScannerCalibration, laser: i
     peak : (m,) float64
         Stripe intensity.
     """
-    rows, cols, peak = stripe_peaks(diff, threshold=threshold, half_window_px=half_window_px)
+    rows, cols, peak = stripe_peaks(diff, threshold=threshold)
     rays = pixel_rays(cols, rows, calibration.camera)
     pts, ok = intersect_plane(rays, calibration.lasers[laser])
     pts_tt = camera_to_turntable(pts[ok], calibration, angle_deg)

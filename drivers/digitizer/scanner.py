@@ -1,0 +1,231 @@
+"""The Digitizer-style scanner: board + camera + calibration -> a merged cloud.
+
+For each of ``views`` table angles: a frame with the lasers off, then one
+per laser with only that laser on; laser-on minus laser-off gives the
+stripe, :mod:`core.triangulation` turns it into turntable-frame points. Both
+lasers' points are merged, with per-point ``laser``, ``view`` and ``angle_deg``
+fields. Points outside the scan volume (the table top itself, beyond the
+platter) are dropped.
+
+Lasers and motor are switched off on every way out of :meth:`capture` and
+:meth:`close` (errors and Ctrl-C included).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from core.calibration import ScannerCalibration
+from core.triangulation import triangulate_view
+from core.types import PointCloud
+from drivers.base import DeviceIdentity, ProgressCallback, Scan
+from drivers.digitizer.board import DigitizerBoard
+from drivers.digitizer.calibration import load_calibration
+from drivers.digitizer.camera import Camera, camera_from_url
+from drivers.errors import CaptureError, DeviceError, DeviceTimeoutError, DriverConfigError
+
+logger = logging.getLogger(__name__)
+
+#: Settings ``from_config`` accepts: name -> (type, default). ``None`` default = required.
+SETTINGS: dict[str, tuple[type, Any]] = {
+    "port": (str, None),
+    "camera": (str, None),
+    "calibration": (str, None),
+    "views": (int, 90),
+    "timeout_s": (float, 2.0),
+    "boot_timeout_s": (float, 3.0),
+    "frame_timeout_s": (float, 5.0),
+    "speed_deg_s": (float, 90.0),
+    "line_numbers": (bool, True),
+    "stripe_threshold": (float, 25.0),
+    "min_height_mm": (float, 1.0),
+    "max_radius_mm": (float, 100.0),
+    "max_height_mm": (float, 200.0),
+}
+
+
+class DigitizerScanner:
+    """The station's scanner for a Digitizer-style turntable.
+
+    Parameters
+    ----------
+    board : DigitizerBoard
+    camera : Camera
+    calibration : ScannerCalibration
+    views : int
+        Table angles per full turn.
+    stripe_threshold : float
+        Minimum laser-on minus laser-off intensity (8-bit levels) of a stripe.
+    min_height_mm, max_height_mm, max_radius_mm : float
+        The scan volume above the table, in the turntable frame.
+    frame_timeout_s : float
+    """
+
+    def __init__(self, board: DigitizerBoard, camera: Camera, calibration: ScannerCalibration, *,
+                 views: int = 90, stripe_threshold: float = 25.0, min_height_mm: float = 1.0,
+                 max_height_mm: float = 200.0, max_radius_mm: float = 100.0,
+                 frame_timeout_s: float = 5.0, lasers: Sequence[int] | None = None) -> None:
+        self.board = board
+        self.camera = camera
+        self.calibration = calibration
+        self.views = views
+        self.stripe_threshold = stripe_threshold
+        self.min_height_mm, self.max_height_mm = min_height_mm, max_height_mm
+        self.max_radius_mm = max_radius_mm
+        self.frame_timeout_s = frame_timeout_s
+        self.lasers = tuple(sorted(calibration.lasers)) if lasers is None else tuple(lasers)
+
+    @classmethod
+    def from_config(cls, settings: Mapping[str, Any]) -> DigitizerScanner:
+        """Build from the station's ``[scanner]`` table (without ``driver``).
+
+        Raises
+        ------
+        DriverConfigError
+            An unknown key, a missing required key, or a value of the wrong type or range.
+        InputError
+            The calibration file is missing or bad (names the file).
+        """
+        values: dict[str, Any] = {}
+        for key, value in settings.items():
+            if key not in SETTINGS:
+                raise DriverConfigError(key, f"unknown setting for the digitizer driver "
+                                             f"(known: {', '.join(sorted(SETTINGS))})")
+            kind = SETTINGS[key][0]
+            if kind is float and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
+                raise DriverConfigError(key, f"must be {kind.__name__}, got {value!r}")
+            values[key] = value
+        for key, (_, default) in SETTINGS.items():
+            if key not in values:
+                if default is None:
+                    raise DriverConfigError(key, "required by the digitizer driver")
+                values[key] = default
+        if not 1 <= values["views"] <= 6400:
+            raise DriverConfigError("views", f"must be 1..6400, got {values['views']}")
+        for key in ("timeout_s", "boot_timeout_s", "frame_timeout_s", "speed_deg_s", "stripe_threshold",
+                    "max_radius_mm", "max_height_mm"):
+            if not values[key] > 0:
+                raise DriverConfigError(key, f"must be positive, got {values[key]}")
+        calibration = load_calibration(Path(values["calibration"]))
+        board = DigitizerBoard(values["port"], timeout_s=values["timeout_s"],
+                               boot_timeout_s=values["boot_timeout_s"], line_numbers=values["line_numbers"],
+                               speed_deg_s=values["speed_deg_s"])
+        camera = camera_from_url(values["camera"], timeout_s=values["frame_timeout_s"])
+        return cls(board, camera, calibration, views=values["views"],
+                   stripe_threshold=values["stripe_threshold"], min_height_mm=values["min_height_mm"],
+                   max_height_mm=values["max_height_mm"], max_radius_mm=values["max_radius_mm"],
+                   frame_timeout_s=values["frame_timeout_s"])
+
+    # -- life cycle ----------------------------------------------------------------------
+
+    def open(self) -> None:
+        self.board.open()
+        try:
+            self.camera.open()
+        except BaseException:
+            self.board.close()
+            raise
+
+    def close(self) -> None:
+        try:
+            self.board.close()
+        finally:
+            self.camera.close()
+
+    def __enter__(self) -> DigitizerScanner:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def identify(self) -> DeviceIdentity:
+        banner = self.board.banner
+        return DeviceIdentity(driver="digitizer", model=banner.name if banner else "DGZ",
+                              serial=self.board.port, firmware=banner.version_text if banner else "",
+                              profile=f"{self.views} views, {len(self.lasers)} lasers",
+                              calibration_hash=self.calibration.digest())
+
+    # -- capture -------------------------------------------------------------------------
+
+    def capture(self, views: int | None = None, progress: ProgressCallback | None = None) -> Scan:
+        """Turn the table once, triangulating both lasers at each view.
+
+        Raises
+        ------
+        CaptureError
+            The camera stopped delivering frames, or nothing was seen.
+        DeviceDisconnectedError
+            The board went away.
+        """
+        views = self.views if views is None else int(views)
+        if views < 1:
+            raise ValueError(f"views must be >= 1, got {views}")
+        started_s = time.time()
+        start_deg = self.board.angle_deg
+        parts: list[tuple[np.ndarray, int, int, float, np.ndarray]] = []
+        try:
+            for laser in self.lasers:
+                self.board.set_laser(laser, False)
+            for view in range(views):
+                angle = self.board.move_to(start_deg + view * 360.0 / views)
+                off = self._grab(view).astype(np.float32)
+                for laser in self.lasers:
+                    self.board.set_laser(laser, True)
+                    on = self._grab(view).astype(np.float32)
+                    self.board.set_laser(laser, False)
+                    pts, _, peak = triangulate_view(on - off, self.calibration, laser, angle,
+                                                    threshold=self.stripe_threshold)
+                    keep = self._in_volume(pts)
+                    parts.append((pts[keep], laser, view, angle, peak[keep]))
+                if progress is not None:
+                    progress(view + 1, views)
+        finally:
+            # Lasers and motor off however we leave (errors, Ctrl-C): steppers overheat, lasers dazzle.
+            self.board.safe_off()
+        cloud = self._merge(parts)
+        if len(cloud) == 0:
+            raise CaptureError(f"{self.board.port}: no laser stripe seen in {views} views (empty table?)")
+        finished_s = time.time()
+        logger.info("digitizer scan: %d points from %d views in %.1f s", len(cloud), views, finished_s - started_s)
+        return Scan(cloud=cloud, identity=self.identify(), mode="turntable", views=views, started_s=started_s,
+                    finished_s=finished_s, units="mm",
+                    meta={"start_angle_deg": start_deg, "steps_per_rev": self.board.steps_per_rev,
+                          "lasers": list(self.lasers), "board_resends": self.board.resends})
+
+    def _grab(self, view: int) -> np.ndarray:
+        try:
+            return self.camera.grab(self.frame_timeout_s)
+        except DeviceTimeoutError as exc:
+            raise CaptureError(f"{self.camera.url}: camera stopped delivering frames at view {view} ({exc})") from exc
+        except DeviceError as exc:
+            if isinstance(exc, CaptureError):
+                raise
+            raise CaptureError(f"{self.camera.url}: frame at view {view} failed ({exc})") from exc
+
+    def _in_volume(self, points: np.ndarray) -> np.ndarray:
+        radius = np.hypot(points[:, 0], points[:, 1])
+        return ((points[:, 2] > self.min_height_mm) & (points[:, 2] < self.max_height_mm)
+                & (radius < self.max_radius_mm))
+
+    @staticmethod
+    def _merge(parts: list[tuple[np.ndarray, int, int, float, np.ndarray]]) -> PointCloud:
+        if not parts:
+            return PointCloud(points=np.zeros((0, 3)), fields={})
+        points = np.vstack([p[0] for p in parts])
+        sizes = [len(p[0]) for p in parts]
+        fields = {
+            "laser": np.repeat(np.array([p[1] for p in parts], dtype=np.int32), sizes),
+            "view": np.repeat(np.array([p[2] for p in parts], dtype=np.int32), sizes),
+            "angle_deg": np.repeat(np.array([p[3] for p in parts], dtype=np.float64), sizes),
+            "intensity": np.concatenate([p[4] for p in parts]).astype(np.float32),
+        }
+        return PointCloud(points=points, normals=None, fields=fields)
