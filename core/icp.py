@@ -46,7 +46,7 @@ def to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
 
 
 def downsample(points: np.ndarray, normals: np.ndarray | None, voxel: float,
-               *, normal_k: int = 20):
+               *, normal_k: int = 20, estimate: bool = True):
     """Voxel-grid downsample and make sure every point has a normal.
 
     Parameters
@@ -56,6 +56,8 @@ def downsample(points: np.ndarray, normals: np.ndarray | None, voxel: float,
         Kept (averaged per voxel) when given; estimated otherwise.
     voxel : float
         Voxel edge length in data units.
+    estimate : bool
+        Estimate missing normals (False leaves a cloud without normals as it is).
 
     Returns
     -------
@@ -64,43 +66,100 @@ def downsample(points: np.ndarray, normals: np.ndarray | None, voxel: float,
     import open3d as o3d
 
     pcd = to_o3d(points, normals).voxel_down_sample(float(voxel))
-    if not pcd.has_normals() or len(pcd.normals) != len(pcd.points):
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=normal_k))
-    else:
+    if pcd.has_normals():
         pcd.normalize_normals()
+    elif estimate:
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=normal_k))
     return pcd
 
 
-def robust_icp(source, target, init: np.ndarray, stages: Sequence[IcpStage]) -> np.ndarray:
-    """Point-to-plane ICP with a Tukey kernel through ``stages``.
+def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_normals: np.ndarray,
+               inits: np.ndarray, stages: Sequence[IcpStage], *,
+               target_tree: cKDTree | None = None) -> np.ndarray:
+    """Point-to-plane ICP with a Tukey kernel, for many starting poses at once.
+
+    All poses are stepped together, so one kd-tree query per iteration
+    serves every candidate (the coarse search refines 25 poses this way
+    in about the time Open3D needs for two).
 
     Parameters
     ----------
-    source, target : open3d.geometry.PointCloud
-        ``target`` must have normals.
-    init : (4, 4) float
-        Starting pose of ``source`` in ``target``'s frame.
+    source_points : (n, 3) float
+    target_points, target_normals : (m, 3) float
+        Target surface samples and their unit normals (sign irrelevant).
+    inits : (k, 4, 4) or (4, 4) float
+        Starting poses of the source in the target's frame.
+    stages : sequence of IcpStage
+        Correspondences beyond ``max_distance`` are dropped; residuals are
+        weighted by Tukey's biweight of width ``kernel_scale``.
+    target_tree : cKDTree, optional
+        A tree over ``target_points`` to reuse.
 
     Returns
     -------
-    transform : (4, 4) float64
+    transforms : (k, 4, 4) float64, or (4, 4) when ``inits`` was one pose
     """
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    transform = np.asarray(init, dtype=np.float64)
+    single = np.ndim(inits) == 2
+    poses = np.array(inits, dtype=np.float64).reshape(-1, 4, 4)
+    src = np.asarray(source_points, dtype=np.float64)
+    tgt = np.asarray(target_points, dtype=np.float64)
+    nrm = np.asarray(target_normals, dtype=np.float64)
+    tree = target_tree if target_tree is not None else cKDTree(tgt)
+    k, n = len(poses), len(src)
+    active = np.ones(k, dtype=bool)
     for stage in stages:
-        loss = reg.TukeyLoss(k=float(stage.kernel_scale))
-        result = reg.registration_icp(
-            source, target, float(stage.max_distance), transform,
-            reg.TransformationEstimationPointToPlane(loss),
-            reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
-                                       max_iteration=int(stage.iterations)))
-        if len(result.correspondence_set) < 3:
-            # Too few pairs at this distance: the previous pose is all we have.
-            break
-        transform = np.asarray(result.transformation, dtype=np.float64)
-    return transform
+        active[:] = True
+        for _ in range(int(stage.iterations)):
+            idx_active = np.flatnonzero(active)
+            if idx_active.size == 0:
+                break
+            rot, trans = poses[idx_active, :3, :3], poses[idx_active, :3, 3]
+            moved = np.matmul(src, rot.transpose(0, 2, 1)) + trans[:, None, :]  # (k, n, 3)
+            dist, nearest = tree.query(moved.reshape(-1, 3), k=1,
+                                       distance_upper_bound=float(stage.max_distance))
+            valid = np.isfinite(dist).reshape(len(idx_active), n)
+            nearest = np.where(np.isfinite(dist), nearest, 0).reshape(len(idx_active), n)
+            q, qn = tgt[nearest], nrm[nearest]
+            residual = ((moved - q) * qn).sum(axis=2)
+            weight = _tukey(residual, float(stage.kernel_scale)) * valid
+            # Linearised point-to-plane step: r + (x × n)·ω + n·τ = 0, weighted.
+            jac = np.concatenate([np.cross(moved, qn), qn], axis=2)  # (k, n, 6)
+            wj = jac * weight[..., None]
+            hessian = np.matmul(wj.transpose(0, 2, 1), jac)  # (k, 6, 6)
+            gradient = np.matmul(wj.transpose(0, 2, 1), residual[..., None])[..., 0]
+            enough = np.count_nonzero(weight > 0, axis=1) >= 6
+            # A little damping keeps a degenerate (planar, few-pair) system solvable.
+            damping = 1e-9 * np.trace(hessian, axis1=1, axis2=2)[:, None, None] + 1e-30
+            step = -np.linalg.solve(hessian + damping * np.eye(6), gradient[..., None])[..., 0]
+            step[~enough] = 0.0
+            delta = _se3(step)
+            poses[idx_active] = delta @ poses[idx_active]
+            # Converged: steps far below the stage's resolution.
+            small = (np.linalg.norm(step[:, :3], axis=1) < 1e-4) & (
+                np.linalg.norm(step[:, 3:], axis=1) < 1e-3 * stage.max_distance)
+            active[idx_active[small | ~enough]] = False
+    return poses[0] if single else poses
+
+
+def _tukey(residual: np.ndarray, scale: float) -> np.ndarray:
+    """Tukey's biweight: (1 - (r/c)^2)^2 inside ``|r| < c``, 0 outside."""
+    u = (residual / scale) ** 2
+    return np.where(u < 1.0, (1.0 - u) ** 2, 0.0)
+
+
+def _se3(step: np.ndarray) -> np.ndarray:
+    """(k, 6) [rotation vector, translation] -> (k, 4, 4) rigid transforms (Rodrigues)."""
+    omega, tau = step[:, :3], step[:, 3:]
+    angle = np.linalg.norm(omega, axis=1)
+    axis = omega / np.maximum(angle, 1e-300)[:, None]
+    kx = np.zeros((len(step), 3, 3))
+    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    kx -= kx.transpose(0, 2, 1)
+    sin, cos = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    out = np.tile(np.eye(4), (len(step), 1, 1))
+    out[:, :3, :3] = np.eye(3) + sin * kx + (1.0 - cos) * (kx @ kx)
+    out[:, :3, 3] = tau
+    return out
 
 
 @dataclass(frozen=True)

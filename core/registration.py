@@ -56,8 +56,11 @@ FINE_DIVISIONS = 200
 #: Final inlier distance, in fine voxels (a voxel grid's nearest neighbour
 #: on a surface is up to ~0.7 voxel away even when aligned perfectly).
 INLIER_VOXELS = 2.0
+#: Most source points sent through ICP and scoring at each level (a
+#: random subset; the target keeps all its points for correspondences).
+ICP_POINTS = {"coarse": 400, "middle": 2000, "fine": 10000}
 #: How many distinct coarse poses are refined.
-KEEP_CANDIDATES = 4
+KEEP_CANDIDATES = 3
 #: Poses whose rotations differ by less than this are the same pose.
 DISTINCT_DEG = 5.0
 #: A runner-up scoring at least this fraction of the best is a near tie.
@@ -94,6 +97,8 @@ class Registration:
         Fine voxel the final alignment ran on.
     seconds : float
         Wall time of :func:`register`.
+    timings : dict of str to float
+        Seconds spent in each step (grids, feature matching, ICP levels).
     """
 
     transform: np.ndarray
@@ -106,6 +111,7 @@ class Registration:
     inlier_distance: float = 0.0
     voxel_size: float = 0.0
     seconds: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready fields."""
@@ -119,6 +125,7 @@ class Registration:
             "ambiguity": self.ambiguity,
             "inlier_distance": float(self.inlier_distance),
             "voxel_size": float(self.voxel_size),
+            "timings": {k: float(v) for k, v in self.timings.items()},
             "alternatives": [
                 {**alt, "transform": np.asarray(alt["transform"]).tolist()} for alt in self.alternatives],
         }
@@ -172,55 +179,69 @@ def register(source: PointCloud, target: PointCloud, *, seed: int = 0,
 
 def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source: np.ndarray | None,
               init: np.ndarray | None, started: float) -> Registration:
+    clock = _Clock(started)
     src_points, src_normals = _usable(source, exclude_source, "source")
     tgt_points, tgt_normals = _usable(target, None, "target")
-    scales = _scales(src_points, tgt_points)
-    logger.debug("registration scales: %s", scales)
-
-    coarse_src = downsample(src_points, src_normals, scales.coarse)
-    coarse_tgt = downsample(tgt_points, tgt_normals, scales.coarse)
     if init is not None:
         init = np.asarray(init, dtype=np.float64)
         if init.shape != (4, 4) or not np.isfinite(init).all():
             raise InputError(f"init must be a finite (4, 4) transform, got shape {init.shape}")
-        shortlist = [Candidate("init", init)]
-    else:
-        shortlist = _coarse_search(coarse_src, coarse_tgt, scales, seed)
+    scales = _scales(src_points, tgt_points)
+    logger.debug("registration scales: %s", scales)
+    clock.lap("scales")
 
-    middle_src = downsample(src_points, src_normals, scales.middle)
-    middle_tgt = downsample(tgt_points, tgt_normals, scales.middle)
-    middle_points = np.asarray(middle_src.points)
-    middle_tree = cKDTree(np.asarray(middle_tgt.points))
-    middle_stages = [IcpStage(2.0 * scales.coarse, scales.coarse, 15),
-                     IcpStage(scales.coarse, 0.5 * scales.coarse, 15)]
-    refined: list[tuple[Candidate, PoseScore]] = []
-    for cand in shortlist:
-        pose = robust_icp(middle_src, middle_tgt, cand.transform, middle_stages)
-        refined.append((Candidate(cand.name, pose),
-                        score_pose(middle_points, middle_tree, pose, 2.0 * scales.middle)))
-    refined.sort(key=lambda cs: -cs[1].score)
+    def level(name: str, voxel: float, *, source_normals: bool = False) -> tuple[_Level, _Level]:
+        limit = ICP_POINTS[name]
+        return (_Level.of(src_points, src_normals, voxel, limit=limit, seed=seed,
+                          need_normals=source_normals),
+                _Level.of(tgt_points, tgt_normals, voxel, limit=limit, seed=seed))
+
+    if init is None:
+        # FPFH needs normals on the source too; ICP only on the target.
+        coarse_src, coarse_tgt = level("coarse", scales.coarse, source_normals=True)
+        shortlist = _coarse_search(coarse_src, coarse_tgt, scales, seed, clock)
+    else:
+        shortlist = [Candidate("init", init)]
+
+    middle_src, middle_tgt = level("middle", scales.middle)
+    clock.lap("middle grid")
+    middle_stages = [IcpStage(2.0 * scales.coarse, scales.coarse, 8),
+                     IcpStage(scales.coarse, 0.5 * scales.coarse, 8)]
+    refined = _refine(shortlist, middle_src, middle_tgt, middle_stages, 2.0 * scales.middle)
     best_middle = refined[0][1].score
     # Only poses still in the running get the (dearer) fine stage.
     finalists = [c for c, s in refined if s.score >= AMBIGUOUS_RATIO * best_middle * 0.9]
+    clock.lap("middle icp")
 
-    fine_src = downsample(src_points, src_normals, scales.fine)
-    fine_tgt = downsample(tgt_points, tgt_normals, scales.fine)
-    fine_points = np.asarray(fine_src.points)
-    fine_tree = cKDTree(np.asarray(fine_tgt.points))
+    fine_src, fine_tgt = level("fine", scales.fine)
+    clock.lap("fine grid")
     fine_stages = [IcpStage(3.0 * scales.middle, scales.middle, 10),
-                   IcpStage(2.0 * scales.inlier, scales.inlier, 20)]
-    final: list[tuple[Candidate, PoseScore]] = []
-    for cand in finalists:
-        pose = robust_icp(fine_src, fine_tgt, cand.transform, fine_stages)
-        final.append((Candidate(cand.name, pose), score_pose(fine_points, fine_tree, pose, scales.inlier)))
-    final.sort(key=lambda cs: -cs[1].score)
-    final = _distinct(final)
+                   IcpStage(2.0 * scales.inlier, scales.inlier, 15)]
+    final = _distinct(_refine(finalists, fine_src, fine_tgt, fine_stages, scales.inlier))
+    clock.lap("fine icp")
     best_score = final[0][1]
     if best_score.fitness < MIN_FITNESS:
         raise RegistrationError(
             f"no trustworthy alignment: best overlap {best_score.fitness:.0%} of source points within "
             f"{scales.inlier:.3g} (needs {MIN_FITNESS:.0%}); is it the same object?")
-    return _result(final, scales, time.perf_counter() - started)
+    return _result(final, scales, clock)
+
+
+class _Clock:
+    """Wall time per step, so reports can say what dominates."""
+
+    def __init__(self, started: float) -> None:
+        self.started = self.last = started
+        self.laps: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.laps[name] = self.laps.get(name, 0.0) + now - self.last
+        self.last = now
+
+    @property
+    def total(self) -> float:
+        return time.perf_counter() - self.started
 
 
 def register_geometry(source: Geometry, target: Geometry, *, seed: int = 0) -> Registration:
@@ -244,25 +265,62 @@ def register_geometry(source: Geometry, target: Geometry, *, seed: int = 0) -> R
 
 # -- steps ----------------------------------------------------------------------
 
-def _coarse_search(coarse_src, coarse_tgt, scales: _Scales, seed: int) -> list[Candidate]:
+@dataclass(frozen=True)
+class _Level:
+    """One resolution of a cloud: voxel-downsampled points, normals and a kd-tree."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    tree: cKDTree
+    pcd: Any  # the same points as an open3d PointCloud, for FPFH
+    #: At most ``ICP_POINTS`` of ``points``: what the source sends through ICP.
+    sample: np.ndarray
+
+    @classmethod
+    def of(cls, points: np.ndarray, normals: np.ndarray | None, voxel: float, *,
+           limit: int, seed: int, need_normals: bool = True) -> _Level:
+        pcd = downsample(points, normals, voxel, estimate=need_normals)
+        pts = np.asarray(pcd.points, dtype=np.float64)
+        sample = pts
+        if len(pts) > limit:
+            # A random subset of the moving cloud constrains a rigid pose as well
+            # as all of it (the target keeps every point for correspondences).
+            rng = np.random.default_rng(seed)
+            sample = pts[np.sort(rng.choice(len(pts), limit, replace=False))]
+        return cls(points=pts, normals=np.asarray(pcd.normals, dtype=np.float64).reshape(-1, 3),
+                   tree=cKDTree(pts), pcd=pcd, sample=sample)
+
+
+def _refine(candidates: list[Candidate], src: _Level, tgt: _Level, stages: list[IcpStage],
+            tau: float) -> list[tuple[Candidate, PoseScore]]:
+    """ICP every candidate through ``stages`` at one level; scored, best first."""
+    poses = robust_icp(src.sample, tgt.points, tgt.normals,
+                       np.stack([c.transform for c in candidates]), stages, target_tree=tgt.tree)
+    scored = [(Candidate(c.name, pose), score_pose(src.sample, tgt.tree, pose, tau))
+              for c, pose in zip(candidates, poses, strict=True)]
+    scored.sort(key=lambda cs: -cs[1].score)
+    return scored
+
+
+def _coarse_search(src: _Level, tgt: _Level, scales: _Scales, seed: int,
+                   clock: _Clock) -> list[Candidate]:
     """Every candidate, briefly refined and scored on the coarse grid; best distinct few."""
-    src_pts = np.asarray(coarse_src.points)
-    tgt_pts = np.asarray(coarse_tgt.points)
-    candidates = pca_candidates(src_pts, tgt_pts)
-    feature = fpfh_candidate(coarse_src, coarse_tgt, scales.coarse, seed=seed)
+    clock.lap("coarse grid")
+    candidates = pca_candidates(src.points, tgt.points)
+    feature = fpfh_candidate(src.pcd, tgt.pcd, scales.coarse, seed=seed)
     if feature is not None:
         candidates.append(feature)
-    tree = cKDTree(tgt_pts)
+    clock.lap("fpfh ransac")
     # Centroids of partial views can be a tenth of the object apart, so the
     # first stage reaches far; the second settles on the surface.
-    stages = [IcpStage(0.15 * scales.size, 4.0 * scales.coarse, 10),
-              IcpStage(3.0 * scales.coarse, 1.5 * scales.coarse, 10)]
-    scored = []
-    for cand in candidates:
-        pose = robust_icp(coarse_src, coarse_tgt, cand.transform, stages)
-        scored.append((Candidate(cand.name, pose), score_pose(src_pts, tree, pose, 2.0 * scales.coarse)))
-    scored.sort(key=lambda cs: -cs[1].score)
+    reach = [IcpStage(0.15 * scales.size, 4.0 * scales.coarse, 6)]
+    settle = [IcpStage(3.0 * scales.coarse, 1.5 * scales.coarse, 8)]
+    scored = _refine(candidates, src, tgt, reach, 2.0 * scales.coarse)
+    # Hopeless poses stop here: only the better third settles on the surface.
+    survivors = [c for c, _ in scored[:max(2 * KEEP_CANDIDATES, len(scored) // 3)]]
+    scored = _refine(survivors, src, tgt, settle, 2.0 * scales.coarse)
     shortlist = _distinct(scored)[:KEEP_CANDIDATES]
+    clock.lap("coarse icp")
     logger.debug("coarse shortlist: %s", [(c.name, round(s.score, 3)) for c, s in shortlist])
     return [c for c, _ in shortlist]
 
@@ -276,7 +334,7 @@ def _distinct(scored: list[tuple[Candidate, PoseScore]]) -> list[tuple[Candidate
     return kept
 
 
-def _result(final: list[tuple[Candidate, PoseScore]], scales: _Scales, seconds: float) -> Registration:
+def _result(final: list[tuple[Candidate, PoseScore]], scales: _Scales, clock: _Clock) -> Registration:
     best, best_score = final[0]
     alternatives = tuple(
         {"candidate": c.name, "transform": c.transform, "score": s.score, "fitness": s.fitness,
@@ -294,7 +352,7 @@ def _result(final: list[tuple[Candidate, PoseScore]], scales: _Scales, seconds: 
     return Registration(transform=best.transform, rmse=best_score.rmse, fitness=best_score.fitness,
                         candidate=best.name, ambiguous=ambiguity is not None, ambiguity=ambiguity,
                         alternatives=alternatives, inlier_distance=scales.inlier,
-                        voxel_size=scales.fine, seconds=seconds)
+                        voxel_size=scales.fine, seconds=clock.total, timings=dict(clock.laps))
 
 
 # -- inputs and scales --------------------------------------------------------------

@@ -89,7 +89,8 @@ def point_spacing(points: np.ndarray, *, sample: int = 2000, seed: int = 0) -> f
     points = np.asarray(points, dtype=np.float64)
     if len(points) < 2:
         return 0.0
-    tree = cKDTree(points)
+    # An unbalanced tree builds 2-3x faster and answers 2000 queries as well.
+    tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
     rng = np.random.default_rng(seed)
     query = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
     dist, _ = tree.query(query, k=2)
