@@ -191,9 +191,10 @@ def mesh_checks(mesh: trimesh.Trimesh) -> dict[str, Any]:
 
 def to_manifold(mesh: trimesh.Trimesh) -> manifold3d.Manifold:
     """The mesh as a manifold3d solid, vertex indices kept exactly (no merging)."""
+    # Fresh writeable copies: nanobind refuses trimesh's read-only cached arrays.
     m64 = manifold3d.Mesh64(
-        vert_properties=np.ascontiguousarray(mesh.vertices, dtype=np.float64),
-        tri_verts=np.ascontiguousarray(mesh.faces, dtype=np.uint64))
+        vert_properties=np.array(mesh.vertices, dtype=np.float64, order="C"),
+        tri_verts=np.array(mesh.faces, dtype=np.uint64, order="C"))
     return manifold3d.Manifold(m64)
 
 
