@@ -64,15 +64,26 @@ def read_step_geometry(path: str | Path) -> Geometry:
     if shape is None or shape.IsNull():
         raise InputError("STEP file holds no shape", path)
     solid, n_solids = _as_solid(shape, path)
-    mesh, triangle_face = triangulate(solid)
-    if len(mesh.faces) == 0:
+    geometry = brep_geometry(solid, path=path, file_units=file_units, solids=n_solids)
+    if len(geometry.mesh.faces) == 0:
         raise InputError("STEP solid has no surface that can be triangulated", path)
+    logger.debug("read %s: %d solids, %d faces, %d triangles", path, n_solids, geometry.meta["faces"],
+                 len(geometry.mesh.faces))
+    return geometry
+
+
+def brep_geometry(shape: Any, *, path: Path | None = None, **meta: Any) -> Geometry:
+    """A :class:`Geometry` for a B-rep in memory: the shape, its triangulation, face ids.
+
+    ``meta`` gets ``units`` ("mm"), ``faces`` and ``triangle_face`` ((m,) int64)
+    plus whatever is passed in.
+    """
     from core.cad.faces import face_list
 
-    meta: dict[str, Any] = {"units": "mm", "file_units": file_units, "solids": n_solids,
-                            "faces": len(face_list(solid)), "triangle_face": triangle_face}
-    logger.debug("read %s: %d solids, %d faces, %d triangles", path, n_solids, meta["faces"], len(mesh.faces))
-    return Geometry(path=path, mesh=mesh, brep=solid, meta=meta)
+    mesh, triangle_face = triangulate(shape)
+    meta = {"units": "mm", "file_units": "mm", "solids": 1, **meta,
+            "faces": len(face_list(shape)), "triangle_face": triangle_face}
+    return Geometry(path=path, mesh=mesh, brep=shape, meta=meta)
 
 
 def write_step(path: str | Path, shape: Any) -> Path:
