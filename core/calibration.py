@@ -142,5 +142,16 @@ class ScannerCalibration:
 
     def digest(self) -> str:
         """A short hash of the calibration, recorded with each scan."""
-        text = json.dumps(self.to_dict(), sort_keys=True)
+        # Rounded so a calibration read back from its file (re-normalised) hashes the same.
+        text = json.dumps(_rounded(self.to_dict()), sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _rounded(value: Any) -> Any:
+    if isinstance(value, float):
+        return round(value, 9)
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_rounded(v) for v in value]
+    return value
