@@ -169,12 +169,14 @@ class PoseScore:
     Attributes
     ----------
     score : float
-        Mean Tukey biweight ``(1 - (d/tau)^2)^2`` over all source points
-        (0 beyond ``tau``): rewards both overlap and closeness.
+        Mean over all source points of Tukey's biweight of the
+        point-to-plane residual (width ``tau / 2``; 0 for points with no
+        target point within ``tau``): rewards overlap and closeness, and
+        unlike point-to-point distance does not grow with sample spacing.
     fitness : float
-        Fraction of source points within ``tau`` of the target.
+        Fraction of source points with a target point within ``tau``.
     rmse : float
-        Root mean square distance of those inliers.
+        Root mean square point-to-plane residual of those inliers.
     """
 
     score: float
@@ -182,19 +184,19 @@ class PoseScore:
     rmse: float
 
 
-def score_pose(source_points: np.ndarray, target_tree: cKDTree, transform: np.ndarray,
-               tau: float) -> PoseScore:
-    """Score ``transform`` on ``(n, 3)`` source points against a target kd-tree."""
+def score_pose(source_points: np.ndarray, target_tree: cKDTree, target_normals: np.ndarray,
+               transform: np.ndarray, tau: float) -> PoseScore:
+    """Score ``transform`` on ``(n, 3)`` source points against a target kd-tree and its normals."""
     moved = source_points @ transform[:3, :3].T + transform[:3, 3]
-    dist, _ = target_tree.query(moved, k=1, distance_upper_bound=tau, workers=-1)
+    dist, nearest = target_tree.query(moved, k=1, distance_upper_bound=tau)
     inlier = np.isfinite(dist)
     if not inlier.any():
         return PoseScore(0.0, 0.0, float("inf"))
-    d = dist[inlier]
-    weight = (1.0 - (d / tau) ** 2) ** 2
-    n = len(source_points)
-    return PoseScore(score=float(weight.sum() / n), fitness=float(inlier.mean()),
-                     rmse=float(np.sqrt(np.mean(d**2))))
+    idx = nearest[inlier]
+    residual = np.abs(((moved[inlier] - target_tree.data[idx]) * target_normals[idx]).sum(axis=1))
+    weight = _tukey(residual, 0.5 * tau)
+    return PoseScore(score=float(weight.sum() / len(source_points)), fitness=float(inlier.mean()),
+                     rmse=float(np.sqrt(np.mean(residual**2))))
 
 
 def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:

@@ -68,6 +68,10 @@ AMBIGUOUS_RATIO = 0.9
 #: Below this fraction of source points within the inlier distance the
 #: alignment is refused.
 MIN_FITNESS = 0.3
+#: Above this fraction of the inlier distance, the inliers' point-to-plane
+#: RMS residual says the surfaces only cross, not coincide (a different
+#: object: residuals spread evenly over the window give ~0.45).
+MAX_RMSE_FRACTION = 0.3
 
 
 @dataclass(frozen=True)
@@ -79,7 +83,8 @@ class Registration:
     transform : (4, 4) float64
         Maps source coordinates into the target's frame.
     rmse : float
-        Root mean square distance of inlier source points to the target (data units).
+        Root mean square point-to-plane distance of inlier source points to the target
+        (data units).
     fitness : float
         Fraction of (fine-grid) source points within ``inlier_distance``: the overlap.
     candidate : str
@@ -224,6 +229,10 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
         raise RegistrationError(
             f"no trustworthy alignment: best overlap {best_score.fitness:.0%} of source points within "
             f"{scales.inlier:.3g} (needs {MIN_FITNESS:.0%}); is it the same object?")
+    if best_score.rmse > MAX_RMSE_FRACTION * scales.inlier:
+        raise RegistrationError(
+            f"no trustworthy alignment: residual {best_score.rmse:.3g} is over "
+            f"{MAX_RMSE_FRACTION:.0%} of the inlier distance {scales.inlier:.3g}; is it the same object?")
     return _result(final, scales, clock)
 
 
@@ -296,7 +305,7 @@ def _refine(candidates: list[Candidate], src: _Level, tgt: _Level, stages: list[
     """ICP every candidate through ``stages`` at one level; scored, best first."""
     poses = robust_icp(src.sample, tgt.points, tgt.normals,
                        np.stack([c.transform for c in candidates]), stages, target_tree=tgt.tree)
-    scored = [(Candidate(c.name, pose), score_pose(src.sample, tgt.tree, pose, tau))
+    scored = [(Candidate(c.name, pose), score_pose(src.sample, tgt.tree, tgt.normals, pose, tau))
               for c, pose in zip(candidates, poses, strict=True)]
     scored.sort(key=lambda cs: -cs[1].score)
     return scored
