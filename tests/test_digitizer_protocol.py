@@ -11,19 +11,8 @@ import pytest
 
 from drivers.digitizer import protocol
 from drivers.errors import ProtocolError
+from simulators.clock import FakeClock
 from simulators.digitizer.firmware import Firmware, FirmwareFaults
-
-
-class _InstantClock:
-    def __init__(self) -> None:
-        self.slept_s = 0.0
-
-    def monotonic(self) -> float:
-        return self.slept_s
-
-    def sleep(self, seconds: float) -> None:
-        self.slept_s += seconds
-
 
 # -- host codec ---------------------------------------------------------------------------
 
@@ -97,7 +86,7 @@ def test_parse_banner_status_settings_light() -> None:
 
 def _firmware(**faults: object) -> tuple[Firmware, list[bytes]]:
     out: list[bytes] = []
-    fw = Firmware(out.append, FirmwareFaults(**faults), clock=_InstantClock())  # type: ignore[arg-type]
+    fw = Firmware(out.append, FirmwareFaults(**faults), clock=FakeClock())  # type: ignore[arg-type]
     fw.reset()
     return fw, out
 
@@ -124,7 +113,7 @@ def test_firmware_commands_golden_bytes() -> None:
     assert _exchange(fw, out, b"M17\n") == b"ok\r\n"
     assert _exchange(fw, out, b"G1 F30\n") == b"ok\r\n"
     assert _exchange(fw, out, b"G1 X90\n") == b"ok\r\n"
-    assert fw.clock.slept_s == pytest.approx(3.0)                        # 90 deg at 30 deg/s
+    assert isinstance(fw.clock, FakeClock) and fw.clock.slept_s == pytest.approx(3.0)                        # 90 deg at 30 deg/s
     assert _exchange(fw, out, b"M71 T1\n") == b"ok\r\n"
     assert _exchange(fw, out, b"?\n") == b"<Idle,X:90.000,F:30.000,M:1,L:10>\r\nok\r\n"
     assert _exchange(fw, out, b"G50\n") == b"ok\r\n"

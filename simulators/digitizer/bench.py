@@ -17,13 +17,12 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-from scipy.spatial.transform import Rotation
 
 from core.calibration import ScannerCalibration
 from core.errors import InputError
-from core.io import read_mesh
+from simulators.clock import Clock
 from simulators.digitizer.camera import CameraServer
-from simulators.digitizer.firmware import FirmwareFaults, MonotonicClock, PtyBoard
+from simulators.digitizer.firmware import FirmwareFaults, PtyBoard
 from simulators.digitizer.scene import (
     BenchOptics,
     Renderer,
@@ -32,6 +31,8 @@ from simulators.digitizer.scene import (
     constant_albedo,
     table_mesh,
 )
+from simulators.physics import random_rest_pose
+from simulators.workpiece import Workpiece, WorkpieceFile
 
 logger = logging.getLogger(__name__)
 
@@ -49,26 +50,8 @@ class SimulatorFaults:
 
 
 def load_workpiece(path: str | Path) -> trimesh.Trimesh:
-    """Read a workpiece mesh, repairing it into a closed volume if needed (the knight ships broken)."""
-    mesh = read_mesh(path)
-    if not mesh.is_watertight:
-        from core.repair import repair_mesh
-
-        mesh = repair_mesh(mesh).mesh
-    if not mesh.is_watertight:
-        raise InputError("workpiece is not a closed volume even after repair", path)
-    return mesh
-
-
-def rest_pose(mesh: trimesh.Trimesh, rng: np.random.Generator) -> np.ndarray:
-    """A random rotation (upside down too), lowest point on the table, centred on the axis: ``(4, 4)``."""
-    rotation = Rotation.random(random_state=rng).as_matrix()
-    rotated = np.asarray(mesh.vertices) @ rotation.T
-    lo, hi = rotated.min(axis=0), rotated.max(axis=0)
-    pose = np.eye(4)
-    pose[:3, :3] = rotation
-    pose[:3, 3] = [-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]]
-    return pose
+    """Read a workpiece mesh (mm), repaired into a closed volume (the knight ships broken)."""
+    return Workpiece.from_file(path).mesh
 
 
 class DigitizerSimulator:
@@ -94,7 +77,7 @@ class DigitizerSimulator:
 
     def __init__(self, workpiece: str | Path | trimesh.Trimesh | None, socket_path: str | Path, *,
                  seed: int = 0, optics: BenchOptics | None = None, faults: SimulatorFaults | None = None,
-                 reset_delay_s: float = 0.05, clock: MonotonicClock | None = None,
+                 reset_delay_s: float = 0.05, clock: Clock | None = None,
                  extra_objects: list[SceneObject] | None = None, watch_interval_s: float = 0.5) -> None:
         self.seed = seed
         self.optics = optics or BenchOptics.default(seed=seed)
@@ -105,12 +88,11 @@ class DigitizerSimulator:
         self.workpiece_path = None if workpiece is None or isinstance(workpiece, trimesh.Trimesh) else Path(workpiece)
         self.model: trimesh.Trimesh | None = None
         self.pose = np.eye(4)
-        self._stamp: tuple[float, int] | None = None
+        self._file = None if self.workpiece_path is None else WorkpieceFile(self.workpiece_path)
         if isinstance(workpiece, trimesh.Trimesh):
             self._place(workpiece)
-        elif self.workpiece_path is not None:
-            self._stamp = self._file_stamp()
-            self._place(load_workpiece(self.workpiece_path))
+        elif self._file is not None:
+            self._place(self._file.current().mesh)
         else:
             self._build_scene(None)
         self.board = PtyBoard(self.faults.board, reset_delay_s=reset_delay_s, clock=clock, seed=seed)
@@ -123,7 +105,7 @@ class DigitizerSimulator:
     # -- the scene ---------------------------------------------------------------------
 
     def _place(self, model: trimesh.Trimesh) -> None:
-        pose = rest_pose(model, self._rng)
+        pose = random_rest_pose(model, self._rng)
         posed = model.copy()
         posed.apply_transform(pose)
         with self._lock:
@@ -186,28 +168,18 @@ class DigitizerSimulator:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def _file_stamp(self) -> tuple[float, int] | None:
-        assert self.workpiece_path is not None
-        try:
-            st = self.workpiece_path.stat()
-        except OSError:
-            return None
-        return (st.st_mtime, st.st_size)
-
     def reload_if_changed(self) -> bool:
         """Re-read and re-pose the workpiece if its file changed; True if it did."""
-        stamp = self._file_stamp()
-        if stamp is None or stamp == self._stamp:
+        if self._file is None:
             return False
-        assert self.workpiece_path is not None
-        self._stamp = stamp
         try:
-            model = load_workpiece(self.workpiece_path)
+            workpiece = self._file.current()
         except InputError as exc:
-            # Half-written or broken: keep the old one and try again on the next change.
             logger.warning("simulated digitizer: %s", exc)
             return False
-        self._place(model)
+        if not self._file.changed:
+            return False
+        self._place(workpiece.mesh)
         return True
 
     def _watch(self) -> None:

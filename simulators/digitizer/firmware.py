@@ -27,20 +27,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.digitizer.constants import LASERS, SOFT_RESET, STEPS_PER_REV_CHOICES
+from simulators.clock import Clock, SystemClock
 
 logger = logging.getLogger(__name__)
 wire = logging.getLogger(__name__ + ".wire")
-
-
-class MonotonicClock:
-    """Real time; tests may inject any object with ``monotonic()`` and ``sleep()``."""
-
-    def monotonic(self) -> float:
-        return time.monotonic()
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            time.sleep(seconds)
 
 
 @dataclass
@@ -93,16 +83,17 @@ class Firmware:
     ----------
     write : callable(bytes)
     faults : FirmwareFaults
-    clock : object with ``monotonic()`` and ``sleep(s)``
+    clock : Clock
+        Moves take their time on it (a ``FakeClock`` makes them instant).
     seed : int
         For the light sensor's noise and the garbage bytes.
     """
 
     def __init__(self, write: Callable[[bytes], None], faults: FirmwareFaults | None = None,
-                 clock: MonotonicClock | None = None, seed: int = 0) -> None:
+                 clock: Clock | None = None, seed: int = 0) -> None:
         self._write = write
         self.faults = faults or FirmwareFaults()
-        self.clock = clock or MonotonicClock()
+        self.clock: Clock = clock or SystemClock()
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
         self.state = BoardState()
@@ -303,7 +294,7 @@ class PtyBoard:
     """
 
     def __init__(self, faults: FirmwareFaults | None = None, *, reset_delay_s: float = 0.05,
-                 clock: MonotonicClock | None = None, seed: int = 0) -> None:
+                 clock: Clock | None = None, seed: int = 0) -> None:
         self.reset_delay_s = reset_delay_s
         self._master, slave = os.openpty()
         tty.setraw(slave)  # raw from the start: no echo of our banner back at us
