@@ -37,7 +37,7 @@ from core.noise import (
     plane_fit_noise,
 )
 from core.regions import Region, area_per_point, group_regions
-from core.sampling import bounding_diagonal, sample_mesh
+from core.sampling import bounding_diagonal, point_spacing, sample_mesh
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -218,14 +218,21 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
         normals = scan_normals @ pose[:3, :3].T
         tree = cKDTree(points)
         if mesh_query is not None:
-            distance, n_ref, n_scan, cos_ref = mesh_distances(
+            distance, n_ref, n_scan, ref_nrm, spread_scan = mesh_distances(
                 mesh_query, points, normals, tree, radius, NEIGHBOURHOOD_POINTS)
+            spread_ref = np.zeros(len(points))
         else:
             cmp = compare_clouds(points, normals, ref_points, ref_normals, radius=radius,
                                  max_depth=max_depth, expected_count=NEIGHBOURHOOD_POINTS,
                                  scan_tree=tree, reference_tree=ref_tree)
-            distance, n_ref, n_scan, cos_ref = cmp.distance, cmp.n_reference, cmp.n_scan, cmp.cos_reference
-        lod, reg_error = _threshold(distance, sigma_ref, n_ref, sigma_scan, n_scan, tolerance)
+            distance, n_ref, n_scan, ref_nrm = (cmp.distance, cmp.n_reference, cmp.n_scan,
+                                                cmp.reference_normals)
+            spread_ref, spread_scan = cmp.spread_reference, cmp.spread_scan
+        # M3C2 uses each cylinder's own roughness; never less than the
+        # cloud-wide noise, so a lucky quiet neighbourhood is not trusted more.
+        local_ref = np.fmax(np.nan_to_num(spread_ref), sigma_ref)
+        local_scan = np.fmax(np.nan_to_num(spread_scan), sigma_scan)
+        lod, reg_error = _threshold(distance, local_ref, n_ref, local_scan, n_scan, tolerance)
         changed = np.abs(np.nan_to_num(distance)) > lod
         if attempt == 1:
             break
@@ -244,11 +251,12 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     # old surface's normal; closest-point distances already are along it.
     # Footprints carry the signed cosine so that overhangs, seen from
     # below, subtract what their top side added.
-    cos_signed = np.nan_to_num(cos_ref, nan=1.0)
-    footprint = area_per_point(points, tree=tree) * cos_signed
+    cos_signed = np.nan_to_num(np.einsum("ij,ij->i", normals, ref_nrm), nan=1.0)
     depth = np.nan_to_num(distance) * (1.0 if mesh_query is not None else np.abs(cos_signed))
+    footprint = area_per_point(points, tree=tree) * cos_signed
     labels, regions = group_regions(points, distance, changed, footprint, depth,
-                                    link_radius=radius, min_area=MIN_REGION_DISCS * np.pi * radius**2)
+                                    link_radius=radius, min_area=MIN_REGION_DISCS * np.pi * radius**2,
+                                    reference_normals=ref_nrm, cell=2.0 * point_spacing(points))
     has_data = ~np.isnan(distance)
     calm = has_data & (labels < 0) & ~changed
     rmse = float(np.sqrt(np.mean(distance[calm] ** 2))) if calm.any() else float("nan")
@@ -267,8 +275,9 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
                         reference_kind=reference.kind)
 
 
-def _threshold(distance: np.ndarray, sigma_ref: float, n_ref: np.ndarray, sigma_scan: float,
-               n_scan: np.ndarray, tolerance: float | None) -> tuple[np.ndarray, float]:
+def _threshold(distance: np.ndarray, sigma_ref: np.ndarray, n_ref: np.ndarray,
+               sigma_scan: np.ndarray, n_scan: np.ndarray,
+               tolerance: float | None) -> tuple[np.ndarray, float]:
     """Per-point level of detection and the registration error it includes.
 
     The registration error is what the spread of the distances over the

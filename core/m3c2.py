@@ -53,15 +53,22 @@ class CylinderComparison:
         NaN where the reference has no data.
     n_reference, n_scan : (n,) int64
         Points the median used on each side (0 where no data).
-    cos_reference : (n,) float64
-        Cosine between the scan normal and the mean reference normal at the
-        hit: projects distances and areas onto the old surface.
+    spread_reference, spread_scan : (n,) float64
+        Robust standard deviation (1.4826 MAD) of the axial offsets in each
+        cylinder: M3C2's local roughness. Large where a cylinder straddles a
+        sharp edge, so the level of detection rises there.
+    reference_normals : (n, 3) float64
+        Mean unit normal of the reference points at the hit (NaN where no
+        data): the old surface's orientation, onto which distances and areas
+        are projected.
     """
 
     distance: np.ndarray
     n_reference: np.ndarray
     n_scan: np.ndarray
-    cos_reference: np.ndarray
+    reference_normals: np.ndarray
+    spread_reference: np.ndarray
+    spread_scan: np.ndarray
 
 
 def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
@@ -105,19 +112,20 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
 
     shared = (scan_points, scan_normals, reference_points, reference_normals, reference_tree,
               radius, cos_min, k_query)
-    scan_offset, n_scan = _scan_side(np.arange(n), scan_points, scan_normals, scan_tree,
+    scan_offset, n_scan, spread_scan = _scan_side(np.arange(n), scan_points, scan_normals, scan_tree,
                                      radius, cos_min, k_query)
 
     distance = np.full(n, np.nan)
     n_reference = np.zeros(n, dtype=np.int64)
-    cos_reference = np.full(n, np.nan)
+    ref_normal = np.full((n, 3), np.nan)
+    spread_ref = np.full(n, np.nan)
     everyone = np.arange(n)
     # The first window spans a whole step either side of the point: most
     # points lie on an unchanged surface and are settled here.
-    t0, count0, _, cos0 = _measure(everyone, 0.0, step, *shared)
+    t0, count0, _, normal0, spread0 = _measure(everyone, 0.0, step, *shared)
     ok = count0 >= min_count
     distance[ok] = scan_offset[ok] - t0[ok]
-    n_reference[ok], cos_reference[ok] = count0[ok], cos0[ok]
+    n_reference[ok], ref_normal[ok], spread_ref[ok] = count0[ok], normal0[ok], spread0[ok]
 
     # Walk outward only for points with nothing near t = 0.
     hit_t = np.full(n, np.nan)
@@ -132,7 +140,7 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
                 open_dirs[sign] = idx
                 continue
             centre_t = sign * k * step
-            found, n_ok, n_away, _ = _measure(idx, centre_t, step / 2.0, *shared)
+            found, n_ok, n_away, _, _ = _measure(idx, centre_t, step / 2.0, *shared)
             (blocked_scan,) = _scan_crossing(idx, centre_t, step, scan_points, scan_normals,
                                              scan_tree, radius, k_query, block_count)
             hit = n_ok >= min_count
@@ -144,16 +152,18 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
     # that straddled two segments is not cut in half.
     hit = np.flatnonzero(~np.isnan(hit_t))
     if len(hit):
-        t_ref, count, _, cos_ref = _measure(hit, hit_t[hit], step, *shared)
+        t_ref, count, _, normal_ref, spread = _measure(hit, hit_t[hit], step, *shared)
         good = count >= min_count
         distance[hit[good]] = scan_offset[hit[good]] - t_ref[good]
         n_reference[hit[good]] = count[good]
-        cos_reference[hit[good]] = cos_ref[good]
+        ref_normal[hit[good]] = normal_ref[good]
+        spread_ref[hit[good]] = spread[good]
     n_scan = np.where(np.isnan(distance), 0, n_scan)
     logger.debug("cylinder comparison: %d of %d points have reference data (radius %.4g, depth %.4g)",
                  int(np.count_nonzero(~np.isnan(distance))), n, radius, max_depth)
     return CylinderComparison(distance=distance, n_reference=n_reference, n_scan=n_scan,
-                              cos_reference=cos_reference)
+                              reference_normals=ref_normal, spread_reference=spread_ref,
+                              spread_scan=spread_scan)
 
 
 def _cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length: float,
@@ -185,10 +195,10 @@ def _measure_chunk(idx, centre_t, half_length, scan_points, scan_normals, refere
                    reference_normals, reference_tree, radius, cos_min, k_query):
     """Compatible reference points in one cylinder segment per point.
 
-    Returns ``(t, n_compatible, n_facing_away, cos_reference)``: the median
+    Returns ``(t, n_compatible, n_facing_away, mean_normal)``: the median
     axial offset of the compatible points (NaN if none), their count, the
-    count of in-cylinder points facing away, and the cosine between the
-    scan normal and the compatible points' mean normal.
+    count of in-cylinder points facing away, and the compatible points'
+    mean unit normal (m, 3), and their robust axial spread.
     """
     nbr, t, inside = _cylinder_members(idx, centre_t, half_length, scan_points, scan_normals,
                                        reference_points, reference_tree, radius, k_query)
@@ -198,9 +208,9 @@ def _measure_chunk(idx, centre_t, half_length, scan_points, scan_normals, refere
     n_ok = compatible.sum(axis=1)
     n_away = (inside & ~compatible).sum(axis=1)
     mean_n = np.einsum("mk,mkj->mj", compatible.astype(np.float64), ref_n)
-    norm = np.linalg.norm(mean_n, axis=1)
-    cos_ref = np.einsum("mj,mj->m", mean_n, scan_normals[idx]) / np.maximum(norm, 1e-300)
-    return _masked_median(t, compatible), n_ok, n_away, np.clip(cos_ref, 0.0, 1.0)
+    mean_n /= np.maximum(np.linalg.norm(mean_n, axis=1, keepdims=True), 1e-300)
+    median = _masked_median(t, compatible)
+    return median, n_ok, n_away, mean_n, _masked_spread(t, compatible, median)
 
 
 def _scan_crossing_chunk(idx, centre_t, step, scan_points, scan_normals, scan_tree, radius, k_query,
@@ -218,7 +228,8 @@ def _scan_side_chunk(idx, scan_points, scan_normals, scan_tree, radius, cos_min,
     cos = np.einsum("mkj,mj->mk", scan_normals[nbr], scan_normals[idx])
     use = inside & (cos > cos_min)
     # Every point is its own neighbour, so the median always exists.
-    return np.nan_to_num(_masked_median(t, use)), np.maximum(use.sum(axis=1), 1)
+    median = np.nan_to_num(_masked_median(t, use))
+    return median, np.maximum(use.sum(axis=1), 1), np.nan_to_num(_masked_spread(t, use, median))
 
 
 def _chunked(func, per_point_args: int = 1):
@@ -250,3 +261,8 @@ def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
     if rows.any():
         out[rows] = np.nanmedian(filled[rows], axis=1)
     return out
+
+
+def _masked_spread(values: np.ndarray, mask: np.ndarray, median: np.ndarray) -> np.ndarray:
+    """Row-wise 1.4826 * median absolute deviation from ``median`` where ``mask`` holds."""
+    return 1.4826 * _masked_median(np.abs(values - median[:, None]), mask)

@@ -110,15 +110,17 @@ def mesh_distances(query: MeshDistance, points: np.ndarray, normals: np.ndarray,
         Infinite: the model is exact, it adds no noise.
     n_scan : (n,) int64
         Scan points in each median.
-    cos_reference : (n,) float64
-        Signed cosine between scan normal and the closest face's normal.
+    reference_normals : (n, 3) float64
+        Normal of the closest face.
+    spread : (n,) float64
+        Robust standard deviation (1.4826 MAD) of the raw distances in each
+        median: the scan's local roughness.
     """
     raw, face, beyond = query.signed(points)
     raw = np.where(beyond, np.nan, raw)
-    smooth, count = _neighbourhood_median(points, normals, raw, tree, radius, expected_count)
-    cos_ref = np.clip(np.einsum("ij,ij->i", normals, query.face_normals[face]), -1.0, 1.0)
+    smooth, count, spread = _neighbourhood_median(points, normals, raw, tree, radius, expected_count)
     smooth[beyond] = np.nan
-    return smooth, np.full(len(points), np.inf), count, cos_ref
+    return smooth, np.full(len(points), np.inf), count, query.face_normals[face], spread
 
 
 def _neighbourhood_median(points, normals, values, tree, radius, expected_count, chunk=20_000):
@@ -126,6 +128,7 @@ def _neighbourhood_median(points, normals, values, tree, radius, expected_count,
     n = len(points)
     out = np.full(n, np.nan)
     count = np.zeros(n, dtype=np.int64)
+    spread = np.zeros(n)
     cos_min = float(np.cos(np.radians(SMOOTH_ANGLE_DEG)))
     k = int(min(max(4 * expected_count, 16), n))
     for start in range(0, n, chunk):
@@ -138,8 +141,12 @@ def _neighbourhood_median(points, normals, values, tree, radius, expected_count,
         use = valid & same_side & ~np.isnan(vals)
         rows = use.any(axis=1)
         block = np.full(len(dist), np.nan)
+        mad = np.zeros(len(dist))
         if rows.any():
-            block[rows] = np.nanmedian(np.where(use, vals, np.nan)[rows], axis=1)
+            masked = np.where(use, vals, np.nan)[rows]
+            block[rows] = np.nanmedian(masked, axis=1)
+            mad[rows] = 1.4826 * np.nanmedian(np.abs(masked - block[rows, None]), axis=1)
         out[sl] = block
+        spread[sl] = mad
         count[sl] = use.sum(axis=1)
-    return out, np.maximum(count, 1)
+    return out, np.maximum(count, 1), spread

@@ -85,7 +85,8 @@ def area_per_point(points: np.ndarray, *, k: int = 8, tree: cKDTree | None = Non
 
 def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
                   footprint: np.ndarray, depth: np.ndarray, *, link_radius: float,
-                  min_area: float) -> tuple[np.ndarray, tuple[Region, ...]]:
+                  min_area: float, reference_normals: np.ndarray | None = None,
+                  cell: float = 0.0) -> tuple[np.ndarray, tuple[Region, ...]]:
     """Connected components of changed points of one sign, small ones dropped.
 
     Parameters
@@ -105,6 +106,13 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         Changed points closer than this are connected.
     min_area : float
         Regions with a smaller footprint are noise and are dropped.
+    reference_normals : (n, 3) float, optional
+        The old surface's normal at each point. With ``cell``, a region over
+        a nearly flat part of the old surface is measured on a height grid
+        of its footprint (see :func:`grid_measure`); otherwise by summing
+        each point's projected footprint.
+    cell : float
+        Grid cell size (units), about twice the point spacing.
 
     Returns
     -------
@@ -115,7 +123,7 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
     """
     n = len(points)
     labels = np.full(n, -1, dtype=np.int64)
-    candidates: list[tuple[float, str, np.ndarray]] = []
+    candidates: list[tuple[float, str, np.ndarray, float]] = []
     for kind, mask in (("removed", changed & (distance < 0)), ("added", changed & (distance > 0))):
         idx = np.flatnonzero(mask)
         if len(idx) == 0:
@@ -126,18 +134,83 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         area = np.bincount(comp, weights=np.maximum(footprint[idx], 0.0), minlength=count)
         for c in np.flatnonzero(area >= min_area):
             members = idx[comp == c]
-            volume = abs(float(np.sum(footprint[members] * np.abs(depth[members]))))
-            candidates.append((volume, kind, members))
+            measured = None
+            if reference_normals is not None and cell > 0:
+                measured = grid_measure(points[members], reference_normals[members],
+                                        depth[members], cell)
+            if measured is None:
+                measured = (float(np.maximum(footprint[members], 0.0).sum()),
+                            abs(float(np.sum(footprint[members] * np.abs(depth[members])))))
+            candidates.append((measured[1], kind, members, measured[0]))
     candidates.sort(key=lambda item: -item[0])
     regions = []
-    for rid, (volume, kind, members) in enumerate(candidates):
+    for rid, (volume, kind, members, region_area) in enumerate(candidates):
         labels[members] = rid
         pts = points[members]
         regions.append(Region(
             id=rid, kind=kind, points=len(members),
-            area=float(np.maximum(footprint[members], 0.0).sum()), volume=volume,
+            area=region_area, volume=volume,
             max_depth=float(np.abs(depth[members]).max()),
             centroid=tuple(float(v) for v in pts.mean(axis=0)),
             bbox={"min": pts.min(axis=0).tolist(), "max": pts.max(axis=0).tolist()},
             mean_distance=float(distance[members].mean())))
     return labels, tuple(regions)
+
+
+#: A footprint is flat enough for the height grid when the old surface's
+#: normals over it average to at least this length (about 18 degrees spread).
+FLAT_RESULTANT = 0.95
+
+
+def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
+                 cell: float) -> tuple[float, float] | None:
+    """Area and volume of one region from a height grid over its footprint.
+
+    Each point drops onto the old surface along its normal (``p - depth n``),
+    the feet are binned on a grid in the footprint's plane, and each cell
+    holds the largest displacement over it, so the walls of a boss or a
+    hole (which add no footprint of their own) and blurred normals at its
+    edges are not counted twice. Cells on the outline are on average half
+    inside and count half.
+
+    Parameters
+    ----------
+    points, normals : (m, 3) float
+        The region's points and the old surface's unit normal at each.
+    depth : (m,) float
+        Signed displacement along ``normals``.
+    cell : float
+
+    Returns
+    -------
+    (area, volume), or None when the old surface is too curved under the
+    region for one plane (the caller then sums per-point footprints).
+    """
+    ok = np.isfinite(normals).all(axis=1)
+    if ok.sum() < 3:
+        return None
+    mean = normals[ok].mean(axis=0)
+    if np.linalg.norm(mean) < FLAT_RESULTANT:
+        return None
+    axis = mean / np.linalg.norm(mean)
+    feet = points[ok] - depth[ok, None] * normals[ok]
+    u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    ij = np.floor(np.column_stack([feet @ u, feet @ v]) / cell).astype(np.int64)
+    ij -= ij.min(axis=0)
+    shape = tuple(ij.max(axis=0) + 1)
+    height = np.zeros(shape)
+    np.maximum.at(height, (ij[:, 0], ij[:, 1]), np.abs(depth[ok]))
+    occupied = np.zeros(shape, dtype=bool)
+    occupied[ij[:, 0], ij[:, 1]] = True
+    # Close one-cell gaps left by the sampling, then weight the outline by half.
+    from scipy import ndimage
+
+    filled = ndimage.binary_closing(np.pad(occupied, 1), iterations=1)[1:-1, 1:-1] | occupied
+    if (filled & ~occupied).any():
+        grown = ndimage.grey_dilation(height, size=3)
+        height = np.where(occupied, height, np.where(filled, grown, 0.0))
+    interior = ndimage.binary_erosion(np.pad(filled, 1))[1:-1, 1:-1]
+    weight = np.where(interior, 1.0, 0.5) * filled
+    return float(weight.sum() * cell**2), float((weight * height).sum() * cell**2)
