@@ -1,0 +1,124 @@
+"""``station simulate digitizer``: a simulated Digitizer-style scanner in the foreground.
+
+Serves the DGZ firmware on a pty and the camera on a Unix socket, over the
+workpiece file (re-read and put down again whenever it changes), writes the
+true calibration and a complete station config, prints where it serves, and
+runs until Ctrl-C or SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+
+from core.atomic import atomic_write_bytes
+from core.errors import InputError
+from drivers.digitizer.calibration import save_calibration
+from simulators.digitizer.bench import DigitizerSimulator, SimulatorFaults
+from simulators.digitizer.firmware import FirmwareFaults
+from simulators.digitizer.scene import BenchOptics
+
+logger = logging.getLogger(__name__)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("digitizer", help="a Digitizer-style laser turntable scanner (pty + camera socket)",
+                       description="Serve a simulated Digitizer-style board on a pty and its camera on a "
+                                   "Unix socket, over a workpiece file, until stopped.")
+    p.add_argument("--workpiece", required=True, help="workpiece mesh in mm (STL...); re-read when it changes")
+    p.add_argument("--write-config", required=True, metavar="STATION.toml",
+                   help="write a station config that uses this simulator")
+    p.add_argument("--seed", type=int, default=0, help="poses, optics imperfections, sensor noise")
+    p.add_argument("--data-dir", help="station data directory (default: beside the config, 'data')")
+    p.add_argument("--views", type=int, default=90, help="views per scan written to the config")
+    p.add_argument("--width", type=int, default=320, help="camera width, pixels")
+    p.add_argument("--height", type=int, default=240, help="camera height, pixels")
+    p.add_argument("--reset-delay-s", type=float, default=2.0, help="board boot time after the port opens")
+    faults = p.add_argument_group("fault knobs")
+    faults.add_argument("--no-banner", action="store_true", help="never print the firmware banner")
+    faults.add_argument("--banner", default=FirmwareFaults.banner, help="banner text (e.g. too-old firmware)")
+    faults.add_argument("--stop-answering-after", type=int, metavar="N", help="ignore commands after N")
+    faults.add_argument("--drop-after", type=int, metavar="N", help="close the port after N commands")
+    faults.add_argument("--garbage-at", type=int, metavar="N", help="line noise before reply N")
+    faults.add_argument("--checksum-error-at", type=int, metavar="N", help="reject numbered line N once")
+    faults.add_argument("--camera-stop-after", type=int, metavar="N", help="camera stalls after N frames")
+    p.set_defaults(func=run)
+
+
+def _toml_string(value: str | Path) -> str:
+    # JSON string escapes are valid TOML basic-string escapes.
+    return json.dumps(str(value))
+
+
+def station_config(data_dir: Path, port: str, camera_url: str, calibration: Path, views: int) -> str:
+    """The text of a complete station config for this simulator."""
+    return "\n".join([
+        "# Written by `station simulate digitizer`; valid while that simulator runs.",
+        "[station]",
+        f"data_dir = {_toml_string(data_dir)}",
+        "",
+        "[scanner]",
+        'driver = "digitizer"',
+        f"port = {_toml_string(port)}",
+        f"camera = {_toml_string(camera_url)}",
+        f"calibration = {_toml_string(calibration)}",
+        f"views = {views}",
+        "speed_deg_s = 360.0",
+        "",
+        "[control]",
+        f"socket = {_toml_string(data_dir / 'control.sock')}",
+        "",
+    ])
+
+
+def run(args: argparse.Namespace) -> int:
+    workpiece = Path(args.workpiece)
+    if not workpiece.is_file():
+        raise InputError("no such workpiece file", workpiece)
+    for name in ("views", "width", "height"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name} must be positive, got {getattr(args, name)}")
+    if args.reset_delay_s < 0:
+        raise InputError(f"--reset-delay-s must be >= 0, got {args.reset_delay_s}")
+    config_path = Path(args.write_config).resolve()
+    data_dir = Path(args.data_dir).resolve() if args.data_dir else config_path.parent / "data"
+    data_dir.mkdir(parents=True, exist_ok=True)
+    faults = SimulatorFaults(
+        board=FirmwareFaults(no_banner=args.no_banner, banner=args.banner,
+                             stop_answering_after=args.stop_answering_after, drop_after=args.drop_after,
+                             garbage_at=args.garbage_at, checksum_error_at=args.checksum_error_at),
+        camera_stop_after_frames=args.camera_stop_after)
+    optics = BenchOptics.default(width=args.width, height=args.height, seed=args.seed)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = signal.signal(signal.SIGTERM, on_signal)
+    sim = DigitizerSimulator(workpiece, data_dir / "digitizer-camera.sock", seed=args.seed, optics=optics,
+                             faults=faults, reset_delay_s=args.reset_delay_s)
+    try:
+        sim.start()
+        calibration = data_dir / "digitizer-calibration.json"
+        save_calibration(calibration, sim.true_calibration())
+        text = station_config(data_dir, sim.port, sim.camera_url, calibration, args.views)
+        atomic_write_bytes(config_path, text.encode())
+        print(f"digitizer board on {sim.port}", flush=True)
+        print(f"digitizer camera on {sim.camera_url}", flush=True)
+        print(f"station config written to {config_path}", flush=True)
+        print("ready (Ctrl-C to stop)", flush=True)
+        while not stop.wait(0.2):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sim.stop()
+        signal.signal(signal.SIGTERM, previous)
+    print("stopped", file=sys.stderr)
+    return 0
