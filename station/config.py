@@ -150,6 +150,11 @@ def resolve_config_path(path: str | Path | None) -> Path:
     return Path(path) if path else DEFAULT_CONFIG_PATH
 
 
+def config_from_args(args: Any) -> StationConfig:
+    """The config named by a parsed command line's ``--config`` (or the default path)."""
+    return load_config(getattr(args, "config", None))
+
+
 def load_config(path: str | Path | None) -> StationConfig:
     """Read and check a station config.
 

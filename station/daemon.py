@@ -1,0 +1,403 @@
+"""The station daemon: one thread owns the state machine, everything else hands it work.
+
+::
+
+    trigger threads ─┐                     ┌─> StateBus subscribers (web page, status)
+    control socket ──┼─> accept() ─> jobs ─┤
+                     │   (queue once /     └─> sd_notify STATUS= / WATCHDOG=1
+                     │    refuse)
+                     └── main thread: idle → capturing → registering → detecting
+                                     → reflecting → committing → idle
+                                     (+ error, scanner-missing)
+
+* :meth:`Daemon.accept` is the only way in. It takes a trigger while no
+  scan is outstanding; one more is queued while busy (``busy_policy =
+  "queue"``) and any further one is refused with a ``trigger:refused``
+  event and a log line, never dropped silently. Only the main thread
+  scans, so two scans can never overlap.
+* Scanner missing or failing its handshake at start-up: the daemon still
+  starts (READY=1), reports why, serves status and history, and retries
+  every ``scanner_retry_s`` — only while idle, never mid-scan.
+* SIGTERM/SIGINT: capture is abandoned at the next view (the progress
+  callback raises), the driver is closed (motor and lasers off); geometry
+  stages are interrupted at once; a commit in progress finishes first, so
+  nothing is half-written.
+* WATCHDOG=1 is sent by a helper thread only while the main loop's
+  heartbeat is fresh (see :data:`BUSY_STALL_S`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import queue
+import shutil
+import signal
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, is_dataclass
+from pathlib import Path
+from typing import Any
+
+from core.errors import CoreError
+from drivers.errors import DeviceError
+from drivers.triggers.base import Trigger, TriggerEvent, trigger_from_config
+from station.config import StationConfig, check_scanner
+from station.control import ControlServer
+from station.errors import StationError
+from station.history import History
+from station.notify import Notifier
+from station.pipeline import CapturedScan, Pipeline, scan_from_file
+from station.state import BUSY_STATES, StateBus
+
+logger = logging.getLogger(__name__)
+
+#: The loop counts as stalled when idle and silent for this long...
+IDLE_STALL_S = 10.0
+#: ...or busy in one step for this long (registration of a big scan is slow).
+BUSY_STALL_S = 600.0
+
+
+class ScanAbandoned(BaseException):
+    """Raised inside a scan cycle when the station is stopping.
+
+    A BaseException, like KeyboardInterrupt, so a driver's or the core's
+    ``except Exception`` cannot swallow it.
+    """
+
+
+@dataclass
+class Ticket:
+    """One accepted trigger; ``done`` is set when its scan committed or failed."""
+
+    event: TriggerEvent
+    number: int
+    queued: bool = False
+    done: threading.Event = field(default_factory=threading.Event)
+    version: int | None = None
+    error: str | None = None
+
+    def finish(self, version: int | None = None, error: str | None = None) -> None:
+        self.version, self.error = version, error
+        self.done.set()
+
+
+class Daemon:
+    """The running station.
+
+    Parameters
+    ----------
+    config : StationConfig
+    scanner_factory : callable, optional
+        Builds the (unopened) scanner; default :func:`station.config.check_scanner`.
+    notifier : Notifier, optional
+    bus : StateBus, optional
+        Pass one to watch the state from the same process (the web page).
+    """
+
+    def __init__(self, config: StationConfig, *, scanner_factory: Callable[[], Any] | None = None,
+                 notifier: Notifier | None = None, bus: StateBus | None = None) -> None:
+        self.config = config
+        self.bus = bus or StateBus()
+        self.notifier = notifier or Notifier()
+        self._scanner_factory = scanner_factory or (lambda: check_scanner(config))
+        self.scanner: Any = None
+        self.history: History | None = None
+        self.triggers: list[Trigger] = []
+        self.control: ControlServer | None = None
+        self._jobs: queue.Queue[Ticket] = queue.Queue()
+        self._lock = threading.Lock()
+        self._outstanding = 0
+        self._tickets = 0
+        self._stop = threading.Event()
+        self._heartbeat_s = time.monotonic()
+        self._next_scanner_try_s = 0.0
+        self._interruptible = False  # geometry stages may be interrupted by a signal at once
+
+    # -- life cycle ---------------------------------------------------------
+
+    def run(self) -> int:
+        """Start, serve until stopped, shut down cleanly. Returns an exit code."""
+        self._install_signals()
+        try:
+            self.start()
+            self.loop()
+        finally:
+            self.shutdown()
+        return 0
+
+    def start(self) -> None:
+        """Open the history (with its recovery check), the control socket, the triggers, the scanner."""
+        config = self.config
+        config.data_dir.mkdir(parents=True, exist_ok=True)
+        self.history = History.from_config(config)
+        report = self.history.recover(remove_orphans=True)
+        shutil.rmtree(self._work_root(), ignore_errors=True)  # scratch of an interrupted cycle
+        if not report.ok:
+            problem = "; ".join([report.integrity, *report.missing, *report.corrupt][:3])
+            self.bus.update("station:recovery", last_error=f"history check failed: {problem}")
+        self.pipeline = Pipeline(self.history, initial_model=config.model_path,
+                                 tolerance=config.tolerance, seed=config.seed)
+        self.control = ControlServer(config.control_socket, self.handle, mode=config.control_mode,
+                                     group=config.control_group)
+        self.control.start()
+        for trig in config.triggers:
+            trigger = trigger_from_config(trig.name, trig.type, trig.settings)
+            trigger.start(self.accept)
+            self.triggers.append(trigger)
+        self._connect_scanner()
+        self.bus.update("station:started", head=self.history.head_id())
+        self.notifier.ready(self.bus.snapshot()["status"])
+        threading.Thread(target=self._watchdog, name="watchdog", daemon=True).start()
+
+    def stop(self) -> None:
+        """Ask the loop to end (safe from any thread or a signal handler)."""
+        self._stop.set()
+
+    def shutdown(self) -> None:
+        self._stop.set()
+        self.notifier.stopping()
+        self._publish("station:stopping", state="stopping", status="stopping")
+        for trigger in self.triggers:
+            trigger.stop()
+        self._close_scanner()
+        if self.control is not None:
+            self.control.stop()
+        while True:  # nobody will run what is still queued: say so to whoever waits
+            try:
+                self._jobs.get_nowait().finish(error="station stopped before this scan")
+            except queue.Empty:
+                break
+        if self.history is not None:
+            self.history.close()
+        self.notifier.close()
+        logger.info("station stopped")
+
+    def _install_signals(self) -> None:
+        def on_signal(signum: int, _frame: Any) -> None:
+            logger.warning("%s: stopping", signal.Signals(signum).name)
+            self._stop.set()
+            if self._interruptible:
+                self._interruptible = False
+                raise ScanAbandoned("station stopping")
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, on_signal)
+
+    # -- the state-machine thread ---------------------------------------------
+
+    def loop(self) -> None:
+        while not self._stop.is_set():
+            self._heartbeat_s = time.monotonic()
+            if self.scanner is None and time.monotonic() >= self._next_scanner_try_s:
+                self._connect_scanner()
+            try:
+                ticket = self._jobs.get(timeout=0.25)
+            except queue.Empty:
+                continue
+            self._run_ticket(ticket)
+
+    def _run_ticket(self, ticket: Ticket) -> None:
+        work = self._work_root() / uuid.uuid4().hex
+        try:
+            version = self._cycle(ticket, work)
+        except ScanAbandoned:
+            ticket.finish(error="abandoned: the station is stopping")
+            logger.warning("scan abandoned: the station is stopping")
+        except DeviceError as exc:
+            self._close_scanner()
+            self._fail(ticket, f"scanner: {exc}")
+            self._scanner_missing(str(exc))
+        except (CoreError, StationError, OSError) as exc:
+            self._fail(ticket, f"{type(exc).__name__}: {exc}")
+        else:
+            ticket.finish(version=version)
+            self._publish("scan:committed", state="idle", status=self._idle_status(), progress=None,
+                          last_version=version, head=version, last_error=None, trigger=None)
+        finally:
+            self._interruptible = False
+            shutil.rmtree(work, ignore_errors=True)
+            with self._lock:
+                self._outstanding -= 1
+                queued = max(self._outstanding - 1, 0)
+            self.bus.update("state:queue", queued=queued)
+
+    def _cycle(self, ticket: Ticket, work: Path) -> int:
+        event = ticket.event
+        trigger = {"source": event.source, "detail": _plain(event.detail)}
+        if event.kind == "file":
+            assert event.path is not None
+            self._publish("state:changed", state="capturing", status=f"reading {event.path.name}",
+                          trigger=trigger, progress=None)
+            scan = scan_from_file(event.path, event.source, dict(event.detail))
+        else:
+            scan = self._capture(event, trigger)
+        assert self.history is not None
+
+        def stage(name: str) -> None:
+            if self._stop.is_set():
+                raise ScanAbandoned("station stopping")
+            self._heartbeat_s = time.monotonic()
+            self._publish("state:changed", state=name, status=name)
+
+        self._interruptible = True
+        new = self.pipeline.process(scan, work, stage)
+        self._interruptible = False  # from here on a signal waits for the commit to finish
+        if self._stop.is_set():
+            raise ScanAbandoned("station stopping")
+        self._publish("state:changed", state="committing", status="committing")
+        return self.history.commit(new).id
+
+    def _capture(self, event: TriggerEvent, trigger: dict[str, Any]) -> CapturedScan:
+        if self.scanner is None:
+            raise DeviceError(f"scanner missing: {self.bus.snapshot()['scanner']['problem']}")
+        self._publish("state:changed", state="capturing", status="scanning", trigger=trigger,
+                      progress=None)
+
+        def progress(done: int, total: int) -> None:
+            self._heartbeat_s = time.monotonic()
+            if self._stop.is_set():
+                raise ScanAbandoned("station stopping")
+            self._publish("scan:progress", status=f"scanning {done}/{total}",
+                          progress={"done": int(done), "total": int(total)})
+
+        try:
+            scan = self.scanner.capture(progress=progress)
+        except ScanAbandoned:
+            self._close_scanner()  # the driver's close turns motor and lasers off
+            raise
+        identity = scan.identity
+        return CapturedScan(cloud=scan.cloud, identity=identity, units=scan.units,
+                            trigger=event.source, trigger_detail={"kind": event.kind, **_plain(event.detail)},
+                            meta=dict(scan.meta))
+
+    def _fail(self, ticket: Ticket, message: str) -> None:
+        logger.error("scan failed: %s", message)
+        ticket.finish(error=message)
+        self._publish("scan:failed", state="error", status=f"scan failed: {message}", last_error=message,
+                      progress=None)
+        self._publish("state:changed", state="idle" if self.scanner is not None else "scanner-missing",
+                      status=self._idle_status(), trigger=None)
+
+    # -- scanner --------------------------------------------------------------
+
+    def _connect_scanner(self) -> None:
+        self._next_scanner_try_s = time.monotonic() + self.config.scanner_retry_s
+        scanner = None
+        try:
+            scanner = self._scanner_factory()
+            scanner.open()
+            identity = scanner.identify()
+        except DeviceError as exc:
+            if scanner is not None:
+                with contextlib.suppress(Exception):
+                    scanner.close()
+            self._scanner_missing(str(exc))
+            return
+        self.scanner = scanner
+        logger.info("scanner connected: %s", identity)
+        self._publish("scanner:connected", state="idle",
+                      scanner={"connected": True, "identity": _plain(identity), "problem": None})
+        self._publish("state:changed", status=self._idle_status())
+
+    def _scanner_missing(self, problem: str) -> None:
+        was = self.bus.snapshot()["scanner"]["problem"]
+        if was != problem:
+            logger.warning("scanner missing: %s (retrying every %g s)", problem, self.config.scanner_retry_s)
+        self._publish("scanner:missing", state="scanner-missing", status=f"scanner missing: {problem}",
+                      scanner={"connected": False, "identity": None, "problem": problem})
+
+    def _close_scanner(self) -> None:
+        scanner, self.scanner = self.scanner, None
+        if scanner is not None:
+            try:
+                scanner.close()
+            except Exception as exc:  # closing a vanished device must not stop the shutdown
+                logger.warning("closing the scanner: %s", exc)
+
+    # -- ways in ------------------------------------------------------------------
+
+    def accept(self, event: TriggerEvent) -> Ticket | str:
+        """Take a trigger from any thread: a :class:`Ticket`, or why it was refused."""
+        if event.kind == "press" and self.scanner is None:
+            reason = f"scanner missing: {self.bus.snapshot()['scanner']['problem']}"
+            return self._refuse(event, reason)
+        with self._lock:
+            if self._stop.is_set():
+                return self._refuse(event, "the station is stopping")
+            busy = self._outstanding > 0
+            if busy and (self.config.busy_policy == "refuse" or self._outstanding >= 2):
+                return self._refuse(event, "busy: a scan is running" +
+                                    ("" if self.config.busy_policy == "refuse" else " and one is queued"))
+            self._outstanding += 1
+            self._tickets += 1
+            ticket = Ticket(event, self._tickets, queued=busy)
+            self._jobs.put(ticket)
+        logger.info("trigger from %s %s", event.source, "queued" if busy else "accepted")
+        self.bus.update("trigger:queued" if busy else "trigger:received", queued=int(busy))
+        return ticket
+
+    def _refuse(self, event: TriggerEvent, reason: str) -> str:
+        logger.warning("trigger from %s refused: %s", event.source, reason)
+        self.bus.update("trigger:refused", last_error=f"trigger from {event.source} refused: {reason}")
+        return reason
+
+    def handle(self, request: dict[str, Any], send: Callable[[dict[str, Any]], None]) -> None:
+        """Answer one control-socket request (protocol in :mod:`station.control`)."""
+        op = request.get("op")
+        if op == "ping":
+            send({"ok": True, "pid": os.getpid()})
+        elif op == "status":
+            send({"ok": True, "state": self.bus.snapshot()})
+        elif op == "scan":
+            result = self.accept(TriggerEvent("cli", "press", detail={"pid": request.get("pid")}))
+            if isinstance(result, str):
+                send({"ok": False, "refused": True, "error": result})
+                return
+            send({"ok": True, "accepted": True, "queued": result.queued, "ticket": result.number})
+            if request.get("wait"):
+                result.done.wait()
+                if result.error is None:
+                    send({"ok": True, "event": "committed", "version": result.version})
+                else:
+                    send({"ok": False, "event": "failed", "error": result.error})
+        else:
+            send({"ok": False, "error": f"unknown op {op!r} (ping, status, scan)"})
+
+    # -- helpers ------------------------------------------------------------------
+
+    def _publish(self, event: str, **changes: Any) -> None:
+        snap = self.bus.update(event, **changes)
+        self.notifier.status(snap["status"])
+
+    def _idle_status(self) -> str:
+        if self.scanner is None:
+            return self.bus.snapshot()["status"]
+        waiting = [t.describe() for t in self.triggers] or ["waiting for `station scan`"]
+        return "; ".join(waiting)
+
+    def _work_root(self) -> Path:
+        return self.config.data_dir / "work"
+
+    def _watchdog(self) -> None:
+        interval_s = self.notifier.watchdog_interval_s(self.config.watchdog_s)
+        if interval_s <= 0:
+            return
+        while not self._stop.wait(interval_s):
+            busy = self.bus.snapshot()["state"] in BUSY_STATES
+            age_s = time.monotonic() - self._heartbeat_s
+            if age_s < (BUSY_STALL_S if busy else IDLE_STALL_S):
+                self.notifier.watchdog()
+            else:
+                logger.error("main loop silent for %.0f s: withholding WATCHDOG=1", age_s)
+
+
+def _plain(value: Any) -> Any:
+    from station.output import to_jsonable
+
+    if is_dataclass(value) and not isinstance(value, type):
+        value = asdict(value)
+    return to_jsonable(dict(value) if hasattr(value, "items") else value)

@@ -1,0 +1,231 @@
+"""One scan cycle after capture: register → detect → reflect → (files for) commit.
+
+The geometry is all in :mod:`core`; this module only decides what is
+compared with what, writes the results into a scratch work dir and
+describes them as a :class:`station.history.NewVersion`. The daemon then
+commits it. Nothing here touches the history's blobs, so abandoning a cycle
+at any point (SIGTERM, a failed registration) leaves no trace but the
+scratch dir, which the daemon removes.
+
+What each version is compared with:
+
+* head exists → its model (mesh): the scan is registered to it, changes are
+  detected against it and carried into it (:func:`core.reflect.reflect_mesh`);
+* no head, ``[model] path`` set → that initial model, the same way;
+* no head, no model → version 1's model is reconstructed from the scan
+  (:func:`core.reconstruct.reconstruct_watertight`) and has no regions.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from core.io import read_geometry, write_mesh, write_ply
+from core.types import Geometry, PointCloud
+from station.errors import StationError
+from station.history import History, NewVersion
+
+logger = logging.getLogger(__name__)
+
+#: ``stage(name)``: called as each step starts ("registering", "detecting", ...).
+StageCallback = Callable[[str], None]
+MODEL_SUFFIX = ".stl"
+
+
+@dataclass(frozen=True)
+class CapturedScan:
+    """A scan ready for the pipeline, from the scanner or a dropped file."""
+
+    cloud: PointCloud
+    identity: Any
+    units: str
+    trigger: str
+    trigger_detail: dict[str, Any] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def scan_from_file(path: Path, trigger: str, detail: dict[str, Any] | None = None) -> CapturedScan:
+    """A dropped scan file as a :class:`CapturedScan`.
+
+    Vendor software exports either clouds or meshes; a scan mesh's vertices
+    are the measured points, so those (with vertex normals) are the cloud.
+    """
+    geometry = read_geometry(path)
+    if geometry.cloud is not None:
+        cloud = geometry.cloud
+    else:
+        assert geometry.mesh is not None
+        mesh = geometry.mesh
+        cloud = PointCloud(points=np.asarray(mesh.vertices, dtype=np.float64),
+                           normals=np.asarray(mesh.vertex_normals, dtype=np.float64), source=path)
+    identity = {"driver": "drop-folder", "model": "", "serial": "", "firmware": "",
+                "profile": path.suffix.lower().lstrip(".")}
+    return CapturedScan(cloud=cloud, identity=identity, units=str(geometry.meta.get("units", "mm")),
+                        trigger=trigger, trigger_detail={**(detail or {}), "file": str(path)})
+
+
+class Pipeline:
+    """Turns a :class:`CapturedScan` into a :class:`NewVersion` (files in ``work_dir``).
+
+    Parameters
+    ----------
+    history : History
+        Read for the head version's model.
+    initial_model : Path, optional
+        ``[model] path``: what version 1 is compared with.
+    tolerance : float, optional
+        Fixed change threshold (scan units); None lets the core derive it.
+    seed : int
+    """
+
+    def __init__(self, history: History, *, initial_model: Path | None = None,
+                 tolerance: float | None = None, seed: int = 0) -> None:
+        self.history = history
+        self.initial_model = initial_model
+        self.tolerance = tolerance
+        self.seed = seed
+
+    def process(self, scan: CapturedScan, work_dir: Path, stage: StageCallback) -> NewVersion:
+        """Register, detect, reflect; write every file of the version into ``work_dir``."""
+        work_dir.mkdir(parents=True, exist_ok=True)
+        head = self.history.head()
+        files: dict[str, Path] = {"scan": work_dir / "scan.ply"}
+        cloud = scan.cloud
+        write_ply(files["scan"], cloud.points, cloud.normals, _point_fields(cloud))
+        reference = self._reference(head)
+        if reference is None:
+            return self._first_from_scan(scan, work_dir, files, stage)
+        from core.changes import detect_changes
+        from core.reflect import reflect_mesh
+        from core.registration import register_geometry
+
+        stage("registering")
+        registration = register_geometry(Geometry(path=None, cloud=cloud), reference, seed=self.seed)
+        stage("detecting")
+        changes = detect_changes(reference, cloud, tolerance=self.tolerance, seed=self.seed,
+                                 registration=registration)
+        stage("reflecting")
+        reflection = reflect_mesh(reference.mesh, cloud, changes=changes, seed=self.seed,
+                                  tolerance=self.tolerance)
+        files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", reflection.mesh)
+        files.update(_change_outputs(changes, work_dir, reference))
+        changes_dict = changes.to_dict()
+        regions = _with_model_change(changes_dict["regions"], reflection.regions)
+        summary = {"reflection": reflection.to_dict(), "compared_with": "head" if head else "initial model",
+                   "registration": registration.to_dict(), **_volumes(regions)}
+        return NewVersion(
+            parent=None if head is None else head.id, trigger=scan.trigger, files=files,
+            identity=scan.identity, trigger_detail=scan.trigger_detail, units=scan.units,
+            points=len(cloud), transform=changes.transform, rmse=changes.rmse, fitness=changes.fitness,
+            ambiguous=bool(getattr(registration, "ambiguous", False)),
+            level_of_detection=changes.level_of_detection, regions=regions,
+            model_format=MODEL_SUFFIX.lstrip("."), summary=summary)
+
+    def _reference(self, head: Any) -> Geometry | None:
+        if head is not None:
+            path = head.file("model")
+            return read_geometry(path)
+        if self.initial_model is not None:
+            geometry = read_geometry(self.initial_model)
+            if geometry.mesh is None:
+                raise StationError(f"{self.initial_model}: [model] path must be a mesh or STEP model, "
+                                   "not a point cloud")
+            from core.repair import repair_mesh
+
+            # Shipped models are often not closed volumes; every version's model must be.
+            return Geometry(path=geometry.path, mesh=repair_mesh(geometry.mesh).mesh, meta=geometry.meta)
+        return None
+
+    def _first_from_scan(self, scan: CapturedScan, work_dir: Path, files: dict[str, Path],
+                         stage: StageCallback) -> NewVersion:
+        try:
+            from core.reconstruct import reconstruct_watertight
+        except ImportError as exc:
+            raise StationError("no [model] path is configured and this build cannot reconstruct "
+                               "a model from the first scan (core.reconstruct missing)") from exc
+        stage("reflecting")
+        mesh = reconstruct_watertight(scan.cloud)
+        files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", mesh)
+        return NewVersion(parent=None, trigger=scan.trigger, files=files, identity=scan.identity,
+                          trigger_detail=scan.trigger_detail, units=scan.units, points=len(scan.cloud),
+                          model_format=MODEL_SUFFIX.lstrip("."),
+                          summary={"compared_with": "nothing: model reconstructed from this scan"})
+
+
+def _point_fields(cloud: PointCloud) -> dict[str, np.ndarray]:
+    return {name: np.asarray(values) for name, values in cloud.fields.items()
+            if np.asarray(values).ndim == 1 and len(values) == len(cloud)}
+
+
+def _change_outputs(changes: Any, work_dir: Path, reference: Geometry) -> dict[str, Path]:
+    """changes.json, scan_labels.ply and (when the core can draw them) the deviation images."""
+    out = work_dir / "changes"
+    try:
+        from core.report import write_change_outputs
+    except ImportError:
+        write_change_outputs = None
+    if write_change_outputs is not None:
+        written = write_change_outputs(changes, out, reference=reference)
+        return {_ROLE_BY_STEM.get(Path(p).stem, Path(p).stem): Path(p) for p in written.values()}
+    logger.warning("core.report is not available: versions get changes.json and labels, no images")
+    from core.atomic import atomic_write_bytes
+
+    out.mkdir(parents=True, exist_ok=True)
+    changes_path = out / "changes.json"
+    atomic_write_bytes(changes_path, json.dumps(_jsonable(changes.to_dict()), indent=1).encode())
+    labels = out / "scan_labels.ply"
+    distance = np.nan_to_num(np.asarray(changes.distance, dtype=np.float64), nan=0.0)
+    write_ply(labels, changes.aligned_points, changes.aligned_normals,
+              {"region": np.asarray(changes.region), "distance": distance,
+               "no_data": np.isnan(np.asarray(changes.distance, dtype=np.float64))})
+    return {"changes": changes_path, "labels": labels}
+
+
+#: File stems of :func:`core.report.write_change_outputs` → version file roles.
+_ROLE_BY_STEM = {"changes": "changes", "scan_labels": "labels", "deviation": "deviation",
+                 "histogram": "histogram"}
+
+
+def _with_model_change(regions: list[dict[str, Any]], actions: Any) -> list[dict[str, Any]]:
+    """Each region (changes.json fields) plus what the model boolean did with it.
+
+    ``model_volume_change`` is the model's volume after minus before that
+    region's boolean (negative for removed material): the volume the new
+    version's model really lost or gained, beside change detection's own
+    estimate in ``volume``.
+    """
+    by_id = {int(a.id): a for a in actions}
+    out = []
+    for region in regions:
+        action = by_id.get(int(region["id"]))
+        out.append({**region,
+                    "model_volume_change": None if action is None else float(action.volume_change),
+                    "action": "skipped" if action is None else action.action,
+                    "action_reason": "" if action is None else action.reason})
+    return out
+
+
+def _volumes(regions: list[dict[str, Any]]) -> dict[str, float]:
+    """Model volume removed and added (from the booleans; detection's estimate where none ran)."""
+    def amount(region: dict[str, Any]) -> float:
+        change = region.get("model_volume_change")
+        return abs(float(change)) if change else float(region.get("volume") or 0.0)
+
+    removed = sum(amount(r) for r in regions if r.get("kind") == "removed")
+    added = sum(amount(r) for r in regions if r.get("kind") == "added")
+    return {"removed_volume": removed, "added_volume": added}
+
+
+def _jsonable(value: Any) -> Any:
+    from station.output import to_jsonable
+
+    if is_dataclass(value) and not isinstance(value, type):
+        value = asdict(value)
+    return to_jsonable(value)
