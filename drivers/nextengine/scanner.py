@@ -1,0 +1,391 @@
+"""The NextEngine-style USB scanner driver.
+
+::
+
+    scanner = NextEngineScanner.from_config({"url": "sim:///run/nxs.sock", "views": 8})
+    with scanner:
+        scan = scanner.capture(progress=lambda done, total: ...)
+
+The USB backend is injectable (``backend=``, handed to
+``usb.core.find``): libusb for real units, :class:`~drivers.nextengine.backend.SocketBackend`
+for a simulator in another process, any pyusb backend in tests. The code
+above the backend is the same for all of them.
+
+Every pyusb error is translated at this boundary (see :func:`_translate`).
+A capture that fails for any reason raises, closes the device and returns
+nothing: the next :meth:`open` starts clean (abort, clear halt).
+"""
+
+from __future__ import annotations
+
+import array
+import errno
+import hashlib
+import logging
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+import usb.core
+import usb.util
+
+from core.types import PointCloud
+from drivers.base import DeviceIdentity, ProgressCallback, Scan
+from drivers.errors import (
+    CaptureError,
+    DeviceDisconnectedError,
+    DeviceError,
+    DeviceNotFoundError,
+    DeviceTimeoutError,
+    DriverConfigError,
+    FirmwareError,
+    ProtocolError,
+)
+from drivers.nextengine import constants as c
+from drivers.nextengine import protocol as p
+
+logger = logging.getLogger(__name__)
+wire = logging.getLogger("drivers.nextengine.wire")
+
+SETTINGS = ("url", "serial", "views", "mode", "content", "timeout_ms")
+DEFAULT_TIMEOUT_MS = 5000
+#: Angles in frames may differ from the commanded ones by encoder resolution.
+ANGLE_TOLERANCE_DEG = 0.02
+
+
+class NextEngineScanner:
+    """A NextEngine-style turntable scanner on USB.
+
+    Parameters
+    ----------
+    vendor_id, product_id : int
+    serial : str, optional
+        Pick this unit when several are plugged in.
+    views : int
+        Default turntable steps per capture.
+    mode : ``"macro"`` or ``"wide"``
+    content : ``"points"`` (point blocks with normals) or ``"range"`` (range images)
+    timeout_ms : int
+        Per USB transfer (a view's frame must arrive within it).
+    backend : pyusb backend, optional
+        Default: pyusb's own choice (libusb).
+    url : str
+        For messages: where the device was configured.
+    """
+
+    driver_name = "nextengine"
+
+    def __init__(self, vendor_id: int = c.SIM_VENDOR_ID, product_id: int = c.SIM_PRODUCT_ID, *,
+                 serial: str | None = None, views: int = 8, mode: str = "macro",
+                 content: str = "points", timeout_ms: int = DEFAULT_TIMEOUT_MS,
+                 backend: Any = None, url: str | None = None) -> None:
+        _check_setting("views", views, lambda v: isinstance(v, int) and 1 <= v <= c.MAX_VIEWS,
+                       f"an integer in 1..{c.MAX_VIEWS}")
+        _check_setting("mode", mode, lambda v: v in c.MODES, f"one of {', '.join(c.MODES)}")
+        _check_setting("content", content, lambda v: v in c.CONTENTS, f"one of {', '.join(c.CONTENTS)}")
+        _check_setting("timeout_ms", timeout_ms, lambda v: isinstance(v, int) and 10 <= v <= 600_000,
+                       "an integer number of milliseconds in 10..600000")
+        self.vendor_id, self.product_id = vendor_id, product_id
+        self.serial = serial
+        self.views, self.mode, self.content, self.timeout_ms = views, mode, content, timeout_ms
+        self.backend = backend
+        self.url = url or f"usb:{vendor_id:#06x}:{product_id:#06x}"
+        self.turntable_deg: float | None = None  # tracked on the host
+        self._dev: Any = None
+        self._identity: DeviceIdentity | None = None
+        self._calibration: p.Calibration | None = None
+        self._capture_id = int(time.time()) & 0xFFFF
+
+    # -- configuration -------------------------------------------------------------
+
+    @classmethod
+    def from_config(cls, settings: Mapping[str, Any]) -> NextEngineScanner:
+        """Build from the ``[scanner]`` table (without ``driver``).
+
+        ``url`` is ``sim:///path/to/socket`` (a simulator in another process)
+        or ``usb:0xVID:0xPID`` (a real unit); ``serial``, ``views``, ``mode``,
+        ``content``, ``timeout_ms`` are optional.
+
+        Raises
+        ------
+        DriverConfigError
+            Unknown key, bad value or malformed URL (names the key).
+        """
+        unknown = sorted(set(settings) - set(SETTINGS))
+        if unknown:
+            raise DriverConfigError(unknown[0], f"unknown setting (known: {', '.join(SETTINGS)})")
+        url = settings.get("url")
+        if not isinstance(url, str) or not url:
+            raise DriverConfigError("url", "missing: sim:///path/to/socket or usb:0xVID:0xPID")
+        options = {k: settings[k] for k in ("serial", "views", "mode", "content", "timeout_ms")
+                   if k in settings}
+        if url.startswith("sim://"):
+            from drivers.nextengine.backend import SocketBackend
+
+            path = url[len("sim://"):]
+            if not path.startswith("/"):
+                raise DriverConfigError("url", f"{url!r}: a sim:// URL needs an absolute socket path")
+            return cls(backend=SocketBackend(path), url=url, **options)
+        if url.startswith("usb:"):
+            parts = url[4:].split(":")
+            try:
+                vid, pid = int(parts[0], 16), int(parts[1], 16)
+            except (IndexError, ValueError):
+                raise DriverConfigError("url", f"{url!r}: expected usb:0xVID:0xPID[:SERIAL]") from None
+            if len(parts) > 2 and parts[2]:
+                options.setdefault("serial", parts[2])
+            return cls(vid, pid, url=url, **options)
+        raise DriverConfigError("url", f"{url!r}: scheme must be sim:// or usb:")
+
+    # -- life cycle --------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Find the unit, claim its interface, reset any half-done capture, read its identity."""
+        if self._dev is not None:
+            return
+        try:
+            found = usb.core.find(idVendor=self.vendor_id, idProduct=self.product_id,
+                                  backend=self.backend, find_all=True)
+            devices = list(found or [])
+        except usb.core.USBError as exc:
+            raise _translate(exc, self.url, "enumerating") from exc
+        if self.serial is not None:
+            devices = [d for d in devices if self._serial_of(d) == self.serial]
+        if not devices:
+            which = f" with serial {self.serial}" if self.serial else ""
+            raise DeviceNotFoundError(f"{self.url}: no scanner {self.vendor_id:04x}:{self.product_id:04x}{which}")
+        dev = devices[0]
+        try:
+            dev.set_configuration(c.CONFIGURATION_VALUE)
+            usb.util.claim_interface(dev, c.INTERFACE_NUMBER)
+            self._dev = dev
+            # A previous session may have died mid-capture: stop it and clear any stall.
+            self._out(c.REQ_ABORT)
+            dev.clear_halt(c.EP_FRAMES_IN)
+            identity = p.decode_identity(self._in(c.REQ_IDENTIFY, c.IDENTIFY_LENGTH))
+            if identity.protocol[0] != c.PROTOCOL_MAJOR:
+                raise FirmwareError(f"{self.url}: protocol {identity.protocol[0]}.{identity.protocol[1]}, "
+                                    f"this driver speaks {c.PROTOCOL_MAJOR}.x")
+            firmware = p.decode_string(self._in(c.REQ_FIRMWARE, c.STRING_LENGTH), "firmware reply")
+            serial = p.decode_string(self._in(c.REQ_SERIAL, c.STRING_LENGTH), "serial reply")
+            self.turntable_deg = p.decode_turntable(self._in(c.REQ_GET_TURNTABLE, c.TURNTABLE_LENGTH)).position_deg
+        except usb.core.USBError as exc:
+            self._dispose()
+            raise _translate(exc, self.url, "opening") from exc
+        except DeviceError:
+            self._dispose()
+            raise
+        self._identity = DeviceIdentity(driver=self.driver_name, model=identity.model, serial=serial,
+                                        firmware=firmware, profile=self.mode)
+        logger.info("%s: opened %s serial %s firmware %s", self.url, identity.model, serial, firmware)
+
+    def close(self) -> None:
+        """Release the device; safe to call any number of times, even after a failure."""
+        if self._dev is None:
+            return
+        try:
+            self._out(c.REQ_ABORT, timeout_ms=min(self.timeout_ms, 500))
+        except (usb.core.USBError, DeviceError):
+            pass  # gone or silent: nothing to stop
+        self._dispose()
+
+    def _dispose(self) -> None:
+        dev, self._dev = self._dev, None
+        self._calibration = None
+        if dev is not None:
+            try:
+                usb.util.release_interface(dev, c.INTERFACE_NUMBER)
+            except usb.core.USBError:
+                pass
+            usb.util.dispose_resources(dev)
+
+    def __enter__(self) -> NextEngineScanner:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- queries ---------------------------------------------------------------------------
+
+    def identify(self) -> DeviceIdentity:
+        """Model, serial and firmware of the open unit (``profile`` is the mode)."""
+        self._require_open()
+        assert self._identity is not None
+        return self._identity
+
+    def move_turntable(self, angle_deg: float) -> float:
+        """Turn to ``angle_deg``; returns the position the unit reports afterwards."""
+        self._require_open()
+        try:
+            self._out(c.REQ_SET_TURNTABLE, p.encode_angle(angle_deg))
+            state = p.decode_turntable(self._in(c.REQ_GET_TURNTABLE, c.TURNTABLE_LENGTH))
+        except usb.core.USBError as exc:
+            self._dispose()
+            raise _translate(exc, self.url, "turning the table") from exc
+        self.turntable_deg = state.position_deg
+        return state.position_deg
+
+    # -- capture -----------------------------------------------------------------------------
+
+    def capture(self, views: int | None = None, progress: ProgressCallback | None = None, *,
+                mode: str | None = None) -> Scan:
+        """Scan a full turn in ``views`` steps and merge the views in the turntable frame.
+
+        Raises
+        ------
+        DeviceTimeoutError, DeviceDisconnectedError, ProtocolError, ChecksumError, CaptureError
+            Whatever went wrong; the device is then closed and no partial scan returned.
+        """
+        self._require_open()
+        views = self.views if views is None else views
+        mode = self.mode if mode is None else mode
+        _check_setting("views", views, lambda v: isinstance(v, int) and 1 <= v <= c.MAX_VIEWS,
+                       f"an integer in 1..{c.MAX_VIEWS}")
+        _check_setting("mode", mode, lambda v: v in c.MODES, f"one of {', '.join(c.MODES)}")
+        try:
+            return self._capture(views, mode, progress)
+        except usb.core.USBError as exc:
+            self.close()
+            raise _translate(exc, self.url, "capturing") from exc
+        except DeviceError as exc:
+            logger.warning("%s: capture abandoned: %s", self.url, exc)
+            self.close()
+            raise
+
+    def _capture(self, views: int, mode: str, progress: ProgressCallback | None) -> Scan:
+        started_s = time.time()
+        self._out(c.REQ_SET_MODE, c.MODES[mode])
+        calibration = p.decode_calibration(self._in(c.REQ_CALIBRATION, c.CALIBRATION_LENGTH))
+        self._capture_id = (self._capture_id + 1) & 0xFFFFFFFF
+        content = c.CONTENTS[self.content]
+        self._out(c.REQ_START_CAPTURE, data=p.encode_start_capture(views, content, self._capture_id))
+        begin = p.decode_capture_begin(self._frame(expect_sequence=0))
+        if (begin.views, begin.content, begin.capture_id) != (views, content, self._capture_id):
+            raise ProtocolError(f"{self.url}: capture began with {begin.views} views, content "
+                                f"{begin.content}, id {begin.capture_id}; asked for {views}, {content}, "
+                                f"{self._capture_id}")
+        clouds: list[tuple[np.ndarray, np.ndarray | None]] = []
+        angles: list[float] = []
+        for k in range(views):
+            frame = self._frame(expect_sequence=k + 1)
+            if frame.view != k:
+                raise ProtocolError(f"{self.url}: frame for view {frame.view}, expected view {k}")
+            expected = (begin.start_angle_deg + 360.0 * k / views) % 360.0
+            if _angle_gap(frame.angle_deg, expected) > ANGLE_TOLERANCE_DEG:
+                raise ProtocolError(f"{self.url}: view {k} taken at {frame.angle_deg:.2f}°, "
+                                    f"expected {expected:.2f}°")
+            if content == c.CONTENT_POINT_BLOCK:
+                points, normals, _ = p.decode_point_block(frame)
+            else:
+                points, _ = p.decode_range_image(frame, calibration)
+                normals = None
+            # The host assembles views: scanner (room) frame -> turntable frame by the angle.
+            rot = _rot_z(-frame.angle_deg)
+            clouds.append((points @ rot.T, None if normals is None else normals @ rot.T))
+            angles.append(frame.angle_deg)
+            self.turntable_deg = frame.angle_deg
+            if progress is not None:
+                progress(k + 1, views)
+        end = p.decode_capture_end(self._frame(expect_sequence=views + 1))
+        total = sum(len(pts) for pts, _ in clouds)
+        if end.views != views or end.status != 0 or end.total_points != total:
+            raise CaptureError(f"{self.url}: capture ended with status {end.status}, {end.views} views, "
+                               f"{end.total_points} points; received {views} views, {total} points")
+        finished_s = time.time()
+        points = np.concatenate([pts for pts, _ in clouds]) if clouds else np.zeros((0, 3))
+        normals = None if content != c.CONTENT_POINT_BLOCK else np.concatenate([n for _, n in clouds])
+        view_index = np.concatenate([np.full(len(pts), k, dtype=np.int32) for k, (pts, _) in enumerate(clouds)])
+        assert self._identity is not None
+        identity = DeviceIdentity(driver=self.driver_name, model=self._identity.model,
+                                  serial=self._identity.serial, firmware=self._identity.firmware,
+                                  profile=mode, calibration_hash=_calibration_hash(calibration))
+        cloud = PointCloud(points=points, normals=normals, fields={"view": view_index})
+        logger.info("%s: captured %d views, %d points in %.2f s", self.url, views, len(points),
+                    finished_s - started_s)
+        return Scan(cloud=cloud, identity=identity, mode=mode, views=views, started_s=started_s,
+                    finished_s=finished_s, units="mm",
+                    meta={"angles_deg": angles, "capture_id": self._capture_id, "content": self.content,
+                          "url": self.url, "calibration": calibration.__dict__})
+
+    # -- transfers ---------------------------------------------------------------------------
+
+    def _frame(self, expect_sequence: int) -> p.Frame:
+        buffer = array.array("B", bytes(c.MAX_FRAME_BYTES))
+        count = self._dev.read(c.EP_FRAMES_IN, buffer, self.timeout_ms)
+        data = buffer[:count].tobytes()
+        wire.debug("bulk IN %#04x: %d bytes %s", c.EP_FRAMES_IN, count, data[:c.FRAME_HEADER_LENGTH].hex())
+        frame = p.decode_frame(data)
+        if frame.sequence != expect_sequence:
+            raise ProtocolError(f"{self.url}: frame sequence {frame.sequence}, expected {expect_sequence}")
+        return frame
+
+    def _in(self, request: int, length: int) -> bytes:
+        try:
+            reply = bytes(self._dev.ctrl_transfer(c.VENDOR_IN, request, 0, c.INTERFACE_NUMBER, length,
+                                                  self.timeout_ms))
+        except usb.core.USBError as exc:
+            raise self._refused(exc, request) from exc
+        wire.debug("ctrl IN  %#04x: %s", request, reply.hex())
+        return reply
+
+    def _out(self, request: int, value: int = 0, data: bytes = b"", timeout_ms: int | None = None) -> None:
+        wire.debug("ctrl OUT %#04x value %d: %s", request, value, data.hex())
+        try:
+            self._dev.ctrl_transfer(c.VENDOR_OUT, request, value, c.INTERFACE_NUMBER, data or None,
+                                    self.timeout_ms if timeout_ms is None else timeout_ms)
+        except usb.core.USBError as exc:
+            raise self._refused(exc, request) from exc
+
+    def _refused(self, exc: usb.core.USBError, request: int) -> Exception:
+        """A stalled control request is a refusal; other failures pass on to _translate."""
+        if exc.errno == errno.EPIPE and not isinstance(exc, usb.core.USBTimeoutError):
+            return ProtocolError(f"{self.url}: device refused request {request:#04x}")
+        return exc
+
+    def _require_open(self) -> None:
+        if self._dev is None:
+            raise DeviceError(f"{self.url}: scanner is not open (call open() first)")
+
+    def _serial_of(self, dev: Any) -> str | None:
+        try:
+            return usb.util.get_string(dev, dev.iSerialNumber)
+        except (usb.core.USBError, ValueError):
+            return None
+
+
+def _translate(exc: usb.core.USBError, url: str, doing: str) -> DeviceError:
+    """One pyusb error -> the driver's error tree, with the device named."""
+    code = exc.errno
+    if isinstance(exc, usb.core.USBTimeoutError) or code == errno.ETIMEDOUT:
+        return DeviceTimeoutError(f"{url}: no answer while {doing} (timeout)")
+    if code in (errno.ENODEV, errno.ENXIO, errno.ESHUTDOWN):
+        return DeviceDisconnectedError(f"{url}: device went away while {doing} (unplugged?)")
+    if code == errno.EPIPE:
+        return CaptureError(f"{url}: device stalled the endpoint while {doing}")
+    if code == errno.EOVERFLOW:
+        return ProtocolError(f"{url}: device sent more than a frame's worth while {doing}")
+    if code in (errno.EACCES, errno.EPERM):
+        return DeviceError(f"{url}: permission denied while {doing} (udev rules?)")
+    return DeviceError(f"{url}: USB error while {doing}: {exc.strerror or exc}")
+
+
+def _check_setting(key: str, value: Any, ok: Callable[[Any], bool], wanted: str) -> None:
+    if not ok(value):
+        raise DriverConfigError(key, f"{value!r} is not {wanted}")
+
+
+def _angle_gap(a_deg: float, b_deg: float) -> float:
+    d = abs(a_deg - b_deg) % 360.0
+    return min(d, 360.0 - d)
+
+
+def _rot_z(angle_deg: float) -> np.ndarray:
+    a = np.radians(angle_deg)
+    return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+
+
+def _calibration_hash(calibration: p.Calibration) -> str:
+    text = repr(sorted(calibration.__dict__.items())).encode()
+    return hashlib.sha256(text).hexdigest()[:16]
