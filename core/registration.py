@@ -37,7 +37,13 @@ from core.errors import InputError, RegistrationError
 from core.icp import IcpStage, PoseScore, downsample, robust_icp, rotation_angle_deg, score_pose
 from core.io import quiet_open3d
 from core.normals import estimate_normals
-from core.sampling import bounding_diagonal, density_for_spacing, point_spacing, sample_mesh
+from core.sampling import (
+    bounding_diagonal,
+    density_for_spacing,
+    point_spacing,
+    sample_mesh,
+    surface_noise,
+)
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -51,8 +57,11 @@ MIN_POINTS = 30
 COARSE_DIVISIONS = 40
 #: Middle voxel = object size / this.
 MIDDLE_DIVISIONS = 100
-#: Fine voxel = object size / this, but never below the point spacing.
+#: Fine voxel = object size / this, but never below the point spacing or
+#: ``NOISE_VOXELS`` times the range noise.
 FINE_DIVISIONS = 200
+#: The fine voxel is at least this many times the measured range noise.
+NOISE_VOXELS = 2.5
 #: Final inlier distance, in fine voxels (a voxel grid's nearest neighbour
 #: on a surface is up to ~0.7 voxel away even when aligned perfectly).
 INLIER_VOXELS = 2.0
@@ -140,6 +149,7 @@ class Registration:
 class _Scales:
     size: float
     spacing: float
+    noise: float
     coarse: float
     middle: float
     fine: float
@@ -394,10 +404,12 @@ def _scales(src: np.ndarray, tgt: np.ndarray) -> _Scales:
     if not size > 0:
         raise InputError("all points coincide: nothing to align")
     spacing = max(point_spacing(src), point_spacing(tgt))
-    fine = max(size / FINE_DIVISIONS, spacing)
+    noise = max(surface_noise(src), surface_noise(tgt))
+    # A grid finer than the noise would fit normals (and ICP) to the noise.
+    fine = max(size / FINE_DIVISIONS, spacing, NOISE_VOXELS * noise)
     middle = max(size / MIDDLE_DIVISIONS, 1.5 * fine)
     coarse = max(size / COARSE_DIVISIONS, 1.5 * middle)
-    return _Scales(size=size, spacing=spacing, coarse=coarse, middle=middle, fine=fine)
+    return _Scales(size=size, spacing=spacing, noise=noise, coarse=coarse, middle=middle, fine=fine)
 
 
 def _model_size(geometry: Geometry) -> float:

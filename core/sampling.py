@@ -97,6 +97,35 @@ def point_spacing(points: np.ndarray, *, sample: int = 2000, seed: int = 0) -> f
     return float(np.median(dist[:, 1]))
 
 
+def surface_noise(points: np.ndarray, *, k: int = 16, sample: int = 1000, seed: int = 0) -> float:
+    """Median RMS distance of a point's ``k`` neighbours to their best-fit plane.
+
+    On a smooth surface sampled densely this is the scanner's range noise
+    (curvature adds a little; the median ignores edges and corners).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    k : int
+        Neighbourhood size.
+    sample : int
+        At most this many neighbourhoods are fitted.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) <= 3:
+        return 0.0
+    k = min(k, len(points))
+    tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
+    rng = np.random.default_rng(seed)
+    query = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
+    _, idx = tree.query(query, k=k)
+    patches = points[idx]                                    # (s, k, 3)
+    centred = patches - patches.mean(axis=1, keepdims=True)
+    # Smallest eigenvalue of the patch covariance = mean squared distance to the plane.
+    smallest = np.linalg.eigvalsh(np.einsum("ski,skj->sij", centred, centred) / k)[:, 0]
+    return float(np.median(np.sqrt(np.maximum(smallest, 0.0))))
+
+
 def bounding_diagonal(points: np.ndarray) -> float:
     """Length of the axis-aligned bounding box's diagonal of ``(n, 3)`` points."""
     points = np.asarray(points)
