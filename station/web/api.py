@@ -1,0 +1,354 @@
+"""The bench display's HTTP API, independent of the server plumbing.
+
+Routes (all JSON unless noted; errors are ``{"error": "..."}`` with a 4xx/5xx)::
+
+    GET  /api/session                      {"csrf": ..., "units": ...}  (same-origin scripts only)
+    GET  /api/state                        the daemon's state dict (+ "triggers" health)
+    GET  /api/events                       text/event-stream of state dicts (server.py)
+    GET  /api/versions                     {"head": id, "versions": [summary, ...]} oldest first
+    GET  /api/versions/<id>                one version in full (regions, registration, files)
+    GET  /api/versions/<id>/deviation.png  the stored map, else drawn from scan_labels.ply
+    GET  /api/versions/<id>/histogram.png  likewise
+    GET  /api/versions/<id>/thumb.png      small picture (deviation map, else the model)
+    GET  /api/versions/<id>/cloud.bin      deviation-coloured points (render.cloud_payload)
+    GET  /api/versions/<id>/model.stl      the model mesh for the 3D view
+    GET  /api/versions/<id>/download/<what>   what: model | model.stl | model.3mf | model.step | scan
+    POST /api/scan                         {"accepted": true, "queued": bool, "ticket": n}
+    POST /api/checkout   {"version": id}   {"head": id, "branches_beside": [...]}
+
+Version ids are parsed as plain positive integers before the history is
+asked, and files are served only as blobs named by the version's rows: no
+part of a URL is ever joined to a filesystem path, so nothing outside the
+data dir can be reached.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from station.errors import HistoryError, UnknownVersionError
+from station.web import render
+from station.web.backend import ActionRefused, Backend
+
+logger = logging.getLogger(__name__)
+
+_VERSION_ROUTE = re.compile(r"^/api/versions/([^/]+)(?:/(.*))?$")
+_ID = re.compile(r"^[1-9][0-9]{0,17}$")
+MAX_BODY_BYTES = 16 * 1024
+#: Rendered pictures kept in memory (keyed by blob hash, so never stale).
+CACHE_ENTRIES = 96
+DOWNLOADS = ("model", "model.stl", "model.3mf", "model.step", "scan")
+
+
+@dataclass
+class Response:
+    """What the server sends: status, body, headers."""
+
+    status: int
+    body: bytes = b""
+    content_type: str = "application/json"
+    headers: dict[str, str] = field(default_factory=dict)
+
+
+def json_response(status: int, value: Any, headers: Mapping[str, str] | None = None) -> Response:
+    from station.output import to_jsonable
+
+    body = json.dumps(to_jsonable(value), allow_nan=False).encode()
+    return Response(status, body, "application/json", dict(headers or {}))
+
+
+def error(status: int, message: str) -> Response:
+    return json_response(status, {"error": message, "status": status})
+
+
+class ApiError(Exception):
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+class WebApi:
+    """Answers API requests from a history and a :class:`~station.web.backend.Backend`.
+
+    Parameters
+    ----------
+    history : station.history.History
+    backend : Backend
+    csrf : str
+        Returned by ``/api/session`` for the page to send back on actions.
+    triggers : callable, optional
+        Returns the trigger health list (``[{"name", "type", "ok", "status"}]``).
+    """
+
+    def __init__(self, history: Any, backend: Backend, csrf: str,
+                 triggers: Callable[[], list[dict[str, Any]]] | None = None) -> None:
+        self.history = history
+        self.backend = backend
+        self.csrf = csrf
+        self.triggers = triggers
+        self._cache: OrderedDict[tuple[str, str], bytes] = OrderedDict()
+        self._cache_lock = threading.Lock()
+        # Rendering is CPU-heavy; one at a time keeps a 2-core bench PC responsive.
+        self._render_lock = threading.Lock()
+
+    # -- dispatch -------------------------------------------------------------
+
+    def handle(self, method: str, path: str, body: bytes = b"") -> Response:
+        """Answer one request whose security checks the server has already made."""
+        try:
+            if method == "GET":
+                return self._get(path)
+            if method == "POST":
+                return self._post(path, body)
+            return error(405, f"method {method} not allowed")
+        except ApiError as exc:
+            return error(exc.status, str(exc))
+        except ActionRefused as exc:
+            return error(exc.status, str(exc))
+        except UnknownVersionError as exc:
+            return error(404, str(exc))
+        except HistoryError as exc:
+            return error(404, str(exc))
+
+    def state(self) -> dict[str, Any]:
+        """The live state with the trigger (pedal) health added."""
+        return self.decorate(self.backend.snapshot())
+
+    def decorate(self, state: dict[str, Any]) -> dict[str, Any]:
+        if "triggers" not in state:
+            state = {**state, "triggers": self.triggers() if self.triggers else []}
+        return state
+
+    def _get(self, path: str) -> Response:
+        if path == "/api/session":
+            return json_response(200, {"csrf": self.csrf}, {"Cache-Control": "no-store"})
+        if path == "/api/state":
+            return json_response(200, self.state(), {"Cache-Control": "no-store"})
+        if path == "/api/versions":
+            return json_response(200, self.versions(), {"Cache-Control": "no-store"})
+        match = _VERSION_ROUTE.match(path)
+        if not match:
+            raise ApiError(404, f"no such API route: {path}")
+        version = self._version(match.group(1))
+        rest = match.group(2)
+        if rest is None or rest == "":
+            return json_response(200, self.detail(version), {"Cache-Control": "no-store"})
+        if rest in ("deviation.png", "histogram.png", "thumb.png"):
+            return self._picture(version, rest.removesuffix(".png"))
+        if rest == "cloud.bin":
+            labels = self._labels_file(version)
+            data = self._cached(version.files["labels"].sha256, "cloud",
+                                lambda: render.cloud_payload(render.read_labels(labels)))
+            return Response(200, data, "application/octet-stream", _immutable())
+        if rest == "model.stl":
+            return self._download(version, "model.stl", attachment=False)
+        if rest.startswith("download/"):
+            return self._download(version, rest.removeprefix("download/"))
+        raise ApiError(404, f"no such version resource: {rest!r}")
+
+    def _post(self, path: str, body: bytes) -> Response:
+        if path == "/api/scan":
+            return json_response(202, self.backend.scan())
+        if path == "/api/checkout":
+            request = _json_body(body)
+            ref = request.get("version")
+            version = self._version(str(ref) if isinstance(ref, int) and not isinstance(ref, bool) else ref)
+            version = self.backend.checkout(self.history, version.id)
+            children = [v.id for v in self.history.versions() if v.parent == version.id]
+            return json_response(200, {"head": version.id, "branches_beside": children})
+        raise ApiError(404, f"no such action: {path}")
+
+    # -- versions -------------------------------------------------------------
+
+    def versions(self) -> dict[str, Any]:
+        versions = self.history.versions()
+        head = self.history.head_id()
+        children: dict[int, list[int]] = {}
+        for v in versions:
+            if v.parent is not None:
+                children.setdefault(v.parent, []).append(v.id)
+        return {"head": head, "versions": [summary(v, head, children.get(v.id, [])) for v in versions]}
+
+    def detail(self, version: Any) -> dict[str, Any]:
+        head = self.history.head_id()
+        children = [v.id for v in self.history.versions() if v.parent == version.id]
+        out = summary(version, head, children)
+        out.update({
+            "registration": {"transform": version.transform, "rmse": version.rmse, "fitness": version.fitness,
+                             "ambiguous": version.ambiguous},
+            "device": dict(version.device), "trigger_detail": dict(version.trigger_detail),
+            "summary": dict(version.summary),
+            # Hashes let a user check a download; blob paths stay private to the server.
+            "files": {role: {"sha256": f.sha256, "size_bytes": f.size_bytes, "suffix": f.suffix}
+                      for role, f in sorted(version.files.items())},
+        })
+        return out
+
+    def _version(self, ref: Any) -> Any:
+        if not isinstance(ref, str) or not _ID.match(ref):
+            raise ApiError(400, f"bad version id {ref!r}: use a positive whole number")
+        return self.history.get(int(ref))
+
+    # -- files ------------------------------------------------------------------
+
+    def _download(self, version: Any, what: str, *, attachment: bool = True) -> Response:
+        if what not in DOWNLOADS:
+            raise ApiError(404, f"cannot download {what!r} (one of: {', '.join(DOWNLOADS)})")
+        if what == "scan":
+            return _file_response(version, "scan", f"v{version.id}-scan", attachment)
+        model = version.files.get("model")
+        if model is None:
+            raise ApiError(404, f"version {version.id} has no model")
+        stored = model.suffix.lstrip(".") or version.model_format or "stl"
+        wanted = stored if what == "model" else what.removeprefix("model.")
+        if wanted == stored:
+            return _file_response(version, "model", f"v{version.id}-model", attachment)
+        if wanted == "3mf" and stored == "stl":
+            data = self._cached(model.sha256, "3mf", lambda: _mesh_as(model.path, "3mf", version.units))
+            return Response(200, data, "model/3mf", _attachment(f"v{version.id}-model.3mf") | _immutable())
+        if wanted == "stl" and stored in ("step", "stp", "3mf"):
+            data = self._cached(model.sha256, "stl", lambda: _mesh_as(model.path, "stl", version.units))
+            return Response(200, data, "model/stl", (_attachment(f"v{version.id}-model.stl") if attachment
+                                                     else {}) | _immutable())
+        raise ApiError(404, f"version {version.id}'s model is {stored.upper()}: no {wanted.upper()} "
+                            "form of it exists")
+
+    def _labels_file(self, version: Any) -> Path:
+        if "labels" not in version.files:
+            raise ApiError(404, f"version {version.id} has no labelled scan (it was not compared "
+                                "with anything)")
+        return version.files["labels"].path
+
+    def _picture(self, version: Any, kind: str) -> Response:
+        stored = version.files.get("deviation" if kind == "thumb" else kind)
+        if kind != "thumb" and stored is not None:
+            return _file_response(version, kind, f"v{version.id}-{kind}", attachment=False)
+        if "labels" in version.files:
+            labels = version.files["labels"]
+            regions = list(version.regions)
+
+            def draw() -> bytes:
+                data = render.read_labels(labels.path)
+                if kind == "histogram":
+                    return render.histogram_png(data, version.level_of_detection, version.units)
+                size = 240 if kind == "thumb" else 720
+                return render.deviation_png(data, regions, size, version.units)
+
+            png = self._cached(labels.sha256, kind, draw)
+        elif kind != "histogram" and "model" in version.files:
+            model = version.files["model"]
+
+            def draw_model() -> bytes:
+                import trimesh
+
+                from core.io import read_mesh
+
+                mesh: trimesh.Trimesh = read_mesh(model.path)
+                return render.model_png(mesh.vertices, mesh.faces, 240 if kind == "thumb" else 720)
+
+            png = self._cached(model.sha256, f"model-{kind}", draw_model)
+        else:
+            raise ApiError(404, f"version {version.id} has no {kind} picture (no change was measured)")
+        return Response(200, png, "image/png", _immutable())
+
+    def _cached(self, sha256: str, kind: str, make: Callable[[], bytes]) -> bytes:
+        key = (sha256, kind)
+        with self._cache_lock:
+            if key in self._cache:
+                self._cache.move_to_end(key)
+                return self._cache[key]
+        with self._render_lock:
+            with self._cache_lock:
+                if key in self._cache:
+                    return self._cache[key]
+            data = make()
+        with self._cache_lock:
+            self._cache[key] = data
+            while len(self._cache) > CACHE_ENTRIES:
+                self._cache.popitem(last=False)
+        return data
+
+
+def summary(version: Any, head: int | None, children: list[int]) -> dict[str, Any]:
+    """The per-version fields the history list and tree need."""
+    files = version.files
+    model_suffix = files["model"].suffix.lstrip(".") if "model" in files else ""
+    downloads = {}
+    if "model" in files:
+        downloads["model"] = f"/api/versions/{version.id}/download/model"
+        if model_suffix == "stl":
+            downloads["model.3mf"] = f"/api/versions/{version.id}/download/model.3mf"
+        if model_suffix in ("step", "stp"):
+            downloads["model.stl"] = f"/api/versions/{version.id}/download/model.stl"
+    if "scan" in files:
+        downloads["scan"] = f"/api/versions/{version.id}/download/scan"
+    return {
+        "id": version.id, "parent": version.parent, "children": children, "is_head": version.id == head,
+        "created": version.created.isoformat(), "trigger": version.trigger, "units": version.units,
+        "points": version.points, "rmse": version.rmse, "fitness": version.fitness,
+        "ambiguous": version.ambiguous, "level_of_detection": version.level_of_detection,
+        "regions": version.regions, "model_format": version.model_format or model_suffix,
+        "removed_volume": sum(float(r.get("volume") or 0) for r in version.regions if r.get("kind") == "removed"),
+        "added_volume": sum(float(r.get("volume") or 0) for r in version.regions if r.get("kind") == "added"),
+        "has": {"labels": "labels" in files, "deviation": "deviation" in files or "labels" in files,
+                "model": "model" in files, "scan": "scan" in files},
+        "downloads": downloads,
+    }
+
+
+def _json_body(body: bytes) -> dict[str, Any]:
+    if len(body) > MAX_BODY_BYTES:
+        raise ApiError(413, f"request body over {MAX_BODY_BYTES} bytes")
+    try:
+        value = json.loads(body or b"{}")
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ApiError(400, f"request body is not JSON: {exc}") from None
+    if not isinstance(value, dict):
+        raise ApiError(400, "request body must be a JSON object")
+    return value
+
+
+def _file_response(version: Any, role: str, stem: str, attachment: bool) -> Response:
+    f = version.files.get(role)
+    if f is None:
+        raise ApiError(404, f"version {version.id} has no {role} file")
+    try:
+        data = f.path.read_bytes()
+    except FileNotFoundError:
+        raise ApiError(410, f"version {version.id}'s {role} blob is missing from the store "
+                            "(run the daemon's recovery check)") from None
+    suffix = f.suffix or ""
+    types = {".stl": "model/stl", ".3mf": "model/3mf", ".step": "model/step", ".stp": "model/step",
+             ".ply": "application/octet-stream", ".png": "image/png", ".json": "application/json"}
+    headers = _immutable() | ({"X-Content-SHA256": f.sha256})
+    if attachment:
+        headers |= _attachment(f"{stem}{suffix}")
+    return Response(200, data, types.get(suffix, "application/octet-stream"), headers)
+
+
+def _mesh_as(path: Path, file_type: str, units: str) -> bytes:
+    from core.io import read_mesh
+
+    mesh = read_mesh(path)
+    if file_type == "3mf":
+        from station.web.threemf import mesh_to_3mf
+
+        return mesh_to_3mf(mesh.vertices, mesh.faces, units=units)
+    return mesh.export(file_type=file_type)
+
+
+def _attachment(filename: str) -> dict[str, str]:
+    return {"Content-Disposition": f'attachment; filename="{filename}"'}
+
+
+def _immutable() -> dict[str, str]:
+    # Blobs are content-addressed and a version never changes: cache freely.
+    return {"Cache-Control": "private, max-age=86400"}

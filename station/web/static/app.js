@@ -1,0 +1,359 @@
+// The bench display: live state over server-sent events, the latest change, history, actions.
+// The 3D view lives in viewer.js and is imported only when its tab opens, so a browser
+// without WebGL (or without three.js installed) still gets everything else.
+
+const $ = (id) => document.getElementById(id);
+const page = {
+  csrf: null,
+  state: null,
+  versions: [],
+  head: null,
+  shown: null,        // id of the version whose detail is on screen
+  follow: true,       // show each new version as it is committed
+  detail: null,
+  viewer: null,       // the 3D viewer once started, or an Error why it could not
+  lastCommitted: null,
+};
+
+const STATE_LABELS = {
+  starting: "starting", idle: "ready", capturing: "scanning", registering: "registering",
+  detecting: "finding changes", reflecting: "updating model", committing: "saving",
+  error: "error", "scanner-missing": "scanner missing", stopping: "stopping", offline: "offline",
+};
+
+// ---- small helpers -----------------------------------------------------------------
+
+function fmt(value, digits = 3) {
+  if (value === null || value === undefined || Number.isNaN(value)) return "–";
+  const abs = Math.abs(value);
+  if (abs !== 0 && (abs < 1e-3 || abs >= 1e5)) return value.toExponential(2);
+  return Number(value.toPrecision(digits)).toString();
+}
+
+function unitPow(units, pow) {
+  if (!units) return "";
+  return pow === 1 ? ` ${units}` : ` ${units}${pow === 2 ? "²" : "³"}`;
+}
+
+function el(tag, attrs = {}, ...children) {
+  const node = document.createElement(tag);
+  for (const [key, value] of Object.entries(attrs)) {
+    if (key === "class") node.className = value;
+    else if (key === "dataset") Object.assign(node.dataset, value);
+    else if (key === "vars") for (const [name, v] of Object.entries(value)) node.style.setProperty(name, v);
+    else if (key.startsWith("on")) node.addEventListener(key.slice(2), value);
+    else node.setAttribute(key, value);
+  }
+  for (const child of children) {
+    if (child !== null && child !== undefined) node.append(child);
+  }
+  return node;
+}
+
+function showMessage(text, kind = "error") {
+  const box = $("message");
+  box.textContent = text;
+  box.dataset.kind = kind;
+  box.hidden = false;
+  clearTimeout(showMessage.timer);
+  showMessage.timer = setTimeout(() => { box.hidden = true; }, kind === "error" ? 12000 : 5000);
+}
+
+async function api(path, options = {}) {
+  const response = await fetch(path, { credentials: "same-origin", ...options });
+  const type = response.headers.get("Content-Type") || "";
+  const body = type.startsWith("application/json") ? await response.json() : null;
+  if (!response.ok) throw new Error(body && body.error ? body.error : `${response.status} ${response.statusText}`);
+  return body;
+}
+
+async function action(path, payload = {}) {
+  if (!page.csrf) page.csrf = (await api("/api/session")).csrf;
+  return api(path, {
+    method: "POST",
+    headers: { "Content-Type": "application/json", "X-Station-CSRF": page.csrf },
+    body: JSON.stringify(payload),
+  });
+}
+
+// ---- live state ----------------------------------------------------------------------
+
+function renderState(state) {
+  page.state = state;
+  const bar = $("status-bar");
+  bar.dataset.state = state.state;
+  $("state-pill").textContent = STATE_LABELS[state.state] || state.state;
+  $("status-text").textContent = state.status || "";
+  const progress = state.progress;
+  $("progress").hidden = !(progress && progress.total);
+  if (progress && progress.total) {
+    $("progress-bar").style.width = `${(100 * progress.done) / progress.total}%`;
+    $("progress-text").textContent = `view ${progress.done} of ${progress.total}`;
+  }
+  const scanner = state.scanner || {};
+  const sh = $("scanner-health");
+  if (scanner.connected) {
+    const id = scanner.identity || {};
+    sh.textContent = `scanner: ok${id.model ? ` (${id.model})` : ""}`;
+    sh.className = "health-item ok";
+    sh.title = id.serial ? `serial ${id.serial}, firmware ${id.firmware || "?"}` : "";
+  } else {
+    sh.textContent = `scanner: missing${scanner.problem ? ` — ${scanner.problem}` : ""}`;
+    sh.className = "health-item bad";
+  }
+  const triggers = state.triggers || [];
+  const th = $("trigger-health");
+  th.hidden = triggers.length === 0;
+  th.replaceChildren(...triggers.map((t) => el("span", { class: `trigger ${t.ok ? "ok" : "bad"}` },
+    `${t.type === "pedal" ? "pedal" : t.name}: ${t.ok ? "ok" : (t.problem || t.status)}`)));
+  const busy = ["capturing", "registering", "detecting", "reflecting", "committing"].includes(state.state);
+  $("scan-now").disabled = busy || !scanner.connected || state.state === "offline";
+  $("scan-now").textContent = busy ? (state.queued ? "Scan queued" : "Scanning…") : "Scan now";
+  if (state.event === "scan:failed" && state.last_error) showMessage(`Scan failed: ${state.last_error}`);
+  if (state.event === "trigger:refused" && state.last_error) showMessage(state.last_error);
+  // A commit or a check-out changes the history: fetch it again.
+  const committed = state.last_version;
+  if ((committed !== null && committed !== page.lastCommitted) || state.head !== page.head) {
+    page.lastCommitted = committed;
+    refreshHistory(committed !== null && page.follow ? committed : null);
+  }
+}
+
+function connectEvents() {
+  const source = new EventSource("/api/events");
+  source.addEventListener("state", (event) => {
+    $("live").textContent = "live: on";
+    $("live").className = "health-item ok";
+    renderState(JSON.parse(event.data));
+  });
+  source.onerror = () => {
+    $("live").textContent = "live: reconnecting";
+    $("live").className = "health-item bad";
+  };
+}
+
+// ---- history ---------------------------------------------------------------------------
+
+async function refreshHistory(showId = null) {
+  let data;
+  try {
+    data = await api("/api/versions");
+  } catch (err) {
+    showMessage(`Cannot read the history: ${err.message}`);
+    return;
+  }
+  page.versions = data.versions;
+  page.head = data.head;
+  renderTree();
+  $("no-versions").hidden = page.versions.length > 0;
+  $("change").hidden = page.versions.length === 0;
+  const target = showId ?? page.shown ?? page.head ?? (page.versions.at(-1) || {}).id;
+  if (target !== undefined && target !== null) await showVersion(target);
+}
+
+// Depth-first order: a version's first child continues its line, later children are branches.
+function treeRows() {
+  const byParent = new Map();
+  for (const v of page.versions) {
+    const key = v.parent ?? "root";
+    if (!byParent.has(key)) byParent.set(key, []);
+    byParent.get(key).push(v);
+  }
+  const rows = [];
+  const walk = (v, depth, branch) => {
+    rows.push({ v, depth, branch });
+    const kids = byParent.get(v.id) || [];
+    kids.forEach((kid, i) => walk(kid, depth + (i > 0 ? 1 : 0), i > 0));
+  };
+  (byParent.get("root") || []).forEach((root, i) => walk(root, i, i > 0));
+  return rows.reverse(); // newest at the top, where the eye lands
+}
+
+function regionSummary(v) {
+  if (!v.regions.length) return v.parent === null ? "first version" : "no change";
+  const removed = v.regions.filter((r) => r.kind === "removed").length;
+  const added = v.regions.length - removed;
+  const parts = [];
+  if (removed) parts.push(`${removed} removed (${fmt(v.removed_volume)}${unitPow(v.units, 3)})`);
+  if (added) parts.push(`${added} added (${fmt(v.added_volume)}${unitPow(v.units, 3)})`);
+  return parts.join(", ");
+}
+
+function renderTree() {
+  const items = treeRows().map(({ v, depth, branch }) => {
+    const date = new Date(v.created);
+    const when = date.toLocaleString([], { dateStyle: "short", timeStyle: "short" });
+    const links = Object.entries(v.downloads).map(([what, href]) =>
+      el("a", { class: "download", href, download: "" }, what === "model" ? `model ${v.model_format.toUpperCase()}` :
+        what === "scan" ? "scan PLY" : what.replace("model.", "model ").toUpperCase().replace("MODEL", "model")));
+    return el("li", { class: `tree-row${v.is_head ? " head" : ""}${v.id === page.shown ? " shown" : ""}`,
+                      dataset: { version: v.id, depth }, vars: { "--depth": depth } },
+      el("img", { class: "thumb", src: `/api/versions/${v.id}/thumb.png`, alt: `version ${v.id}`, loading: "lazy" }),
+      el("div", { class: "tree-text" },
+        el("div", { class: "tree-title" }, `v${v.id}`,
+          v.is_head ? el("span", { class: "badge head" }, "HEAD") : null,
+          branch ? el("span", { class: "badge branch" }, `branch from v${v.parent}`) : null,
+          v.ambiguous ? el("span", { class: "badge warn" }, "ambiguous") : null),
+        el("div", { class: "tree-sub" }, `${when} · ${v.trigger} · ${regionSummary(v)}`),
+        el("div", { class: "tree-links" }, ...links)),
+      el("div", { class: "tree-actions" },
+        el("button", { type: "button", class: "action", onclick: () => { page.follow = false; showVersion(v.id); selectTab("change"); } }, "Show"),
+        v.is_head ? null : el("button", { type: "button", class: "action undo", onclick: () => checkout(v.id) }, "Check out")));
+  });
+  $("tree").replaceChildren(...items);
+}
+
+async function checkout(id) {
+  try {
+    const result = await action("/api/checkout", { version: id });
+    const note = result.branches_beside.length ? ` — the next scan starts a branch beside v${result.branches_beside.join(", v")}` : "";
+    showMessage(`Head is now v${result.head}${note}`, "info");
+    await refreshHistory(result.head);
+  } catch (err) {
+    showMessage(`Check-out refused: ${err.message}`);
+  }
+}
+
+async function scanNow() {
+  try {
+    const result = await action("/api/scan");
+    page.follow = true;
+    showMessage(result.queued ? "Scan queued: it starts when this one ends" : "Scan started", "info");
+  } catch (err) {
+    showMessage(`Scan refused: ${err.message}`);
+  }
+}
+
+// ---- one version's change --------------------------------------------------------------
+
+async function showVersion(id) {
+  let detail;
+  try {
+    detail = await api(`/api/versions/${id}`);
+  } catch (err) {
+    showMessage(`Cannot show version ${id}: ${err.message}`);
+    return;
+  }
+  page.shown = id;
+  page.detail = detail;
+  const title = `Version ${detail.id}${detail.parent ? ` (compared with v${detail.parent})` : ""}` +
+    `${detail.is_head ? " · head" : ""} · ${new Date(detail.created).toLocaleString([], { dateStyle: "medium", timeStyle: "short" })}`;
+  $("version-title").textContent = title;
+  for (const row of document.querySelectorAll(".tree-row")) row.classList.toggle("shown", Number(row.dataset.version) === id);
+  const map = $("deviation-img");
+  map.src = `/api/versions/${id}/deviation.png`;
+  map.dataset.version = id;
+  $("fallback-img").src = map.src;
+  const hist = $("histogram-img");
+  hist.hidden = !detail.has.labels;
+  if (detail.has.labels) hist.src = `/api/versions/${id}/histogram.png`;
+  $("ambiguity").hidden = !detail.ambiguous;
+  const u = detail.units;
+  const quality = [
+    ["RMSE", detail.rmse === null ? "–" : `${fmt(detail.rmse)}${unitPow(u, 1)}`],
+    ["fitness", detail.fitness === null ? "–" : `${fmt(100 * detail.fitness, 3)} %`],
+    ["detection limit", detail.level_of_detection === null ? "–" : `${fmt(detail.level_of_detection)}${unitPow(u, 1)}`],
+    ["points", detail.points.toLocaleString()],
+  ];
+  $("quality").replaceChildren(...quality.flatMap(([k, v]) => [el("dt", {}, k), el("dd", {}, v)]));
+  const body = $("regions").querySelector("tbody");
+  body.replaceChildren(...detail.regions.map((r) => el("tr", { class: r.kind, dataset: { region: r.id } },
+    el("td", {}, String(r.id)), el("td", { class: "kind" }, r.kind),
+    el("td", {}, `${fmt(r.volume)}${unitPow(u, 3)}`), el("td", {}, `${fmt(r.max_depth)}${unitPow(u, 1)}`),
+    el("td", {}, `${fmt(r.area)}${unitPow(u, 2)}`))));
+  $("regions").hidden = detail.regions.length === 0;
+  $("no-regions").hidden = detail.regions.length > 0;
+  $("no-regions").textContent = detail.parent === null && !detail.has.labels
+    ? "First version: nothing to compare with yet." : "No change found.";
+  $("downloads").replaceChildren(...Object.entries(detail.downloads).map(([what, href]) =>
+    el("a", { class: "download big", href, download: "" },
+      what === "scan" ? "Download scan (PLY)" : what === "model" ? `Download model (${detail.model_format.toUpperCase()})`
+        : `Download model (${what.split(".")[1].toUpperCase()})`)),
+    detail.is_head ? "" : el("button", { type: "button", class: "action undo", onclick: () => checkout(detail.id) }, `Check out v${detail.id}`));
+  if (page.viewer && !(page.viewer instanceof Error) && !$("tab-view3d").hidden) page.viewer.show(detail);
+}
+
+// ---- the 3D view (optional) ------------------------------------------------------------
+
+function webglProblem() {
+  try {
+    const canvas = document.createElement("canvas");
+    if (canvas.getContext("webgl2") || canvas.getContext("webgl")) return null;
+    return "this browser has no WebGL";
+  } catch (err) {
+    return `WebGL failed: ${err.message}`;
+  }
+}
+
+function fallback3d(reason) {
+  $("viewer").hidden = true;
+  $("viewer-fallback").hidden = false;
+  $("fallback-reason").textContent = `3D view unavailable (${reason}). The deviation map:`;
+  document.body.dataset.viewer = "fallback";
+}
+
+async function open3d() {
+  if (page.viewer === null) {
+    const problem = webglProblem();
+    if (problem) {
+      page.viewer = new Error(problem);
+    } else {
+      try {
+        const { Viewer } = await import("/viewer.js");
+        page.viewer = new Viewer($("viewer"), showPick);
+        document.body.dataset.viewer = "3d";
+      } catch (err) {
+        page.viewer = err instanceof Error ? err : new Error(String(err));
+      }
+    }
+  }
+  if (page.viewer instanceof Error) {
+    fallback3d(page.viewer.message);
+    return;
+  }
+  if (page.detail) {
+    try {
+      await page.viewer.show(page.detail);
+    } catch (err) {
+      page.viewer.dispose();
+      page.viewer = err instanceof Error ? err : new Error(String(err));
+      fallback3d(page.viewer.message);
+    }
+  }
+}
+
+function showPick(regionId) {
+  const detail = page.detail;
+  const facts = $("pick-facts");
+  const region = detail && detail.regions.find((r) => r.id === regionId);
+  if (!region) {
+    facts.replaceChildren(el("dt", {}, "picked"), el("dd", {}, "unchanged surface"));
+    return;
+  }
+  const u = detail.units;
+  facts.replaceChildren(...[
+    ["region", `#${region.id} ${region.kind}`], ["volume", `${fmt(region.volume)}${unitPow(u, 3)}`],
+    ["depth", `${fmt(region.max_depth)}${unitPow(u, 1)}`], ["area", `${fmt(region.area)}${unitPow(u, 2)}`],
+    ["points", String(region.points)],
+  ].flatMap(([k, v]) => [el("dt", {}, k), el("dd", { class: k === "region" ? region.kind : "" }, v)]));
+  $("pick").dataset.region = region.id;
+}
+
+// ---- tabs and start-up -----------------------------------------------------------------
+
+function selectTab(name) {
+  for (const tab of document.querySelectorAll(".tab")) tab.setAttribute("aria-selected", String(tab.dataset.tab === name));
+  for (const panel of document.querySelectorAll(".tab-panel")) panel.hidden = panel.id !== `tab-${name}`;
+  if (name === "view3d") open3d();
+}
+
+function start() {
+  for (const tab of document.querySelectorAll(".tab")) tab.addEventListener("click", () => selectTab(tab.dataset.tab));
+  $("scan-now").addEventListener("click", scanNow);
+  $("deviation-img").addEventListener("error", (event) => { event.target.alt = "no deviation map for this version"; });
+  api("/api/session").then((s) => { page.csrf = s.csrf; }).catch((err) => showMessage(err.message));
+  refreshHistory();
+  connectEvents();
+}
+
+start();

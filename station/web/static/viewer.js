@@ -1,0 +1,155 @@
+// The 3D view: the deviation-coloured scan (points) over the version's model (STL), with
+// OrbitControls to rotate and zoom, and a click that picks the region under the pointer.
+// three.js comes from node_modules through the page's import map.
+import * as THREE from "three";
+import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { STLLoader } from "three/addons/loaders/STLLoader.js";
+
+const MAGIC = "SSC1";
+
+// Decode /api/versions/<id>/cloud.bin (layout in station/web/render.py:cloud_payload).
+export function parseCloud(buffer) {
+  const view = new DataView(buffer);
+  const magic = String.fromCharCode(...new Uint8Array(buffer, 0, 4));
+  if (magic !== MAGIC) throw new Error(`bad point data (magic ${magic})`);
+  const n = view.getUint32(4, true);
+  const scale = view.getFloat32(8, true);
+  let offset = 16;
+  const positions = new Float32Array(buffer, offset, n * 3);
+  offset += n * 12;
+  const colours = new Uint8Array(buffer, offset, n * 3);
+  offset += n * 3 + ((4 - ((n * 3) % 4)) % 4);
+  const regions = new Int32Array(buffer, offset, n);
+  return { n, scale, positions, colours, regions };
+}
+
+export class Viewer {
+  constructor(container, onPick) {
+    this.container = container;
+    this.onPick = onPick;
+    this.renderer = new THREE.WebGLRenderer({ antialias: true });
+    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+    this.renderer.setClearColor(0x121418);
+    container.replaceChildren(this.renderer.domElement);
+    this.scene = new THREE.Scene();
+    this.camera = new THREE.PerspectiveCamera(35, 1, 0.001, 1e6);
+    this.camera.up.set(0, 0, 1); // turntable frame: z is up
+    this.controls = new OrbitControls(this.camera, this.renderer.domElement);
+    this.controls.enableDamping = true;
+    this.scene.add(new THREE.HemisphereLight(0xffffff, 0x404050, 2.2));
+    const key = new THREE.DirectionalLight(0xffffff, 1.6);
+    key.position.set(1, -1, 2);
+    this.scene.add(key);
+    this.raycaster = new THREE.Raycaster();
+    this.objects = [];
+    this.versionId = null;
+    // The container is hidden until its tab opens: follow its size, not the window's.
+    this.observer = new ResizeObserver(() => this._resize());
+    this.observer.observe(container);
+    this._down = null;
+    this.renderer.domElement.addEventListener("pointerdown", (e) => { this._down = [e.clientX, e.clientY]; });
+    this.renderer.domElement.addEventListener("pointerup", (e) => this._click(e));
+    this._resize();
+    this.renderer.setAnimationLoop(() => {
+      this.controls.update();
+      this.renderer.render(this.scene, this.camera);
+    });
+  }
+
+  async show(detail) {
+    if (detail.id === this.versionId) return;
+    this.versionId = detail.id;
+    for (const obj of this.objects) {
+      this.scene.remove(obj);
+      obj.geometry.dispose();
+      obj.material.dispose();
+    }
+    this.objects = [];
+    this.points = null;
+    const loads = [];
+    if (detail.has.model) loads.push(this._loadModel(detail.id));
+    if (detail.has.labels) loads.push(this._loadCloud(detail.id));
+    await Promise.all(loads);
+    this._frame();
+  }
+
+  async _loadModel(id) {
+    const response = await fetch(`/api/versions/${id}/model.stl`);
+    if (!response.ok) throw new Error(`model: ${response.status}`);
+    const geometry = new STLLoader().parse(await response.arrayBuffer());
+    geometry.computeVertexNormals();
+    const material = new THREE.MeshStandardMaterial({
+      color: 0x9aa4b4, roughness: 0.7, metalness: 0.0, transparent: true, opacity: 0.55,
+      // The scan points sit on the surface: push the model back so they are not hidden by it.
+      polygonOffset: true, polygonOffsetFactor: 2, polygonOffsetUnits: 2,
+    });
+    const mesh = new THREE.Mesh(geometry, material);
+    this.scene.add(mesh);
+    this.objects.push(mesh);
+  }
+
+  async _loadCloud(id) {
+    const response = await fetch(`/api/versions/${id}/cloud.bin`);
+    if (!response.ok) throw new Error(`scan points: ${response.status}`);
+    const cloud = parseCloud(await response.arrayBuffer());
+    const geometry = new THREE.BufferGeometry();
+    geometry.setAttribute("position", new THREE.BufferAttribute(cloud.positions, 3));
+    geometry.setAttribute("color", new THREE.BufferAttribute(cloud.colours, 3, true));
+    geometry.computeBoundingSphere();
+    const spacing = geometry.boundingSphere.radius * 2 / Math.sqrt(Math.max(cloud.n, 1)) * 0.9;
+    const material = new THREE.PointsMaterial({ size: spacing, vertexColors: true, sizeAttenuation: true });
+    const points = new THREE.Points(geometry, material);
+    points.userData.regions = cloud.regions;
+    points.userData.spacing = spacing;
+    this.scene.add(points);
+    this.objects.push(points);
+    this.points = points;
+  }
+
+  _frame() {
+    const box = new THREE.Box3();
+    for (const obj of this.objects) box.expandByObject(obj);
+    if (box.isEmpty()) return;
+    const centre = box.getCenter(new THREE.Vector3());
+    const radius = box.getSize(new THREE.Vector3()).length() / 2;
+    const distance = radius / Math.sin(THREE.MathUtils.degToRad(this.camera.fov / 2)) * 1.1;
+    this.camera.near = distance / 1000;
+    this.camera.far = distance * 100;
+    this.camera.position.copy(centre).add(new THREE.Vector3(0.6, -0.8, 0.55).normalize().multiplyScalar(distance));
+    this.camera.updateProjectionMatrix();
+    this.controls.target.copy(centre);
+    this.controls.update();
+  }
+
+  _click(event) {
+    if (!this._down || !this.points) return;
+    const moved = Math.hypot(event.clientX - this._down[0], event.clientY - this._down[1]);
+    if (moved > 5) return; // that was a drag (rotate), not a click
+    const rect = this.renderer.domElement.getBoundingClientRect();
+    const pointer = new THREE.Vector2(((event.clientX - rect.left) / rect.width) * 2 - 1,
+      -((event.clientY - rect.top) / rect.height) * 2 + 1);
+    this.raycaster.params.Points.threshold = this.points.userData.spacing * 1.5;
+    this.raycaster.setFromCamera(pointer, this.camera);
+    const hits = this.raycaster.intersectObject(this.points);
+    if (!hits.length) return;
+    // The nearest hit along the ray that belongs to a region wins, else the nearest hit.
+    const regions = this.points.userData.regions;
+    const inRegion = hits.slice(0, 40).find((h) => regions[h.index] >= 0);
+    this.onPick(regions[(inRegion || hits[0]).index]);
+  }
+
+  _resize() {
+    const { clientWidth: w, clientHeight: h } = this.container;
+    if (!w || !h) return;
+    this.renderer.setSize(w, h);
+    this.camera.aspect = w / h;
+    this.camera.updateProjectionMatrix();
+  }
+
+  dispose() {
+    this.observer.disconnect();
+    this.renderer.setAnimationLoop(null);
+    this.renderer.dispose();
+    this.container.replaceChildren();
+  }
+}
