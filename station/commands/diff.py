@@ -1,0 +1,73 @@
+"""``station diff REFERENCE SCAN --out DIR [--json] [--tolerance T] [--seed S]``.
+
+Finds the material removed and added between REFERENCE (the previous scan
+or model: mesh, or STEP) and SCAN (the new scan, any pose) and writes
+``changes.json``, ``scan_labels.ply``, ``deviation.png`` and
+``histogram.png`` into DIR. With ``--json`` the content of
+``changes.json`` is the only thing on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+
+from core.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "diff", help="find what changed between a previous scan or model and a new scan",
+        description="Align SCAN to REFERENCE, find material removed and added (points where the "
+                    "reference has no data are 'no data', never change) and write changes.json, "
+                    "scan_labels.ply, deviation.png and histogram.png into --out.")
+    p.add_argument("reference", help="previous scan (PLY, PCD, XYZ...) or model (STL, OBJ, PLY mesh, STEP)")
+    p.add_argument("scan", help="new scan of the modified object, in any pose")
+    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.add_argument("--json", action="store_true", help="print changes.json's content on stdout, nothing else")
+    p.add_argument("--tolerance", type=float, default=None,
+                   help="fixed threshold in the data's units instead of the measured level of detection")
+    p.add_argument("--seed", type=int, default=0, help="seed for registration (same seed, same result)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.tolerance is not None and not (math.isfinite(args.tolerance) and args.tolerance > 0):
+        raise InputError(f"--tolerance must be a positive number, got {args.tolerance}")
+    if args.json:
+        from station.output import stdout_reserved
+
+        with stdout_reserved() as real_stdout:
+            text = _diff(args)
+            real_stdout.write(text + "\n")
+        return 0
+    _diff(args)
+    return 0
+
+
+def _diff(args: argparse.Namespace) -> str:
+    """Run the comparison, write the outputs, return changes.json's text."""
+    from core.changes import detect_changes
+    from core.io import quiet_open3d, read_cloud, read_geometry
+    from core.report import changes_json, write_change_outputs
+
+    reference = read_geometry(args.reference)
+    scan = read_cloud(args.scan)
+    with quiet_open3d():
+        result = detect_changes(reference, scan, tolerance=args.tolerance, seed=args.seed)
+    paths = write_change_outputs(result, args.out, reference=reference)
+    text = changes_json(result)
+    if not args.json:
+        unit = f" {result.units}" if result.units else ""
+        print(f"level of detection {result.level_of_detection:.4g}{unit}, "
+              f"{int(result.no_data.sum())} of {len(result.distance)} scan points without reference data, "
+              f"{len(result.regions)} region(s)")
+        for r in result.regions:
+            print(f"  region {r.id}: {r.kind}, {r.points} points, area {r.area:.4g}, volume {r.volume:.4g}, "
+                  f"max depth {r.max_depth:.4g}")
+        print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
+    return text
