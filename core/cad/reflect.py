@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from core.cad.assign import assign_to_faces
+from core.cad.consensus import find_consensus
 from core.cad.faces import FaceInfo, describe_faces
 from core.cad.offset import offset_faces
 from core.cad.peak import WINDOW_SIGMAS, Peak, robust_peak
@@ -37,6 +38,12 @@ logger = logging.getLogger(__name__)
 MIN_SUPPORT = 0.6
 #: Fewest points a face needs before its histogram means anything.
 MIN_FACE_POINTS = 30
+#: Share of a face's points that must be changed (and not one offset) for
+#: the face to count as partly changed; fewer are edge effects, and any
+#: real change among them still shows in the unexplained regions.
+PARTLY_CHANGED_SHARE = 0.1
+#: A face needs this share of the typical face's points per area to be judged.
+MIN_COVERAGE = 0.2
 #: Share of a changed region the accepted offsets must account for.
 MIN_EXPLAINED = 0.5
 #: How far from every face a point may be and still be assigned, as a share
@@ -124,29 +131,54 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
     """
     if model.kind != "brep":
         raise InputError(f"is a {model.kind}, not a STEP model; CAD reflection needs a B-rep", model.path)
-    if changes is None:
-        from core.changes import detect_changes
+    from core.changes import detect_changes
 
+    if changes is None:
         changes = detect_changes(model, scan, tolerance=tolerance, seed=seed, transform=transform)
     shape = model.brep
     infos = describe_faces(shape)
     size_mm = bounding_diagonal_mm(shape)
-    points = np.asarray(changes.aligned_points, dtype=np.float64)
-    assignment = assign_to_faces(model, infos, points, np.asarray(changes.aligned_normals),
-                                 max_distance=MAX_DISTANCE_FRACTION * size_mm)
+    max_distance = MAX_DISTANCE_FRACTION * size_mm
+    redetected = False
+    while True:
+        points = np.asarray(changes.aligned_points, dtype=np.float64)
+        normals = np.asarray(changes.aligned_normals, dtype=np.float64)
+        assignment = assign_to_faces(model, infos, points, normals, max_distance=max_distance)
+        noise = changes.noise or {}
+        sigma = math.hypot(float(noise.get("sigma_scan") or 0.0), float(noise.get("registration_error") or 0.0))
+        lod = float(tolerance) if tolerance is not None else float(changes.level_of_detection)
+        bandwidth = max(sigma, 0.25 * lod, 1e-6 * size_mm)
+        consensus = find_consensus(points, np.where(assignment.on_face, assignment.face_id, -1), infos,
+                                   sigma=bandwidth, seed=seed)
+        correction = consensus.transform
+        shift_mm = float(np.linalg.norm(correction[:3, 3])) + math.radians(_angle_deg(correction)) * size_mm
+        if shift_mm > 0.5 * lod and not redetected:
+            # The registration followed the changed face: detect again from the
+            # pose that explains the scan with the fewest moved faces.
+            logger.info("pose corrected by %.3g mm to explain the scan with faces %s moved; detecting again",
+                        shift_mm, sorted(consensus.moved))
+            changes = detect_changes(model, scan, tolerance=tolerance, seed=seed,
+                                     transform=correction @ np.asarray(changes.transform))
+            redetected = True
+            continue
+        if not np.allclose(correction, np.eye(4), atol=1e-9):
+            points = points @ correction[:3, :3].T + correction[:3, 3]
+            normals = normals @ correction[:3, :3].T
+            assignment = assign_to_faces(model, infos, points, normals, max_distance=max_distance)
+        break
     changed = np.asarray(changes.region) >= 0
-    noise = changes.noise or {}
-    sigma = math.hypot(float(noise.get("sigma_scan") or 0.0), float(noise.get("registration_error") or 0.0))
-    lod = float(tolerance) if tolerance is not None else float(changes.level_of_detection)
-    bandwidth = max(sigma, 0.25 * lod, 1e-6 * size_mm)
 
     entries: list[dict[str, Any]] = []
     distances: dict[int, np.ndarray] = {}
     peaks: dict[int, Peak] = {}
     offsets: dict[int, float] = {}
-    for info in infos:
-        sel = (assignment.face_id == info.face_id) & assignment.on_face
-        entry, peak = _judge_face(info, assignment.distance[sel], int((sel & changed).sum()), lod, bandwidth)
+    on_face = [(assignment.face_id == info.face_id) & assignment.on_face for info in infos]
+    density = np.array([sel.sum() / max(info.area_mm2, 1e-12) for sel, info in zip(on_face, infos, strict=True)])
+    seen = np.array([sel.sum() >= MIN_FACE_POINTS for sel in on_face])
+    typical_density = float(np.median(density[seen])) if seen.any() else 0.0
+    for info, sel, face_density in zip(infos, on_face, density, strict=True):
+        entry, peak = _judge_face(info, assignment.distance[sel], int((sel & changed).sum()), lod, bandwidth,
+                                  coverage=face_density / typical_density if typical_density > 0 else 0.0)
         entries.append(entry)
         if peak is not None:
             peaks[info.face_id] = peak
@@ -165,6 +197,11 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
         "valid": _is_valid(new_shape),
         "level_of_detection_mm": lod,
         "noise_sigma_mm": sigma,
+        "transform": (correction @ np.asarray(changes.transform)).tolist(),
+        "consensus": {"moved": {str(f): v for f, v in consensus.moved.items()}, "hypotheses": consensus.tried,
+                      "detected_again": redetected,
+                      "pose_correction_mm": float(np.linalg.norm(correction[:3, 3])),
+                      "pose_correction_deg": _angle_deg(correction)},
         "changes": {"transform": np.asarray(changes.transform).tolist(), "rmse": float(changes.rmse),
                     "fitness": float(changes.fitness), "regions": len(changes.regions)},
     }
@@ -174,12 +211,17 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
 
 
 def _judge_face(info: FaceInfo, distance: np.ndarray, n_changed: int, lod: float,
-                bandwidth: float) -> tuple[dict[str, Any], Peak | None]:
-    """One face's report entry and its peak; the status says what it is."""
+                bandwidth: float, coverage: float) -> tuple[dict[str, Any], Peak | None]:
+    """One face's report entry and its peak; the status says what it is.
+
+    ``coverage`` is the face's points per area relative to the typical
+    face's: a face the scanner hardly saw holds only strays from its
+    neighbours, and its histogram says nothing about the face.
+    """
     entry: dict[str, Any] = {"face_id": info.face_id, "type": info.kind, "area_mm2": info.area_mm2,
                              "points_on_face": len(distance), "changed_points": n_changed,
-                             "before": info.params}
-    if len(distance) < MIN_FACE_POINTS:
+                             "coverage": coverage, "before": info.params}
+    if len(distance) < MIN_FACE_POINTS or coverage < MIN_COVERAGE:
         entry["status"] = "unseen"
         return entry, None
     peak = robust_peak(distance, bandwidth)
@@ -187,7 +229,7 @@ def _judge_face(info: FaceInfo, distance: np.ndarray, n_changed: int, lod: float
     moved = abs(peak.value) > lod
     if moved and peak.support >= MIN_SUPPORT and peak.inliers >= MIN_FACE_POINTS:
         entry["status"] = "offset" if info.kind in OFFSETTABLE else "not offsettable"
-    elif n_changed >= MIN_FACE_POINTS:
+    elif n_changed >= max(MIN_FACE_POINTS, PARTLY_CHANGED_SHARE * len(distance)):
         entry["status"] = "partly changed"
     else:
         entry["status"] = "unchanged"
@@ -262,6 +304,11 @@ def _reason(kind: str, faces: np.ndarray) -> str:
     if np.all(faces < 0):
         return f"material {kind} away from every face (a new feature)"
     return f"material {kind} that no single face offset explains (a new face or a free-form change)"
+
+
+def _angle_deg(transform: np.ndarray) -> float:
+    cos = (float(np.trace(transform[:3, :3])) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
 
 
 def _is_valid(shape: Any) -> bool:
