@@ -24,12 +24,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import manifold3d
 import numpy as np
 import trimesh
 
 from core.delta import MAX_GRID_POINTS, DeltaSpec, ModelField, apply_delta, delta_solid
 from core.errors import ReflectionError
-from core.patch import MIN_PATCH_POINTS, SurfacePatch, orient_like_model
+from core.patch import FIELD_NEIGHBOURS, MIN_PATCH_POINTS, SurfacePatch, orient_like_model
 from core.sampling import point_spacing
 from core.types import Geometry, PointCloud
 
@@ -41,6 +42,10 @@ FULL_RADIUS_SPACINGS = 2.5
 BAND_SPACINGS = 3.0
 #: The delta may reach this many spacings deeper than the region's deepest point.
 REACH_SPACINGS = 4.0
+#: A region's area must hold this many independent field neighbourhoods
+#: (each averages FIELD_NEIGHBOURS points, about that many spacings squared);
+#: smaller ones are below what the patch resolves, and are usually noise.
+MIN_REGION_NEIGHBOURHOODS = 4.0
 #: Unchanged scan points within this many spacings of the box are patch rim.
 RIM_SPACINGS = 4.0
 
@@ -223,6 +228,7 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
         raise ReflectionError("scan points have no spacing (all coincide)")
     model = ModelField(mesh)
     solid = to_manifold(mesh)
+    pieces = len(solid.decompose())
     actions: list[RegionAction] = []
     for region_id, kind in sorted(kinds.items()):
         mask = (labels == region_id) & finite
@@ -232,12 +238,19 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
             actions.append(RegionAction(region_id, kind, count, area, 0.0, "skipped",
                                         f"only {count} scan points"))
             continue
+        min_area = MIN_REGION_NEIGHBOURHOODS * FIELD_NEIGHBOURS * spacing**2
+        if np.isfinite(area) and area < min_area:
+            actions.append(RegionAction(
+                region_id, kind, count, area, 0.0, "skipped",
+                f"area {area:.3g} is below the patch resolution ({min_area:.3g})"))
+            continue
         spec, patch = _region_delta_inputs(kind, mask, points, normals, finite, model, spacing)
         delta = delta_solid(spec, patch, model)
         before = solid.volume()
         updated = apply_delta(solid, delta, kind)
         if updated.status().name != "NoError":
             raise ReflectionError(f"boolean for region {region_id} failed ({updated.status().name})")
+        updated = _keep_pieces(updated, pieces)
         change = updated.volume() - before
         if delta.is_empty() or abs(change) <= 0.0:
             actions.append(RegionAction(region_id, kind, count, area, 0.0, "skipped",
@@ -286,6 +299,23 @@ def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normal
     spec = DeltaSpec(kind=kind, region_feet=feet, lower=lower, upper=upper, cell=cell,
                      full_radius=full_radius, band=band, reach=depth + REACH_SPACINGS * spacing)
     return spec, patch
+
+
+def _keep_pieces(solid: manifold3d.Manifold, count: int) -> manifold3d.Manifold:
+    """Drop pieces a boolean created: specks and internal voids.
+
+    A carve does not split a part and a glued part touches it, so a new
+    floating speck (where noise made the scan field bulge) or a closed void
+    inside the material (which no scanner could have seen) is an artefact.
+    The ``count`` largest outward pieces are kept.
+    """
+    parts = solid.decompose()
+    if len(parts) <= count:
+        return solid
+    parts.sort(key=lambda p: -p.volume())
+    kept = [p for p in parts[:count] if p.volume() > 0]
+    logger.debug("dropped %d artefact pieces", len(parts) - len(kept))
+    return manifold3d.Manifold.batch_boolean(kept, manifold3d.OpType.Add)
 
 
 def _estimate_normals(points: np.ndarray, finite: np.ndarray) -> np.ndarray:
