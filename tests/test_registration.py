@@ -1,0 +1,284 @@
+"""Registration from any pose: known transforms recovered, within stated tolerances.
+
+Every geometric test applies a known rigid transform (or uses the
+published Stanford poses) and checks the recovered one. Tolerances are
+relative to the object's size, never absolute millimetres.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import manifold3d
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from core.errors import InputError, RegistrationError
+from core.icp import rotation_angle_deg
+from core.io import read_cloud, read_mesh
+from core.registration import MIN_POINTS, estimate_normals, register, register_geometry
+from core.sampling import sample_mesh
+from core.types import Geometry, PointCloud
+
+# -- helpers -------------------------------------------------------------------
+
+def cloud_of(mesh: trimesh.Trimesh, count: int, seed: int) -> PointCloud:
+    sample = sample_mesh(mesh, count=count, seed=seed)
+    return PointCloud(points=sample.points, normals=sample.normals)
+
+
+def random_pose(seed: int, size: float) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+    pose[:3, 3] = rng.normal(0.0, size, 3)
+    return pose
+
+
+def max_displacement(estimate: np.ndarray, truth: np.ndarray, points: np.ndarray) -> float:
+    """Largest distance between where the two transforms put any of ``points``:
+    bounds the rotation and translation error together, over the whole object."""
+    a = points @ estimate[:3, :3].T + estimate[:3, 3]
+    b = points @ truth[:3, :3].T + truth[:3, 3]
+    return float(np.linalg.norm(a - b, axis=1).max())
+
+
+def to_trimesh(solid: manifold3d.Manifold) -> trimesh.Trimesh:
+    mesh = solid.to_mesh()
+    return trimesh.Trimesh(np.asarray(mesh.vert_properties)[:, :3], np.asarray(mesh.tri_verts))
+
+
+def l_bracket() -> manifold3d.Manifold:
+    """An asymmetric part in millimetres: an L with a boss on one arm (60 mm diagonal)."""
+    return (manifold3d.Manifold.cube([40.0, 20.0, 10.0])
+            + manifold3d.Manifold.cube([10.0, 20.0, 35.0])
+            + manifold3d.Manifold.cylinder(30.0, 4.0, 4.0, 32).translate([30.0, 10.0, 10.0]))
+
+
+def stanford_pose(data_dir: Path, name: str) -> np.ndarray:
+    """Scan -> common frame from bun.conf, with qw negated (see the data README)."""
+    for line in (data_dir / "bun.conf").read_text().splitlines():
+        parts = line.split()
+        if len(parts) == 9 and parts[0] == "bmesh" and parts[1] == name:
+            tx, ty, tz, qx, qy, qz, qw = map(float, parts[2:])
+            pose = np.eye(4)
+            pose[:3, :3] = Rotation.from_quat([qx, qy, qz, -qw]).as_matrix()
+            pose[:3, 3] = [tx, ty, tz]
+            return pose
+    raise AssertionError(f"{name} not in bun.conf")
+
+
+@pytest.fixture(scope="module")
+def bunny(data_dir: Path) -> trimesh.Trimesh:
+    return read_mesh(data_dir / "bun_zipper_res2.ply")
+
+
+@pytest.fixture(scope="module")
+def bracket() -> trimesh.Trimesh:
+    return to_trimesh(l_bracket())
+
+
+# -- recovering known transforms ---------------------------------------------------
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_random_pose_recovered_on_bunny(bunny: trimesh.Trimesh, seed: int) -> None:
+    # Two independent samplings of one surface (metres), source moved by a random pose.
+    size = float(np.linalg.norm(bunny.extents))
+    source, target = cloud_of(bunny, 2500, seed), cloud_of(bunny, 2500, 100 + seed)
+    pose = random_pose(seed, size)
+    result = register(source.transformed(pose), target, seed=0)
+    truth = np.linalg.inv(pose)
+    assert rotation_angle_deg(result.transform @ pose, np.eye(4)) < 0.25
+    assert max_displacement(result.transform @ pose, np.eye(4), source.points) < 0.005 * size
+    assert np.allclose(result.transform[3], [0, 0, 0, 1])
+    assert result.fitness > 0.8 and not result.ambiguous
+    assert rotation_angle_deg(result.transform, truth) < 0.25
+
+
+@pytest.mark.parametrize("axis", [[1, 0, 0], [0, 1, 0], [0, 0, 1]])
+def test_upside_down_start(bracket: trimesh.Trimesh, axis: list[float]) -> None:
+    # Turned over (180° about each axis) plus a small tilt: the paper's sign flips.
+    size = float(np.linalg.norm(bracket.extents))
+    flip = np.eye(4)
+    flip[:3, :3] = (Rotation.from_rotvec(np.pi * np.asarray(axis, float))
+                    * Rotation.from_euler("xyz", [7, -4, 11], degrees=True)).as_matrix()
+    flip[:3, 3] = [5.0, -3.0, 12.0]
+    source, target = cloud_of(bracket, 2500, 1), cloud_of(bracket, 2500, 2)
+    result = register(source.transformed(flip), target)
+    estimate = result.transform @ flip
+    assert rotation_angle_deg(estimate, np.eye(4)) < 0.25
+    assert max_displacement(estimate, np.eye(4), source.points) < 0.003 * size
+
+
+def test_partial_overlap_real_scans(data_dir: Path) -> None:
+    # bun045 -> bun000: two real range scans that overlap only in part.
+    source = read_cloud(data_dir / "bun045.ply")
+    target = read_cloud(data_dir / "bun000.ply")
+    truth = np.linalg.inv(stanford_pose(data_dir, "bun000.ply")) @ stanford_pose(data_dir, "bun045.ply")
+    pose = random_pose(7, 0.1)
+    result = register(source.transformed(pose), target, seed=0)
+    estimate = result.transform @ pose
+    size = float(np.linalg.norm(np.ptp(target.points, axis=0)))
+    centre = source.points.mean(axis=0)
+    # The published poses themselves carry ~0.1° / 0.3 mm of residual.
+    assert rotation_angle_deg(estimate, truth) < 0.3
+    assert np.linalg.norm((estimate - truth)[:3, :3] @ centre + (estimate - truth)[:3, 3]) < 0.002 * size
+    assert 0.5 < result.fitness < 1.0
+
+
+def test_carved_region_in_one_cloud_only(bracket: trimesh.Trimesh) -> None:
+    # Material removed from one corner: the robust kernel must not let the dent pull the pose.
+    carved = to_trimesh(l_bracket() - manifold3d.Manifold.sphere(8.0, 48).translate([40.0, 20.0, 10.0]))
+    assert carved.volume < bracket.volume - 100.0
+    size = float(np.linalg.norm(bracket.extents))
+    source, target = cloud_of(carved, 3000, 3), cloud_of(bracket, 3000, 4)
+    pose = random_pose(11, size)
+    result = register(source.transformed(pose), target)
+    estimate = result.transform @ pose
+    assert rotation_angle_deg(estimate, np.eye(4)) < 0.1
+    assert max_displacement(estimate, np.eye(4), source.points) < 0.002 * size
+
+
+def test_exclude_source_ignores_masked_points(bracket: trimesh.Trimesh) -> None:
+    # A blob of points glued on 3 mm off the surface would bias plain ICP; masked, it cannot.
+    size = float(np.linalg.norm(bracket.extents))
+    source, target = cloud_of(bracket, 2500, 5), cloud_of(bracket, 2500, 6)
+    rng = np.random.default_rng(0)
+    blob = rng.normal([20.0, 10.0, 13.0], 3.0, size=(600, 3))
+    points = np.vstack([source.points, blob])
+    mask = np.r_[np.zeros(len(source), bool), np.ones(len(blob), bool)]
+    near = random_pose(3, 1.0)
+    near[:3, :3] = Rotation.from_euler("xyz", [3, -2, 2], degrees=True).as_matrix()
+    moved = PointCloud(points=points).transformed(near)
+    result = register(moved, target, exclude_source=mask, init=np.linalg.inv(near))
+    estimate = result.transform @ near
+    assert result.candidate == "init"
+    assert rotation_angle_deg(estimate, np.eye(4)) < 0.1
+    assert max_displacement(estimate, np.eye(4), source.points) < 0.002 * size
+
+
+def test_units_do_not_matter(bracket: trimesh.Trimesh) -> None:
+    # The same part in millimetres and in metres: the same rotation (no hard-coded scales).
+    source, target = cloud_of(bracket, 2000, 7), cloud_of(bracket, 2000, 8)
+    pose = random_pose(5, 60.0)
+    in_mm = register(source.transformed(pose), target)
+    metres = np.diag([1e-3, 1e-3, 1e-3, 1.0])
+    pose_m = metres @ pose @ np.linalg.inv(metres)
+    src_m = PointCloud(points=source.points * 1e-3, normals=source.normals)
+    tgt_m = PointCloud(points=target.points * 1e-3, normals=target.normals)
+    in_m = register(src_m.transformed(pose_m), tgt_m)
+    assert rotation_angle_deg(in_mm.transform, in_m.transform) < 0.05
+    assert in_m.inlier_distance == pytest.approx(in_mm.inlier_distance * 1e-3, rel=1e-6)
+
+
+def test_scan_onto_mesh(data_dir: Path, bunny: trimesh.Trimesh) -> None:
+    # A real scan onto the reconstructed model: the model is sampled to match the scan.
+    scan = Geometry(path=data_dir / "bun045.ply", cloud=read_cloud(data_dir / "bun045.ply"))
+    model = Geometry(path=data_dir / "bun_zipper_res2.ply", mesh=bunny)
+    result = register_geometry(scan, model)
+    truth = np.linalg.inv(stanford_pose(data_dir, "bun000.ply")) @ stanford_pose(data_dir, "bun045.ply")
+    assert rotation_angle_deg(result.transform, truth) < 0.5
+    assert result.fitness > 0.8
+
+
+# -- trusting the answer -------------------------------------------------------------
+
+def test_symmetric_part_is_flagged_ambiguous() -> None:
+    # A plain 30 x 20 x 10 block looks the same turned 180° about any axis.
+    box = trimesh.creation.box([30.0, 20.0, 10.0])
+    source, target = cloud_of(box, 2500, 1), cloud_of(box, 2500, 2)
+    result = register(source.transformed(random_pose(4, 30.0)), target)
+    assert result.ambiguous
+    assert result.ambiguity is not None
+    assert result.ambiguity["rotation_deg"] == pytest.approx(180.0, abs=5.0)
+    assert result.ambiguity["score_ratio"] > 0.9
+    assert len(result.alternatives) >= 2
+    assert result.fitness > 0.8  # whichever pose won, it lays the block onto itself
+
+
+def test_asymmetric_part_is_not_ambiguous(bracket: trimesh.Trimesh) -> None:
+    source, target = cloud_of(bracket, 2000, 3), cloud_of(bracket, 2000, 4)
+    result = register(source.transformed(random_pose(8, 60.0)), target)
+    assert not result.ambiguous and result.ambiguity is None
+
+
+def test_deterministic_for_a_seed(data_dir: Path) -> None:
+    source = read_cloud(data_dir / "bun090.ply")
+    target = read_cloud(data_dir / "bun045.ply")
+    moved = source.transformed(random_pose(2, 0.1))
+    first = register(moved, target, seed=3)
+    second = register(moved, target, seed=3)
+    assert np.array_equal(first.transform, second.transform)
+    assert first.candidate == second.candidate and first.rmse == second.rmse
+
+
+@pytest.mark.parametrize("other", ["sphere", "knight"])
+def test_different_object_is_refused(bunny: trimesh.Trimesh, data_dir: Path, other: str) -> None:
+    size = float(np.linalg.norm(bunny.extents))
+    if other == "sphere":
+        mesh = trimesh.creation.icosphere(3, radius=0.4 * size)
+    else:  # the knight scaled to the bunny's size, so only its shape differs
+        mesh = read_mesh(data_dir / "knight.stl")
+        mesh.apply_scale(size / float(np.linalg.norm(mesh.extents)))
+    with pytest.raises(RegistrationError, match="same object"):
+        register(cloud_of(mesh, 2500, 1), cloud_of(bunny, 2500, 2))
+
+
+def test_result_to_dict_is_json(bracket: trimesh.Trimesh) -> None:
+    source, target = cloud_of(bracket, 1500, 1), cloud_of(bracket, 1500, 2)
+    fields = register(source, target).to_dict()
+    text = json.dumps(fields, allow_nan=False)
+    back = json.loads(text)
+    assert np.asarray(back["transform"]).shape == (4, 4)
+    for key in ("rmse", "fitness", "seconds", "candidate", "ambiguous", "ambiguity",
+                "inlier_distance", "voxel_size", "alternatives", "timings"):
+        assert key in back
+
+
+# -- bad input -----------------------------------------------------------------------
+
+def test_too_few_points() -> None:
+    few = PointCloud(points=np.random.default_rng(0).random((MIN_POINTS - 1, 3)), source=Path("few.xyz"))
+    many = PointCloud(points=np.random.default_rng(1).random((500, 3)))
+    with pytest.raises(InputError, match=r"few\.xyz.*registration needs at least"):
+        register(few, many)
+
+
+def test_non_finite_points() -> None:
+    points = np.random.default_rng(0).random((500, 3))
+    points[17, 1] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        register(PointCloud(points=points), PointCloud(points=np.random.default_rng(1).random((500, 3))))
+
+
+def test_bad_mask_and_init() -> None:
+    cloud = PointCloud(points=np.random.default_rng(0).random((500, 3)))
+    with pytest.raises(InputError, match="exclude_source"):
+        register(cloud, cloud, exclude_source=np.zeros(3, bool))
+    with pytest.raises(InputError, match="init"):
+        register(cloud, cloud, init=np.eye(3))
+
+
+# -- normals -------------------------------------------------------------------------
+
+def test_normals_face_outward_on_closed_shapes(bracket: trimesh.Trimesh) -> None:
+    sphere = trimesh.creation.icosphere(3, radius=10.0)
+    points = sample_mesh(sphere, count=3000, seed=0).points
+    normals = estimate_normals(points, k=12)
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)
+    radial = points / np.linalg.norm(points, axis=1, keepdims=True)
+    assert np.einsum("ij,ij->i", normals, radial).min() > 0.9
+    # A non-convex part: compare with the true (outward) face normals.
+    sample = sample_mesh(bracket, count=4000, seed=1)
+    agree = np.einsum("ij,ij->i", estimate_normals(sample.points, k=12), sample.normals)
+    assert np.mean(agree > 0) > 0.97
+
+
+def test_normals_face_the_viewpoint() -> None:
+    rng = np.random.default_rng(0)
+    points = np.c_[rng.random((800, 2)), 0.01 * rng.random(800)]  # a noisy plane z ~ 0
+    normals = estimate_normals(points, k=10, viewpoint=np.array([0.5, 0.5, -5.0]))
+    assert (normals[:, 2] < -0.9).all()
