@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from core.atomic import atomic_path
+from core.atomic import atomic_path, atomic_write_bytes
 from core.errors import InputError, UnsupportedFormatError
 from core.ply_ascii import is_ascii_ply, read_ascii_ply
 from core.types import Geometry, PointCloud
@@ -325,6 +325,8 @@ def write_mesh(path: str | Path, mesh: trimesh.Trimesh) -> Path:
     suffix = path.suffix.lower()
     if suffix not in (*MESH_SUFFIXES, ".ply"):
         raise UnsupportedFormatError(f"cannot write meshes as {suffix or '(no suffix)'!r}", path)
-    with atomic_path(path) as tmp:
-        mesh.export(str(tmp), file_type=suffix[1:])
+    # Export to memory: trimesh's 3MF writer otherwise leaves its file handle
+    # for the garbage collector (a ResourceWarning at some random later time).
+    data = mesh.export(file_type=suffix[1:])
+    atomic_write_bytes(path, data.encode() if isinstance(data, str) else bytes(data))
     return path
