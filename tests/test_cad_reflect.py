@@ -25,7 +25,7 @@ from simulators.physics import simulate_scan
 
 #: Points kept from each simulated scan: enough for every visible face,
 #: few enough for a test of seconds.
-SCAN_POINTS = 20_000
+SCAN_POINTS = 12_000
 
 
 @pytest.fixture(scope="module")

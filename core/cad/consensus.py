@@ -29,7 +29,7 @@ ITERATIONS_PER_STAGE = 6
 #: A moved face must explain at least this many points' worth of cost.
 PENALTY_POINTS = 30
 MAX_MOVED_FACES = 4
-MAX_POINTS = 15_000
+MAX_POINTS = 6_000
 MAX_CANDIDATES = 40
 
 
@@ -74,7 +74,7 @@ def surface_gradient(info: FaceInfo, points: np.ndarray) -> np.ndarray:
 
 
 def find_consensus(points: np.ndarray, face_id: np.ndarray, infos: list[FaceInfo], *,
-                   sigma: float, seed: int = 0) -> Consensus:
+                   sigma: float, seed: int = 0, candidates: list[int] | None = None) -> Consensus:
     """Fit the pose correction and the set of moved faces (see the module docstring).
 
     Parameters
@@ -86,6 +86,8 @@ def find_consensus(points: np.ndarray, face_id: np.ndarray, infos: list[FaceInfo
     infos : list of FaceInfo
     sigma : float
         Scan noise standard deviation (mm).
+    candidates : list of int, optional
+        Faces that may have moved (default: every face with enough points).
     """
     rng = np.random.default_rng(seed)
     usable = np.flatnonzero(np.isin(face_id, [i.face_id for i in infos if i.kind in ANALYTIC]))
@@ -93,36 +95,43 @@ def find_consensus(points: np.ndarray, face_id: np.ndarray, infos: list[FaceInfo
         usable = np.sort(rng.choice(usable, MAX_POINTS, replace=False))
     pts, fid = points[usable], face_id[usable]
     centre = pts.mean(axis=0) if len(pts) else np.zeros(3)
-    groups = {i.face_id: np.flatnonzero(fid == i.face_id) for i in infos}
-    groups = {f: g for f, g in groups.items() if len(g) >= PENALTY_POINTS}
+    counts = {i.face_id: int((fid == i.face_id).sum()) for i in infos}
+    # Faces with too few points to carry weight are left out of the fit.
+    kept_faces = [f for f, n in counts.items() if n >= PENALTY_POINTS]
+    inside = np.isin(fid, kept_faces)
+    pts, fid = pts[inside], fid[inside]
+    groups = {f: np.flatnonzero(fid == f) for f in kept_faces}
     by_id = {i.face_id: i for i in infos}
     c_final = KERNEL_STAGES_SIGMAS[-1] * sigma
     penalty = PENALTY_POINTS * c_final**2 / 6.0
-    candidates = sorted(groups, key=lambda f: -len(groups[f]))[:MAX_CANDIDATES]
+    pool = groups if candidates is None else [f for f in candidates if f in groups]
+    candidates = sorted(pool, key=lambda f: -len(groups[f]))[:MAX_CANDIDATES]
+
+    owner = np.full(len(pts), -1, dtype=np.int64)
+    for f, g in groups.items():
+        owner[g] = f
+
+    def residuals(cur: np.ndarray, offsets: dict[int, float]) -> tuple[np.ndarray, np.ndarray]:
+        r = np.zeros(len(cur))
+        grad = np.zeros_like(cur)
+        for f, g in groups.items():
+            r[g] = signed_surface_distance(by_id[f], cur[g]) - offsets.get(f, 0.0)
+            grad[g] = surface_gradient(by_id[f], cur[g])
+        return r, grad
 
     def fit(moved: tuple[int, ...]) -> tuple[float, np.ndarray, dict[int, float]]:
         transform = np.eye(4)
-        offsets = {}
-        for f in moved:
-            d0 = signed_surface_distance(by_id[f], pts[groups[f]])
-            offsets[f] = float(np.median(d0))
+        offsets = {f: float(np.median(signed_surface_distance(by_id[f], pts[groups[f]]))) for f in moved}
+        jac = np.zeros((len(pts), 6 + len(moved)))
+        for j, f in enumerate(moved):
+            jac[owner == f, 6 + j] = -1.0
         for k_sigma in KERNEL_STAGES_SIGMAS:
             c = k_sigma * sigma
             for _ in range(ITERATIONS_PER_STAGE):
                 cur = pts @ transform[:3, :3].T + transform[:3, 3]
-                rows, res = [], []
-                for f, g in groups.items():
-                    q = cur[g]
-                    r = signed_surface_distance(by_id[f], q) - offsets.get(f, 0.0)
-                    grad = surface_gradient(by_id[f], q)
-                    jac = np.zeros((len(g), 6 + len(moved)))
-                    jac[:, :3] = np.cross(q - centre, grad)
-                    jac[:, 3:6] = grad
-                    if f in offsets:
-                        jac[:, 6 + moved.index(f)] = -1.0
-                    rows.append(jac)
-                    res.append(r)
-                jac, r = np.vstack(rows), np.concatenate(res)
+                r, grad = residuals(cur, offsets)
+                jac[:, :3] = np.cross(cur - centre, grad)
+                jac[:, 3:6] = grad
                 w = np.where(np.abs(r) < c, (1.0 - (r / c) ** 2) ** 2, 0.0)
                 jtj = jac.T @ (w[:, None] * jac)
                 jtj += np.eye(len(jtj)) * (1e-9 * np.trace(jtj) + 1e-12)
@@ -133,11 +142,8 @@ def find_consensus(points: np.ndarray, face_id: np.ndarray, infos: list[FaceInfo
                 if np.linalg.norm(step) < 1e-7:
                     break
         cur = pts @ transform[:3, :3].T + transform[:3, 3]
-        cost = 0.0
-        for f, g in groups.items():
-            r = signed_surface_distance(by_id[f], cur[g]) - offsets.get(f, 0.0)
-            cost += float(np.sum(_tukey(r, c_final)))
-        return cost + penalty * len(moved), transform, offsets
+        r, _ = residuals(cur, offsets)
+        return float(np.sum(_tukey(r, c_final))) + penalty * len(moved), transform, offsets
 
     best_cost, best_t, best_off = fit(())
     chosen: tuple[int, ...] = ()

@@ -140,6 +140,7 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
     size_mm = bounding_diagonal_mm(shape)
     max_distance = MAX_DISTANCE_FRACTION * size_mm
     redetected = False
+    consensus = None
     while True:
         points = np.asarray(changes.aligned_points, dtype=np.float64)
         normals = np.asarray(changes.aligned_normals, dtype=np.float64)
@@ -148,8 +149,10 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
         sigma = math.hypot(float(noise.get("sigma_scan") or 0.0), float(noise.get("registration_error") or 0.0))
         lod = float(tolerance) if tolerance is not None else float(changes.level_of_detection)
         bandwidth = max(sigma, 0.25 * lod, 1e-6 * size_mm)
+        # After a new detection only the hypothesis found first is refitted.
         consensus = find_consensus(points, np.where(assignment.on_face, assignment.face_id, -1), infos,
-                                   sigma=bandwidth, seed=seed)
+                                   sigma=bandwidth, seed=seed,
+                                   candidates=sorted(consensus.moved) if redetected else None)
         correction = consensus.transform
         shift_mm = float(np.linalg.norm(correction[:3, 3])) + math.radians(_angle_deg(correction)) * size_mm
         if shift_mm > 0.5 * lod and not redetected:
