@@ -1,0 +1,131 @@
+"""The ``station`` command's basic sub-commands: register and sample, and bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from core.io import read_cloud, write_mesh, write_ply
+from core.registration import MIN_POINTS
+from station.cli import main
+
+
+def one_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, f"expected one line on stderr, got: {err!r}"
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def part(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A sampled asymmetric part (mm) and the same part turned upside down and moved."""
+    folder = tmp_path_factory.mktemp("part")
+    mesh = trimesh.creation.box([40.0, 20.0, 10.0]).union(
+        trimesh.creation.cylinder(radius=4.0, height=30.0).apply_translation([14.0, 5.0, 10.0]))
+    write_mesh(folder / "part.stl", mesh)
+    points, _ = trimesh.sample.sample_surface(mesh, 3000, seed=1)
+    turned = np.asarray(points) @ np.diag([1.0, -1.0, -1.0]) + [3.0, 1.0, -2.0]
+    write_ply(folder / "scan.ply", turned)
+    return folder / "scan.ply", folder / "part.stl"
+
+
+def test_register_json_is_one_object(part: tuple[Path, Path], capfd: pytest.CaptureFixture[str]) -> None:
+    scan, model = part
+    assert main(["register", str(scan), str(model), "--json", "--seed", "1"]) == 0
+    out, _ = capfd.readouterr()
+    assert out.count("\n") == 1 and out.endswith("\n")
+    result = json.loads(out)
+    transform = np.asarray(result["transform"])
+    assert transform.shape == (4, 4)
+    # The scan was turned 180° about x: the answer undoes it.
+    assert np.allclose(transform[:3, :3], np.diag([1.0, -1.0, -1.0]), atol=5e-3)
+    for key in ("rmse", "fitness", "seconds", "candidate", "ambiguous", "ambiguity"):
+        assert key in result
+
+
+def test_register_real_scans_json(data_dir: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    # Real scans, where Open3D would warn on stdout if left alone.
+    code = main(["register", str(data_dir / "bun090.ply"), str(data_dir / "bun045.ply"), "--json"])
+    out, _ = capfd.readouterr()
+    assert code == 0
+    assert json.loads(out)["fitness"] > 0.5
+    assert len(out.strip().splitlines()) == 1
+
+
+def test_register_writes_the_aligned_source(part: tuple[Path, Path], tmp_path: Path,
+                                            capfd: pytest.CaptureFixture[str]) -> None:
+    scan, model = part
+    aligned = tmp_path / "aligned.ply"
+    assert main(["register", str(scan), str(model), "-o", str(aligned)]) == 0
+    out, err = capfd.readouterr()
+    assert "transform (source -> target)" in out and "fitness" in out
+    assert "wrote the aligned source" in err
+    mesh = trimesh.load(str(model), force="mesh")
+    _, distance, _ = trimesh.proximity.closest_point(mesh, read_cloud(aligned).points[::10])
+    assert np.median(distance) < 0.05  # mm, on a 46 mm part
+
+
+def test_sample_command(part: tuple[Path, Path], tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    out_path = tmp_path / "s.ply"
+    assert main(["sample", str(part[1]), "--count", "700", "-o", str(out_path)]) == 0
+    cloud = read_cloud(out_path)
+    assert len(cloud) == 700 and cloud.normals is not None and "face_id" in cloud.fields
+    assert "wrote 700 points" in capfd.readouterr().err
+
+
+def test_different_object_fails_with_exit_1(part: tuple[Path, Path], tmp_path: Path,
+                                            capfd: pytest.CaptureFixture[str]) -> None:
+    ball = tmp_path / "ball.stl"
+    write_mesh(ball, trimesh.creation.icosphere(3, radius=20.0))
+    assert main(["register", str(part[0]), str(ball), "--json"]) == 1
+    out, err = capfd.readouterr()
+    assert out == ""
+    assert one_line(err).startswith("station: registration failed: ")
+
+
+def _bad_inputs(folder: Path) -> dict[str, tuple[Path, str]]:
+    (folder / "empty.xyz").write_text("")
+    (folder / "nan.xyz").write_text("0 0 0\n" * 40 + "1 nan 2\n")
+    (folder / "few.xyz").write_text("".join(f"{i} {i * i} {i % 3}\n" for i in range(MIN_POINTS - 1)))
+    (folder / "cloud.foo").write_text("1 2 3\n")
+    (folder / "garbage.ply").write_bytes(b"\x00\x01 definitely not a ply\n")
+    (folder / "folder.ply").mkdir()
+    return {
+        "missing": (folder / "missing.ply", "no such file"),
+        "directory": (folder / "folder.ply", "is a directory"),
+        "unknown format": (folder / "cloud.foo", "unknown format"),
+        "empty": (folder / "empty.xyz", "empty file"),
+        "nan": (folder / "nan.xyz", "NaN or infinite"),
+        "too few points": (folder / "few.xyz", "registration needs at least"),
+        "unreadable": (folder / "garbage.ply", "unreadable PLY"),
+    }
+
+
+@pytest.mark.parametrize("case", ["missing", "directory", "unknown format", "empty", "nan",
+                                  "too few points", "unreadable"])
+@pytest.mark.parametrize("json_flag", [False, True])
+def test_bad_input_is_one_line_exit_2(part: tuple[Path, Path], tmp_path: Path, case: str,
+                                      json_flag: bool, capfd: pytest.CaptureFixture[str]) -> None:
+    bad, problem = _bad_inputs(tmp_path)[case]
+    argv = ["register", str(bad), str(part[1])] + (["--json"] if json_flag else [])
+    assert main(argv) == 2
+    out, err = capfd.readouterr()
+    assert out == ""
+    line = one_line(err)
+    assert line.startswith("station: error: ") and str(bad) in line and problem in line
+
+
+def test_bad_target_is_named(part: tuple[Path, Path], tmp_path: Path,
+                             capfd: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "nowhere.pcd"
+    assert main(["register", str(part[0]), str(missing)]) == 2
+    assert str(missing) in one_line(capfd.readouterr().err)
+
+
+def test_no_command_is_usage_error(capfd: pytest.CaptureFixture[str]) -> None:
+    assert main([]) == 2
+    assert "usage" in capfd.readouterr().err
