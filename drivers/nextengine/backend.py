@@ -77,7 +77,11 @@ class SocketBackend(usb.backend.IBackend):
                 if self._sock is None:
                     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
                     sock.settimeout(SOCKET_MARGIN_S)
-                    sock.connect(self.path)
+                    try:
+                        sock.connect(self.path)
+                    except OSError:
+                        sock.close()
+                        raise
                     self._sock = sock
                 self._sock.settimeout(timeout_ms / 1000.0 + SOCKET_MARGIN_S)
                 send_message(self._sock, message, data)

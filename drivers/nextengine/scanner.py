@@ -96,6 +96,7 @@ class NextEngineScanner:
         self._identity: DeviceIdentity | None = None
         self._calibration: p.Calibration | None = None
         self._capture_id = int(time.time()) & 0xFFFF
+        self._owns_backend = False  # a backend from_config made is closed with the scanner
 
     # -- configuration -------------------------------------------------------------
 
@@ -126,7 +127,9 @@ class NextEngineScanner:
             path = url[len("sim://"):]
             if not path.startswith("/"):
                 raise DriverConfigError("url", f"{url!r}: a sim:// URL needs an absolute socket path")
-            return cls(backend=SocketBackend(path), url=url, **options)
+            scanner = cls(backend=SocketBackend(path), url=url, **options)
+            scanner._owns_backend = True
+            return scanner
         if url.startswith("usb:"):
             parts = url[4:].split(":")
             try:
@@ -199,6 +202,8 @@ class NextEngineScanner:
             except usb.core.USBError:
                 pass
             usb.util.dispose_resources(dev)
+        if self._owns_backend:
+            self.backend.close()
 
     def __enter__(self) -> NextEngineScanner:
         self.open()
