@@ -115,23 +115,23 @@ def write_step(path: str | Path, shape: Any) -> Path:
 
 @contextlib.contextmanager
 def quiet_occt() -> Iterator[None]:
-    """Keep OpenCascade's translators from printing statistics on stdout.
+    """Keep OpenCascade's translators from printing on stdout (statistics, parse errors).
 
-    Only failures still reach its printers; problems surface as exceptions.
+    Its printers are detached while the block runs; problems surface as
+    exceptions instead, and stdout stays clean for ``--json`` output.
     """
-    from OCP.Message import Message, Message_Gravity
+    from OCP.Message import Message
 
-    printers = Message.DefaultMessenger_s().Printers()
-    saved = []
-    for i in range(1, printers.Length() + 1):
-        printer = printers.Value(i)
-        saved.append((printer, printer.GetTraceLevel()))
-        printer.SetTraceLevel(Message_Gravity.Message_Fail)
+    messenger = Message.DefaultMessenger_s()
+    printers = messenger.Printers()
+    saved = [printers.Value(i) for i in range(1, printers.Length() + 1)]
+    for printer in saved:
+        messenger.RemovePrinter(printer)
     try:
         yield
     finally:
-        for printer, level in saved:
-            printer.SetTraceLevel(level)
+        for printer in saved:
+            messenger.AddPrinter(printer)
 
 
 def bounding_diagonal_mm(shape: Any) -> float:
