@@ -102,7 +102,7 @@ def repair_mesh(mesh: trimesh.Trimesh, *, max_hole_edges: int | None = None,
     if not np.isfinite(vertices).all():
         raise InputError("cannot be repaired: NaN or infinite vertex coordinates", path)
     steps: list[str] = []
-    diagonal = float(np.linalg.norm(np.ptp(vertices[np.unique(faces)], axis=0)))
+    diagonal = float(np.linalg.norm(np.ptp(vertices[_used(faces, len(vertices))], axis=0)))
     if diagonal <= 0:
         raise InputError("cannot be repaired: all vertices coincide", path)
 
@@ -167,15 +167,15 @@ def mesh_checks(mesh: trimesh.Trimesh) -> dict[str, Any]:
     faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
     directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     undirected = np.sort(directed, axis=1)
-    _, counts = np.unique(undirected, axis=0, return_counts=True)
+    _, counts = _unique_rows(undirected, return_counts=True)
     watertight = bool(len(faces)) and bool((counts == 2).all())
-    _, directed_counts = np.unique(directed, axis=0, return_counts=True)
+    _, directed_counts = _unique_rows(directed, return_counts=True)
     winding = watertight and bool((directed_counts == 1).all())
     try:
         manifold_ok = to_manifold(mesh).status() == manifold3d.Error.NoError
     except (ValueError, RuntimeError, TypeError):
         manifold_ok = False
-    used = np.unique(faces)
+    used = _used(faces, len(mesh.vertices))
     euler = int(len(used) - len(counts) + len(faces))
     pieces = _face_components(faces)[0] if len(faces) else 0
     return {
@@ -211,7 +211,7 @@ def from_manifold(solid: manifold3d.Manifold) -> trimesh.Trimesh:
 def _merge_vertices(vertices: np.ndarray, faces: np.ndarray,
                     tolerance: float) -> tuple[np.ndarray, np.ndarray, int]:
     """Merge vertices within ``tolerance``; drop unused ones. Returns (v, f, merged)."""
-    used = np.unique(faces)
+    used = _used(faces, len(vertices))
     tree = cKDTree(vertices[used])
     pairs = tree.query_pairs(tolerance, output_type="ndarray")
     n = len(used)
@@ -235,7 +235,7 @@ def _drop_bad_faces(faces: np.ndarray) -> tuple[np.ndarray, int, int]:
     order = np.argsort(faces, axis=1)
     key = np.take_along_axis(faces, order, axis=1)
     parity = _permutation_parity(order)
-    _, group, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    _, group, counts = _unique_rows(key, return_inverse=True, return_counts=True)
     group = group.reshape(-1)
     keep = np.ones(len(faces), dtype=bool)
     for g in np.flatnonzero(counts > 1):
@@ -268,7 +268,7 @@ def _split_non_manifold(vertices: np.ndarray,
     corner_a = np.concatenate([np.zeros(n_faces, int), np.ones(n_faces, int), np.full(n_faces, 2)])
     corner_b = (corner_a + 1) % 3
     undirected = np.sort(directed, axis=1)
-    _, edge_id, counts = np.unique(undirected, axis=0, return_inverse=True, return_counts=True)
+    _, edge_id, counts = _unique_rows(undirected, return_inverse=True, return_counts=True)
     edge_id = edge_id.reshape(-1)
     order = np.argsort(edge_id, kind="stable")
     starts = np.concatenate([[0], np.cumsum(counts)])
@@ -352,7 +352,7 @@ def _boundary_loops(faces: np.ndarray) -> list[list[int]]:
     """Directed boundary loops as lists of vertices, following the faces' winding."""
     directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     undirected = np.sort(directed, axis=1)
-    _, inv, counts = np.unique(undirected, axis=0, return_inverse=True, return_counts=True)
+    _, inv, counts = _unique_rows(undirected, return_inverse=True, return_counts=True)
     boundary = directed[counts[inv.reshape(-1)] == 1]
     nxt: dict[int, list[int]] = {}
     for u, v in boundary.tolist():
@@ -508,7 +508,7 @@ def _drop_empty_pieces(vertices: np.ndarray, faces: np.ndarray,
             keep[sel] = False
             dropped += 1
     faces = faces[keep]
-    used = np.unique(faces)
+    used = _used(faces, len(vertices))
     remap = np.full(len(vertices), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     return vertices[used], remap[faces], dropped
@@ -520,3 +520,24 @@ def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
         return 0.0
     a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def _unique_rows(rows: np.ndarray, **kwargs: bool) -> Any:
+    """``np.unique(rows, axis=0, ...)`` for small non-negative int rows, via one int64 key.
+
+    Row-wise unique sorts a structured view and is several times slower; the
+    returned first element is the keys, not the rows (callers only use the rest).
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    base = int(rows.max(initial=0)) + 1
+    if base ** rows.shape[1] >= 2**62:
+        return np.unique(rows, axis=0, **kwargs)
+    key = np.zeros(len(rows), dtype=np.int64)
+    for column in range(rows.shape[1]):
+        key = key * base + rows[:, column]
+    return np.unique(key, **kwargs)
+
+
+def _used(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Sorted indices of the vertices that some face uses."""
+    return np.flatnonzero(np.bincount(faces.reshape(-1), minlength=n_vertices))
