@@ -54,9 +54,14 @@ MAX_DEPTH_FRACTION = 0.2
 #: (discs of the cylinder radius): smaller clusters are what noise makes.
 MIN_REGION_DISCS = 2.0
 MIN_SCAN_POINTS = 50
+#: Scan points with fewer same-facing neighbours than this within the
+#: averaging radius (a third of the expected count) are strays: no data.
+MIN_NEIGHBOURS = NEIGHBOURHOOD_POINTS // 3
 #: When the stable-part refinement moves no point by more than this
 #: fraction of the LoD, the second detection pass would change nothing.
 REFINE_SKIP_FRACTION = 0.1
+#: When the registration is ambiguous, at most this many of its poses are measured.
+AMBIGUOUS_POSES = 3
 #: The stable-part ICP uses at most this many scan points.
 REFINE_MAX_POINTS = 30_000
 
@@ -211,9 +216,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     ref_tree = cKDTree(ref_points) if mesh is None else None
     mesh_query = MeshDistance(mesh) if mesh is not None else None
 
-    # Pass 1 on the initial pose; refine on the stable part; pass 2 unless
-    # the refinement moved nothing by more than a small part of the LoD.
-    for attempt in range(2):
+    def measure(pose: np.ndarray) -> _Pass:
         points = scan_points @ pose[:3, :3].T + pose[:3, 3]
         normals = scan_normals @ pose[:3, :3].T
         tree = cKDTree(points)
@@ -228,24 +231,42 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
             distance, n_ref, n_scan, ref_nrm = (cmp.distance, cmp.n_reference, cmp.n_scan,
                                                 cmp.reference_normals)
             spread_ref, spread_scan = cmp.spread_reference, cmp.spread_scan
+        # A point with hardly any neighbours of its own is an outlier or a
+        # stray: its distance cannot be averaged, so it is not measured.
+        distance = np.where(n_scan < MIN_NEIGHBOURS, np.nan, distance)
         # M3C2 uses each cylinder's own roughness; never less than the
         # cloud-wide noise, so a lucky quiet neighbourhood is not trusted more.
         local_ref = np.fmax(np.nan_to_num(spread_ref), sigma_ref)
         local_scan = np.fmax(np.nan_to_num(spread_scan), sigma_scan)
         lod, reg_error = _threshold(distance, local_ref, n_ref, local_scan, n_scan, tolerance)
         changed = np.abs(np.nan_to_num(distance)) > lod
-        if attempt == 1:
-            break
-        stable = _stable(points, distance, changed, radius, tree)
-        kernel = max(3.0 * float(np.hypot(sigma_scan, sigma_ref)), float(np.nanmedian(lod)))
-        step = refine_on_stable(points[stable], normals[stable], ref_points, ref_normals,
-                                max_distance=radius, kernel=kernel, seed=seed)
-        moved = _largest_motion(step, points[stable]) if stable.any() else 0.0
-        pose = step @ pose
-        if moved < REFINE_SKIP_FRACTION * float(np.nanmedian(lod)):
-            points = points @ step[:3, :3].T + step[:3, 3]
-            normals = normals @ step[:3, :3].T
-            break
+        return _Pass(pose, points, normals, tree, distance, ref_nrm, lod, reg_error, changed)
+
+    current = measure(pose)
+    # Near-symmetric parts: the registration core reports poses that fit
+    # almost equally well. The right one explains more of the object as
+    # unchanged, so the pose with the fewest changed points wins.
+    alternatives = getattr(reg_result, "alternatives", ()) if getattr(reg_result, "ambiguous", False) else ()
+    for alt in alternatives[1:AMBIGUOUS_POSES]:
+        other = measure(np.asarray(alt["transform"], dtype=np.float64))
+        logger.info("ambiguous pose %s: %d changed points against %d", alt.get("candidate"),
+                    int(other.changed.sum()), int(current.changed.sum()))
+        if other.changed.sum() < current.changed.sum():
+            current = other
+
+    # Refine on the stable part and measure again, unless the refinement
+    # moved no point by more than a small part of the LoD.
+    stable = _stable(current.points, current.distance, current.changed, radius, current.tree)
+    lod_median = float(np.nanmedian(current.lod)) if np.isfinite(current.lod).any() else 0.0
+    kernel = max(3.0 * float(np.hypot(sigma_scan, sigma_ref)), lod_median)
+    step = refine_on_stable(current.points[stable], current.normals[stable], ref_points, ref_normals,
+                            max_distance=radius, kernel=kernel, seed=seed)
+    moved = _largest_motion(step, current.points[stable]) if stable.any() else 0.0
+    if moved >= REFINE_SKIP_FRACTION * lod_median:
+        current = measure(step @ current.pose)
+    pose, points, normals, tree = current.pose, current.points, current.normals, current.tree
+    distance, ref_nrm, lod, reg_error, changed = (current.distance, current.ref_normals, current.lod,
+                                                  current.reg_error, current.changed)
 
     # Distances along the scan normal (cylinders) are projected onto the
     # old surface's normal; closest-point distances already are along it.
@@ -256,6 +277,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     footprint = area_per_point(points, tree=tree) * cos_signed
     labels, regions = group_regions(points, distance, changed, footprint, depth,
                                     link_radius=radius, min_area=MIN_REGION_DISCS * np.pi * radius**2,
+                                    min_points=NEIGHBOURHOOD_POINTS,
                                     reference_normals=ref_nrm, cell=2.0 * point_spacing(points))
     has_data = ~np.isnan(distance)
     calm = has_data & (labels < 0) & ~changed
@@ -273,6 +295,21 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
                         aligned_points=points, aligned_normals=normals, distance=distance,
                         region=labels, regions=regions, registration=reg_result, seconds=seconds,
                         reference_kind=reference.kind)
+
+
+@dataclass(frozen=True)
+class _Pass:
+    """One measurement of the scan in one pose (arrays are per scan point)."""
+
+    pose: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    tree: cKDTree
+    distance: np.ndarray
+    ref_normals: np.ndarray
+    lod: np.ndarray
+    reg_error: float
+    changed: np.ndarray
 
 
 def _threshold(distance: np.ndarray, sigma_ref: np.ndarray, n_ref: np.ndarray,

@@ -253,14 +253,25 @@ _scan_crossing = _chunked(lambda *a: (_scan_crossing_chunk(*a),))
 _scan_side = _chunked(_scan_side_chunk, per_point_args=0)
 
 
-def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Row-wise median of ``values`` where ``mask`` holds; NaN for empty rows."""
-    filled = np.where(mask, values, np.nan)
-    out = np.full(len(values), np.nan)
-    rows = mask.any(axis=1)
-    if rows.any():
-        out[rows] = np.nanmedian(filled[rows], axis=1)
+def masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Row-wise median of ``(m, k)`` ``values`` where ``mask`` holds; NaN for empty rows.
+
+    One sort with the masked-out entries pushed to the end, then the middle
+    of each row's valid prefix: several times faster than ``nanmedian``.
+    """
+    if values.shape[1] == 0:
+        return np.full(len(values), np.nan)
+    count = mask.sum(axis=1)
+    ordered = np.sort(np.where(mask, values, np.inf), axis=1)
+    rows = np.arange(len(values))
+    lo = np.maximum((count - 1) // 2, 0)
+    hi = np.minimum(count // 2, values.shape[1] - 1)
+    out = 0.5 * (ordered[rows, lo] + ordered[rows, hi])
+    out[count == 0] = np.nan
     return out
+
+
+_masked_median = masked_median
 
 
 def _masked_spread(values: np.ndarray, mask: np.ndarray, median: np.ndarray) -> np.ndarray:

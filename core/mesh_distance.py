@@ -18,6 +18,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from core.m3c2 import masked_median
+
 logger = logging.getLogger(__name__)
 
 #: Scan neighbours whose normals differ by more than this are another
@@ -140,13 +142,9 @@ def _neighbourhood_median(points, normals, values, tree, radius, expected_count,
         vals = values[safe]
         use = valid & same_side & ~np.isnan(vals)
         rows = use.any(axis=1)
-        block = np.full(len(dist), np.nan)
-        mad = np.zeros(len(dist))
-        if rows.any():
-            masked = np.where(use, vals, np.nan)[rows]
-            block[rows] = np.nanmedian(masked, axis=1)
-            mad[rows] = 1.4826 * np.nanmedian(np.abs(masked - block[rows, None]), axis=1)
+        block = masked_median(vals, use)
+        mad = 1.4826 * masked_median(np.abs(vals - block[:, None]), use & rows[:, None])
         out[sl] = block
-        spread[sl] = mad
+        spread[sl] = np.nan_to_num(mad)
         count[sl] = use.sum(axis=1)
     return out, np.maximum(count, 1), spread

@@ -85,7 +85,7 @@ def area_per_point(points: np.ndarray, *, k: int = 8, tree: cKDTree | None = Non
 
 def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
                   footprint: np.ndarray, depth: np.ndarray, *, link_radius: float,
-                  min_area: float, reference_normals: np.ndarray | None = None,
+                  min_area: float, min_points: int = 1, reference_normals: np.ndarray | None = None,
                   cell: float = 0.0) -> tuple[np.ndarray, tuple[Region, ...]]:
     """Connected components of changed points of one sign, small ones dropped.
 
@@ -106,6 +106,9 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         Changed points closer than this are connected.
     min_area : float
         Regions with a smaller footprint are noise and are dropped.
+    min_points : int
+        So are regions with fewer points (a region must hold at least one
+        full averaging neighbourhood).
     reference_normals : (n, 3) float, optional
         The old surface's normal at each point. With ``cell``, a region over
         a nearly flat part of the old surface is measured on a height grid
@@ -132,7 +135,8 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(idx), len(idx)))
         count, comp = connected_components(graph, directed=False)
         area = np.bincount(comp, weights=np.maximum(footprint[idx], 0.0), minlength=count)
-        for c in np.flatnonzero(area >= min_area):
+        sizes = np.bincount(comp, minlength=count)
+        for c in np.flatnonzero((area >= min_area) & (sizes >= min_points)):
             members = idx[comp == c]
             measured = None
             if reference_normals is not None and cell > 0:
