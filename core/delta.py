@@ -38,8 +38,8 @@ logger = logging.getLogger(__name__)
 
 #: Grid cells by which the model is dilated/eroded outside a footprint.
 LIFT_CELLS = 1.5
-#: At most this many grid points per region (about 1.5 s of level set here).
-MAX_GRID_POINTS = 1_500_000
+#: At most this many grid points per region (a few seconds of level set here).
+MAX_GRID_POINTS = 400_000
 
 
 class ModelField:

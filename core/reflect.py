@@ -46,6 +46,9 @@ REACH_SPACINGS = 4.0
 #: (each averages FIELD_NEIGHBOURS points, about that many spacings squared);
 #: smaller ones are below what the patch resolves, and are usually noise.
 MIN_REGION_NEIGHBOURHOODS = 4.0
+#: Grid cell of a delta solid, in scan spacings: overlapping views make
+#: scans denser than their noise lets a surface be resolved.
+CELL_SPACINGS = 2.0
 #: Unchanged scan points within this many spacings of the box are patch rim.
 RIM_SPACINGS = 4.0
 
@@ -279,7 +282,7 @@ def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normal
     full_radius = FULL_RADIUS_SPACINGS * spacing
     band = BAND_SPACINGS * spacing
     both = np.vstack([region_points, feet])
-    cell = spacing
+    cell = CELL_SPACINGS * spacing
     margin = full_radius + band + 2.0 * cell
     lower, upper = both.min(axis=0) - margin, both.max(axis=0) + margin
     # Keep the grid bounded: big regions get a coarser cell.

@@ -1,0 +1,232 @@
+"""Mesh reflection: known carves and additions are carried into the model, watertight.
+
+Every case makes the true modified object with the simulated workpiece,
+scans it on the simulated turntable (0.1 mm noise, a small range image so
+the test stays fast), and checks the reflected model against the truth.
+Change detection gets the true pose, so these tests measure reflection,
+not registration (test_reflect_cli.py runs the whole chain).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from core.changes import detect_changes
+from core.delta import ModelField
+from core.errors import InputError, RegistrationError
+from core.patch import SurfacePatch, footprint_weight
+from core.reflect import apply_regions, reflect_mesh
+from core.repair import mesh_checks
+from core.sampling import sample_mesh
+from core.types import Geometry, PointCloud
+from simulators.physics import SensorGeometry, simulate_scan
+from simulators.workpiece import Workpiece
+
+#: Targets from issue 5, in mm (the workpieces are in mm).
+MEAN_DISTANCE_MM = 0.2
+VOLUME_CHANGE_REL = 0.10
+
+
+def blob_mesh() -> trimesh.Trimesh:
+    """A smooth organic shape, 30 x 20 x 16 mm."""
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    vertices = sphere.vertices * [15.0, 10.0, 8.0]
+    vertices[:, 2] += 0.6 * np.sin(0.4 * vertices[:, 0])
+    return trimesh.Trimesh(vertices, sphere.faces, process=False)
+
+
+def turntable_pose(mesh: trimesh.Trimesh, angle_deg: float) -> np.ndarray:
+    """Stand the mesh on z = 0 as it is (top up), turned about z."""
+    a = np.radians(angle_deg)
+    pose = np.eye(4)
+    pose[:3, :3] = [[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]
+    pose[2, 3] = -float(mesh.bounds[0, 2])
+    return pose
+
+
+def scan_of(mesh: trimesh.Trimesh, *, angle_deg: float = 30.0, seed: int = 1,
+            width_px: int = 200) -> tuple[PointCloud, np.ndarray]:
+    """A small simulated turntable scan and its pose (model -> scan)."""
+    pose = turntable_pose(mesh, angle_deg)
+    placed = mesh.copy().apply_transform(pose)
+    sensor = SensorGeometry.fitting(placed, width_px=width_px, height_px=width_px * 3 // 4)
+    return simulate_scan(mesh, pose=pose, views=6, seed=seed, sensor=sensor)
+
+
+def changes_for(model: trimesh.Trimesh, scan: PointCloud, pose: np.ndarray):
+    return detect_changes(Geometry(path=None, mesh=model), scan, transform=np.linalg.inv(pose))
+
+
+def surface_distances(result: trimesh.Trimesh, truth: trimesh.Trimesh, count: int = 20000) -> np.ndarray:
+    """Unsigned distances both ways between two surfaces, sampled: ``(2 * count,)``."""
+    a = sample_mesh(result, count=count, seed=5).points
+    b = sample_mesh(truth, count=count, seed=6).points
+    return np.concatenate([np.abs(ModelField(truth).signed_distance(a)),
+                           np.abs(ModelField(result).signed_distance(b))])
+
+
+def assert_closed_volume(mesh: trimesh.Trimesh) -> dict:
+    checks = mesh_checks(mesh)
+    assert checks["watertight"] and checks["winding_consistent"] and checks["manifold"], checks
+    assert checks["volume"] > 0
+    return checks
+
+
+@pytest.fixture(scope="module")
+def blob() -> Workpiece:
+    return Workpiece.from_mesh(blob_mesh())
+
+
+@pytest.fixture(scope="module")
+def carved(blob: Workpiece):
+    """The blob with a ball-end burr pressed 1.5 mm into its top."""
+    top = blob.mesh.vertices[np.argmax(blob.mesh.vertices[:, 2])]
+    after = blob.carve_sphere(top + np.array([0.0, 0.0, 4.5]), 6.0)
+    scan, pose = scan_of(after.mesh)
+    changes = changes_for(blob.mesh, scan, pose)
+    return after, scan, changes, reflect_mesh(blob.mesh, scan, changes=changes)
+
+
+def test_carve_is_removed_watertight_and_close_to_truth(blob: Workpiece, carved) -> None:
+    after, _, _, result = carved
+    assert result.changed
+    assert_closed_volume(result.mesh)
+    applied = [r for r in result.regions if r.action != "skipped"]
+    assert [r.kind for r in applied] == ["removed"]
+    true_change = after.volume - blob.volume
+    assert true_change < 0
+    measured = result.checks["volume"] - blob.volume
+    assert abs(measured - true_change) <= VOLUME_CHANGE_REL * abs(true_change)
+    assert abs(sum(r.volume_change for r in applied) - measured) < 1e-6 * blob.volume
+    distance = surface_distances(result.mesh, after.mesh)
+    assert distance.mean() <= MEAN_DISTANCE_MM
+    # Where the scanner saw the carve the new surface follows it closely.
+    assert np.percentile(distance, 99) <= 4 * MEAN_DISTANCE_MM
+
+
+def test_unchanged_areas_keep_the_models_own_triangles(blob: Workpiece, carved) -> None:
+    _, _, changes, result = carved
+    region_points = changes.aligned_points[changes.region >= 0]
+    centre = region_points.mean(axis=0)
+    reach = np.linalg.norm(region_points - centre, axis=1).max()
+    old = blob.mesh
+    far = np.linalg.norm(old.triangles_center - centre, axis=1) > reach + 3.0
+    # Compare triangles as sets of rounded vertex coordinates, corner order free.
+    def keys(mesh: trimesh.Trimesh, faces: np.ndarray) -> set:
+        tri = np.round(mesh.vertices[mesh.faces[faces]], 9)
+        return {tuple(sorted(map(tuple, t))) for t in tri}
+
+    kept = keys(old, np.flatnonzero(far))
+    new = keys(result.mesh, np.arange(len(result.mesh.faces)))
+    assert kept <= new
+
+
+def test_added_material_is_united(blob: Workpiece) -> None:
+    top = blob.mesh.vertices[np.argmax(blob.mesh.vertices[:, 2])]
+    after = blob.add_sphere(top + np.array([4.0, 0.0, 1.0]), 3.0)
+    scan, pose = scan_of(after.mesh, angle_deg=75.0, seed=2)
+    result = reflect_mesh(blob.mesh, scan, changes=changes_for(blob.mesh, scan, pose))
+    assert_closed_volume(result.mesh)
+    assert "added" in [r.kind for r in result.regions if r.action == "united"]
+    true_change = after.volume - blob.volume
+    measured = result.checks["volume"] - blob.volume
+    assert abs(measured - true_change) <= VOLUME_CHANGE_REL * true_change
+    assert surface_distances(result.mesh, after.mesh).mean() <= MEAN_DISTANCE_MM
+
+
+def test_unchanged_scan_returns_the_model_itself(blob: Workpiece) -> None:
+    scan, pose = scan_of(blob.mesh, angle_deg=10.0, seed=3)
+    model = blob.mesh
+    result = reflect_mesh(model, scan, changes=changes_for(model, scan, pose))
+    assert not result.changed
+    assert result.mesh is model
+    assert all(r.action == "skipped" for r in result.regions)
+
+
+def test_saw_cut_in_a_box_keeps_sharp_edges_with_ground_truth_labels() -> None:
+    """A mechanical part: a 2 mm slot sawn into a block, labels from the truth."""
+    block = Workpiece.from_mesh(trimesh.creation.box(extents=[30.0, 20.0, 10.0]))
+    after = block.saw_cut(np.array([0.0, 0.0, 5.0]), np.array([0.0, 0.0, 1.0]),
+                          width_mm=4.0, depth_mm=2.0, length_mm=12.0)
+    sample = sample_mesh(after.mesh, count=60000, seed=4)
+    rng = np.random.default_rng(4)
+    points = sample.points + rng.normal(0.0, 0.1, (len(sample.points), 1)) * sample.normals
+    depth = ModelField(block.mesh).signed_distance(points)
+    labels = np.where(depth > 0.5, 0, -1)  # more than 0.5 mm inside the old block
+    mesh, actions = apply_regions(block.mesh, points, sample.normals, labels, {0: "removed"})
+    assert actions[0].action == "subtracted"
+    assert_closed_volume(mesh)
+    true_change = after.volume - block.volume  # -96 mm^3
+    assert abs(actions[0].volume_change - true_change) <= VOLUME_CHANGE_REL * abs(true_change)
+    assert surface_distances(mesh, after.mesh).mean() <= MEAN_DISTANCE_MM
+    # The block's own corners and the untouched faces are still there exactly.
+    assert {tuple(v) for v in block.mesh.vertices} <= {tuple(v) for v in mesh.vertices}
+
+
+def test_regions_without_enough_points_are_skipped(blob: Workpiece) -> None:
+    points = blob.mesh.vertices[:200] * 1.0
+    labels = np.full(len(points), -1)
+    labels[:5] = 3
+    mesh, actions = apply_regions(blob.mesh, points, blob.mesh.vertex_normals[:200], labels,
+                                  {3: "removed"})
+    assert mesh is blob.mesh
+    assert actions[0].action == "skipped" and "5 scan points" in actions[0].reason
+
+
+def test_a_different_object_is_refused(blob: Workpiece) -> None:
+    other = Workpiece.from_mesh(trimesh.creation.box(extents=[12.0, 30.0, 6.0]))
+    scan, _ = scan_of(other.mesh, seed=5)
+    with pytest.raises(RegistrationError):
+        reflect_mesh(blob.mesh, scan)
+
+
+def test_knight_repair_steps_are_reported(data_dir) -> None:
+    from core.io import read_mesh
+
+    knight = read_mesh(data_dir / "knight.stl")
+    repaired = Workpiece.from_mesh(knight).mesh
+    scan, pose = scan_of(repaired, seed=6, width_px=120)
+    result = reflect_mesh(knight, scan, changes=changes_for(repaired, scan, pose))
+    # As shipped the knight is not a closed volume; what made it one is said.
+    assert any(step.startswith("merged") for step in result.repairs), result.repairs
+    assert any("holes" in step or "non-manifold" in step for step in result.repairs), result.repairs
+    assert result.to_dict()["repairs"] == list(result.repairs)
+
+
+def test_an_unrepairable_model_is_refused() -> None:
+    # A flat square: closing its outline encloses no volume.
+    square = trimesh.Trimesh([[0, 0, 0], [10, 0, 0], [10, 10, 0], [0, 10, 0]],
+                             [[0, 1, 2], [0, 2, 3]], process=False)
+    scan = PointCloud(points=np.random.default_rng(0).uniform(0, 10, (500, 3)))
+    with pytest.raises(InputError, match="cannot be repaired"):
+        reflect_mesh(square, scan)
+
+
+def test_patch_field_recovers_a_noisy_plane_offset() -> None:
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-5, 5, (4000, 2))
+    points = np.column_stack([xy, rng.normal(0.0, 0.1, len(xy))])
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    patch = SurfacePatch(points=points, normals=normals, spacing=0.1)
+    # The zero set, where the level set is taken, sits on the plane: the
+    # 0.1 mm noise averages over about k / 2 = 8 points, to ~0.035 mm.
+    z = np.linspace(-0.5, 0.5, 201)
+    found = []
+    for x, y in rng.uniform(-4, 4, (20, 2)):
+        field = patch.signed_distance(np.column_stack([np.full_like(z, x), np.full_like(z, y), z]))
+        assert field[0] > 0.3 and field[-1] < -0.3  # positive inside (below the plane)
+        crossings = z[np.flatnonzero(np.diff(np.sign(field)))]
+        assert len(crossings) == 1
+        found.append(crossings[0])
+    assert np.sqrt(np.mean(np.square(found))) < 0.05 and np.max(np.abs(found)) < 0.12
+    far = np.array([[0.0, 0.0, -2.0], [2.0, 1.0, 3.0]])
+    assert np.all(np.sign(patch.signed_distance(far)) == [1.0, -1.0])
+
+
+def test_footprint_weight_is_one_inside_and_zero_outside() -> None:
+    region = np.column_stack([np.linspace(0, 1, 11), np.zeros(11), np.zeros(11)])
+    query = np.array([[0.5, 0.0, 0.0], [0.5, 0.35, 0.0], [0.5, 2.0, 0.0]])
+    weight = footprint_weight(query, region, full_radius=0.2, band=0.3)
+    assert weight[0] == 1.0 and 0.0 < weight[1] < 1.0 and weight[2] == 0.0
