@@ -25,5 +25,6 @@ def run(args: argparse.Namespace) -> int:
     if not args.verbose:
         # A service's log is its journal: INFO and up, to stderr, unless -v asks for more.
         logging.getLogger().setLevel(logging.INFO)
+        logging.getLogger("alembic").setLevel(logging.WARNING)  # migration chatter at every start
     config = config_from_args(args)
     return Daemon(config).run()
