@@ -87,7 +87,9 @@ class Workpiece:
     def _from_solid(cls, solid: manifold3d.Manifold, what: str) -> Workpiece:
         if solid.is_empty():
             raise ValueError(f"{what} removed the whole workpiece")
-        return cls(mesh=from_manifold(solid))
+        workpiece = cls(mesh=from_manifold(solid))
+        workpiece.__dict__["_manifold"] = solid  # already converted: keep it for the next tool
+        return workpiece
 
     # -- facts ------------------------------------------------------------------
 
@@ -102,7 +104,13 @@ class Workpiece:
         return float(np.linalg.norm(self.mesh.extents))
 
     def _solid(self) -> manifold3d.Manifold:
-        return to_manifold(self.mesh)
+        # Converting a large mesh costs as much as a boolean: do it once per workpiece.
+        # (The dataclass is frozen, so the cache goes straight into the instance dict.)
+        solid = self.__dict__.get("_manifold")
+        if solid is None:
+            solid = to_manifold(self.mesh)
+            self.__dict__["_manifold"] = solid
+        return solid
 
     # -- removing material ---------------------------------------------------------
 
@@ -208,7 +216,7 @@ class Workpiece:
 class WorkpieceFile:
     """A workpiece file that is re-read whenever it changes on disk.
 
-    The file's modification time and size are checked on every
+    The file's inode, modification time and size are checked on every
     :meth:`current`; its SHA-256 decides whether it really changed (a
     touch without a change is no change). A file that cannot be read while
     it is being written keeps the previous workpiece until it can.
@@ -219,7 +227,7 @@ class WorkpieceFile:
         self.repair = repair
         self.changed = False
         self.generation = 0  # how many distinct contents were loaded
-        self._stat: tuple[int, int] | None = None
+        self._stat: tuple[int, int, int] | None = None
         self._digest: str | None = None
         self._workpiece: Workpiece | None = None
 
@@ -239,7 +247,8 @@ class WorkpieceFile:
                 raise InputError("no such file", self.path) from exc
             logger.warning("%s: cannot stat (%s); keeping the previous workpiece", self.path, exc)
             return self._workpiece
-        stat = (st.st_mtime_ns, st.st_size)
+        # The inode changes on every atomic save, even within one mtime tick.
+        stat = (st.st_ino, st.st_mtime_ns, st.st_size)
         if self._workpiece is not None and stat == self._stat:
             return self._workpiece
         data = self.path.read_bytes()
