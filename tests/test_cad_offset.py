@@ -23,7 +23,7 @@ def _face(shape, kind: str, normal_z: float | None = None) -> int:
 @pytest.mark.parametrize(("kind", "normal_z", "distance_mm", "volume_change_mm3"), [
     # A hole filed wider by 2.3 mm (material removed: negative offset).
     ("cylinder", None, -2.3, -math.pi * (7.3**2 - 5.0**2) * 10.0),
-    # The top face sanded down by 1.0 mm.
+    # A top face (the base's) sanded down by 1.0 mm.
     ("plane", 1.0, -1.0, None),
     # The bottom face built up by 0.8 mm.
     ("plane", -1.0, 0.8, None),
@@ -31,7 +31,7 @@ def _face(shape, kind: str, normal_z: float | None = None) -> int:
     ("cylinder", None, 0.5, math.pi * (5.0**2 - 4.5**2) * 10.0),
 ])
 def test_one_face_moves_the_rest_stay(kind, normal_z, distance_mm, volume_change_mm3) -> None:
-    shape = parts.holder(hole_radius_mm=5.0, thickness_mm=10.0)
+    shape = parts.holder(hole_radius_mm=5.0)  # the hole runs through a 10 mm upright
     face_id = _face(shape, kind, normal_z)
     before = describe_faces(shape)
     result = offset_faces(shape, {face_id: distance_mm})

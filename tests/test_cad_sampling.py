@@ -26,12 +26,20 @@ def test_points_lie_on_their_faces_inside_the_trim() -> None:
     for info in infos:
         on = sample.face_index == info.face_id
         assert np.abs(signed_surface_distance(info, sample.points[on])).max() < 1e-9
-    # None of the top face's points fall in the hole (the trim boundary holds).
-    top = next(i for i in infos if i.kind == "plane" and i.params["normal"][2] > 0.9)
+    # None of the pierced faces' points fall in the hole (the trim boundary holds).
     hole = next(i for i in infos if i.kind == "cylinder")
-    xy = sample.points[sample.face_index == top.face_id][:, :2]
-    centre = np.asarray(hole.params["axis_point"][:2])
-    assert np.linalg.norm(xy - centre, axis=1).min() >= hole.params["radius_mm"] - 1e-9
+    axis = np.asarray(hole.params["axis_direction"])
+    # The planes across the axis at the ends of the hole's own samples.
+    along = (sample.points[sample.face_index == hole.face_id] - hole.params["axis_point"]) @ axis
+    ends = np.asarray(hole.params["axis_point"]) @ axis + np.array([along.min(), along.max()])
+    pierced = [i for i in infos if i.kind == "plane" and abs(float(np.dot(i.params["normal"], axis))) > 0.99
+               and np.abs(np.asarray(i.params["point"]) @ axis - ends).min() < 0.5]
+    assert len(pierced) == 2
+    for face in pierced:
+        rel = sample.points[sample.face_index == face.face_id] - np.asarray(hole.params["axis_point"])
+        radial = np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)
+        assert radial.min() >= hole.params["radius_mm"] - 1e-9
+    top = pierced[0]
     # Spot-check against OCP's exact point-to-trimmed-face distance.
     faces = face_list(shape)
     idx = np.flatnonzero(sample.face_index == top.face_id)[:20]

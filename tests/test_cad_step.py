@@ -35,7 +35,7 @@ def test_round_trip_keeps_faces_and_volume(tmp_path: Path) -> None:
     assert geometry.meta["units"] == "mm" and geometry.meta["solids"] == 1
     assert parts.volume_mm3(geometry.brep) == pytest.approx(parts.volume_mm3(shape), rel=1e-9)
     kinds = sorted(f.kind for f in describe_faces(geometry.brep))
-    assert kinds == ["cylinder"] + ["plane"] * 6
+    assert kinds == ["cylinder"] + ["plane"] * 8  # L-shaped holder: 8 planes and the hole
     # The triangulation is closed, wound outwards and close to the exact volume.
     assert geometry.mesh.is_watertight
     assert geometry.mesh.volume == pytest.approx(parts.volume_mm3(shape), rel=1e-3)
@@ -109,6 +109,7 @@ def test_step_without_a_solid(tmp_path: Path) -> None:
 def test_triangulation_follows_part_size() -> None:
     # A part 10x larger gets chords 10x longer, so the triangle count stays put.
     small, _ = triangulate(parts.holder())
-    big, owners = triangulate(parts.holder(length_mm=400, width_mm=300, thickness_mm=100, hole_radius_mm=50))
+    big, owners = triangulate(parts.holder(base_mm=(400.0, 300.0, 80.0), upright_mm=(100.0, 280.0),
+                                           hole_radius_mm=50.0))
     assert 0.5 < len(big.faces) / len(small.faces) < 2.0
-    assert set(owners.tolist()) == set(range(7))
+    assert set(owners.tolist()) == set(range(9))
