@@ -30,7 +30,7 @@ from test_web_common import DENT_DEPTH_MM, http, make_station
 from station.control import ControlServer
 from station.errors import ConfigError
 from station.state import StateBus
-from station.web.render import ADDED_RGB, REMOVED_RGB, parse_cloud_payload, read_labels
+from station.web.render import parse_cloud_payload, read_labels
 from station.web.security import CSRF_HEADER
 from station.web.server import start_web_server
 from station.web.threemf import read_3mf_mesh
@@ -94,12 +94,12 @@ def test_deviation_map_is_drawn_blue_where_material_was_removed(station: dict[st
     assert reply.status == 200 and reply.headers["Content-Type"] == "image/png"
     image = np.asarray(Image.open(io.BytesIO(reply.body)).convert("RGB")).astype(int)
 
-    def near(rgb: np.ndarray) -> int:
-        return int((np.abs(image - rgb.astype(int)).sum(axis=2) < 60).sum())
-
-    # A dent was removed: plenty of saturated blue, no red (the key's swatch is one small square).
-    assert near(REMOVED_RGB) > 200
-    assert near(ADDED_RGB) < 0.002 * image.shape[0] * image.shape[1]
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    blue = int(((b > r + 80) & (b > g + 40)).sum())
+    red = int(((r > b + 80) & (r > g + 80)).sum())
+    # A dent was removed: plenty of blue, hardly any red (the colour key's swatch is one small square).
+    assert blue > 500
+    assert red < 0.002 * image.shape[0] * image.shape[1] < blue
     for name in ("histogram.png", "thumb.png"):
         assert http(station["port"], "GET", f"/api/versions/2/{name}").body[:8] == b"\x89PNG\r\n\x1a\n"
     # Version 1 has no labels: its thumbnail is the model, and it has no histogram.

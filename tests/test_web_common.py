@@ -100,7 +100,7 @@ def make_station(tmp_path: Path, web: dict[str, Any] | None = None) -> tuple[Any
                            {"region": region, "distance": distance, "no_data": no_data})
         regions = [] if i != 2 else [{
             "id": 0, "kind": "removed", "points": int((region == 0).sum()), "area": 201.0,
-            "volume": -201.0, "max_depth": DENT_DEPTH_MM, "centroid": [0.0, 0.0, BOX_MM / 2],
+            "volume": 201.0, "max_depth": DENT_DEPTH_MM, "centroid": [0.0, 0.0, BOX_MM / 2],
             "bbox": [[-8, -8, 18], [8, 8, 20]]}]
         # Each version's model differs a little, so hashes tell the downloads apart.
         mesh = trimesh.creation.box(extents=(BOX_MM, BOX_MM, BOX_MM + i * 0.1))

@@ -50,11 +50,14 @@ class Labels:
         was removed; NaN where there was no data.
     region : (n,) int64
         Region id (index into the version's regions), -1 for unchanged.
+    normals : (n, 3) float64 or None
+        Used only to shade pictures.
     """
 
     points: np.ndarray
     distance: np.ndarray
     region: np.ndarray
+    normals: np.ndarray | None = None
 
     @property
     def no_data(self) -> np.ndarray:
@@ -73,7 +76,8 @@ def read_labels(path: str | Path) -> Labels:
     if "no_data" in fields:
         distance[np.asarray(fields["no_data"]).astype(bool)] = np.nan
     region = np.asarray(fields.get("region", np.full(n, -1)), dtype=np.int64)
-    return Labels(points=np.asarray(cloud.points, dtype=np.float64), distance=distance, region=region)
+    return Labels(points=np.asarray(cloud.points, dtype=np.float64), distance=distance, region=region,
+                  normals=cloud.normals)
 
 
 def deviation_scale(labels: Labels) -> float:
@@ -190,6 +194,7 @@ def deviation_png(labels: Labels, regions: list[dict], size_px: int = 640, units
     colours = deviation_colours(labels, scale)
     focus = _largest_region_centroid(regions)
     rotation = view_rotation(labels.points, focus)
+    colours = shade(colours, labels.normals, rotation)
     radius = 1 if size_px < 400 else 2
     image = Image.fromarray(splat(labels.points, colours, rotation, size_px, radius))
     if size_px >= 300:

@@ -350,6 +350,9 @@ function selectTab(name) {
 function start() {
   for (const tab of document.querySelectorAll(".tab")) tab.addEventListener("click", () => selectTab(tab.dataset.tab));
   $("scan-now").addEventListener("click", scanNow);
+  $("show-model").addEventListener("change", (event) => {
+    if (page.viewer && !(page.viewer instanceof Error)) page.viewer.setModelVisible(event.target.checked);
+  });
   $("deviation-img").addEventListener("error", (event) => { event.target.alt = "no deviation map for this version"; });
   api("/api/session").then((s) => { page.csrf = s.csrf; }).catch((err) => showMessage(err.message));
   refreshHistory();

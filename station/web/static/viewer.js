@@ -35,7 +35,8 @@ export class Viewer {
     this.camera = new THREE.PerspectiveCamera(35, 1, 0.001, 1e6);
     this.camera.up.set(0, 0, 1); // turntable frame: z is up
     this.controls = new OrbitControls(this.camera, this.renderer.domElement);
-    this.controls.enableDamping = true;
+    // Draw only when something changed: a bench PC or tablet may render WebGL in software.
+    this.controls.addEventListener("change", () => this.requestRender());
     this.scene.add(new THREE.HemisphereLight(0xffffff, 0x404050, 2.2));
     const key = new THREE.DirectionalLight(0xffffff, 1.6);
     key.position.set(1, -1, 2);
@@ -43,16 +44,31 @@ export class Viewer {
     this.raycaster = new THREE.Raycaster();
     this.objects = [];
     this.versionId = null;
+    this.model = null;
+    this.modelVisible = true;
     // The container is hidden until its tab opens: follow its size, not the window's.
     this.observer = new ResizeObserver(() => this._resize());
     this.observer.observe(container);
     this._down = null;
     this.renderer.domElement.addEventListener("pointerdown", (e) => { this._down = [e.clientX, e.clientY]; });
     this.renderer.domElement.addEventListener("pointerup", (e) => this._click(e));
+    this._pending = false;
     this._resize();
-    this.renderer.setAnimationLoop(() => {
-      this.controls.update();
+  }
+
+  setModelVisible(visible) {
+    this.modelVisible = visible;
+    if (this.model) this.model.visible = visible;
+    this.requestRender();
+  }
+
+  requestRender() {
+    if (this._pending) return;
+    this._pending = true;
+    requestAnimationFrame(() => {
+      this._pending = false;
       this.renderer.render(this.scene, this.camera);
+      this.container.dataset.frames = String(Number(this.container.dataset.frames || 0) + 1);
     });
   }
 
@@ -66,6 +82,7 @@ export class Viewer {
     }
     this.objects = [];
     this.points = null;
+    this.model = null;
     const loads = [];
     if (detail.has.model) loads.push(this._loadModel(detail.id));
     if (detail.has.labels) loads.push(this._loadCloud(detail.id));
@@ -78,12 +95,15 @@ export class Viewer {
     if (!response.ok) throw new Error(`model: ${response.status}`);
     const geometry = new STLLoader().parse(await response.arrayBuffer());
     geometry.computeVertexNormals();
+    // Opaque and darker than the unchanged points, so the coloured points on it keep their colour;
+    // pushed back in depth, so the points lying on its surface are drawn in front of it.
     const material = new THREE.MeshStandardMaterial({
-      color: 0x9aa4b4, roughness: 0.7, metalness: 0.0, transparent: true, opacity: 0.55,
-      // The scan points sit on the surface: push the model back so they are not hidden by it.
-      polygonOffset: true, polygonOffsetFactor: 2, polygonOffsetUnits: 2,
+      color: 0x5a6270, roughness: 0.8, metalness: 0.0,
+      polygonOffset: true, polygonOffsetFactor: 4, polygonOffsetUnits: 4,
     });
     const mesh = new THREE.Mesh(geometry, material);
+    mesh.visible = this.modelVisible;
+    this.model = mesh;
     this.scene.add(mesh);
     this.objects.push(mesh);
   }
@@ -112,13 +132,14 @@ export class Viewer {
     if (box.isEmpty()) return;
     const centre = box.getCenter(new THREE.Vector3());
     const radius = box.getSize(new THREE.Vector3()).length() / 2;
-    const distance = radius / Math.sin(THREE.MathUtils.degToRad(this.camera.fov / 2)) * 1.1;
+    const distance = radius / Math.sin(THREE.MathUtils.degToRad(this.camera.fov / 2)) * 0.85;
     this.camera.near = distance / 1000;
     this.camera.far = distance * 100;
     this.camera.position.copy(centre).add(new THREE.Vector3(0.6, -0.8, 0.55).normalize().multiplyScalar(distance));
     this.camera.updateProjectionMatrix();
     this.controls.target.copy(centre);
     this.controls.update();
+    this.requestRender();
   }
 
   _click(event) {
@@ -144,11 +165,11 @@ export class Viewer {
     this.renderer.setSize(w, h);
     this.camera.aspect = w / h;
     this.camera.updateProjectionMatrix();
+    this.requestRender();
   }
 
   dispose() {
     this.observer.disconnect();
-    this.renderer.setAnimationLoop(null);
     this.renderer.dispose();
     this.container.replaceChildren();
   }
