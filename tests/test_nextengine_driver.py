@@ -239,3 +239,40 @@ def test_unknown_fault_knob_is_refused(device: VirtualNextEngine) -> None:
         device.set_faults(melt=1)
     with pytest.raises(ValueError, match="view index"):
         device.set_faults(stall_at_view=-1)
+
+
+# -- stopping a capture from outside --------------------------------------------------------
+
+def test_close_from_another_thread_abandons_the_capture(virtual: NextEngineScanner,
+                                                        device: VirtualNextEngine) -> None:
+    import threading
+
+    closer: list[threading.Thread] = []
+
+    def progress(done: int, total: int) -> None:
+        if done == 2:  # shutdown arrives mid-scan
+            closer.append(threading.Thread(target=virtual.close))
+            closer[0].start()
+            closer[0].join(timeout=0.2)  # it waits for the capture to let go
+            assert closer[0].is_alive()
+
+    virtual.open()
+    with pytest.raises(CaptureError, match="aborted by the host after view 2 of 4"):
+        virtual.capture(views=VIEWS, progress=progress)
+    closer[0].join(timeout=10)
+    assert not closer[0].is_alive()
+    state = device.state()
+    assert state["captures"] == 0 and not state["capturing"]  # the unit was told to stop
+    _recovers(virtual)
+
+
+def test_a_failing_progress_callback_still_stops_the_unit(virtual: NextEngineScanner,
+                                                          device: VirtualNextEngine) -> None:
+    def progress(done: int, total: int) -> None:
+        raise RuntimeError("display went away")
+
+    virtual.open()
+    with pytest.raises(RuntimeError, match="display went away"):
+        virtual.capture(views=VIEWS, progress=progress)
+    assert not device.state()["capturing"]
+    _recovers(virtual)

@@ -22,6 +22,7 @@ import array
 import errno
 import hashlib
 import logging
+import threading
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -97,6 +98,9 @@ class NextEngineScanner:
         self._calibration: p.Calibration | None = None
         self._capture_id = int(time.time()) & 0xFFFF
         self._owns_backend = False  # a backend from_config made is closed with the scanner
+        # One thread captures; another may close() or abort() it (daemon shutdown).
+        self._lock = threading.RLock()
+        self._abort_requested = threading.Event()
 
     # -- configuration -------------------------------------------------------------
 
@@ -145,12 +149,18 @@ class NextEngineScanner:
 
     def open(self) -> None:
         """Find the unit, claim its interface, reset any half-done capture, read its identity."""
-        if self._dev is not None:
-            return
+        with self._lock:
+            if self._dev is None:
+                self._abort_requested.clear()
+                self._open()
+
+    def _open(self) -> None:
         try:
             found = usb.core.find(idVendor=self.vendor_id, idProduct=self.product_id,
                                   backend=self.backend, find_all=True)
             devices = list(found or [])
+        except usb.core.NoBackendError as exc:
+            raise DeviceNotFoundError(f"{self.url}: no USB backend available (is libusb installed?)") from exc
         except usb.core.USBError as exc:
             raise _translate(exc, self.url, "enumerating") from exc
         if self.serial is not None:
@@ -184,14 +194,25 @@ class NextEngineScanner:
         logger.info("%s: opened %s serial %s firmware %s", self.url, identity.model, serial, firmware)
 
     def close(self) -> None:
-        """Release the device; safe to call any number of times, even after a failure."""
-        if self._dev is None:
-            return
-        try:
-            self._out(c.REQ_ABORT, timeout_ms=min(self.timeout_ms, 500))
-        except (usb.core.USBError, DeviceError):
-            pass  # gone or silent: nothing to stop
-        self._dispose()
+        """Release the device; safe to call any number of times, even after a failure.
+
+        From another thread during a capture: the capture stops after the
+        frame it is reading (raising :class:`CaptureError`), the unit is told
+        to abort (motor and laser off), then the device is released.
+        """
+        self._abort_requested.set()
+        with self._lock:
+            if self._dev is None:
+                return
+            try:
+                self._out(c.REQ_ABORT, timeout_ms=min(self.timeout_ms, 500))
+            except (usb.core.USBError, DeviceError):
+                pass  # gone or silent: nothing to stop
+            self._dispose()
+
+    def abort(self) -> None:
+        """Ask a capture running in another thread to stop; it raises CaptureError and closes."""
+        self._abort_requested.set()
 
     def _dispose(self) -> None:
         dev, self._dev = self._dev, None
@@ -243,21 +264,25 @@ class NextEngineScanner:
         DeviceTimeoutError, DeviceDisconnectedError, ProtocolError, ChecksumError, CaptureError
             Whatever went wrong; the device is then closed and no partial scan returned.
         """
-        self._require_open()
         views = self.views if views is None else views
         mode = self.mode if mode is None else mode
         _check_setting("views", views, lambda v: isinstance(v, int) and 1 <= v <= c.MAX_VIEWS,
                        f"an integer in 1..{c.MAX_VIEWS}")
         _check_setting("mode", mode, lambda v: v in c.MODES, f"one of {', '.join(c.MODES)}")
-        try:
-            return self._capture(views, mode, progress)
-        except usb.core.USBError as exc:
-            self.close()
-            raise _translate(exc, self.url, "capturing") from exc
-        except DeviceError as exc:
-            logger.warning("%s: capture abandoned: %s", self.url, exc)
-            self.close()
-            raise
+        with self._lock:
+            self._require_open()
+            try:
+                return self._capture(views, mode, progress)
+            except usb.core.USBError as exc:
+                self.close()
+                raise _translate(exc, self.url, "capturing") from exc
+            except DeviceError as exc:
+                logger.warning("%s: capture abandoned: %s", self.url, exc)
+                self.close()
+                raise
+            except BaseException:
+                self.close()  # e.g. the progress callback raised: still stop the unit
+                raise
 
     def _capture(self, views: int, mode: str, progress: ProgressCallback | None) -> Scan:
         started_s = time.time()
@@ -293,6 +318,8 @@ class NextEngineScanner:
             self.turntable_deg = frame.angle_deg
             if progress is not None:
                 progress(k + 1, views)
+            if self._abort_requested.is_set():
+                raise CaptureError(f"{self.url}: capture aborted by the host after view {k + 1} of {views}")
         end = p.decode_capture_end(self._frame(expect_sequence=views + 1))
         total = sum(len(pts) for pts, _ in clouds)
         if end.views != views or end.status != 0 or end.total_points != total:

@@ -419,7 +419,8 @@ class VirtualNextEngine:
 
     def state(self) -> dict[str, Any]:
         """What a test may want to know about the simulated world."""
-        return {"captures": self.captures, "generation": self._generation, "mode": self._mode,
+        return {"captures": self.captures, "capturing": self._frames is not None,
+                "generation": self._generation, "mode": self._mode,
                 "pose": self.pose.tolist(), "turntable_deg": self._position_cdeg / 100.0,
                 "serial": self.serial, "faults": self.faults.as_dict()}
 
