@@ -194,6 +194,7 @@ class Daemon:
             self._heartbeat_s = time.monotonic()
             if self.scanner is None and time.monotonic() >= self._next_scanner_try_s:
                 self._connect_scanner()
+            self._refresh_idle_status()
             try:
                 ticket = self._jobs.get(timeout=0.25)
             except queue.Empty:
@@ -372,6 +373,14 @@ class Daemon:
     def _publish(self, event: str, **changes: Any) -> None:
         snap = self.bus.update(event, **changes)
         self.notifier.status(snap["status"])
+
+    def _refresh_idle_status(self) -> None:
+        # Triggers come and go (a pedal unplugged): keep "waiting for ..." true while idle.
+        snap = self.bus.snapshot()
+        if snap["state"] == "idle" and self.scanner is not None:
+            status = self._idle_status()
+            if status != snap["status"]:
+                self._publish("state:changed", status=status)
 
     def _idle_status(self) -> str:
         if self.scanner is None:
