@@ -72,16 +72,22 @@ def reconstruct_watertight(cloud: PointCloud, *, seed: int = 0) -> trimesh.Trime
     if not spacing > 0 or not diagonal > 0:
         raise ReflectionError("scan points coincide; nothing to reconstruct")
     depth = int(np.clip(np.ceil(np.log2(1.1 * diagonal / (POISSON_CELL_SPACINGS * spacing))), MIN_DEPTH, MAX_DEPTH))
-    mesh = _poisson(points, normals, depth)
-    solid = _largest_solid(mesh)
-    open_side = find_open_side(normals)
+    open_side = find_open_side(normals, seed=seed)
+    support = None
     if open_side is not None:
         open_side = _fit_support_plane(points, open_side, spacing)
         # A high quantile, not the maximum: one noisy point must not set the table.
         support = float(np.quantile(points @ open_side, 0.999))
-        # Keep x . open_side <= support: the turntable's side of the object is flat.
+        cap = _cap_points(points, open_side, support, spacing)
+        logger.info("closing the unseen side flat (direction %s, %d cap points)",
+                    np.round(open_side, 3), len(cap))
+        points = np.vstack([points, cap])
+        normals = np.vstack([normals, np.tile(open_side, (len(cap), 1))])
+    mesh = _poisson(points, normals, depth)
+    solid = _largest_solid(mesh)
+    if open_side is not None and support is not None:
+        # Keep x . open_side <= support: exactly flat where the table was.
         solid = solid.trim_by_plane(list(-open_side), -support)
-        logger.info("closed the unseen side flat (direction %s)", np.round(open_side, 3))
     result = _to_trimesh(solid)
     _check(result)
     logger.info("reconstructed %d points into %d triangles (Poisson depth %d)",
@@ -117,6 +123,36 @@ def find_open_side(normals: np.ndarray, *, directions: int = 2000,
     if closest[best] >= FACING_COS:
         return None
     return candidates[best]
+
+
+def _cap_points(points: np.ndarray, axis: np.ndarray, level: float,
+                spacing: float) -> np.ndarray:
+    """Points filling the unseen side: a flat disc inside the scan's last ring.
+
+    The ring of points nearest the table is projected onto the table plane
+    and the inside of its convex hull is filled at the scan's spacing, so
+    Poisson has data to close against instead of bulging through the table.
+    """
+    from scipy.spatial import Delaunay, QhullError
+
+    u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    ring = points[points @ axis > level - 3.0 * spacing]
+    flat = np.column_stack([ring @ u, ring @ v])
+    try:
+        hull = Delaunay(flat)
+    except (QhullError, ValueError):
+        return np.zeros((0, 3))
+    step = 2.0 * spacing
+    lo, hi = flat.min(axis=0), flat.max(axis=0)
+    count = np.ceil((hi - lo) / step).astype(int) + 1
+    if int(np.prod(count)) > 400_000:  # a huge base: thin the cap, it only guides Poisson
+        step *= np.sqrt(np.prod(count) / 400_000)
+    gu, gv = np.meshgrid(np.arange(lo[0], hi[0], step), np.arange(lo[1], hi[1], step), indexing="ij")
+    grid = np.column_stack([gu.ravel(), gv.ravel()])
+    grid = grid[hull.find_simplex(grid) >= 0]
+    return grid[:, :1] * u + grid[:, 1:] * v + level * axis
 
 
 def _fit_support_plane(points: np.ndarray, direction: np.ndarray, spacing: float) -> np.ndarray:
