@@ -57,16 +57,20 @@ def _face(model: Geometry, kind: str, normal_z: float | None = None, offset_mm: 
 
 
 def run_case(model: Geometry, truth_shape, face_id: int, truth_mm: float, sigma_mm: float, seed: int,
-             points: int) -> dict:
-    """Scan the truly changed part, reflect, compare with the truth."""
+             points: int, *, known_pose: bool = False) -> dict:
+    """Scan the truly changed part, reflect, compare with the truth.
+
+    With ``known_pose`` the true scan-to-model pose is handed over (no
+    registration), which isolates the offset estimate from the alignment.
+    """
     mesh = brep_geometry(truth_shape).mesh
     noise = NoiseModel(range_sigma_mm=sigma_mm)
-    cloud, _ = simulate_scan(mesh, seed=seed, profile=noise)
+    cloud, pose = simulate_scan(mesh, seed=seed, profile=noise)
     if len(cloud) > points:
         cloud = cloud.subset(np.sort(np.random.default_rng(seed).choice(len(cloud), points, replace=False)))
     started = time.perf_counter()
     try:
-        result = reflect_step(model, cloud, seed=seed)
+        result = reflect_step(model, cloud, seed=seed, transform=np.linalg.inv(pose) if known_pose else None)
     except CoreError as exc:
         return {"status": f"failed: {exc}", "seconds": time.perf_counter() - started}
     seconds = time.perf_counter() - started
@@ -92,7 +96,8 @@ def summarise(rows: list[dict]) -> list[object]:
     ok = [r for r in seen if r["status"] == "offset" and not r["wrong_faces"]]
     err = [r["error_mm"] for r in ok]
     hist = [r["histogram_error_mm"] for r in ok]
-    return [len(rows), len(rows) - len(seen), len(ok),
+    failed = sum(1 for r in rows if r["status"].startswith("failed"))
+    return [len(rows), failed, len(rows) - len(seen) - failed, len(ok),
             float(np.mean(err)) if err else float("nan"), float(np.max(err)) if err else float("nan"),
             float(np.mean(hist)) if hist else float("nan"),
             float(max((r["others_mm"] for r in ok), default=float("nan"))),
@@ -116,10 +121,12 @@ def main(argv: list[str] | None = None) -> int:
     seeds = range(1) if args.quick else range(args.seeds)
     table_rows = []
     for sigma in sigmas:
-        rows = [run_case(model, filed, hole, -2.3, sigma, 100 + s, args.points) for s in seeds]
-        for r in rows:
-            logger.info("hole σ=%.2f: %s", sigma, r)
-        table_rows.append(["hole +2.3 mm radius", sigma, *summarise(rows)])
+        for known in (False, True):
+            rows = [run_case(model, filed, hole, -2.3, sigma, 100 + s, args.points, known_pose=known)
+                    for s in seeds]
+            for r in rows:
+                logger.info("hole σ=%.2f known=%s: %s", sigma, known, r)
+            table_rows.append(["hole radius +2.3 mm", sigma, "true" if known else "registered", *summarise(rows)])
     if not args.quick:
         top = _face(model, "plane", normal_z=1.0, offset_mm=36.0)
         base = _face(model, "plane", normal_z=1.0, offset_mm=8.0)
@@ -129,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
             rows = [run_case(model, shape, face_id, truth, 0.1, 200 + s, args.points) for s in seeds]
             for r in rows:
                 logger.info("%s: %s", label, r)
-            table_rows.append([label, 0.1, *summarise(rows)])
+            table_rows.append([label, 0.1, "registered", *summarise(rows)])
     md = "\n".join([
         "## CAD reflection (`bench/cad.py`)",
         "",
@@ -137,15 +144,17 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "The paper's experiment on the L-shaped holder (B-rep made in OCP): the changed part is "
         "scanned on the simulated turntable (8 views, `NoiseModel(range_sigma_mm=σ)`, grazing "
-        f"noise gain 1.5) in a random rest pose, {args.points} points kept, registered by the shared "
-        "core (no ground-truth pose) and reflected by `reflect_step`. *error* = |recovered offset − "
+        f"noise gain 1.5) in a random rest pose, {args.points} points kept, aligned either by the "
+        "shared registration core (*registered*) or with the true pose (*true*, isolating the offset "
+        "estimate), and reflected by `reflect_step`. *failed* = the registration refused the pair "
+        "(RegistrationError). *error* = |recovered offset − "
         "truth| (robust peak: kernel-density mode, mean shift, 3σ trimmed mean); *hist error* = the "
         "plain histogram bin the paper used; *others* = largest movement of any other face of the "
         "updated solid; *unseen* = poses where the scanner saw too little of the face; *ok* = "
         "the face offset and no other face moved. Time = wall seconds of `reflect_step` "
         "(registration, change detection, face assignment, consensus, offset).",
         "",
-        table(["change", "σ mm", "runs", "unseen", "ok", "mean error mm", "max error mm",
+        table(["change", "σ mm", "pose", "runs", "failed", "unseen", "ok", "mean error mm", "max error mm",
                "mean hist error mm", "others mm", "valid", "median s"], table_rows),
     ])
     print(md)

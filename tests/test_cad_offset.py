@@ -62,3 +62,28 @@ def test_two_faces_at_once_and_bad_face_id() -> None:
         offset_faces(shape, {99: 1.0})
     unchanged = offset_faces(shape, {hole: 0.0})
     assert unchanged.shape is shape
+
+
+def test_countersink_cone_and_dome_sphere() -> None:
+    from OCP.BRepAlgoAPI import BRepAlgoAPI_Cut, BRepAlgoAPI_Fuse
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeCone, BRepPrimAPI_MakeSphere
+    from OCP.gp import gp_Ax2, gp_Dir, gp_Pnt
+
+    plate = parts.box(30, 30, 10)
+    # A countersink (cone opening upwards) reamed 0.5 mm deeper into the material.
+    sink = BRepPrimAPI_MakeCone(gp_Ax2(gp_Pnt(15, 15, 4), gp_Dir(0, 0, 1)), 2.0, 6.0, 6.0).Shape()
+    part = parts.only_solid(BRepAlgoAPI_Cut(plate, sink).Shape())
+    cone = next(i for i in describe_faces(part) if i.kind == "cone")
+    result = offset_faces(part, {cone.face_id: -0.5})
+    assert parts.is_valid(result.shape) and max(result.deviation_mm.values()) < 0.01
+    after = describe_faces(result.shape)[result.matches[cone.face_id]].params
+    # Radius at the old reference plane grows by 0.5 / cos(half angle).
+    half = math.radians(cone.params["half_angle_deg"])
+    dz = cone.params["axis_point"][2] - after["axis_point"][2]
+    assert after["ref_radius_mm"] + dz * math.tan(half) == pytest.approx(2.0 + 0.5 / math.cos(half), abs=1e-6)
+    # A dome (convex sphere) built up 0.5 mm.
+    dome = parts.only_solid(BRepAlgoAPI_Fuse(plate, BRepPrimAPI_MakeSphere(gp_Pnt(15, 15, 10), 5.0).Shape()).Shape())
+    sphere = next(i for i in describe_faces(dome) if i.kind == "sphere")
+    grown = offset_faces(dome, {sphere.face_id: 0.5})
+    assert parts.is_valid(grown.shape) and max(grown.deviation_mm.values()) < 0.01
+    assert describe_faces(grown.shape)[grown.matches[sphere.face_id]].params["radius_mm"] == pytest.approx(5.5)

@@ -8,6 +8,7 @@ within 0.01 mm of where it was, the solid valid.
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -84,6 +85,7 @@ def test_filed_hole_in_a_random_pose(holder: Geometry, tmp_path: Path) -> None:
     _check_result(result, holder, {hole: -2.3}, tmp_path)
     entry = result.report["faces"][hole]
     assert entry["after"]["radius_mm"] == pytest.approx(7.3, abs=0.05)
+    json.dumps(result.report)  # the --json output of ``station reflect``
     assert entry["peak_confidence"] > 0.9 and entry["points_used"] > 100
     assert not [u for u in result.report["unexplained"] if u["points"] > 0.01 * len(scan)]
 

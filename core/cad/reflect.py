@@ -90,7 +90,7 @@ class CadReflection:
             png = out.with_name(f"{out.stem}.face{face_id}-{entry['type']}.png")
             offset = entry.get("offset_mm") if entry["status"] == "offset" else None
             title = (f"face {face_id} ({entry['type']}): {entry['status']}, "
-                     f"{entry.get('points_on_face', 0)} points")
+                     f"{entry.get('points_on_face', 0)} points{_change_text(entry)}")
             paths.append(write_face_histogram(png, distance, title=title, offset_mm=offset,
                                               spread_mm=entry.get("spread_mm") or 0.1))
         self.histograms = paths
@@ -307,6 +307,17 @@ def _reason(kind: str, faces: np.ndarray) -> str:
     if np.all(faces < 0):
         return f"material {kind} away from every face (a new feature)"
     return f"material {kind} that no single face offset explains (a new face or a free-form change)"
+
+
+def _change_text(entry: dict[str, Any]) -> str:
+    """What the offset did to the face, for a histogram's title."""
+    before, after = entry.get("before", {}), entry.get("after")
+    if after is None:
+        return ""
+    for key in ("radius_mm", "ref_radius_mm"):
+        if key in after:
+            return f", radius {before[key]:.3f} → {after[key]:.3f} mm"
+    return f", moved {entry['offset_mm']:+.3f} mm along its normal"
 
 
 def _angle_deg(transform: np.ndarray) -> float:
