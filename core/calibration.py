@@ -155,3 +155,46 @@ def _rounded(value: Any) -> Any:
     if isinstance(value, list):
         return [_rounded(v) for v in value]
     return value
+
+
+@dataclass(frozen=True)
+class ChessboardPlate:
+    """The calibration object: a flat plate printed with a chessboard, standing on the table.
+
+    The **pattern frame** has its origin at the first inner corner, ``x``
+    along a row of corners (to the right as the camera sees it at angle 0),
+    ``y`` up, ``z = x x y`` out of the printed face. Squares extend one
+    square beyond the inner corners; the plate around them is white.
+
+    Attributes
+    ----------
+    square_mm : float
+    inner_cols, inner_rows : int
+        Inner corners per row and per column (one even, one odd, so the
+        corner finder's ordering is unambiguous).
+    lowest_corner_height_mm : float
+        Height of the lowest row of inner corners above the table top.
+    plate_min_mm, plate_max_mm : (2,) float
+        The plate's extent in pattern ``(x, y)`` coordinates.
+    offset_mm : float
+        How far in front of the turntable axis the printed face stands
+        (so the laser lines sweep across the plate as it turns).
+    """
+
+    square_mm: float = 8.0
+    inner_cols: int = 8
+    inner_rows: int = 5
+    lowest_corner_height_mm: float = 16.0
+    plate_min_mm: tuple[float, float] = (-30.0, -16.0)
+    plate_max_mm: tuple[float, float] = (86.0, 44.0)
+    offset_mm: float = 35.0
+
+    def object_points(self) -> np.ndarray:
+        """``(inner_cols * inner_rows, 3)`` float32 corners in the pattern frame, row by row."""
+        i, j = np.meshgrid(np.arange(self.inner_cols), np.arange(self.inner_rows))
+        pts = np.column_stack([i.ravel(), j.ravel(), np.zeros(i.size)]) * self.square_mm
+        return pts.astype(np.float32)
+
+    def corner_heights_mm(self) -> np.ndarray:
+        """``(inner_cols * inner_rows,)`` height of each corner above the table."""
+        return self.lowest_corner_height_mm + self.object_points()[:, 1].astype(np.float64)

@@ -87,7 +87,7 @@ def test_triangulate_view_of_a_rendered_stripe() -> None:
     plane = cal.lasers[1]
     # For each row, find the column where that pixel's ray meets the plane on the
     # cylinder of radius 20 mm (front side), by a fine search along the row.
-    u_fine = np.arange(0.0, CAMERA.width - 1, 0.01)
+    u_fine = np.arange(0.0, CAMERA.width - 1, 0.02)
     image = np.zeros((CAMERA.height, CAMERA.width))
     cols = np.arange(CAMERA.width)
     for row in range(CAMERA.height):

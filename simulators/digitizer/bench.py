@@ -70,6 +70,8 @@ class DigitizerSimulator:
     faults : SimulatorFaults
     reset_delay_s : float
         Board reset time on port open (a real board: ~2 s).
+    supersample : int
+        Rays per pixel side (anti-aliasing; 2-3 for sharp chessboard corners).
     extra_objects : list of SceneObject
         More things on the table (a calibration plate); with ``workpiece=None``
         only these (and the table) are in the scene.
@@ -78,8 +80,10 @@ class DigitizerSimulator:
     def __init__(self, workpiece: str | Path | trimesh.Trimesh | None, socket_path: str | Path, *,
                  seed: int = 0, optics: BenchOptics | None = None, faults: SimulatorFaults | None = None,
                  reset_delay_s: float = 0.05, clock: Clock | None = None,
-                 extra_objects: list[SceneObject] | None = None, watch_interval_s: float = 0.5) -> None:
+                 extra_objects: list[SceneObject] | None = None, watch_interval_s: float = 0.5,
+                 supersample: int = 1) -> None:
         self.seed = seed
+        self.supersample = supersample
         self.optics = optics or BenchOptics.default(seed=seed)
         self.faults = faults or SimulatorFaults()
         self._rng = np.random.default_rng(seed)
@@ -118,7 +122,7 @@ class DigitizerSimulator:
         if posed is not None:
             objects.append(SceneObject(posed, constant_albedo(WORKPIECE_ALBEDO)))
         objects += self._extra
-        self.renderer = Renderer(self.optics, Scene(objects), seed=self.seed)
+        self.renderer = Renderer(self.optics, Scene(objects), seed=self.seed, supersample=self.supersample)
 
     @property
     def posed_model(self) -> trimesh.Trimesh | None:

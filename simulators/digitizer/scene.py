@@ -23,7 +23,13 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
-from core.calibration import CameraIntrinsics, LaserPlane, ScannerCalibration, TurntableAxis
+from core.calibration import (
+    CameraIntrinsics,
+    ChessboardPlate,
+    LaserPlane,
+    ScannerCalibration,
+    TurntableAxis,
+)
 from core.triangulation import rotation_about
 
 #: An albedo function: hit points ``(m, 3)`` in the object's (turntable) frame -> ``(m,)`` in [0, 1].
@@ -101,10 +107,19 @@ class BenchOptics:
         axis = TurntableAxis(origin_mm=self.to_camera(np.zeros((1, 3)))[0], direction=rot.T @ np.array([0, 0, 1.0]))
         return ScannerCalibration(camera=self.camera, lasers=lasers, axis=axis)
 
-    def pixel_rays_world(self) -> np.ndarray:
-        """Unit ray directions for every pixel centre, ``(h, w, 3)`` in the world frame."""
+    def pixel_rays_world(self, supersample: int = 1) -> np.ndarray:
+        """Unit ray directions in the world frame, ``(h, w, supersample**2, 3)``.
+
+        ``supersample`` rays per pixel side, spread evenly over the pixel's
+        area (a sensor pixel integrates light over its area; one ray at its
+        centre aliases edges and corners).
+        """
         c = self.camera
-        u, v = np.meshgrid(np.arange(c.width, dtype=np.float64), np.arange(c.height, dtype=np.float64))
+        sub = (np.arange(supersample) + 0.5) / supersample - 0.5
+        su, sv = np.meshgrid(sub, sub)
+        u = np.arange(c.width, dtype=np.float64)[None, :, None] + su.ravel()[None, None, :]
+        v = np.arange(c.height, dtype=np.float64)[:, None, None] + sv.ravel()[None, None, :]
+        u, v = np.broadcast_arrays(u, v)
         d = np.stack([(u - c.cx) / c.fx, (v - c.cy) / c.fy, np.ones_like(u)], axis=-1)
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         return d @ self.camera_rotation.T
@@ -134,6 +149,32 @@ def checker_albedo(plate_from_world: np.ndarray, square_mm: float, cols: int, ro
         inside = (i >= 0) & (i < cols) & (j >= 0) & (j < rows) & (local[:, 2] > -1e-3)
         return np.where(inside & ((i + j) % 2 == 0), dark, light)
     return albedo
+
+
+def plate_object(plate: ChessboardPlate, thickness_mm: float = 3.0) -> tuple[SceneObject, np.ndarray]:
+    """The calibration plate standing on the table, its printed face ``offset_mm`` in front of the axis.
+
+    Returns
+    -------
+    SceneObject
+    (4, 4) float64
+        Pattern frame -> world (turntable, angle 0) frame: the plate's true pose.
+    """
+    s = plate.square_mm
+    origin = np.array([-(plate.inner_cols - 1) * s / 2, -plate.offset_mm, plate.lowest_corner_height_mm])
+    axes = np.column_stack([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])   # pattern x, y, z in the world
+    world_from_pattern = np.eye(4)
+    world_from_pattern[:3, :3], world_from_pattern[:3, 3] = axes, origin
+    (x0, y0), (x1, y1) = plate.plate_min_mm, plate.plate_max_mm
+    box = trimesh.creation.box(extents=[x1 - x0, y1 - y0, thickness_mm])
+    box.apply_translation([(x0 + x1) / 2, (y0 + y1) / 2, -thickness_mm / 2])    # face at pattern z = 0
+    box.apply_transform(world_from_pattern)
+    # Albedo frame: the pattern frame shifted to the first square's corner.
+    squares_from_world = np.eye(4)
+    squares_from_world[:3, :3] = axes.T
+    squares_from_world[:3, 3] = -axes.T @ origin + np.array([s, s, 0.0])
+    albedo = checker_albedo(squares_from_world, s, plate.inner_cols + 1, plate.inner_rows + 1)
+    return SceneObject(box, albedo), world_from_pattern
 
 
 @dataclass
@@ -192,11 +233,14 @@ class _Geometry:
 class Renderer:
     """Renders the camera's frames of a :class:`Scene` seen through :class:`BenchOptics`."""
 
-    def __init__(self, optics: BenchOptics, scene: Scene, seed: int = 0) -> None:
+    def __init__(self, optics: BenchOptics, scene: Scene, seed: int = 0, supersample: int = 1) -> None:
+        if supersample < 1:
+            raise ValueError(f"supersample must be >= 1, got {supersample}")
         self.optics = optics
         self.scene = scene
+        self.supersample = supersample
         self._rng = np.random.default_rng(seed)
-        self._rays_w = optics.pixel_rays_world().reshape(-1, 3)
+        self._rays_w = optics.pixel_rays_world(supersample).reshape(-1, 3)
         self._cache: _Geometry | None = None
 
     def _geometry(self, angle_deg: float) -> _Geometry:
@@ -234,6 +278,7 @@ class Renderer:
         for laser, on in lasers_on.items():
             if on:
                 image += self._stripe(g, laser, undo)
+        image = image.reshape(cam.height * cam.width, -1).mean(axis=1)   # each pixel's samples
         image += self._rng.normal(0.0, self.scene.noise_sigma, size=image.shape)
         return np.clip(np.rint(image), 0, 255).astype(np.uint8).reshape(cam.height, cam.width)
 
