@@ -164,3 +164,25 @@ def test_knight_repairs_and_keeps_its_geometry(data_dir) -> None:
     carved = from_manifold(cut)
     assert mesh_checks(carved)["watertight"]
     assert carved.volume < checks["volume"]
+
+
+def test_stanford_bunny_model_with_open_base_is_closed(data_dir) -> None:
+    from core.io import read_mesh
+
+    bunny = read_mesh(data_dir / "bun_zipper_res2.ply")  # metres, holes at the base
+    assert not mesh_checks(bunny)["watertight"]
+    result = repair_mesh(bunny)
+    _assert_solid(result.mesh)
+    assert any(step.startswith("closed") for step in result.steps)
+    # Nothing moves: the original vertices stay on the surface, except those of
+    # the zero-thickness fins (oppositely wound duplicate pairs) that were removed.
+    size = float(np.linalg.norm(bunny.extents))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(result.mesh.vertices.astype(np.float32), result.mesh.faces.astype(np.uint32))
+    used = np.unique(bunny.faces)
+    distance = scene.compute_distance(bunny.vertices[used].astype(np.float32)).numpy()
+    assert np.mean(distance < 1e-6 * size) > 0.99
+    assert distance.max() < 0.01 * size
+    # Its base holes are tens of edges: a small limit refuses instead.
+    with pytest.raises(InputError, match=r"bun_zipper_res2.ply: cannot be repaired: \d+ holes larger than 10 edges"):
+        repair_mesh(bunny, max_hole_edges=10, path=data_dir / "bun_zipper_res2.ply")
