@@ -42,7 +42,7 @@ from core.sampling import (
     density_for_spacing,
     point_spacing,
     sample_mesh,
-    surface_noise,
+    surface_stats,
 )
 from core.types import Geometry, PointCloud
 
@@ -67,7 +67,7 @@ NOISE_VOXELS = 2.5
 INLIER_VOXELS = 2.0
 #: Most source points sent through ICP and scoring at each level (a
 #: random subset; the target keeps all its points for correspondences).
-ICP_POINTS = {"coarse": 400, "middle": 2000, "fine": 10000}
+ICP_POINTS = {"coarse": 400, "middle": 2000, "fine": 6000}
 #: How many distinct coarse poses are refined.
 KEEP_CANDIDATES = 3
 #: Poses whose rotations differ by less than this are the same pose.
@@ -403,8 +403,8 @@ def _scales(src: np.ndarray, tgt: np.ndarray) -> _Scales:
     size = max(bounding_diagonal(src), bounding_diagonal(tgt))
     if not size > 0:
         raise InputError("all points coincide: nothing to align")
-    spacing = max(point_spacing(src), point_spacing(tgt))
-    noise = max(surface_noise(src), surface_noise(tgt))
+    (src_spacing, src_noise), (tgt_spacing, tgt_noise) = surface_stats(src), surface_stats(tgt)
+    spacing, noise = max(src_spacing, tgt_spacing), max(src_noise, tgt_noise)
     # A grid finer than the noise would fit normals (and ICP) to the noise.
     fine = max(size / FINE_DIVISIONS, spacing, NOISE_VOXELS * noise)
     middle = max(size / MIDDLE_DIVISIONS, 1.5 * fine)

@@ -86,15 +86,7 @@ def point_spacing(points: np.ndarray, *, sample: int = 2000, seed: int = 0) -> f
     sample : int
         At most this many query points are used, so it is cheap on big clouds.
     """
-    points = np.asarray(points, dtype=np.float64)
-    if len(points) < 2:
-        return 0.0
-    # An unbalanced tree builds 2-3x faster and answers 2000 queries as well.
-    tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
-    rng = np.random.default_rng(seed)
-    query = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
-    dist, _ = tree.query(query, k=2)
-    return float(np.median(dist[:, 1]))
+    return surface_stats(points, sample=sample, seed=seed)[0]
 
 
 def surface_noise(points: np.ndarray, *, k: int = 16, sample: int = 1000, seed: int = 0) -> float:
@@ -111,19 +103,37 @@ def surface_noise(points: np.ndarray, *, k: int = 16, sample: int = 1000, seed: 
     sample : int
         At most this many neighbourhoods are fitted.
     """
+    return surface_stats(points, k=k, sample=sample, seed=seed)[1]
+
+
+def surface_stats(points: np.ndarray, *, k: int = 16, sample: int = 1000,
+                  seed: int = 0) -> tuple[float, float]:
+    """Point spacing and surface noise (see those functions) from one kd-tree.
+
+    Returns
+    -------
+    spacing : float
+        Median nearest-neighbour distance over ``sample`` query points.
+    noise : float
+        Median RMS plane-fit residual of their ``k`` nearest neighbours.
+    """
     points = np.asarray(points, dtype=np.float64)
-    if len(points) <= 3:
-        return 0.0
-    k = min(k, len(points))
+    if len(points) < 2:
+        return 0.0, 0.0
+    k = max(2, min(k, len(points)))
+    # An unbalanced tree builds 2-3x faster and answers a few thousand queries as well.
     tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
     rng = np.random.default_rng(seed)
     query = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
-    _, idx = tree.query(query, k=k)
+    dist, idx = tree.query(query, k=k)
+    spacing = float(np.median(dist[:, 1]))
+    if k < 4:
+        return spacing, 0.0
     patches = points[idx]                                    # (s, k, 3)
     centred = patches - patches.mean(axis=1, keepdims=True)
     # Smallest eigenvalue of the patch covariance = mean squared distance to the plane.
     smallest = np.linalg.eigvalsh(np.einsum("ski,skj->sij", centred, centred) / k)[:, 0]
-    return float(np.median(np.sqrt(np.maximum(smallest, 0.0))))
+    return spacing, float(np.median(np.sqrt(np.maximum(smallest, 0.0))))
 
 
 def bounding_diagonal(points: np.ndarray) -> float:

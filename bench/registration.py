@@ -1,0 +1,304 @@
+"""Registration benchmark: ours vs Open3D's documented pipeline vs the paper's method.
+
+Cases: the real Stanford pairs (bun045 -> bun000, bun090 -> bun045, ground
+truth from bun.conf with qw negated) and simulated turntable scans of
+carved parts (the repaired knight, an L bracket) where the source scan is of
+the carved part and the target of the uncarved one. Each case is one pair
+of clouds; the source is moved by ``--poses`` random rigid poses (any
+rotation, so upside down too) and all three methods run on the same poses.
+
+Success: rotation error < 1° and translation error (at the source's
+centroid) < 0.5 % of the object's bounding diagonal. Times are in-process
+wall times on already loaded arrays; the ``station register`` command is
+timed separately as a whole process (Python and Open3D imports included).
+
+    .venv/bin/python -m bench.registration [--quick] [--poses N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from bench.results import machine, table, write_section
+from core.icp import rotation_angle_deg
+from core.io import quiet_open3d, read_cloud, write_ply
+from core.registration import register
+from core.sampling import bounding_diagonal
+from core.types import PointCloud
+
+logger = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+ROTATION_OK_DEG = 1.0
+TRANSLATION_OK_FRACTION = 0.005
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    source: PointCloud
+    target: PointCloud
+    truth: np.ndarray  # (4, 4) source -> target
+
+
+@dataclass(frozen=True)
+class Trial:
+    rotation_deg: float
+    translation_fraction: float
+    seconds: float
+    timings: dict[str, float]
+
+    @property
+    def ok(self) -> bool:
+        return self.rotation_deg < ROTATION_OK_DEG and self.translation_fraction < TRANSLATION_OK_FRACTION
+
+
+# -- cases -----------------------------------------------------------------------
+
+def _stanford_pose(name: str) -> np.ndarray:
+    for line in (DATA / "bun.conf").read_text().splitlines():
+        parts = line.split()
+        if len(parts) == 9 and parts[0] == "bmesh" and parts[1] == name:
+            tx, ty, tz, qx, qy, qz, qw = map(float, parts[2:])
+            pose = np.eye(4)
+            pose[:3, :3] = Rotation.from_quat([qx, qy, qz, -qw]).as_matrix()  # qw negated
+            pose[:3, 3] = [tx, ty, tz]
+            return pose
+    raise KeyError(name)
+
+
+def stanford_case(source: str, target: str) -> Case:
+    truth = np.linalg.inv(_stanford_pose(f"{target}.ply")) @ _stanford_pose(f"{source}.ply")
+    return Case(f"{source} -> {target} (real)", read_cloud(DATA / f"{source}.ply"),
+                read_cloud(DATA / f"{target}.ply"), truth)
+
+
+def carved_case(name: str, views: int, seed: int) -> Case:
+    """Turntable scans of a carved part (source) and the part before carving (target)."""
+    import manifold3d
+
+    from simulators.physics import simulate_scan
+    from simulators.workpiece import Workpiece
+
+    if name == "knight":
+        before = Workpiece.from_file(DATA / "knight.stl")
+        lo, hi = before.mesh.bounds
+        after = before.carve_sphere(np.array([(lo[0] + hi[0]) / 2, hi[1] - 8.0, hi[2] - 4.0]), 5.0)
+    else:
+        solid = (manifold3d.Manifold.cube([40.0, 20.0, 10.0]) + manifold3d.Manifold.cube([10.0, 20.0, 35.0])
+                 + manifold3d.Manifold.cylinder(30.0, 4.0, 4.0, 32).translate([30.0, 10.0, 10.0]))
+        mesh = solid.to_mesh()
+        import trimesh
+
+        before = Workpiece.from_mesh(trimesh.Trimesh(np.asarray(mesh.vert_properties)[:, :3],
+                                                     np.asarray(mesh.tri_verts)))
+        after = before.carve_sphere(np.array([40.0, 20.0, 10.0]), 7.0)
+    src, src_pose = simulate_scan(after.mesh, views=views, seed=seed)
+    tgt, tgt_pose = simulate_scan(before.mesh, views=views, seed=seed + 1)
+    return Case(f"{name}, carved (sim, {views} views)", src, tgt, tgt_pose @ np.linalg.inv(src_pose))
+
+
+# -- methods -----------------------------------------------------------------------
+
+def ours(source: PointCloud, target: PointCloud, seed: int) -> tuple[np.ndarray, dict[str, float]]:
+    result = register(source, target, seed=seed)
+    return result.transform, result.timings
+
+
+def _o3d(points: np.ndarray):
+    import open3d as o3d
+
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+
+
+def open3d_pipeline(source: PointCloud, target: PointCloud, seed: int) -> tuple[np.ndarray, dict[str, float]]:
+    """Open3D's global registration tutorial: FPFH + RANSAC, then point-to-plane ICP on full clouds."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    voxel = bounding_diagonal(target.points) / 60.0  # as in FINDINGS
+    src, tgt = _o3d(source.points), _o3d(target.points)
+
+    def prepare(pcd):
+        down = pcd.voxel_down_sample(voxel)
+        down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+        feature = reg.compute_fpfh_feature(down, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+        return down, feature
+
+    (sd, sf), (td, tf) = prepare(src), prepare(tgt)
+    o3d.utility.random.seed(seed)
+    coarse = reg.registration_ransac_based_on_feature_matching(
+        sd, td, sf, tf, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+        reg.RANSACConvergenceCriteria(100000, 0.999))
+    for pcd in (src, tgt):
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+    fine = reg.registration_icp(src, tgt, 0.4 * voxel, coarse.transformation,
+                                reg.TransformationEstimationPointToPlane())
+    return np.asarray(fine.transformation), {}
+
+
+def paper_method(source: PointCloud, target: PointCloud, seed: int,
+                 sample: int = 5000) -> tuple[np.ndarray, dict[str, float]]:
+    """The paper as written: centre, PCA axes, sign flips, point-to-point ICP from each, least error.
+
+    Both clouds are random-sampled (the paper's step 3) to ``sample`` points;
+    ICP pairs every point with its closest point (no distance cut-off) and runs
+    until the error stops falling.
+    """
+    import open3d as o3d
+
+    from core.candidates import principal_frame
+
+    reg = o3d.pipelines.registration
+    rng = np.random.default_rng(seed)
+
+    def subsample(points: np.ndarray) -> np.ndarray:
+        return points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
+
+    sp, tp = subsample(source.points), subsample(target.points)
+    cs, es = principal_frame(sp)
+    ct, et = principal_frame(tp)
+    src, tgt = _o3d(sp), _o3d(tp)
+    reach = float(bounding_diagonal(tp))  # effectively unlimited: every point gets a partner
+    best, best_rmse = np.eye(4), np.inf
+    for signs in ([1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]):  # proper rotations only
+        rotation = et @ np.diag(signs) @ es.T
+        init = np.eye(4)
+        init[:3, :3], init[:3, 3] = rotation, ct - rotation @ cs
+        result = reg.registration_icp(src, tgt, reach, init, reg.TransformationEstimationPointToPoint(),
+                                      reg.ICPConvergenceCriteria(1e-6, 1e-6, 100))
+        if result.inlier_rmse < best_rmse:
+            best, best_rmse = np.asarray(result.transformation), result.inlier_rmse
+    return best, {}
+
+
+METHODS: dict[str, Callable[[PointCloud, PointCloud, int], tuple[np.ndarray, dict[str, float]]]] = {
+    "ours": ours, "open3d fpfh+ransac+icp": open3d_pipeline, "paper (pca flips + p2p icp)": paper_method}
+
+
+# -- running -------------------------------------------------------------------------
+
+def random_pose(rng: np.random.Generator, size: float) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    pose[:3, 3] = rng.normal(0.0, size, 3)
+    return pose
+
+
+def run_case(case: Case, poses: int, seed: int) -> dict[str, list[Trial]]:
+    size = bounding_diagonal(case.target.points)
+    centre = case.source.points.mean(axis=0)
+    rng = np.random.default_rng(seed)
+    trials: dict[str, list[Trial]] = {name: [] for name in METHODS}
+    for k in range(poses):
+        pose = random_pose(rng, size)
+        moved = case.source.transformed(pose)
+        truth = case.truth @ np.linalg.inv(pose)  # moved source -> target
+        moved_centre = pose[:3, :3] @ centre + pose[:3, 3]
+        for name, method in METHODS.items():
+            started = time.perf_counter()
+            try:
+                with quiet_open3d():
+                    estimate, timings = method(moved, case.target, k)
+            except Exception as exc:  # a refusal counts as a failure, not a crash of the benchmark
+                logger.warning("%s on %s pose %d: %s", name, case.name, k, exc)
+                estimate, timings = np.eye(4), {}
+            seconds = time.perf_counter() - started
+            offset = (estimate - truth)[:3, :3] @ moved_centre + (estimate - truth)[:3, 3]
+            trials[name].append(Trial(rotation_angle_deg(estimate, truth),
+                                      float(np.linalg.norm(offset)) / size, seconds, timings))
+        logger.info("%s pose %d: %s", case.name, k,
+                    ", ".join(f"{n} {t[-1].rotation_deg:.3f}° {t[-1].seconds:.2f}s" for n, t in trials.items()))
+    return trials
+
+
+def cli_seconds(case: Case, runs: int) -> float:
+    """Median whole-process wall time of ``station register`` on the case's pair."""
+    with tempfile.TemporaryDirectory() as tmp:
+        src, tgt = Path(tmp) / "source.ply", Path(tmp) / "target.ply"
+        write_ply(src, case.source.points, case.source.normals)
+        write_ply(tgt, case.target.points, case.target.normals)
+        station = Path(sys.executable).with_name("station")
+        times = []
+        for _ in range(runs):
+            started = time.perf_counter()
+            subprocess.run([str(station), "register", str(src), str(tgt), "--json"], check=True,
+                           stdout=subprocess.DEVNULL)
+            times.append(time.perf_counter() - started)
+    return statistics.median(times)
+
+
+def summarise(results: list[tuple[Case, dict[str, list[Trial]]]], cli: dict[str, float], poses: int) -> str:
+    rows = []
+    for case, trials in results:
+        points = f"{len(case.source) // 1000}k / {len(case.target) // 1000}k"
+        for name, ts in trials.items():
+            rows.append([case.name, points, name, f"{sum(t.ok for t in ts)}/{len(ts)}",
+                         statistics.median(t.rotation_deg for t in ts),
+                         100 * statistics.median(t.translation_fraction for t in ts),
+                         statistics.median(t.seconds for t in ts)])
+    headers = ["case", "points src / tgt", "method", "success", "median rotation error (°)",
+               "median translation error (% of size)", "median time (s)"]
+    lines = ["## Registration (`bench/registration.py`)\n", f"Machine: {machine()}\n",
+             f"{poses} random poses per case (any rotation, upside down included); success = rotation "
+             f"error < {ROTATION_OK_DEG}° and translation error < {100 * TRANSLATION_OK_FRACTION}% of the "
+             "bounding diagonal. In-process wall times on loaded arrays, all methods in the same run.\n",
+             table(headers, rows), ""]
+    for case, trials in results:
+        steps: dict[str, list[float]] = {}
+        for t in trials["ours"]:
+            for step, s in t.timings.items():
+                steps.setdefault(step, []).append(s)
+        parts = ", ".join(f"{k} {statistics.median(v):.2f}" for k, v in steps.items())
+        ratio = (statistics.median(t.seconds for t in trials["ours"])
+                 / statistics.median(t.seconds for t in trials["open3d fpfh+ransac+icp"]))
+        lines.append(f"- {case.name}: ours takes {ratio:.2f}x Open3D's time; median seconds per step: {parts}.")
+    for name, seconds in cli.items():
+        lines.append(f"- `station register --json` as a whole process on {name}: {seconds:.2f} s median "
+                     "(includes starting Python and importing Open3D).")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="5 poses, real pairs and the knight only")
+    parser.add_argument("--poses", type=int, default=None, help="random poses per case (default 20)")
+    parser.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md alone")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(message)s")
+    poses = args.poses or (5 if args.quick else 20)
+    cases = [stanford_case("bun045", "bun000"), stanford_case("bun090", "bun045")]
+    cases.append(carved_case("knight", views=12, seed=3))
+    if not args.quick:
+        cases.append(carved_case("bracket", views=8, seed=5))
+    results: list[tuple[Case, dict[str, list[Trial]]]] = []
+    for i, case in enumerate(cases):
+        results.append((case, run_case(case, poses, seed=17 + i)))
+        if not args.no_write:  # a long run interrupted still leaves the cases it finished
+            write_section("registration", summarise(results, {}, poses))
+    big = cases[2]
+    cli = {f"{big.name} ({len(big.source) // 1000}k / {len(big.target) // 1000}k points)":
+           cli_seconds(big, 1 if args.quick else 3)}
+    markdown = summarise(results, cli, poses)
+    print(markdown)
+    if not args.no_write:
+        write_section("registration", markdown)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
