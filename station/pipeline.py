@@ -18,10 +18,9 @@ What each version is compared with:
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, is_dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -115,7 +114,9 @@ class Pipeline:
         reflection = reflect_mesh(reference.mesh, cloud, changes=changes, seed=self.seed,
                                   tolerance=self.tolerance)
         files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", reflection.mesh)
-        files.update(_change_outputs(changes, work_dir, reference))
+        title = (f"new scan vs version {head.id}'s model" if head is not None
+                 else f"first scan vs the initial model {self.initial_model.name if self.initial_model else ''}")
+        files.update(_change_outputs(changes, work_dir, reference, title))
         changes_dict = changes.to_dict()
         regions = _with_model_change(changes_dict["regions"], reflection.regions)
         summary = {"reflection": reflection.to_dict(), "compared_with": "head" if head else "initial model",
@@ -164,28 +165,12 @@ def _point_fields(cloud: PointCloud) -> dict[str, np.ndarray]:
             if np.asarray(values).ndim == 1 and len(values) == len(cloud)}
 
 
-def _change_outputs(changes: Any, work_dir: Path, reference: Geometry) -> dict[str, Path]:
-    """changes.json, scan_labels.ply and (when the core can draw them) the deviation images."""
-    out = work_dir / "changes"
-    try:
-        from core.report import write_change_outputs
-    except ImportError:
-        write_change_outputs = None
-    if write_change_outputs is not None:
-        written = write_change_outputs(changes, out, reference=reference)
-        return {_ROLE_BY_STEM.get(Path(p).stem, Path(p).stem): Path(p) for p in written.values()}
-    logger.warning("core.report is not available: versions get changes.json and labels, no images")
-    from core.atomic import atomic_write_bytes
+def _change_outputs(changes: Any, work_dir: Path, reference: Geometry, title: str) -> dict[str, Path]:
+    """changes.json, scan_labels.ply, deviation.png, histogram.png, by version file role."""
+    from core.report import write_change_outputs
 
-    out.mkdir(parents=True, exist_ok=True)
-    changes_path = out / "changes.json"
-    atomic_write_bytes(changes_path, json.dumps(_jsonable(changes.to_dict()), indent=1).encode())
-    labels = out / "scan_labels.ply"
-    distance = np.nan_to_num(np.asarray(changes.distance, dtype=np.float64), nan=0.0)
-    write_ply(labels, changes.aligned_points, changes.aligned_normals,
-              {"region": np.asarray(changes.region), "distance": distance,
-               "no_data": np.isnan(np.asarray(changes.distance, dtype=np.float64))})
-    return {"changes": changes_path, "labels": labels}
+    written = write_change_outputs(changes, work_dir / "changes", reference=reference, title=title)
+    return {_ROLE_BY_STEM.get(Path(p).stem, Path(p).stem): Path(p) for p in written.values()}
 
 
 #: File stems of :func:`core.report.write_change_outputs` → version file roles.
@@ -221,11 +206,3 @@ def _volumes(regions: list[dict[str, Any]]) -> dict[str, float]:
     removed = sum(amount(r) for r in regions if r.get("kind") == "removed")
     added = sum(amount(r) for r in regions if r.get("kind") == "added")
     return {"removed_volume": removed, "added_volume": added}
-
-
-def _jsonable(value: Any) -> Any:
-    from station.output import to_jsonable
-
-    if is_dataclass(value) and not isinstance(value, type):
-        value = asdict(value)
-    return to_jsonable(value)

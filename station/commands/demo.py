@@ -235,6 +235,8 @@ def _session(config_path: Path, data_dir: Path, work: Any, steps: list[Step], wo
                 work.save(workpiece_path)
             true_volume = abs(work.volume - before.volume)
             say(f"\nstep {number}/{len(steps)}: {step.title} — pressing the pedal")
+            while not events.empty():  # what happened before this press is not this scan's progress
+                events.get_nowait()
             pedal.press()
             final = _follow_scan(events, number, len(steps))
             if final["event"] == "scan:failed":

@@ -1,0 +1,46 @@
+"""``station demo``: a two-step session end to end (baseline scan, glued-on handle)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from station.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_refuses_a_folder_it_did_not_make(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    (tmp_path / "precious.txt").write_text("keep me")
+    assert main(["demo", "--data-dir", str(tmp_path), "--steps", "2"]) == 2
+    assert "not a station demo dir" in capsys.readouterr().err
+    assert (tmp_path / "precious.txt").exists()
+    assert main(["demo", "--data-dir", str(tmp_path / "new"), "--steps", "1"]) == 2
+
+
+@pytest.mark.slow
+def test_two_step_session(tmp_path: Path, data_dir: Path) -> None:
+    demo_dir = tmp_path / "demo"
+    result = subprocess.run([sys.executable, "-m", "station.cli", "demo", "--data-dir", str(demo_dir),
+                             "--steps", "2", "--views", "4", "--seed", "3",
+                             "--workpiece", str(data_dir / "knight.stl")],
+                            cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    out = result.stdout
+    assert "step 1: scan the untouched part" in out and "step 2: glue on a handle" in out
+    assert "[########################] 4/4 views" in result.stderr  # the progress bar
+    config = demo_dir / "station.toml"
+    listing = subprocess.run([sys.executable, "-m", "station.cli", "--config", str(config), "history", "--json"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=300, check=True)
+    versions = json.loads(listing.stdout)
+    assert [v["parent"] for v in versions] == [None, 1]
+    assert versions[0]["trigger"] == "pedal"
+    added = [r for r in versions[1]["regions"] if r["kind"] == "added"]
+    assert added and not [r for r in versions[1]["regions"] if r["kind"] == "removed"]
+    for v in (1, 2):
+        assert (demo_dir / "versions" / f"v{v}" / "model.stl").stat().st_size > 0
+        assert (demo_dir / "versions" / f"v{v}" / "deviation.png").stat().st_size > 0
