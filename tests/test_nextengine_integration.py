@@ -133,6 +133,7 @@ def test_simulator_in_another_process(simulator, tmp_path: Path) -> None:
     # Carve by writing a new file: the next scan sees the new part in a new pose.
     carved = Workpiece.from_mesh(part).drill([0, 0, 25], [0, 0, -1], 4.0, 12.0)
     carved.save(workpiece)
+    _wait_for_line(proc, "workpiece generation 2 on the table", timeout_s=60)
     with scanner:
         after = scanner.capture(views=4)
     state = control(socket_path)

@@ -1,0 +1,1 @@
+"""Driver for a NextEngine-style USB turntable scanner (protocol in ``PROTOCOL.md``)."""

@@ -1,0 +1,1 @@
+"""The simulated NextEngine-style scanner: firmware model, pyusb backend, socket server, CLI."""

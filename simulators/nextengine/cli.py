@@ -66,7 +66,10 @@ def run(args: argparse.Namespace) -> int:
                 print(f"workpiece repaired: {step}", file=sys.stderr)
             print(f"nextengine simulator serving at sim://{socket_path} (config {config_path})", flush=True)
             while not stop.wait(0.5):
-                pass
+                # Load a changed workpiece between scans rather than at the next trigger.
+                if device.refresh():
+                    print(f"workpiece generation {device.generation} on the table in a new pose",
+                          flush=True)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

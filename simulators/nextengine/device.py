@@ -320,6 +320,25 @@ class VirtualNextEngine:
         self._views_done, self._views_total = 0, views
         self._frames = self._capture_frames(bench, views, content, capture_id)
 
+    def refresh(self) -> bool:
+        """Re-read a watched workpiece file now, unless a capture is running.
+
+        Returns True when a changed workpiece went back on the table (in a
+        new pose). Captures do the same check themselves; calling this
+        between scans just does the loading early.
+        """
+        with self._lock:
+            if self._frames is not None:
+                return False
+            before = self._generation
+            self._bench()
+            return self._generation != before
+
+    @property
+    def generation(self) -> int:
+        """How many distinct workpieces have been put on the table."""
+        return self._generation
+
     def _bench(self) -> TurntableBench:
         source = self._source
         if isinstance(source, WorkpieceFile):
