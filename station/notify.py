@@ -30,6 +30,7 @@ class Notifier:
             self.watchdog_usec = 0  # the watchdog is meant for another process
         self._sock: socket.socket | None = None
         self._last_status = ""
+        self.dropped = 0  # messages the listener had no room for
 
     @property
     def enabled(self) -> bool:
@@ -49,8 +50,14 @@ class Notifier:
         target = "\0" + self.address[1:] if self.address.startswith("@") else self.address
         try:
             if self._sock is None:
-                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                # Non-blocking: a listener that stops reading must never stall the state machine.
+                self._sock = socket.socket(socket.AF_UNIX,
+                                           socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK)
             self._sock.sendto(message, target)
+        except BlockingIOError:
+            self.dropped += 1
+            logger.debug("sd_notify to %s: queue full, dropped %r", self.address, message)
+            return False
         except OSError as exc:
             logger.warning("sd_notify to %s failed: %s", self.address, exc)
             return False

@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import tomllib
 from pathlib import Path
@@ -102,37 +103,42 @@ class Simulator:
 
 
 class NotifyListener:
-    """The datagram socket systemd would give the service."""
+    """The datagram socket systemd would give the service, read continuously as systemd does."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(str(path))
+        self.sock.settimeout(0.2)
         self.messages: list[dict[str, str]] = []
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
 
-    def drain(self, timeout_s: float = 0.0) -> list[dict[str, str]]:
-        self.sock.settimeout(timeout_s if timeout_s > 0 else 0.001)
-        while True:
+    def _read(self) -> None:
+        while not self._closed.is_set():
             try:
                 data = self.sock.recv(4096).decode()
-            except (TimeoutError, BlockingIOError):
-                return self.messages
+            except TimeoutError:
+                continue
+            except OSError:
+                return
             self.messages.append(dict(line.split("=", 1) for line in data.splitlines() if "=" in line))
-            self.sock.settimeout(0.001)
 
     def wait_for(self, key: str, value: str | None = None, timeout_s: float = START_TIMEOUT_S) -> dict[str, str]:
         deadline = time.monotonic() + timeout_s
-        seen = 0
         while time.monotonic() < deadline:
-            self.drain(0.2)
-            for msg in self.messages[seen:]:
+            for msg in list(self.messages):
                 if key in msg and (value is None or value in msg[key]):
                     return msg
-            seen = len(self.messages)
+            time.sleep(0.05)
         raise AssertionError(f"no {key}={value} notification; got {self.messages[-5:]}")
 
     def close(self) -> None:
-        self.sock.close()
+        if not self._closed.is_set():
+            self._closed.set()
+            self._thread.join(timeout=2)
+            self.sock.close()
 
 
 class DaemonProcess:
@@ -161,15 +167,13 @@ class DaemonProcess:
         try:
             return self.proc.wait(timeout=timeout_s)
         finally:
-            self.notify.drain(0.2)
+            time.sleep(0.3)  # let the reader take the last datagrams
             self.notify.close()
 
     def kill(self) -> None:
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait()
-        if self.notify.sock.fileno() >= 0:
-            self.notify.drain(0.05)
         self.notify.close()
 
 

@@ -52,3 +52,16 @@ def test_without_systemd_everything_is_a_no_op() -> None:
     assert not notifier.ready("x")
     assert notifier.watchdog_interval_s() == 0.0
     assert Notifier({"NOTIFY_SOCKET": "/x", "WATCHDOG_USEC": "10", "WATCHDOG_PID": "1"}).watchdog_usec == 0
+
+
+def test_a_listener_that_stops_reading_never_blocks(tmp_path: Path) -> None:
+    path = tmp_path / "notify.sock"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+        sock.bind(str(path))
+        notifier = Notifier({"NOTIFY_SOCKET": str(path)})
+        for i in range(200):  # far beyond the kernel's datagram queue (net.unix.max_dgram_qlen)
+            notifier.status(f"scanning {i}/200")
+        assert notifier.dropped > 0
+        sock.settimeout(1)
+        assert receive(sock) == {"STATUS": "scanning 0/200"}
+        notifier.close()
