@@ -11,7 +11,7 @@ Frames (:func:`render`) are ray cast with Open3D: the workpiece (and the
 table, or a calibration plate) under ambient light and, for each laser that
 is on, that laser's plane as a Gaussian stripe on the surface, where the
 camera sees the surface (first hit) *and* the laser reaches it (a second ray
-from the laser), plus sensor noise. Images hold the red channel, 8 bits.
+from the laser), with laser speckle, plus sensor noise. Images hold the red channel, 8 bits.
 """
 
 from __future__ import annotations
@@ -186,6 +186,8 @@ class Scene:
     diffuse: float = 50.0
     laser_peak: float = 170.0
     noise_sigma: float = 2.0
+    #: Laser speckle: the stripe's brightness per pixel varies with this contrast (std / mean).
+    speckle_contrast: float = 0.3
 
     def __post_init__(self) -> None:
         self._raycast = o3d.t.geometry.RaycastingScene()
@@ -300,5 +302,10 @@ class Renderer:
         lit = first >= length - 0.5 * sigma
         incidence = np.clip(-np.einsum("ij,ij->i", g.normals[near], dirs), 0.0, 1.0)
         profile = np.exp(-0.5 * (dist[near] / sigma) ** 2)
-        out[near] = np.where(lit, self.scene.laser_peak * g.albedo[near] * (0.3 + 0.7 * incidence) * profile, 0.0)
+        brightness = self.scene.laser_peak * g.albedo[near] * (0.3 + 0.7 * incidence) * profile
+        c = self.scene.speckle_contrast
+        if c > 0:
+            # Gamma-distributed speckle with mean 1 and the given contrast: it jitters the stripe's peak.
+            brightness = brightness * self._rng.gamma(1.0 / c**2, c**2, size=brightness.shape)
+        out[near] = np.where(lit, brightness, 0.0)
         return out
