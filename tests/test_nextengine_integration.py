@@ -103,7 +103,7 @@ def simulator(tmp_path: Path):
                 pipe.close()
 
 
-def test_simulator_in_another_process(simulator, tmp_path: Path) -> None:
+def test_simulator_in_another_process(simulator, tmp_path: Path, capfd: pytest.CaptureFixture) -> None:
     proc, line, config_path, workpiece = simulator
     config = tomllib.loads(config_path.read_text())
     assert config["scanner"]["driver"] == "nextengine"
@@ -141,13 +141,12 @@ def test_simulator_in_another_process(simulator, tmp_path: Path) -> None:
     new_pose = np.array(state["pose"])
     assert np.median(np.abs(_residuals(carved.mesh, new_pose, after.cloud.points))) < 0.1
 
-    # station scan-once through the same config.
+    # station scan-once through the same config (the CLI in this process, the device in the other).
+    from station.cli import main
+
     out = tmp_path / "scan.ply"
-    done = subprocess.run([*STATION, "scan-once", "--config", str(config_path), "-o", str(out), "--json",
-                           "--views", "2"], cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert '"views": 2' in done.stdout
+    assert main(["scan-once", "--config", str(config_path), "-o", str(out), "--json", "--views", "2"]) == 0
+    assert '"views": 2' in capfd.readouterr().out
     from plyfile import PlyData
 
     vertex = PlyData.read(str(out))["vertex"]
