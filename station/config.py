@@ -74,6 +74,7 @@ KEYS: tuple[Key, ...] = (
     Key("station", "watchdog_s", (int, float), 0.0, "WATCHDOG=1 interval; 0 takes WATCHDOG_USEC from systemd"),
     Key("station", "tolerance", (int, float), 0.0, "change threshold in scan units; 0 lets the core derive it"),
     Key("station", "seed", int, 0, "seed for randomised registration steps"),
+    Key("station", "serve_web", bool, False, "serve the bench display ([web]) from the daemon process"),
     Key("model", "path", str, "", "initial computer model (mesh or STEP); empty: reconstructed from scan 1", path=True),
     Key("control", "socket", str, "/run/scan-station/control.sock", "Unix control socket", path=True),
     Key("control", "group", str, "", "group owning the socket (empty: the daemon's group)"),
@@ -119,6 +120,7 @@ class StationConfig:
     watchdog_s: float
     tolerance: float | None
     seed: int
+    serve_web: bool
     model_path: Path | None
     control_socket: Path
     control_group: str
@@ -214,6 +216,7 @@ def config_from_dict(raw: Mapping[str, Any], path: Path | None = None) -> Statio
         watchdog_s=float(station["watchdog_s"]),
         tolerance=float(station["tolerance"]) or None,
         seed=int(station["seed"]),
+        serve_web=bool(station["serve_web"]),
         model_path=Path(model["path"]) if model["path"] else None,
         control_socket=Path(control["socket"]),
         control_group=control["group"],

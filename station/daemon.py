@@ -108,6 +108,7 @@ class Daemon:
         self.history: History | None = None
         self.triggers: list[Trigger] = []
         self.control: ControlServer | None = None
+        self.web: Any = None  # the bench display, when [station] serve_web
         self._jobs: queue.Queue[Ticket] = queue.Queue()
         self._lock = threading.Lock()
         self._outstanding = 0
@@ -149,9 +150,23 @@ class Daemon:
             trigger.start(self.accept)
             self.triggers.append(trigger)
         self._connect_scanner()
+        if config.serve_web:
+            self._start_web()
         self.bus.update("station:started", head=self.history.head_id())
         self.notifier.ready(self.bus.snapshot()["status"])
         threading.Thread(target=self._watchdog, name="watchdog", daemon=True).start()
+
+    def _start_web(self) -> None:
+        from station.web.server import start_web_server
+
+        try:
+            self.web = start_web_server(self.config, self.history, self.bus, self.handle,
+                                        triggers=self.triggers)
+        except OSError as exc:  # the station still scans without its page
+            logger.error("bench display not started: %s", exc)
+            self.bus.update("web:failed", last_error=f"bench display not started: {exc}")
+            return
+        logger.info("bench display at %s", self.web.url)
 
     def stop(self) -> None:
         """Ask the loop to end (safe from any thread or a signal handler)."""
@@ -163,6 +178,8 @@ class Daemon:
         self._publish("station:stopping", state="stopping", status="stopping")
         for trigger in self.triggers:
             trigger.stop()
+        if self.web is not None:
+            self.web.stop()
         self._close_scanner()
         if self.control is not None:
             self.control.stop()

@@ -9,6 +9,7 @@ out-of-process tests against ``station simulate nextengine`` are in
 
 from __future__ import annotations
 
+import json
 import queue
 import threading
 import time
@@ -242,3 +243,19 @@ def test_dropped_scan_file_becomes_a_version(tmp_path: Path, knight: Path) -> No
     assert version.trigger == "drop" and version.device["driver"] == "drop-folder"
     assert version.points == len(scan.cloud)
     assert (tmp_path / "drop" / "ingested" / "scan1.ply").exists()
+
+
+def test_bench_display_served_from_the_daemon(tmp_path: Path, knight: Path) -> None:
+    import urllib.request
+
+    raw = {"station": {"data_dir": str(tmp_path / "data"), "serve_web": True},
+           "control": {"socket": str(tmp_path / "control.sock")}, "web": {"port": 0}}
+    daemon = Daemon(config_from_dict(raw, tmp_path / "station.toml"),
+                    scanner_factory=lambda: BenchScanner(knight))
+    running = Running(daemon)
+    try:
+        with urllib.request.urlopen(daemon.web.url + "api/state", timeout=10) as reply:
+            state = json.loads(reply.read())
+        assert state["scanner"]["connected"] is True
+    finally:
+        running.close()
