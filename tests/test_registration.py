@@ -199,6 +199,25 @@ def test_symmetric_part_is_flagged_ambiguous() -> None:
     assert result.fitness > 0.8  # whichever pose won, it lays the block onto itself
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+def test_near_symmetric_plate_right_pose_and_warned(seed: int) -> None:
+    # A plate symmetric but for one hole, filed wider in the scan: the right
+    # pose must still win (FINDINGS: Open3D flipped it 5 times in 12), and the
+    # 180° twin, nearly as good, must be reported.
+    plate = manifold3d.Manifold.cube([60.0, 40.0, 6.0], center=True)
+
+    def hole(radius: float) -> manifold3d.Manifold:
+        return manifold3d.Manifold.cylinder(10.0, radius, radius, 48).translate([18.0, 8.0, -5.0])
+
+    before, after = to_trimesh(plate - hole(5.0)), to_trimesh(plate - hole(7.0))
+    pose = random_pose(seed, 50.0)
+    result = register(cloud_of(after, 3000, seed).transformed(pose), cloud_of(before, 3000, 50 + seed))
+    assert rotation_angle_deg(result.transform @ pose, np.eye(4)) < 0.25
+    assert result.ambiguous and result.ambiguity is not None
+    assert result.ambiguity["rotation_deg"] == pytest.approx(180.0, abs=5.0)
+    assert result.alternatives[0]["score"] > result.alternatives[1]["score"]
+
+
 def test_asymmetric_part_is_not_ambiguous(bracket: trimesh.Trimesh) -> None:
     source, target = cloud_of(bracket, 2000, 3), cloud_of(bracket, 2000, 4)
     result = register(source.transformed(random_pose(8, 60.0)), target)
