@@ -87,3 +87,25 @@ def test_countersink_cone_and_dome_sphere() -> None:
     grown = offset_faces(dome, {sphere.face_id: 0.5})
     assert parts.is_valid(grown.shape) and max(grown.deviation_mm.values()) < 0.01
     assert describe_faces(grown.shape)[grown.matches[sphere.face_id]].params["radius_mm"] == pytest.approx(5.5)
+
+
+def test_all_bspline_export_is_recognised_and_offset(tmp_path) -> None:
+    # Some CAD tools write every face as a B-spline: recognise the canonical
+    # surfaces, and rebuild them so the offset is a true bigger cylinder.
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_NurbsConvert
+
+    from core.cad.step import read_step_geometry, write_step
+
+    nurbs = BRepBuilderAPI_NurbsConvert(parts.holder(), True).Shape()
+    model = read_step_geometry(write_step(tmp_path / "nurbs.step", nurbs))
+    infos = describe_faces(model.brep)
+    assert all(i.params.get("stored_as") == "bspline" for i in infos)
+    assert sorted(i.kind for i in infos) == ["cylinder"] + ["plane"] * 8
+    hole = next(i for i in infos if i.kind == "cylinder")
+    assert hole.params["radius_mm"] == pytest.approx(5.0, abs=1e-6) and hole.sign == -1.0
+    result = offset_faces(model.brep, {hole.face_id: -2.3})
+    assert parts.is_valid(result.shape)
+    assert max(result.deviation_mm.values()) < 0.01
+    moved = describe_faces(result.shape)[result.matches[hole.face_id]]
+    assert moved.kind == "cylinder" and "stored_as" not in moved.params
+    assert moved.params["radius_mm"] == pytest.approx(7.3, abs=1e-6)

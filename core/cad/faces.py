@@ -22,6 +22,9 @@ KINDS = {"GeomAbs_Plane": "plane", "GeomAbs_Cylinder": "cylinder", "GeomAbs_Cone
          "GeomAbs_BezierSurface": "bezier", "GeomAbs_SurfaceOfRevolution": "revolution",
          "GeomAbs_SurfaceOfExtrusion": "extrusion", "GeomAbs_OffsetSurface": "offset"}
 ANALYTIC = ("plane", "cylinder", "cone", "sphere")
+#: How far a B-spline face may stray from a plane, cylinder, cone or sphere
+#: and still be taken for one (mm): far below any scanner's noise.
+RECOGNITION_TOL_MM = 1e-4
 
 
 @dataclass(frozen=True)
@@ -92,7 +95,13 @@ def outward_normal(face: Any, u: float, v: float) -> np.ndarray:
 
 
 def describe_face(face: Any, face_id: int) -> FaceInfo:
-    """Type and parameters of one face (see :class:`FaceInfo`)."""
+    """Type and parameters of one face (see :class:`FaceInfo`).
+
+    CAD tools often export planes, cylinders, cones and spheres as B-spline
+    surfaces; those are recognised as what they are (OCP's canonical
+    recognition within :data:`RECOGNITION_TOL_MM`) and marked with
+    ``params["stored_as"]``.
+    """
     from OCP.BRepAdaptor import BRepAdaptor_Surface
     from OCP.BRepTools import BRepTools
 
@@ -104,27 +113,50 @@ def describe_face(face: Any, face_id: int) -> FaceInfo:
     p_mid = _xyz(surf.Value(u_mid, v_mid))
     area = face_area_mm2(face)
     params: dict[str, Any] = {}
+    native = {"plane": surf.Plane, "cylinder": surf.Cylinder, "cone": surf.Cone, "sphere": surf.Sphere}
+    if kind in native:
+        g = native[kind]()
+    else:
+        stored_as = kind
+        kind, g = recognise_surface(face)
+        if g is None:
+            return FaceInfo(face_id=face_id, kind=stored_as, area_mm2=area, params={})
+        params["stored_as"] = stored_as
     sign = 1.0
     if kind == "plane":
-        origin = _xyz(surf.Plane().Location())
-        params = {"point": origin.tolist(), "normal": n_out.tolist(), "offset_mm": float(origin @ n_out)}
+        origin = _xyz(g.Location())
+        params.update({"point": origin.tolist(), "normal": n_out.tolist(), "offset_mm": float(origin @ n_out)})
     elif kind in ("cylinder", "cone"):
-        g = surf.Cylinder() if kind == "cylinder" else surf.Cone()
         axis_point, axis_dir = _xyz(g.Axis().Location()), _xyz(g.Axis().Direction())
         radial = _radial(p_mid[None], axis_point, axis_dir)[0]
         sign = 1.0 if float(n_out @ radial) >= 0 else -1.0
-        params = {"axis_point": axis_point.tolist(), "axis_direction": axis_dir.tolist(), "concave": sign < 0}
+        params.update({"axis_point": axis_point.tolist(), "axis_direction": axis_dir.tolist(), "concave": sign < 0})
         if kind == "cylinder":
             params["radius_mm"] = float(g.Radius())
         else:
             params["ref_radius_mm"] = float(g.RefRadius())
             params["half_angle_deg"] = math.degrees(g.SemiAngle())
     elif kind == "sphere":
-        g = surf.Sphere()
         center = _xyz(g.Location())
         sign = 1.0 if float(n_out @ (p_mid - center)) >= 0 else -1.0
-        params = {"center": center.tolist(), "radius_mm": float(g.Radius()), "concave": sign < 0}
+        params.update({"center": center.tolist(), "radius_mm": float(g.Radius()), "concave": sign < 0})
     return FaceInfo(face_id=face_id, kind=kind, area_mm2=area, params=params, sign=sign)
+
+
+def recognise_surface(face: Any) -> tuple[str, Any]:
+    """The canonical surface a free-form face really is, or ``("other", None)``."""
+    from OCP.gp import gp_Cone, gp_Cylinder, gp_Pln, gp_Sphere
+    from OCP.ShapeAnalysis import ShapeAnalysis_CanonicalRecognition
+
+    for kind, make, test in (("plane", gp_Pln, "IsPlane"), ("cylinder", gp_Cylinder, "IsCylinder"),
+                             ("cone", gp_Cone, "IsCone"), ("sphere", gp_Sphere, "IsSphere")):
+        surface = make()
+        try:
+            if getattr(ShapeAnalysis_CanonicalRecognition(face), test)(RECOGNITION_TOL_MM, surface):
+                return kind, surface
+        except RuntimeError:  # OCP raises on surfaces it cannot analyse
+            continue
+    return "other", None
 
 
 def describe_faces(shape: Any) -> list[FaceInfo]:

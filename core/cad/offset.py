@@ -67,6 +67,11 @@ def offset_faces(shape: Any, offsets_mm: Mapping[int, float]) -> OffsetResult:
     if not moves:
         return OffsetResult(shape=shape, matches={i: i for i in range(len(faces))},
                             deviation_mm=dict.fromkeys(range(len(faces)), 0.0))
+    if any("stored_as" in info.params for info in before):
+        from core.cad.canonical import canonical_shape
+
+        shape, _ = canonical_shape(shape, size_mm=_size_mm(shape))
+        faces = face_list(shape)
     maker = BRepOffset_MakeOffset()
     # Skin mode, no self-intersection handling, intersection joins: faces
     # keep their surfaces and neighbours are re-trimmed where they now meet.
