@@ -170,6 +170,12 @@ def stored_history(bench: dict[str, Any]) -> tuple[int | None, dict[int, Any]]:
         return history.head_id(), {v.id: v for v in history.versions()}
 
 
+def shown_number(value: float) -> str:
+    """A number as the page prints it (app.js ``fmt``: three significant digits)."""
+    rounded = float(f"{value:.3g}")
+    return str(int(rounded)) if rounded.is_integer() else repr(rounded)
+
+
 def shoot(page: Any, artifacts_dir: Path, name: str) -> None:
     page.screenshot(path=str(artifacts_dir / f"web-{name}.png"))
 
@@ -228,7 +234,7 @@ def test_scan_carve_undo_download(bench: dict[str, Any], browser: Any, artifacts
     rows = page.locator("#regions tbody tr.removed")
     assert rows.count() == len(removed)
     biggest = max(removed, key=lambda r: r["volume"])
-    assert f"{biggest['volume']:.3g}" in page.inner_text("#regions")
+    assert shown_number(biggest["volume"]) in page.inner_text("#regions")
     assert "Version 2" in page.inner_text("#version-title")
     shoot(page, artifacts_dir, "change-1280x800")
 
@@ -258,10 +264,17 @@ def test_scan_carve_undo_download(bench: dict[str, Any], browser: Any, artifacts
     page.click('.tab[data-tab="view3d"]')
     page.wait_for_function("() => document.body.dataset.viewer !== undefined", timeout=30_000)
     if page.evaluate("() => document.body.dataset.viewer") == "3d":
-        page.wait_for_function("() => Number(document.getElementById('viewer').dataset.frames || 0) > 0",
-                               timeout=60_000)
+        page.wait_for_function("() => document.getElementById('viewer').dataset.version === '2'", timeout=60_000)
         box = page.locator("#viewer canvas").bounding_box()
         assert box and box["width"] > 400 and box["height"] > 300
+        # Click the biggest removed region where it is drawn: its numbers appear beside the view.
+        point = page.evaluate(f"() => window.stationViewer.regionScreenPoint({biggest['id']})")
+        assert point is not None, "the removed region is not in view"
+        page.mouse.click(point["x"], point["y"])
+        page.wait_for_function(f"() => document.getElementById('pick').dataset.region === '{biggest['id']}'",
+                               timeout=10_000)
+        picked = page.inner_text("#pick-facts")
+        assert f"#{biggest['id']} removed" in picked and shown_number(biggest["volume"]) in picked
     else:
         assert page.is_visible("#fallback-img")
     shoot(page, artifacts_dir, "3d-1280x800")

@@ -35,6 +35,8 @@ VIEW_MAX_POINTS = 60_000
 #: Binary point format of :func:`cloud_payload` (little endian).
 CLOUD_MAGIC = b"SSC1"
 _HEADER = struct.Struct("<4sIff")
+#: :func:`shade` lights from the viewer's shoulder; with this "camera" that is above the table.
+WORLD_LIGHT_ROTATION = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 
 @dataclass(frozen=True)
@@ -175,14 +177,21 @@ def splat(points: np.ndarray, colours: np.ndarray, rotation: np.ndarray, size_px
     return image
 
 
-def shade(colours: np.ndarray, normals: np.ndarray | None, rotation: np.ndarray) -> np.ndarray:
-    """Lambert-shade colours ``(n, 3) uint8`` by normals ``(n, 3)`` for a light over the viewer's shoulder."""
+def shade(colours: np.ndarray, normals: np.ndarray | None, rotation: np.ndarray,
+          keep_bright: np.ndarray | None = None) -> np.ndarray:
+    """Lambert-shade colours ``(n, 3) uint8`` by normals ``(n, 3)`` for a light over the viewer's shoulder.
+
+    Points in ``keep_bright`` (``(n,)`` bool, the changed ones) are shaded only lightly, so their
+    blue or red stays vivid wherever they face.
+    """
     if normals is None:
         return colours
     light = np.array([0.35, 0.55, 0.76]) @ rotation  # in world coordinates
     light /= np.linalg.norm(light)
     lambert = np.abs(normals @ light)  # scan normals may face either way
     factor = 0.35 + 0.65 * lambert
+    if keep_bright is not None:
+        factor = np.where(keep_bright, 0.8 + 0.2 * lambert, factor)
     return np.clip(colours * factor[:, None], 0, 255).astype(np.uint8)
 
 
@@ -194,7 +203,7 @@ def deviation_png(labels: Labels, regions: list[dict], size_px: int = 640, units
     colours = deviation_colours(labels, scale)
     focus = _largest_region_centroid(regions)
     rotation = view_rotation(labels.points, focus)
-    colours = shade(colours, labels.normals, rotation)
+    colours = shade(colours, labels.normals, rotation, keep_bright=labels.region >= 0)
     radius = 1 if size_px < 400 else 2
     image = Image.fromarray(splat(labels.points, colours, rotation, size_px, radius))
     if size_px >= 300:
@@ -272,7 +281,12 @@ def cloud_payload(labels: Labels, max_points: int = VIEW_MAX_POINTS) -> bytes:
     if n > max_points:
         keep = np.sort(np.random.default_rng(0).choice(n, size=max_points, replace=False))
     scale = deviation_scale(labels)
-    colours = deviation_colours(labels, scale)[keep]
+    colours = deviation_colours(labels, scale)
+    if labels.normals is not None:
+        # Points carry no lighting in the browser: shade them here under a light from above
+        # (z is the turntable axis), so the surface reads as a shape from any side.
+        colours = shade(colours, labels.normals, WORLD_LIGHT_ROTATION, keep_bright=labels.region >= 0)
+    colours = colours[keep]
     points = labels.points[keep].astype("<f4")
     region = labels.region[keep].astype("<i4")
     colour_bytes = colours.tobytes()

@@ -170,7 +170,10 @@ function treeRows() {
 }
 
 function regionSummary(v) {
-  if (!v.regions.length) return v.parent === null ? "first version" : "no change";
+  if (!v.regions.length) {
+    if (v.parent !== null) return "no change";
+    return v.has.labels ? "first version: no change from the starting model" : "first version";
+  }
   const removed = v.regions.filter((r) => r.kind === "removed").length;
   const added = v.regions.length - removed;
   const parts = [];
@@ -301,6 +304,7 @@ async function open3d() {
       try {
         const { Viewer } = await import("/viewer.js");
         page.viewer = new Viewer($("viewer"), showPick);
+        window.stationViewer = page.viewer; // for the end-to-end test's clicks
         document.body.dataset.viewer = "3d";
       } catch (err) {
         page.viewer = err instanceof Error ? err : new Error(String(err));

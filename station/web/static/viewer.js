@@ -72,22 +72,37 @@ export class Viewer {
     });
   }
 
-  async show(detail) {
-    if (detail.id === this.versionId) return;
-    this.versionId = detail.id;
+  // Show a version: fetch its model and points, then swap them in. A newer call wins over an
+  // older one still loading (the user clicked on through the history).
+  show(detail) {
+    if (detail.id !== this.versionId) {
+      this.versionId = detail.id;
+      this.loading = this._load(detail);
+    }
+    return this.loading;
+  }
+
+  async _load(detail) {
+    const [mesh, points] = await Promise.all([
+      detail.has.model ? this._loadModel(detail.id) : null,
+      detail.has.labels ? this._loadCloud(detail.id) : null,
+    ]);
+    const fresh = [mesh, points].filter((obj) => obj !== null);
+    if (this.versionId !== detail.id) {
+      for (const obj of fresh) { obj.geometry.dispose(); obj.material.dispose(); }
+      return;
+    }
     for (const obj of this.objects) {
       this.scene.remove(obj);
       obj.geometry.dispose();
       obj.material.dispose();
     }
-    this.objects = [];
-    this.points = null;
-    this.model = null;
-    const loads = [];
-    if (detail.has.model) loads.push(this._loadModel(detail.id));
-    if (detail.has.labels) loads.push(this._loadCloud(detail.id));
-    await Promise.all(loads);
-    this._frame();
+    this.objects = fresh;
+    this.model = mesh;
+    this.points = points;
+    for (const obj of fresh) this.scene.add(obj);
+    this._frame(detail.regions);
+    this.container.dataset.version = String(detail.id);
   }
 
   async _loadModel(id) {
@@ -95,17 +110,16 @@ export class Viewer {
     if (!response.ok) throw new Error(`model: ${response.status}`);
     const geometry = new STLLoader().parse(await response.arrayBuffer());
     geometry.computeVertexNormals();
-    // Opaque and darker than the unchanged points, so the coloured points on it keep their colour;
-    // pushed back in depth, so the points lying on its surface are drawn in front of it.
+    // A faint ghost under the points: it writes no depth and is drawn before them, so every
+    // scan point shows its own colour, and the model still says where the surface was.
     const material = new THREE.MeshStandardMaterial({
-      color: 0x5a6270, roughness: 0.8, metalness: 0.0,
-      polygonOffset: true, polygonOffsetFactor: 4, polygonOffsetUnits: 4,
+      color: 0x8090a8, roughness: 0.8, metalness: 0.0, transparent: true, opacity: 0.3, depthWrite: false,
+      side: THREE.DoubleSide,
     });
     const mesh = new THREE.Mesh(geometry, material);
+    mesh.renderOrder = 0;
     mesh.visible = this.modelVisible;
-    this.model = mesh;
-    this.scene.add(mesh);
-    this.objects.push(mesh);
+    return mesh;
   }
 
   async _loadCloud(id) {
@@ -116,17 +130,20 @@ export class Viewer {
     geometry.setAttribute("position", new THREE.BufferAttribute(cloud.positions, 3));
     geometry.setAttribute("color", new THREE.BufferAttribute(cloud.colours, 3, true));
     geometry.computeBoundingSphere();
-    const spacing = geometry.boundingSphere.radius * 2 / Math.sqrt(Math.max(cloud.n, 1)) * 0.9;
-    const material = new THREE.PointsMaterial({ size: spacing, vertexColors: true, sizeAttenuation: true });
+    // Sprites a little larger than the mean spacing, so a surface occludes what is behind it.
+    const spacing = geometry.boundingSphere.radius * 2 / Math.sqrt(Math.max(cloud.n, 1)) * 1.3;
+    // "transparent" only to be sorted with the model and drawn after it; the points are opaque.
+    const material = new THREE.PointsMaterial({ size: spacing, vertexColors: true, sizeAttenuation: true,
+      transparent: true, opacity: 1.0 });
     const points = new THREE.Points(geometry, material);
+    points.renderOrder = 1;
     points.userData.regions = cloud.regions;
     points.userData.spacing = spacing;
-    this.scene.add(points);
-    this.objects.push(points);
-    this.points = points;
+    return points;
   }
 
-  _frame() {
+  // Frame everything, looking from the side where the biggest change is, 30° from above.
+  _frame(regions = []) {
     const box = new THREE.Box3();
     for (const obj of this.objects) box.expandByObject(obj);
     if (box.isEmpty()) return;
@@ -135,7 +152,14 @@ export class Viewer {
     const distance = radius / Math.sin(THREE.MathUtils.degToRad(this.camera.fov / 2)) * 0.85;
     this.camera.near = distance / 1000;
     this.camera.far = distance * 100;
-    this.camera.position.copy(centre).add(new THREE.Vector3(0.6, -0.8, 0.55).normalize().multiplyScalar(distance));
+    const direction = new THREE.Vector3(0.6, -0.8, 0);
+    const biggest = [...regions].filter((r) => r.centroid).sort((a, b) => Math.abs(b.volume) - Math.abs(a.volume))[0];
+    if (biggest) {
+      const towards = new THREE.Vector3(...biggest.centroid).sub(centre).setZ(0);
+      if (towards.lengthSq() > 0) direction.copy(towards);
+    }
+    direction.normalize().multiplyScalar(Math.cos(Math.PI / 6)).setZ(Math.sin(Math.PI / 6));
+    this.camera.position.copy(centre).add(direction.multiplyScalar(distance));
     this.camera.updateProjectionMatrix();
     this.controls.target.copy(centre);
     this.controls.update();
@@ -157,6 +181,27 @@ export class Viewer {
     const regions = this.points.userData.regions;
     const inRegion = hits.slice(0, 40).find((h) => regions[h.index] >= 0);
     this.onPick(regions[(inRegion || hits[0]).index]);
+  }
+
+  // Where on screen (client pixels) a point of region ``id`` is drawn, or null: lets a test
+  // click a region like a person would.
+  regionScreenPoint(id) {
+    if (!this.points) return null;
+    const regions = this.points.userData.regions;
+    const positions = this.points.geometry.getAttribute("position");
+    const rect = this.renderer.domElement.getBoundingClientRect();
+    const ray = new THREE.Vector3();
+    let best = null;
+    for (let i = 0; i < regions.length; i += 1) {
+      if (regions[i] !== id) continue;
+      ray.fromBufferAttribute(positions, i);
+      const depth = ray.distanceTo(this.camera.position);
+      if (best !== null && depth >= best.depth) continue;
+      const ndc = ray.clone().project(this.camera);
+      if (Math.abs(ndc.x) > 1 || Math.abs(ndc.y) > 1) continue;
+      best = { depth, x: rect.left + ((ndc.x + 1) / 2) * rect.width, y: rect.top + ((1 - ndc.y) / 2) * rect.height };
+    }
+    return best && { x: best.x, y: best.y };
   }
 
   _resize() {
