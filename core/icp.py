@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -71,6 +72,44 @@ def downsample(points: np.ndarray, normals: np.ndarray | None, voxel: float,
     elif estimate:
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=normal_k))
     return pcd
+
+
+@dataclass(frozen=True)
+class Level:
+    """One resolution of a cloud: voxel-downsampled points, normals, a kd-tree.
+
+    Attributes
+    ----------
+    points, normals : (m, 3) float64
+        Voxel centroids and their normals (empty normals when not estimated).
+    tree : cKDTree
+        Over ``points``.
+    pcd : open3d.geometry.PointCloud
+        The same points, for Open3D's feature matching.
+    sample : (k, 3) float64
+        At most ``limit`` of ``points``, a seeded random subset.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    tree: cKDTree
+    pcd: Any  # the same points as an open3d PointCloud, for FPFH
+    #: At most ``limit`` of ``points``: what a source sends through ICP.
+    sample: np.ndarray
+
+    @classmethod
+    def of(cls, points: np.ndarray, normals: np.ndarray | None, voxel: float, *,
+           limit: int, seed: int, need_normals: bool = True) -> Level:
+        pcd = downsample(points, normals, voxel, estimate=need_normals)
+        pts = np.asarray(pcd.points, dtype=np.float64)
+        sample = pts
+        if len(pts) > limit:
+            # A random subset of the moving cloud constrains a rigid pose as well
+            # as all of it (the target keeps every point for correspondences).
+            rng = np.random.default_rng(seed)
+            sample = pts[np.sort(rng.choice(len(pts), limit, replace=False))]
+        return cls(points=pts, normals=np.asarray(pcd.normals, dtype=np.float64).reshape(-1, 3),
+                   tree=cKDTree(pts), pcd=pcd, sample=sample)
 
 
 def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_normals: np.ndarray,

@@ -4,9 +4,9 @@ The pipeline, with every distance derived from the data (the bunny is in
 metres, the knight in millimetres):
 
 1. Scales: ``size`` is the larger bounding diagonal, ``spacing`` the
-   larger median nearest-neighbour gap. Three voxel grids: coarse
-   (``size / COARSE_DIVISIONS``), middle and fine (never finer than the
-   spacing).
+   larger median nearest-neighbour gap, ``noise`` the larger plane-fit
+   residual. Three voxel grids: coarse (``size / COARSE_DIVISIONS``),
+   middle and fine (never finer than the spacing or a few noise widths).
 2. Candidates on the coarse grid: the 24 PCA frame rotations (the
    paper's sign flips plus axis permutations) and a seeded FPFH + RANSAC
    pose (:mod:`core.candidates`).
@@ -18,8 +18,10 @@ metres, the knight in millimetres):
 5. The best fine score wins; a different pose (rotation more than
    ``DISTINCT_DEG`` away) scoring within ``AMBIGUOUS_RATIO`` of it marks
    the result ambiguous (a symmetric part: ask the user).
-6. Too little overlap at the final inlier distance raises
-   :class:`core.errors.RegistrationError` (a different object, say).
+6. Too little overlap at the final inlier distance, or inlier residuals
+   spread across the whole window (surfaces that cross rather than
+   coincide), raise :class:`core.errors.RegistrationError`: a different
+   object, say.
 """
 
 from __future__ import annotations
@@ -30,11 +32,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from core.candidates import Candidate, fpfh_candidate, pca_candidates
 from core.errors import InputError, RegistrationError
-from core.icp import IcpStage, PoseScore, downsample, robust_icp, rotation_angle_deg, score_pose
+from core.icp import IcpStage, Level, PoseScore, robust_icp, rotation_angle_deg, score_pose
 from core.io import quiet_open3d
 from core.normals import estimate_normals
 from core.sampling import (
@@ -205,11 +206,11 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     logger.debug("registration scales: %s", scales)
     clock.lap("scales")
 
-    def level(name: str, voxel: float, *, source_normals: bool = False) -> tuple[_Level, _Level]:
+    def level(name: str, voxel: float, *, source_normals: bool = False) -> tuple[Level, Level]:
         limit = ICP_POINTS[name]
-        return (_Level.of(src_points, src_normals, voxel, limit=limit, seed=seed,
+        return (Level.of(src_points, src_normals, voxel, limit=limit, seed=seed,
                           need_normals=source_normals),
-                _Level.of(tgt_points, tgt_normals, voxel, limit=limit, seed=seed))
+                Level.of(tgt_points, tgt_normals, voxel, limit=limit, seed=seed))
 
     if init is None:
         # FPFH needs normals on the source too; ICP only on the target.
@@ -284,33 +285,7 @@ def register_geometry(source: Geometry, target: Geometry, *, seed: int = 0) -> R
 
 # -- steps ----------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class _Level:
-    """One resolution of a cloud: voxel-downsampled points, normals and a kd-tree."""
-
-    points: np.ndarray
-    normals: np.ndarray
-    tree: cKDTree
-    pcd: Any  # the same points as an open3d PointCloud, for FPFH
-    #: At most ``ICP_POINTS`` of ``points``: what the source sends through ICP.
-    sample: np.ndarray
-
-    @classmethod
-    def of(cls, points: np.ndarray, normals: np.ndarray | None, voxel: float, *,
-           limit: int, seed: int, need_normals: bool = True) -> _Level:
-        pcd = downsample(points, normals, voxel, estimate=need_normals)
-        pts = np.asarray(pcd.points, dtype=np.float64)
-        sample = pts
-        if len(pts) > limit:
-            # A random subset of the moving cloud constrains a rigid pose as well
-            # as all of it (the target keeps every point for correspondences).
-            rng = np.random.default_rng(seed)
-            sample = pts[np.sort(rng.choice(len(pts), limit, replace=False))]
-        return cls(points=pts, normals=np.asarray(pcd.normals, dtype=np.float64).reshape(-1, 3),
-                   tree=cKDTree(pts), pcd=pcd, sample=sample)
-
-
-def _refine(candidates: list[Candidate], src: _Level, tgt: _Level, stages: list[IcpStage],
+def _refine(candidates: list[Candidate], src: Level, tgt: Level, stages: list[IcpStage],
             tau: float) -> list[tuple[Candidate, PoseScore]]:
     """ICP every candidate through ``stages`` at one level; scored, best first."""
     poses = robust_icp(src.sample, tgt.points, tgt.normals,
@@ -321,7 +296,7 @@ def _refine(candidates: list[Candidate], src: _Level, tgt: _Level, stages: list[
     return scored
 
 
-def _coarse_search(src: _Level, tgt: _Level, scales: _Scales, seed: int,
+def _coarse_search(src: Level, tgt: Level, scales: _Scales, seed: int,
                    clock: _Clock) -> list[Candidate]:
     """Every candidate, briefly refined and scored on the coarse grid; best distinct few."""
     clock.lap("coarse grid")
