@@ -304,3 +304,39 @@ def test_station_web_process_polls_the_daemon(tmp_path: Path) -> None:
 
     with History.from_config(config) as reopened:
         assert reopened.head_id() == 1
+
+
+def test_served_inside_the_daemon_degraded_start(tmp_path: Path) -> None:
+    """start_web_server with the real Daemon's bus and handler: scanner missing, trigger health, refusal."""
+    from drivers.errors import DeviceNotFoundError
+    from station.config import config_from_dict
+    from station.daemon import Daemon
+
+    (tmp_path / "drop").mkdir()
+    config = config_from_dict({
+        "station": {"data_dir": str(tmp_path / "data"), "scanner_retry_s": 60.0},
+        "control": {"socket": str(tmp_path / "control.sock")},
+        "trigger": {"drop": {"type": "drop-folder", "path": str(tmp_path / "drop")}},
+        "web": {"port": 0}}, tmp_path / "station.toml")
+
+    def no_scanner() -> Any:
+        raise DeviceNotFoundError("bench scanner: no device on the bus")
+
+    daemon = Daemon(config, scanner_factory=no_scanner)
+    daemon.start()
+    handle = None
+    try:
+        handle = start_web_server(config, daemon.history, daemon.bus, daemon.handle, triggers=daemon.triggers)
+        state = http(handle.port, "GET", "/api/state").json()
+        assert state["state"] == "scanner-missing"
+        assert "no device on the bus" in state["scanner"]["problem"]
+        assert state["triggers"] == [{"name": "drop", "type": "dropfolder", "ok": True,
+                                      "status": f"waiting for files in {tmp_path / 'drop'}", "problem": None}]
+        csrf = http(handle.port, "GET", "/api/session").json()["csrf"]
+        reply = http(handle.port, "POST", "/api/scan", body={}, headers={CSRF_HEADER: csrf})
+        assert reply.status == 409 and "scanner missing" in reply.json()["error"]
+        assert http(handle.port, "GET", "/api/versions").json() == {"head": None, "versions": []}
+    finally:
+        if handle is not None:
+            handle.stop()
+        daemon.shutdown()

@@ -83,11 +83,12 @@ export class Viewer {
   }
 
   async _load(detail) {
-    const [mesh, points] = await Promise.all([
+    const [mesh, clouds] = await Promise.all([
       detail.has.model ? this._loadModel(detail.id) : null,
       detail.has.labels ? this._loadCloud(detail.id) : null,
     ]);
-    const fresh = [mesh, points].filter((obj) => obj !== null);
+    const [points, changed] = clouds || [null, null];
+    const fresh = [mesh, points, changed].filter((obj) => obj !== null);
     if (this.versionId !== detail.id) {
       for (const obj of fresh) { obj.geometry.dispose(); obj.material.dispose(); }
       return;
@@ -139,7 +140,25 @@ export class Viewer {
     points.renderOrder = 1;
     points.userData.regions = cloud.regions;
     points.userData.spacing = spacing;
-    return points;
+    // The changed points again, larger and drawn last: a carve is a pit whose rim would hide it.
+    const index = [];
+    for (let i = 0; i < cloud.n; i += 1) if (cloud.regions[i] >= 0) index.push(i);
+    let changed = null;
+    if (index.length) {
+      const sub = new THREE.BufferGeometry();
+      const pos = new Float32Array(index.length * 3);
+      const col = new Uint8Array(index.length * 3);
+      index.forEach((src, k) => {
+        pos.set(cloud.positions.subarray(src * 3, src * 3 + 3), k * 3);
+        col.set(cloud.colours.subarray(src * 3, src * 3 + 3), k * 3);
+      });
+      sub.setAttribute("position", new THREE.BufferAttribute(pos, 3));
+      sub.setAttribute("color", new THREE.BufferAttribute(col, 3, true));
+      changed = new THREE.Points(sub, new THREE.PointsMaterial({ size: spacing * 1.8, vertexColors: true,
+        sizeAttenuation: true, transparent: true, opacity: 1.0 }));
+      changed.renderOrder = 2;
+    }
+    return [points, changed];
   }
 
   // Frame everything, looking from the side where the biggest change is, 30° from above.
