@@ -144,7 +144,9 @@ def test_stop_answering_means_gone_after_three_failures() -> None:
             for _ in range(5):
                 b.move_to(b.angle_deg + 10)
         assert time.monotonic() - started < 3.0
+        started = time.monotonic()
         b.close()                                    # must not hang or raise on a dead board
+        assert time.monotonic() - started < 0.5
 
 
 def test_dropped_connection_mid_use() -> None:
@@ -169,6 +171,29 @@ def test_checksum_error_is_resent() -> None:
         assert b.move_to(45.0) == 45.0
         assert b.resends == 1 and sim.firmware.resends_requested == 1
         assert b.status().angle_deg == 45.0
+
+
+def test_a_long_move_waits_for_its_completion() -> None:
+    # The per-command timeout (0.1 s) is far shorter than the move (180 deg at 360 deg/s = 0.5 s).
+    with PtyBoard() as sim, DigitizerBoard(sim.path, timeout_s=0.1, boot_timeout_s=1.0, speed_deg_s=360.0) as b:
+        started = time.monotonic()
+        assert b.move_to(180.0) == 180.0
+        assert time.monotonic() - started >= 0.5
+        assert sim.firmware.snapshot().angle_deg == 180.0
+
+
+def test_simulator_does_not_use_the_driver_codec() -> None:
+    import ast
+    from pathlib import Path
+
+    import simulators.digitizer as package
+
+    for path in Path(package.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+                assert not any(n.startswith(("drivers.digitizer.protocol", "drivers.digitizer.board"))
+                               for n in names), f"{path.name} imports {node.module}"
 
 
 def test_without_line_numbers() -> None:

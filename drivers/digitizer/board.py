@@ -81,6 +81,7 @@ class DigitizerBoard:
         self.resends = 0
         self._line = 0
         self._failures = 0
+        self._gone: str | None = None   # why the board is taken to be gone; commands then fail at once
 
     # -- life cycle --------------------------------------------------------------------
 
@@ -88,6 +89,7 @@ class DigitizerBoard:
         """Open the port, wait for the banner, check the firmware, read settings."""
         if self._serial is not None:
             return
+        self._gone, self._failures = None, 0
         if self._given is not None:
             self._serial = self._given
         else:
@@ -173,9 +175,14 @@ class DigitizerBoard:
             The port went away, or three commands in a row failed.
         """
         timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        if self._gone is not None:
+            raise DeviceDisconnectedError(f"{self.port}: board is gone ({self._gone})")
         while True:
             try:
                 lines = self._exchange(text, timeout_s)
+            except DeviceDisconnectedError as exc:
+                self._gone = str(exc)
+                raise
             except (DeviceTimeoutError, ProtocolError) as exc:
                 if isinstance(exc, _BoardError):
                     self._failures = 0
@@ -183,6 +190,7 @@ class DigitizerBoard:
                 self._failures += 1
                 logger.warning("%s: %s failed (%s), %d in a row", self.port, text, exc, self._failures)
                 if self._failures >= MAX_CONSECUTIVE_FAILURES:
+                    self._gone = f"{self._failures} consecutive failures"
                     raise DeviceDisconnectedError(
                         f"{self.port}: {self._failures} consecutive failures, last: {exc}") from exc
                 continue
