@@ -6,8 +6,9 @@ calls these with distances derived from the data's own scale.
 
 from __future__ import annotations
 
+import contextlib
 import logging
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,6 +35,23 @@ class IcpStage:
     max_distance: float
     kernel_scale: float
     iterations: int
+
+
+@contextlib.contextmanager
+def open3d_errors_only() -> Iterator[None]:
+    """Silence Open3D's warnings (printed from C++ on stdout) while the body runs.
+
+    Only the verbosity level changes: unlike redirecting ``sys.stdout`` this
+    is safe while other threads print.
+    """
+    import open3d as o3d
+
+    previous = o3d.utility.get_verbosity_level()
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    try:
+        yield
+    finally:
+        o3d.utility.set_verbosity_level(previous)
 
 
 def to_o3d(points: np.ndarray, normals: np.ndarray | None = None):

@@ -35,8 +35,15 @@ import numpy as np
 
 from core.candidates import Candidate, fpfh_candidate, pca_candidates
 from core.errors import InputError, RegistrationError
-from core.icp import IcpStage, Level, PoseScore, robust_icp, rotation_angle_deg, score_pose
-from core.io import quiet_open3d
+from core.icp import (
+    IcpStage,
+    Level,
+    PoseScore,
+    open3d_errors_only,
+    robust_icp,
+    rotation_angle_deg,
+    score_pose,
+)
 from core.normals import estimate_normals
 from core.sampling import (
     bounding_diagonal,
@@ -189,7 +196,7 @@ def register(source: PointCloud, target: PointCloud, *, seed: int = 0,
     """
     started = time.perf_counter()
     # Open3D prints warnings (RANSAC's "too few correspondences") on stdout.
-    with quiet_open3d():
+    with open3d_errors_only():
         return _register(source, target, seed, exclude_source, init, started)
 
 
