@@ -89,6 +89,15 @@ def knight(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+@pytest.fixture(scope="module")
+def block(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small stepped block with a knob: a cheap part for tests about the loop, not the geometry."""
+    path = tmp_path_factory.mktemp("model") / "block.stl"
+    part = Workpiece.from_mesh(trimesh.creation.box([40, 25, 15]))
+    part.add_box([12, 8, 10], [10, 8, 8]).add_sphere([-12, -6, 7], 5).save(path)
+    return path
+
+
 class Running:
     """A daemon serving in a thread, stopped and shut down on exit."""
 
@@ -174,8 +183,8 @@ def test_carve_then_scan_finds_the_removed_volume(tmp_path: Path, knight: Path) 
         assert history.recover(remove_orphans=False).ok
 
 
-def test_trigger_during_a_scan_is_queued_once_then_refused(tmp_path: Path, knight: Path) -> None:
-    running = Running(make_daemon(tmp_path, BenchScanner(knight, seed=2, view_s=0.4), knight))
+def test_trigger_during_a_scan_is_queued_once_then_refused(tmp_path: Path, block: Path) -> None:
+    running = Running(make_daemon(tmp_path, BenchScanner(block, seed=2, view_s=0.4), block))
     try:
         first = running.daemon.accept(TriggerEvent("pedal"))
         running.wait_event("scan:progress")
@@ -193,8 +202,8 @@ def test_trigger_during_a_scan_is_queued_once_then_refused(tmp_path: Path, knigh
         assert [(v.id, v.parent) for v in history.versions()] == [(1, None), (2, 1)]
 
 
-def test_refuse_policy_refuses_while_busy(tmp_path: Path, knight: Path) -> None:
-    running = Running(make_daemon(tmp_path, BenchScanner(knight, seed=3, view_s=0.4), knight,
+def test_refuse_policy_refuses_while_busy(tmp_path: Path, block: Path) -> None:
+    running = Running(make_daemon(tmp_path, BenchScanner(block, seed=3, view_s=0.4), block,
                                   busy_policy="refuse"))
     try:
         first = running.daemon.accept(TriggerEvent("pedal"))
@@ -207,9 +216,9 @@ def test_refuse_policy_refuses_while_busy(tmp_path: Path, knight: Path) -> None:
         running.close()
 
 
-def test_degraded_start_then_hot_plug(tmp_path: Path, knight: Path) -> None:
-    scanner = BenchScanner(knight, missing_opens=3)
-    daemon = make_daemon(tmp_path, scanner, knight)
+def test_degraded_start_then_hot_plug(tmp_path: Path, block: Path) -> None:
+    scanner = BenchScanner(block, missing_opens=3)
+    daemon = make_daemon(tmp_path, scanner, block)
     running = Running(daemon)
     try:
         state = daemon.bus.snapshot()
@@ -227,11 +236,11 @@ def test_degraded_start_then_hot_plug(tmp_path: Path, knight: Path) -> None:
     assert not scanner.is_open
 
 
-def test_dropped_scan_file_becomes_a_version(tmp_path: Path, knight: Path) -> None:
-    daemon = make_daemon(tmp_path, BenchScanner(knight, missing_opens=10**6), knight, scanner_retry_s=30.0)
+def test_dropped_scan_file_becomes_a_version(tmp_path: Path, block: Path) -> None:
+    daemon = make_daemon(tmp_path, BenchScanner(block, missing_opens=10**6), block, scanner_retry_s=30.0)
     running = Running(daemon)
     try:
-        scan = BenchScanner(knight, seed=4).capture()
+        scan = BenchScanner(block, seed=4).capture()
         exported = tmp_path / "export.ply"
         write_ply(exported, scan.cloud.points, scan.cloud.normals)
         exported.rename(tmp_path / "drop" / "scan1.ply")
@@ -245,13 +254,13 @@ def test_dropped_scan_file_becomes_a_version(tmp_path: Path, knight: Path) -> No
     assert (tmp_path / "drop" / "ingested" / "scan1.ply").exists()
 
 
-def test_bench_display_served_from_the_daemon(tmp_path: Path, knight: Path) -> None:
+def test_bench_display_served_from_the_daemon(tmp_path: Path, block: Path) -> None:
     import urllib.request
 
     raw = {"station": {"data_dir": str(tmp_path / "data"), "serve_web": True},
            "control": {"socket": str(tmp_path / "control.sock")}, "web": {"port": 0}}
     daemon = Daemon(config_from_dict(raw, tmp_path / "station.toml"),
-                    scanner_factory=lambda: BenchScanner(knight))
+                    scanner_factory=lambda: BenchScanner(block))
     running = Running(daemon)
     try:
         with urllib.request.urlopen(daemon.web.url + "api/state", timeout=10) as reply:
