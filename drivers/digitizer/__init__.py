@@ -3,6 +3,7 @@
 - :mod:`drivers.digitizer.protocol`: the firmware's line codec (see ``PROTOCOL.md``).
 - :mod:`drivers.digitizer.board`: the turntable/laser board over pyserial.
 - :mod:`drivers.digitizer.camera`: UVC and simulated cameras.
-- :mod:`drivers.digitizer.calibration`: calibration files and the calibration routine.
+- :mod:`drivers.digitizer.calibration`: calibration files (JSON, loaded by the station).
+- :mod:`drivers.digitizer.calibrate`: the chessboard calibration routine.
 - :mod:`drivers.digitizer.scanner`: :class:`DigitizerScanner`, the station's scanner.
 """

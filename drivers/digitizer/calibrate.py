@@ -15,8 +15,9 @@ a range of angles; at each one (as Horus / BQ Ciclop do):
    each corner's known height above the table carries them down to the
    table's surface.
 
-Camera intrinsics come from ``cv2.calibrateCamera`` over the same views
-unless given (a camera calibrated beforehand, e.g. with a hand-held board).
+Camera intrinsics should be given (a camera calibrated beforehand, e.g.
+with a hand-held board): fitted from these views alone
+(``cv2.calibrateCamera``), they are only good to a few percent.
 """
 
 from __future__ import annotations
@@ -159,9 +160,8 @@ def _bundle(views: list[tuple[float, np.ndarray]], plate: ChessboardPlate, camer
     from scipy.spatial.transform import Rotation
 
     obj = plate.object_points().astype(np.float64)
-    angles = [a for a, _ in views]
     observed = np.concatenate([c for _, c in views])
-    turns = [rotation_about(np.array([0.0, 0.0, 1.0]), a) for a in angles]
+    turns = [rotation_about(np.array([0.0, 0.0, 1.0]), a) for a, _ in views]
 
     def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         return (Rotation.from_rotvec(x[0:3]).as_matrix(), x[3:6], Rotation.from_rotvec(x[6:9]).as_matrix(), x[9:12])
@@ -179,7 +179,6 @@ def _bundle(views: list[tuple[float, np.ndarray]], plate: ChessboardPlate, camer
     frame = np.eye(4)
     frame[:3, :3], frame[:3, 3] = ra, ta
     rms_px = float(np.sqrt(np.mean(fit.fun.reshape(-1, 2) ** 2) * 2))
-    del angles
     return frame, rb, tb, rms_px
 
 
@@ -241,20 +240,10 @@ def _on_plate(local: np.ndarray, plate: ChessboardPlate, margin_mm: float) -> np
     return inside & ~dark & ~near_edge
 
 
-def calibrate(board: DigitizerBoard, camera: Camera, plate: ChessboardPlate, *,
-              intrinsics: CameraIntrinsics | None = None, lasers: Sequence[int] = (1, 2),
-              angles_deg: Sequence[float] = DEFAULT_ANGLES_DEG, stripe_threshold: float = 25.0,
-              frame_timeout_s: float = 5.0) -> CalibrationReport:
-    """Turn the plate through ``angles_deg`` and fit camera, laser planes and axis.
-
-    Raises
-    ------
-    CaptureError
-        The chessboard was not found in enough views, or a laser left too few points.
-    """
-    import cv2
-
-    frames: list[tuple[float, np.ndarray, dict[int, np.ndarray]]] = []
+def _capture(board: DigitizerBoard, camera: Camera, lasers: Sequence[int], angles_deg: Sequence[float],
+             frame_timeout_s: float) -> list[tuple[float, np.ndarray, dict[int, np.ndarray]]]:
+    """``(angle reached, ambient frame, {laser: laser-on minus ambient})`` per angle; all off after."""
+    frames = []
     try:
         for laser in lasers:
             board.set_laser(laser, False)
@@ -270,22 +259,49 @@ def calibrate(board: DigitizerBoard, camera: Camera, plate: ChessboardPlate, *,
         board.move_to(0.0)
     finally:
         board.safe_off()
+    return frames
 
+
+def _fit_intrinsics(corners: list[np.ndarray], plate: ChessboardPlate, width: int, height: int) -> CameraIntrinsics:
+    """Pinhole intrinsics from the turntable views (square pixels, no distortion).
+
+    Weak: views that differ only by a turn about one axis constrain the
+    principal point and focal length poorly (a few percent); prefer
+    intrinsics from a separate calibration with a hand-held board.
+    """
+    import cv2
+
+    obj = [plate.object_points() for _ in corners]
+    img = [c.astype(np.float32) for c in corners]
+    flags = (cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3
+             | cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_USE_INTRINSIC_GUESS)
+    k0 = np.array([[width, 0, (width - 1) / 2], [0, width, (height - 1) / 2], [0, 0, 1]], dtype=np.float64)
+    _, k, _, _, _ = cv2.calibrateCamera(obj, img, (width, height), k0, np.zeros(5), flags=flags)
+    logger.warning("camera intrinsics fitted from turntable views only (fx %.1f px): prefer a separate "
+                   "camera calibration", k[0, 0])
+    return CameraIntrinsics(fx=float(k[0, 0]), fy=float(k[1, 1]), cx=float(k[0, 2]), cy=float(k[1, 2]),
+                            width=width, height=height)
+
+
+def calibrate(board: DigitizerBoard, camera: Camera, plate: ChessboardPlate, *,
+              intrinsics: CameraIntrinsics | None = None, lasers: Sequence[int] = (1, 2),
+              angles_deg: Sequence[float] = DEFAULT_ANGLES_DEG, stripe_threshold: float = 25.0,
+              frame_timeout_s: float = 5.0) -> CalibrationReport:
+    """Turn the plate through ``angles_deg`` and fit camera, laser planes and axis.
+
+    Raises
+    ------
+    CaptureError
+        The chessboard was not found in enough views, or a laser left too few points.
+    """
+    frames = _capture(board, camera, lasers, angles_deg, frame_timeout_s)
     views = [(a, _find_corners(img, plate), d) for a, img, d in frames]
     seen = [(a, c, d) for a, c, d in views if c is not None]
     if len(seen) < 3:
         raise CaptureError(f"chessboard found in only {len(seen)} of {len(views)} views (need 3)")
     height, width = frames[0][1].shape
     if intrinsics is None:
-        obj = [plate.object_points() for _ in seen]
-        img = [c.astype(np.float32) for _, c, _ in seen]
-        flags = (cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3
-                 | cv2.CALIB_FIX_ASPECT_RATIO)
-        k0 = np.array([[width, 0, (width - 1) / 2], [0, width, (height - 1) / 2], [0, 0, 1]], dtype=np.float64)
-        _, k, _, _, _ = cv2.calibrateCamera(obj, img, (width, height), k0, np.zeros(5),
-                                            flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS)
-        intrinsics = CameraIntrinsics(fx=float(k[0, 0]), fy=float(k[1, 1]), cx=float(k[0, 2]),
-                                      cy=float(k[1, 2]), width=width, height=height)
+        intrinsics = _fit_intrinsics([c for _, c, _ in seen], plate, width, height)
     k = intrinsics.matrix
     poses, tracks, residuals = [], [], []
     for i, (angle, corners, diffs) in enumerate(seen):
