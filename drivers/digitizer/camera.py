@@ -97,6 +97,7 @@ class SocketCamera:
             self._sock.sendall(CAMERA_GRAB)
             magic, width, height, _number, size = _HEADER.unpack(self._recv(_HEADER.size))
             if magic != CAMERA_MAGIC or size != width * height:
+                self.close()  # the stream is out of step: start afresh on the next open
                 raise ProtocolError(f"{self.url}: bad frame header {magic!r} {width}x{height} {size} bytes")
             data = self._recv(size)
         except TimeoutError as exc:
