@@ -52,7 +52,7 @@ NEIGHBOURHOOD_POINTS = 12
 MAX_DEPTH_FRACTION = 0.2
 #: A region's footprint must cover this many independent neighbourhoods
 #: (discs of the cylinder radius): smaller clusters are what noise makes.
-MIN_REGION_DISCS = 2.0
+MIN_REGION_DISCS = 4.0
 MIN_SCAN_POINTS = 50
 #: Scan points with fewer same-facing neighbours than this within the
 #: averaging radius (a third of the expected count) are strays: no data.
@@ -63,7 +63,7 @@ REFINE_SKIP_FRACTION = 0.1
 #: When the registration is ambiguous, at most this many of its poses are measured.
 AMBIGUOUS_POSES = 3
 #: The stable-part ICP uses at most this many scan points.
-REFINE_MAX_POINTS = 30_000
+REFINE_MAX_POINTS = 10_000
 
 
 @dataclass(frozen=True)
@@ -405,7 +405,7 @@ def refine_on_stable(points: np.ndarray, normals: np.ndarray, ref_points: np.nda
     result = reg.registration_icp(
         source, target, float(max_distance), np.eye(4),
         reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=float(kernel))),
-        reg.ICPConvergenceCriteria(relative_fitness=1e-8, relative_rmse=1e-8, max_iteration=40))
+        reg.ICPConvergenceCriteria(relative_fitness=1e-8, relative_rmse=1e-8, max_iteration=30))
     if len(result.correspondence_set) < MIN_SCAN_POINTS:
         return np.eye(4)
     return np.asarray(result.transformation, dtype=np.float64)

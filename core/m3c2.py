@@ -36,7 +36,7 @@ logger = logging.getLogger(__name__)
 #: face at right angles (a side face at an edge) and the opposite wall.
 COMPATIBLE_ANGLE_DEG = 75.0
 #: At most this many segments are walked in each direction.
-MAX_STEPS = 24
+MAX_STEPS = 16
 #: Points per vectorised query, bounding the (m, k, 3) temporaries.
 CHUNK = 20_000
 
@@ -132,6 +132,9 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
     open_dirs = {+1.0: np.flatnonzero(~ok), -1.0: np.flatnonzero(~ok)}
     block_count = max(min_count, expected_count // 4)
     steps = int(np.ceil(max_depth / step))
+    # No reference point lies outside its bounding box: segments there need no query.
+    box_lo = reference_points.min(axis=0) - radius
+    box_hi = reference_points.max(axis=0) + radius
     for k in range(1, steps + 1):
         for sign in (+1.0, -1.0):
             idx = open_dirs[sign]
@@ -140,13 +143,20 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
                 open_dirs[sign] = idx
                 continue
             centre_t = sign * k * step
+            centres = scan_points[idx] + centre_t * scan_normals[idx]
+            in_box = ((centres >= box_lo) & (centres <= box_hi)).all(axis=1)
+            waiting = idx[~in_box]  # outside for now; a walk may still enter the box later
+            idx = idx[in_box]
+            if len(idx) == 0:
+                open_dirs[sign] = waiting
+                continue
             found, n_ok, n_away, _, _ = _measure(idx, centre_t, step / 2.0, *shared)
             (blocked_scan,) = _scan_crossing(idx, centre_t, step, scan_points, scan_normals,
                                              scan_tree, radius, k_query, block_count)
             hit = n_ok >= min_count
             hit_t[idx[hit]] = found[hit]
             blocked = ~hit & ((n_away >= min_count) | blocked_scan)
-            open_dirs[sign] = idx[~hit & ~blocked]
+            open_dirs[sign] = np.concatenate([idx[~hit & ~blocked], waiting])
 
     # Re-measure each far hit with a window centred on it, so a surface
     # that straddled two segments is not cut in half.
