@@ -113,3 +113,15 @@ def test_triangulation_follows_part_size() -> None:
                                            hole_radius_mm=50.0))
     assert 0.5 < len(big.faces) / len(small.faces) < 2.0
     assert set(owners.tolist()) == set(range(9))
+
+
+def test_closed_shell_without_a_solid_becomes_one(tmp_path: Path) -> None:
+    # Surface-model exports (a closed shell, no solid entity) are read as solids.
+    from OCP.TopAbs import TopAbs_SHELL
+    from OCP.TopExp import TopExp_Explorer
+
+    shell = TopExp_Explorer(parts.box(10, 20, 30), TopAbs_SHELL).Current()
+    path = write_step(tmp_path / "shell.step", shell)
+    geometry = read_step_geometry(path)
+    assert parts.volume_mm3(geometry.brep) == pytest.approx(6000.0, rel=1e-9)
+    assert parts.is_valid(geometry.brep)

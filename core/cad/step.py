@@ -222,6 +222,7 @@ def _as_solid(shape: Any, path: Path) -> tuple[Any, int]:
     from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeSolid
     from OCP.BRepCheck import BRepCheck_Analyzer
     from OCP.collections import List_TopoDS_Shape
+    from OCP.ShapeFix import ShapeFix_Solid
     from OCP.TopAbs import TopAbs_SHELL, TopAbs_SOLID
     from OCP.TopExp import TopExp_Explorer
     from OCP.TopoDS import TopoDS
@@ -232,7 +233,12 @@ def _as_solid(shape: Any, path: Path) -> tuple[Any, int]:
         closed = [s for s in shells if s.Closed()]
         if not closed:
             raise InputError("STEP file holds no solid (only open surfaces, curves or points)", path)
-        solids = [BRepBuilderAPI_MakeSolid(s).Solid() for s in closed]
+        solids = []
+        for shell in closed:
+            # ShapeFix orients the shell outwards (a surface model may face in).
+            fix = ShapeFix_Solid(BRepBuilderAPI_MakeSolid(shell).Solid())
+            fix.Perform()
+            solids.append(fix.Solid())
     if len(solids) == 1:
         result = solids[0]
     else:
