@@ -1,9 +1,10 @@
 """The bench display end to end, in real headless Chromium.
 
-Three processes, as on a bench PC: ``station simulate nextengine`` (the
-simulated scanner with the repaired knight on its turntable),
-``station run`` (the daemon) and ``station web`` (the page, talking to the
-daemon over its control socket). The browser drives the page only:
+Two processes, as on a bench PC: ``station simulate nextengine`` (the
+simulated scanner with the repaired knight on its turntable) and
+``station run`` (the daemon, serving the page in-process with
+``[station] serve_web = true``; ``station web`` as its own process is
+tested in test_web_api.py). The browser drives the page only:
 
 scan from the page (live state seen changing) → version 1 with its map →
 carve the workpiece → scan from the page → version 2 shows the removed
@@ -19,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -124,22 +126,19 @@ def bench(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[
         procs.append(sim)
         wait_until("the simulator's config", lambda: config.exists() and "[control]" in config.read_text(),
                    START_TIMEOUT_S, sim)
-        text = config.read_text() + f'\n[model]\npath = "{model}"\n\n[web]\nport = 0\n'
+        text = config.read_text().replace("[station]\n", "[station]\nserve_web = true\n", 1)
+        text += f'\n[model]\npath = "{model}"\n\n[web]\nport = 0\n'
         config.write_text(text)
         settings = tomllib.loads(text)
         control = Path(settings["control"]["socket"])
         daemon = Process("daemon", ["--config", str(config), "run"], root)
         procs.append(daemon)
-        # After the daemon is up: two processes creating a new history database at the same
-        # instant race in its first migration ("table alembic_version already exists").
         wait_until("the daemon's control socket", lambda: answers(control), START_TIMEOUT_S, daemon)
-        web = Process("web", ["--config", str(config), "web"], root, stdout=True)
-        procs.append(web)
-        assert web.proc.stdout is not None
-        url = web.proc.stdout.readline().strip()
-        if not url:
-            web.proc.wait(timeout=10)
-            web.check_alive()
+        # Port 0 in [web]: the daemon logs the address it got.
+        wait_until("the bench display", lambda: "bench display at http" in daemon.log.read_text(), 30.0, daemon)
+        found = re.search(r"bench display at (http://\S+)", daemon.log.read_text())
+        assert found is not None
+        url = found.group(1)
         assert url.startswith("http://127.0.0.1:"), url
         yield {"url": url, "config": config, "workpiece": workpiece, "work": work, "root": root,
                "procs": procs, "data_dir": Path(settings["station"]["data_dir"])}

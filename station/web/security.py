@@ -2,6 +2,9 @@
 
 Rules (issue 9):
 
+The daemon serves the page in-process when ``[station] serve_web = true``;
+``station web`` serves it from its own process.
+
 * Bound to a loopback address (the default, ``127.0.0.1``) the page needs
   no password, but the ``Host`` header must name the loopback address, so a
   web site cannot reach it through DNS rebinding.
@@ -31,7 +34,6 @@ from station.errors import ConfigError
 
 #: ``[web]`` keys: name -> (types, default, doc). Checked by :func:`web_settings`.
 WEB_KEYS: dict[str, tuple[tuple[type, ...], Any, str]] = {
-    "enabled": ((bool,), True, "serve the bench display (the daemon starts it in-process)"),
     "host": ((str,), "127.0.0.1", "address to bind; anything but loopback requires token"),
     "port": ((int,), 8470, "TCP port (0: any free port)"),
     "token": ((str,), "", "access token; required when host is not a loopback address"),
@@ -46,7 +48,6 @@ MIN_TOKEN_CHARS = 16
 class WebSettings:
     """The checked ``[web]`` table."""
 
-    enabled: bool = True
     host: str = "127.0.0.1"
     port: int = 8470
     token: str = ""
@@ -99,7 +100,7 @@ def web_settings(table: Mapping[str, Any], where: str = "config", *, host: str |
     if not is_loopback(values["host"]) and not token:
         raise ConfigError(f"{where}: [web] host: binding to {values['host']!r} (not loopback) "
                           "requires [web] token")
-    return WebSettings(enabled=values["enabled"], host=values["host"], port=values["port"], token=token)
+    return WebSettings(host=values["host"], port=values["port"], token=token)
 
 
 def host_allowed(settings: WebSettings, host_header: str | None, port: int) -> bool:
