@@ -111,15 +111,25 @@ class Pipeline:
         changes = detect_changes(reference, cloud, tolerance=self.tolerance, seed=self.seed,
                                  registration=registration)
         stage("reflecting")
-        reflection = reflect_mesh(reference.mesh, cloud, changes=changes, seed=self.seed,
-                                  tolerance=self.tolerance)
-        files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", reflection.mesh)
+        if reference.kind == "brep":
+            # A STEP model stays a STEP model: the change becomes face offsets.
+            from core.cad.reflect import reflect_step
+
+            cad = reflect_step(reference, cloud, changes=changes, seed=self.seed, tolerance=self.tolerance)
+            files["model"] = cad.write(work_dir / "model.step")
+            reflection_dict, actions, model_format = dict(cad.report), (), "step"
+        else:
+            reflection = reflect_mesh(reference.mesh, cloud, changes=changes, seed=self.seed,
+                                      tolerance=self.tolerance)
+            files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", reflection.mesh)
+            reflection_dict, actions = reflection.to_dict(), reflection.regions
+            model_format = MODEL_SUFFIX.lstrip(".")
         title = (f"new scan vs version {head.id}'s model" if head is not None
                  else f"first scan vs the initial model {self.initial_model.name if self.initial_model else ''}")
         files.update(_change_outputs(changes, work_dir, reference, title))
         changes_dict = changes.to_dict()
-        regions = _with_model_change(changes_dict["regions"], reflection.regions)
-        summary = {"reflection": reflection.to_dict(), "compared_with": "head" if head else "initial model",
+        regions = _with_model_change(changes_dict["regions"], actions, cad=model_format == "step")
+        summary = {"reflection": reflection_dict, "compared_with": "head" if head else "initial model",
                    "registration": registration.to_dict(), **_volumes(regions)}
         return NewVersion(
             parent=None if head is None else head.id, trigger=scan.trigger, files=files,
@@ -127,7 +137,7 @@ class Pipeline:
             points=len(cloud), transform=changes.transform, rmse=changes.rmse, fitness=changes.fitness,
             ambiguous=bool(getattr(registration, "ambiguous", False)),
             level_of_detection=changes.level_of_detection, regions=regions,
-            model_format=MODEL_SUFFIX.lstrip("."), summary=summary)
+            model_format=model_format, summary=summary)
 
     def _reference(self, head: Any) -> Geometry | None:
         if head is not None:
@@ -138,6 +148,8 @@ class Pipeline:
             if geometry.mesh is None:
                 raise StationError(f"{self.initial_model}: [model] path must be a mesh or STEP model, "
                                    "not a point cloud")
+            if geometry.kind == "brep":
+                return geometry
             from core.repair import repair_mesh
 
             # Shipped models are often not closed volumes; every version's model must be.
@@ -178,18 +190,23 @@ _ROLE_BY_STEM = {"changes": "changes", "scan_labels": "labels", "deviation": "de
                  "histogram": "histogram"}
 
 
-def _with_model_change(regions: list[dict[str, Any]], actions: Any) -> list[dict[str, Any]]:
+def _with_model_change(regions: list[dict[str, Any]], actions: Any, *, cad: bool = False) -> list[dict[str, Any]]:
     """Each region (changes.json fields) plus what the model boolean did with it.
 
     ``model_volume_change`` is the model's volume after minus before that
     region's boolean (negative for removed material): the volume the new
     version's model really lost or gained, beside change detection's own
-    estimate in ``volume``.
+    estimate in ``volume``. A STEP model is changed by face offsets, not per
+    region: its regions say ``"action": "face offsets"`` (details in the
+    version's ``summary.reflection``).
     """
     by_id = {int(a.id): a for a in actions}
     out = []
     for region in regions:
         action = by_id.get(int(region["id"]))
+        if cad:
+            out.append({**region, "model_volume_change": None, "action": "face offsets", "action_reason": ""})
+            continue
         out.append({**region,
                     "model_volume_change": None if action is None else float(action.volume_change),
                     "action": "skipped" if action is None else action.action,

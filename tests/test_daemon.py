@@ -38,8 +38,10 @@ VIEWS = 4
 class BenchScanner:
     """A scanner over a workpiece file: a new random pose per capture, ``missing_opens`` failed handshakes."""
 
-    def __init__(self, workpiece: Path, *, seed: int = 0, view_s: float = 0.0, missing_opens: int = 0) -> None:
+    def __init__(self, workpiece: Path, *, seed: int = 0, view_s: float = 0.0, missing_opens: int = 0,
+                 points: int = POINTS) -> None:
         self.workpiece = workpiece
+        self.points = points
         self.rng = np.random.default_rng(seed)
         self.view_s = view_s
         self.missing_opens = missing_opens
@@ -70,7 +72,7 @@ class BenchScanner:
         seed = int(self.rng.integers(1 << 30))
         cloud, _pose = simulate_scan(mesh, pose=random_rest_pose(mesh, np.random.default_rng(seed)),
                                      views=views, seed=seed)
-        keep = np.random.default_rng(seed).choice(len(cloud), size=min(POINTS, len(cloud)), replace=False)
+        keep = np.random.default_rng(seed).choice(len(cloud), size=min(self.points, len(cloud)), replace=False)
         return Scan(cloud=cloud.subset(np.sort(keep)), identity=self.identify(), mode="macro", views=views,
                     started_s=started, finished_s=time.time())
 
@@ -268,3 +270,25 @@ def test_bench_display_served_from_the_daemon(tmp_path: Path, block: Path) -> No
         assert state["scanner"]["connected"] is True
     finally:
         running.close()
+
+
+def test_a_step_model_stays_a_step_model(tmp_path: Path) -> None:
+    from core.cad import parts
+    from core.cad.faces import describe_faces
+    from core.cad.step import brep_geometry, read_step_geometry, write_step
+    from core.io import write_mesh
+
+    model = write_step(tmp_path / "holder.step", parts.holder(hole_radius_mm=5.0))
+    workpiece = write_mesh(tmp_path / "filed.stl", brep_geometry(parts.holder(hole_radius_mm=7.3)).mesh)
+    running = Running(make_daemon(tmp_path, BenchScanner(workpiece, seed=3, points=12_000), model))
+    try:
+        ticket = scan_and_wait(running.daemon)
+        assert ticket.error is None, ticket.error
+        version = running.daemon.history.get(ticket.version)
+    finally:
+        running.close()
+    assert version.model_format == "step" and version.file("model").suffix == ".step"
+    holes = [f for f in describe_faces(read_step_geometry(version.file("model")).brep) if f.kind == "cylinder"]
+    # The paper's experiment: the hole filed 2.3 mm wider is carried into the STEP model.
+    assert [round(h.params["radius_mm"], 1) for h in holes] == [pytest.approx(7.3, abs=0.1)]
+    assert all(r["action"] == "face offsets" for r in version.regions)
