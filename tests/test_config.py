@@ -85,3 +85,17 @@ def test_defaults_table_lists_every_key() -> None:
     table = defaults_table()
     for key in KEYS:
         assert f"| {key.name} |" in table
+
+
+def test_driver_setting_errors_name_the_file_and_key(tmp_path: Path) -> None:
+    from station.config import check_scanner
+
+    path = write(tmp_path, '[scanner]\ndriver = "nextengine"\nurl = "sim:///x.sock"\nexposure = 3\n')
+    with pytest.raises(ConfigError) as info:
+        check_scanner(load_config(path))
+    assert str(path) in str(info.value) and "[scanner] exposure" in str(info.value)
+    path = write(tmp_path, '[scanner]\ndriver = "laserbeam"\n')
+    with pytest.raises(ConfigError, match=r"\[scanner\] driver: unknown driver 'laserbeam'"):
+        check_scanner(load_config(path))
+    with pytest.raises(ConfigError, match=r"\[scanner\] is missing"):
+        check_scanner(load_config(write(tmp_path, "")))
