@@ -85,7 +85,7 @@ class SensorGeometry:
             raise ValueError("the range image needs at least 2 x 2 pixels")
 
     @classmethod
-    def fitting(cls, mesh: trimesh.Trimesh, *, margin: float = 1.25, **overrides: float) -> SensorGeometry:
+    def fitting(cls, mesh: trimesh.Trimesh, *, margin: float = 1.15, **overrides: float) -> SensorGeometry:
         """A sensor aimed at ``mesh`` (in its turntable pose) that fits it in view.
 
         The distance keeps the default field of view and puts the mesh's
