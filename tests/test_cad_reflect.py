@@ -129,6 +129,25 @@ def test_free_form_dent_is_reported_not_forced(holder: Geometry, tmp_path: Path)
     assert parts.volume_mm3(read_step_geometry(out).brep) == pytest.approx(parts.volume_mm3(holder.brep), rel=1e-9)
 
 
+def test_glued_on_block_is_a_new_feature_not_an_offset(holder: Geometry) -> None:
+    from OCP.BRepAlgoAPI import BRepAlgoAPI_Fuse
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
+    from OCP.gp import gp_Trsf, gp_Vec
+
+    # A 6 x 8 x 3 mm block glued on the base's top: new faces, material added.
+    move = gp_Trsf()
+    move.SetTranslation(gp_Vec(24.0, 6.0, 8.0))
+    block = BRepBuilderAPI_Transform(parts.box(6.0, 8.0, 3.0), move, True).Shape()
+    glued = parts.only_solid(BRepAlgoAPI_Fuse(holder.brep, block).Shape())
+    scan, pose = _scan(glued, seed=13, pose=_standing(10.0))
+    result = reflect_step(holder, scan, transform=np.linalg.inv(pose))
+    assert result.report["offsets"] == {}
+    added = [u for u in result.report["unexplained"] if u["kind"] == "added"]
+    assert added, result.report["unexplained"]
+    centroid = np.asarray(added[0]["centroid"])
+    assert np.all(centroid >= [24.0 - 1.0, 6.0 - 1.0, 8.0]) and np.all(centroid <= [30.0 + 1.0, 14.0 + 1.0, 11.5])
+
+
 def test_a_mesh_is_refused(holder: Geometry) -> None:
     mesh_only = Geometry(path=Path("part.stl"), mesh=holder.mesh)
     cloud = holder.mesh.sample(500)
