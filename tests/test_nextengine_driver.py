@@ -196,7 +196,7 @@ def _recovers(scanner: NextEngineScanner) -> None:
 
 @pytest.mark.parametrize(("knob", "error", "text"), [
     ("stall_at_view", CaptureError, "stalled the endpoint"),
-    ("silent_at_view", DeviceTimeoutError, "no answer while capturing"),
+    ("silent_at_view", DeviceTimeoutError, "no answer within 2000 ms while capturing"),
     ("drop_at_view", DeviceDisconnectedError, "went away while capturing"),
     ("corrupt_crc_at_view", ChecksumError, "CRC-32 mismatch"),
     ("short_frame_at_view", ProtocolError, "short frame"),

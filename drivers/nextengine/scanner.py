@@ -185,7 +185,7 @@ class NextEngineScanner:
             self.turntable_deg = p.decode_turntable(self._in(c.REQ_GET_TURNTABLE, c.TURNTABLE_LENGTH)).position_deg
         except usb.core.USBError as exc:
             self._dispose()
-            raise _translate(exc, self.url, "opening") from exc
+            raise _translate(exc, self.url, "opening", self.timeout_ms) from exc
         except DeviceError:
             self._dispose()
             raise
@@ -249,7 +249,7 @@ class NextEngineScanner:
             state = p.decode_turntable(self._in(c.REQ_GET_TURNTABLE, c.TURNTABLE_LENGTH))
         except usb.core.USBError as exc:
             self._dispose()
-            raise _translate(exc, self.url, "turning the table") from exc
+            raise _translate(exc, self.url, "turning the table", self.timeout_ms) from exc
         self.turntable_deg = state.position_deg
         return state.position_deg
 
@@ -275,7 +275,7 @@ class NextEngineScanner:
                 return self._capture(views, mode, progress)
             except usb.core.USBError as exc:
                 self.close()
-                raise _translate(exc, self.url, "capturing") from exc
+                raise _translate(exc, self.url, "capturing", self.timeout_ms) from exc
             except DeviceError as exc:
                 logger.warning("%s: capture abandoned: %s", self.url, exc)
                 self.close()
@@ -387,11 +387,13 @@ class NextEngineScanner:
             return None
 
 
-def _translate(exc: usb.core.USBError, url: str, doing: str) -> DeviceError:
+def _translate(exc: usb.core.USBError, url: str, doing: str,
+               timeout_ms: int | None = None) -> DeviceError:
     """One pyusb error -> the driver's error tree, with the device named."""
     code = exc.errno
     if isinstance(exc, usb.core.USBTimeoutError) or code == errno.ETIMEDOUT:
-        return DeviceTimeoutError(f"{url}: no answer while {doing} (timeout)")
+        within = f" within {timeout_ms} ms" if timeout_ms is not None else ""
+        return DeviceTimeoutError(f"{url}: no answer{within} while {doing}")
     if code in (errno.ENODEV, errno.ENXIO, errno.ESHUTDOWN):
         return DeviceDisconnectedError(f"{url}: device went away while {doing} (unplugged?)")
     if code == errno.EPIPE:
