@@ -31,10 +31,11 @@ from core.errors import InputError
 from core.m3c2 import compare_clouds
 from core.mesh_distance import MeshDistance, mesh_distances
 from core.noise import (
-    MEDIAN_EFFICIENCY,
-    Z95,
+    distance_spread,
+    level_of_detection,
     neighbourhood_radius,
     plane_fit_noise,
+    registration_error,
 )
 from core.regions import Region, area_per_point, group_regions
 from core.sampling import bounding_diagonal, point_spacing, sample_mesh
@@ -55,8 +56,8 @@ MAX_DEPTH_FRACTION = 0.2
 MIN_REGION_DISCS = 4.0
 MIN_SCAN_POINTS = 50
 #: Scan points with fewer same-facing neighbours than this within the
-#: averaging radius (a third of the expected count) are strays: no data.
-MIN_NEIGHBOURS = NEIGHBOURHOOD_POINTS // 3
+#: averaging radius (a quarter of the expected count) are strays: no data.
+MIN_NEIGHBOURS = NEIGHBOURHOOD_POINTS // 4
 #: When the stable-part refinement moves no point by more than this
 #: fraction of the LoD, the second detection pass would change nothing.
 REFINE_SKIP_FRACTION = 0.1
@@ -315,29 +316,12 @@ class _Pass:
 def _threshold(distance: np.ndarray, sigma_ref: np.ndarray, n_ref: np.ndarray,
                sigma_scan: np.ndarray, n_scan: np.ndarray,
                tolerance: float | None) -> tuple[np.ndarray, float]:
-    """Per-point level of detection and the registration error it includes.
-
-    The registration error is what the spread of the distances over the
-    quiet part of the cloud has beyond what the noise predicts (a residual
-    misalignment shows as a spatially varying bias), plus their offset.
-    """
-    spread = MEDIAN_EFFICIENCY * np.sqrt(sigma_ref**2 / np.maximum(n_ref, 1)
-                                         + sigma_scan**2 / np.maximum(n_scan, 1))
-    has = ~np.isnan(distance)
-    reg_error = 0.0
-    if has.sum() >= 10:
-        d = distance[has]
-        expected = float(np.median(spread[has]))
-        # Robust statistics over the part within a generous band: the
-        # change itself must not count as misalignment.
-        quiet = d[np.abs(d - np.median(d)) <= 6.0 * max(expected, 1e-300)]
-        if len(quiet) >= 10:
-            centre = float(np.median(quiet))
-            observed = 1.4826 * float(np.median(np.abs(quiet - centre)))
-            reg_error = float(np.sqrt(max(observed**2 - expected**2, 0.0))) + abs(centre)
+    """Per-point level of detection (or the tolerance) and the registration error."""
+    spread = distance_spread(sigma_ref, n_ref, sigma_scan, n_scan)
+    reg_error = registration_error(distance, spread)
     if tolerance is not None:
         return np.full(len(distance), float(tolerance)), reg_error
-    return Z95 * spread + reg_error, reg_error
+    return level_of_detection(spread, reg_error), reg_error
 
 
 def _stable(points: np.ndarray, distance: np.ndarray, changed: np.ndarray, radius: float,

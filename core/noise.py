@@ -92,39 +92,61 @@ def neighbourhood_radius(points: np.ndarray, count: int, *, sample: int = 2000, 
     return float(np.median(dist[:, -1]))
 
 
-def registration_error(residual_rms: float, sigma_reference: float, sigma_scan: float) -> float:
-    """The part of the alignment residual that noise does not explain.
+def registration_error(distance: np.ndarray, expected_spread: np.ndarray) -> float:
+    """The part of the distances' scatter that noise does not explain.
 
-    Point-to-surface residuals of a perfect alignment spread by the two
-    clouds' noise combined; whatever is left is misalignment, which biases
-    every distance and so is added to the level of detection as it is.
-    """
-    excess = residual_rms**2 - sigma_reference**2 - sigma_scan**2
-    return float(np.sqrt(excess)) if excess > 0 else 0.0
-
-
-def level_of_detection(sigma_reference: float, n_reference: np.ndarray | float,
-                       sigma_scan: float, n_scan: np.ndarray | float,
-                       registration: float) -> np.ndarray:
-    """M3C2's 95 % level of detection for median-of-neighbourhood distances.
-
-    ``LoD95 = 1.96 * 1.25 * sqrt(s1^2 / n1 + s2^2 / n2) + reg``.
+    A residual misalignment shows as a spatially varying bias of the
+    distances over the unchanged surface: their robust spread exceeds what
+    the noise predicts, and their median moves off zero. Both are added to
+    the level of detection as a bias shared by all points.
 
     Parameters
     ----------
-    sigma_reference, sigma_scan : float
-        Per-point noise of each input (0 for an exact model).
-    n_reference, n_scan : (n,) int or float
-        How many points each distance averaged on either side.
+    distance : (n,) float, NaN for no data
+    expected_spread : (n,) float
+        Standard deviation each distance would have from noise alone.
+    """
+    has = ~np.isnan(distance)
+    if has.sum() < 10:
+        return 0.0
+    d = distance[has]
+    expected = float(np.median(expected_spread[has]))
+    # Robust statistics within a generous band: the change itself must not
+    # count as misalignment.
+    quiet = d[np.abs(d - np.median(d)) <= 6.0 * max(expected, 1e-300)]
+    if len(quiet) < 10:
+        return 0.0
+    centre = float(np.median(quiet))
+    observed = 1.4826 * float(np.median(np.abs(quiet - centre)))
+    return float(np.sqrt(max(observed**2 - expected**2, 0.0))) + abs(centre)
+
+
+def distance_spread(sigma_reference: np.ndarray | float, n_reference: np.ndarray | float,
+                    sigma_scan: np.ndarray | float, n_scan: np.ndarray | float) -> np.ndarray:
+    """Standard deviation of a median-of-neighbourhoods distance from noise alone.
+
+    ``1.25 * sqrt(s1^2 / n1 + s2^2 / n2)``; an exact model has ``s1 = 0``.
+    """
+    n1 = np.maximum(np.asarray(n_reference, dtype=np.float64), 1.0)
+    n2 = np.maximum(np.asarray(n_scan, dtype=np.float64), 1.0)
+    s1 = np.asarray(sigma_reference, dtype=np.float64)
+    s2 = np.asarray(sigma_scan, dtype=np.float64)
+    return MEDIAN_EFFICIENCY * np.sqrt(s1**2 / n1 + s2**2 / n2)
+
+
+def level_of_detection(spread: np.ndarray, registration: float) -> np.ndarray:
+    """M3C2's 95 % level of detection: ``1.96 * spread + reg``.
+
+    Parameters
+    ----------
+    spread : (n,) float
+        From :func:`distance_spread`.
     registration : float
-        Registration error, added outside the root because it is a bias
-        shared by all points, not noise that averages out.
+        From :func:`registration_error`; outside the root because it is a
+        bias shared by all points, not noise that averages out.
 
     Returns
     -------
     lod : (n,) float64
     """
-    n1 = np.maximum(np.asarray(n_reference, dtype=np.float64), 1.0)
-    n2 = np.maximum(np.asarray(n_scan, dtype=np.float64), 1.0)
-    spread = np.sqrt(sigma_reference**2 / n1 + sigma_scan**2 / n2)
-    return Z95 * MEDIAN_EFFICIENCY * spread + registration
+    return Z95 * np.asarray(spread, dtype=np.float64) + registration
