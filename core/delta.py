@@ -38,6 +38,10 @@ logger = logging.getLogger(__name__)
 
 #: Grid cells by which the model is dilated/eroded outside a footprint.
 LIFT_CELLS = 1.5
+#: Region foot points looked at around an unscanned gap...
+FILL_NEIGHBOURS = 24
+#: ...whose offsets must nearly cancel (1 = all on one side, 0 = balanced).
+FILL_BALANCE = 0.4
 #: At most this many grid points per region (a few seconds of level set here).
 MAX_GRID_POINTS = 400_000
 
@@ -93,6 +97,12 @@ class DeltaSpec:
         How far from the old surface the delta may extend (deeper than the
         region's largest depth), so a nearest-plane guess on the far side of
         a thin part can never cut through it.
+    fill_radius, empty_radius : float
+        Unscanned gaps in the footprint: a place on the old surface with no
+        scan point within ``empty_radius`` and a region foot point within
+        ``fill_radius`` takes the scan's shape too. That is the bottom of a
+        slot or a dimple that no view saw; its walls, which were seen, say
+        the material is gone (0 turns this off).
     """
 
     kind: str
@@ -103,6 +113,8 @@ class DeltaSpec:
     full_radius: float
     band: float
     reach: float
+    fill_radius: float = 0.0
+    empty_radius: float = 0.0
 
 
 def delta_solid(spec: DeltaSpec, patch: SurfacePatch, model: ModelField) -> manifold3d.Manifold:
@@ -140,6 +152,8 @@ def _delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
     model_sd = model.signed_distance(grid)
     feet, _ = model.closest(grid)
     weight = footprint_weight(feet, spec.region_feet, full_radius=spec.full_radius, band=spec.band)
+    if spec.kind == "removed" and spec.fill_radius > 0 and spec.empty_radius > 0:
+        weight[_unseen_inside(spec, patch, feet)] = 1.0
     lift = LIFT_CELLS * spec.cell
     inside = weight > 0
     scan_sd = np.zeros(len(grid))
@@ -152,6 +166,35 @@ def _delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
         return np.minimum(field, spec.reach - model_sd)
     new_sd = weight * scan_sd + (1.0 - weight) * (model_sd - lift)
     return np.minimum(new_sd, spec.reach + model_sd)
+
+
+def _unseen_inside(spec: DeltaSpec, patch: SurfacePatch, feet: np.ndarray) -> np.ndarray:
+    """Grid points whose foot is an unscanned gap surrounded by the region.
+
+    Only gaps with region foot points all around count (the floor of a slot
+    between its two scanned walls), not unscanned places beside a region,
+    which may be unchanged surface the scanner could not see.
+    """
+    from scipy.spatial import cKDTree
+
+    unseen = np.zeros(len(feet), dtype=bool)
+    tree = cKDTree(spec.region_feet)
+    gap_region, _ = tree.query(feet, k=1, distance_upper_bound=spec.fill_radius)
+    near = np.flatnonzero(np.isfinite(gap_region))
+    if len(near) == 0:
+        return unseen
+    gap_scan, _ = patch.tree.query(feet[near], k=1, distance_upper_bound=spec.empty_radius)
+    near = near[~np.isfinite(gap_scan)]
+    if len(near) == 0:
+        return unseen
+    k = int(min(FILL_NEIGHBOURS, len(spec.region_feet)))
+    _, index = tree.query(feet[near], k=k)
+    offsets = spec.region_feet[index.reshape(len(near), k)] - feet[near][:, None, :]
+    # Balanced offsets (region on every side) have a short resultant.
+    resultant = np.linalg.norm(offsets.sum(axis=1), axis=1)
+    total = np.linalg.norm(offsets, axis=2).sum(axis=1)
+    unseen[near[resultant < FILL_BALANCE * total]] = True
+    return unseen
 
 
 class _TrilinearSampler:

@@ -150,3 +150,51 @@ def orient_like_model(points: np.ndarray, normals: np.ndarray, model_normals: np
         logger.debug("patch of %d points had inward normals; flipped", len(points))
         return -normals
     return normals
+
+
+def grow_region(points: np.ndarray, depth: np.ndarray, labels: np.ndarray, region_id: int,
+                kind: str, *, threshold: float, radius: float) -> np.ndarray:
+    """A region's points plus the unlabelled changed points connected to it.
+
+    Change detection labels a point only when a whole neighbourhood agrees,
+    so a region's edges, and thinly scanned walls of a slot or a hole, are
+    often left out. The footprint should cover every scanned point that has
+    left the old surface the same way, as long as it joins the region.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        Scan points in the model's frame.
+    depth : (n,) float
+        Signed distance to the old model, positive inside (NaN: unusable).
+    labels : (n,) int
+        Region ids, -1 for none.
+    region_id : int
+    kind : str
+        ``"removed"`` (grow into points inside the old model) or ``"added"``.
+    threshold : float
+        Least depth (model units) of a point that may join.
+    radius : float
+        Points closer than this are neighbours.
+
+    Returns
+    -------
+    mask : (n,) bool
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    seed = labels == region_id
+    signed = depth if kind == "removed" else -depth
+    candidate = (labels < 0) & np.isfinite(signed) & (signed > threshold)
+    index = np.flatnonzero(seed | candidate)
+    if not candidate.any() or len(index) < 2:
+        return seed
+    pairs = cKDTree(points[index]).query_pairs(radius, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                       shape=(len(index), len(index)))
+    _, component = connected_components(graph, directed=False)
+    joined = np.isin(component, np.unique(component[seed[index]]))
+    mask = seed.copy()
+    mask[index[joined]] = True
+    return mask

@@ -30,7 +30,13 @@ import trimesh
 
 from core.delta import MAX_GRID_POINTS, DeltaSpec, ModelField, apply_delta, delta_solid
 from core.errors import ReflectionError
-from core.patch import FIELD_NEIGHBOURS, MIN_PATCH_POINTS, SurfacePatch, orient_like_model
+from core.patch import (
+    FIELD_NEIGHBOURS,
+    MIN_PATCH_POINTS,
+    SurfacePatch,
+    grow_region,
+    orient_like_model,
+)
 from core.sampling import point_spacing
 from core.types import Geometry, PointCloud
 
@@ -46,6 +52,11 @@ REACH_SPACINGS = 4.0
 #: (each averages FIELD_NEIGHBOURS points, about that many spacings squared);
 #: smaller ones are below what the patch resolves, and are usually noise.
 MIN_REGION_NEIGHBOURHOODS = 4.0
+#: Unlabelled changed points this many spacings from a region join it.
+GROW_RADIUS_SPACINGS = 3.0
+#: A place on the old surface with no scan point this many spacings away
+#: is unseen; near a region (within its depth) it takes the scan's shape.
+EMPTY_SPACINGS = 3.0
 #: Grid cell of a delta solid, in scan spacings: overlapping views make
 #: scans denser than their noise lets a surface be resolved.
 CELL_SPACINGS = 2.0
@@ -173,8 +184,10 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud, *, changes: Any = Non
         return MeshReflection(mesh=model, changed=False, regions=(), repairs=repaired.steps,
                               checks=mesh_checks(model), changes=changes)
     normals = getattr(changes, "aligned_normals", None)
+    lod = getattr(changes, "level_of_detection", None)
+    grow = float(lod) if lod is not None and np.isfinite(lod) and lod > 0 else None
     mesh, actions = apply_regions(repaired.mesh, np.asarray(changes.aligned_points), normals,
-                                  labels, kinds, areas=areas)
+                                  labels, kinds, areas=areas, grow_threshold=grow)
     applied = any(a.action != "skipped" for a in actions)
     if not applied:
         return MeshReflection(mesh=model, changed=False, regions=tuple(actions),
@@ -188,8 +201,8 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud, *, changes: Any = Non
 
 def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray | None,
                   labels: np.ndarray, kinds: Mapping[int, str], *,
-                  areas: Mapping[int, float] | None = None,
-                  spacing: float | None = None) -> tuple[trimesh.Trimesh, list[RegionAction]]:
+                  areas: Mapping[int, float] | None = None, spacing: float | None = None,
+                  grow_threshold: float | None = None) -> tuple[trimesh.Trimesh, list[RegionAction]]:
     """Apply labelled scan regions to a watertight mesh with manifold3d booleans.
 
     Parameters
@@ -209,6 +222,11 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
         Region areas to report.
     spacing : float, optional
         Scan point spacing; measured when None.
+    grow_threshold : float, optional
+        When given, each region also takes the unlabelled scan points joined
+        to it that lie this far (or more) off the old surface the same way
+        (:func:`core.patch.grow_region`); change detection's level of
+        detection is the natural value.
 
     Returns
     -------
@@ -232,9 +250,15 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
     model = ModelField(mesh)
     solid = to_manifold(mesh)
     pieces = len(solid.decompose())
+    depth = np.full(len(points), np.nan)
+    if grow_threshold is not None:
+        depth[finite] = model.signed_distance(points[finite])
     actions: list[RegionAction] = []
     for region_id, kind in sorted(kinds.items()):
         mask = (labels == region_id) & finite
+        if grow_threshold is not None and mask.any():
+            mask = grow_region(points, depth, labels, region_id, kind, threshold=grow_threshold,
+                               radius=GROW_RADIUS_SPACINGS * spacing) & finite
         area = float((areas or {}).get(region_id, float("nan")))
         count = int(mask.sum())
         if count < MIN_PATCH_POINTS:
@@ -300,7 +324,9 @@ def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normal
     patch_normals = orient_like_model(patch_points, patch_normals, model_normals, unchanged)
     patch = SurfacePatch(points=patch_points, normals=patch_normals, spacing=spacing)
     spec = DeltaSpec(kind=kind, region_feet=feet, lower=lower, upper=upper, cell=cell,
-                     full_radius=full_radius, band=band, reach=depth + REACH_SPACINGS * spacing)
+                     full_radius=full_radius, band=band, reach=depth + REACH_SPACINGS * spacing,
+                     fill_radius=max(depth, full_radius + band),
+                     empty_radius=EMPTY_SPACINGS * spacing)
     return spec, patch
 
 
