@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from core.cad.assign import assign_to_faces
-from core.cad.consensus import find_consensus
+from core.cad.assign import FaceAssignment, assign_to_faces
+from core.cad.consensus import Consensus, find_consensus
 from core.cad.faces import FaceInfo, describe_faces
 from core.cad.offset import offset_faces
 from core.cad.peak import WINDOW_SIGMAS, Peak, robust_peak
@@ -138,37 +138,10 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
     shape = model.brep
     infos = describe_faces(shape)
     size_mm = bounding_diagonal_mm(shape)
-    max_distance = MAX_DISTANCE_FRACTION * size_mm
-    redetected = False
-    consensus = None
-    while True:
-        points = np.asarray(changes.aligned_points, dtype=np.float64)
-        normals = np.asarray(changes.aligned_normals, dtype=np.float64)
-        assignment = assign_to_faces(model, infos, points, normals, max_distance=max_distance)
-        noise = changes.noise or {}
-        sigma = math.hypot(float(noise.get("sigma_scan") or 0.0), float(noise.get("registration_error") or 0.0))
-        lod = float(tolerance) if tolerance is not None else float(changes.level_of_detection)
-        bandwidth = max(sigma, 0.25 * lod, 1e-6 * size_mm)
-        # After a new detection only the hypothesis found first is refitted.
-        consensus = find_consensus(points, np.where(assignment.on_face, assignment.face_id, -1), infos,
-                                   sigma=bandwidth, seed=seed,
-                                   candidates=sorted(consensus.moved) if redetected else None)
-        correction = consensus.transform
-        shift_mm = float(np.linalg.norm(correction[:3, 3])) + math.radians(_angle_deg(correction)) * size_mm
-        if shift_mm > 0.5 * lod and not redetected:
-            # The registration followed the changed face: detect again from the
-            # pose that explains the scan with the fewest moved faces.
-            logger.info("pose corrected by %.3g mm to explain the scan with faces %s moved; detecting again",
-                        shift_mm, sorted(consensus.moved))
-            changes = detect_changes(model, scan, tolerance=tolerance, seed=seed,
-                                     transform=correction @ np.asarray(changes.transform))
-            redetected = True
-            continue
-        if not np.allclose(correction, np.eye(4), atol=1e-9):
-            points = points @ correction[:3, :3].T + correction[:3, 3]
-            normals = normals @ correction[:3, :3].T
-            assignment = assign_to_faces(model, infos, points, normals, max_distance=max_distance)
-        break
+    settled = _settle_pose(model, scan, changes, infos, size_mm, tolerance=tolerance, seed=seed)
+    changes, assignment, consensus, correction = (settled.changes, settled.assignment, settled.consensus,
+                                                  settled.consensus.transform)
+    lod, bandwidth, sigma, redetected = settled.lod, settled.bandwidth, settled.sigma, settled.redetected
     changed = np.asarray(changes.region) >= 0
 
     entries: list[dict[str, Any]] = []
@@ -191,12 +164,12 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
             offsets[info.face_id] = peak.value  # type: ignore[union-attr]
 
     new_shape, failures = _apply(shape, offsets, entries)
-    _unexplained = unexplained_regions(changes, assignment, {f: peaks[f] for f in offsets if f not in failures})
+    leftovers = unexplained_regions(changes, assignment, {f: peaks[f] for f in offsets if f not in failures})
     report = {
         "units": "mm",
         "faces": entries,
         "offsets": {str(f): v for f, v in offsets.items() if f not in failures},
-        "unexplained": _unexplained,
+        "unexplained": leftovers,
         "valid": _is_valid(new_shape),
         "level_of_detection_mm": lod,
         "noise_sigma_mm": sigma,
@@ -209,8 +182,66 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
                     "fitness": float(changes.fitness), "regions": len(changes.regions)},
     }
     logger.info("CAD reflection: %d faces offset %s, %d unexplained regions",
-                len(report["offsets"]), report["offsets"], len(_unexplained))
+                len(report["offsets"]), report["offsets"], len(leftovers))
     return CadReflection(shape=new_shape, report=report, face_distances=distances)
+
+
+@dataclass(frozen=True)
+class _Settled:
+    """The alignment the faces are judged under (see :func:`_settle_pose`)."""
+
+    changes: Any
+    assignment: FaceAssignment
+    consensus: Consensus
+    redetected: bool
+    lod: float
+    bandwidth: float
+    sigma: float
+
+
+def _settle_pose(model: Geometry, scan: PointCloud, changes: Any, infos: list[FaceInfo], size_mm: float, *,
+                 tolerance: float | None, seed: int) -> _Settled:
+    """Assign points to faces under the pose that explains the scan with the fewest moved faces.
+
+    When the consensus moves the pose by more than half the level of
+    detection, the registration had followed the changed face: the change
+    detection is run again from the corrected pose (once), so its regions
+    are those of the right alignment.
+
+    Lengths in mm: ``lod`` the level of detection, ``sigma`` the scan noise
+    with the registration error, ``bandwidth`` the kernel width for peaks.
+    """
+    from core.changes import detect_changes
+
+    max_distance = MAX_DISTANCE_FRACTION * size_mm
+    redetected = False
+    moved_first: list[int] | None = None
+    while True:
+        points = np.asarray(changes.aligned_points, dtype=np.float64)
+        normals = np.asarray(changes.aligned_normals, dtype=np.float64)
+        assignment = assign_to_faces(model, infos, points, normals, max_distance=max_distance)
+        noise = changes.noise or {}
+        sigma = math.hypot(float(noise.get("sigma_scan") or 0.0), float(noise.get("registration_error") or 0.0))
+        lod = float(tolerance) if tolerance is not None else float(changes.level_of_detection)
+        bandwidth = max(sigma, 0.25 * lod, 1e-6 * size_mm)
+        # After a new detection only the hypothesis found first is refitted.
+        consensus = find_consensus(points, np.where(assignment.on_face, assignment.face_id, -1), infos,
+                                   sigma=bandwidth, seed=seed, candidates=moved_first)
+        correction = consensus.transform
+        shift_mm = float(np.linalg.norm(correction[:3, 3])) + math.radians(_angle_deg(correction)) * size_mm
+        if shift_mm > 0.5 * lod and not redetected:
+            logger.info("pose corrected by %.3g mm to explain the scan with faces %s moved; detecting again",
+                        shift_mm, sorted(consensus.moved))
+            changes = detect_changes(model, scan, tolerance=tolerance, seed=seed,
+                                     transform=correction @ np.asarray(changes.transform))
+            redetected, moved_first = True, sorted(consensus.moved)
+            continue
+        if not np.allclose(correction, np.eye(4), atol=1e-9):
+            points = points @ correction[:3, :3].T + correction[:3, 3]
+            normals = normals @ correction[:3, :3].T
+            assignment = assign_to_faces(model, infos, points, normals, max_distance=max_distance)
+        return _Settled(changes=changes, assignment=assignment, consensus=consensus, redetected=redetected,
+                        lod=lod, bandwidth=bandwidth, sigma=sigma)
 
 
 def _judge_face(info: FaceInfo, distance: np.ndarray, n_changed: int, lod: float,
