@@ -41,7 +41,7 @@ def test_simulate_digitizer_serves_until_stopped(tmp_path: Path) -> None:
         assert any(line.startswith("digitizer board on /dev/pts/") for line in lines)
         loaded = load_config(config)
         assert loaded.scanner["driver"] == "digitizer"
-        assert loaded.data_dir == tmp_path / "data" and loaded.control_socket.parent == tmp_path / "data"
+        assert loaded.data_dir == tmp_path / "station-data" and loaded.control_socket.parent == loaded.data_dir
         with scanner_from_config(loaded.scanner) as scanner:
             scan = scanner.capture()
         assert scan.views == 6 and len(scan.cloud) > 50

@@ -92,6 +92,7 @@ class DigitizerSimulator:
         self.workpiece_path = None if workpiece is None or isinstance(workpiece, trimesh.Trimesh) else Path(workpiece)
         self.model: trimesh.Trimesh | None = None
         self.pose = np.eye(4)
+        self.generation = 0   # how many workpieces have been put on the table
         self._file = None if self.workpiece_path is None else WorkpieceFile(self.workpiece_path)
         if isinstance(workpiece, trimesh.Trimesh):
             self._place(workpiece)
@@ -115,6 +116,7 @@ class DigitizerSimulator:
         with self._lock:
             self.model, self.pose = model, pose
             self._build_scene(posed)
+            self.generation += 1
         logger.info("simulated digitizer: workpiece placed (%d faces)", len(model.faces))
 
     def _build_scene(self, posed: trimesh.Trimesh | None) -> None:

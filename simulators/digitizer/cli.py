@@ -35,7 +35,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--write-config", required=True, metavar="STATION.toml",
                    help="write a station config that uses this simulator")
     p.add_argument("--seed", type=int, default=0, help="poses, optics imperfections, sensor noise")
-    p.add_argument("--data-dir", help="station data directory (default: beside the config, 'data')")
+    p.add_argument("--data-dir", help="station data directory (default: station-data beside the config)")
+    p.add_argument("--socket", help="camera socket (default: <data-dir>/digitizer-camera.sock)")
     p.add_argument("--views", type=int, default=90, help="views per scan written to the config")
     p.add_argument("--width", type=int, default=320, help="camera width, pixels")
     p.add_argument("--height", type=int, default=240, help="camera height, pixels")
@@ -72,7 +73,7 @@ def station_config(data_dir: Path, port: str, camera_url: str, calibration: Path
         "speed_deg_s = 360.0",
         "",
         "[control]",
-        f"socket = {_toml_string(data_dir / 'control.sock')}",
+        f"socket = {_toml_string(data_dir / 'station.sock')}",
         "",
     ])
 
@@ -87,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
     if args.reset_delay_s < 0:
         raise InputError(f"--reset-delay-s must be >= 0, got {args.reset_delay_s}")
     config_path = Path(args.write_config).resolve()
-    data_dir = Path(args.data_dir).resolve() if args.data_dir else config_path.parent / "data"
+    data_dir = Path(args.data_dir).resolve() if args.data_dir else config_path.parent / "station-data"
+    socket_path = Path(args.socket).resolve() if args.socket else data_dir / "digitizer-camera.sock"
     data_dir.mkdir(parents=True, exist_ok=True)
     faults = SimulatorFaults(
         board=FirmwareFaults(no_banner=args.no_banner, banner=args.banner,
@@ -101,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
         stop.set()
 
     previous = signal.signal(signal.SIGTERM, on_signal)
-    sim = DigitizerSimulator(workpiece, data_dir / "digitizer-camera.sock", seed=args.seed, optics=optics,
+    sim = DigitizerSimulator(workpiece, socket_path, seed=args.seed, optics=optics,
                              faults=faults, reset_delay_s=args.reset_delay_s)
     try:
         sim.start()
@@ -113,8 +115,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"digitizer camera on {sim.camera_url}", flush=True)
         print(f"station config written to {config_path}", flush=True)
         print("ready (Ctrl-C to stop)", flush=True)
+        generation = sim.generation
         while not stop.wait(0.2):
-            pass
+            if sim.generation != generation:
+                generation = sim.generation
+                print(f"workpiece generation {generation} on the table in a new pose", file=sys.stderr,
+                      flush=True)
     except KeyboardInterrupt:
         pass
     finally:
