@@ -20,6 +20,11 @@ from core.io import write_mesh, write_ply
 from station.config import config_from_dict
 from station.history import History, NewVersion
 
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+WIDE = {"width": 1280, "height": 800}
+TABLET = {"width": 800, "height": 1280}
 BOX_MM = 40.0
 DENT_DEPTH_MM = 2.0
 DENT_RADIUS_MM = 8.0

@@ -33,21 +33,17 @@ from typing import Any
 import numpy as np
 import pytest
 import trimesh
+from test_web_common import CHROMIUM, CHROMIUM_ARGS, TABLET, WIDE, http
 
 from simulators.workpiece import Workpiece
 from station.control import request
 from station.errors import DaemonError
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 STATION = [sys.executable, "-m", "station.cli"]
 ROOT = Path(__file__).resolve().parents[1]
 VIEWS = 4
 START_TIMEOUT_S = 120.0
 SCAN_TIMEOUT_MS = 240_000
-WIDE = {"width": 1280, "height": 800}
-TABLET = {"width": 800, "height": 1280}
 
 pytestmark = [
     pytest.mark.slow,
@@ -310,8 +306,6 @@ def test_page_shows_maps_without_webgl(bench: dict[str, Any], playwright: Any, a
 
 
 def test_bad_requests_from_outside_change_nothing(bench: dict[str, Any]) -> None:
-    from test_web_common import http
-
     port = int(bench["url"].rsplit(":", 1)[1].strip("/"))
     head, versions = stored_history(bench)
     for path, status in (("/api/versions/999", 404), ("/api/versions/1/download/..%2f..%2fhistory.sqlite3", 404),

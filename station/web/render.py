@@ -204,19 +204,28 @@ def deviation_png(labels: Labels, regions: list[dict], size_px: int = 640, units
     focus = _largest_region_centroid(regions)
     rotation = view_rotation(labels.points, focus)
     colours = shade(colours, labels.normals, rotation, keep_bright=labels.region >= 0)
-    radius = 1 if size_px < 400 else 2
-    image = Image.fromarray(splat(labels.points, colours, rotation, size_px, radius))
+    image = Image.fromarray(splat(labels.points, colours, rotation, size_px, splat_radius(len(labels.points), size_px)))
     if size_px >= 300:
         draw = ImageDraw.Draw(image)
         font = _font(max(14, size_px // 30))
         unit = f" {units}" if units else ""
-        y = size_px - size_px // 12
-        for i, (rgb, text) in enumerate(((REMOVED_RGB, f"removed to {scale:.3g}{unit}"),
-                                         (ADDED_RGB, "added"), (NO_DATA_RGB, "no data"))):
-            x = 12 + i * size_px // 3
-            draw.rectangle((x, y, x + size_px // 30, y + size_px // 30), fill=tuple(int(c) for c in rgb))
-            draw.text((x + size_px // 24, y - 2), text, fill=(240, 240, 240), font=font)
+        box = size_px // 30
+        x, y = 12, size_px - size_px // 12
+        for rgb, text in ((REMOVED_RGB, f"removed (to {scale:.3g}{unit} deep)"), (ADDED_RGB, "added"),
+                          (NO_DATA_RGB, "no data")):
+            draw.rectangle((x, y, x + box, y + box), fill=tuple(int(c) for c in rgb))
+            draw.text((x + box + 6, y - 2), text, fill=(240, 240, 240), font=font)
+            x += box + 6 + int(draw.textlength(text, font=font)) + box
     return _png(image)
+
+
+def splat_radius(n_points: int, size_px: int) -> int:
+    """Splat half-size that closes the gaps between ``n_points`` samples seen in a ``size_px`` image.
+
+    About half the points face the camera, spread over the object's ~90 % of the image.
+    """
+    spacing_px = 0.9 * size_px / np.sqrt(max(n_points, 1) / 2)
+    return int(np.clip(np.rint(0.5 * spacing_px), 1, 6))
 
 
 def model_png(vertices: np.ndarray, faces: np.ndarray, size_px: int = 200) -> bytes:
@@ -231,7 +240,8 @@ def model_png(vertices: np.ndarray, faces: np.ndarray, size_px: int = 200) -> by
     rotation = view_rotation(sample.points)
     colours = np.tile(np.array([[0xc8, 0xcc, 0xd4]], dtype=np.uint8), (len(sample.points), 1))
     colours = shade(colours, sample.normals, rotation)
-    return _png(Image.fromarray(splat(sample.points, colours, rotation, size_px, 1)))
+    return _png(Image.fromarray(splat(sample.points, colours, rotation, size_px,
+                                      splat_radius(len(sample.points), size_px))))
 
 
 def histogram_png(labels: Labels, level_of_detection: float | None, units: str = "") -> bytes:

@@ -257,6 +257,8 @@ async function showVersion(id) {
     ["fitness", detail.fitness === null ? "–" : `${fmt(100 * detail.fitness, 3)} %`],
     ["detection limit", detail.level_of_detection === null ? "–" : `${fmt(detail.level_of_detection)}${unitPow(u, 1)}`],
     ["points", detail.points.toLocaleString()],
+    ["trigger", detail.trigger],
+    ["scanner", [detail.device.model || detail.device.driver, detail.device.serial].filter(Boolean).join(" · ") || "–"],
   ];
   $("quality").replaceChildren(...quality.flatMap(([k, v]) => [el("dt", {}, k), el("dd", {}, v)]));
   const body = $("regions").querySelector("tbody");
@@ -290,6 +292,7 @@ function webglProblem() {
 
 function fallback3d(reason) {
   $("viewer").hidden = true;
+  $("pick").hidden = true; // its instructions are for the 3D view
   $("viewer-fallback").hidden = false;
   $("fallback-reason").textContent = `3D view unavailable (${reason}). The deviation map:`;
   document.body.dataset.viewer = "fallback";
