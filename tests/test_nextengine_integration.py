@@ -20,7 +20,7 @@ import trimesh
 from core.registration import register
 from core.sampling import sample_mesh
 from core.types import PointCloud
-from drivers.errors import ChecksumError
+from drivers.errors import ChecksumError, DeviceDisconnectedError, DeviceTimeoutError
 from drivers.nextengine.scanner import NextEngineScanner
 from simulators.clock import FakeClock
 from simulators.nextengine.device import VirtualNextEngine
@@ -129,6 +129,18 @@ def test_simulator_in_another_process(simulator, tmp_path: Path, capfd: pytest.C
         scanner.capture(views=4)
     with scanner:
         assert len(np.unique(scanner.capture(views=4).cloud.fields["view"])) == 4
+    # Silence and unplugging travel over the socket as the errno libusb would give.
+    quick = NextEngineScanner.from_config({"url": url, "timeout_ms": 300})
+    control(socket_path, faults={"silent_at_view": 1})
+    with pytest.raises(DeviceTimeoutError, match="within 300 ms"):
+        quick.open()
+        quick.capture(views=2)
+    control(socket_path, faults={"drop_at_view": 0})
+    with pytest.raises(DeviceDisconnectedError, match="went away"):
+        quick.open()
+        quick.capture(views=2)
+    with quick:
+        assert quick.capture(views=2).views == 2
 
     # Carve by writing a new file: the next scan sees the new part in a new pose.
     carved = Workpiece.from_mesh(part).drill([0, 0, 25], [0, 0, -1], 4.0, 12.0)
