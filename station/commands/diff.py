@@ -5,6 +5,10 @@ or model: mesh, or STEP) and SCAN (the new scan, any pose) and writes
 ``changes.json``, ``scan_labels.ply``, ``deviation.png`` and
 ``histogram.png`` into DIR. With ``--json`` the content of
 ``changes.json`` is the only thing on stdout.
+
+``station --config F diff V1 V2 --out DIR`` compares two versions of the
+history instead (V1's model against V2's scan) when both arguments are
+version references (``3``, ``v3``, ``head``) and neither is a file.
 """
 
 from __future__ import annotations
@@ -12,11 +16,20 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import re
 import sys
+from pathlib import Path
 
 from core.errors import InputError
 
 logger = logging.getLogger(__name__)
+
+_VERSION_REF = re.compile(r"^(?:v?\d+|head)$", re.IGNORECASE)
+
+
+def is_version_ref(text: str) -> bool:
+    """True for ``3``, ``v3`` or ``head`` that does not also name an existing file."""
+    return bool(_VERSION_REF.match(text.strip())) and not Path(text).exists()
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,8 +38,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Align SCAN to REFERENCE, find material removed and added (points where the "
                     "reference has no data are 'no data', never change) and write changes.json, "
                     "scan_labels.ply, deviation.png and histogram.png into --out.")
-    p.add_argument("reference", help="previous scan (PLY, PCD, XYZ...) or model (STL, OBJ, PLY mesh, STEP)")
-    p.add_argument("scan", help="new scan of the modified object, in any pose")
+    from station.cli import add_config_option
+
+    add_config_option(p)
+    p.add_argument("reference", help="previous scan (PLY, PCD, XYZ...) or model (STL, OBJ, PLY mesh, STEP), "
+                                     "or a version of the history (3, v3, head)")
+    p.add_argument("scan", help="new scan of the modified object, in any pose, or a version of the history")
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument("--json", action="store_true", help="print changes.json's content on stdout, nothing else")
     p.add_argument("--tolerance", type=float, default=None,
@@ -38,6 +55,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.tolerance is not None and not (math.isfinite(args.tolerance) and args.tolerance > 0):
         raise InputError(f"--tolerance must be a positive number, got {args.tolerance}")
+    if is_version_ref(args.reference) and is_version_ref(args.scan):
+        from station.commands import vdiff
+
+        args.older, args.newer = args.reference, args.scan
+        return vdiff.run(args)
     if args.json:
         from station.output import stdout_reserved
 
