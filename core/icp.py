@@ -256,6 +256,36 @@ def score_pose(source_points: np.ndarray, target_tree: cKDTree, target_normals: 
                      rmse=float(np.sqrt(np.mean(residual**2))))
 
 
+def residual_sigma(source_points: np.ndarray, target_tree: cKDTree, target_normals: np.ndarray,
+                   transform: np.ndarray, window: float) -> float:
+    """Robust standard deviation of the point-to-plane residuals at a pose.
+
+    Parameters
+    ----------
+    source_points : (n, 3) float
+    target_tree : cKDTree
+        Over the target points; ``target_normals`` (m, 3) are theirs.
+    transform : (4, 4) float
+    window : float
+        Only source points with a target point this close count (data units).
+
+    Returns
+    -------
+    sigma : float
+        1.4826 times the median absolute residual (the normal
+        distribution's sigma, robust to the few points off the overlap);
+        ``inf`` when no point is within ``window``.
+    """
+    moved = source_points @ transform[:3, :3].T + transform[:3, 3]
+    dist, nearest = target_tree.query(moved, k=1, distance_upper_bound=window)
+    inlier = np.isfinite(dist)
+    if not inlier.any():
+        return float("inf")
+    idx = nearest[inlier]
+    residual = ((moved[inlier] - target_tree.data[idx]) * target_normals[idx]).sum(axis=1)
+    return float(1.4826 * np.median(np.abs(residual)))
+
+
 def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     """Angle of the rotation taking ``a[:3, :3]`` to ``b[:3, :3]``, in degrees."""
     relative = np.asarray(a)[:3, :3].T @ np.asarray(b)[:3, :3]

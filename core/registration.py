@@ -40,6 +40,7 @@ from core.icp import (
     Level,
     PoseScore,
     open3d_errors_only,
+    residual_sigma,
     robust_icp,
     rotation_angle_deg,
     score_pose,
@@ -85,6 +86,15 @@ AMBIGUOUS_RATIO = 0.9
 #: Below this fraction of source points within the inlier distance the
 #: alignment is refused.
 MIN_FITNESS = 0.3
+#: The final inlier distance is at least this many robust sigmas of the
+#: residuals at the best pose. Plane fits over a few neighbours cannot see
+#: noise as wide as the point spacing (the neighbours are picked inside it),
+#: so a noisy scan measures quieter than it is; without this its own noise,
+#: cut off by too narrow a window, would look like surfaces that cross.
+NOISE_SIGMAS = 4.0
+#: ...but it grows to at most this many times the grid-derived distance,
+#: and the residuals are measured within that widest window.
+MAX_WIDEN = 3.0
 #: Above this fraction of the inlier distance, the inliers' point-to-plane
 #: RMS residual says the surfaces only cross, not coincide (a different
 #: object: residuals spread evenly over the window give ~0.45).
@@ -241,17 +251,18 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     fine_stages = [IcpStage(3.0 * scales.middle, scales.middle, 10),
                    IcpStage(2.0 * scales.inlier, scales.inlier, 15)]
     final = _distinct(_refine(finalists, fine_src, fine_tgt, fine_stages, scales.inlier))
+    final, inlier = _widen_for_noise(final, fine_src, fine_tgt, scales.inlier)
     clock.lap("fine icp")
     best_score = final[0][1]
     if best_score.fitness < MIN_FITNESS:
         raise RegistrationError(
             f"no trustworthy alignment: best overlap {best_score.fitness:.0%} of source points within "
-            f"{scales.inlier:.3g} (needs {MIN_FITNESS:.0%}); is it the same object?")
-    if best_score.rmse > MAX_RMSE_FRACTION * scales.inlier:
+            f"{inlier:.3g} (needs {MIN_FITNESS:.0%}); is it the same object?")
+    if best_score.rmse > MAX_RMSE_FRACTION * inlier:
         raise RegistrationError(
             f"no trustworthy alignment: residual {best_score.rmse:.3g} is over "
-            f"{MAX_RMSE_FRACTION:.0%} of the inlier distance {scales.inlier:.3g}; is it the same object?")
-    return _result(final, scales, clock)
+            f"{MAX_RMSE_FRACTION:.0%} of the inlier distance {inlier:.3g}; is it the same object?")
+    return _result(final, scales, inlier, clock)
 
 
 class _Clock:
@@ -326,6 +337,24 @@ def _coarse_search(src: Level, tgt: Level, scales: _Scales, seed: int,
     return [c for c, _ in shortlist]
 
 
+def _widen_for_noise(final: list[tuple[Candidate, PoseScore]], src: Level, tgt: Level,
+                     inlier: float) -> tuple[list[tuple[Candidate, PoseScore]], float]:
+    """Widen the inlier distance to ``NOISE_SIGMAS`` residual sigmas when the scan is that noisy.
+
+    The finalists get one more ICP stage at the wider distance and are
+    re-scored with it; the acceptance checks then judge them against it.
+    A different object gains nothing: its residuals spread over whatever
+    window they are given, so it still fails the residual check.
+    """
+    sigma = residual_sigma(src.sample, tgt.tree, tgt.normals, final[0][0].transform, MAX_WIDEN * inlier)
+    wide = min(NOISE_SIGMAS * sigma, MAX_WIDEN * inlier)
+    if not wide > inlier:
+        return final, inlier
+    logger.debug("residual sigma %.3g: inlier distance widened from %.3g to %.3g", sigma, inlier, wide)
+    stages = [IcpStage(wide, wide, 10)]
+    return _distinct(_refine([c for c, _ in final], src, tgt, stages, wide)), wide
+
+
 def _distinct(scored: list[tuple[Candidate, PoseScore]]) -> list[tuple[Candidate, PoseScore]]:
     """Drop poses within ``DISTINCT_DEG`` of a better one (input sorted best first)."""
     kept: list[tuple[Candidate, PoseScore]] = []
@@ -335,7 +364,8 @@ def _distinct(scored: list[tuple[Candidate, PoseScore]]) -> list[tuple[Candidate
     return kept
 
 
-def _result(final: list[tuple[Candidate, PoseScore]], scales: _Scales, clock: _Clock) -> Registration:
+def _result(final: list[tuple[Candidate, PoseScore]], scales: _Scales, inlier: float,
+            clock: _Clock) -> Registration:
     best, best_score = final[0]
     alternatives = tuple(
         {"candidate": c.name, "transform": c.transform, "score": s.score, "fitness": s.fitness,
@@ -352,7 +382,7 @@ def _result(final: list[tuple[Candidate, PoseScore]], scales: _Scales, clock: _C
                            runner.name, 100 * ratio, ambiguity["rotation_deg"])
     return Registration(transform=best.transform, rmse=best_score.rmse, fitness=best_score.fitness,
                         candidate=best.name, ambiguous=ambiguity is not None, ambiguity=ambiguity,
-                        alternatives=alternatives, inlier_distance=scales.inlier,
+                        alternatives=alternatives, inlier_distance=inlier,
                         voxel_size=scales.fine, seconds=clock.total, timings=dict(clock.laps))
 
 

@@ -10,6 +10,7 @@ import pytest
 import trimesh
 
 from core.io import read_cloud, write_mesh, write_ply
+from core.mesh_distance import MeshDistance
 from core.registration import MIN_POINTS
 from station.cli import main
 
@@ -65,8 +66,9 @@ def test_register_writes_the_aligned_source(part: tuple[Path, Path], tmp_path: P
     assert "transform (source -> target)" in out and "fitness" in out
     assert "wrote the aligned source" in err
     mesh = trimesh.load(str(model), force="mesh")
-    _, distance, _ = trimesh.proximity.closest_point(mesh, read_cloud(aligned).points[::10])
-    assert np.median(distance) < 0.05  # mm, on a 46 mm part
+    # Open3D's closest points (trimesh.proximity would need the optional rtree).
+    distance, _, _ = MeshDistance(mesh).signed(read_cloud(aligned).points[::10])
+    assert np.median(np.abs(distance)) < 0.05  # mm, on a 46 mm part
 
 
 def test_sample_command(part: tuple[Path, Path], tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
