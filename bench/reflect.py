@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 import trimesh
 
 from bench.results import machine, table, write_section
@@ -104,10 +105,17 @@ def surface_point(mesh: trimesh.Trimesh, azimuth_deg: float, height_frac: float,
     az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
     direction = -np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
     origin = target - 3.0 * float(np.linalg.norm(hi - lo)) * direction
-    hits, _, faces = mesh.ray.intersects_location([origin], [direction], multiple_hits=False)
-    if len(hits) == 0:
+    # Open3D's ray caster (trimesh's needs the optional rtree package).
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    ray = np.hstack([origin, direction]).astype(np.float32)[None, :]
+    hit = scene.cast_rays(o3d.core.Tensor(ray))
+    t_hit = float(hit["t_hit"].numpy()[0])
+    if not np.isfinite(t_hit):
         raise RuntimeError(f"no surface at azimuth {azimuth_deg}, height {height_frac}")
-    return hits[0], mesh.face_normals[faces[0]]
+    face = int(hit["primitive_ids"].numpy()[0])
+    return origin + t_hit * direction, mesh.face_normals[face]
 
 
 def carve(depth_mm: float, radius_mm: float, azimuth: float, height: float,
