@@ -65,7 +65,7 @@ def to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
 
 
 def downsample(points: np.ndarray, normals: np.ndarray | None, voxel: float,
-               *, normal_k: int = 20, estimate: bool = True):
+               *, normal_k: int = 20, estimate: bool = True, gridded: bool = False):
     """Voxel-grid downsample and make sure every point has a normal.
 
     Parameters
@@ -77,6 +77,8 @@ def downsample(points: np.ndarray, normals: np.ndarray | None, voxel: float,
         Voxel edge length in data units.
     estimate : bool
         Estimate missing normals (False leaves a cloud without normals as it is).
+    gridded : bool
+        The points are already on this grid: only the normals are seen to.
 
     Returns
     -------
@@ -84,12 +86,27 @@ def downsample(points: np.ndarray, normals: np.ndarray | None, voxel: float,
     """
     import open3d as o3d
 
-    pcd = to_o3d(points, normals).voxel_down_sample(float(voxel))
+    pcd = to_o3d(points, normals)
+    if not gridded:
+        pcd = pcd.voxel_down_sample(float(voxel))
     if pcd.has_normals():
         pcd.normalize_normals()
     elif estimate:
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=normal_k))
     return pcd
+
+
+def grid(points: np.ndarray, normals: np.ndarray | None,
+         voxel: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """Voxel centroids of ``(n, 3)`` points (and mean normals when given), as arrays.
+
+    The finest grid is made once from the full cloud and every coarser one
+    from it: binning a few tens of thousands of centroids instead of the
+    whole scan again.
+    """
+    pcd = to_o3d(points, normals).voxel_down_sample(float(voxel))
+    out_normals = np.asarray(pcd.normals, dtype=np.float64) if pcd.has_normals() else None
+    return np.asarray(pcd.points, dtype=np.float64), out_normals
 
 
 @dataclass(frozen=True)
@@ -117,8 +134,8 @@ class Level:
 
     @classmethod
     def of(cls, points: np.ndarray, normals: np.ndarray | None, voxel: float, *,
-           limit: int, seed: int, need_normals: bool = True) -> Level:
-        pcd = downsample(points, normals, voxel, estimate=need_normals)
+           limit: int, seed: int, need_normals: bool = True, gridded: bool = False) -> Level:
+        pcd = downsample(points, normals, voxel, estimate=need_normals, gridded=gridded)
         pts = np.asarray(pcd.points, dtype=np.float64)
         sample = pts
         if len(pts) > limit:
@@ -173,7 +190,7 @@ def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_norm
             rot, trans = poses[idx_active, :3, :3], poses[idx_active, :3, 3]
             moved = np.matmul(src, rot.transpose(0, 2, 1)) + trans[:, None, :]  # (k, n, 3)
             dist, nearest = tree.query(moved.reshape(-1, 3), k=1,
-                                       distance_upper_bound=float(stage.max_distance))
+                                       distance_upper_bound=float(stage.max_distance), workers=-1)
             valid = np.isfinite(dist).reshape(len(idx_active), n)
             nearest = np.where(np.isfinite(dist), nearest, 0).reshape(len(idx_active), n)
             q, qn = tgt[nearest], nrm[nearest]
@@ -245,7 +262,7 @@ def score_pose(source_points: np.ndarray, target_tree: cKDTree, target_normals: 
                transform: np.ndarray, tau: float) -> PoseScore:
     """Score ``transform`` on ``(n, 3)`` source points against a target kd-tree and its normals."""
     moved = source_points @ transform[:3, :3].T + transform[:3, 3]
-    dist, nearest = target_tree.query(moved, k=1, distance_upper_bound=tau)
+    dist, nearest = target_tree.query(moved, k=1, distance_upper_bound=tau, workers=-1)
     inlier = np.isfinite(dist)
     if not inlier.any():
         return PoseScore(0.0, 0.0, float("inf"))
@@ -277,7 +294,7 @@ def residual_sigma(source_points: np.ndarray, target_tree: cKDTree, target_norma
         ``inf`` when no point is within ``window``.
     """
     moved = source_points @ transform[:3, :3].T + transform[:3, 3]
-    dist, nearest = target_tree.query(moved, k=1, distance_upper_bound=window)
+    dist, nearest = target_tree.query(moved, k=1, distance_upper_bound=window, workers=-1)
     inlier = np.isfinite(dist)
     if not inlier.any():
         return float("inf")

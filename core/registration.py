@@ -39,6 +39,7 @@ from core.icp import (
     IcpStage,
     Level,
     PoseScore,
+    grid,
     open3d_errors_only,
     residual_sigma,
     robust_icp,
@@ -223,11 +224,17 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     logger.debug("registration scales: %s", scales)
     clock.lap("scales")
 
+    # The full clouds are binned once, on the fine grid; the coarser grids
+    # are made from those centroids.
+    src_grid = grid(src_points, src_normals, scales.fine)
+    tgt_grid = grid(tgt_points, tgt_normals, scales.fine)
+    clock.lap("binning")
+
     def level(name: str, voxel: float, *, source_normals: bool = False) -> tuple[Level, Level]:
-        limit = ICP_POINTS[name]
-        return (Level.of(src_points, src_normals, voxel, limit=limit, seed=seed,
-                          need_normals=source_normals),
-                Level.of(tgt_points, tgt_normals, voxel, limit=limit, seed=seed))
+        limit, gridded = ICP_POINTS[name], name == "fine"
+        return (Level.of(*src_grid, voxel, limit=limit, seed=seed, need_normals=source_normals,
+                         gridded=gridded),
+                Level.of(*tgt_grid, voxel, limit=limit, seed=seed, gridded=gridded))
 
     if init is None:
         # FPFH needs normals on the source too; ICP only on the target.
@@ -290,6 +297,8 @@ def register_geometry(source: Geometry, target: Geometry, *, seed: int = 0) -> R
     """
     src_cloud = source.cloud
     tgt_cloud = target.cloud
+    if src_cloud is not None and tgt_cloud is not None:
+        return register(src_cloud, tgt_cloud, seed=seed)  # nothing to sample
     reference = src_cloud if src_cloud is not None else tgt_cloud
     if reference is not None:
         spacing = point_spacing(reference.points)
