@@ -38,10 +38,11 @@ logger = logging.getLogger(__name__)
 
 #: Grid cells by which the model is dilated/eroded outside a footprint.
 LIFT_CELLS = 1.5
-#: Region foot points looked at around an unscanned gap...
-FILL_NEIGHBOURS = 24
-#: ...whose offsets must nearly cancel (1 = all on one side, 0 = balanced).
-FILL_BALANCE = 0.4
+#: Directions (in the surface's tangent plane) looked along from an unscanned gap...
+FILL_DIRECTIONS = 16
+#: ...of which no more than this many in a row may miss the region: the gap
+#: must have the region on all sides (6 of 16 is a 135 degree opening).
+FILL_OPEN_RUN = 6
 #: At most this many grid points per region (a few seconds of level set here).
 MAX_GRID_POINTS = 400_000
 
@@ -150,10 +151,10 @@ def _delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
                  grid: np.ndarray) -> np.ndarray:
     """The delta's field at grid points: positive inside the delta solid."""
     model_sd = model.signed_distance(grid)
-    feet, _ = model.closest(grid)
+    feet, foot_normals = model.closest(grid)
     weight = footprint_weight(feet, spec.region_feet, full_radius=spec.full_radius, band=spec.band)
     if spec.kind == "removed" and spec.fill_radius > 0 and spec.empty_radius > 0:
-        weight[_unseen_inside(spec, patch, feet)] = 1.0
+        weight[_unseen_inside(spec, patch, model, feet, foot_normals)] = 1.0
     lift = LIFT_CELLS * spec.cell
     inside = weight > 0
     scan_sd = np.zeros(len(grid))
@@ -168,12 +169,25 @@ def _delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
     return np.minimum(new_sd, spec.reach + model_sd)
 
 
-def _unseen_inside(spec: DeltaSpec, patch: SurfacePatch, feet: np.ndarray) -> np.ndarray:
+def _unseen_inside(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, feet: np.ndarray,
+                   foot_normals: np.ndarray) -> np.ndarray:
     """Grid points whose foot is an unscanned gap surrounded by the region.
 
-    Only gaps with region foot points all around count (the floor of a slot
-    between its two scanned walls), not unscanned places beside a region,
-    which may be unchanged surface the scanner could not see.
+    Only gaps with the region on every side count (the floor of a slot
+    between its two scanned walls, the bottom of a hole), not unscanned
+    places beside a region, which may be unchanged surface the scanner
+    could not see. "Every side": walking over the old surface from the gap
+    in each of :data:`FILL_DIRECTIONS` directions, a region foot point is
+    met within ``fill_radius`` in all but a narrow opening.
+
+    Parameters
+    ----------
+    feet, foot_normals : (q, 3) float
+        Closest model points of the grid points and the outward normals there.
+
+    Returns
+    -------
+    (q,) bool
     """
     from scipy.spatial import cKDTree
 
@@ -187,14 +201,40 @@ def _unseen_inside(spec: DeltaSpec, patch: SurfacePatch, feet: np.ndarray) -> np
     near = near[~np.isfinite(gap_scan)]
     if len(near) == 0:
         return unseen
-    k = int(min(FILL_NEIGHBOURS, len(spec.region_feet)))
-    _, index = tree.query(feet[near], k=k)
-    offsets = spec.region_feet[index.reshape(len(near), k)] - feet[near][:, None, :]
-    # Balanced offsets (region on every side) have a short resultant.
-    resultant = np.linalg.norm(offsets.sum(axis=1), axis=1)
-    total = np.linalg.norm(offsets, axis=2).sum(axis=1)
-    unseen[near[resultant < FILL_BALANCE * total]] = True
+    # Many grid points (a column above one place) share a foot: test each
+    # distinct foot, to a fraction of a cell, once.
+    keys = np.round(feet[near] / (0.5 * spec.cell)).astype(np.int64)
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    origin, normal = feet[near[first]], foot_normals[near[first]]
+    # A tangent basis per foot.
+    helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(normal, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(normal, u)
+    hit = max(spec.full_radius, 0.5 * spec.cell)
+    steps = np.arange(hit, spec.fill_radius + hit, hit)
+    angles = 2.0 * np.pi * np.arange(FILL_DIRECTIONS) / FILL_DIRECTIONS
+    direction = (np.cos(angles)[None, :, None] * u[:, None, :]
+                 + np.sin(angles)[None, :, None] * v[:, None, :])  # (f, d, 3)
+    walk = origin[:, None, None, :] + steps[None, None, :, None] * direction[:, :, None, :]
+    # Back onto the old surface, so the walk follows a curved part.
+    on_surface, _ = model.closest(walk.reshape(-1, 3))
+    met, _ = tree.query(on_surface, k=1, distance_upper_bound=hit)
+    covered = np.isfinite(met).reshape(len(origin), FILL_DIRECTIONS, len(steps)).any(axis=2)
+    unseen[near] = (_longest_open_run(covered) <= FILL_OPEN_RUN)[inverse.reshape(-1)]
     return unseen
+
+
+def _longest_open_run(covered: np.ndarray) -> np.ndarray:
+    """``(f,)`` longest run of False, cyclically, in each row of ``(f, d)`` bool."""
+    count, d = covered.shape
+    longest = np.zeros(count, dtype=np.int64)
+    run = np.zeros(count, dtype=np.int64)
+    # Twice round the circle, so a run through the start is counted whole.
+    for j in range(2 * d):
+        run = np.where(covered[:, j % d], 0, run + 1)
+        longest = np.maximum(longest, np.minimum(run, d))
+    return longest
 
 
 class _TrilinearSampler:

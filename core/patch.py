@@ -96,6 +96,39 @@ class SurfacePatch:
         return (weight * plane).sum(axis=1) / weight.sum(axis=1)
 
 
+def refit_normals(points: np.ndarray, normals: np.ndarray, *, k: int = FIELD_NEIGHBOURS) -> np.ndarray:
+    """Plane-fit normals over the ``k`` nearest points, each signed like its given normal.
+
+    A scanner's own normals come from a small window of its range image:
+    noisy on steep walls and at edges, where a carve's shape is decided.
+    The tangent planes of the patch field average over ``k`` points anyway,
+    so the normals should too; the given normals only choose the side.
+
+    Parameters
+    ----------
+    points : (m, 3) float
+    normals : (m, 3) float
+        Outward, roughly right (within 90 degrees).
+    k : int
+
+    Returns
+    -------
+    normals : (m, 3) float64, unit length
+    """
+    points = np.asarray(points, dtype=np.float64)
+    given = np.asarray(normals, dtype=np.float64)
+    if len(points) < 3:
+        return given.copy()
+    k = int(min(k, len(points)))
+    _, index = cKDTree(points).query(points, k=k)
+    local = points[index] - points[index].mean(axis=1, keepdims=True)
+    # Smallest-eigenvalue eigenvector of each 3x3 scatter matrix.
+    _, vectors = np.linalg.eigh(np.einsum("mki,mkj->mij", local, local))
+    fitted = vectors[:, :, 0]
+    fitted[np.einsum("ij,ij->i", fitted, given) < 0] *= -1.0
+    return fitted
+
+
 def footprint_weight(query_feet: np.ndarray, region_feet: np.ndarray, *,
                      full_radius: float, band: float) -> np.ndarray:
     """How much each query point belongs to a region, from 1 inside to 0 outside.

@@ -36,6 +36,7 @@ from core.patch import (
     SurfacePatch,
     grow_region,
     orient_like_model,
+    refit_normals,
 )
 from core.sampling import point_spacing
 from core.types import Geometry, PointCloud
@@ -252,41 +253,54 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
     pieces = len(solid.decompose())
     depth = np.full(len(points), np.nan)
     if grow_threshold is not None:
-        depth[finite] = model.signed_distance(points[finite])
+        depth[finite] = _local_mean(points[finite], model.signed_distance(points[finite]))
     actions: list[RegionAction] = []
+    masks: dict[int, np.ndarray] = {}
     for region_id, kind in sorted(kinds.items()):
         mask = (labels == region_id) & finite
         if grow_threshold is not None and mask.any():
             mask = grow_region(points, depth, labels, region_id, kind, threshold=grow_threshold,
                                radius=GROW_RADIUS_SPACINGS * spacing) & finite
-        area = float((areas or {}).get(region_id, float("nan")))
+        masks[region_id] = mask
+    region_area = {i: float((areas or {}).get(i, float("nan"))) for i in masks}
+    for group in _nearby_groups(points, masks, kinds, model):
+        first, kind = group[0], kinds[group[0]]
+        mask = np.logical_or.reduce([masks[i] for i in group])
         count = int(mask.sum())
+        group_areas = [region_area[i] for i in group if np.isfinite(region_area[i])]
+        area = float(sum(group_areas)) if group_areas else float("nan")
+
+        def record(change: float, action: str, reason: str = "", group=group, first=first,
+                   kind=kind) -> None:
+            # The group's change is reported on its first region.
+            for i in group:
+                why = reason or ("" if i == first else f"one delta with region {first}")
+                actions.append(RegionAction(i, kind, int(masks[i].sum()), region_area[i],
+                                            change if i == first else 0.0, action, why))
+
         if count < MIN_PATCH_POINTS:
-            actions.append(RegionAction(region_id, kind, count, area, 0.0, "skipped",
-                                        f"only {count} scan points"))
+            record(0.0, "skipped", f"only {count} scan points")
             continue
         min_area = MIN_REGION_NEIGHBOURHOODS * FIELD_NEIGHBOURS * spacing**2
         if np.isfinite(area) and area < min_area:
-            actions.append(RegionAction(
-                region_id, kind, count, area, 0.0, "skipped",
-                f"area {area:.3g} is below the patch resolution ({min_area:.3g})"))
+            record(0.0, "skipped", f"area {area:.3g} is below the patch resolution ({min_area:.3g})")
             continue
         spec, patch = _region_delta_inputs(kind, mask, points, normals, finite, model, spacing)
         delta = delta_solid(spec, patch, model)
         before = solid.volume()
         updated = apply_delta(solid, delta, kind)
         if updated.status().name != "NoError":
-            raise ReflectionError(f"boolean for region {region_id} failed ({updated.status().name})")
+            raise ReflectionError(f"boolean for region {first} failed ({updated.status().name})")
         updated = _keep_pieces(updated, pieces)
         change = updated.volume() - before
         if delta.is_empty() or abs(change) <= 0.0:
-            actions.append(RegionAction(region_id, kind, count, area, 0.0, "skipped",
-                                        "delta solid does not reach the model"))
+            record(0.0, "skipped", "delta solid does not reach the model")
             continue
         solid = updated
         verb = "subtracted" if kind == "removed" else "united"
-        logger.info("region %d (%s): %s, volume change %.4g", region_id, kind, verb, change)
-        actions.append(RegionAction(region_id, kind, count, area, float(change), verb))
+        logger.info("regions %s (%s): %s, volume change %.4g", group, kind, verb, change)
+        record(float(change), verb)
+    actions.sort(key=lambda a: a.id)
     if all(a.action == "skipped" for a in actions):
         return mesh, actions
     updated = from_manifold(solid)
@@ -294,6 +308,46 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
     # manifold3d itself then refuses to take back as an operand.
     return trimesh.Trimesh(np.array(updated.vertices), np.array(updated.faces),
                            process=False), actions
+
+
+def _nearby_groups(points: np.ndarray, masks: Mapping[int, np.ndarray], kinds: Mapping[int, str],
+                   model: ModelField) -> list[list[int]]:
+    """Region ids grouped so that pieces of one change make one delta.
+
+    Change detection splits a carve wherever part of it was not scanned
+    (the far side of a dimple, a shadowed floor). Regions of the same kind
+    closer than twice the deeper one's depth are one tool's work: their
+    delta is built from all their points, so the unscanned gap between
+    them is enclosed (:func:`core.delta._unseen_inside`) and filled.
+    """
+    from scipy.spatial import cKDTree
+
+    ids = sorted(masks)
+    reach: dict[int, float] = {}
+    trees: dict[int, cKDTree] = {}
+    for i in ids:
+        if masks[i].any():
+            region = points[masks[i]]
+            reach[i] = 2.0 * float(np.abs(model.signed_distance(region)).max())
+            trees[i] = cKDTree(region)
+    parent = {i: i for i in ids}
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for a_pos, a in enumerate(ids):
+        for b in ids[a_pos + 1:]:
+            if kinds[a] != kinds[b] or a not in trees or b not in trees:
+                continue
+            gap, _ = trees[a].query(trees[b].data, k=1, distance_upper_bound=max(reach[a], reach[b]))
+            if np.isfinite(gap).any():
+                parent[root(b)] = root(a)
+    groups: dict[int, list[int]] = {}
+    for i in ids:
+        groups.setdefault(root(i), []).append(i)
+    return sorted(groups.values())
 
 
 def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normals: np.ndarray,
@@ -317,7 +371,8 @@ def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normal
         lower, upper = both.min(axis=0) - margin, both.max(axis=0) + margin
     rim = RIM_SPACINGS * spacing
     near = finite & np.all((points >= lower - rim) & (points <= upper + rim), axis=1)
-    patch_points, patch_normals = points[near], normals[near]
+    patch_points = points[near]
+    patch_normals = refit_normals(patch_points, normals[near])
     # The rim's points lie on the old surface, so the model says which way is out.
     _, model_normals = model.closest(patch_points)
     unchanged = ~mask[near] & (np.abs(model.signed_distance(patch_points)) < 2.0 * spacing)
@@ -325,7 +380,7 @@ def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normal
     patch = SurfacePatch(points=patch_points, normals=patch_normals, spacing=spacing)
     spec = DeltaSpec(kind=kind, region_feet=feet, lower=lower, upper=upper, cell=cell,
                      full_radius=full_radius, band=band, reach=depth + REACH_SPACINGS * spacing,
-                     fill_radius=max(depth, full_radius + band),
+                     fill_radius=max(2.0 * depth, full_radius + band),
                      empty_radius=EMPTY_SPACINGS * spacing)
     return spec, patch
 
@@ -345,6 +400,21 @@ def _keep_pieces(solid: manifold3d.Manifold, count: int) -> manifold3d.Manifold:
     kept = [p for p in parts[:count] if p.volume() > 0]
     logger.debug("dropped %d artefact pieces", len(parts) - len(kept))
     return manifold3d.Manifold.batch_boolean(kept, manifold3d.OpType.Add)
+
+
+def _local_mean(points: np.ndarray, values: np.ndarray, k: int = FIELD_NEIGHBOURS) -> np.ndarray:
+    """``(n,)`` mean of ``values`` over each point's ``k`` nearest points.
+
+    Region growing compares depths with the level of detection, which is
+    a threshold for averaged distances: single noisy points pass it all
+    over an unchanged surface, and would join a region through each other.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(points) == 0:
+        return values
+    _, index = cKDTree(points).query(points, k=int(min(k, len(points))))
+    return values[index.reshape(len(points), -1)].mean(axis=1)
 
 
 def _estimate_normals(points: np.ndarray, finite: np.ndarray) -> np.ndarray:
