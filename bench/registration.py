@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from bench import registration_open3d
 from bench.results import machine, table, write_section
 from core.icp import rotation_angle_deg
 from core.io import quiet_open3d, read_cloud, write_ply
@@ -126,29 +127,7 @@ def _o3d(points: np.ndarray):
 
 def open3d_pipeline(source: PointCloud, target: PointCloud, seed: int) -> tuple[np.ndarray, dict[str, float]]:
     """Open3D's global registration tutorial: FPFH + RANSAC, then point-to-plane ICP on full clouds."""
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    voxel = bounding_diagonal(target.points) / 60.0  # as in FINDINGS
-    src, tgt = _o3d(source.points), _o3d(target.points)
-
-    def prepare(pcd):
-        down = pcd.voxel_down_sample(voxel)
-        down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-        feature = reg.compute_fpfh_feature(down, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
-        return down, feature
-
-    (sd, sf), (td, tf) = prepare(src), prepare(tgt)
-    o3d.utility.random.seed(seed)
-    coarse = reg.registration_ransac_based_on_feature_matching(
-        sd, td, sf, tf, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-        reg.RANSACConvergenceCriteria(100000, 0.999))
-    for pcd in (src, tgt):
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-    fine = reg.registration_icp(src, tgt, 0.4 * voxel, coarse.transformation,
-                                reg.TransformationEstimationPointToPlane())
-    return np.asarray(fine.transformation), {}
+    return registration_open3d.open3d_pipeline(source.points, target.points, seed), {}
 
 
 def paper_method(source: PointCloud, target: PointCloud, seed: int,
@@ -226,23 +205,45 @@ def run_case(case: Case, poses: int, seed: int) -> dict[str, list[Trial]]:
     return trials
 
 
-def cli_seconds(case: Case, runs: int) -> float:
-    """Median whole-process wall time of ``station register`` on the case's pair."""
+@dataclass(frozen=True)
+class ProcessTimes:
+    """Median whole-process wall times (s) on one pair of files."""
+
+    station: float  # ``station register SOURCE TARGET --json``
+    open3d: float  # ``python -m bench.registration_open3d SOURCE TARGET``
+    startup: float  # ``station --help``: Python start-up and the commands' imports alone
+    runs: int  # on the case's first ``runs`` random poses
+
+
+def process_seconds(case: Case, runs: int, seed: int) -> ProcessTimes:
+    """Whole processes on the case's pair written to PLY: ours, Open3D's, and the start-up alone.
+
+    Run ``r`` moves the source by the same random pose as trial ``r`` of
+    :func:`run_case` with this ``seed``, so the in-process trials and the
+    processes see the same inputs.
+    """
+    size = bounding_diagonal(case.target.points)
+    rng = np.random.default_rng(seed)
     with tempfile.TemporaryDirectory() as tmp:
         src, tgt = Path(tmp) / "source.ply", Path(tmp) / "target.ply"
-        write_ply(src, case.source.points, case.source.normals)
         write_ply(tgt, case.target.points, case.target.normals)
-        station = Path(sys.executable).with_name("station")
-        times = []
-        for _ in range(runs):
-            started = time.perf_counter()
-            subprocess.run([str(station), "register", str(src), str(tgt), "--json"], check=True,
-                           stdout=subprocess.DEVNULL)
-            times.append(time.perf_counter() - started)
-    return statistics.median(times)
+        station = str(Path(sys.executable).with_name("station"))
+        commands = {"station": [station, "register", str(src), str(tgt), "--json"],
+                    "open3d": [sys.executable, "-m", "bench.registration_open3d", str(src), str(tgt)],
+                    "startup": [station, "--help"]}
+        times: dict[str, list[float]] = {name: [] for name in commands}
+        for _ in range(runs):  # interleaved, so a busy spell on the machine hits all alike
+            moved = case.source.transformed(random_pose(rng, size))
+            write_ply(src, moved.points, moved.normals)
+            for name, command in commands.items():
+                started = time.perf_counter()
+                subprocess.run(command, check=True, stdout=subprocess.DEVNULL, cwd=ROOT)
+                times[name].append(time.perf_counter() - started)
+    return ProcessTimes(**{name: statistics.median(ts) for name, ts in times.items()}, runs=runs)
 
 
-def summarise(results: list[tuple[Case, dict[str, list[Trial]]]], cli: dict[str, float], poses: int) -> str:
+def summarise(results: list[tuple[Case, dict[str, list[Trial]]]], cli: dict[str, ProcessTimes],
+              poses: int) -> str:
     rows = []
     for case, trials in results:
         points = f"{len(case.source) // 1000}k / {len(case.target) // 1000}k"
@@ -263,13 +264,25 @@ def summarise(results: list[tuple[Case, dict[str, list[Trial]]]], cli: dict[str,
         for t in trials["ours"]:
             for step, s in t.timings.items():
                 steps.setdefault(step, []).append(s)
-        parts = ", ".join(f"{k} {statistics.median(v):.2f}" for k, v in steps.items())
+        medians = {k: statistics.median(v) for k, v in steps.items()}
+        parts = ", ".join(f"{k} {v:.2f}" for k, v in medians.items())
+        top = ", ".join(sorted(medians, key=lambda k: -medians[k])[:3])
         ratio = (statistics.median(t.seconds for t in trials["ours"])
                  / statistics.median(t.seconds for t in trials["open3d fpfh+ransac+icp"]))
-        lines.append(f"- {case.name}: ours takes {ratio:.2f}x Open3D's time; median seconds per step: {parts}.")
-    for name, seconds in cli.items():
-        lines.append(f"- `station register --json` as a whole process on {name}: {seconds:.2f} s median "
-                     "(includes starting Python and importing Open3D).")
+        lines.append(f"- {case.name}: ours takes {ratio:.2f}x Open3D's time; median seconds per step: {parts} "
+                     f"(largest: {top}).")
+    by_name = {case.name: trials for case, trials in results}
+    for name, times in cli.items():
+        same = by_name[name]["open3d fpfh+ransac+icp"][:times.runs]  # the same poses in-process
+        in_process = statistics.median(t.seconds for t in same)
+        lines.append(
+            f"- Whole processes on {name} (median of the runs): `station register --json` {times.station:.2f} s, "
+            f"of which {times.startup:.2f} s is starting Python and importing every command module "
+            f"(`station --help` alone); Open3D's pipeline as its own process (`python -m "
+            f"bench.registration_open3d`, numpy and Open3D imports only) {times.open3d:.2f} s. "
+            f"`station register` / Open3D process = {times.station / times.open3d:.2f}x; "
+            f"`station register` / Open3D in-process on the same {times.runs} poses ({in_process:.2f} s) = "
+            f"{times.station / in_process:.2f}x.")
     return "\n".join(lines) + "\n"
 
 
@@ -290,9 +303,8 @@ def main(argv: list[str] | None = None) -> int:
         results.append((case, run_case(case, poses, seed=17 + i)))
         if not args.no_write:  # a long run interrupted still leaves the cases it finished
             write_section("registration", summarise(results, {}, poses))
-    big = cases[2]
-    cli = {f"{big.name} ({len(big.source) // 1000}k / {len(big.target) // 1000}k points)":
-           cli_seconds(big, 1 if args.quick else 3)}
+    big = cases[2]  # the ~150k-point pair
+    cli = {big.name: process_seconds(big, 1 if args.quick else 5, seed=17 + 2)}
     markdown = summarise(results, cli, poses)
     print(markdown)
     if not args.no_write:

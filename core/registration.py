@@ -421,9 +421,10 @@ def _usable(cloud: PointCloud, exclude: np.ndarray | None,
 
 
 def _scales(src: np.ndarray, tgt: np.ndarray) -> _Scales:
+    for role, points in (("source", src), ("target", tgt)):
+        if not bounding_diagonal(points) > 0:
+            raise InputError(f"all {role} points coincide: nothing to align")
     size = max(bounding_diagonal(src), bounding_diagonal(tgt))
-    if not size > 0:
-        raise InputError("all points coincide: nothing to align")
     (src_spacing, src_noise), (tgt_spacing, tgt_noise) = surface_stats(src), surface_stats(tgt)
     spacing, noise = max(src_spacing, tgt_spacing), max(src_noise, tgt_noise)
     # A grid finer than the noise would fit normals (and ICP) to the noise.

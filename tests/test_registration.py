@@ -20,7 +20,7 @@ from core.errors import InputError, RegistrationError
 from core.icp import rotation_angle_deg
 from core.io import read_cloud, read_mesh
 from core.registration import MIN_POINTS, estimate_normals, register, register_geometry
-from core.sampling import sample_mesh
+from core.sampling import point_spacing, sample_mesh
 from core.types import Geometry, PointCloud
 
 # -- helpers -------------------------------------------------------------------
@@ -246,6 +246,46 @@ def test_different_object_is_refused(bunny: trimesh.Trimesh, data_dir: Path, oth
         register(cloud_of(mesh, 2500, 1), cloud_of(bunny, 2500, 2))
 
 
+def noisy(cloud: PointCloud, sigma: float, seed: int) -> PointCloud:
+    """Gaussian noise of ``sigma`` along the true normals (a range scanner's error)."""
+    rng = np.random.default_rng(seed)
+    assert cloud.normals is not None
+    points = cloud.points + rng.normal(0.0, sigma, len(cloud))[:, None] * cloud.normals
+    return PointCloud(points=points)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_noisy_scan_of_the_right_object_is_accepted(bracket: trimesh.Trimesh, seed: int) -> None:
+    # Noise twice the point spacing: neighbour plane fits see only part of it
+    # (the neighbours are picked inside it), so the inlier window must follow the
+    # residuals. The bench/cad.py holder scans at 0.3-0.5 mm were refused before.
+    size = float(np.linalg.norm(bracket.extents))
+    source, target = cloud_of(bracket, 6000, seed), cloud_of(bracket, 6000, 10 + seed)
+    sigma = 2.0 * point_spacing(source.points)
+    pose = random_pose(20 + seed, size)
+    result = register(noisy(source, sigma, seed).transformed(pose), target)
+    estimate = result.transform @ pose
+    assert rotation_angle_deg(estimate, np.eye(4)) < 0.5
+    assert max_displacement(estimate, np.eye(4), source.points) < 0.005 * size
+    assert result.inlier_distance > 2.0 * result.voxel_size  # widened for the noise
+    assert result.fitness > 0.8
+
+
+@pytest.mark.parametrize("other", ["sphere", "knight"])
+def test_noisy_different_object_is_still_refused(bunny: trimesh.Trimesh, data_dir: Path, other: str) -> None:
+    # The widened window must not let a different object through: its residuals
+    # spread over any window they are given.
+    size = float(np.linalg.norm(bunny.extents))
+    if other == "sphere":
+        mesh = trimesh.creation.icosphere(3, radius=0.4 * size)
+    else:
+        mesh = read_mesh(data_dir / "knight.stl")
+        mesh.apply_scale(size / float(np.linalg.norm(mesh.extents)))
+    scan = cloud_of(mesh, 2500, 3)
+    with pytest.raises(RegistrationError, match="same object"):
+        register(noisy(scan, 2.0 * point_spacing(scan.points), 3), cloud_of(bunny, 2500, 4))
+
+
 def test_result_to_dict_is_json(bracket: trimesh.Trimesh) -> None:
     source, target = cloud_of(bracket, 1500, 1), cloud_of(bracket, 1500, 2)
     fields = register(source, target).to_dict()
@@ -271,6 +311,27 @@ def test_non_finite_points() -> None:
     points[17, 1] = np.nan
     with pytest.raises(InputError, match="NaN"):
         register(PointCloud(points=points), PointCloud(points=np.random.default_rng(1).random((500, 3))))
+
+
+@pytest.mark.parametrize("bad", ["inf", "empty", "shape", "coincident"])
+def test_malformed_clouds(bad: str) -> None:
+    good = PointCloud(points=np.random.default_rng(1).random((500, 3)))
+    points = np.random.default_rng(0).random((500, 3))
+    if bad == "inf":
+        points[3, 0] = -np.inf
+        match = "NaN or infinite"
+    elif bad == "empty":
+        points = np.zeros((0, 3))
+        match = "registration needs at least"
+    elif bad == "shape":
+        points = points.reshape(-1, 2)[:600]
+        match = r"must be \(n, 3\)"
+    else:
+        points = np.ones((500, 3))
+        match = "coincide"
+    for source, target in ((PointCloud(points=points), good), (good, PointCloud(points=points))):
+        with pytest.raises(InputError, match=match):
+            register(source, target)
 
 
 def test_bad_mask_and_init() -> None:
