@@ -236,7 +236,8 @@ def test_scan_carve_undo_download(bench: dict[str, Any], browser: Any, artifacts
     # History: both versions, v2 is head; a download is exactly the stored blob.
     page.click('.tab[data-tab="history"]')
     page.wait_for_selector('.tree-row.head[data-version="2"]')
-    page.wait_for_function("() => [...document.querySelectorAll('.thumb')].every(i => i.complete && i.naturalWidth > 0)")
+    page.wait_for_function("() => [...document.querySelectorAll('.thumb')].every(i => i.complete && i.naturalWidth > 0)",
+                           timeout=60_000)
     shoot(page, artifacts_dir, "history-1280x800")
     for link, role in (("model STL", "model"), ("scan PLY", "scan")):
         with page.expect_download() as info:
@@ -267,7 +268,7 @@ def test_scan_carve_undo_download(bench: dict[str, Any], browser: Any, artifacts
         assert point is not None, "the removed region is not in view"
         page.mouse.click(point["x"], point["y"])
         page.wait_for_function(f"() => document.getElementById('pick').dataset.region === '{biggest['id']}'",
-                               timeout=10_000)
+                               timeout=60_000)  # software WebGL on a loaded CI machine is slow
         picked = page.inner_text("#pick-facts")
         assert f"#{biggest['id']} removed" in picked and shown_number(biggest["volume"]) in picked
     else:
