@@ -3,11 +3,12 @@
 Synthetic carve cases on three kinds of object (a smooth organic shape, the
 repaired knight, a mechanical block), removed and added material, scanned
 on the simulated turntable with the 0.1 mm ``nextengine-macro`` profile in a
-new pose; then a four-step carving sequence on the knight, each step
+new random rest pose (as ``bench/changes.py`` does); then a four-step carving sequence on the knight, each step
 reflected into the previous result, the last one additive (a glued-on
 handle). Per case: is the result a closed volume, mean and 99th-percentile
-surface distance to the truth (both directions, sampled), and the error of
-the volume change. Targets: watertight every time, mean <= 0.2 mm, volume
+surface distance to the truth (both directions, sampled; over the whole
+surface, and over the changed part alone, where the whole-surface mean is
+diluted by the untouched triangles), and the error of the volume change. Targets: watertight every time, mean <= 0.2 mm, volume
 change within 10 %.
 
 Run: ``.venv/bin/python -m bench.reflect [--true-pose] [--quick]``; writes the
@@ -31,7 +32,8 @@ from bench.results import machine, table, write_section
 from core.delta import ModelField
 from core.reflect import MeshReflection, reflect_mesh
 from core.sampling import sample_mesh
-from simulators.physics import SensorGeometry, simulate_scan
+from core.types import PointCloud
+from simulators.physics import SensorGeometry, random_rest_pose, simulate_scan
 from simulators.workpiece import Workpiece
 
 logger = logging.getLogger(__name__)
@@ -40,6 +42,14 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 MEAN_TARGET_MM = 0.2
 VOLUME_TARGET_REL = 0.10
 DISTANCE_SAMPLES = 50_000
+#: Samples farther than this from the starting model are on changed surface.
+CHANGED_MM = 0.05
+#: A rest pose is redrawn while the changed spot's normal points this far
+#: down (an operator does not put the modified face on the table).
+FACING_TABLE_Z = -0.2
+
+#: A tool: the modified workpiece and the outward normal where it worked.
+Tool = Callable[[Workpiece], tuple[Workpiece, np.ndarray]]
 
 
 @dataclass(frozen=True)
@@ -48,6 +58,8 @@ class Outcome:
     watertight: bool
     mean_mm: float
     p99_mm: float
+    changed_mean_mm: float
+    changed_p99_mm: float
     true_change_mm3: float
     measured_change_mm3: float
     regions: int
@@ -65,6 +77,7 @@ class Outcome:
 
     def row(self) -> list[object]:
         return [self.case, "yes" if self.watertight else "NO", self.mean_mm, self.p99_mm,
+                self.changed_mean_mm, self.changed_p99_mm,
                 self.true_change_mm3, self.measured_change_mm3, f"{100 * self.volume_error:.1f} %",
                 self.regions, self.seconds, "pass" if self.passed else f"FAIL {self.note}".strip()]
 
@@ -119,58 +132,65 @@ def surface_point(mesh: trimesh.Trimesh, azimuth_deg: float, height_frac: float,
 
 
 def carve(depth_mm: float, radius_mm: float, azimuth: float, height: float,
-          elevation: float = 20.0) -> Callable[[Workpiece], Workpiece]:
-    def tool(piece: Workpiece) -> Workpiece:
+          elevation: float = 20.0) -> Tool:
+    def tool(piece: Workpiece) -> tuple[Workpiece, np.ndarray]:
         point, normal = surface_point(piece.mesh, azimuth, height, elevation)
-        return piece.carve_sphere(point + normal * (radius_mm - depth_mm), radius_mm)
+        return piece.carve_sphere(point + normal * (radius_mm - depth_mm), radius_mm), normal
     return tool
 
 
 def blob_on(height_mm: float, radius_mm: float, azimuth: float, height: float,
-            elevation: float = 20.0) -> Callable[[Workpiece], Workpiece]:
-    def tool(piece: Workpiece) -> Workpiece:
+            elevation: float = 20.0) -> Tool:
+    def tool(piece: Workpiece) -> tuple[Workpiece, np.ndarray]:
         point, normal = surface_point(piece.mesh, azimuth, height, elevation)
-        return piece.add_sphere(point + normal * (height_mm - radius_mm), radius_mm)
+        return piece.add_sphere(point + normal * (height_mm - radius_mm), radius_mm), normal
     return tool
 
 
 def slot(width_mm: float, depth_mm: float, length_mm: float, azimuth: float,
-         height: float, elevation: float = 60.0) -> Callable[[Workpiece], Workpiece]:
-    def tool(piece: Workpiece) -> Workpiece:
+         height: float, elevation: float = 60.0) -> Tool:
+    def tool(piece: Workpiece) -> tuple[Workpiece, np.ndarray]:
         point, normal = surface_point(piece.mesh, azimuth, height, elevation)
-        return piece.saw_cut(point, normal, width_mm=width_mm, depth_mm=depth_mm, length_mm=length_mm)
+        return piece.saw_cut(point, normal, width_mm=width_mm, depth_mm=depth_mm,
+                             length_mm=length_mm), normal
     return tool
 
 
-def handle(azimuth: float, height: float) -> Callable[[Workpiece], Workpiece]:
+def handle(azimuth: float, height: float) -> Tool:
     """A glued-on handle: a 4 x 4 x 12 mm bar standing out of the surface."""
-    def tool(piece: Workpiece) -> Workpiece:
+    def tool(piece: Workpiece) -> tuple[Workpiece, np.ndarray]:
         point, normal = surface_point(piece.mesh, azimuth, height, 0.0)
         axis = normal / np.linalg.norm(normal)
         frame = np.column_stack([np.cross([0.0, 0.0, 1.0], axis), [0.0, 0.0, 1.0], axis])
         frame[:, 0] /= np.linalg.norm(frame[:, 0])
         frame[:, 1] = np.cross(axis, frame[:, 0])
-        return piece.add_box(point + axis * 4.0, np.array([4.0, 4.0, 12.0]), rotation=frame)
+        return piece.add_box(point + axis * 4.0, np.array([4.0, 4.0, 12.0]), rotation=frame), axis
     return tool
 
 
 # -- one reflection -------------------------------------------------------------
 
-def scan(piece: Workpiece, seed: int, quick: bool):
-    """Scan ``piece`` upright on the table, turned and moved to a new pose."""
+def scan(piece: Workpiece, spot_normal: np.ndarray, seed: int, quick: bool) -> tuple[PointCloud, np.ndarray]:
+    """Scan ``piece`` in a random rest pose (any rotation) that does not hide the change.
+
+    Returns the cloud (turntable frame) and the pose (model -> turntable).
+    """
     rng = np.random.default_rng(seed)
-    a = rng.uniform(0.0, 2.0 * np.pi)
-    pose = np.eye(4)
-    pose[:3, :3] = [[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]
-    pose[:3, 3] = [*rng.uniform(-5.0, 5.0, 2), -float(piece.mesh.bounds[0, 2])]
+    for _ in range(100):
+        pose = random_rest_pose(piece.mesh, rng)
+        if (pose[:3, :3] @ spot_normal)[2] > FACING_TABLE_Z:
+            break
+    placed = piece.mesh.copy().apply_transform(pose)
     size = {"width_px": 240, "height_px": 180} if quick else {}
-    sensor = SensorGeometry.fitting(piece.mesh.copy().apply_transform(pose), **size)
-    return simulate_scan(piece.mesh, pose=pose, views=8, seed=seed, sensor=sensor)
+    sensor = SensorGeometry.fitting(placed, **size)
+    cloud, _ = simulate_scan(placed, pose=np.eye(4), views=8, seed=seed, sensor=sensor)
+    return cloud, pose
 
 
 def reflect_case(name: str, model: trimesh.Trimesh, model_volume: float, truth: Workpiece,
-                 seed: int, true_pose: bool, quick: bool) -> tuple[Outcome, MeshReflection | None]:
-    cloud, pose = scan(truth, seed, quick)
+                 spot_normal: np.ndarray, seed: int, true_pose: bool,
+                 quick: bool) -> tuple[Outcome, MeshReflection | None]:
+    cloud, pose = scan(truth, spot_normal, seed, quick)
     started = time.perf_counter()
     changes = None
     try:
@@ -183,27 +203,39 @@ def reflect_case(name: str, model: trimesh.Trimesh, model_volume: float, truth: 
         result = reflect_mesh(model, cloud, changes=changes, seed=seed)
     except Exception as exc:  # a benchmark reports every failure and goes on
         logger.exception("%s failed", name)
-        return Outcome(name, False, float("nan"), float("nan"), truth.volume - model_volume,
+        return Outcome(name, False, float("nan"), float("nan"), float("nan"), float("nan"),
+                       truth.volume - model_volume,
                        float("nan"), 0, time.perf_counter() - started,
                        f"{type(exc).__name__}: {exc}"[:80]), None
     seconds = time.perf_counter() - started
-    distance = surface_distances(result.mesh, truth.mesh)
+    distance, changed = surface_distances(result.mesh, truth.mesh, model)
     checks = result.checks
     closed = bool(checks["watertight"] and checks["winding_consistent"] and checks["manifold"])
     applied = sum(1 for r in result.regions if r.action != "skipped")
     return Outcome(name, closed, float(distance.mean()), float(np.percentile(distance, 99)),
+                   float(distance[changed].mean()), float(np.percentile(distance[changed], 99)),
                    truth.volume - model_volume, float(checks["volume"]) - model_volume,
                    applied, seconds), result
 
 
-def surface_distances(mesh: trimesh.Trimesh, truth: trimesh.Trimesh) -> np.ndarray:
+def surface_distances(mesh: trimesh.Trimesh, truth: trimesh.Trimesh,
+                      before: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """Unsigned distances both ways, ``(2 * DISTANCE_SAMPLES,)``, and which lie on changed surface.
+
+    A sample is on changed surface when it is more than
+    :data:`CHANGED_MM` off ``before`` (the model the case started from):
+    on the truth that is the real change, on the result what was reflected.
+    """
     a = sample_mesh(mesh, count=DISTANCE_SAMPLES, seed=11).points
     b = sample_mesh(truth, count=DISTANCE_SAMPLES, seed=12).points
-    return np.concatenate([np.abs(ModelField(truth).signed_distance(a)),
-                           np.abs(ModelField(mesh).signed_distance(b))])
+    old = ModelField(before)
+    both = np.vstack([a, b])
+    distance = np.concatenate([np.abs(ModelField(truth).signed_distance(a)),
+                               np.abs(ModelField(mesh).signed_distance(b))])
+    return distance, np.abs(old.signed_distance(both)) > CHANGED_MM
 
 
-def single_cases() -> list[tuple[str, Callable[[], Workpiece], Callable[[Workpiece], Workpiece]]]:
+def single_cases() -> list[tuple[str, Callable[[], Workpiece], Tool]]:
     return [
         ("organic: ball carved 1.5 mm", organic, carve(1.5, 6.0, 200.0, 0.8, 50.0)),
         ("organic: blob added 2 mm", organic, blob_on(2.0, 3.0, 250.0, 0.6)),
@@ -215,7 +247,7 @@ def single_cases() -> list[tuple[str, Callable[[], Workpiece], Callable[[Workpie
     ]
 
 
-def sequence_steps() -> list[tuple[str, Callable[[Workpiece], Workpiece]]]:
+def sequence_steps() -> list[tuple[str, Tool]]:
     return [
         ("knight step 1: carve", carve(1.5, 5.0, 30.0, 0.5)),
         ("knight step 2: carve", carve(1.0, 3.0, 150.0, 0.7)),
@@ -235,31 +267,36 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[Outcome] = []
     for seed, (name, make, tool) in enumerate(single_cases(), start=1):
         before = make()
-        after = tool(before)
-        outcome, _ = reflect_case(name, before.mesh, before.volume, after, seed, args.true_pose, args.quick)
+        after, normal = tool(before)
+        outcome, _ = reflect_case(name, before.mesh, before.volume, after, normal, seed,
+                                  args.true_pose, args.quick)
         logger.warning("%s", outcome)
         rows.append(outcome)
     piece = knight()
     model, model_volume = piece.mesh, piece.volume
     for seed, (name, tool) in enumerate(sequence_steps(), start=101):
-        piece = tool(piece)
-        outcome, result = reflect_case(name, model, model_volume, piece, seed, args.true_pose, args.quick)
+        piece, normal = tool(piece)
+        outcome, result = reflect_case(name, model, model_volume, piece, normal, seed,
+                                       args.true_pose, args.quick)
         logger.warning("%s", outcome)
         rows.append(outcome)
         if result is None:
             break
         model, model_volume = result.mesh, float(result.checks["volume"])
-    headers = ["case", "watertight", "mean mm", "p99 mm", "true ΔV mm³", "reflected ΔV mm³",
+    headers = ["case", "watertight", "mean mm", "p99 mm", "changed mean mm", "changed p99 mm", "true ΔV mm³", "reflected ΔV mm³",
                "ΔV error", "regions", "s", "target"]
-    pose = "true pose given to change detection" if args.true_pose else "registered from a new pose"
+    pose = ("the true pose given to change detection" if args.true_pose
+            else "registered by the registration core (no ground truth pose)")
     md = "\n".join([
         "## Mesh reflection (`bench/reflect.py`)",
         "",
         f"Machine: {machine()}",
         "",
-        f"Simulated turntable scans, `nextengine-macro` noise (0.1 mm), 8 views, {pose}"
+        "Simulated turntable scans, `nextengine-macro` noise (0.1 mm), 8 views, each in a new random "
+        f"rest pose (any rotation; the changed spot not facing the table), {pose}"
         f"{', small range images' if args.quick else ''}. Distances are unsigned, sampled "
-        f"{DISTANCE_SAMPLES} points each way between the reflected model and the true object. "
+        f"{DISTANCE_SAMPLES} points each way between the reflected model and the true object; "
+        f"*changed* = only the samples more than {CHANGED_MM} mm off the case's starting model. "
         "The knight sequence reflects each step into the previous step's result (errors accumulate). "
         f"Targets: watertight, mean ≤ {MEAN_TARGET_MM} mm, ΔV within {100 * VOLUME_TARGET_REL:.0f} %.",
         "",
