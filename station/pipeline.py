@@ -122,6 +122,8 @@ class Pipeline:
             reflection = reflect_mesh(reference.mesh, cloud, changes=changes, seed=self.seed,
                                       tolerance=self.tolerance)
             files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", reflection.mesh)
+            if reflection.changed:
+                _check_written_model(files["model"])
             reflection_dict, actions = reflection.to_dict(), reflection.regions
             model_format = MODEL_SUFFIX.lstrip(".")
         title = (f"new scan vs version {head.id}'s model" if head is not None
@@ -223,3 +225,24 @@ def _volumes(regions: list[dict[str, Any]]) -> dict[str, float]:
     removed = sum(amount(r) for r in regions if r.get("kind") == "removed")
     added = sum(amount(r) for r in regions if r.get("kind") == "added")
     return {"removed_volume": removed, "added_volume": added}
+
+
+def _check_written_model(path: Path) -> None:
+    """Refuse a model that is no longer a closed volume once read back from its file.
+
+    A slicer sees the file, not our in-memory mesh: formats such as STL keep
+    no vertex identity, so two sheets that only touch at a point or an edge
+    become one non-manifold surface when read back.
+    """
+    import trimesh
+
+    from core.io import read_mesh
+    from core.repair import mesh_checks
+
+    raw = read_mesh(path)
+    # Vertices shared by position, as a slicer joins the triangles of an STL.
+    checks = mesh_checks(trimesh.Trimesh(raw.vertices, raw.faces, process=True))
+    if not (checks["watertight"] and checks["winding_consistent"]):
+        raise StationError(f"{path.name}: the updated model is not a closed volume when read back "
+                           f"(watertight={checks['watertight']}, "
+                           f"winding consistent={checks['winding_consistent']}); version not committed")
