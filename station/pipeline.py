@@ -18,6 +18,7 @@ What each version is compared with:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -110,6 +111,9 @@ class Pipeline:
         stage("detecting")
         changes = detect_changes(reference, cloud, tolerance=self.tolerance, seed=self.seed,
                                  registration=registration)
+        if getattr(changes, "units", None) is None and scan.units:
+            # Model files rarely say their units; the scanner does.
+            changes = dataclasses.replace(changes, units=scan.units)
         stage("reflecting")
         if reference.kind == "brep":
             # A STEP model stays a STEP model: the change becomes face offsets.

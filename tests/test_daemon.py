@@ -182,6 +182,8 @@ def test_carve_then_scan_finds_the_removed_volume(tmp_path: Path, knight: Path) 
         # Change detection's own estimate misses the shallow rim (measured 0.67-0.8 of the truth).
         assert 0.5 * true_removed < biggest["volume"] < 1.25 * true_removed
         assert v2.file("model").exists() and v2.files["scan"].size_bytes > 0
+        # The model file says no units; the scanner's millimetres label the change files.
+        assert json.loads(v2.file("changes").read_text())["units"] == "mm"
         assert history.recover(remove_orphans=False).ok
 
 
