@@ -18,7 +18,12 @@ metres, the knight in millimetres):
 5. The best fine score wins; a different pose (rotation more than
    ``DISTINCT_DEG`` away) scoring within ``AMBIGUOUS_RATIO`` of it marks
    the result ambiguous (a symmetric part: ask the user).
-6. Too little overlap at the final inlier distance, or inlier residuals
+6. The inlier distance widens to ``NOISE_SIGMAS`` robust sigmas of the
+   winner's residuals (at most ``MAX_WIDEN`` times) when the scan is
+   noisier than its plane-fit estimate said: noise as wide as the point
+   spacing hides from neighbour fits, and would otherwise be cut off by
+   the window and look like a misfit.
+7. Too little overlap at the final inlier distance, or inlier residuals
    spread across the whole window (surfaces that cross rather than
    coincide), raise :class:`core.errors.RegistrationError`: a different
    object, say.
