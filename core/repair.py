@@ -92,6 +92,22 @@ def repair_mesh(mesh: trimesh.Trimesh, *, max_hole_edges: int | None = None,
         ``"cannot be repaired: ..."`` when the mesh has larger holes, is
         non-orientable, encloses no volume, or manifold3d still rejects it.
     """
+    try:
+        return _repair(mesh, max_hole_edges, path)
+    except InputError:
+        checks = mesh_checks(mesh)
+        if not (checks["watertight"] and checks["winding_consistent"] and checks["manifold"]
+                and checks["volume"] > 0):
+            raise
+    # Already a closed volume that the steps above would spoil (merging the
+    # close but distinct vertices of a boolean's output can pinch it): kept.
+    logger.info("repair would break a mesh that is already a closed volume; kept as it is")
+    return RepairResult(mesh=trimesh.Trimesh(np.array(mesh.vertices), np.array(mesh.faces),
+                                             process=False), steps=())
+
+
+def _repair(mesh: trimesh.Trimesh, max_hole_edges: int | None,
+            path: str | Path | None) -> RepairResult:
     limit = DEFAULT_MAX_HOLE_EDGES if max_hole_edges is None else int(max_hole_edges)
     if path is None and mesh.metadata.get("file_path"):
         path = mesh.metadata["file_path"]
