@@ -23,7 +23,7 @@ with a hand-held board): fitted from these views alone
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +54,8 @@ logger = logging.getLogger(__name__)
 #: oblique (about +-60 deg); laser lines are used at every angle, because the
 #: oblique views put the line far along the laser plane (a wide baseline for its fit).
 DEFAULT_ANGLES_DEG = tuple(float(a) for a in range(-80, 81, 10))
+#: ``progress(done, total)`` after each table angle's frames are in.
+CaptureProgress = Callable[[int, int], None]
 #: Stripe points this many pixels (on the plate) from an edge of the plate or
 #: of the print are dropped: their pixels mix two brightnesses.
 EDGE_MARGIN_PX = 3.0
@@ -241,7 +243,8 @@ def _on_plate(local: np.ndarray, plate: ChessboardPlate, margin_mm: float) -> np
 
 
 def _capture(board: DigitizerBoard, camera: Camera, lasers: Sequence[int], angles_deg: Sequence[float],
-             frame_timeout_s: float) -> list[tuple[float, np.ndarray, dict[int, np.ndarray]]]:
+             frame_timeout_s: float, progress: CaptureProgress | None = None
+             ) -> list[tuple[float, np.ndarray, dict[int, np.ndarray]]]:
     """``(angle reached, ambient frame, {laser: laser-on minus ambient})`` per angle; all off after."""
     frames = []
     try:
@@ -256,6 +259,8 @@ def _capture(board: DigitizerBoard, camera: Camera, lasers: Sequence[int], angle
                 diffs[laser] = camera.grab(frame_timeout_s).astype(np.float32) - ambient.astype(np.float32)
                 board.set_laser(laser, False)
             frames.append((reached, ambient, diffs))
+            if progress is not None:
+                progress(len(frames), len(angles_deg))
         board.move_to(0.0)
     finally:
         board.safe_off()
@@ -286,15 +291,17 @@ def _fit_intrinsics(corners: list[np.ndarray], plate: ChessboardPlate, width: in
 def calibrate(board: DigitizerBoard, camera: Camera, plate: ChessboardPlate, *,
               intrinsics: CameraIntrinsics | None = None, lasers: Sequence[int] = (1, 2),
               angles_deg: Sequence[float] = DEFAULT_ANGLES_DEG, stripe_threshold: float = 25.0,
-              frame_timeout_s: float = 5.0) -> CalibrationReport:
+              frame_timeout_s: float = 5.0, progress: CaptureProgress | None = None) -> CalibrationReport:
     """Turn the plate through ``angles_deg`` and fit camera, laser planes and axis.
+
+    ``progress(done, total)`` is called as the table angles' frames come in.
 
     Raises
     ------
     CaptureError
         The chessboard was not found in enough views, or a laser left too few points.
     """
-    frames = _capture(board, camera, lasers, angles_deg, frame_timeout_s)
+    frames = _capture(board, camera, lasers, angles_deg, frame_timeout_s, progress)
     views = [(a, _find_corners(img, plate), d) for a, img, d in frames]
     seen = [(a, c, d) for a, c, d in views if c is not None]
     if len(seen) < 3:

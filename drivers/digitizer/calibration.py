@@ -10,18 +10,25 @@ loads at start-up::
      "axis": {"origin_mm": [x, y, z], "direction": [dx, dy, dz]}}
 
 All in the camera frame, millimetres. The routine that measures one is in
-:mod:`drivers.digitizer.calibrate`.
+:mod:`drivers.digitizer.calibrate`; the camera intrinsics it starts from are
+read by :func:`load_intrinsics` from a file of either layout::
+
+    {"fx": ..., "fy": ..., "cx": ..., "cy": ..., "width": ..., "height": ...}
+
+or a calibration file as above (its ``camera`` is used: re-calibrating the
+lasers and axis while keeping a camera calibrated beforehand).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 from pathlib import Path
 from typing import Any
 
 from core.atomic import atomic_write_bytes
-from core.calibration import ScannerCalibration
+from core.calibration import CameraIntrinsics, ScannerCalibration
 from core.errors import InputError
 
 logger = logging.getLogger(__name__)
@@ -64,3 +71,41 @@ def save_calibration(path: str | Path, calibration: ScannerCalibration) -> None:
     data = {"format": FORMAT, "version": VERSION, **calibration.to_dict()}
     atomic_write_bytes(path, (json.dumps(data, indent=2) + "\n").encode())
     logger.info("calibration %s written to %s", calibration.digest(), path)
+
+
+def load_intrinsics(path: str | Path) -> CameraIntrinsics:
+    """Read pinhole camera intrinsics (pixels) from a camera file or a calibration file.
+
+    Raises
+    ------
+    InputError
+        Missing, not JSON, neither layout, or a missing or bad value (named).
+    """
+    path = Path(path)
+    try:
+        data: Any = json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise InputError("camera intrinsics file not found", path) from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read camera intrinsics file ({exc})", path) from exc
+    except json.JSONDecodeError as exc:
+        raise InputError(f"not JSON (line {exc.lineno}: {exc.msg})", path) from exc
+    camera = data.get("camera", data) if isinstance(data, dict) else None
+    if not isinstance(camera, dict):
+        raise InputError("not a camera intrinsics file (expected fx, fy, cx, cy, width, height)", path)
+    keys = ("fx", "fy", "cx", "cy", "width", "height")
+    missing = [k for k in keys if k not in camera]
+    if missing:
+        raise InputError(f"camera intrinsics lack {', '.join(repr(k) for k in missing)}", path)
+    try:
+        values = {k: float(camera[k]) for k in keys}
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"bad camera intrinsics value ({exc})", path) from exc
+    if not all(math.isfinite(v) for v in values.values()):
+        raise InputError("camera intrinsics must be finite numbers", path)
+    if not (values["fx"] > 0 and values["fy"] > 0):
+        raise InputError("camera focal lengths fx, fy must be positive", path)
+    if not all(values[k] >= 1 and values[k] == int(values[k]) for k in ("width", "height")):
+        raise InputError("camera width and height must be positive whole pixels", path)
+    return CameraIntrinsics(fx=values["fx"], fy=values["fy"], cx=values["cx"], cy=values["cy"],
+                            width=int(values["width"]), height=int(values["height"]))

@@ -4,6 +4,13 @@ Serves the DGZ firmware on a pty and the camera on a Unix socket, over the
 workpiece file (re-read and put down again whenever it changes), writes the
 true calibration and a complete station config, prints where it serves, and
 runs until Ctrl-C or SIGTERM.
+
+With ``--plate`` the standard chessboard plate (:class:`ChessboardPlate`)
+stands on the table instead, for ``station calibrate``: the config then
+names a calibration file that does not exist yet (calibrating writes it);
+the true calibration goes beside it as ``digitizer-true-calibration.json``
+(to check a measured one against) and the camera's own intrinsics as
+``digitizer-camera.json`` (what a camera calibrated beforehand would give).
 """
 
 from __future__ import annotations
@@ -18,11 +25,12 @@ from pathlib import Path
 from types import FrameType
 
 from core.atomic import atomic_write_bytes
+from core.calibration import ChessboardPlate
 from core.errors import InputError
 from drivers.digitizer.calibration import save_calibration
 from simulators.digitizer.bench import DigitizerSimulator, SimulatorFaults
 from simulators.digitizer.firmware import FirmwareFaults
-from simulators.digitizer.scene import BenchOptics
+from simulators.digitizer.scene import BenchOptics, plate_object
 
 logger = logging.getLogger(__name__)
 
@@ -31,7 +39,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("digitizer", help="a Digitizer-style laser turntable scanner (pty + camera socket)",
                        description="Serve a simulated Digitizer-style board on a pty and its camera on a "
                                    "Unix socket, over a workpiece file, until stopped.")
-    p.add_argument("--workpiece", required=True, help="workpiece mesh in mm (STL...); re-read when it changes")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--workpiece", help="workpiece mesh in mm (STL...); re-read when it changes")
+    what.add_argument("--plate", action="store_true",
+                      help="stand the standard chessboard plate on the table (for station calibrate)")
     p.add_argument("--write-config", required=True, metavar="STATION.toml",
                    help="write a station config that uses this simulator")
     p.add_argument("--seed", type=int, default=0, help="poses, optics imperfections, sensor noise")
@@ -40,6 +51,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--views", type=int, default=90, help="views per scan written to the config")
     p.add_argument("--width", type=int, default=320, help="camera width, pixels")
     p.add_argument("--height", type=int, default=240, help="camera height, pixels")
+    p.add_argument("--view-width-mm", type=float, default=120.0,
+                   help="width the camera sees at the turntable axis, mm")
+    p.add_argument("--supersample", type=int, default=None,
+                   help="rays per pixel side (default 2 with --plate, for sharp chessboard corners; else 1)")
     p.add_argument("--reset-delay-s", type=float, default=2.0, help="board boot time after the port opens")
     faults = p.add_argument_group("fault knobs")
     faults.add_argument("--no-banner", action="store_true", help="never print the firmware banner")
@@ -79,12 +94,16 @@ def station_config(data_dir: Path, port: str, camera_url: str, calibration: Path
 
 
 def run(args: argparse.Namespace) -> int:
-    workpiece = Path(args.workpiece)
-    if not workpiece.is_file():
+    workpiece = None if args.plate else Path(args.workpiece)
+    if workpiece is not None and not workpiece.is_file():
         raise InputError("no such workpiece file", workpiece)
-    for name in ("views", "width", "height"):
-        if getattr(args, name) < 1:
-            raise InputError(f"--{name} must be positive, got {getattr(args, name)}")
+    supersample = args.supersample if args.supersample is not None else (2 if args.plate else 1)
+    for name, value in (("views", args.views), ("width", args.width), ("height", args.height),
+                        ("supersample", supersample)):
+        if value < 1:
+            raise InputError(f"--{name} must be positive, got {value}")
+    if not args.view_width_mm > 0:
+        raise InputError(f"--view-width-mm must be positive, got {args.view_width_mm}")
     if args.reset_delay_s < 0:
         raise InputError(f"--reset-delay-s must be >= 0, got {args.reset_delay_s}")
     config_path = Path(args.write_config).resolve()
@@ -96,7 +115,9 @@ def run(args: argparse.Namespace) -> int:
                              stop_answering_after=args.stop_answering_after, drop_after=args.drop_after,
                              garbage_at=args.garbage_at, checksum_error_at=args.checksum_error_at),
         camera_stop_after_frames=args.camera_stop_after)
-    optics = BenchOptics.default(width=args.width, height=args.height, seed=args.seed)
+    optics = BenchOptics.default(width=args.width, height=args.height, seed=args.seed,
+                                 view_width_mm=args.view_width_mm)
+    extra = [plate_object(ChessboardPlate())[0]] if args.plate else []
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -104,16 +125,26 @@ def run(args: argparse.Namespace) -> int:
 
     previous = signal.signal(signal.SIGTERM, on_signal)
     sim = DigitizerSimulator(workpiece, socket_path, seed=args.seed, optics=optics,
-                             faults=faults, reset_delay_s=args.reset_delay_s)
+                             faults=faults, reset_delay_s=args.reset_delay_s, extra_objects=extra,
+                             supersample=supersample)
     try:
         sim.start()
         calibration = data_dir / "digitizer-calibration.json"
-        save_calibration(calibration, sim.true_calibration())
+        if args.plate:
+            # Calibrating is what writes the config's calibration; the truth stays beside it, for checking.
+            save_calibration(data_dir / "digitizer-true-calibration.json", sim.true_calibration())
+            camera = {k: getattr(optics.camera, k) for k in ("fx", "fy", "cx", "cy", "width", "height")}
+            atomic_write_bytes(data_dir / "digitizer-camera.json", (json.dumps(camera, indent=2) + "\n").encode())
+        else:
+            save_calibration(calibration, sim.true_calibration())
         text = station_config(data_dir, sim.port, sim.camera_url, calibration, args.views)
         atomic_write_bytes(config_path, text.encode())
         print(f"digitizer board on {sim.port}", flush=True)
         print(f"digitizer camera on {sim.camera_url}", flush=True)
         print(f"station config written to {config_path}", flush=True)
+        if args.plate:
+            print(f"chessboard plate on the table; camera intrinsics in {data_dir / 'digitizer-camera.json'}",
+                  flush=True)
         print("ready (Ctrl-C to stop)", flush=True)
         generation = sim.generation
         while not stop.wait(0.2):
