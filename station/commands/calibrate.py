@@ -16,6 +16,7 @@ import argparse
 import logging
 import math
 import os
+import re
 import sys
 import tempfile
 from collections.abc import Mapping
@@ -60,11 +61,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "or an earlier calibration file; without it they are fitted from the plate views, "
                         "good only to a few percent")
     p.add_argument("--angles", default=None, metavar="START:STOP:STEP|A,B,...",
-                   help="table angles in degrees, STOP included; write --angles=-60:60:15 when the "
-                        "first is negative (default -80:80:10)")
+                   help="table angles in degrees, STOP included (default -80:80:10)")
     p.add_argument("--lasers", default="1,2", help="laser numbers to calibrate (default 1,2)")
     p.add_argument("--json", action="store_true", help="print the fit as one JSON object")
     p.set_defaults(func=run)
+    # argparse takes "-60:60:15" or "-60,0,60" for an option name (only "-60" looks like a number to it);
+    # widen its negative-number test on this parser, as no option here is spelt like a number.
+    # (A private attribute: where it is missing, --angles=-60:60:15 still works.)
+    if hasattr(p, "_negative_number_matcher"):
+        p._negative_number_matcher = re.compile(r"^-\.?\d[\d.,:-]*$")
 
 
 @dataclass(frozen=True)
