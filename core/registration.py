@@ -82,7 +82,9 @@ NOISE_VOXELS = 2.5
 INLIER_VOXELS = 2.0
 #: Most source points sent through ICP and scoring at each level (a
 #: random subset; the target keeps all its points for correspondences).
-ICP_POINTS = {"coarse": 400, "middle": 2000, "fine": 6000}
+#: The fine sample sets the final precision: 20k rather than 6k points
+#: roughly halved the translation error on the simulated carved parts.
+ICP_POINTS = {"coarse": 400, "middle": 2000, "fine": 20000}
 #: How many distinct coarse poses are refined.
 KEEP_CANDIDATES = 3
 #: Poses whose rotations differ by less than this are the same pose.
