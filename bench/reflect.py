@@ -44,6 +44,8 @@ VOLUME_TARGET_REL = 0.10
 DISTANCE_SAMPLES = 50_000
 #: Samples farther than this from the starting model are on changed surface.
 CHANGED_MM = 0.05
+#: A changed place counts as seen with a scan point this close (3 sigma of the noise).
+SEEN_MM = 0.3
 #: A rest pose is redrawn while the changed spot's normal points this far
 #: down (an operator does not put the modified face on the table).
 FACING_TABLE_Z = -0.2
@@ -60,6 +62,7 @@ class Outcome:
     p99_mm: float
     changed_mean_mm: float
     changed_p99_mm: float
+    seen: float
     true_change_mm3: float
     measured_change_mm3: float
     regions: int
@@ -77,7 +80,7 @@ class Outcome:
 
     def row(self) -> list[object]:
         return [self.case, "yes" if self.watertight else "NO", self.mean_mm, self.p99_mm,
-                self.changed_mean_mm, self.changed_p99_mm,
+                self.changed_mean_mm, self.changed_p99_mm, f"{100 * self.seen:.0f} %",
                 self.true_change_mm3, self.measured_change_mm3, f"{100 * self.volume_error:.1f} %",
                 self.regions, self.seconds, "pass" if self.passed else f"FAIL {self.note}".strip()]
 
@@ -204,6 +207,7 @@ def reflect_case(name: str, model: trimesh.Trimesh, model_volume: float, truth: 
     except Exception as exc:  # a benchmark reports every failure and goes on
         logger.exception("%s failed", name)
         return Outcome(name, False, float("nan"), float("nan"), float("nan"), float("nan"),
+                       seen_fraction(cloud, pose, truth.mesh, model),
                        truth.volume - model_volume,
                        float("nan"), 0, time.perf_counter() - started,
                        f"{type(exc).__name__}: {exc}"[:80]), None
@@ -214,6 +218,7 @@ def reflect_case(name: str, model: trimesh.Trimesh, model_volume: float, truth: 
     applied = sum(1 for r in result.regions if r.action != "skipped")
     return Outcome(name, closed, float(distance.mean()), float(np.percentile(distance, 99)),
                    float(distance[changed].mean()), float(np.percentile(distance[changed], 99)),
+                   seen_fraction(cloud, pose, truth.mesh, model),
                    truth.volume - model_volume, float(checks["volume"]) - model_volume,
                    applied, seconds), result
 
@@ -233,6 +238,25 @@ def surface_distances(mesh: trimesh.Trimesh, truth: trimesh.Trimesh,
     distance = np.concatenate([np.abs(ModelField(truth).signed_distance(a)),
                                np.abs(ModelField(mesh).signed_distance(b))])
     return distance, np.abs(old.signed_distance(both)) > CHANGED_MM
+
+
+def seen_fraction(cloud: PointCloud, pose: np.ndarray, truth: trimesh.Trimesh,
+                  before: trimesh.Trimesh) -> float:
+    """Share of the truly changed surface with a scan point within :data:`SEEN_MM`.
+
+    What the scanner never saw no reflection can know: this says how much
+    of a change the scan could carry.
+    """
+    from scipy.spatial import cKDTree
+
+    inverse = np.linalg.inv(pose)
+    points = cloud.points @ inverse[:3, :3].T + inverse[:3, 3]
+    samples = sample_mesh(truth, count=DISTANCE_SAMPLES, seed=13).points
+    changed = samples[np.abs(ModelField(before).signed_distance(samples)) > CHANGED_MM]
+    if len(changed) == 0:
+        return float("nan")
+    gap, _ = cKDTree(points).query(changed, k=1)
+    return float(np.mean(gap <= SEEN_MM))
 
 
 def single_cases() -> list[tuple[str, Callable[[], Workpiece], Tool]]:
@@ -283,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         if result is None:
             break
         model, model_volume = result.mesh, float(result.checks["volume"])
-    headers = ["case", "watertight", "mean mm", "p99 mm", "changed mean mm", "changed p99 mm", "true ΔV mm³", "reflected ΔV mm³",
+    headers = ["case", "watertight", "mean mm", "p99 mm", "changed mean mm", "changed p99 mm", "seen", "true ΔV mm³", "reflected ΔV mm³",
                "ΔV error", "regions", "s", "target"]
     pose = ("the true pose given to change detection" if args.true_pose
             else "registered by the registration core (no ground truth pose)")
@@ -297,6 +321,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{', small range images' if args.quick else ''}. Distances are unsigned, sampled "
         f"{DISTANCE_SAMPLES} points each way between the reflected model and the true object; "
         f"*changed* = only the samples more than {CHANGED_MM} mm off the case's starting model. "
+        f"*seen* = share of the truly changed surface with a scan point within {SEEN_MM} mm "
+        "(what the scanner never saw, no reflection can know). "
         "The knight sequence reflects each step into the previous step's result (errors accumulate). "
         f"Targets: watertight, mean ≤ {MEAN_TARGET_MM} mm, ΔV within {100 * VOLUME_TARGET_REL:.0f} %.",
         "",
