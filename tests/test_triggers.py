@@ -196,3 +196,26 @@ def test_drop_folder_thread_with_watchdog(tmp_path: Path) -> None:
         assert event.kind == "file" and event.path.name == "a.ply" and event.path.exists()
     finally:
         trigger.stop()
+
+
+def test_a_path_that_is_no_input_device_is_a_problem_not_a_crash(tmp_path: Path) -> None:
+    not_a_device = tmp_path / "pedal"
+    not_a_device.write_bytes(b"")  # exists, but ioctl(EVIOCGID) fails on it (ENOTTY)
+    got: queue.Queue[TriggerEvent] = queue.Queue()
+    trigger = PedalTrigger("pedal", device=str(not_a_device), key="KEY_B", rediscover_s=0.05)
+    trigger.start(got.put)
+    try:
+        deadline = time.monotonic() + 3.0
+        while trigger.problem is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert trigger.problem is not None and "cannot open as an input device" in trigger.problem
+        # Replaced by a working device (a FIFO here), the same trigger picks it up.
+        not_a_device.unlink()
+        pedal = SimulatedPedal(not_a_device)
+        pedal.plug()
+        time.sleep(0.3)
+        pedal.press()
+        assert wait_for(got).source == "pedal"
+        pedal.unplug()
+    finally:
+        trigger.stop()

@@ -129,7 +129,9 @@ class PedalTrigger(Trigger):
                     self._read(fd)
             except OSError as exc:
                 if exc.errno not in (errno.ENODEV, errno.EIO, errno.ENOENT, errno.EBADF):
-                    raise
+                    # A pedal that misbehaves must not end the trigger for good.
+                    logger.error("pedal %s: %s; looking for it again", self.device, exc)
+                    self.problem = f"{self.device}: {exc.strerror or exc}"
             if not self.stopping.is_set():
                 logger.warning("pedal %s unplugged; looking for it again", self.connected_path)
                 self.connected_path = None
@@ -160,9 +162,10 @@ class PedalTrigger(Trigger):
             finally:
                 os.close(fd)
             return
+        self.problem = None
         device = self._find_evdev()
         if device is None:
-            self.problem = f"no input device matches {self.device!r}"
+            self.problem = self.problem or f"no input device matches {self.device!r}"
             yield None
             return
         self.problem = None
@@ -188,7 +191,14 @@ class PedalTrigger(Trigger):
         spec = self.device
         if "/" in spec:
             path = os.path.realpath(spec)
-            return evdev.InputDevice(path) if os.path.exists(path) else None
+            if not os.path.exists(path):
+                return None
+            try:
+                return evdev.InputDevice(path)
+            except OSError as exc:
+                # Not (or no longer, or not yet) an input device: look again later.
+                self.problem = f"{spec}: cannot open as an input device ({exc.strerror or exc})"
+                return None
         match = _VENDOR_PRODUCT.match(spec)
         for path in evdev.list_devices():
             try:
