@@ -55,14 +55,22 @@ MAX_DEPTH_FRACTION = 0.2
 #: (discs of the cylinder radius): smaller clusters are what noise makes.
 MIN_REGION_DISCS = 4.0
 MIN_SCAN_POINTS = 50
-#: Scan points with fewer same-facing neighbours than this within the
-#: averaging radius (a quarter of the expected count) are strays: no data.
-MIN_NEIGHBOURS = NEIGHBOURHOOD_POINTS // 4
+#: Scan points with fewer same-facing neighbours within the averaging
+#: radius than the expected count over this are strays: no data.
+STRAY_FRACTION = 4
 #: When the stable-part refinement moves no point by more than this
 #: fraction of the LoD, the second detection pass would change nothing.
 REFINE_SKIP_FRACTION = 0.1
 #: When the registration is ambiguous, at most this many of its poses are measured.
 AMBIGUOUS_POSES = 3
+#: Normals are fitted over balls of this many noise sigmas (angle error
+#: about 2 sigma / (R sqrt(m)): a degree or two).
+NORMAL_BALL_SIGMAS = 5.0
+#: ... unless the given normals' likely scale, this many neighbours (a
+#: scanner's few-pixel window, our own 16-neighbour fits), reaches as far.
+NORMAL_POINTS = 32
+#: Points per normal fit at most (bounds the cost at high noise).
+NORMAL_MAX_POINTS = 300
 #: The stable-part ICP uses at most this many scan points.
 REFINE_MAX_POINTS = 10_000
 
@@ -176,6 +184,8 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     if len(scan) < MIN_SCAN_POINTS:
         raise InputError(f"only {len(scan)} points, change detection needs at least {MIN_SCAN_POINTS}",
                          scan.source)
+    if not np.isfinite(np.asarray(scan.points, dtype=np.float64)).all():
+        raise InputError("the scan has non-finite coordinates (NaN or infinity)", scan.source)
     scan_normals = outward_normals(scan)
     mesh = reference.mesh if reference.kind in ("mesh", "brep") else None
     if mesh is None and reference.cloud is None:
@@ -187,6 +197,8 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
             raise InputError(f"only {len(ref_cloud)} points, too few to compare against",
                              reference.path)
         ref_points = np.asarray(ref_cloud.points, dtype=np.float64)
+        if not np.isfinite(ref_points).all():
+            raise InputError("the reference has non-finite coordinates (NaN or infinity)", reference.path)
         ref_normals = outward_normals(ref_cloud)
     else:
         # A dense sample of the model stands in for it in registration
@@ -197,7 +209,9 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
 
     reg_result = registration
     if transform is not None:
-        pose = np.asarray(transform, dtype=np.float64).reshape(4, 4)
+        pose = np.asarray(transform, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.isfinite(pose).all():
+            raise InputError(f"transform must be a finite (4, 4) matrix, got shape {pose.shape}")
     elif registration is not None:
         pose = np.asarray(registration.transform, dtype=np.float64)
     else:
@@ -208,11 +222,23 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
         pose = np.asarray(reg_result.transform, dtype=np.float64)
 
     scan_points = np.asarray(scan.points, dtype=np.float64)
-    radius = max(neighbourhood_radius(scan_points, NEIGHBOURHOOD_POINTS, seed=seed),
-                 neighbourhood_radius(ref_points, NEIGHBOURHOOD_POINTS, seed=seed)
-                 if mesh is None else 0.0)
     sigma_scan = plane_fit_noise(scan_points, seed=seed)
     sigma_ref = 0.0 if mesh is not None else plane_fit_noise(ref_points, seed=seed)
+    # The averaging disc holds a neighbourhood's worth of points. (Widening
+    # it with the noise lowers the LoD below the scanner's local systematic
+    # errors, which do not average out: large false regions at 0.5 mm.)
+    count_radius = max(neighbourhood_radius(scan_points, NEIGHBOURHOOD_POINTS, seed=seed),
+                       neighbourhood_radius(ref_points, NEIGHBOURHOOD_POINTS, seed=seed)
+                       if mesh is None else 0.0)
+    radius = count_radius
+    # About how many points a disc of that radius holds (sizes the queries).
+    expected = int(np.ceil(NEIGHBOURHOOD_POINTS * (radius / count_radius) ** 2)) if count_radius > 0 \
+        else NEIGHBOURHOOD_POINTS
+    # Normals at the noise's scale: a cylinder tilted by a noisy normal cuts
+    # through the surface and its medians measure the tilt, not the change.
+    scan_normals = noise_scale_normals(scan_points, scan_normals, sigma_scan, seed=seed)
+    if mesh is None:
+        ref_normals = noise_scale_normals(ref_points, ref_normals, sigma_ref, seed=seed)
     max_depth = MAX_DEPTH_FRACTION * bounding_diagonal(ref_points)
     ref_tree = cKDTree(ref_points) if mesh is None else None
     mesh_query = MeshDistance(mesh) if mesh is not None else None
@@ -223,18 +249,19 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
         tree = cKDTree(points)
         if mesh_query is not None:
             distance, n_ref, n_scan, ref_nrm, spread_scan = mesh_distances(
-                mesh_query, points, normals, tree, radius, NEIGHBOURHOOD_POINTS)
+                mesh_query, points, normals, tree, radius, expected)
             spread_ref = np.zeros(len(points))
         else:
             cmp = compare_clouds(points, normals, ref_points, ref_normals, radius=radius,
-                                 max_depth=max_depth, expected_count=NEIGHBOURHOOD_POINTS,
+                                 max_depth=max_depth, expected_count=expected,
+                                 sigma_scan=sigma_scan, sigma_reference=sigma_ref,
                                  scan_tree=tree, reference_tree=ref_tree)
             distance, n_ref, n_scan, ref_nrm = (cmp.distance, cmp.n_reference, cmp.n_scan,
                                                 cmp.reference_normals)
             spread_ref, spread_scan = cmp.spread_reference, cmp.spread_scan
         # A point with hardly any neighbours of its own is an outlier or a
         # stray: its distance cannot be averaged, so it is not measured.
-        distance = np.where(n_scan < MIN_NEIGHBOURS, np.nan, distance)
+        distance = np.where(n_scan < expected // STRAY_FRACTION, np.nan, distance)
         # M3C2 uses each cylinder's own roughness; never less than the
         # cloud-wide noise, so a lucky quiet neighbourhood is not trusted more.
         local_ref = np.fmax(np.nan_to_num(spread_ref), sigma_ref)
@@ -278,7 +305,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     footprint = area_per_point(points, tree=tree) * cos_signed
     labels, regions = group_regions(points, distance, changed, footprint, depth,
                                     link_radius=radius, min_area=MIN_REGION_DISCS * np.pi * radius**2,
-                                    min_points=NEIGHBOURHOOD_POINTS,
+                                    min_points=expected,
                                     reference_normals=ref_nrm, cell=2.0 * point_spacing(points))
     has_data = ~np.isnan(distance)
     calm = has_data & (labels < 0) & ~changed
@@ -351,6 +378,58 @@ def outward_normals(cloud: PointCloud) -> np.ndarray:
     from core.normals import estimate_normals
 
     return estimate_normals(np.asarray(cloud.points, dtype=np.float64), k=16)
+
+
+def noise_scale_normals(points: np.ndarray, normals: np.ndarray, sigma: float, *,
+                        seed: int = 0) -> np.ndarray:
+    """Normals re-fitted over balls of :data:`NORMAL_BALL_SIGMAS` noise sigmas when the given ones are finer.
+
+    A plane through the few neighbours within the point spacing tilts with
+    every noisy point once the noise is comparable to the spacing (M3C2's
+    normal scale is set from the roughness for the same reason). Where the
+    given normals' likely scale (the ``NORMAL_POINTS``-th neighbour) already
+    reaches that ball, they are kept. The ball is several spacings wide, so
+    the plane is fitted at seeds a third of a ball apart and each point
+    takes its nearest seed's normal.
+
+    Parameters
+    ----------
+    points, normals : (n, 3) float
+        ``normals`` unit and oriented outward; only their side is kept.
+    sigma : float
+        The cloud's noise normal to the surface.
+
+    Returns
+    -------
+    normals : (n, 3) float64
+    """
+    ball = NORMAL_BALL_SIGMAS * float(sigma)
+    n = len(points)
+    if n <= NORMAL_POINTS:
+        return normals
+    fine = neighbourhood_radius(points, NORMAL_POINTS, seed=seed)
+    if ball <= fine:
+        return normals
+    # A disc of `fine` holds NORMAL_POINTS points; seeds a third of a ball apart.
+    seeds_wanted = int(np.clip(n * np.pi * (3.0 * fine / ball) ** 2 / NORMAL_POINTS, 1000, n))
+    rng = np.random.default_rng(seed)
+    seeds = np.sort(rng.choice(n, seeds_wanted, replace=False)) if seeds_wanted < n else np.arange(n)
+    tree = cKDTree(points)
+    fitted = np.empty((len(seeds), 3))
+    for start in range(0, len(seeds), 4000):
+        part = seeds[start:start + 4000]
+        dist, nbr = tree.query(points[part], k=min(NORMAL_MAX_POINTS, n), distance_upper_bound=ball,
+                               workers=-1)
+        weight = np.isfinite(dist).astype(np.float64)
+        x = points[np.where(np.isfinite(dist), nbr, 0)]
+        mean = np.einsum("mk,mkj->mj", weight, x) / weight.sum(axis=1, keepdims=True)
+        centred = (x - mean[:, None, :]) * weight[..., None]
+        cov = np.einsum("mki,mkj->mij", centred, centred)
+        fitted[start:start + len(part)] = np.linalg.eigh(cov)[1][:, :, 0]
+    _, nearest = cKDTree(points[seeds]).query(points, workers=-1)
+    out = fitted[nearest]
+    out[np.einsum("ij,ij->i", out, normals) < 0] *= -1
+    return out
 
 
 def refine_on_stable(points: np.ndarray, normals: np.ndarray, ref_points: np.ndarray,

@@ -37,6 +37,10 @@ logger = logging.getLogger(__name__)
 COMPATIBLE_ANGLE_DEG = 75.0
 #: At most this many segments are walked in each direction.
 MAX_STEPS = 16
+#: Axial offsets within this many noise sigmas are the surface's own scatter.
+NOISE_BAND_SIGMAS = 3.0
+#: Neighbour queries grow with the noise band by at most this factor.
+MAX_BAND_QUERY_FACTOR = 4.0
 #: Points per vectorised query, bounding the (m, k, 3) temporaries.
 CHUNK = 20_000
 
@@ -74,7 +78,8 @@ class CylinderComparison:
 def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
                    reference_points: np.ndarray, reference_normals: np.ndarray, *,
                    radius: float, max_depth: float, min_count: int = 3,
-                   expected_count: int = 12,
+                   expected_count: int = 12, sigma_scan: float = 0.0,
+                   sigma_reference: float = 0.0,
                    scan_tree: cKDTree | None = None,
                    reference_tree: cKDTree | None = None) -> CylinderComparison:
     """Signed scan-to-reference distances by cylinders along the scan normals.
@@ -93,6 +98,11 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
         Reference points needed in a segment to call it a surface.
     expected_count : int
         About how many points a disc of ``radius`` holds; sizes the queries.
+    sigma_scan, sigma_reference : float
+        Each cloud's noise normal to the surface. Within
+        :data:`NOISE_BAND_SIGMAS` of it, points are the surface's own
+        scatter: the first window reaches that far, and the scan's own
+        points there do not block the walk.
 
     Returns
     -------
@@ -108,21 +118,36 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
     cos_min = float(np.cos(np.radians(COMPATIBLE_ANGLE_DEG)))
     # The segment length grows for deep searches so the walk stays short.
     step = max(radius, max_depth / MAX_STEPS)
-    k_query = max(int(2.5 * expected_count), 16)
+    # A difference of two noisy points scatters by sqrt(2) sigma for one
+    # cloud, sqrt(s1^2 + s2^2) across the two.
+    band = NOISE_BAND_SIGMAS * float(np.hypot(sigma_scan, sigma_reference))
+    own_band = NOISE_BAND_SIGMAS * float(np.sqrt(2.0)) * float(sigma_scan)
+    first_half = max(step, band)
+    # Noisy points of the axis' neighbourhood lie up to the band away from a
+    # window's centre, with surface points laterally as near: more neighbours
+    # are needed to catch them (bounded, the cost grows with it).
+    k_query = int(max(int(2.5 * expected_count), 16) * np.clip(band / radius, 1.0, MAX_BAND_QUERY_FACTOR))
 
     shared = (scan_points, scan_normals, reference_points, reference_normals, reference_tree,
               radius, cos_min, k_query)
-    scan_offset, n_scan, spread_scan = _scan_side(np.arange(n), scan_points, scan_normals, scan_tree,
-                                     radius, cos_min, k_query)
+    # The scan's own surface: the median of its neighbours' axial offsets in
+    # a window that spans the noise band, then again in a window centred on
+    # that median, so that an outlying point does not drag its own window.
+    own_half = max(radius, own_band)
+    scan_offset = np.zeros(n)
+    for _ in range(2 if own_band > radius else 1):
+        scan_offset, n_scan, spread_scan = _scan_side(np.arange(n), scan_offset, own_half, scan_points,
+                                                      scan_normals, scan_tree, radius, cos_min, k_query)
 
     distance = np.full(n, np.nan)
     n_reference = np.zeros(n, dtype=np.int64)
     ref_normal = np.full((n, 3), np.nan)
     spread_ref = np.full(n, np.nan)
     everyone = np.arange(n)
-    # The first window spans a whole step either side of the point: most
-    # points lie on an unchanged surface and are settled here.
-    t0, count0, _, normal0, spread0 = _measure(everyone, 0.0, step, *shared)
+    # The first window spans a whole step (or the noise band) either side of
+    # the scan's surface: most points lie on an unchanged surface and are
+    # settled here.
+    t0, count0, _, normal0, spread0 = _measure(everyone, scan_offset, first_half, *shared)
     ok = count0 >= min_count
     distance[ok] = scan_offset[ok] - t0[ok]
     n_reference[ok], ref_normal[ok], spread_ref[ok] = count0[ok], normal0[ok], spread0[ok]
@@ -131,7 +156,7 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
     hit_t = np.full(n, np.nan)
     open_dirs = {+1.0: np.flatnonzero(~ok), -1.0: np.flatnonzero(~ok)}
     block_count = max(min_count, expected_count // 4)
-    steps = int(np.ceil(max_depth / step))
+    steps = int(np.ceil(max(max_depth - first_half, 0.0) / step)) + 1
     # No reference point lies outside its bounding box: segments there need no query.
     box_lo = reference_points.min(axis=0) - radius
     box_hi = reference_points.max(axis=0) + radius
@@ -142,7 +167,8 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
             if len(idx) == 0:
                 open_dirs[sign] = idx
                 continue
-            centre_t = sign * k * step
+            # Segments tile the line beyond the first window (overlapping it by half a step).
+            centre_t = sign * (first_half + (k - 1) * step)
             centres = scan_points[idx] + centre_t * scan_normals[idx]
             in_box = ((centres >= box_lo) & (centres <= box_hi)).all(axis=1)
             waiting = idx[~in_box]  # outside for now; a walk may still enter the box later
@@ -152,7 +178,7 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
                 continue
             found, n_ok, n_away, _, _ = _measure(idx, centre_t, step / 2.0, *shared)
             (blocked_scan,) = _scan_crossing(idx, centre_t, step, scan_points, scan_normals,
-                                             scan_tree, radius, k_query, block_count)
+                                             scan_tree, radius, k_query, block_count, own_band)
             hit = n_ok >= min_count
             hit_t[idx[hit]] = found[hit]
             blocked = ~hit & ((n_away >= min_count) | blocked_scan)
@@ -162,7 +188,7 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
     # that straddled two segments is not cut in half.
     hit = np.flatnonzero(~np.isnan(hit_t))
     if len(hit):
-        t_ref, count, _, normal_ref, spread = _measure(hit, hit_t[hit], step, *shared)
+        t_ref, count, _, normal_ref, spread = _measure(hit, hit_t[hit], max(step, band), *shared)
         good = count >= min_count
         distance[hit[good]] = scan_offset[hit[good]] - t_ref[good]
         n_reference[hit[good]] = count[good]
@@ -224,16 +250,21 @@ def _measure_chunk(idx, centre_t, half_length, scan_points, scan_normals, refere
 
 
 def _scan_crossing_chunk(idx, centre_t, step, scan_points, scan_normals, scan_tree, radius, k_query,
-                   block_count) -> np.ndarray:
-    """True where the scan's own surface crosses the segment (the line leaves free space)."""
-    _, _, inside = _cylinder_members(idx, centre_t, step / 2.0, scan_points, scan_normals,
+                         block_count, own_band) -> np.ndarray:
+    """True where the scan's own surface crosses the segment (the line leaves free space).
+
+    Own points within ``own_band`` of the point along the axis are its
+    surface's scatter, not another surface.
+    """
+    _, t, inside = _cylinder_members(idx, centre_t, step / 2.0, scan_points, scan_normals,
                                      scan_points, scan_tree, radius, k_query)
-    return inside.sum(axis=1) >= block_count
+    return (inside & (np.abs(t) > own_band)).sum(axis=1) >= block_count
 
 
-def _scan_side_chunk(idx, scan_points, scan_normals, scan_tree, radius, cos_min, k_query):
-    """Median axial offset of each scan point's own compatible neighbours within ``radius``."""
-    nbr, t, inside = _cylinder_members(idx, 0.0, radius, scan_points, scan_normals,
+def _scan_side_chunk(idx, centre_t, half_length, scan_points, scan_normals, scan_tree, radius, cos_min,
+                     k_query):
+    """Median axial offset of each scan point's own compatible neighbours in its cylinder."""
+    nbr, t, inside = _cylinder_members(idx, centre_t, half_length, scan_points, scan_normals,
                                        scan_points, scan_tree, radius, k_query)
     cos = np.einsum("mkj,mj->mk", scan_normals[nbr], scan_normals[idx])
     use = inside & (cos > cos_min)
@@ -260,7 +291,7 @@ def _chunked(func, per_point_args: int = 1):
 
 _measure = _chunked(_measure_chunk)
 _scan_crossing = _chunked(lambda *a: (_scan_crossing_chunk(*a),))
-_scan_side = _chunked(_scan_side_chunk, per_point_args=0)
+_scan_side = _chunked(_scan_side_chunk)
 
 
 def masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -27,24 +27,33 @@ Z95 = 1.959964
 MEDIAN_EFFICIENCY = 1.2533
 
 
-def plane_fit_noise(points: np.ndarray, *, k: int = 16, sample: int = 4000, seed: int = 0) -> float:
+def plane_fit_noise(points: np.ndarray, *, k: int = 16, sample: int = 2000, seed: int = 0) -> float:
     """Standard deviation of the noise normal to the surface.
 
-    Fits a plane to each sampled point's ``k`` nearest neighbours; the
-    smallest eigenvalue of the neighbourhood covariance is the mean squared
-    residual. A fit through ``k`` points absorbs three degrees of freedom,
-    and the median (robust to edges and corners, where the plane model is
-    wrong) of a chi-square with ``k - 3`` degrees of freedom sits below its
-    mean; both are corrected so that the value estimates sigma itself.
+    A first estimate fits a plane to each sampled point's ``k`` nearest
+    neighbours. That is right only while the points are spaced wider than
+    the noise: when the noise exceeds the spacing, the nearest neighbours in
+    3D are the ones whose noise happens to match the centre's, and the
+    residuals shrink (at 0.6 mm noise and 0.2 mm spacing the first estimate
+    is a third of the truth). So the estimate is refined on balls of
+    :data:`NOISE_BALL_SIGMAS` times the current sigma, which take in the
+    whole noise band, with a quadric height field as the local model so
+    that curvature over the larger ball is not counted as noise; a few
+    rounds converge.
+
+    Each fit's residual sum of squares has ``m - p`` degrees of freedom
+    (``p`` model parameters); the median over fits (robust to edges and
+    corners, where the model is wrong) of the residuals scaled by the
+    median of their chi-square estimates sigma itself.
 
     Parameters
     ----------
     points : (n, 3) float
     k : int
-        Neighbours per fit: small enough that curvature does not count as
-        noise, large enough for a stable fit.
+        Neighbours of the first estimate: small enough that curvature does
+        not count as noise, large enough for a stable fit.
     sample : int
-        At most this many fits.
+        At most this many fits per round.
 
     Returns
     -------
@@ -57,16 +66,63 @@ def plane_fit_noise(points: np.ndarray, *, k: int = 16, sample: int = 4000, seed
         return 0.0
     rng = np.random.default_rng(seed)
     query = points if n <= sample else points[rng.choice(n, sample, replace=False)]
-    _, idx = cKDTree(points).query(query, k=k)
+    tree = cKDTree(points)
+    dist, idx = tree.query(query, k=k)
     nbr = points[idx]                                   # (m, k, 3)
     centred = nbr - nbr.mean(axis=1, keepdims=True)
     cov = np.einsum("mki,mkj->mij", centred, centred) / k
     smallest = np.linalg.eigvalsh(cov)[:, 0]            # mean squared residual per fit
-    dof = k - 3
-    # Wilson-Hilferty: median of chi2(dof) ~ dof * (1 - 2 / (9 dof))^3.
-    median_chi2 = dof * (1.0 - 2.0 / (9.0 * dof)) ** 3
-    sigma2 = float(np.median(np.maximum(smallest, 0.0))) * k / median_chi2
-    return float(np.sqrt(sigma2))
+    sigma = float(np.sqrt(float(np.median(np.maximum(smallest, 0.0))) * k / _median_chi2(k - 3)))
+    knn_radius = float(np.median(dist[:, -1]))
+    radius = knn_radius
+    for _ in range(NOISE_ROUNDS):
+        wanted = max(knn_radius, NOISE_BALL_SIGMAS * sigma)
+        if wanted <= 1.05 * radius:
+            break
+        radius = wanted
+        refined = _quadric_noise(points, query[:REFINE_FITS], tree, radius)
+        if refined is None:
+            break
+        sigma = refined
+    return sigma
+
+
+#: The refining balls reach this many sigmas: the whole noise band is in them.
+NOISE_BALL_SIGMAS = 5.0
+#: At most this many refinement rounds (the estimate settles in two or three).
+NOISE_ROUNDS = 4
+#: Fits per refinement round: each has hundreds of degrees of freedom, so
+#: fewer are needed than for the small first fits.
+REFINE_FITS = 500
+#: Parameters of the quadric height field ``h = a u^2 + b uv + c v^2 + d u + e v + f``.
+QUADRIC_PARAMETERS = 6
+
+
+def _median_chi2(dof: np.ndarray | float) -> np.ndarray | float:
+    """Wilson-Hilferty: the median of chi2(dof) is about ``dof * (1 - 2 / (9 dof))^3``."""
+    dof = np.maximum(dof, 1.0)
+    return dof * (1.0 - 2.0 / (9.0 * dof)) ** 3
+
+
+def _quadric_noise(points: np.ndarray, query: np.ndarray, tree: cKDTree, radius: float) -> float | None:
+    """Median noise sigma of quadric fits on balls of ``radius`` around ``query`` (None if too sparse)."""
+    ratios = []
+    for members in tree.query_ball_point(query, r=radius, workers=-1):
+        m = len(members)
+        if m < 3 * QUADRIC_PARAMETERS:
+            continue
+        x = points[members]
+        x = x - x.mean(axis=0)
+        # Local frame from the ball's covariance: the smallest axis is the normal.
+        _, vecs = np.linalg.eigh(x.T @ x)
+        u, v, h = x @ vecs[:, 1], x @ vecs[:, 2], x @ vecs[:, 0]
+        design = np.column_stack([u * u, u * v, v * v, u, v, np.ones(m)])
+        coef, *_ = np.linalg.lstsq(design, h, rcond=None)
+        rss = float(np.sum((h - design @ coef) ** 2))
+        ratios.append(rss / float(_median_chi2(m - QUADRIC_PARAMETERS)))
+    if len(ratios) < 10:
+        return None
+    return float(np.sqrt(np.median(ratios)))
 
 
 def neighbourhood_radius(points: np.ndarray, count: int, *, sample: int = 2000, seed: int = 0) -> float:

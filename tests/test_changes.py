@@ -57,6 +57,18 @@ def turntable_scan(mesh: trimesh.Trimesh, pose: np.ndarray, *, noise: float = NO
     return PointCloud(points=np.concatenate(clouds))
 
 
+def normal_noise(mesh: trimesh.Trimesh, pose: np.ndarray, scan: PointCloud) -> float:
+    """Robust sigma (1.4826 MAD) of the scan's true distances to ``mesh`` placed by ``pose``."""
+    import open3d as o3d
+
+    placed = mesh.copy().apply_transform(pose)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(placed.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(placed.faces, np.uint32)))
+    d = scene.compute_signed_distance(o3d.core.Tensor(scan.points.astype(np.float32))).numpy()
+    return float(1.4826 * np.median(np.abs(d - np.median(d))))
+
+
 def pose_of(euler_deg, shift) -> np.ndarray:
     pose = np.eye(4)
     pose[:3, :3] = Rotation.from_euler("xyz", euler_deg, degrees=True).as_matrix()
@@ -231,3 +243,31 @@ def test_bad_inputs_raise_input_error(box):
     scan = turntable_scan(mesh, POSE_OLD, seed=0)
     with pytest.raises(InputError, match="tolerance"):
         detect_changes(reference, scan, transform=np.eye(4), tolerance=-1.0)
+    with pytest.raises(InputError, match="transform"):
+        detect_changes(reference, scan, transform=np.eye(3))
+    holed = scan.points.copy()
+    holed[7] = np.nan
+    with pytest.raises(InputError, match="non-finite"):
+        detect_changes(reference, PointCloud(points=holed), transform=np.eye(4))
+    with pytest.raises(InputError, match="non-finite"):
+        detect_changes(Geometry(path=None, cloud=PointCloud(points=holed)), scan, transform=np.eye(4))
+    with pytest.raises(InputError, match="too few"):
+        detect_changes(Geometry(path=None, cloud=PointCloud(points=scan.points[:10])), scan,
+                       transform=np.eye(4))
+
+
+@pytest.mark.parametrize("reference_kind", ["mesh", "cloud"])
+def test_deep_carve_found_at_half_millimetre_noise(box, reference_kind):
+    """0.5 mm noise, several times the point spacing: the carve is still one removed region."""
+    solid, mesh = box
+    carved, truth = cap_carve(solid, 16.0, depth=4.0, radius=8.0)
+    reference = Geometry(path=None, mesh=mesh) if reference_kind == "mesh" else \
+        Geometry(path=None, cloud=turntable_scan(mesh, POSE_OLD, noise=0.5, seed=0))
+    scan = turntable_scan(trimesh_of(carved), POSE_NEW, noise=0.5, seed=1)
+    result = detect_changes(reference, scan, transform=np.linalg.inv(POSE_NEW))
+    # The estimated noise is the scanner's normal to the surface (the
+    # noise is along the rays), not a fraction of it.
+    assert result.noise["sigma_scan"] == pytest.approx(normal_noise(trimesh_of(carved), POSE_NEW, scan),
+                                                       rel=0.2)
+    assert [r.kind for r in result.regions] == ["removed"]
+    assert result.regions[0].volume == pytest.approx(truth, rel=VOLUME_TOLERANCE)

@@ -30,6 +30,13 @@ def test_plane_fit_noise_recovers_sigma(sigma, radius):
     assert estimate == pytest.approx(sigma, rel=0.15)
 
 
+def test_plane_fit_noise_when_the_noise_exceeds_the_spacing():
+    # 60k points on a 20 mm sphere are 0.3 mm apart, half the noise: the
+    # nearest neighbours alone would see a third of it.
+    points = noisy_sphere(0.6, 20.0, n=60_000, seed=3)
+    assert plane_fit_noise(points) == pytest.approx(0.6, rel=0.15)
+
+
 def test_neighbourhood_radius_holds_the_count():
     points = noisy_sphere(0.0, 10.0, n=30_000)
     r = neighbourhood_radius(points, 12)
