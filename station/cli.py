@@ -24,7 +24,23 @@ EXIT_FAILURE = 1
 EXIT_BAD_INPUT = 2
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _chosen_command(argv: Sequence[str]) -> str | None:
+    """The sub-command's module name in ``argv`` (``scan-once`` -> ``scan_once``), if any."""
+    tokens = iter(argv)
+    for token in tokens:
+        if token == "--config":
+            next(tokens, None)
+        elif not token.startswith("-"):
+            return token.replace("-", "_")
+    return None
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``argv`` naming a known sub-command, only that command's module is imported.
+
+    Command modules import the heavy libraries (Open3D, trimesh, SQLAlchemy)
+    they need, so importing every one would cost each invocation seconds.
+    """
     parser = argparse.ArgumentParser(
         prog="station",
         description="Scan Station: scan a modified prototype, find what changed, update its model.")
@@ -34,8 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     import station.commands as commands
 
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
-        module = importlib.import_module(f"station.commands.{info.name}")
+    names = sorted(info.name for info in pkgutil.iter_modules(commands.__path__))
+    chosen = _chosen_command(argv) if argv is not None else None
+    if chosen in names:
+        names = [chosen]
+    for name in names:
+        module = importlib.import_module(f"station.commands.{name}")
         register = getattr(module, "register", None)
         if register is not None:
             register(sub)
@@ -61,7 +81,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from core.errors import CoreError, InputError, RegistrationError
     from station.errors import ConfigError, StationError
 
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     configure_logging(args.verbose)
     if not getattr(args, "func", None):

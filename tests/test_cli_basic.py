@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -131,3 +133,17 @@ def test_bad_target_is_named(part: tuple[Path, Path], tmp_path: Path,
 def test_no_command_is_usage_error(capfd: pytest.CaptureFixture[str]) -> None:
     assert main([]) == 2
     assert "usage" in capfd.readouterr().err
+
+
+def test_a_command_imports_only_what_it_needs() -> None:
+    # `station status` must answer fast: the geometry stack is not imported for it.
+    code = ("import sys\nfrom station.cli import main\n"
+            "try:\n    main(['--config', '/nonexistent.toml', 'status'])\nexcept SystemExit:\n    pass\n"
+            "print(sorted(m for m in ('open3d', 'trimesh', 'scipy') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.stdout.strip().splitlines()[-1] == "[]", done.stderr
+    # Every command is still listed by --help.
+    listed = subprocess.run([sys.executable, "-m", "station.cli", "--help"], capture_output=True, text=True,
+                            timeout=120, cwd=Path(__file__).resolve().parents[1]).stdout
+    assert all(name in listed for name in ("register", "diff", "reflect", "run", "demo", "scan-once", "web"))
