@@ -38,6 +38,7 @@ from core.patch import (
     orient_like_model,
     refit_normals,
 )
+from core.repair import separate_touching
 from core.sampling import point_spacing
 from core.types import Geometry, PointCloud
 
@@ -58,6 +59,9 @@ GROW_RADIUS_SPACINGS = 3.0
 #: A place on the old surface with no scan point this many spacings away
 #: is unseen; near a region (within its depth) it takes the scan's shape.
 EMPTY_SPACINGS = 3.0
+#: Vertices of the result that only touch (same position, separate sheets)
+#: are drawn apart by this many spacings, far below the scan's noise.
+TOUCH_SEPARATION_SPACINGS = 0.002
 #: Grid cell of a delta solid, in scan spacings: overlapping views make
 #: scans denser than their noise lets a surface be resolved.
 CELL_SPACINGS = 2.0
@@ -306,8 +310,9 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
     updated = from_manifold(solid)
     # Own, writable copies: manifold3d hands out read-only arrays, which
     # manifold3d itself then refuses to take back as an operand.
-    return trimesh.Trimesh(np.array(updated.vertices), np.array(updated.faces),
-                           process=False), actions
+    vertices = separate_touching(np.array(updated.vertices), np.array(updated.faces),
+                                 TOUCH_SEPARATION_SPACINGS * spacing)
+    return trimesh.Trimesh(vertices, np.array(updated.faces), process=False), actions
 
 
 def _nearby_groups(points: np.ndarray, masks: Mapping[int, np.ndarray], kinds: Mapping[int, str],

@@ -557,3 +557,49 @@ def _unique_rows(rows: np.ndarray, **kwargs: bool) -> Any:
 def _used(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """Sorted indices of the vertices that some face uses."""
     return np.flatnonzero(np.bincount(faces.reshape(-1), minlength=n_vertices))
+
+
+def separate_touching(vertices: np.ndarray, faces: np.ndarray, distance: float) -> np.ndarray:
+    """Draw apart vertices that share a position but not their triangles.
+
+    Booleans and level sets (manifold3d) keep a closed, manifold mesh where
+    two parts of a surface only touch, by giving the contact two vertices at
+    one position. Formats without vertex identity (STL) and slicers weld
+    them back into a non-manifold point or edge. Each copy is moved by
+    ``distance`` towards the centre of its own ring of neighbours, so the
+    sheets no longer touch and no triangle changes its neighbours.
+
+    Parameters
+    ----------
+    vertices : (v, 3) float
+    faces : (f, 3) int
+    distance : float
+        How far each copy moves (model units); much smaller than an edge.
+
+    Returns
+    -------
+    vertices : (v, 3) float
+        A copy, with the touching vertices moved.
+    """
+    vertices = np.array(vertices, dtype=np.float64)
+    if len(vertices) == 0 or distance <= 0:
+        return vertices
+    _, inverse, counts = np.unique(vertices, axis=0, return_inverse=True, return_counts=True)
+    touching = np.flatnonzero(counts[inverse.reshape(-1)] > 1)
+    if len(touching) == 0:
+        return vertices
+    faces = np.asarray(faces, dtype=np.int64)
+    # Sum of each vertex's ring neighbours (each edge counted from both faces).
+    ring_sum = np.zeros_like(vertices)
+    ring_count = np.zeros(len(vertices))
+    for a, b in ((0, 1), (1, 2), (2, 0), (1, 0), (2, 1), (0, 2)):
+        np.add.at(ring_sum, faces[:, a], vertices[faces[:, b]])
+        np.add.at(ring_count, faces[:, a], 1.0)
+    has_ring = touching[ring_count[touching] > 0]
+    towards = ring_sum[has_ring] / ring_count[has_ring, None] - vertices[has_ring]
+    length = np.linalg.norm(towards, axis=1)
+    ok = length > 0
+    step = np.minimum(distance, 0.25 * length[ok])
+    vertices[has_ring[ok]] += towards[ok] * (step / length[ok])[:, None]
+    logger.debug("separated %d touching vertices by up to %.3g", int(ok.sum()), distance)
+    return vertices

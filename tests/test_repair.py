@@ -186,3 +186,24 @@ def test_stanford_bunny_model_with_open_base_is_closed(data_dir) -> None:
     # Its base holes are tens of edges: a small limit refuses instead.
     with pytest.raises(InputError, match=r"bun_zipper_res2.ply: cannot be repaired: \d+ holes larger than 10 edges"):
         repair_mesh(bunny, max_hole_edges=10, path=data_dir / "bun_zipper_res2.ply")
+
+
+def test_touching_parts_of_a_boolean_survive_stl() -> None:
+    import io
+
+    from core.repair import separate_touching
+
+    # Two cubes united along one shared edge: manifold3d keeps the contact as
+    # two vertex copies per position, which an STL file welds into one edge.
+    a = to_manifold(trimesh.creation.box((10, 10, 10)))
+    b = to_manifold(trimesh.creation.box((10, 10, 10)).apply_translation((10, 10, 0)))
+    united = from_manifold(a + b)
+    welded = trimesh.load(io.BytesIO(united.export(file_type="stl")), file_type="stl")
+    assert len(welded.vertices) == len(united.vertices) - 2 and not mesh_checks(welded)["watertight"]
+    moved = separate_touching(united.vertices, united.faces, 1e-3)
+    assert np.abs(moved - united.vertices).max() <= 1e-3 + 1e-12
+    fixed = trimesh.Trimesh(moved, united.faces, process=False)
+    back = trimesh.load(io.BytesIO(fixed.export(file_type="stl")), file_type="stl")
+    checks = mesh_checks(back)
+    assert checks["watertight"] and checks["winding_consistent"] and checks["manifold"]
+    assert back.volume == pytest.approx(2000.0, rel=1e-4)
