@@ -3,8 +3,9 @@
 Objects: an organic blob, the repaired chess knight, a mechanical bracket
 with holes and sharp edges. For each, a ball-end carve (removed) and a
 blob of filler (added) at random spots the old scan saw, plus the
-unchanged object; each new version is scanned in a random pose with the
-shared scanner model (:func:`simulators.physics.simulate_scan`), and
+unchanged object, at 0.1 mm and at 0.5 mm noise; each new version is
+scanned in a random pose with the shared scanner model
+(:func:`simulators.physics.simulate_scan`), and
 compared both to the old scan (scan-to-scan) and to the old model
 (model-to-scan), aligned by the registration core (no ground truth pose).
 
@@ -13,7 +14,7 @@ when its noise-free position (the closest point of the new model) lies
 farther than the reported level of detection from the old model; its true
 sign is the side of the old surface it lies on.
 
-Run ``.venv/bin/python bench/changes.py [--quick]``; writes the
+Run ``.venv/bin/python -m bench.changes [--quick]``; writes the
 ``changes`` section of ``bench/RESULTS.md``.
 """
 
@@ -33,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.results import machine, table, write_section
 from core.changes import ChangeResult, detect_changes
+from core.errors import RegistrationError
 from core.mesh_distance import MeshDistance
 from core.sampling import sample_mesh
 from core.types import Geometry, PointCloud
@@ -82,13 +84,17 @@ class Case:
     change: str
     profile: str
     reference: str
-    points: int
+    alignment: str
+    depth_mm: float
+    scan_points: int
+    reference_points: int
     iou: float
     sign: float
     regions: int
     truth_points: int
     rot_err_deg: float
     lod: float
+    volume_err_pct: float
     seconds: float
 
 
@@ -104,8 +110,9 @@ def spot(old: Workpiece, old_scan: PointCloud, old_pose: np.ndarray, rng: np.ran
     return sample.points[pick], sample.normals[pick]
 
 
-def modify(old: Workpiece, change: str, depth_mm: float, where, normal) -> Workpiece:
-    radius = 2.0 * depth_mm
+def modify(old: Workpiece, change: str, depth_mm: float, where, normal, radius_mm: float) -> Workpiece:
+    """A ball of ``radius_mm`` carved (removed) or filled on (added) ``depth_mm`` deep at ``where``."""
+    radius = radius_mm
     if change == "removed":
         return old.carve_sphere(where + normal * (radius - depth_mm), radius)
     if change == "added":
@@ -149,7 +156,9 @@ def rotation_error_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))))
 
 
-def run_object(name: str, profile: str, depth_mm: float, seed: int, changes) -> list[Case]:
+def run_object(name: str, profile: str, depth_range_mm: tuple[float, float], seed: int,
+               changes) -> list[Case]:
+    """All cases of one object at one noise profile; depths and ball sizes drawn at random."""
     rng = np.random.default_rng(seed)
     old = OBJECTS[name]()
     old_scan, old_pose = simulate_scan(old.mesh, profile=profile, seed=int(rng.integers(1 << 30)))
@@ -157,7 +166,9 @@ def run_object(name: str, profile: str, depth_mm: float, seed: int, changes) -> 
     cases = []
     for change in changes:
         where, normal = spot(old, old_scan, old_pose, rng)
-        new = modify(old, change, depth_mm, where, normal)
+        depth = float(rng.uniform(*depth_range_mm)) if change != "unchanged" else 0.0
+        new = modify(old, change, depth, where, normal, float(rng.uniform(1.5, 2.5)) * depth)
+        true_volume = abs(new.volume - old.volume)
         pose_new = visible_pose(new.mesh, where, normal, rng)
         scan, _ = simulate_scan(new.mesh, pose=pose_new, profile=profile, seed=int(rng.integers(1 << 30)))
         new_query = MeshDistance(new.mesh)
@@ -168,24 +179,36 @@ def run_object(name: str, profile: str, depth_mm: float, seed: int, changes) -> 
             else:
                 reference = Geometry(path=None, mesh=old.mesh, meta={"units": "mm"})
                 true_t = np.linalg.inv(pose_new)
+            alignment = "registered"
             started = time.perf_counter()
-            result = detect_changes(reference, scan, seed=seed)
+            try:
+                result = detect_changes(reference, scan, seed=seed)
+            except RegistrationError as exc:
+                # Reported as such; the change detection itself is then
+                # measured with the true pose so its figures are not lost.
+                logger.warning("%s %s %s %s: %s", name, change, profile, ref_kind, exc)
+                alignment = "registration failed; true pose"
+                started = time.perf_counter()
+                result = detect_changes(reference, scan, seed=seed, transform=true_t)
             seconds = time.perf_counter() - started
             changed_true, sign_true = truth(result, scan, pose_new, new_query, old_query, None)
             if change == "unchanged":
                 changed_true = np.zeros(len(scan), dtype=bool)
             iou, sign = score(result, changed_true, sign_true)
-            cases.append(Case(name, change, profile, ref_kind, len(scan) + len(reference.cloud or [])
-                              if ref_kind == "scan" else len(scan), iou, sign, len(result.regions),
-                              int(changed_true.sum()), rotation_error_deg(result.transform, true_t),
-                              result.level_of_detection, seconds))
+            found = sum(r.volume for r in result.regions if r.kind == change)
+            volume_err = 100.0 * (found - true_volume) / true_volume if true_volume > 0 else float("nan")
+            ref_points = len(reference.cloud) if reference.cloud is not None else 0
+            cases.append(Case(name, change, profile, ref_kind, alignment, depth, len(scan), ref_points,
+                              iou, sign, len(result.regions), int(changed_true.sum()),
+                              rotation_error_deg(result.transform, true_t), result.level_of_detection,
+                              volume_err, seconds))
             logger.info("%s", cases[-1])
     return cases
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="one object, 0.1 mm noise only")
+    parser.add_argument("--quick", action="store_true", help="first object, 0.1 mm noise only")
     parser.add_argument("--objects", nargs="*", default=list(OBJECTS))
     parser.add_argument("--no-write", action="store_true", help="print, do not touch RESULTS.md")
     args = parser.parse_args(argv)
@@ -194,27 +217,45 @@ def main(argv=None) -> int:
     objects = args.objects[:1] if args.quick else args.objects
     cases: list[Case] = []
     for i, name in enumerate(objects):
-        cases += run_object(name, "nextengine-macro", 2.0, seed=10 + i,
+        cases += run_object(name, "nextengine-macro", (1.5, 3.0), seed=10 + i,
                             changes=("removed", "added", "unchanged"))
         if not args.quick:
-            cases += run_object(name, "digitizer", 4.0, seed=20 + i, changes=("removed",))
-    rows = [[c.obj, c.change, c.profile, c.reference, c.points, c.truth_points, c.iou, c.sign,
-             c.regions, c.rot_err_deg, c.lod, c.seconds] for c in cases]
+            cases += run_object(name, "digitizer", (3.5, 5.0), seed=20 + i,
+                                changes=("removed", "added", "unchanged"))
+    rows = [[c.obj, c.change, c.profile, c.reference, c.alignment, c.depth_mm, c.scan_points,
+             c.reference_points or "model", c.truth_points, c.iou, c.sign, c.regions, c.rot_err_deg,
+             c.lod, c.volume_err_pct, c.seconds] for c in cases]
+    timed = [c for c in cases if c.alignment == "registered"]
+
+    def median_s(ref: str) -> float:
+        values = [c.seconds for c in timed if c.reference == ref]
+        return float(np.median(values)) if values else float("nan")
+
     md = "\n".join([
         "## Change detection (`bench/changes.py`)",
         "",
         f"Machine: {machine()}.",
         "",
         "Simulated turntable scans (`simulate_scan`, 8 views; `nextengine-macro` = 0.1 mm range noise, "
-        "`digitizer` = 0.5 mm), old and new version each in a random rest pose, aligned by "
-        "`core.registration` (no ground-truth pose). Changes: ball-end carve (removed) and filler "
-        "ball (added), 2 mm deep at 0.1 mm noise, 4 mm at 0.5 mm, at random spots the old scan saw. "
+        "`digitizer` = 0.5 mm with twice the grazing-angle growth, 0.3 % outliers), old and new version "
+        "each in a random rest pose, aligned by `core.registration` (no ground-truth pose; when it "
+        "refuses the pair the row says so and the detection is measured with the true pose). "
+        "Objects: `blob` (organic), `knight` (the shared knight.stl), `bracket` (L bracket with two "
+        "through holes, a slot and sharp edges). Changes: ball carved out (removed) or filled on (added) "
+        "at a random spot the old scan saw, depth drawn from 1.5-3 mm at 0.1 mm noise and 3.5-5 mm at "
+        "0.5 mm, ball radius 1.5-2.5 x depth. "
         "IoU of detected changed scan points against the truth from the noise-free geometry "
         "(|distance of the clean point to the old model| > reported LoD); sign = fraction of "
-        "true detections with the right sign; regions = regions reported (must be 0 for unchanged).",
+        "true detections with the right sign; regions = regions reported (must be 0 for unchanged); "
+        "vol err = summed region volume of the change's kind against the true volume change.",
         "",
-        table(["object", "change", "noise", "reference", "points", "true changed", "IoU", "sign",
-               "regions", "rot err °", "LoD mm", "s"], rows),
+        f"Time per pair (`detect_changes`: registration, noise, normals, distances, refinement, regions), "
+        f"median over the registered rows: scan-to-scan {median_s('scan'):.1f} s, model-to-scan "
+        f"{median_s('model'):.1f} s for scans of the sizes listed (about 110k-180k points each), on a "
+        "2-core machine shared with other jobs.",
+        "",
+        table(["object", "change", "noise", "reference", "alignment", "depth mm", "scan pts", "ref pts",
+               "true changed", "IoU", "sign", "regions", "rot err °", "LoD mm", "vol err %", "s"], rows),
     ])
     print(md)
     if not args.no_write:
