@@ -12,7 +12,9 @@ compared both to the old scan (scan-to-scan) and to the old model
 Ground truth, from the noise-free geometry: a scan point is truly changed
 when its noise-free position (the closest point of the new model) lies
 farther than the reported level of detection from the old model; its true
-sign is the side of the old surface it lies on.
+sign is the side of the old surface it lies on. Against a reference scan,
+changed points over old surface that scan never saw are left out (they
+must come out as no data, which the method does by design).
 
 Run ``.venv/bin/python -m bench.changes [--quick]``; writes the
 ``changes`` section of ``bench/RESULTS.md``.
@@ -29,13 +31,15 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.results import machine, table, write_section
-from core.changes import ChangeResult, detect_changes
+from core.changes import NEIGHBOURHOOD_POINTS, ChangeResult, detect_changes
 from core.errors import RegistrationError
 from core.mesh_distance import MeshDistance
+from core.noise import neighbourhood_radius
 from core.sampling import sample_mesh
 from core.types import Geometry, PointCloud
 from simulators.physics import random_rest_pose, simulate_scan
@@ -92,6 +96,7 @@ class Case:
     sign: float
     regions: int
     truth_points: int
+    unseen_points: int
     rot_err_deg: float
     lod: float
     volume_err_pct: float
@@ -102,8 +107,6 @@ def spot(old: Workpiece, old_scan: PointCloud, old_pose: np.ndarray, rng: np.ran
     """A random surface point of the old model that the old scan saw, and its outward normal."""
     sample = sample_mesh(old.mesh, count=4000, seed=int(rng.integers(1 << 30)))
     seen_model = (old_scan.points - old_pose[:3, 3]) @ old_pose[:3, :3]
-    from scipy.spatial import cKDTree
-
     d, _ = cKDTree(seen_model).query(sample.points)
     ok = np.flatnonzero(d < 0.5)
     pick = int(rng.choice(ok))
@@ -130,16 +133,29 @@ def visible_pose(mesh: trimesh.Trimesh, where, normal, rng) -> np.ndarray:
 
 
 def truth(result: ChangeResult, scan: PointCloud, pose_new: np.ndarray, new: MeshDistance,
-          old: MeshDistance, to_model: np.ndarray):
-    """(truly changed mask, true sign) of every scan point."""
-    model_pts = scan.points @ np.linalg.inv(pose_new)[:3, :3].T + np.linalg.inv(pose_new)[:3, 3]
+          old: MeshDistance, seen: cKDTree | None, seen_radius: float):
+    """(truly changed, true sign, changed but unseen) of every scan point.
+
+    ``seen`` holds the reference scan's points in the model frame (None for a
+    model reference, which covers everything): a point is *unseen* when the
+    old surface under its clean position has no reference point within
+    ``seen_radius``. Those cannot be compared, by design (coverage is not
+    change), and are left out of the truth.
+    """
     import open3d as o3d
 
+    model_pts = scan.points @ np.linalg.inv(pose_new)[:3, :3].T + np.linalg.inv(pose_new)[:3, 3]
     clean = new.scene.compute_closest_points(
         o3d.core.Tensor(model_pts.astype(np.float32)))["points"].numpy().astype(np.float64)
     d_old, _, _ = old.signed(clean)
-    lod = result.level_of_detection
-    return np.abs(d_old) > lod, np.sign(d_old)
+    unseen = np.zeros(len(scan), dtype=bool)
+    if seen is not None:
+        foot = old.scene.compute_closest_points(
+            o3d.core.Tensor(clean.astype(np.float32)))["points"].numpy().astype(np.float64)
+        gap, _ = seen.query(foot, workers=-1)
+        unseen = gap > seen_radius
+    changed = np.abs(d_old) > result.level_of_detection
+    return changed & ~unseen, np.sign(d_old), changed & unseen
 
 
 def score(result: ChangeResult, changed_true: np.ndarray, sign_true: np.ndarray):
@@ -163,6 +179,9 @@ def run_object(name: str, profile: str, depth_range_mm: tuple[float, float], see
     old = OBJECTS[name]()
     old_scan, old_pose = simulate_scan(old.mesh, profile=profile, seed=int(rng.integers(1 << 30)))
     old_query = MeshDistance(old.mesh)
+    # The old scan in the model frame, for what the reference saw.
+    seen = cKDTree((old_scan.points - old_pose[:3, 3]) @ old_pose[:3, :3])
+    seen_radius = neighbourhood_radius(old_scan.points, NEIGHBOURHOOD_POINTS)
     cases = []
     for change in changes:
         where, normal = spot(old, old_scan, old_pose, rng)
@@ -191,7 +210,9 @@ def run_object(name: str, profile: str, depth_range_mm: tuple[float, float], see
                 started = time.perf_counter()
                 result = detect_changes(reference, scan, seed=seed, transform=true_t)
             seconds = time.perf_counter() - started
-            changed_true, sign_true = truth(result, scan, pose_new, new_query, old_query, None)
+            changed_true, sign_true, unseen = truth(
+                result, scan, pose_new, new_query, old_query, seen if ref_kind == "scan" else None,
+                seen_radius)
             if change == "unchanged":
                 changed_true = np.zeros(len(scan), dtype=bool)
             iou, sign = score(result, changed_true, sign_true)
@@ -200,6 +221,7 @@ def run_object(name: str, profile: str, depth_range_mm: tuple[float, float], see
             ref_points = len(reference.cloud) if reference.cloud is not None else 0
             cases.append(Case(name, change, profile, ref_kind, alignment, depth, len(scan), ref_points,
                               iou, sign, len(result.regions), int(changed_true.sum()),
+                              int(unseen.sum()) if change != "unchanged" else 0,
                               rotation_error_deg(result.transform, true_t), result.level_of_detection,
                               volume_err, seconds))
             logger.info("%s", cases[-1])
@@ -223,7 +245,7 @@ def main(argv=None) -> int:
             cases += run_object(name, "digitizer", (3.5, 5.0), seed=20 + i,
                                 changes=("removed", "added", "unchanged"))
     rows = [[c.obj, c.change, c.profile, c.reference, c.alignment, c.depth_mm, c.scan_points,
-             c.reference_points or "model", c.truth_points, c.iou, c.sign, c.regions, c.rot_err_deg,
+             c.reference_points or "model", c.truth_points, c.unseen_points, c.iou, c.sign, c.regions, c.rot_err_deg,
              c.lod, c.volume_err_pct, c.seconds] for c in cases]
     timed = [c for c in cases if c.alignment == "registered"]
 
@@ -245,7 +267,9 @@ def main(argv=None) -> int:
         "at a random spot the old scan saw, depth drawn from 1.5-3 mm at 0.1 mm noise and 3.5-5 mm at "
         "0.5 mm, ball radius 1.5-2.5 x depth. "
         "IoU of detected changed scan points against the truth from the noise-free geometry "
-        "(|distance of the clean point to the old model| > reported LoD); sign = fraction of "
+        "(|distance of the clean point to the old model| > reported LoD), leaving out *unseen* points "
+        "(changed, but the reference scan has no point within its 12-neighbour radius of the old "
+        "surface under them: coverage, which must come out as no data); sign = fraction of "
         "true detections with the right sign; regions = regions reported (must be 0 for unchanged); "
         "vol err = summed region volume of the change's kind against the true volume change.",
         "",
@@ -255,7 +279,7 @@ def main(argv=None) -> int:
         "2-core machine shared with other jobs.",
         "",
         table(["object", "change", "noise", "reference", "alignment", "depth mm", "scan pts", "ref pts",
-               "true changed", "IoU", "sign", "regions", "rot err °", "LoD mm", "vol err %", "s"], rows),
+               "true changed", "unseen", "IoU", "sign", "regions", "rot err °", "LoD mm", "vol err %", "s"], rows),
     ])
     print(md)
     if not args.no_write:

@@ -145,6 +145,11 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
             if measured is None:
                 measured = (float(np.maximum(footprint[members], 0.0).sum()),
                             abs(float(np.sum(footprint[members] * np.abs(depth[members])))))
+            elif measured[0] < min_area:
+                # The height grid sees the footprint's true extent: per-point
+                # discs overstate it for a strip of overlapping views along an
+                # edge, where stray far matches cluster.
+                continue
             candidates.append((measured[1], kind, members, measured[0]))
     candidates.sort(key=lambda item: -item[0])
     regions = []
