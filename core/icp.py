@@ -195,7 +195,7 @@ def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_norm
             nearest = np.where(np.isfinite(dist), nearest, 0).reshape(len(idx_active), n)
             q, qn = tgt[nearest], nrm[nearest]
             residual = ((moved - q) * qn).sum(axis=2)
-            weight = _tukey(residual, float(stage.kernel_scale)) * valid
+            weight = tukey(residual, float(stage.kernel_scale)) * valid
             # Linearised point-to-plane step: r + (x × n)·ω + n·τ = 0, weighted.
             jac = np.concatenate([np.cross(moved, qn), qn], axis=2)  # (k, n, 6)
             wj = jac * weight[..., None]
@@ -206,7 +206,7 @@ def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_norm
             damping = 1e-9 * np.trace(hessian, axis1=1, axis2=2)[:, None, None] + 1e-30
             step = -np.linalg.solve(hessian + damping * np.eye(6), gradient[..., None])[..., 0]
             step[~enough] = 0.0
-            delta = _se3(step)
+            delta = se3_exp(step)
             poses[idx_active] = delta @ poses[idx_active]
             # Converged: steps far below the stage's resolution.
             small = (np.linalg.norm(step[:, :3], axis=1) < 1e-4) & (
@@ -215,13 +215,13 @@ def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_norm
     return poses[0] if single else poses
 
 
-def _tukey(residual: np.ndarray, scale: float) -> np.ndarray:
+def tukey(residual: np.ndarray, scale: float) -> np.ndarray:
     """Tukey's biweight: (1 - (r/c)^2)^2 inside ``|r| < c``, 0 outside."""
     u = (residual / scale) ** 2
     return np.where(u < 1.0, (1.0 - u) ** 2, 0.0)
 
 
-def _se3(step: np.ndarray) -> np.ndarray:
+def se3_exp(step: np.ndarray) -> np.ndarray:
     """(k, 6) [rotation vector, translation] -> (k, 4, 4) rigid transforms (Rodrigues)."""
     omega, tau = step[:, :3], step[:, 3:]
     angle = np.linalg.norm(omega, axis=1)
@@ -268,7 +268,7 @@ def score_pose(source_points: np.ndarray, target_tree: cKDTree, target_normals: 
         return PoseScore(0.0, 0.0, float("inf"))
     idx = nearest[inlier]
     residual = np.abs(((moved[inlier] - target_tree.data[idx]) * target_normals[idx]).sum(axis=1))
-    weight = _tukey(residual, 0.5 * tau)
+    weight = tukey(residual, 0.5 * tau)
     return PoseScore(score=float(weight.sum() / len(source_points)), fitness=float(inlier.mean()),
                      rmse=float(np.sqrt(np.mean(residual**2))))
 

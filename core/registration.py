@@ -3,10 +3,11 @@
 The pipeline, with every distance derived from the data (the bunny is in
 metres, the knight in millimetres):
 
-1. Scales: ``size`` is the larger bounding diagonal, ``spacing`` the
-   larger median nearest-neighbour gap, ``noise`` the larger plane-fit
-   residual. Three voxel grids: coarse (``size / COARSE_DIVISIONS``),
-   middle and fine (never finer than the spacing or a few noise widths).
+1. Scales (:mod:`core.registration_inputs`): ``size`` is the larger
+   bounding diagonal, ``spacing`` the larger median nearest-neighbour gap,
+   ``noise`` the larger plane-fit residual. Three voxel grids: coarse
+   (``size / COARSE_DIVISIONS``), middle and fine (never finer than the
+   spacing or a few noise widths).
 2. Candidates on the coarse grid: the 24 PCA frame rotations (the
    paper's sign flips plus axis permutations) and a seeded FPFH + RANSAC
    pose (:mod:`core.candidates`).
@@ -23,7 +24,11 @@ metres, the knight in millimetres):
    noisier than its plane-fit estimate said: noise as wide as the point
    spacing hides from neighbour fits, and would otherwise be cut off by
    the window and look like a misfit.
-7. Too little overlap at the final inlier distance, or inlier residuals
+7. The winner is polished at full resolution on the mutual overlap
+   (:mod:`core.polish`): raw source points against raw target points, so
+   the centroids' tangent planes no longer shift the pose on curved
+   partial overlaps; kept only when its robust score improves.
+8. Too little overlap at the final inlier distance, or inlier residuals
    spread across the whole window (surfaces that cross rather than
    coincide), raise :class:`core.errors.RegistrationError`: a different
    object, say.
@@ -33,8 +38,6 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -52,13 +55,18 @@ from core.icp import (
     score_pose,
 )
 from core.normals import estimate_normals
-from core.sampling import (
-    bounding_diagonal,
-    density_for_spacing,
-    point_spacing,
-    sample_mesh,
-    surface_stats,
+from core.polish import polish
+from core.registration_inputs import (
+    FINE_DIVISIONS,
+    MIN_POINTS,
+    Scales,
+    derive_scales,
+    model_size,
+    sample_model,
+    usable_points,
 )
+from core.registration_result import Registration
+from core.sampling import density_for_spacing, point_spacing
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -66,25 +74,15 @@ logger = logging.getLogger(__name__)
 __all__ = ["MIN_POINTS", "Registration", "estimate_normals", "register", "register_geometry"]
 
 # -- tolerances, all relative to the data's scale, in one place ---------------
-#: Fewest points either cloud may have.
-MIN_POINTS = 30
-#: Coarse voxel = object size / this (a few hundred to a few thousand points).
-COARSE_DIVISIONS = 40
-#: Middle voxel = object size / this.
-MIDDLE_DIVISIONS = 100
-#: Fine voxel = object size / this, but never below the point spacing or
-#: ``NOISE_VOXELS`` times the range noise.
-FINE_DIVISIONS = 200
-#: The fine voxel is at least this many times the measured range noise.
-NOISE_VOXELS = 2.5
-#: Final inlier distance, in fine voxels (a voxel grid's nearest neighbour
-#: on a surface is up to ~0.7 voxel away even when aligned perfectly).
-INLIER_VOXELS = 2.0
 #: Most source points sent through ICP and scoring at each level (a
 #: random subset; the target keeps all its points for correspondences).
 #: The fine sample sets the final precision: 20k rather than 6k points
 #: roughly halved the translation error on the simulated carved parts.
 ICP_POINTS = {"coarse": 400, "middle": 2000, "fine": 20000}
+#: Most raw points of each cloud the full-resolution polish uses (random
+#: subsets): its cost is a kd-tree over the target's and a query of the
+#: source's per iteration.
+POLISH_POINTS = {"source": 50000, "target": 400000}
 #: How many distinct coarse poses are refined.
 KEEP_CANDIDATES = 3
 #: Poses whose rotations differ by less than this are the same pose.
@@ -107,82 +105,6 @@ MAX_WIDEN = 3.0
 #: RMS residual says the surfaces only cross, not coincide (a different
 #: object: residuals spread evenly over the window give ~0.45).
 MAX_RMSE_FRACTION = 0.3
-
-
-@dataclass(frozen=True)
-class Registration:
-    """The pose that lays SOURCE onto TARGET, and how far to trust it.
-
-    Attributes
-    ----------
-    transform : (4, 4) float64
-        Maps source coordinates into the target's frame.
-    rmse : float
-        Root mean square point-to-plane distance of inlier source points to the target
-        (data units).
-    fitness : float
-        Fraction of (fine-grid) source points within ``inlier_distance``: the overlap.
-    candidate : str
-        Which initial alignment won (``"pca+x-y-z"``, ``"fpfh-ransac"``, ``"init"``).
-    ambiguous : bool
-        True when a different pose scored nearly as well.
-    ambiguity : dict or None
-        ``{"rotation_deg", "score_ratio", "candidate"}`` of the runner-up when ambiguous.
-    alternatives : tuple of dict
-        Refined poses, best first: ``{"candidate", "transform", "score", "fitness", "rmse",
-        "rotation_deg"}`` (rotation relative to the winner).
-    inlier_distance : float
-        Distance (data units) within which a point counts as matched.
-    voxel_size : float
-        Fine voxel the final alignment ran on.
-    seconds : float
-        Wall time of :func:`register`.
-    timings : dict of str to float
-        Seconds spent in each step (grids, feature matching, ICP levels).
-    """
-
-    transform: np.ndarray
-    rmse: float
-    fitness: float
-    candidate: str
-    ambiguous: bool
-    ambiguity: dict[str, Any] | None
-    alternatives: tuple[dict[str, Any], ...] = field(default=())
-    inlier_distance: float = 0.0
-    voxel_size: float = 0.0
-    seconds: float = 0.0
-    timings: dict[str, float] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-ready fields."""
-        return {
-            "transform": np.asarray(self.transform).tolist(),
-            "rmse": float(self.rmse),
-            "fitness": float(self.fitness),
-            "seconds": float(self.seconds),
-            "candidate": self.candidate,
-            "ambiguous": bool(self.ambiguous),
-            "ambiguity": self.ambiguity,
-            "inlier_distance": float(self.inlier_distance),
-            "voxel_size": float(self.voxel_size),
-            "timings": {k: float(v) for k, v in self.timings.items()},
-            "alternatives": [
-                {**alt, "transform": np.asarray(alt["transform"]).tolist()} for alt in self.alternatives],
-        }
-
-
-@dataclass(frozen=True)
-class _Scales:
-    size: float
-    spacing: float
-    noise: float
-    coarse: float
-    middle: float
-    fine: float
-
-    @property
-    def inlier(self) -> float:
-        return INLIER_VOXELS * self.fine
 
 
 def register(source: PointCloud, target: PointCloud, *, seed: int = 0,
@@ -221,13 +143,13 @@ def register(source: PointCloud, target: PointCloud, *, seed: int = 0,
 def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source: np.ndarray | None,
               init: np.ndarray | None, started: float) -> Registration:
     clock = _Clock(started)
-    src_points, src_normals = _usable(source, exclude_source, "source")
-    tgt_points, tgt_normals = _usable(target, None, "target")
+    src_points, src_normals = usable_points(source, exclude_source, "source")
+    tgt_points, tgt_normals = usable_points(target, None, "target")
     if init is not None:
         init = np.asarray(init, dtype=np.float64)
         if init.shape != (4, 4) or not np.isfinite(init).all():
             raise InputError(f"init must be a finite (4, 4) transform, got shape {init.shape}")
-    scales = _scales(src_points, tgt_points)
+    scales = derive_scales(src_points, tgt_points)
     logger.debug("registration scales: %s", scales)
     clock.lap("scales")
 
@@ -276,7 +198,10 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
         raise RegistrationError(
             f"no trustworthy alignment: residual {best_score.rmse:.3g} is over "
             f"{MAX_RMSE_FRACTION:.0%} of the inlier distance {inlier:.3g}; is it the same object?")
-    return _result(final, scales, inlier, clock)
+    final, polished = _polish_best(final, src_points, tgt_points, fine_src, fine_tgt, scales, inlier,
+                                   seed)
+    clock.lap("polish")
+    return _result(final, scales, inlier, polished, clock)
 
 
 class _Clock:
@@ -310,10 +235,10 @@ def register_geometry(source: Geometry, target: Geometry, *, seed: int = 0) -> R
     if reference is not None:
         spacing = point_spacing(reference.points)
     else:
-        spacing = max(_model_size(source), _model_size(target)) / FINE_DIVISIONS
+        spacing = max(model_size(source), model_size(target)) / FINE_DIVISIONS
     density = density_for_spacing(spacing)
-    src = src_cloud if src_cloud is not None else _sample_model(source, density, seed)
-    tgt = tgt_cloud if tgt_cloud is not None else _sample_model(target, density, seed + 1)
+    src = src_cloud if src_cloud is not None else sample_model(source, density, seed)
+    tgt = tgt_cloud if tgt_cloud is not None else sample_model(target, density, seed + 1)
     return register(src, tgt, seed=seed)
 
 
@@ -330,7 +255,7 @@ def _refine(candidates: list[Candidate], src: Level, tgt: Level, stages: list[Ic
     return scored
 
 
-def _coarse_search(src: Level, tgt: Level, scales: _Scales, seed: int,
+def _coarse_search(src: Level, tgt: Level, scales: Scales, seed: int,
                    clock: _Clock) -> list[Candidate]:
     """Every candidate, briefly refined and scored on the coarse grid; best distinct few."""
     clock.lap("coarse grid")
@@ -371,6 +296,41 @@ def _widen_for_noise(final: list[tuple[Candidate, PoseScore]], src: Level, tgt: 
     return _distinct(_refine([c for c, _ in final], src, tgt, stages, wide)), wide
 
 
+def _polish_best(final: list[tuple[Candidate, PoseScore]], src_points: np.ndarray,
+                 tgt_points: np.ndarray, fine_src: Level, fine_tgt: Level, scales: Scales,
+                 inlier: float, seed: int) -> tuple[list[tuple[Candidate, PoseScore]], bool]:
+    """The winner polished at full resolution (:mod:`core.polish`), re-scored on the fine grid.
+
+    Raw target points take the normal of their nearest fine-grid centroid:
+    fitted over a few noise widths, where a per-point fit would tilt with
+    the noise. The runner-ups keep their fine poses and scores (the
+    ambiguity test compares like with like).
+    """
+    rng = np.random.default_rng(seed)
+    source = _subset(src_points, POLISH_POINTS["source"], rng)
+    target = _subset(tgt_points, POLISH_POINTS["target"], rng)
+    _, voxel = fine_tgt.tree.query(target, k=1, workers=-1)
+    best, best_score = final[0]
+    outcome = polish(source, target, fine_tgt.normals[voxel], best.transform,
+                     max_distance=inlier, side_limit=scales.fine)
+    if not outcome.accepted:
+        return final, False
+    pose = outcome.transform
+    rescored = score_pose(fine_src.sample, fine_tgt.tree, fine_tgt.normals, pose, inlier)
+    logger.debug("polished: fine score %.4f -> %.4f", best_score.score, rescored.score)
+    # Overlap and residual are reported for the pose returned; the score the
+    # ambiguity test compares stays the fine stage's, like the runner-ups'.
+    score = PoseScore(best_score.score, rescored.fitness, rescored.rmse)
+    return [(Candidate(best.name, pose), score), *final[1:]], True
+
+
+def _subset(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
+    """At most ``limit`` of ``(n, 3)`` points, a random subset in their original order."""
+    if len(points) <= limit:
+        return points
+    return points[np.sort(rng.choice(len(points), limit, replace=False))]
+
+
 def _distinct(scored: list[tuple[Candidate, PoseScore]]) -> list[tuple[Candidate, PoseScore]]:
     """Drop poses within ``DISTINCT_DEG`` of a better one (input sorted best first)."""
     kept: list[tuple[Candidate, PoseScore]] = []
@@ -380,8 +340,8 @@ def _distinct(scored: list[tuple[Candidate, PoseScore]]) -> list[tuple[Candidate
     return kept
 
 
-def _result(final: list[tuple[Candidate, PoseScore]], scales: _Scales, inlier: float,
-            clock: _Clock) -> Registration:
+def _result(final: list[tuple[Candidate, PoseScore]], scales: Scales, inlier: float,
+            polished: bool, clock: _Clock) -> Registration:
     best, best_score = final[0]
     alternatives = tuple(
         {"candidate": c.name, "transform": c.transform, "score": s.score, "fitness": s.fitness,
@@ -399,62 +359,4 @@ def _result(final: list[tuple[Candidate, PoseScore]], scales: _Scales, inlier: f
     return Registration(transform=best.transform, rmse=best_score.rmse, fitness=best_score.fitness,
                         candidate=best.name, ambiguous=ambiguity is not None, ambiguity=ambiguity,
                         alternatives=alternatives, inlier_distance=inlier,
-                        voxel_size=scales.fine, seconds=clock.total, timings=dict(clock.laps))
-
-
-# -- inputs and scales --------------------------------------------------------------
-
-def _usable(cloud: PointCloud, exclude: np.ndarray | None,
-            role: str) -> tuple[np.ndarray, np.ndarray | None]:
-    points = np.asarray(cloud.points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise InputError(f"{role} points must be (n, 3), got {points.shape}", cloud.source)
-    normals = None if cloud.normals is None else np.asarray(cloud.normals, dtype=np.float64)
-    if exclude is not None:
-        exclude = np.asarray(exclude)
-        if exclude.dtype != bool or exclude.shape != (len(points),):
-            raise InputError(f"exclude_source must be a ({len(points)},) bool mask, got "
-                             f"{exclude.dtype} {exclude.shape}", cloud.source)
-        points = points[~exclude]
-        normals = None if normals is None else normals[~exclude]
-    if not np.isfinite(points).all():
-        raise InputError(f"{role} has NaN or infinite coordinates", cloud.source)
-    if len(points) < MIN_POINTS:
-        raise InputError(f"only {len(points)} {role} points, registration needs at least {MIN_POINTS}",
-                         cloud.source)
-    if normals is not None and (normals.shape != points.shape or not np.isfinite(normals).all()):
-        normals = None  # unusable normals are re-estimated rather than trusted
-    return points, normals
-
-
-def _scales(src: np.ndarray, tgt: np.ndarray) -> _Scales:
-    for role, points in (("source", src), ("target", tgt)):
-        if not bounding_diagonal(points) > 0:
-            raise InputError(f"all {role} points coincide: nothing to align")
-    size = max(bounding_diagonal(src), bounding_diagonal(tgt))
-    (src_spacing, src_noise), (tgt_spacing, tgt_noise) = surface_stats(src), surface_stats(tgt)
-    spacing, noise = max(src_spacing, tgt_spacing), max(src_noise, tgt_noise)
-    # A grid finer than the noise would fit normals (and ICP) to the noise.
-    fine = max(size / FINE_DIVISIONS, spacing, NOISE_VOXELS * noise)
-    middle = max(size / MIDDLE_DIVISIONS, 1.5 * fine)
-    coarse = max(size / COARSE_DIVISIONS, 1.5 * middle)
-    return _Scales(size=size, spacing=spacing, noise=noise, coarse=coarse, middle=middle, fine=fine)
-
-
-def _model_size(geometry: Geometry) -> float:
-    if geometry.mesh is not None:
-        return float(np.linalg.norm(geometry.mesh.extents))
-    return 0.0
-
-
-def _sample_model(geometry: Geometry, density: float, seed: int) -> PointCloud:
-    if geometry.kind == "brep":
-        from core.cad.sampling import sample_brep  # type: ignore[import-not-found]
-
-        sample = sample_brep(geometry.brep, density=density, count=None, seed=seed)
-    elif geometry.mesh is not None:
-        sample = sample_mesh(geometry.mesh, density=density, seed=seed)
-    else:
-        raise InputError("holds neither a point cloud nor a model", geometry.path)
-    return PointCloud(points=sample.points, normals=sample.normals,
-                      fields={"face_id": sample.face_index}, source=geometry.path)
+                        voxel_size=scales.fine, polished=polished, seconds=clock.total, timings=dict(clock.laps))

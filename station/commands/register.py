@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from core.io import read_geometry, write_mesh, write_ply
-from core.registration import Registration, register_geometry
-from core.types import Geometry
 from station.output import print_json, stdout_reserved
+
+if TYPE_CHECKING:  # the geometry stack (scipy, trimesh; Open3D when registering) loads in run()
+    import numpy as np
+
+    from core.registration import Registration
+    from core.types import Geometry
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,6 +30,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Imported here, not at the top: building the parser (``station --help``,
+    # any other command's start-up) should not pay for the geometry stack.
+    from core.io import read_geometry
+    from core.registration import register_geometry
+
     with stdout_reserved() as stdout:
         source = read_geometry(args.source)
         target = read_geometry(args.target)
@@ -46,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _write_aligned(path: str, source: Geometry, transform: np.ndarray) -> None:
+    from core.io import write_mesh, write_ply
+
     if source.mesh is not None:
         mesh = source.mesh.copy()
         mesh.apply_transform(transform)

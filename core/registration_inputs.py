@@ -1,0 +1,134 @@
+"""Registration's inputs: usable points, the scales every distance derives from, models sampled.
+
+Units and scale come from the data (the bunny is in metres, the knight in
+millimetres): ``size`` is the larger bounding diagonal, ``spacing`` the
+larger median nearest-neighbour gap, ``noise`` the larger plane-fit
+residual, and the three voxel grids follow from them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.errors import InputError
+from core.sampling import bounding_diagonal, surface_stats
+from core.types import Geometry, PointCloud
+
+# -- tolerances, all relative to the data's scale, in one place ---------------
+#: Fewest points either cloud may have.
+MIN_POINTS = 30
+#: Coarse voxel = object size / this (a few hundred to a few thousand points).
+COARSE_DIVISIONS = 40
+#: Middle voxel = object size / this.
+MIDDLE_DIVISIONS = 100
+#: Fine voxel = object size / this, but never below the point spacing or
+#: ``NOISE_VOXELS`` times the range noise.
+FINE_DIVISIONS = 200
+#: The fine voxel is at least this many times the measured range noise.
+NOISE_VOXELS = 2.5
+#: Final inlier distance, in fine voxels (a voxel grid's nearest neighbour
+#: on a surface is up to ~0.7 voxel away even when aligned perfectly).
+INLIER_VOXELS = 2.0
+
+
+@dataclass(frozen=True)
+class Scales:
+    """Lengths (data units) the registration's distances derive from.
+
+    Attributes
+    ----------
+    size : float
+        Larger bounding diagonal of the two clouds.
+    spacing, noise : float
+        Larger median neighbour gap and plane-fit residual of the two.
+    coarse, middle, fine : float
+        Voxel edges of the three grids.
+    """
+
+    size: float
+    spacing: float
+    noise: float
+    coarse: float
+    middle: float
+    fine: float
+
+    @property
+    def inlier(self) -> float:
+        """Distance within which a point counts as matched, before any widening for noise."""
+        return INLIER_VOXELS * self.fine
+
+
+def derive_scales(src: np.ndarray, tgt: np.ndarray) -> Scales:
+    """The :class:`Scales` of two ``(n, 3)`` and ``(m, 3)`` clouds.
+
+    Raises
+    ------
+    InputError
+        All points of either cloud coincide.
+    """
+    for role, points in (("source", src), ("target", tgt)):
+        if not bounding_diagonal(points) > 0:
+            raise InputError(f"all {role} points coincide: nothing to align")
+    size = max(bounding_diagonal(src), bounding_diagonal(tgt))
+    (src_spacing, src_noise), (tgt_spacing, tgt_noise) = surface_stats(src), surface_stats(tgt)
+    spacing, noise = max(src_spacing, tgt_spacing), max(src_noise, tgt_noise)
+    # A grid finer than the noise would fit normals (and ICP) to the noise.
+    fine = max(size / FINE_DIVISIONS, spacing, NOISE_VOXELS * noise)
+    middle = max(size / MIDDLE_DIVISIONS, 1.5 * fine)
+    coarse = max(size / COARSE_DIVISIONS, 1.5 * middle)
+    return Scales(size=size, spacing=spacing, noise=noise, coarse=coarse, middle=middle, fine=fine)
+
+
+def usable_points(cloud: PointCloud, exclude: np.ndarray | None,
+                  role: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """A cloud's ``(n, 3)`` points and normals (None when absent or unusable), masked points left out.
+
+    Raises
+    ------
+    InputError
+        Wrong shape, a bad mask, non-finite coordinates, fewer than ``MIN_POINTS`` points.
+    """
+    points = np.asarray(cloud.points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"{role} points must be (n, 3), got {points.shape}", cloud.source)
+    normals = None if cloud.normals is None else np.asarray(cloud.normals, dtype=np.float64)
+    if exclude is not None:
+        exclude = np.asarray(exclude)
+        if exclude.dtype != bool or exclude.shape != (len(points),):
+            raise InputError(f"exclude_source must be a ({len(points)},) bool mask, got "
+                             f"{exclude.dtype} {exclude.shape}", cloud.source)
+        points = points[~exclude]
+        normals = None if normals is None else normals[~exclude]
+    if not np.isfinite(points).all():
+        raise InputError(f"{role} has NaN or infinite coordinates", cloud.source)
+    if len(points) < MIN_POINTS:
+        raise InputError(f"only {len(points)} {role} points, registration needs at least {MIN_POINTS}",
+                         cloud.source)
+    if normals is not None and (normals.shape != points.shape or not np.isfinite(normals).all()):
+        normals = None  # unusable normals are re-estimated rather than trusted
+    return points, normals
+
+
+def model_size(geometry: Geometry) -> float:
+    """Bounding diagonal of a mesh model (0 when it holds no mesh)."""
+    if geometry.mesh is not None:
+        return float(np.linalg.norm(geometry.mesh.extents))
+    return 0.0
+
+
+def sample_model(geometry: Geometry, density: float, seed: int) -> PointCloud:
+    """A mesh or B-rep model sampled at ``density`` points per unit area, with face normals."""
+    if geometry.kind == "brep":
+        from core.cad.sampling import sample_brep  # type: ignore[import-not-found]
+
+        sample = sample_brep(geometry.brep, density=density, count=None, seed=seed)
+    elif geometry.mesh is not None:
+        from core.sampling import sample_mesh
+
+        sample = sample_mesh(geometry.mesh, density=density, seed=seed)
+    else:
+        raise InputError("holds neither a point cloud nor a model", geometry.path)
+    return PointCloud(points=sample.points, normals=sample.normals,
+                      fields={"face_id": sample.face_index}, source=geometry.path)

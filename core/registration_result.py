@@ -1,0 +1,74 @@
+"""What :func:`core.registration.register` returns: the pose and how far to trust it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Registration:
+    """The pose that lays SOURCE onto TARGET, and how far to trust it.
+
+    Attributes
+    ----------
+    transform : (4, 4) float64
+        Maps source coordinates into the target's frame.
+    rmse : float
+        Root mean square point-to-plane distance of inlier source points to the target
+        (data units).
+    fitness : float
+        Fraction of (fine-grid) source points within ``inlier_distance``: the overlap.
+    candidate : str
+        Which initial alignment won (``"pca+x-y-z"``, ``"fpfh-ransac"``, ``"init"``).
+    ambiguous : bool
+        True when a different pose scored nearly as well.
+    ambiguity : dict or None
+        ``{"rotation_deg", "score_ratio", "candidate"}`` of the runner-up when ambiguous.
+    alternatives : tuple of dict
+        Refined poses, best first: ``{"candidate", "transform", "score", "fitness", "rmse",
+        "rotation_deg"}`` (rotation relative to the winner).
+    inlier_distance : float
+        Distance (data units) within which a point counts as matched.
+    voxel_size : float
+        Fine voxel the final alignment ran on.
+    polished : bool
+        True when the full-resolution refinement (:mod:`core.polish`) was taken.
+    seconds : float
+        Wall time of :func:`register`.
+    timings : dict of str to float
+        Seconds spent in each step (grids, feature matching, ICP levels).
+    """
+
+    transform: np.ndarray
+    rmse: float
+    fitness: float
+    candidate: str
+    ambiguous: bool
+    ambiguity: dict[str, Any] | None
+    alternatives: tuple[dict[str, Any], ...] = field(default=())
+    inlier_distance: float = 0.0
+    voxel_size: float = 0.0
+    polished: bool = False
+    seconds: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready fields."""
+        return {
+            "transform": np.asarray(self.transform).tolist(),
+            "rmse": float(self.rmse),
+            "fitness": float(self.fitness),
+            "seconds": float(self.seconds),
+            "candidate": self.candidate,
+            "ambiguous": bool(self.ambiguous),
+            "ambiguity": self.ambiguity,
+            "inlier_distance": float(self.inlier_distance),
+            "voxel_size": float(self.voxel_size),
+            "polished": bool(self.polished),
+            "timings": {k: float(v) for k, v in self.timings.items()},
+            "alternatives": [
+                {**alt, "transform": np.asarray(alt["transform"]).tolist()} for alt in self.alternatives],
+        }
