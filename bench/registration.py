@@ -43,6 +43,9 @@ logger = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
+#: What ``station register`` imports before it can work: its CLI module and the
+#: geometry stack (numpy, scipy, trimesh through core.io, Open3D).
+STARTUP_IMPORTS = "import station.cli, station.commands.register, core.io, core.registration, open3d"
 ROTATION_OK_DEG = 1.0
 TRANSLATION_OK_FRACTION = 0.005
 
@@ -211,7 +214,7 @@ class ProcessTimes:
 
     station: float  # ``station register SOURCE TARGET --json``
     open3d: float  # ``python -m bench.registration_open3d SOURCE TARGET``
-    startup: float  # ``station --help``: Python start-up and the commands' imports alone
+    startup: float  # Python start-up and the imports ``station register`` needs, nothing run
     runs: int  # on the case's first ``runs`` random poses
 
 
@@ -230,7 +233,7 @@ def process_seconds(case: Case, runs: int, seed: int) -> ProcessTimes:
         station = str(Path(sys.executable).with_name("station"))
         commands = {"station": [station, "register", str(src), str(tgt), "--json"],
                     "open3d": [sys.executable, "-m", "bench.registration_open3d", str(src), str(tgt)],
-                    "startup": [station, "--help"]}
+                    "startup": [sys.executable, "-c", STARTUP_IMPORTS]}
         times: dict[str, list[float]] = {name: [] for name in commands}
         for _ in range(runs):  # interleaved, so a busy spell on the machine hits all alike
             moved = case.source.transformed(random_pose(rng, size))
@@ -277,8 +280,8 @@ def summarise(results: list[tuple[Case, dict[str, list[Trial]]]], cli: dict[str,
         in_process = statistics.median(t.seconds for t in same)
         lines.append(
             f"- Whole processes on {name} (median of the runs): `station register --json` {times.station:.2f} s, "
-            f"of which {times.startup:.2f} s is starting Python and importing every command module "
-            f"(`station --help` alone); Open3D's pipeline as its own process (`python -m "
+            f"of which {times.startup:.2f} s is starting Python and importing what it needs (`python -c "
+            f"'{STARTUP_IMPORTS}'` alone); Open3D's pipeline as its own process (`python -m "
             f"bench.registration_open3d`, numpy and Open3D imports only) {times.open3d:.2f} s. "
             f"`station register` / Open3D process = {times.station / times.open3d:.2f}x; "
             f"`station register` / Open3D in-process on the same {times.runs} poses ({in_process:.2f} s) = "

@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 from core.errors import InputError, RegistrationError
 from core.icp import rotation_angle_deg
 from core.io import read_cloud, read_mesh
+from core.polish import polish
 from core.registration import MIN_POINTS, estimate_normals, register, register_geometry
 from core.sampling import point_spacing, sample_mesh
 from core.types import Geometry, PointCloud
@@ -293,8 +294,67 @@ def test_result_to_dict_is_json(bracket: trimesh.Trimesh) -> None:
     back = json.loads(text)
     assert np.asarray(back["transform"]).shape == (4, 4)
     for key in ("rmse", "fitness", "seconds", "candidate", "ambiguous", "ambiguity",
-                "inlier_distance", "voxel_size", "alternatives", "timings"):
+                "inlier_distance", "voxel_size", "alternatives", "timings", "polished"):
         assert key in back
+
+
+# -- the full-resolution polish ------------------------------------------------------
+
+def _overlapping_halves(mesh: trimesh.Trimesh, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two samplings of ``mesh`` that share only its middle third along x, and the target's normals."""
+    src, tgt = sample_mesh(mesh, count=count, seed=11), sample_mesh(mesh, count=count, seed=12)
+    lo, hi = mesh.bounds[:, 0]
+    span = hi - lo
+    keep_src = src.points[:, 0] < lo + 2 * span / 3
+    keep_tgt = tgt.points[:, 0] > lo + span / 3
+    return src.points[keep_src], tgt.points[keep_tgt], tgt.normals[keep_tgt]
+
+
+def test_polish_tightens_a_near_pose_on_partial_overlap(bunny: trimesh.Trimesh) -> None:
+    # The fine stage leaves the pose a fraction of a voxel off; on a curved,
+    # partial overlap the polish must close most of that gap, and say so.
+    source, target, normals = _overlapping_halves(bunny, 30000)
+    size = float(np.linalg.norm(bunny.extents))
+    voxel = size / 200
+    start = np.eye(4)
+    start[:3, :3] = Rotation.from_rotvec([0.0, 0.0015, -0.001]).as_matrix()
+    start[:3, 3] = [0.2 * voxel, -0.15 * voxel, 0.1 * voxel]
+    before = max_displacement(start, np.eye(4), source)
+    assert 0.2 * voxel < before < voxel
+    outcome = polish(source, target, normals, start, max_distance=2 * voxel, side_limit=voxel)
+    assert outcome.accepted and outcome.score_after > outcome.score_before
+    assert max_displacement(outcome.transform, np.eye(4), source) < 0.01 * before
+    assert outcome.pairs > 0.3 * len(source)
+
+
+def test_polish_never_moves_a_point_over_the_side_limit(bunny: trimesh.Trimesh) -> None:
+    # Starting three voxels off, the true pose is within reach of the pairs but
+    # farther than a fine voxel: a jump that large is sliding, not polishing.
+    source, target, normals = _overlapping_halves(bunny, 20000)
+    voxel = float(np.linalg.norm(bunny.extents)) / 200
+    start = np.eye(4)
+    start[:3, 3] = [0.0, 3.0 * voxel, 0.0]
+    outcome = polish(source, target, normals, start, max_distance=5 * voxel, side_limit=voxel)
+    assert not outcome.accepted
+    assert np.array_equal(outcome.transform, start)
+
+
+def test_polish_needs_pairs(bunny: trimesh.Trimesh) -> None:
+    # A source nowhere near the target: no pairs, the pose is returned as it came.
+    source, target, normals = _overlapping_halves(bunny, 5000)
+    start = np.eye(4)
+    start[:3, 3] = [10.0, 0.0, 0.0]  # fifty bunny sizes away
+    outcome = polish(source, target, normals, start, max_distance=0.002, side_limit=0.001)
+    assert not outcome.accepted and outcome.pairs == 0
+    assert np.array_equal(outcome.transform, start)
+
+
+def test_registration_is_polished_on_real_scans(data_dir: Path) -> None:
+    source = read_cloud(data_dir / "bun090.ply")
+    target = read_cloud(data_dir / "bun045.ply")
+    result = register(source, target, seed=0)
+    assert result.polished
+    assert "polish" in result.timings
 
 
 # -- bad input -----------------------------------------------------------------------
