@@ -100,7 +100,37 @@ class _Pairs:
     residual: np.ndarray  # (p,) at the pose they were found at
 
 
-def _pairs(source: np.ndarray, pose: np.ndarray, tree: cKDTree, normals: np.ndarray,
+class SiteNormals:
+    """Normals of target points taken from their nearest *site* (a fine-grid centroid), on demand.
+
+    Only the target points some source point is matched to need a normal:
+    a few tens of thousands, where looking up every raw target point (the
+    whole scan) cost more than the polish's own searches.
+
+    Parameters
+    ----------
+    points : (m, 3) float
+        The raw target points the normals are for.
+    sites : cKDTree
+        Over the sites; ``site_normals`` (s, 3) are their unit normals.
+    """
+
+    def __init__(self, points: np.ndarray, sites: cKDTree, site_normals: np.ndarray) -> None:
+        self.points, self.sites = points, sites
+        self.site_normals = np.asarray(site_normals, dtype=np.float64)
+        self.known = np.zeros(len(points), dtype=bool)
+        self.normals = np.zeros((len(points), 3))
+
+    def __getitem__(self, index: np.ndarray) -> np.ndarray:
+        missing = np.unique(index[~self.known[index]])
+        if missing.size:
+            _, site = self.sites.query(self.points[missing], k=1, workers=-1)
+            self.normals[missing] = self.site_normals[site]
+            self.known[missing] = True
+        return self.normals[index]
+
+
+def _pairs(source: np.ndarray, pose: np.ndarray, tree: cKDTree, normals: np.ndarray | SiteNormals,
            max_distance: float, side_limit: float) -> _Pairs:
     moved = source @ pose[:3, :3].T + pose[:3, 3]
     dist, nearest = tree.query(moved, k=1, distance_upper_bound=max_distance, workers=-1)
@@ -183,8 +213,8 @@ def _gauss_newton(source: np.ndarray, pairs: _Pairs, pose: np.ndarray, max_dista
     return pose
 
 
-def polish(source_points: np.ndarray, target_points: np.ndarray, target_normals: np.ndarray,
-           pose: np.ndarray, *, max_distance: float, side_limit: float,
+def polish(source_points: np.ndarray, target_points: np.ndarray,
+           target_normals: np.ndarray | SiteNormals, pose: np.ndarray, *, max_distance: float, side_limit: float,
            target_tree: cKDTree | None = None) -> Polish:
     """Refine ``pose`` with robust point-to-plane ICP on full-resolution points.
 
@@ -192,8 +222,10 @@ def polish(source_points: np.ndarray, target_points: np.ndarray, target_normals:
     ----------
     source_points : (n, 3) float
         Raw source points (or a random subset of them).
-    target_points, target_normals : (m, 3) float
-        Raw target points and unit normals fitted at the fine-grid scale.
+    target_points : (m, 3) float
+        Raw target points.
+    target_normals : (m, 3) float or SiteNormals
+        Their unit normals, fitted at the fine-grid scale (or looked up there on demand).
     pose : (4, 4) float
         Source -> target, from the fine stage.
     max_distance : float
@@ -212,7 +244,8 @@ def polish(source_points: np.ndarray, target_points: np.ndarray, target_normals:
     tgt = np.asarray(target_points, dtype=np.float64)
     start = np.asarray(pose, dtype=np.float64)
     tree = target_tree if target_tree is not None else cKDTree(tgt)
-    nrm = np.asarray(target_normals, dtype=np.float64)
+    nrm = target_normals if isinstance(target_normals, SiteNormals) else np.asarray(
+        target_normals, dtype=np.float64)
     lo, hi = src.min(axis=0), src.max(axis=0)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 

@@ -55,7 +55,7 @@ from core.icp import (
     score_pose,
 )
 from core.normals import estimate_normals
-from core.polish import polish
+from core.polish import SiteNormals, polish
 from core.registration_inputs import (
     FINE_DIVISIONS,
     MIN_POINTS,
@@ -309,10 +309,9 @@ def _polish_best(final: list[tuple[Candidate, PoseScore]], src_points: np.ndarra
     rng = np.random.default_rng(seed)
     source = _subset(src_points, POLISH_POINTS["source"], rng)
     target = _subset(tgt_points, POLISH_POINTS["target"], rng)
-    _, voxel = fine_tgt.tree.query(target, k=1, workers=-1)
     best, best_score = final[0]
-    outcome = polish(source, target, fine_tgt.normals[voxel], best.transform,
-                     max_distance=inlier, side_limit=scales.fine)
+    outcome = polish(source, target, SiteNormals(target, fine_tgt.tree, fine_tgt.normals),
+                     best.transform, max_distance=inlier, side_limit=scales.fine)
     if not outcome.accepted:
         return final, False
     pose = outcome.transform
