@@ -143,6 +143,8 @@ def register(source: PointCloud, target: PointCloud, *, seed: int = 0,
 def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source: np.ndarray | None,
               init: np.ndarray | None, started: float) -> Registration:
     clock = _Clock(started)
+    # open3d_errors_only() has just imported Open3D: ~0.6 s in a fresh process, nothing after.
+    clock.lap("open3d import")
     src_points, src_normals = usable_points(source, exclude_source, "source")
     tgt_points, tgt_normals = usable_points(target, None, "target")
     if init is not None:
