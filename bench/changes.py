@@ -13,8 +13,13 @@ Ground truth, from the noise-free geometry: a scan point is truly changed
 when its noise-free position (the closest point of the new model) lies
 farther than the reported level of detection from the old model; its true
 sign is the side of the old surface it lies on. Against a reference scan,
-changed points over old surface that scan never saw are left out (they
-must come out as no data, which the method does by design).
+the score is taken over the *scored* scan points only: those whose true
+old surface (the old model's closest point to the clean position) has a
+reference-scan point within the reference's 12-neighbour radius. The same
+rule leaves points out of the truth and out of the detections, so a
+coverage gap counts neither as a miss nor as a false positive; detections
+outside the scored set are counted in their own column (``det unseen``)
+so that a method labelling what its reference never saw still shows.
 
 Run ``.venv/bin/python -m bench.changes [--quick]``; writes the
 ``changes`` section of ``bench/RESULTS.md``.
@@ -97,6 +102,7 @@ class Case:
     regions: int
     truth_points: int
     unseen_points: int
+    detected_unseen: int
     rot_err_deg: float
     lod: float
     volume_err_pct: float
@@ -134,13 +140,13 @@ def visible_pose(mesh: trimesh.Trimesh, where, normal, rng) -> np.ndarray:
 
 def truth(result: ChangeResult, scan: PointCloud, pose_new: np.ndarray, new: MeshDistance,
           old: MeshDistance, seen: cKDTree | None, seen_radius: float):
-    """(truly changed, true sign, changed but unseen) of every scan point.
+    """(truly changed, true sign, scored) of every scan point.
 
     ``seen`` holds the reference scan's points in the model frame (None for a
-    model reference, which covers everything): a point is *unseen* when the
-    old surface under its clean position has no reference point within
-    ``seen_radius``. Those cannot be compared, by design (coverage is not
-    change), and are left out of the truth.
+    model reference, which covers everything): a point is *scored* when the
+    old surface under its clean position has a reference point within
+    ``seen_radius``. The others cannot be compared, by design (coverage is
+    not change); :func:`score` leaves them out of truth and detection alike.
     """
     import open3d as o3d
 
@@ -155,11 +161,14 @@ def truth(result: ChangeResult, scan: PointCloud, pose_new: np.ndarray, new: Mes
         gap, _ = seen.query(foot, workers=-1)
         unseen = gap > seen_radius
     changed = np.abs(d_old) > result.level_of_detection
-    return changed & ~unseen, np.sign(d_old), changed & unseen
+    return changed, np.sign(d_old), ~unseen
 
 
-def score(result: ChangeResult, changed_true: np.ndarray, sign_true: np.ndarray):
-    det = result.region >= 0
+def score(result: ChangeResult, changed_true: np.ndarray, sign_true: np.ndarray,
+          scored: np.ndarray):
+    """IoU and sign agreement over the scored points (truth and detection alike)."""
+    det = (result.region >= 0) & scored
+    changed_true = changed_true & scored
     union = int((det | changed_true).sum())
     iou = float((det & changed_true).sum() / union) if union else float("nan")
     both = det & changed_true
@@ -210,18 +219,20 @@ def run_object(name: str, profile: str, depth_range_mm: tuple[float, float], see
                 started = time.perf_counter()
                 result = detect_changes(reference, scan, seed=seed, transform=true_t)
             seconds = time.perf_counter() - started
-            changed_true, sign_true, unseen = truth(
+            changed_true, sign_true, scored = truth(
                 result, scan, pose_new, new_query, old_query, seen if ref_kind == "scan" else None,
                 seen_radius)
             if change == "unchanged":
                 changed_true = np.zeros(len(scan), dtype=bool)
-            iou, sign = score(result, changed_true, sign_true)
+            iou, sign = score(result, changed_true, sign_true, scored)
+            unseen = changed_true & ~scored
+            detected_unseen = int(((result.region >= 0) & ~scored).sum())
             found = sum(r.volume for r in result.regions if r.kind == change)
             volume_err = 100.0 * (found - true_volume) / true_volume if true_volume > 0 else float("nan")
             ref_points = len(reference.cloud) if reference.cloud is not None else 0
             cases.append(Case(name, change, profile, ref_kind, alignment, depth, len(scan), ref_points,
-                              iou, sign, len(result.regions), int(changed_true.sum()),
-                              int(unseen.sum()) if change != "unchanged" else 0,
+                              iou, sign, len(result.regions), int((changed_true & scored).sum()),
+                              int(unseen.sum()), detected_unseen,
                               rotation_error_deg(result.transform, true_t), result.level_of_detection,
                               volume_err, seconds))
             logger.info("%s", cases[-1])
@@ -245,7 +256,7 @@ def main(argv=None) -> int:
             cases += run_object(name, "digitizer", (3.5, 5.0), seed=20 + i,
                                 changes=("removed", "added", "unchanged"))
     rows = [[c.obj, c.change, c.profile, c.reference, c.alignment, c.depth_mm, c.scan_points,
-             c.reference_points or "model", c.truth_points, c.unseen_points, c.iou, c.sign, c.regions, c.rot_err_deg,
+             c.reference_points or "model", c.truth_points, c.unseen_points, c.detected_unseen, c.iou, c.sign, c.regions, c.rot_err_deg,
              c.lod, c.volume_err_pct, c.seconds] for c in cases]
     timed = [c for c in cases if c.alignment == "registered"]
 
@@ -267,9 +278,14 @@ def main(argv=None) -> int:
         "at a random spot the old scan saw, depth drawn from 1.5-3 mm at 0.1 mm noise and 3.5-5 mm at "
         "0.5 mm, ball radius 1.5-2.5 x depth. "
         "IoU of detected changed scan points against the truth from the noise-free geometry "
-        "(|distance of the clean point to the old model| > reported LoD), leaving out *unseen* points "
-        "(changed, but the reference scan has no point within its 12-neighbour radius of the old "
-        "surface under them: coverage, which must come out as no data); sign = fraction of "
+        "(|distance of the clean point to the old model| > reported LoD). Against a reference scan "
+        "IoU is taken over the *scored* scan points only: those whose true old surface (the old "
+        "model's closest point to the clean position) has a reference-scan point within the "
+        "reference's 12-neighbour radius. The same rule applies to truth and detections, so a "
+        "coverage gap counts neither as a miss nor as a false positive; *unseen* = truly changed "
+        "points left out that way, *det unseen* = detected points left out that way (they should "
+        "be few: the method must call them no data); true changed = truly changed scored points; "
+        "sign = fraction of "
         "true detections with the right sign; regions = regions reported (must be 0 for unchanged); "
         "vol err = summed region volume of the change's kind against the true volume change.",
         "",
@@ -279,7 +295,7 @@ def main(argv=None) -> int:
         "2-core machine shared with other jobs.",
         "",
         table(["object", "change", "noise", "reference", "alignment", "depth mm", "scan pts", "ref pts",
-               "true changed", "unseen", "IoU", "sign", "regions", "rot err °", "LoD mm", "vol err %", "s"], rows),
+               "true changed", "unseen", "det unseen", "IoU", "sign", "regions", "rot err °", "LoD mm", "vol err %", "s"], rows),
     ])
     print(md)
     if not args.no_write:

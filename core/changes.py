@@ -54,6 +54,10 @@ MAX_DEPTH_FRACTION = 0.2
 #: A region's footprint must cover this many independent neighbourhoods
 #: (discs of the cylinder radius): smaller clusters are what noise makes.
 MIN_REGION_DISCS = 4.0
+#: Components of one sign this many averaging radii apart are one region
+#: when no measured unchanged surface lies between them (a slot's walls and
+#: floor, parted by what no view saw).
+BRIDGE_RADII = 4.0
 MIN_SCAN_POINTS = 50
 #: Scan points with fewer same-facing neighbours within the averaging
 #: radius than the expected count over this are strays: no data.
@@ -306,7 +310,9 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     labels, regions = group_regions(points, distance, changed, footprint, depth,
                                     link_radius=radius, min_area=MIN_REGION_DISCS * np.pi * radius**2,
                                     min_points=expected,
-                                    reference_normals=ref_nrm, cell=2.0 * point_spacing(points))
+                                    reference_normals=ref_nrm, cell=2.0 * point_spacing(points),
+                                    bridge_radius=BRIDGE_RADII * radius,
+                                    column=mesh_query.column if mesh_query is not None else None)
     has_data = ~np.isnan(distance)
     calm = has_data & (labels < 0) & ~changed
     rmse = float(np.sqrt(np.mean(distance[calm] ** 2))) if calm.any() else float("nan")

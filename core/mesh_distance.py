@@ -87,6 +87,31 @@ class MeshDistance:
             beyond = self.border_face[face] & (lateral > 0.5 * length)
         return sign * length, face, beyond
 
+    def column(self, points: np.ndarray, axis: np.ndarray, sign: float) -> np.ndarray:
+        """How much farther the first face along ``sign * axis`` is than the closest face.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+        axis : (3,) float
+            Unit direction.
+        sign : float
+            +1 or -1.
+
+        Returns
+        -------
+        excess : (n,) float64
+            Ray length to the first hit minus the closest distance (>= 0);
+            NaN where the ray leaves the mesh without a hit.
+        """
+        import open3d as o3d
+
+        direction = np.broadcast_to(float(sign) * np.asarray(axis, dtype=np.float64), (len(points), 3))
+        rays = np.hstack([np.asarray(points, dtype=np.float64), direction]).astype(np.float32)
+        hit = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+        closest = np.abs(self.signed(np.asarray(points, dtype=np.float64))[0])
+        return np.where(np.isfinite(hit), hit - closest, np.nan)
+
 
 def mesh_distances(query: MeshDistance, points: np.ndarray, normals: np.ndarray, tree: cKDTree,
                    radius: float, expected_count: int):

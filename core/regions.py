@@ -8,6 +8,7 @@ over that footprint.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -15,6 +16,11 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
+
+#: ``column(points (m, 3), axis (3,), sign) -> (m,)``: how much longer the
+#: column from each point along ``sign * axis`` to the old surface is than
+#: the point's closest distance to it; NaN where the column finds none.
+ColumnDepth = Callable[[np.ndarray, np.ndarray, float], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -86,7 +92,8 @@ def area_per_point(points: np.ndarray, *, k: int = 8, tree: cKDTree | None = Non
 def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
                   footprint: np.ndarray, depth: np.ndarray, *, link_radius: float,
                   min_area: float, min_points: int = 1, reference_normals: np.ndarray | None = None,
-                  cell: float = 0.0) -> tuple[np.ndarray, tuple[Region, ...]]:
+                  cell: float = 0.0, bridge_radius: float = 0.0,
+                  column: ColumnDepth | None = None) -> tuple[np.ndarray, tuple[Region, ...]]:
     """Connected components of changed points of one sign, small ones dropped.
 
     Parameters
@@ -116,6 +123,19 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         each point's projected footprint.
     cell : float
         Grid cell size (units), about twice the point spacing.
+    bridge_radius : float
+        Components of one sign closer than this are one region when the
+        gap between them holds no measured unchanged point (see
+        :func:`bridge_components`): the walls and floor of a narrow slot,
+        parted by what no view saw, are one change.
+    column : callable, optional
+        ``column(points, axis, sign)`` -> (m,) float: how much longer the
+        column from each point along ``sign * axis`` to the old surface is
+        than its closest distance (NaN where the column finds none). With
+        it the height grid measures each point along the region's one axis
+        instead of along its own closest normal, which deep inside a narrow
+        change points at whichever old face is nearest (a slot into a
+        ridge: the ridge's flank).
 
     Returns
     -------
@@ -127,6 +147,9 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
     n = len(points)
     labels = np.full(n, -1, dtype=np.int64)
     candidates: list[tuple[float, str, np.ndarray, float]] = []
+    quiet = ~np.isnan(distance) & ~changed
+    quiet_idx = np.flatnonzero(quiet)
+    quiet_tree = cKDTree(points[quiet_idx]) if len(quiet_idx) else None
     for kind, mask in (("removed", changed & (distance < 0)), ("added", changed & (distance > 0))):
         idx = np.flatnonzero(mask)
         if len(idx) == 0:
@@ -134,14 +157,22 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         pairs = cKDTree(points[idx]).query_pairs(link_radius, output_type="ndarray")
         graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(idx), len(idx)))
         count, comp = connected_components(graph, directed=False)
+        if bridge_radius > link_radius and count > 1:
+            count, comp = bridge_components(points, idx, comp, bridge_radius, link_radius,
+                                            quiet_tree)
         area = np.bincount(comp, weights=np.maximum(footprint[idx], 0.0), minlength=count)
         sizes = np.bincount(comp, minlength=count)
         for c in np.flatnonzero((area >= min_area) & (sizes >= min_points)):
             members = idx[comp == c]
             measured = None
             if reference_normals is not None and cell > 0:
+                rim = _rim(points, members, quiet_idx, quiet_tree, link_radius)
                 measured = grid_measure(points[members], reference_normals[members],
-                                        depth[members], cell)
+                                        depth[members], cell,
+                                        column=column, sign=1.0 if kind == "removed" else -1.0,
+                                        gap=bridge_radius,
+                                        quiet=_quiet_near(points, quiet, members, link_radius),
+                                        rim_normals=reference_normals[rim])
             if measured is None:
                 measured = (float(np.maximum(footprint[members], 0.0).sum()),
                             abs(float(np.sum(footprint[members] * np.abs(depth[members])))))
@@ -169,10 +200,95 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
 #: A footprint is flat enough for the height grid when the old surface's
 #: normals over it average to at least this length (about 18 degrees spread).
 FLAT_RESULTANT = 0.95
+#: With exact columns to the old surface (a mesh reference) the grid only
+#: needs each column to cross the region about once: normals within about
+#: 50 degrees of the axis on average.
+COLUMN_RESULTANT = 0.6
+#: A hole the footprint encloses is unchanged surface when measured
+#: unchanged points fall in at least this share of its cells.
+HOLE_QUIET_SHARE = 0.25
+
+
+def _rim(points: np.ndarray, members: np.ndarray, quiet_idx: np.ndarray,
+         quiet_tree: cKDTree | None, radius: float) -> np.ndarray:
+    """Indices of the unchanged measured points within ``radius`` of the members."""
+    if quiet_tree is None:
+        return np.zeros(0, dtype=np.int64)
+    near = quiet_tree.query_ball_point(points[members], r=radius, workers=-1, return_sorted=False)
+    hits = [np.asarray(n, dtype=np.int64) for n in near if len(n)]
+    return quiet_idx[np.unique(np.concatenate(hits))] if hits else np.zeros(0, dtype=np.int64)
+
+
+def _quiet_near(points: np.ndarray, quiet: np.ndarray, members: np.ndarray,
+                margin: float) -> np.ndarray:
+    """(q, 3): the unchanged measured points inside the members' box grown by ``margin``."""
+    pts = points[members]
+    lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+    inside = quiet & (points >= lo).all(axis=1) & (points <= hi).all(axis=1)
+    return points[inside]
+
+
+def bridge_components(points: np.ndarray, idx: np.ndarray, comp: np.ndarray, bridge_radius: float,
+                      link_radius: float, quiet_tree: cKDTree | None) -> tuple[int, np.ndarray]:
+    """Join components across gaps that hold no measured unchanged point.
+
+    For each pair of components with points closer than ``bridge_radius``,
+    their closest pair is looked at: when no unchanged point with data lies
+    within ``link_radius`` of its midpoint or of the points a third and two
+    thirds of the way, the gap is surface nobody saw (or air, across a
+    slot), not stable surface between two changes, and they are joined.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    idx : (m,) int
+        The changed points of one sign (indices into ``points``).
+    comp : (m,) int
+        Their component labels.
+    bridge_radius, link_radius : float
+    quiet_tree : cKDTree or None
+        Over the unchanged points with data.
+
+    Returns
+    -------
+    count, comp : int, (m,) int64
+        Relabelled components.
+    """
+    pts = points[idx]
+    pairs = cKDTree(pts).query_pairs(bridge_radius, output_type="ndarray")
+    if len(pairs) == 0:
+        return int(comp.max()) + 1, comp
+    pairs = pairs[comp[pairs[:, 0]] != comp[pairs[:, 1]]]
+    if len(pairs) == 0:
+        return int(comp.max()) + 1, comp
+    gap = np.linalg.norm(pts[pairs[:, 0]] - pts[pairs[:, 1]], axis=1)
+    key = np.sort(comp[pairs], axis=1)
+    order = np.lexsort((gap, key[:, 1], key[:, 0]))
+    key, pairs = key[order], pairs[order]
+    first = np.ones(len(key), dtype=bool)
+    first[1:] = (key[1:] != key[:-1]).any(axis=1)
+    key, pairs = key[first], pairs[first]
+    a, b = pts[pairs[:, 0]], pts[pairs[:, 1]]
+    open_gap = np.ones(len(pairs), dtype=bool)
+    if quiet_tree is not None:
+        for t in (1.0 / 3.0, 0.5, 2.0 / 3.0):
+            probe = a + t * (b - a)
+            d, _ = quiet_tree.query(probe, distance_upper_bound=link_radius, workers=-1)
+            open_gap &= ~np.isfinite(d)
+    key = key[open_gap]
+    n_comp = int(comp.max()) + 1
+    if len(key) == 0:
+        return n_comp, comp
+    graph = coo_matrix((np.ones(len(key)), (key[:, 0], key[:, 1])), shape=(n_comp, n_comp))
+    count, joined = connected_components(graph, directed=False)
+    return int(count), joined[comp].astype(np.int64)
 
 
 def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
-                 cell: float) -> tuple[float, float] | None:
+                 cell: float, *, column: ColumnDepth | None = None,
+                 sign: float = 1.0, gap: float = 0.0,
+                 quiet: np.ndarray | None = None,
+                 rim_normals: np.ndarray | None = None) -> tuple[float, float] | None:
     """Area and volume of one region from a height grid over its footprint.
 
     Each point drops onto the old surface along its normal (``p - depth n``),
@@ -189,6 +305,31 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
     depth : (m,) float
         Signed displacement along ``normals``.
     cell : float
+    column : callable, optional
+        See :func:`group_regions`. With it, each point's height is its
+        column along the region's mean normal to the old surface, taken as
+        ``|depth|`` plus the column's excess over the raw closest distance
+        (the excess is free of the point's noise to first order, ``depth``
+        is already averaged); the point is binned where it lies, which along
+        that one axis is where its column meets the old surface.
+    sign : float
+        +1 for removed (columns go outward), -1 for added.
+    gap : float
+        Gaps in the footprint up to this wide (units) are filled, each
+        filled cell taking its nearest occupied cell's height: the floor
+        of a slot no view saw between its seen walls. Below one cell,
+        one-cell gaps of the sampling only.
+    quiet : (q, 3) float, optional
+        Measured unchanged points around the region. A hole the footprint
+        encloses is filled too when none of them projects into it (the
+        unseen floor of a slot whose walls meet at its ends), and left
+        open when some do (the unchanged middle of a ring groove).
+    rim_normals : (r, 3) float, optional
+        The old surface's normals at the unchanged points along the
+        region's outline. They join the region's own in the mean that
+        sets the axis: deep in a slot cut into a ridge every point's
+        closest old face is a flank, and only the rim says which way the
+        slot opens.
 
     Returns
     -------
@@ -198,28 +339,81 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
     ok = np.isfinite(normals).all(axis=1)
     if ok.sum() < 3:
         return None
-    mean = normals[ok].mean(axis=0)
-    if np.linalg.norm(mean) < FLAT_RESULTANT:
+    around = normals[ok]
+    if rim_normals is not None and len(rim_normals):
+        rim_normals = rim_normals[np.isfinite(rim_normals).all(axis=1)]
+        around = np.concatenate([around, rim_normals])
+    mean = around.mean(axis=0)
+    if np.linalg.norm(mean) < (COLUMN_RESULTANT if column is not None else FLAT_RESULTANT):
         return None
     axis = mean / np.linalg.norm(mean)
-    feet = points[ok] - depth[ok, None] * normals[ok]
+    if column is not None:
+        feet = points[ok]
+        excess = np.asarray(column(feet, axis, sign), dtype=np.float64)
+        # A column that runs far past the region's deepest point along a
+        # grazing line is not its depth; nor is one that found no old surface.
+        limit = 2.0 * float(np.abs(depth[ok]).max())
+        bad = ~np.isfinite(excess) | (excess > limit)
+        heights = np.abs(depth[ok]) + np.where(bad, 0.0, np.maximum(excess, 0.0))
+    else:
+        feet = points[ok] - depth[ok, None] * normals[ok]
+        heights = np.abs(depth[ok])
     u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
     u /= np.linalg.norm(u)
     v = np.cross(axis, u)
     ij = np.floor(np.column_stack([feet @ u, feet @ v]) / cell).astype(np.int64)
-    ij -= ij.min(axis=0)
+    origin = ij.min(axis=0)
+    ij -= origin
     shape = tuple(ij.max(axis=0) + 1)
     height = np.zeros(shape)
-    np.maximum.at(height, (ij[:, 0], ij[:, 1]), np.abs(depth[ok]))
+    np.maximum.at(height, (ij[:, 0], ij[:, 1]), heights)
     occupied = np.zeros(shape, dtype=bool)
     occupied[ij[:, 0], ij[:, 1]] = True
-    # Close one-cell gaps left by the sampling, then weight the outline by half.
+    # Close gaps left by the sampling and by what no view saw; a filled cell
+    # takes its nearest occupied cell's height. Then weight the outline by half.
     from scipy import ndimage
 
-    filled = ndimage.binary_closing(np.pad(occupied, 1), iterations=1)[1:-1, 1:-1] | occupied
+    # A closing with a disc of half the gap fills gaps up to ``gap`` wide
+    # and never grows the footprint past its outline (a wide hole, the
+    # unchanged middle of a ring, stays open).
+    r = max(1, int(np.ceil(0.5 * gap / cell))) if gap > 0 else 1
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    disc = xx**2 + yy**2 <= r * r if r > 1 else None
+    filled = ndimage.binary_closing(np.pad(occupied, r), structure=disc)[r:-r, r:-r] | occupied
+    holes = ndimage.binary_fill_holes(filled) & ~filled
+    hole_fill = np.zeros(shape, dtype=bool)
+    if holes.any():
+        label, count = ndimage.label(holes)
+        seen_cells = np.zeros(shape, dtype=bool)
+        if quiet is not None and len(quiet):
+            along = points[ok] @ axis
+            near = (quiet @ axis >= along.min() - cell) & (quiet @ axis <= along.max() + cell)
+            qij = np.floor(np.column_stack([quiet[near] @ u, quiet[near] @ v]) / cell).astype(np.int64)
+            qij -= origin
+            inside = ((qij >= 0) & (qij < np.asarray(shape))).all(axis=1)
+            seen_cells[qij[inside, 0], qij[inside, 1]] = True
+        # A few stray quiet points (noisy rims) do not make a hole unchanged
+        # surface; a measured island covers most of its cells.
+        cells = np.bincount(label.ravel(), minlength=count + 1)
+        quiet_cells = np.bincount(label.ravel(), weights=seen_cells.ravel(), minlength=count + 1)
+        unseen = quiet_cells < HOLE_QUIET_SHARE * cells
+        unseen[0] = False
+        hole_fill = unseen[label]
+        filled |= hole_fill
     if (filled & ~occupied).any():
-        grown = ndimage.grey_dilation(height, size=3)
-        height = np.where(occupied, height, np.where(filled, grown, 0.0))
+        # What no view saw lies below what the views saw around it: a gap
+        # cell takes the largest height within the closing's reach, an
+        # unseen hole the largest height on its border (the deepest seen
+        # wall of a slot bounds its floor from above).
+        grown = ndimage.grey_dilation(height, footprint=disc if disc is not None else np.ones((3, 3)))
+        fill = np.where(filled & ~occupied, grown, 0.0)
+        if hole_fill.any():
+            label, count = ndimage.label(hole_fill)
+            border = ndimage.grey_dilation(label, size=3) * occupied
+            rim_height = ndimage.maximum(height, border, index=np.arange(1, count + 1))
+            rim_height = np.concatenate([[0.0], np.nan_to_num(np.asarray(rim_height, dtype=np.float64))])
+            fill = np.where(hole_fill, rim_height[label], fill)
+        height = np.where(occupied, height, fill)
     interior = ndimage.binary_erosion(np.pad(filled, 1))[1:-1, 1:-1]
     weight = np.where(interior, 1.0, 0.5) * filled
     return float(weight.sum() * cell**2), float((weight * height).sum() * cell**2)
