@@ -1,7 +1,9 @@
 """Robust point-to-plane ICP, coarse to fine, and the scores that compare poses.
 
-Thin, typed wrappers over Open3D's ICP: the core of :mod:`core.registration`
-calls these with distances derived from the data's own scale.
+Vectorised numpy ICP (many poses stepped together) and Open3D's voxel grid
+and normals behind typed helpers: :mod:`core.registration` calls these with
+distances derived from the data's own scale; :mod:`core.polish` reuses the
+kernel and the SE(3) step.
 """
 
 from __future__ import annotations

@@ -76,8 +76,9 @@ __all__ = ["MIN_POINTS", "Registration", "estimate_normals", "register", "regist
 # -- tolerances, all relative to the data's scale, in one place ---------------
 #: Most source points sent through ICP and scoring at each level (a
 #: random subset; the target keeps all its points for correspondences).
-#: The fine sample sets the final precision: 20k rather than 6k points
-#: roughly halved the translation error on the simulated carved parts.
+#: The polish sets the final precision, but it starts from the fine pose and
+#: keeps some memory of it: an 8k fine sample left the bracket's median
+#: translation 10 % worse than 20k (measured), for 0.05 s saved.
 ICP_POINTS = {"coarse": 400, "middle": 2000, "fine": 20000}
 #: Most raw points of each cloud the full-resolution polish uses (random
 #: subsets): its cost is a kd-tree over the target's and a query of the
