@@ -14,14 +14,17 @@ import logging
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from core.atomic import atomic_path, atomic_write_bytes
 from core.errors import InputError, UnsupportedFormatError
 from core.ply_ascii import is_ascii_ply, read_ascii_ply
 from core.types import Geometry, PointCloud
+
+if TYPE_CHECKING:
+    import trimesh  # imported where used: it costs 0.4 s to import
 
 logger = logging.getLogger(__name__)
 
@@ -86,6 +89,8 @@ def read_mesh(path: str | Path) -> trimesh.Trimesh:
         return geometry.mesh
     raw = geometry.meta.get("faces")
     if raw is not None and len(raw):
+        import trimesh
+
         assert geometry.cloud is not None
         return trimesh.Trimesh(geometry.cloud.points, raw, process=False)
     raise InputError("holds a point cloud, not a mesh", path)
@@ -122,6 +127,8 @@ def _read_ply(path: Path) -> Geometry:
         if faces.max(initial=-1) >= len(points) or faces.min(initial=0) < 0:
             raise InputError("PLY face refers to a vertex that does not exist", path)
         if not range_image:
+            import trimesh
+
             return Geometry(path=path, mesh=trimesh.Trimesh(points, faces, process=False))
     cloud = PointCloud(points=points, normals=normals, fields=extra, source=path)
     return Geometry(path=path, cloud=cloud, meta={"faces": faces} if faces is not None else {})
@@ -204,6 +211,8 @@ def _read_text_points(path: Path) -> Geometry:
 
 
 def _read_trimesh(path: Path) -> Geometry:
+    import trimesh
+
     with contextlib.redirect_stdout(io.StringIO()):
         loaded = trimesh.load(str(path), force="mesh", process=False)
     if not isinstance(loaded, trimesh.Trimesh):

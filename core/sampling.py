@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 from scipy.spatial import cKDTree
 
 from core.types import PointCloud
+
+if TYPE_CHECKING:
+    import trimesh  # imported where used: it costs 0.4 s to import
 
 
 @dataclass(frozen=True)
