@@ -204,9 +204,10 @@ FLAT_RESULTANT = 0.95
 #: needs each column to cross the region about once: normals within about
 #: 50 degrees of the axis on average.
 COLUMN_RESULTANT = 0.6
-#: A hole the footprint encloses is unchanged surface when measured
-#: unchanged points fall in at least this share of its cells.
-HOLE_QUIET_SHARE = 0.25
+#: An unseen hole in a region's footprint is the region's when at least
+#: this share of the cells around it are the region's (the rest measured
+#: unchanged surface).
+HOLE_BORDER_SHARE = 0.5
 
 
 def _rim(points: np.ndarray, members: np.ndarray, quiet_idx: np.ndarray,
@@ -320,10 +321,12 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
         of a slot no view saw between its seen walls. Below one cell,
         one-cell gaps of the sampling only.
     quiet : (q, 3) float, optional
-        Measured unchanged points around the region. A hole the footprint
-        encloses is filled too when none of them projects into it (the
-        unseen floor of a slot whose walls meet at its ends), and left
-        open when some do (the unchanged middle of a ring groove).
+        Measured unchanged points around the region. Empty cells closed in
+        by the footprint and these points' cells are filled when at least
+        :data:`HOLE_BORDER_SHARE` of the cells around them are the
+        footprint's (the unseen floor and far wall of a slot), and left
+        open otherwise (the unchanged middle of a ring groove is measured,
+        so it is no hole at all).
     rim_normals : (r, 3) float, optional
         The old surface's normals at the unchanged points along the
         region's outline. They join the region's own in the mean that
@@ -370,36 +373,48 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
     occupied = np.zeros(shape, dtype=bool)
     occupied[ij[:, 0], ij[:, 1]] = True
     # Close gaps left by the sampling and by what no view saw; a filled cell
-    # takes its nearest occupied cell's height. Then weight the outline by half.
+    # takes the largest height near it. Then weight the outline by half.
     from scipy import ndimage
 
-    # A closing with a disc of half the gap fills gaps up to ``gap`` wide
-    # and never grows the footprint past its outline (a wide hole, the
-    # unchanged middle of a ring, stays open).
-    r = max(1, int(np.ceil(0.5 * gap / cell))) if gap > 0 else 1
-    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
-    disc = xx**2 + yy**2 <= r * r if r > 1 else None
-    filled = ndimage.binary_closing(np.pad(occupied, r), structure=disc)[r:-r, r:-r] | occupied
-    holes = ndimage.binary_fill_holes(filled) & ~filled
+    # Where measured unchanged points project (over the region's span along
+    # the axis) the old surface is still there: never filled.
+    seen_cells = np.zeros(shape, dtype=bool)
+    if quiet is not None and len(quiet):
+        along = points[ok] @ axis
+        near = (quiet @ axis >= along.min() - cell) & (quiet @ axis <= along.max() + cell)
+        qij = np.floor(np.column_stack([quiet[near] @ u, quiet[near] @ v]) / cell).astype(np.int64)
+        qij -= origin
+        inside = ((qij >= 0) & (qij < np.asarray(shape))).all(axis=1)
+        seen_cells[qij[inside, 0], qij[inside, 1]] = True
+        # Close the sampling's one-cell gaps in the measured surface as well.
+        seen_cells |= ndimage.binary_closing(np.pad(seen_cells, 1), structure=np.ones((3, 3)))[1:-1, 1:-1]
+    seen_cells &= ~occupied
+    # One-cell gaps of the sampling first.
+    filled = ndimage.binary_closing(np.pad(occupied, 1))[1:-1, 1:-1] & ~seen_cells | occupied
+    # Holes: empty cells closed in by the footprint and by measured unchanged
+    # surface. One bounded mostly by the footprint is what no view saw of
+    # the change (a slot's floor and far wall); one bounded mostly by
+    # unchanged surface is not the region's.
+    wall = filled | seen_cells
+    holes = ndimage.binary_fill_holes(np.pad(wall, 1))[1:-1, 1:-1] & ~wall
     hole_fill = np.zeros(shape, dtype=bool)
     if holes.any():
         label, count = ndimage.label(holes)
-        seen_cells = np.zeros(shape, dtype=bool)
-        if quiet is not None and len(quiet):
-            along = points[ok] @ axis
-            near = (quiet @ axis >= along.min() - cell) & (quiet @ axis <= along.max() + cell)
-            qij = np.floor(np.column_stack([quiet[near] @ u, quiet[near] @ v]) / cell).astype(np.int64)
-            qij -= origin
-            inside = ((qij >= 0) & (qij < np.asarray(shape))).all(axis=1)
-            seen_cells[qij[inside, 0], qij[inside, 1]] = True
-        # A few stray quiet points (noisy rims) do not make a hole unchanged
-        # surface; a measured island covers most of its cells.
-        cells = np.bincount(label.ravel(), minlength=count + 1)
-        quiet_cells = np.bincount(label.ravel(), weights=seen_cells.ravel(), minlength=count + 1)
-        unseen = quiet_cells < HOLE_QUIET_SHARE * cells
-        unseen[0] = False
-        hole_fill = unseen[label]
+        touching = ndimage.grey_dilation(label, size=3)
+        border = (touching > 0) & wall
+        around = np.bincount(touching[border], minlength=count + 1)
+        by_region = np.bincount(touching[border], weights=filled[border], minlength=count + 1)
+        ours = by_region >= HOLE_BORDER_SHARE * np.maximum(around, 1)
+        ours[0] = False
+        hole_fill = ours[label]
         filled |= hole_fill
+    # A closing with a disc of the gap fills unmeasured gaps and bays up to
+    # twice ``gap`` wide and never grows the footprint past its outline.
+    r = max(1, int(np.ceil(gap / cell))) if gap > 0 else 1
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    disc = xx**2 + yy**2 <= r * r if r > 1 else None
+    closed = ndimage.binary_closing(np.pad(filled, r), structure=disc)[r:-r, r:-r]
+    filled |= closed & ~seen_cells
     if (filled & ~occupied).any():
         # What no view saw lies below what the views saw around it: a gap
         # cell takes the largest height within the closing's reach, an

@@ -42,7 +42,8 @@ def slotted():
 
 def test_saw_slot_is_one_region_with_its_footprint(slotted):
     """No view sees the floor here (the deepest wall point seen is about 2.2 mm down), so
-    the volume can only be the seen walls' depth over the mouth: about half the truth."""
+    the volume can only be the seen walls' depth over the mouth: about half the truth
+    (10 mm³ over 14 mm² before the height grid filled the unseen middle)."""
     old, new, scan, pose = slotted
     result = detect_changes(Geometry(path=None, mesh=old.mesh, meta={"units": "mm"}), scan,
                             transform=np.linalg.inv(pose))
@@ -53,3 +54,32 @@ def test_saw_slot_is_one_region_with_its_footprint(slotted):
     # (about 15 mm² before the unseen middle was filled).
     assert 0.8 * WIDTH_MM * LENGTH_MM < region.area < 1.5 * WIDTH_MM * LENGTH_MM
     assert 0.35 * truth < region.volume < 1.2 * truth, (region.volume, truth)
+
+
+@pytest.fixture(scope="module")
+def knight_slot(data_dir):
+    from station.commands.demo import session
+
+    old = Workpiece.from_file(data_dir / "knight.stl")
+    saw = next(step for step in session(old.mesh, 4) if step.title.startswith("saw"))
+    new = saw.apply(old)
+    pose = np.eye(4)
+    pose[:3, 3] = [0.0, 0.0, -float(new.mesh.bounds[0, 2])]
+    scan, pose = simulate_scan(new.mesh, pose=pose, views=6, seed=5)
+    return old, new, scan, pose
+
+
+def test_demo_saw_slot_in_the_knight(knight_slot):
+    """The demo's step 3, scanned upright in 6 views: one region (the slot's seen walls and floor
+    strip were two, 12 mm² and 12 mm³ together before the height grid took the slot's axis and
+    its unseen parts). The slot nearly parts the knight's narrow crest, whose side of it the views
+    see at the old flank's level, so the footprint stops there: measured 0.38 of the truth here
+    (0.77 on the demo's own scan of version 3)."""
+    old, new, scan, pose = knight_slot
+    result = detect_changes(Geometry(path=None, mesh=old.mesh, meta={"units": "mm"}), scan,
+                            transform=np.linalg.inv(pose))
+    truth = old.volume - new.volume
+    assert [r.kind for r in result.regions] == ["removed"], [r.to_dict() for r in result.regions]
+    region = result.regions[0]
+    assert region.max_depth > 0.8 * 4.0 * float(np.linalg.norm(np.ptp(old.mesh.bounds, axis=0))) / 70
+    assert 0.3 * truth < region.volume < 1.2 * truth, (region.volume, truth)
