@@ -102,15 +102,20 @@ class MeshDistance:
         -------
         excess : (n,) float64
             Ray length to the first hit minus the closest distance (>= 0);
-            NaN where the ray leaves the mesh without a hit.
+            NaN where the ray leaves the mesh without a hit, 0 for points on
+            the wrong side (``sign`` +1 expects them inside, -1 outside).
         """
         import open3d as o3d
 
         direction = np.broadcast_to(float(sign) * np.asarray(axis, dtype=np.float64), (len(points), 3))
         rays = np.hstack([np.asarray(points, dtype=np.float64), direction]).astype(np.float32)
         hit = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
-        closest = np.abs(self.signed(np.asarray(points, dtype=np.float64))[0])
-        return np.where(np.isfinite(hit), hit - closest, np.nan)
+        signed = self.signed(np.asarray(points, dtype=np.float64))[0]
+        excess = np.where(np.isfinite(hit), hit - np.abs(signed), np.nan)
+        # A noisy point on the other side of the old surface than its
+        # region's sign (inside for added, outside for removed) sends its ray
+        # through the part or off into space: its excess is not its column's.
+        return np.where(signed * float(sign) < 0, excess, 0.0)
 
 
 def mesh_distances(query: MeshDistance, points: np.ndarray, normals: np.ndarray, tree: cKDTree,

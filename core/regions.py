@@ -176,11 +176,15 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
             if measured is None:
                 measured = (float(np.maximum(footprint[members], 0.0).sum()),
                             abs(float(np.sum(footprint[members] * np.abs(depth[members])))))
-            elif measured[0] < min_area:
+            else:
                 # The height grid sees the footprint's true extent: per-point
                 # discs overstate it for a strip of overlapping views along an
-                # edge, where stray far matches cluster.
-                continue
+                # edge, where stray far matches cluster. Only what was seen
+                # counts here: filling the unseen in would let scattered
+                # noise clusters grow past the minimum.
+                if measured[2] < min_area:
+                    continue
+                measured = measured[:2]
             candidates.append((measured[1], kind, members, measured[0]))
     candidates.sort(key=lambda item: -item[0])
     regions = []
@@ -289,7 +293,7 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
                  cell: float, *, column: ColumnDepth | None = None,
                  sign: float = 1.0, gap: float = 0.0,
                  quiet: np.ndarray | None = None,
-                 rim_normals: np.ndarray | None = None) -> tuple[float, float] | None:
+                 rim_normals: np.ndarray | None = None) -> tuple[float, float, float] | None:
     """Area and volume of one region from a height grid over its footprint.
 
     Each point drops onto the old surface along its normal (``p - depth n``),
@@ -336,8 +340,10 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
 
     Returns
     -------
-    (area, volume), or None when the old surface is too curved under the
-    region for one plane (the caller then sums per-point footprints).
+    (area, volume, seen_area), or None when the old surface is too curved
+    under the region for one plane (the caller then sums per-point
+    footprints). ``seen_area`` leaves out what was filled in for lack of
+    data, beyond one-cell sampling gaps.
     """
     ok = np.isfinite(normals).all(axis=1)
     if ok.sum() < 3:
@@ -391,6 +397,7 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
     seen_cells &= ~occupied
     # One-cell gaps of the sampling first.
     filled = ndimage.binary_closing(np.pad(occupied, 1))[1:-1, 1:-1] & ~seen_cells | occupied
+    seen_area = _outline_weighted(filled) * cell**2
     # Holes: empty cells closed in by the footprint and by measured unchanged
     # surface. One bounded mostly by the footprint is what no view saw of
     # the change (a slot's floor and far wall); one bounded mostly by
@@ -416,12 +423,13 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
     closed = ndimage.binary_closing(np.pad(filled, r), structure=disc)[r:-r, r:-r]
     filled |= closed & ~seen_cells
     if (filled & ~occupied).any():
-        # What no view saw lies below what the views saw around it: a gap
-        # cell takes the largest height within the closing's reach, an
-        # unseen hole the largest height on its border (the deepest seen
-        # wall of a slot bounds its floor from above).
-        grown = ndimage.grey_dilation(height, footprint=disc if disc is not None else np.ones((3, 3)))
-        fill = np.where(filled & ~occupied, grown, 0.0)
+        # A gap cell takes its nearest occupied cell's height (the largest
+        # within reach would lift a dome's whole outline to its top); an
+        # unseen hole the largest height on its border: what no view saw
+        # lies below what the views saw around it (the deepest seen wall of
+        # a slot bounds its floor from above).
+        _, (ni, nj) = ndimage.distance_transform_edt(~occupied, return_indices=True)
+        fill = np.where(filled & ~occupied, height[ni, nj], 0.0)
         if hole_fill.any():
             label, count = ndimage.label(hole_fill)
             border = ndimage.grey_dilation(label, size=3) * occupied
@@ -429,6 +437,18 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
             rim_height = np.concatenate([[0.0], np.nan_to_num(np.asarray(rim_height, dtype=np.float64))])
             fill = np.where(hole_fill, rim_height[label], fill)
         height = np.where(occupied, height, fill)
+    weight = _outline_weights(filled)
+    return float(weight.sum() * cell**2), float((weight * height).sum() * cell**2), float(seen_area)
+
+
+def _outline_weights(filled: np.ndarray) -> np.ndarray:
+    """Cell weights of a footprint: 1 inside, 0.5 on the outline (half in on average), 0 outside."""
+    from scipy import ndimage
+
     interior = ndimage.binary_erosion(np.pad(filled, 1))[1:-1, 1:-1]
-    weight = np.where(interior, 1.0, 0.5) * filled
-    return float(weight.sum() * cell**2), float((weight * height).sum() * cell**2)
+    return np.where(interior, 1.0, 0.5) * filled
+
+
+def _outline_weighted(filled: np.ndarray) -> float:
+    """Footprint area in cells, the outline counted half."""
+    return float(_outline_weights(filled).sum())
