@@ -179,10 +179,10 @@ def test_carve_then_scan_finds_the_removed_volume(tmp_path: Path, knight: Path) 
         # What the new model lost, through the region's boolean.
         assert -biggest["model_volume_change"] == pytest.approx(true_removed, rel=0.25)
         assert v2.summary["removed_volume"] == pytest.approx(true_removed, rel=0.25)
-        # Change detection's own estimate counts only what the sparse 4-view scan saw past the
-        # level of detection: the shallow rim and the unseen part of the gouge are missing
-        # (measured 0.37-0.75 of the truth over poses); the model's boolean above is the real figure.
-        assert 0.25 * true_removed < biggest["volume"] < 1.25 * true_removed
+        # Change detection's own estimate, from a sparse 4-view scan (measured 0.82-0.95 of the
+        # truth over poses since unseen gaps inside a footprint are filled); the boolean above is
+        # what the model really lost.
+        assert 0.5 * true_removed < biggest["volume"] < 1.25 * true_removed
         assert v2.file("model").exists() and v2.files["scan"].size_bytes > 0
         # The model file says no units; the scanner's millimetres label the change files.
         assert json.loads(v2.file("changes").read_text())["units"] == "mm"
