@@ -208,6 +208,9 @@ FLAT_RESULTANT = 0.95
 #: needs each column to cross the region about once: normals within about
 #: 50 degrees of the axis on average.
 COLUMN_RESULTANT = 0.6
+#: A point's closest old face is another one than its column meets when its
+#: normal lies more than 45 degrees off the region's axis.
+ASIDE_COS = float(np.cos(np.radians(45.0)))
 #: An unseen hole in a region's footprint is the region's when at least
 #: this share of the cells around it are the region's (the rest measured
 #: unchanged surface).
@@ -357,12 +360,19 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
         return None
     axis = mean / np.linalg.norm(mean)
     if column is not None:
-        feet = points[ok]
-        excess = np.asarray(column(feet, axis, sign), dtype=np.float64)
+        # Only points whose closest old face is another one than their
+        # column meets (its normal far off the axis: a ridge's flank, deep
+        # in a slot) are measured along the column and binned where they
+        # lie; the others drop along their own normal as without columns
+        # (binned where they lie, a tilted wall's overhang would count the
+        # air under it).
+        aside = normals[ok] @ axis < ASIDE_COS
+        feet = points[ok] - np.where(aside, 0.0, depth[ok])[:, None] * normals[ok]
+        excess = np.asarray(column(points[ok], axis, sign), dtype=np.float64)
         # A column that runs far past the region's deepest point along a
         # grazing line is not its depth; nor is one that found no old surface.
         limit = 2.0 * float(np.abs(depth[ok]).max())
-        bad = ~np.isfinite(excess) | (excess > limit)
+        bad = ~np.isfinite(excess) | (excess > limit) | ~aside
         heights = np.abs(depth[ok]) + np.where(bad, 0.0, np.maximum(excess, 0.0))
     else:
         feet = points[ok] - depth[ok, None] * normals[ok]
@@ -415,9 +425,9 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
         ours[0] = False
         hole_fill = ours[label]
         filled |= hole_fill
-    # A closing with a disc of the gap fills unmeasured gaps and bays up to
-    # twice ``gap`` wide and never grows the footprint past its outline.
-    r = max(1, int(np.ceil(gap / cell))) if gap > 0 else 1
+    # A closing with a disc of half the gap fills unmeasured gaps and bays up
+    # to ``gap`` wide and never grows the footprint past its outline.
+    r = max(1, int(np.ceil(0.5 * gap / cell))) if gap > 0 else 1
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
     disc = xx**2 + yy**2 <= r * r if r > 1 else None
     closed = ndimage.binary_closing(np.pad(filled, r), structure=disc)[r:-r, r:-r]
