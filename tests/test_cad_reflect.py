@@ -44,10 +44,10 @@ def _face(geometry: Geometry, kind: str, **want: float) -> int:
     raise AssertionError(f"no {kind} face with {want}")
 
 
-def _scan(shape, *, seed: int, pose: np.ndarray | None = None):
+def _scan(shape, *, seed: int, pose: np.ndarray | None = None, points: int = SCAN_POINTS):
     mesh = brep_geometry(shape).mesh
     cloud, pose = simulate_scan(mesh, pose=pose, seed=seed, profile="nextengine-macro")
-    keep = np.sort(np.random.default_rng(seed).choice(len(cloud), min(SCAN_POINTS, len(cloud)), replace=False))
+    keep = np.sort(np.random.default_rng(seed).choice(len(cloud), min(points, len(cloud)), replace=False))
     return cloud.subset(keep), pose
 
 
@@ -116,7 +116,9 @@ def test_free_form_dent_is_reported_not_forced(holder: Geometry, tmp_path: Path)
     # A 2 mm deep spherical dent in the base's top face: no offset explains it.
     centre = (28.0, 14.0, 8.0 + 4.0 - 2.0)
     dented = parts.only_solid(BRepAlgoAPI_Cut(holder.brep, BRepPrimAPI_MakeSphere(gp_Pnt(*centre), 4.0).Shape()).Shape())
-    scan, pose = _scan(dented, seed=11, pose=_standing(20.0))
+    # A dent 7 mm across covers ~40 of 12000 points, below the four averaging discs a region
+    # needs; at 20000 points (still a fifth of the scan) it is a region of ~150 points.
+    scan, pose = _scan(dented, seed=11, pose=_standing(20.0), points=20_000)
     result = reflect_step(holder, scan, transform=np.linalg.inv(pose))
     assert result.report["offsets"] == {}
     removed = [u for u in result.report["unexplained"] if u["kind"] == "removed"]
