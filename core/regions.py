@@ -158,8 +158,12 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(idx), len(idx)))
         count, comp = connected_components(graph, directed=False)
         if bridge_radius > link_radius and count > 1:
+            # Only components that are changes on their own are joined:
+            # joining fragments below the minimum would let noise pass it.
+            own = np.bincount(comp, weights=np.maximum(footprint[idx], 0.0), minlength=count)
+            big = (own >= min_area) & (np.bincount(comp, minlength=count) >= min_points)
             count, comp = bridge_components(points, idx, comp, bridge_radius, link_radius,
-                                            quiet_tree)
+                                            quiet_tree, big)
         area = np.bincount(comp, weights=np.maximum(footprint[idx], 0.0), minlength=count)
         sizes = np.bincount(comp, minlength=count)
         for c in np.flatnonzero((area >= min_area) & (sizes >= min_points)):
@@ -237,7 +241,8 @@ def _quiet_near(points: np.ndarray, quiet: np.ndarray, members: np.ndarray,
 
 
 def bridge_components(points: np.ndarray, idx: np.ndarray, comp: np.ndarray, bridge_radius: float,
-                      link_radius: float, quiet_tree: cKDTree | None) -> tuple[int, np.ndarray]:
+                      link_radius: float, quiet_tree: cKDTree | None,
+                      joinable: np.ndarray | None = None) -> tuple[int, np.ndarray]:
     """Join components across gaps that hold no measured unchanged point.
 
     For each pair of components with points closer than ``bridge_radius``,
@@ -256,6 +261,8 @@ def bridge_components(points: np.ndarray, idx: np.ndarray, comp: np.ndarray, bri
     bridge_radius, link_radius : float
     quiet_tree : cKDTree or None
         Over the unchanged points with data.
+    joinable : (count,) bool, optional
+        Components that may be joined (default all).
 
     Returns
     -------
@@ -267,6 +274,8 @@ def bridge_components(points: np.ndarray, idx: np.ndarray, comp: np.ndarray, bri
     if len(pairs) == 0:
         return int(comp.max()) + 1, comp
     pairs = pairs[comp[pairs[:, 0]] != comp[pairs[:, 1]]]
+    if joinable is not None:
+        pairs = pairs[joinable[comp[pairs[:, 0]]] & joinable[comp[pairs[:, 1]]]]
     if len(pairs) == 0:
         return int(comp.max()) + 1, comp
     gap = np.linalg.norm(pts[pairs[:, 0]] - pts[pairs[:, 1]], axis=1)
