@@ -158,8 +158,9 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(idx), len(idx)))
         count, comp = connected_components(graph, directed=False)
         if bridge_radius > link_radius and count > 1:
-            # Only components that are changes on their own are joined:
-            # joining fragments below the minimum would let noise pass it.
+            # Every join takes in a component that is a change on its own:
+            # joining fragments below the minimum to each other would let
+            # noise pass it, so no join can make a region of its own.
             own = np.bincount(comp, weights=np.maximum(footprint[idx], 0.0), minlength=count)
             big = (own >= min_area) & (np.bincount(comp, minlength=count) >= min_points)
             count, comp = bridge_components(points, idx, comp, bridge_radius, link_radius,
@@ -262,7 +263,7 @@ def bridge_components(points: np.ndarray, idx: np.ndarray, comp: np.ndarray, bri
     quiet_tree : cKDTree or None
         Over the unchanged points with data.
     joinable : (count,) bool, optional
-        Components that may be joined (default all).
+        Components every join must take in one of (default all).
 
     Returns
     -------
@@ -275,7 +276,7 @@ def bridge_components(points: np.ndarray, idx: np.ndarray, comp: np.ndarray, bri
         return int(comp.max()) + 1, comp
     pairs = pairs[comp[pairs[:, 0]] != comp[pairs[:, 1]]]
     if joinable is not None:
-        pairs = pairs[joinable[comp[pairs[:, 0]]] & joinable[comp[pairs[:, 1]]]]
+        pairs = pairs[joinable[comp[pairs[:, 0]]] | joinable[comp[pairs[:, 1]]]]
     if len(pairs) == 0:
         return int(comp.max()) + 1, comp
     gap = np.linalg.norm(pts[pairs[:, 0]] - pts[pairs[:, 1]], axis=1)
