@@ -10,18 +10,15 @@ bad input, to come before any device is touched.
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
-import signal
-import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+from simulator_process import simulator
 
 from core.calibration import ScannerCalibration
 from drivers.base import scanner_from_config
@@ -42,30 +39,9 @@ def plate_bench(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     """A running ``station simulate digitizer --plate``; yields its station config."""
     tmp = tmp_path_factory.mktemp("plate-bench")
     config = tmp / "station.toml"
-    proc = subprocess.Popen([*STATION, "simulate", "digitizer", "--plate", "--write-config", str(config),
-                             "--seed", "5", "--width", "200", "--height", "160", "--view-width-mm", "100",
-                             "--reset-delay-s", "0.05"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout is not None
-        lines = []
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line.strip())
-            if line.startswith("ready"):
-                break
-        assert lines and lines[-1].startswith("ready"), (lines, proc.stderr.read() if proc.poll() is not None else "")
+    with simulator(["digitizer", "--plate", "--write-config", str(config), "--seed", "5", "--width", "200",
+                    "--height", "160", "--view-width-mm", "100", "--reset-delay-s", "0.05"]):
         yield config
-    finally:
-        os.kill(proc.pid, signal.SIGTERM)
-        code = proc.wait(timeout=20)
-        for pipe in (proc.stdout, proc.stderr):
-            if pipe is not None:
-                pipe.close()
-    assert code == 0
 
 
 def _assert_recovers(cal: ScannerCalibration, true: ScannerCalibration) -> None:

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import trimesh
+from simulator_process import simulator
 
 from drivers.base import scanner_from_config
 from station.config import load_config
@@ -22,22 +20,8 @@ def test_simulate_digitizer_serves_until_stopped(tmp_path: Path) -> None:
     part = tmp_path / "part.stl"
     trimesh.creation.box([30.0, 20.0, 25.0]).export(part)
     config = tmp_path / "station.toml"
-    proc = subprocess.Popen([*STATION, "simulate", "digitizer", "--workpiece", str(part), "--write-config",
-                             str(config), "--seed", "3", "--reset-delay-s", "0.05", "--width", "120",
-                             "--height", "96", "--views", "6"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout is not None
-        lines = []
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line.strip())
-            if line.startswith("ready"):
-                break
-        assert lines and lines[-1].startswith("ready"), (lines, proc.stderr.read() if proc.poll() is not None else "")
+    with simulator(["digitizer", "--workpiece", str(part), "--write-config", str(config), "--seed", "3",
+                    "--reset-delay-s", "0.05", "--width", "120", "--height", "96", "--views", "6"]) as lines:
         assert any(line.startswith("digitizer board on /dev/pts/") for line in lines)
         loaded = load_config(config)
         assert loaded.scanner["driver"] == "digitizer"
@@ -47,13 +31,6 @@ def test_simulate_digitizer_serves_until_stopped(tmp_path: Path) -> None:
         assert scan.views == 6 and len(scan.cloud) > 50
         # Any rest pose (on a corner too): nothing higher than the box's diagonal.
         assert np.all(scan.cloud.points[:, 2] < np.linalg.norm([30.0, 20.0, 25.0]) + 1.0)
-    finally:
-        os.kill(proc.pid, signal.SIGTERM)
-        code = proc.wait(timeout=20)
-        for pipe in (proc.stdout, proc.stderr):
-            if pipe is not None:
-                pipe.close()
-    assert code == 0
 
 
 def test_missing_workpiece_is_bad_input(tmp_path: Path) -> None:
