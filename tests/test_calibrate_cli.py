@@ -16,11 +16,10 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
 import pytest
 from simulator_process import simulator
+from test_digitizer_calibration import assert_recovers
 
-from core.calibration import ScannerCalibration
 from drivers.base import scanner_from_config
 from drivers.digitizer.calibration import load_calibration
 from simulators.digitizer.bench import DigitizerSimulator
@@ -44,20 +43,6 @@ def plate_bench(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
         yield config
 
 
-def _assert_recovers(cal: ScannerCalibration, true: ScannerCalibration) -> None:
-    """The tolerances of tests/test_digitizer_calibration.py."""
-    for n in (1, 2):
-        got, want = cal.lasers[n], true.lasers[n]
-        assert got.angle_to_deg(want) < 0.5, f"laser {n} normal off by {got.angle_to_deg(want):.2f} deg"
-        sign = np.sign(got.normal @ want.normal)
-        p0 = true.axis.origin_mm
-        offset = sign * (got.normal @ p0 - got.distance_mm) - (want.normal @ p0 - want.distance_mm)
-        assert abs(offset) < 0.5, f"laser {n} plane off by {offset:.2f} mm at the axis"
-    axis_deg = np.degrees(np.arccos(min(1.0, cal.axis.direction @ true.axis.direction)))
-    assert axis_deg < 0.2
-    assert np.linalg.norm(cal.axis.origin_mm - true.axis.origin_mm) < 0.5
-
-
 def test_calibrate_writes_the_configs_calibration_and_recovers_the_bench(
         plate_bench: Path, capfd: pytest.CaptureFixture[str]) -> None:
     config = load_config(plate_bench)
@@ -74,7 +59,7 @@ def test_calibrate_writes_the_configs_calibration_and_recovers_the_bench(
     assert summary["output"] == str(output) and summary["intrinsics"] == "given"
     written = load_calibration(output)
     assert summary["digest"] == written.digest()
-    _assert_recovers(written, load_calibration(data_dir / "digitizer-true-calibration.json"))
+    assert_recovers(written, load_calibration(data_dir / "digitizer-true-calibration.json"))
     assert summary["views"] >= 5 and summary["angles"] == 11
     assert min(laser["points"] for laser in summary["lasers"].values()) > 150
     assert 0 < summary["reprojection_px"] < 1.0

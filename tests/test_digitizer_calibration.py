@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.calibration import ChessboardPlate
+from core.calibration import ChessboardPlate, ScannerCalibration
 from core.registration import register
 from core.sampling import bounding_diagonal, sample_mesh
 from core.types import PointCloud
@@ -49,11 +49,8 @@ def calibrated_5(tmp_path_factory: pytest.TempPathFactory) -> CalibrationReport:
     return _calibrate(tmp_path_factory.mktemp("calibration"), 5)
 
 
-@pytest.mark.parametrize("seed", [5, 8])
-def test_calibration_recovers_the_simulated_bench(tmp_path: Path, seed: int,
-                                                  calibrated_5: CalibrationReport) -> None:
-    report = calibrated_5 if seed == 5 else _calibrate(tmp_path, seed)
-    cal, true = report.calibration, _optics(seed).true_calibration()
+def assert_recovers(cal: ScannerCalibration, true: ScannerCalibration) -> None:
+    """Laser planes within 0.5° and 0.5 mm at the axis; axis within 0.2° and 0.5 mm."""
     for n in (1, 2):
         got, want = cal.lasers[n], true.lasers[n]
         assert got.angle_to_deg(want) < 0.5, f"laser {n} normal off by {got.angle_to_deg(want):.2f} deg"
@@ -65,6 +62,14 @@ def test_calibration_recovers_the_simulated_bench(tmp_path: Path, seed: int,
     axis_deg = np.degrees(np.arccos(min(1.0, cal.axis.direction @ true.axis.direction)))
     assert axis_deg < 0.2
     assert np.linalg.norm(cal.axis.origin_mm - true.axis.origin_mm) < 0.5
+
+
+@pytest.mark.parametrize("seed", [5, 8])
+def test_calibration_recovers_the_simulated_bench(tmp_path: Path, seed: int,
+                                                  calibrated_5: CalibrationReport) -> None:
+    report = calibrated_5 if seed == 5 else _calibrate(tmp_path, seed)
+    cal = report.calibration
+    assert_recovers(cal, _optics(seed).true_calibration())
     assert report.views >= 5 and min(report.laser_points.values()) > 150
     # The result is data: it survives its file.
     save_calibration(tmp_path / "cal.json", cal)
