@@ -250,7 +250,9 @@ def test_scan_carve_undo_download(bench: dict[str, Any], browser: Any, artifacts
     # Undo: check out version 1 from the page; head moves, nothing is deleted.
     page.locator('.tree-row[data-version="1"] button', has_text="Check out").click()
     page.wait_for_selector('.tree-row.head[data-version="1"]', timeout=20_000)
-    assert "Head is now v1" in page.inner_text("#message")
+    # The live event can redraw the tree before the check-out's own answer sets the message.
+    page.wait_for_function("() => document.getElementById('message').innerText.includes('Head is now v1')",
+                           timeout=20_000)
     head, versions = stored_history(bench)
     assert head == 1 and set(versions) == {1, 2}
     shoot(page, artifacts_dir, "undo-1280x800")
