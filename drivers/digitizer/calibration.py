@@ -37,6 +37,18 @@ FORMAT = "scan-station/digitizer-calibration"
 VERSION = 1
 
 
+def _read_json(path: Path, what: str) -> Any:
+    """The JSON content of ``path``; a missing, unreadable or malformed file is an InputError."""
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise InputError(f"{what} not found", path) from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read {what} ({exc})", path) from exc
+    except json.JSONDecodeError as exc:
+        raise InputError(f"not JSON (line {exc.lineno}: {exc.msg})", path) from exc
+
+
 def load_calibration(path: str | Path) -> ScannerCalibration:
     """Read a calibration file.
 
@@ -46,14 +58,7 @@ def load_calibration(path: str | Path) -> ScannerCalibration:
         Missing, not JSON, another format, or a missing or bad value (named).
     """
     path = Path(path)
-    try:
-        data: Any = json.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise InputError("calibration file not found", path) from exc
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read calibration file ({exc})", path) from exc
-    except json.JSONDecodeError as exc:
-        raise InputError(f"not JSON (line {exc.lineno}: {exc.msg})", path) from exc
+    data = _read_json(path, "calibration file")
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise InputError(f"not a Digitizer calibration file (expected format {FORMAT!r})", path)
     if data.get("version") != VERSION:
@@ -82,14 +87,7 @@ def load_intrinsics(path: str | Path) -> CameraIntrinsics:
         Missing, not JSON, neither layout, or a missing or bad value (named).
     """
     path = Path(path)
-    try:
-        data: Any = json.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise InputError("camera intrinsics file not found", path) from exc
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read camera intrinsics file ({exc})", path) from exc
-    except json.JSONDecodeError as exc:
-        raise InputError(f"not JSON (line {exc.lineno}: {exc.msg})", path) from exc
+    data = _read_json(path, "camera intrinsics file")
     camera = data.get("camera", data) if isinstance(data, dict) else None
     if not isinstance(camera, dict):
         raise InputError("not a camera intrinsics file (expected fx, fy, cx, cy, width, height)", path)
