@@ -15,7 +15,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from core.kdtree import KDTree
 
 logger = logging.getLogger(__name__)
 
@@ -119,7 +120,7 @@ class Level:
     ----------
     points, normals : (m, 3) float64
         Voxel centroids and their normals (empty normals when not estimated).
-    tree : cKDTree
+    tree : KDTree
         Over ``points``.
     pcd : open3d.geometry.PointCloud
         The same points, for Open3D's feature matching.
@@ -129,7 +130,7 @@ class Level:
 
     points: np.ndarray
     normals: np.ndarray
-    tree: cKDTree
+    tree: KDTree
     pcd: Any  # the same points as an open3d PointCloud, for FPFH
     #: At most ``limit`` of ``points``: what a source sends through ICP.
     sample: np.ndarray
@@ -146,12 +147,12 @@ class Level:
             rng = np.random.default_rng(seed)
             sample = pts[np.sort(rng.choice(len(pts), limit, replace=False))]
         return cls(points=pts, normals=np.asarray(pcd.normals, dtype=np.float64).reshape(-1, 3),
-                   tree=cKDTree(pts), pcd=pcd, sample=sample)
+                   tree=KDTree(pts), pcd=pcd, sample=sample)
 
 
 def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_normals: np.ndarray,
                inits: np.ndarray, stages: Sequence[IcpStage], *,
-               target_tree: cKDTree | None = None) -> np.ndarray:
+               target_tree: KDTree | None = None) -> np.ndarray:
     """Point-to-plane ICP with a Tukey kernel, for many starting poses at once.
 
     All poses are stepped together, so one kd-tree query per iteration
@@ -168,7 +169,7 @@ def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_norm
     stages : sequence of IcpStage
         Correspondences beyond ``max_distance`` are dropped; residuals are
         weighted by Tukey's biweight of width ``kernel_scale``.
-    target_tree : cKDTree, optional
+    target_tree : KDTree, optional
         A tree over ``target_points`` to reuse.
 
     Returns
@@ -180,7 +181,7 @@ def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_norm
     src = np.asarray(source_points, dtype=np.float64)
     tgt = np.asarray(target_points, dtype=np.float64)
     nrm = np.asarray(target_normals, dtype=np.float64)
-    tree = target_tree if target_tree is not None else cKDTree(tgt)
+    tree = target_tree if target_tree is not None else KDTree(tgt)
     k, n = len(poses), len(src)
     active = np.ones(k, dtype=bool)
     for stage in stages:
@@ -192,7 +193,7 @@ def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_norm
             rot, trans = poses[idx_active, :3, :3], poses[idx_active, :3, 3]
             moved = np.matmul(src, rot.transpose(0, 2, 1)) + trans[:, None, :]  # (k, n, 3)
             dist, nearest = tree.query(moved.reshape(-1, 3), k=1,
-                                       distance_upper_bound=float(stage.max_distance), workers=-1)
+                                       distance_upper_bound=float(stage.max_distance))
             valid = np.isfinite(dist).reshape(len(idx_active), n)
             nearest = np.where(np.isfinite(dist), nearest, 0).reshape(len(idx_active), n)
             q, qn = tgt[nearest], nrm[nearest]
@@ -260,11 +261,11 @@ class PoseScore:
     rmse: float
 
 
-def score_pose(source_points: np.ndarray, target_tree: cKDTree, target_normals: np.ndarray,
+def score_pose(source_points: np.ndarray, target_tree: KDTree, target_normals: np.ndarray,
                transform: np.ndarray, tau: float) -> PoseScore:
     """Score ``transform`` on ``(n, 3)`` source points against a target kd-tree and its normals."""
     moved = source_points @ transform[:3, :3].T + transform[:3, 3]
-    dist, nearest = target_tree.query(moved, k=1, distance_upper_bound=tau, workers=-1)
+    dist, nearest = target_tree.query(moved, k=1, distance_upper_bound=tau)
     inlier = np.isfinite(dist)
     if not inlier.any():
         return PoseScore(0.0, 0.0, float("inf"))
@@ -275,14 +276,14 @@ def score_pose(source_points: np.ndarray, target_tree: cKDTree, target_normals: 
                      rmse=float(np.sqrt(np.mean(residual**2))))
 
 
-def residual_sigma(source_points: np.ndarray, target_tree: cKDTree, target_normals: np.ndarray,
+def residual_sigma(source_points: np.ndarray, target_tree: KDTree, target_normals: np.ndarray,
                    transform: np.ndarray, window: float) -> float:
     """Robust standard deviation of the point-to-plane residuals at a pose.
 
     Parameters
     ----------
     source_points : (n, 3) float
-    target_tree : cKDTree
+    target_tree : KDTree
         Over the target points; ``target_normals`` (m, 3) are theirs.
     transform : (4, 4) float
     window : float
@@ -296,7 +297,7 @@ def residual_sigma(source_points: np.ndarray, target_tree: cKDTree, target_norma
         ``inf`` when no point is within ``window``.
     """
     moved = source_points @ transform[:3, :3].T + transform[:3, 3]
-    dist, nearest = target_tree.query(moved, k=1, distance_upper_bound=window, workers=-1)
+    dist, nearest = target_tree.query(moved, k=1, distance_upper_bound=window)
     inlier = np.isfinite(dist)
     if not inlier.any():
         return float("inf")

@@ -12,7 +12,8 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from core.kdtree import KDTree
 
 logger = logging.getLogger(__name__)
 
@@ -94,7 +95,7 @@ def orient_outward(points: np.ndarray, normals: np.ndarray, *, k: int = 16,
         oriented = normals[pick]
         oriented[np.einsum("ij,ij->i", oriented, points[pick] - points.mean(axis=0)) < 0] *= -1
     # Every point takes the sign of its nearest oriented sample.
-    _, nearest = cKDTree(points[pick]).query(points, k=1)
+    _, nearest = KDTree(points[pick]).query(points, k=1)
     flip = np.einsum("ij,ij->i", normals, oriented[nearest]) < 0
     normals[flip] *= -1
     # The graph fixes signs only up to one global flip: choose the one

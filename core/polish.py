@@ -40,9 +40,9 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from core.icp import se3_exp, tukey
+from core.kdtree import KDTree
 
 logger = logging.getLogger(__name__)
 
@@ -111,11 +111,11 @@ class SiteNormals:
     ----------
     points : (m, 3) float
         The raw target points the normals are for.
-    sites : cKDTree
+    sites : KDTree
         Over the sites; ``site_normals`` (s, 3) are their unit normals.
     """
 
-    def __init__(self, points: np.ndarray, sites: cKDTree, site_normals: np.ndarray) -> None:
+    def __init__(self, points: np.ndarray, sites: KDTree, site_normals: np.ndarray) -> None:
         self.points, self.sites = points, sites
         self.site_normals = np.asarray(site_normals, dtype=np.float64)
         self.known = np.zeros(len(points), dtype=bool)
@@ -124,16 +124,16 @@ class SiteNormals:
     def __getitem__(self, index: np.ndarray) -> np.ndarray:
         missing = np.unique(index[~self.known[index]])
         if missing.size:
-            _, site = self.sites.query(self.points[missing], k=1, workers=-1)
+            _, site = self.sites.query(self.points[missing], k=1)
             self.normals[missing] = self.site_normals[site]
             self.known[missing] = True
         return self.normals[index]
 
 
-def _pairs(source: np.ndarray, pose: np.ndarray, tree: cKDTree, normals: np.ndarray | SiteNormals,
+def _pairs(source: np.ndarray, pose: np.ndarray, tree: KDTree, normals: np.ndarray | SiteNormals,
            max_distance: float, side_limit: float) -> _Pairs:
     moved = source @ pose[:3, :3].T + pose[:3, 3]
-    dist, nearest = tree.query(moved, k=1, distance_upper_bound=max_distance, workers=-1)
+    dist, nearest = tree.query(moved, k=1, distance_upper_bound=max_distance)
     found = np.flatnonzero(np.isfinite(dist))
     nearest = nearest[found]
     target = tree.data[nearest]
@@ -215,7 +215,7 @@ def _gauss_newton(source: np.ndarray, pairs: _Pairs, pose: np.ndarray, max_dista
 
 def polish(source_points: np.ndarray, target_points: np.ndarray,
            target_normals: np.ndarray | SiteNormals, pose: np.ndarray, *, max_distance: float, side_limit: float,
-           target_tree: cKDTree | None = None) -> Polish:
+           target_tree: KDTree | None = None) -> Polish:
     """Refine ``pose`` with robust point-to-plane ICP on full-resolution points.
 
     Parameters
@@ -233,7 +233,7 @@ def polish(source_points: np.ndarray, target_points: np.ndarray,
     side_limit : float
         Farthest a matched target point may lie sideways of the source point's
         projection onto its plane; also the farthest any source point may move.
-    target_tree : cKDTree, optional
+    target_tree : KDTree, optional
         Over ``target_points``.
 
     Returns
@@ -243,7 +243,7 @@ def polish(source_points: np.ndarray, target_points: np.ndarray,
     src = np.asarray(source_points, dtype=np.float64)
     tgt = np.asarray(target_points, dtype=np.float64)
     start = np.asarray(pose, dtype=np.float64)
-    tree = target_tree if target_tree is not None else cKDTree(tgt)
+    tree = target_tree if target_tree is not None else KDTree(tgt)
     nrm = target_normals if isinstance(target_normals, SiteNormals) else np.asarray(
         target_normals, dtype=np.float64)
     lo, hi = src.min(axis=0), src.max(axis=0)

@@ -54,6 +54,7 @@ from core.icp import (
     rotation_angle_deg,
     score_pose,
 )
+from core.kdtree import KDTree
 from core.normals import estimate_normals
 from core.polish import SiteNormals, polish
 from core.registration_inputs import (
@@ -84,6 +85,10 @@ ICP_POINTS = {"coarse": 400, "middle": 2000, "fine": 20000}
 #: subsets): its cost is a kd-tree over the target's and a query of the
 #: source's per iteration.
 POLISH_POINTS = {"source": 50000, "target": 400000}
+#: Most source points the fine ICP moves a runner-up pose with (the
+#: favourite gets the whole fine sample). A runner-up's pose only has to be
+#: good enough for the ambiguity test, which scores it on the whole sample.
+RUNNER_UP_POINTS = 5000
 #: How many distinct coarse poses are refined.
 KEEP_CANDIDATES = 3
 #: Poses whose rotations differ by less than this are the same pose.
@@ -152,7 +157,9 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
         init = np.asarray(init, dtype=np.float64)
         if init.shape != (4, 4) or not np.isfinite(init).all():
             raise InputError(f"init must be a finite (4, 4) transform, got shape {init.shape}")
-    scales = derive_scales(src_points, tgt_points)
+    # One tree over the raw target serves the scale estimate and the polish.
+    tgt_tree = KDTree(tgt_points)
+    scales = derive_scales(src_points, tgt_points, target_tree=tgt_tree)
     logger.debug("registration scales: %s", scales)
     clock.lap("scales")
 
@@ -189,7 +196,8 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     clock.lap("fine grid")
     fine_stages = [IcpStage(3.0 * scales.middle, scales.middle, 10),
                    IcpStage(2.0 * scales.inlier, scales.inlier, 15)]
-    final = _distinct(_refine(finalists, fine_src, fine_tgt, fine_stages, scales.inlier))
+    final = _distinct(_refine(finalists, fine_src, fine_tgt, fine_stages, scales.inlier,
+                              runner_up_points=RUNNER_UP_POINTS))
     final, inlier = _widen_for_noise(final, fine_src, fine_tgt, scales.inlier)
     clock.lap("fine icp")
     best_score = final[0][1]
@@ -201,8 +209,8 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
         raise RegistrationError(
             f"no trustworthy alignment: residual {best_score.rmse:.3g} is over "
             f"{MAX_RMSE_FRACTION:.0%} of the inlier distance {inlier:.3g}; is it the same object?")
-    final, polished = _polish_best(final, src_points, tgt_points, fine_src, fine_tgt, scales, inlier,
-                                   seed)
+    final, polished = _polish_best(final, src_points, tgt_points, tgt_tree, fine_src, fine_tgt, scales,
+                                   inlier, seed)
     clock.lap("polish")
     return _result(final, scales, inlier, polished, clock)
 
@@ -248,10 +256,21 @@ def register_geometry(source: Geometry, target: Geometry, *, seed: int = 0) -> R
 # -- steps ----------------------------------------------------------------------
 
 def _refine(candidates: list[Candidate], src: Level, tgt: Level, stages: list[IcpStage],
-            tau: float) -> list[tuple[Candidate, PoseScore]]:
-    """ICP every candidate through ``stages`` at one level; scored, best first."""
-    poses = robust_icp(src.sample, tgt.points, tgt.normals,
-                       np.stack([c.transform for c in candidates]), stages, target_tree=tgt.tree)
+            tau: float, *, runner_up_points: int | None = None) -> list[tuple[Candidate, PoseScore]]:
+    """ICP every candidate through ``stages`` at one level; scored, best first.
+
+    With ``runner_up_points`` every candidate but the first (the favourite)
+    moves on at most that many of the source sample's points; all are
+    scored on the whole sample, so the scores still compare like with like.
+    """
+    inits = np.stack([c.transform for c in candidates])
+    if runner_up_points is None or len(candidates) == 1 or len(src.sample) <= runner_up_points:
+        poses = robust_icp(src.sample, tgt.points, tgt.normals, inits, stages, target_tree=tgt.tree)
+    else:
+        few = src.sample[::-(-len(src.sample) // runner_up_points)]
+        poses = np.concatenate([
+            robust_icp(src.sample, tgt.points, tgt.normals, inits[:1], stages, target_tree=tgt.tree),
+            robust_icp(few, tgt.points, tgt.normals, inits[1:], stages, target_tree=tgt.tree)])
     scored = [(Candidate(c.name, pose), score_pose(src.sample, tgt.tree, tgt.normals, pose, tau))
               for c, pose in zip(candidates, poses, strict=True)]
     scored.sort(key=lambda cs: -cs[1].score)
@@ -300,8 +319,9 @@ def _widen_for_noise(final: list[tuple[Candidate, PoseScore]], src: Level, tgt: 
 
 
 def _polish_best(final: list[tuple[Candidate, PoseScore]], src_points: np.ndarray,
-                 tgt_points: np.ndarray, fine_src: Level, fine_tgt: Level, scales: Scales,
-                 inlier: float, seed: int) -> tuple[list[tuple[Candidate, PoseScore]], bool]:
+                 tgt_points: np.ndarray, tgt_tree: KDTree, fine_src: Level, fine_tgt: Level,
+                 scales: Scales, inlier: float,
+                 seed: int) -> tuple[list[tuple[Candidate, PoseScore]], bool]:
     """The winner polished at full resolution (:mod:`core.polish`), re-scored on the fine grid.
 
     Raw target points take the normal of their nearest fine-grid centroid:
@@ -314,7 +334,8 @@ def _polish_best(final: list[tuple[Candidate, PoseScore]], src_points: np.ndarra
     target = _subset(tgt_points, POLISH_POINTS["target"], rng)
     best, best_score = final[0]
     outcome = polish(source, target, SiteNormals(target, fine_tgt.tree, fine_tgt.normals),
-                     best.transform, max_distance=inlier, side_limit=scales.fine)
+                     best.transform, max_distance=inlier, side_limit=scales.fine,
+                     target_tree=tgt_tree if target is tgt_points else None)
     if not outcome.accepted:
         return final, False
     pose = outcome.transform

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.errors import InputError
+from core.kdtree import KDTree
 from core.sampling import bounding_diagonal, surface_stats
 from core.types import Geometry, PointCloud
 
@@ -60,8 +61,10 @@ class Scales:
         return INLIER_VOXELS * self.fine
 
 
-def derive_scales(src: np.ndarray, tgt: np.ndarray) -> Scales:
+def derive_scales(src: np.ndarray, tgt: np.ndarray, *, target_tree: KDTree | None = None) -> Scales:
     """The :class:`Scales` of two ``(n, 3)`` and ``(m, 3)`` clouds.
+
+    ``target_tree``, when given, is a kd-tree over ``tgt`` to measure it with.
 
     Raises
     ------
@@ -72,7 +75,7 @@ def derive_scales(src: np.ndarray, tgt: np.ndarray) -> Scales:
         if not bounding_diagonal(points) > 0:
             raise InputError(f"all {role} points coincide: nothing to align")
     size = max(bounding_diagonal(src), bounding_diagonal(tgt))
-    (src_spacing, src_noise), (tgt_spacing, tgt_noise) = surface_stats(src), surface_stats(tgt)
+    (src_spacing, src_noise), (tgt_spacing, tgt_noise) = surface_stats(src), surface_stats(tgt, tree=target_tree)
     spacing, noise = max(src_spacing, tgt_spacing), max(src_noise, tgt_noise)
     # A grid finer than the noise would fit normals (and ICP) to the noise.
     fine = max(size / FINE_DIVISIONS, spacing, NOISE_VOXELS * noise)

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
+from core.kdtree import KDTree
 from core.types import PointCloud
 
 if TYPE_CHECKING:
@@ -110,8 +110,11 @@ def surface_noise(points: np.ndarray, *, k: int = 16, sample: int = 1000, seed: 
 
 
 def surface_stats(points: np.ndarray, *, k: int = 16, sample: int = 1000,
-                  seed: int = 0) -> tuple[float, float]:
+                  seed: int = 0, tree: KDTree | None = None) -> tuple[float, float]:
     """Point spacing and surface noise (see those functions) from one kd-tree.
+
+    ``tree``, when given, is a :class:`core.kdtree.KDTree` over ``points``
+    (the caller keeps it for later queries).
 
     Returns
     -------
@@ -124,8 +127,7 @@ def surface_stats(points: np.ndarray, *, k: int = 16, sample: int = 1000,
     if len(points) < 2:
         return 0.0, 0.0
     k = max(2, min(k, len(points)))
-    # An unbalanced tree builds 2-3x faster and answers a few thousand queries as well.
-    tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
+    tree = tree if tree is not None else KDTree(points)
     rng = np.random.default_rng(seed)
     query = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
     dist, idx = tree.query(query, k=k)
