@@ -44,8 +44,10 @@ logger = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 #: What ``station register`` imports before it can work: its CLI module and the
-#: geometry stack (numpy, scipy, trimesh through core.io, Open3D).
-STARTUP_IMPORTS = "import station.cli, station.commands.register, core.io, core.registration, open3d"
+#: geometry stack (numpy, plyfile through core.io, Open3D without its plotly
+#: helpers, as the CLI loads it: :mod:`station.lazy_imports`).
+STARTUP_IMPORTS = ("import station.lazy_imports as lazy; lazy.defer_open3d_plotly(); "
+                   "import station.cli, station.commands.register, core.io, core.registration, open3d")
 ROTATION_OK_DEG = 1.0
 TRANSLATION_OK_FRACTION = 0.005
 

@@ -80,7 +80,9 @@ def configure_logging(verbose: int) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     from core.errors import CoreError, InputError, RegistrationError
     from station.errors import ConfigError, StationError
+    from station.lazy_imports import defer_open3d_plotly
 
+    defer_open3d_plotly()
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(argv)
     args = parser.parse_args(argv)

@@ -1,0 +1,44 @@
+"""The station process defers Open3D's plotly helpers, and they still work when called."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+PROBE = """
+import json, sys
+from station.lazy_imports import defer_open3d_plotly
+defer_open3d_plotly()
+import open3d as o3d
+before = "dash" in sys.modules
+cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector([[0.0, 0.0, 0.0], [1.0, 2.0, 3.0]]))
+figure = o3d.visualization.get_plotly_fig([cloud])
+print(json.dumps({"dash_before": before, "dash_after": "dash" in sys.modules,
+                  "figure": type(figure).__name__, "points": len(figure.data[0].x),
+                  "module": type(sys.modules["open3d.visualization.draw_plotly"]).__name__}))
+"""
+
+
+def test_plotly_helpers_load_on_first_call():
+    out = subprocess.run([sys.executable, "-c", PROBE], check=True, capture_output=True, text=True)
+    probe = json.loads(out.stdout.strip().splitlines()[-1])
+    assert probe == {"dash_before": False, "dash_after": True, "figure": "Figure", "points": 2,
+                     "module": "module"}
+
+
+def test_station_register_does_not_import_dash(tmp_path):
+    probe = ("import sys; from station.cli import main; code = main(sys.argv[1:]); "
+             "assert 'dash' not in sys.modules, 'dash was imported'; sys.exit(code)")
+    import numpy as np
+
+    from core.io import write_ply
+
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(3000, 3)) * np.array([3.0, 2.0, 1.0])
+    write_ply(tmp_path / "a.ply", points)
+    write_ply(tmp_path / "b.ply", points + np.array([0.1, 0.0, 0.0]))
+    out = subprocess.run([sys.executable, "-c", probe, "register", str(tmp_path / "a.ply"),
+                          str(tmp_path / "b.ply"), "--json"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert np.allclose(np.asarray(json.loads(out.stdout)["transform"])[:3, 3], [0.1, 0.0, 0.0], atol=0.02)
