@@ -41,6 +41,9 @@ MAX_STEPS = 16
 NOISE_BAND_SIGMAS = 3.0
 #: Neighbour queries grow with the noise band by at most this factor.
 MAX_BAND_QUERY_FACTOR = 4.0
+#: Points without a reference surface in their cylinder try once more with
+#: a cylinder this many times wider (a grazing view samples sparsely).
+SPARSE_RADIUS_FACTOR = 2.0
 #: Points per vectorised query, bounding the (m, k, 3) temporaries.
 CHUNK = 20_000
 
@@ -128,8 +131,6 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
     # are needed to catch them (bounded, the cost grows with it).
     k_query = int(max(int(2.5 * expected_count), 16) * np.clip(band / radius, 1.0, MAX_BAND_QUERY_FACTOR))
 
-    shared = (scan_points, scan_normals, reference_points, reference_normals, reference_tree,
-              radius, cos_min, k_query)
     # The scan's own surface: the median of its neighbours' axial offsets in
     # a window that spans the noise band, then again in a window centred on
     # that median, so that an outlying point does not drag its own window.
@@ -143,63 +144,119 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
     n_reference = np.zeros(n, dtype=np.int64)
     ref_normal = np.full((n, 3), np.nan)
     spread_ref = np.full(n, np.nan)
-    everyone = np.arange(n)
-    # The first window spans a whole step (or the noise band) either side of
-    # the scan's surface: most points lie on an unchanged surface and are
-    # settled here.
-    t0, count0, _, normal0, spread0 = _measure(everyone, scan_offset, first_half, *shared)
-    ok = count0 >= min_count
-    distance[ok] = scan_offset[ok] - t0[ok]
-    n_reference[ok], ref_normal[ok], spread_ref[ok] = count0[ok], normal0[ok], spread0[ok]
-
-    # Walk outward only for points with nothing near t = 0.
-    hit_t = np.full(n, np.nan)
-    open_dirs = {+1.0: np.flatnonzero(~ok), -1.0: np.flatnonzero(~ok)}
-    block_count = max(min_count, expected_count // 4)
-    steps = int(np.ceil(max(max_depth - first_half, 0.0) / step)) + 1
-    # No reference point lies outside its bounding box: segments there need no query.
-    box_lo = reference_points.min(axis=0) - radius
-    box_hi = reference_points.max(axis=0) + radius
-    for k in range(1, steps + 1):
-        for sign in (+1.0, -1.0):
-            idx = open_dirs[sign]
-            idx = idx[np.isnan(hit_t[idx])]
-            if len(idx) == 0:
-                open_dirs[sign] = idx
-                continue
-            # Segments tile the line beyond the first window (overlapping it by half a step).
-            centre_t = sign * (first_half + (k - 1) * step)
-            centres = scan_points[idx] + centre_t * scan_normals[idx]
-            in_box = ((centres >= box_lo) & (centres <= box_hi)).all(axis=1)
-            waiting = idx[~in_box]  # outside for now; a walk may still enter the box later
-            idx = idx[in_box]
-            if len(idx) == 0:
-                open_dirs[sign] = waiting
-                continue
-            found, n_ok, n_away, _, _ = _measure(idx, centre_t, step / 2.0, *shared)
-            (blocked_scan,) = _scan_crossing(idx, centre_t, step, scan_points, scan_normals,
-                                             scan_tree, radius, k_query, block_count, own_band)
-            hit = n_ok >= min_count
-            hit_t[idx[hit]] = found[hit]
-            blocked = ~hit & ((n_away >= min_count) | blocked_scan)
-            open_dirs[sign] = np.concatenate([idx[~hit & ~blocked], waiting])
-
-    # Re-measure each far hit with a window centred on it, so a surface
-    # that straddled two segments is not cut in half.
-    hit = np.flatnonzero(~np.isnan(hit_t))
-    if len(hit):
-        t_ref, count, _, normal_ref, spread = _measure(hit, hit_t[hit], max(step, band), *shared)
-        good = count >= min_count
-        distance[hit[good]] = scan_offset[hit[good]] - t_ref[good]
-        n_reference[hit[good]] = count[good]
-        ref_normal[hit[good]] = normal_ref[good]
-        spread_ref[hit[good]] = spread[good]
+    search = _ReferenceSearch(scan_points, scan_normals, reference_points, reference_normals,
+                              reference_tree, scan_tree, scan_offset, radius=radius, step=step,
+                              first_half=first_half, band=band, own_band=own_band,
+                              max_depth=max_depth, min_count=min_count,
+                              block_count=max(min_count, expected_count // 4), k_query=k_query)
+    found = search.run(np.arange(n), radius, k_query)
+    # A reference seen at a grazing angle holds fewer points than a cylinder
+    # needs: those points get one more try with a cylinder of twice the
+    # radius (four times the area). A coverage gap stays a gap: the wider
+    # cylinder still has to meet a compatible surface.
+    sparse = np.flatnonzero(np.isnan(found[0]))
+    wide = search.run(sparse, SPARSE_RADIUS_FACTOR * radius, int(k_query * SPARSE_RADIUS_FACTOR**2))
+    for d, count, normal, spread in (found, wide):
+        ok = ~np.isnan(d) & np.isnan(distance)
+        distance[ok], n_reference[ok] = d[ok], count[ok]
+        ref_normal[ok], spread_ref[ok] = normal[ok], spread[ok]
     n_scan = np.where(np.isnan(distance), 0, n_scan)
     logger.debug("cylinder comparison: %d of %d points have reference data (radius %.4g, depth %.4g)",
                  int(np.count_nonzero(~np.isnan(distance))), n, radius, max_depth)
     return CylinderComparison(distance=distance, n_reference=n_reference, n_scan=n_scan,
                               reference_normals=ref_normal, spread_reference=spread_ref,
                               spread_scan=spread_scan)
+
+
+class _ReferenceSearch:
+    """The reference surface along each scan point's normal line (see the module docstring).
+
+    Holds what every search shares; :meth:`run` searches for some of the
+    points with a given cylinder radius. Axial windows and the scan's own
+    blocking test keep the base radius whatever the search radius.
+    """
+
+    def __init__(self, scan_points, scan_normals, reference_points, reference_normals, reference_tree,
+                 scan_tree, scan_offset, *, radius: float, step: float, first_half: float, band: float,
+                 own_band: float, max_depth: float, min_count: int, block_count: int,
+                 k_query: int) -> None:
+        self.scan_points, self.scan_normals = scan_points, scan_normals
+        self.reference_points, self.reference_normals = reference_points, reference_normals
+        self.reference_tree, self.scan_tree, self.scan_offset = reference_tree, scan_tree, scan_offset
+        self.radius, self.step, self.first_half, self.band = radius, step, first_half, band
+        self.own_band, self.max_depth = own_band, max_depth
+        self.min_count, self.block_count, self.k_query = min_count, block_count, k_query
+        self.cos_min = float(np.cos(np.radians(COMPATIBLE_ANGLE_DEG)))
+        # No reference point lies outside its bounding box: segments there need no query.
+        margin = SPARSE_RADIUS_FACTOR * radius
+        self.box_lo = reference_points.min(axis=0) - margin
+        self.box_hi = reference_points.max(axis=0) + margin
+
+    def run(self, points: np.ndarray, radius: float,
+            k_query: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Distance, reference count, reference normal and spread for scan points ``points``.
+
+        Returns full-length arrays (one row per scan point), NaN / 0 except
+        where a point of ``points`` found the reference surface.
+        """
+        n = len(self.scan_points)
+        distance = np.full(n, np.nan)
+        n_reference = np.zeros(n, dtype=np.int64)
+        ref_normal = np.full((n, 3), np.nan)
+        spread_ref = np.full(n, np.nan)
+        if len(points) == 0:
+            return distance, n_reference, ref_normal, spread_ref
+        shared = (self.scan_points, self.scan_normals, self.reference_points, self.reference_normals,
+                  self.reference_tree, radius, self.cos_min, k_query)
+        step, min_count, offset = self.step, self.min_count, self.scan_offset
+        # The first window spans a whole step (or the noise band) either side of
+        # the scan's surface: most points lie on an unchanged surface and are
+        # settled here.
+        t0, count0, _, normal0, spread0 = _measure(points, offset[points], self.first_half, *shared)
+        ok = count0 >= min_count
+        settled = points[ok]
+        distance[settled] = offset[settled] - t0[ok]
+        n_reference[settled], ref_normal[settled], spread_ref[settled] = count0[ok], normal0[ok], spread0[ok]
+
+        # Walk outward only for points with nothing near t = 0.
+        hit_t = np.full(n, np.nan)
+        open_dirs = {+1.0: points[~ok], -1.0: points[~ok]}
+        steps = int(np.ceil(max(self.max_depth - self.first_half, 0.0) / step)) + 1
+        for k in range(1, steps + 1):
+            for sign in (+1.0, -1.0):
+                idx = open_dirs[sign]
+                idx = idx[np.isnan(hit_t[idx])]
+                if len(idx) == 0:
+                    open_dirs[sign] = idx
+                    continue
+                # Segments tile the line beyond the first window (overlapping it by half a step).
+                centre_t = sign * (self.first_half + (k - 1) * step)
+                centres = self.scan_points[idx] + centre_t * self.scan_normals[idx]
+                in_box = ((centres >= self.box_lo) & (centres <= self.box_hi)).all(axis=1)
+                waiting = idx[~in_box]  # outside for now; a walk may still enter the box later
+                idx = idx[in_box]
+                if len(idx) == 0:
+                    open_dirs[sign] = waiting
+                    continue
+                found, n_ok, n_away, _, _ = _measure(idx, centre_t, step / 2.0, *shared)
+                (blocked_scan,) = _scan_crossing(idx, centre_t, step, self.scan_points, self.scan_normals,
+                                                 self.scan_tree, self.radius, self.k_query,
+                                                 self.block_count, self.own_band)
+                hit = n_ok >= min_count
+                hit_t[idx[hit]] = found[hit]
+                blocked = ~hit & ((n_away >= min_count) | blocked_scan)
+                open_dirs[sign] = np.concatenate([idx[~hit & ~blocked], waiting])
+
+        # Re-measure each far hit with a window centred on it, so a surface
+        # that straddled two segments is not cut in half.
+        hit = np.flatnonzero(~np.isnan(hit_t))
+        if len(hit):
+            t_ref, count, _, normal_ref, spread = _measure(hit, hit_t[hit], max(step, self.band), *shared)
+            good = hit[count >= min_count]
+            keep = count >= min_count
+            distance[good] = offset[good] - t_ref[keep]
+            n_reference[good], ref_normal[good], spread_ref[good] = count[keep], normal_ref[keep], spread[keep]
+        return distance, n_reference, ref_normal, spread_ref
 
 
 def _cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length: float,
