@@ -117,6 +117,52 @@ def carved_case(name: str, views: int, seed: int) -> Case:
     return Case(f"{name}, carved (sim, {views} views)", src, tgt, tgt_pose @ np.linalg.inv(src_pose))
 
 
+# -- how well a pose fits the data (the real pairs' ground truth has its own error) --------
+
+@dataclass(frozen=True)
+class DataFit:
+    """How well one source -> target pose fits the raw points."""
+
+    rotation_deg: float  # from the published pose
+    median_residual: float  # |point-to-plane| at full resolution, in point spacings
+    overlap: float  # share of source points with a target point within 3 spacings
+
+
+def data_fit(case: Case, transform: np.ndarray) -> DataFit:
+    """Median full-resolution point-to-plane residual of ``transform``, independent of every method.
+
+    Target normals are plain 20-neighbour plane fits on the raw target, a
+    measure none of the compared methods optimises; residuals count only
+    within 3 point spacings (the mutual overlap).
+    """
+    from scipy.spatial import cKDTree
+
+    from core.normals import estimate_normals
+
+    target = case.target.points
+    normals = estimate_normals(target, k=20)
+    tree = cKDTree(target)
+    spacing = float(np.median(tree.query(target[::20], k=2)[0][:, 1]))
+    moved = case.source.points @ transform[:3, :3].T + transform[:3, 3]
+    dist, nearest = tree.query(moved, distance_upper_bound=3.0 * spacing, workers=-1)
+    ok = np.isfinite(dist)
+    residual = np.abs(np.einsum("ij,ij->i", moved[ok] - target[nearest[ok]], normals[nearest[ok]]))
+    return DataFit(rotation_angle_deg(transform, case.truth), float(np.median(residual)) / spacing,
+                   float(ok.mean()))
+
+
+def fit_line(case: Case, seed: int) -> str:
+    """One line comparing ours, Open3D's and the published pose by :func:`data_fit`."""
+    fits = {"ours": data_fit(case, ours(case.source, case.target, seed)[0]),
+            "Open3D": data_fit(case, open3d_pipeline(case.source, case.target, seed)[0]),
+            "bun.conf": data_fit(case, case.truth)}
+    parts = "; ".join(f"{name} {f.median_residual:.4f} ({f.rotation_deg:.3f}° from bun.conf)"
+                      for name, f in fits.items())
+    return (f"- {case.name}, fit to the raw points from the unmoved start (median full-resolution "
+            f"point-to-plane residual, in point spacings, over the {fits['ours'].overlap:.0%} overlap; "
+            f"lower fits better): {parts}.")
+
+
 # -- methods -----------------------------------------------------------------------
 
 def ours(source: PointCloud, target: PointCloud, seed: int) -> tuple[np.ndarray, dict[str, float]]:
@@ -248,7 +294,7 @@ def process_seconds(case: Case, runs: int, seed: int) -> ProcessTimes:
 
 
 def summarise(results: list[tuple[Case, dict[str, list[Trial]]]], cli: dict[str, ProcessTimes],
-              poses: int) -> str:
+              poses: int, fits: list[str] | None = None) -> str:
     rows = []
     for case, trials in results:
         points = f"{len(case.source) // 1000}k / {len(case.target) // 1000}k"
@@ -276,6 +322,7 @@ def summarise(results: list[tuple[Case, dict[str, list[Trial]]]], cli: dict[str,
                  / statistics.median(t.seconds for t in trials["open3d fpfh+ransac+icp"]))
         lines.append(f"- {case.name}: ours takes {ratio:.2f}x Open3D's time; median seconds per step: {parts} "
                      f"(largest: {top}).")
+    lines.extend(fits or [])
     by_name = {case.name: trials for case, trials in results}
     for name, times in cli.items():
         same = by_name[name]["open3d fpfh+ransac+icp"][:times.runs]  # the same poses in-process
@@ -310,7 +357,8 @@ def main(argv: list[str] | None = None) -> int:
             write_section("registration", summarise(results, {}, poses))
     big = cases[2]  # the ~150k-point pair
     cli = {big.name: process_seconds(big, 1 if args.quick else 5, seed=17 + 2)}
-    markdown = summarise(results, cli, poses)
+    fits = [fit_line(case, seed=17 + i) for i, case in enumerate(cases[:2])]
+    markdown = summarise(results, cli, poses, fits)
     print(markdown)
     if not args.no_write:
         write_section("registration", markdown)
