@@ -40,9 +40,13 @@ logger = logging.getLogger(__name__)
 LIFT_CELLS = 1.5
 #: Directions (in the surface's tangent plane) looked along from an unscanned gap...
 FILL_DIRECTIONS = 16
-#: ...of which no more than this many in a row may miss the region: the gap
-#: must have the region on all sides (6 of 16 is a 135 degree opening).
+#: ...of which no more than this many in a row may meet neither the region
+#: nor scanned surface: the gap must be enclosed (6 of 16 is a 135 degree
+#: opening).
 FILL_OPEN_RUN = 6
+#: ...and at least this many must meet the region itself (4 of 16: a
+#: quarter turn), so the gap borders the change and not only scanned surface.
+FILL_REGION_DIRECTIONS = 4
 #: At most this many grid points per region (a few seconds of level set here).
 MAX_GRID_POINTS = 400_000
 
@@ -99,11 +103,13 @@ class DeltaSpec:
         region's largest depth), so a nearest-plane guess on the far side of
         a thin part can never cut through it.
     fill_radius, empty_radius : float
-        Unscanned gaps in the footprint: a place on the old surface with no
-        scan point within ``empty_radius`` and a region foot point within
-        ``fill_radius`` takes the scan's shape too. That is the bottom of a
-        slot or a dimple that no view saw; its walls, which were seen, say
-        the material is gone (0 turns this off).
+        Unscanned gaps at the footprint: a place on the old surface with no
+        scan point within ``empty_radius``, a region foot point within
+        ``fill_radius``, and enclosed by the region and scanned surface (see
+        :func:`_unseen_inside`) takes the scan's shape too. That is the
+        bottom of a slot or a dimple that no view saw, or the strip a wall
+        shadowed: what was seen around it says the material is gone (0
+        turns this off).
     """
 
     kind: str
@@ -118,8 +124,14 @@ class DeltaSpec:
     empty_radius: float = 0.0
 
 
-def delta_solid(spec: DeltaSpec, patch: SurfacePatch, model: ModelField) -> manifold3d.Manifold:
+def delta_solid(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
+                region_patch: SurfacePatch | None = None) -> manifold3d.Manifold:
     """The region's delta as a closed manifold solid (possibly empty).
+
+    ``region_patch``, the region's own scan points without the unchanged
+    rim, gives the new surface under unscanned gaps (see
+    :func:`_unseen_inside`): the carve's floor carries on under the gap
+    up to the scanned surface, instead of the rim's plane reaching over it.
 
     Returns
     -------
@@ -134,7 +146,7 @@ def delta_solid(spec: DeltaSpec, patch: SurfacePatch, model: ModelField) -> mani
     if int(np.prod(shape)) > MAX_GRID_POINTS:
         raise ValueError(f"delta grid {shape} exceeds {MAX_GRID_POINTS} points; use a coarser cell")
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    values = _delta_field(spec, patch, model, grid).reshape(shape)
+    values = _delta_field(spec, patch, model, grid, region_patch).reshape(shape)
     # Outside the box the delta is empty, so the level set closes at the box.
     values[[0, -1], :, :] = values[:, [0, -1], :] = values[:, :, [0, -1]] = -spec.cell
     if not (values > 0).any():
@@ -148,17 +160,21 @@ def delta_solid(spec: DeltaSpec, patch: SurfacePatch, model: ModelField) -> mani
 
 
 def _delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
-                 grid: np.ndarray) -> np.ndarray:
+                 grid: np.ndarray, region_patch: SurfacePatch | None = None) -> np.ndarray:
     """The delta's field at grid points: positive inside the delta solid."""
     model_sd = model.signed_distance(grid)
     feet, foot_normals = model.closest(grid)
     weight = footprint_weight(feet, spec.region_feet, full_radius=spec.full_radius, band=spec.band)
+    gap = np.zeros(len(grid), dtype=bool)
     if spec.kind == "removed" and spec.fill_radius > 0 and spec.empty_radius > 0:
-        weight[_unseen_inside(spec, patch, model, feet, foot_normals)] = 1.0
+        gap = _unseen_inside(spec, patch, model, feet, foot_normals)
+        weight[gap] = 1.0
     lift = LIFT_CELLS * spec.cell
     inside = weight > 0
     scan_sd = np.zeros(len(grid))
     scan_sd[inside] = patch.signed_distance(grid[inside])
+    if region_patch is not None and gap.any():
+        scan_sd[gap] = region_patch.signed_distance(grid[gap])
     if spec.kind == "removed":
         # New material = scan inside the footprint, the model dilated outside.
         new_sd = weight * scan_sd + (1.0 - weight) * (model_sd + lift)
@@ -171,14 +187,19 @@ def _delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
 
 def _unseen_inside(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, feet: np.ndarray,
                    foot_normals: np.ndarray) -> np.ndarray:
-    """Grid points whose foot is an unscanned gap surrounded by the region.
+    """Grid points whose foot is an unscanned gap enclosed by the region and by scanned surface.
 
-    Only gaps with the region on every side count (the floor of a slot
-    between its two scanned walls, the bottom of a hole), not unscanned
-    places beside a region, which may be unchanged surface the scanner
-    could not see. "Every side": walking over the old surface from the gap
-    in each of :data:`FILL_DIRECTIONS` directions, a region foot point is
-    met within ``fill_radius`` in all but a narrow opening.
+    Two kinds of gap count. One has the region on every side (the floor of
+    a slot between its two scanned walls, the bottom of a hole). The other
+    lies between the region and surface the scan did see (the strip of a
+    slot's floor in the shadow of a wall no view saw, and the wall itself):
+    had the old surface still been there, the views that saw both sides
+    would have seen it too. A gap that opens onto more unscanned surface
+    (a side the scanner could not see, the face on the turntable) is left
+    alone. "Every side": walking over the old surface from the gap in each
+    of :data:`FILL_DIRECTIONS` directions, a region foot point or a scanned
+    point is met within ``fill_radius`` in all but a narrow opening, and
+    the region itself in at least :data:`FILL_REGION_DIRECTIONS` of them.
 
     Parameters
     ----------
@@ -219,9 +240,14 @@ def _unseen_inside(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, feet
     walk = origin[:, None, None, :] + steps[None, None, :, None] * direction[:, :, None, :]
     # Back onto the old surface, so the walk follows a curved part.
     on_surface, _ = model.closest(walk.reshape(-1, 3))
+    shape = (len(origin), FILL_DIRECTIONS, len(steps))
     met, _ = tree.query(on_surface, k=1, distance_upper_bound=hit)
-    covered = np.isfinite(met).reshape(len(origin), FILL_DIRECTIONS, len(steps)).any(axis=2)
-    unseen[near] = (_longest_open_run(covered) <= FILL_OPEN_RUN)[inverse.reshape(-1)]
+    region = np.isfinite(met).reshape(shape).any(axis=2)
+    scanned, _ = patch.tree.query(on_surface, k=1, distance_upper_bound=spec.empty_radius)
+    bounded = region | np.isfinite(scanned).reshape(shape).any(axis=2)
+    enclosed = (_longest_open_run(bounded) <= FILL_OPEN_RUN) & (
+        region.sum(axis=1) >= FILL_REGION_DIRECTIONS)
+    unseen[near] = enclosed[inverse.reshape(-1)]
     return unseen
 
 

@@ -289,8 +289,9 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
         if np.isfinite(area) and area < min_area:
             record(0.0, "skipped", f"area {area:.3g} is below the patch resolution ({min_area:.3g})")
             continue
-        spec, patch = _region_delta_inputs(kind, mask, points, normals, finite, model, spacing)
-        delta = delta_solid(spec, patch, model)
+        spec, patch, region_patch = _region_delta_inputs(kind, mask, points, normals, finite, model,
+                                                         spacing)
+        delta = delta_solid(spec, patch, model, region_patch)
         before = solid.volume()
         updated = apply_delta(solid, delta, kind)
         if updated.status().name != "NoError":
@@ -357,8 +358,8 @@ def _nearby_groups(points: np.ndarray, masks: Mapping[int, np.ndarray], kinds: M
 
 def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normals: np.ndarray,
                          finite: np.ndarray, model: ModelField,
-                         spacing: float) -> tuple[DeltaSpec, SurfacePatch]:
-    """The grid box, footprint and oriented patch points for one region."""
+                         spacing: float) -> tuple[DeltaSpec, SurfacePatch, SurfacePatch | None]:
+    """The grid box, footprint, oriented patch points, and the region's own points as a patch."""
     region_points = points[mask]
     feet, _ = model.closest(region_points)
     depth = float(np.abs(model.signed_distance(region_points)).max())
@@ -383,11 +384,14 @@ def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normal
     unchanged = ~mask[near] & (np.abs(model.signed_distance(patch_points)) < 2.0 * spacing)
     patch_normals = orient_like_model(patch_points, patch_normals, model_normals, unchanged)
     patch = SurfacePatch(points=patch_points, normals=patch_normals, spacing=spacing)
+    own = mask[near]
+    region_patch = (SurfacePatch(points=patch_points[own], normals=patch_normals[own], spacing=spacing)
+                    if own.sum() >= MIN_PATCH_POINTS else None)
     spec = DeltaSpec(kind=kind, region_feet=feet, lower=lower, upper=upper, cell=cell,
                      full_radius=full_radius, band=band, reach=depth + REACH_SPACINGS * spacing,
                      fill_radius=max(2.0 * depth, full_radius + band),
                      empty_radius=EMPTY_SPACINGS * spacing)
-    return spec, patch
+    return spec, patch, region_patch
 
 
 def _keep_pieces(solid: manifold3d.Manifold, count: int) -> manifold3d.Manifold:

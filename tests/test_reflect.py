@@ -165,6 +165,53 @@ def test_saw_cut_in_a_box_keeps_sharp_edges_with_ground_truth_labels() -> None:
     assert {tuple(v) for v in block.mesh.vertices} <= {tuple(v) for v in mesh.vertices}
 
 
+def _slot_scan(drop) -> tuple[Workpiece, Workpiece, np.ndarray, np.ndarray, np.ndarray]:
+    """A 4 x 2 x 12 mm slot (y from -2 to 2, floor at z = 3) sampled with 0.1 mm noise, minus ``drop``."""
+    block = Workpiece.from_mesh(trimesh.creation.box(extents=[30.0, 20.0, 10.0]))
+    after = block.saw_cut(np.array([0.0, 0.0, 5.0]), np.array([0.0, 0.0, 1.0]),
+                          width_mm=4.0, depth_mm=2.0, length_mm=12.0)
+    sample = sample_mesh(after.mesh, count=60000, seed=4)
+    keep = ~drop(sample.points)
+    rng = np.random.default_rng(4)
+    points = (sample.points + rng.normal(0.0, 0.1, (len(sample.points), 1)) * sample.normals)[keep]
+    depth = ModelField(block.mesh).signed_distance(points)
+    return block, after, points, sample.normals[keep], np.where(depth > 0.5, 0, -1)
+
+
+def _shadowed_wall(p: np.ndarray) -> np.ndarray:
+    """The wall at y = -2 and the 1 mm of floor beside it, as a wall's shadow hides them."""
+    return (np.abs(p[:, 0]) < 6.0) & (p[:, 1] < -1.0) & (p[:, 1] > -2.05) & (p[:, 2] < 4.95)
+
+
+def test_a_slot_wall_no_view_saw_is_still_carved() -> None:
+    """The unscanned strip between the slot's floor and the scanned top face is gone material."""
+    block, after, points, normals, labels = _slot_scan(_shadowed_wall)
+    mesh, actions = apply_regions(block.mesh, points, normals, labels, {0: "removed"})
+    assert actions[0].action == "subtracted"
+    assert_closed_volume(mesh)
+    true_change = after.volume - block.volume  # -96 mm^3
+    assert abs(actions[0].volume_change - true_change) <= VOLUME_CHANGE_REL * abs(true_change)
+    assert surface_distances(mesh, after.mesh).mean() <= MEAN_DISTANCE_MM
+
+
+def test_an_unscanned_strip_opening_onto_unscanned_surface_is_left_alone() -> None:
+    """Same shadow, but the top face beyond the wall is unscanned too: nothing says it is gone."""
+    def hidden(p: np.ndarray) -> np.ndarray:
+        beyond = (np.abs(p[:, 0]) < 9.0) & (p[:, 1] < -1.0) & (p[:, 1] > -9.0) & (p[:, 2] > 4.95)
+        return _shadowed_wall(p) | beyond
+
+    block, after, points, normals, labels = _slot_scan(hidden)
+    mesh, actions = apply_regions(block.mesh, points, normals, labels, {0: "removed"})
+    assert_closed_volume(mesh)
+    true_change = after.volume - block.volume
+    # Only what was seen is carved: less than the truth, and the top face
+    # past the wall (never scanned) keeps its height, to well under the noise.
+    assert true_change < actions[0].volume_change < 0.0
+    xs, ys = np.meshgrid(np.linspace(-9.0, 9.0, 37), np.linspace(-8.0, -3.0, 11))
+    top = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 5.0)])
+    assert np.abs(ModelField(mesh).signed_distance(top)).max() < 0.05
+
+
 def test_regions_without_enough_points_are_skipped(blob: Workpiece) -> None:
     points = blob.mesh.vertices[:200] * 1.0
     labels = np.full(len(points), -1)
