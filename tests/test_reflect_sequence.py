@@ -97,8 +97,8 @@ def test_every_step_is_within_the_mean_distance_of_the_truth(sequence: list[Step
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 5 shortfall: step 2's carve is only partly seen by the "
-                   "scanner and is reflected about 70 % short (bench/RESULTS.md, reflect section)")
+@pytest.mark.xfail(strict=True, reason="issue 5 shortfall: step 2's carve is less than half seen by the "
+                   "scanner; its volume change is off by more than 10 % (bench/RESULTS.md, reflect section)")
 def test_every_step_changes_the_volume_within_ten_percent(sequence: list[Step]) -> None:
     for step in sequence:
         error = abs(step.measured_change_mm3 - step.true_change_mm3)
