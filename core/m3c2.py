@@ -11,14 +11,21 @@ nearest points (FINDINGS, "Change detection").
 The search starts at ``t = 0`` and walks outward in both directions, one
 segment at a time, and each direction stops at the first surface it meets:
 
+* points of the scan itself (the line would pass through the scan's own
+  surface, e.g. across a hole or a slot): blocked, no data that way, even
+  where compatible reference points lie there too (they are that other
+  surface's old state, e.g. the far face of a wall across a slot);
 * reference points facing the same way as ``p`` (normal compatibility):
   found, the distance is the median axial offset there;
 * reference points facing away (the opposite wall of a hole, the back of a
-  thin plate) or points of the scan itself (the line would pass through
-  the scan's own surface, e.g. across a hole): blocked, no data that way.
+  thin plate): blocked.
 
 Where neither direction finds a compatible surface within ``max_depth``
-the reference has no data for that point: coverage, not change.
+the reference has no data for that point: coverage, not change. A
+reference seen at a grazing angle can hold fewer points per cylinder than a
+surface needs (``min_count``); where a line met only such a thin trace and
+nothing better, the trace is measured after all (its fewer points raise the
+level of detection through ``n_reference``).
 """
 
 from __future__ import annotations
@@ -41,9 +48,11 @@ MAX_STEPS = 16
 NOISE_BAND_SIGMAS = 3.0
 #: Neighbour queries grow with the noise band by at most this factor.
 MAX_BAND_QUERY_FACTOR = 4.0
-#: Points without a reference surface in their cylinder try once more with
-#: a cylinder this many times wider (a grazing view samples sparsely).
-SPARSE_RADIUS_FACTOR = 2.0
+#: Where a line met too few reference points to call it a surface, they
+#: are counted again in a cylinder this many times wider (a grazing view
+#: samples a surface sparsely).
+SPARSE_RADIUS_FACTOR = 1.0
+SPARSE_MIN_COUNT = 1
 #: Points per vectorised query, bounding the (m, k, 3) temporaries.
 CHUNK = 20_000
 
@@ -151,11 +160,10 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
                               block_count=max(min_count, expected_count // 4), k_query=k_query)
     found = search.run(np.arange(n), radius, k_query)
     # A reference seen at a grazing angle holds fewer points than a cylinder
-    # needs: those points get one more try with a cylinder of twice the
-    # radius (four times the area). A coverage gap stays a gap: the wider
-    # cylinder still has to meet a compatible surface.
-    sparse = np.flatnonzero(np.isnan(found[0]))
-    wide = search.run(sparse, SPARSE_RADIUS_FACTOR * radius, int(k_query * SPARSE_RADIUS_FACTOR**2))
+    # needs: where a line met a few, a cylinder of twice the radius (four
+    # times the area) measures there. A line that met none stays a gap.
+    wide = search.widen(np.flatnonzero(np.isnan(found[0])), SPARSE_RADIUS_FACTOR * radius,
+                        int(k_query * SPARSE_RADIUS_FACTOR**2), SPARSE_MIN_COUNT)
     for d, count, normal, spread in (found, wide):
         ok = ~np.isnan(d) & np.isnan(distance)
         distance[ok], n_reference[ok] = d[ok], count[ok]
@@ -214,6 +222,11 @@ class _ReferenceSearch:
         # settled here.
         t0, count0, _, normal0, spread0 = _measure(points, offset[points], self.first_half, *shared)
         ok = count0 >= min_count
+        # Where the reference was met too thinly to count: the nearest such
+        # place along each line (see :meth:`widen`).
+        self.sparse_t = np.full(n, np.nan)
+        thin = (count0 > 0) & ~ok
+        self.sparse_t[points[thin]] = t0[thin]
         settled = points[ok]
         distance[settled] = offset[settled] - t0[ok]
         n_reference[settled], ref_normal[settled], spread_ref[settled] = count0[ok], normal0[ok], spread0[ok]
@@ -242,8 +255,13 @@ class _ReferenceSearch:
                 (blocked_scan,) = _scan_crossing(idx, centre_t, step, self.scan_points, self.scan_normals,
                                                  self.scan_tree, self.radius, self.k_query,
                                                  self.block_count, self.own_band)
-                hit = n_ok >= min_count
+                # Where the scan's own surface crosses the segment too, the
+                # reference points there are that surface's old state (the
+                # far face of a wall across a slot), not this point's.
+                hit = (n_ok >= min_count) & ~blocked_scan
                 hit_t[idx[hit]] = found[hit]
+                thin = (n_ok > 0) & ~hit & ~blocked_scan & np.isnan(self.sparse_t[idx])
+                self.sparse_t[idx[thin]] = found[thin]
                 blocked = ~hit & ((n_away >= min_count) | blocked_scan)
                 open_dirs[sign] = np.concatenate([idx[~hit & ~blocked], waiting])
 
@@ -256,6 +274,34 @@ class _ReferenceSearch:
             keep = count >= min_count
             distance[good] = offset[good] - t_ref[keep]
             n_reference[good], ref_normal[good], spread_ref[good] = count[keep], normal_ref[keep], spread[keep]
+        return distance, n_reference, ref_normal, spread_ref
+
+    def widen(self, points: np.ndarray, radius: float, k_query: int,
+              min_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Re-measure, with cylinders of ``radius``, where :meth:`run` met the reference too thinly.
+
+        Only at the place along each line where the last :meth:`run` found
+        some compatible reference points but fewer than it needs: a grazing
+        view samples a surface sparsely, and a wider cylinder there gathers
+        enough. Lines that met no reference point at all stay without data
+        (coverage is not change). Same returns as :meth:`run`.
+        """
+        n = len(self.scan_points)
+        distance = np.full(n, np.nan)
+        n_reference = np.zeros(n, dtype=np.int64)
+        ref_normal = np.full((n, 3), np.nan)
+        spread_ref = np.full(n, np.nan)
+        points = points[~np.isnan(self.sparse_t[points])]
+        if len(points) == 0:
+            return distance, n_reference, ref_normal, spread_ref
+        shared = (self.scan_points, self.scan_normals, self.reference_points, self.reference_normals,
+                  self.reference_tree, radius, self.cos_min, k_query)
+        t_ref, count, _, normal_ref, spread = _measure(points, self.sparse_t[points],
+                                                       max(self.step, self.band), *shared)
+        keep = count >= min_count
+        good = points[keep]
+        distance[good] = self.scan_offset[good] - t_ref[keep]
+        n_reference[good], ref_normal[good], spread_ref[good] = count[keep], normal_ref[keep], spread[keep]
         return distance, n_reference, ref_normal, spread_ref
 
 
