@@ -255,6 +255,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
             distance, n_ref, n_scan, ref_nrm, spread_scan = mesh_distances(
                 mesh_query, points, normals, tree, radius, expected)
             spread_ref = np.zeros(len(points))
+            thin = np.zeros(len(points), dtype=bool)
         else:
             cmp = compare_clouds(points, normals, ref_points, ref_normals, radius=radius,
                                  max_depth=max_depth, expected_count=expected,
@@ -262,7 +263,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
                                  scan_tree=tree, reference_tree=ref_tree)
             distance, n_ref, n_scan, ref_nrm = (cmp.distance, cmp.n_reference, cmp.n_scan,
                                                 cmp.reference_normals)
-            spread_ref, spread_scan = cmp.spread_reference, cmp.spread_scan
+            spread_ref, spread_scan, thin = cmp.spread_reference, cmp.spread_scan, cmp.thin
         # A point with hardly any neighbours of its own is an outlier or a
         # stray: its distance cannot be averaged, so it is not measured.
         distance = np.where(n_scan < expected // STRAY_FRACTION, np.nan, distance)
@@ -272,7 +273,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
         local_scan = np.fmax(np.nan_to_num(spread_scan), sigma_scan)
         lod, reg_error = _threshold(distance, local_ref, n_ref, local_scan, n_scan, tolerance)
         changed = np.abs(np.nan_to_num(distance)) > lod
-        return _Pass(pose, points, normals, tree, distance, ref_nrm, lod, reg_error, changed)
+        return _Pass(pose, points, normals, tree, distance, ref_nrm, lod, reg_error, changed, thin)
 
     current = measure(pose)
     # Near-symmetric parts: the registration core reports poses that fit
@@ -312,7 +313,8 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
                                     min_points=expected,
                                     reference_normals=ref_nrm, cell=2.0 * point_spacing(points),
                                     bridge_radius=BRIDGE_RADII * radius,
-                                    column=mesh_query.column if mesh_query is not None else None)
+                                    column=mesh_query.column if mesh_query is not None else None,
+                                    seeds=~current.thin)
     has_data = ~np.isnan(distance)
     calm = has_data & (labels < 0) & ~changed
     rmse = float(np.sqrt(np.mean(distance[calm] ** 2))) if calm.any() else float("nan")
@@ -344,6 +346,7 @@ class _Pass:
     lod: np.ndarray
     reg_error: float
     changed: np.ndarray
+    thin: np.ndarray  # measured on a thin reference trace: may extend a region, not start one
 
 
 def _threshold(distance: np.ndarray, sigma_ref: np.ndarray, n_ref: np.ndarray,

@@ -73,6 +73,10 @@ class CylinderComparison:
         Robust standard deviation (1.4826 MAD) of the axial offsets in each
         cylinder: M3C2's local roughness. Large where a cylinder straddles a
         sharp edge, so the level of detection rises there.
+    thin : (n,) bool
+        Measured on a thin reference trace (fewer points than a surface
+        needs): grazing views, whose errors exceed the cloud's noise, so
+        such points may extend a changed region but not start one.
     reference_normals : (n, 3) float64
         Mean unit normal of the reference points at the hit (NaN where no
         data): the old surface's orientation, onto which distances and areas
@@ -85,6 +89,7 @@ class CylinderComparison:
     reference_normals: np.ndarray
     spread_reference: np.ndarray
     spread_scan: np.ndarray
+    thin: np.ndarray
 
 
 def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
@@ -153,6 +158,7 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
     n_reference = np.zeros(n, dtype=np.int64)
     ref_normal = np.full((n, 3), np.nan)
     spread_ref = np.full(n, np.nan)
+    thin = np.zeros(n, dtype=bool)
     search = _ReferenceSearch(scan_points, scan_normals, reference_points, reference_normals,
                               reference_tree, scan_tree, scan_offset, radius=radius, step=step,
                               first_half=first_half, band=band, own_band=own_band,
@@ -168,12 +174,13 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
         ok = ~np.isnan(d) & np.isnan(distance)
         distance[ok], n_reference[ok] = d[ok], count[ok]
         ref_normal[ok], spread_ref[ok] = normal[ok], spread[ok]
+    thin[~np.isnan(wide[0]) & np.isnan(found[0])] = True
     n_scan = np.where(np.isnan(distance), 0, n_scan)
     logger.debug("cylinder comparison: %d of %d points have reference data (radius %.4g, depth %.4g)",
                  int(np.count_nonzero(~np.isnan(distance))), n, radius, max_depth)
     return CylinderComparison(distance=distance, n_reference=n_reference, n_scan=n_scan,
                               reference_normals=ref_normal, spread_reference=spread_ref,
-                              spread_scan=spread_scan)
+                              spread_scan=spread_scan, thin=thin)
 
 
 class _ReferenceSearch:

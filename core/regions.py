@@ -93,7 +93,8 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
                   footprint: np.ndarray, depth: np.ndarray, *, link_radius: float,
                   min_area: float, min_points: int = 1, reference_normals: np.ndarray | None = None,
                   cell: float = 0.0, bridge_radius: float = 0.0,
-                  column: ColumnDepth | None = None) -> tuple[np.ndarray, tuple[Region, ...]]:
+                  column: ColumnDepth | None = None,
+                  seeds: np.ndarray | None = None) -> tuple[np.ndarray, tuple[Region, ...]]:
     """Connected components of changed points of one sign, small ones dropped.
 
     Parameters
@@ -136,6 +137,11 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         instead of along its own closest normal, which deep inside a narrow
         change points at whichever old face is nearest (a slot into a
         ridge: the ridge's flank).
+    seeds : (n,) bool, optional
+        Points whose measurement may start a region (default: all). The
+        others join the component they touch but do not count towards
+        ``min_area`` and ``min_points``: measurements too weak to stand on
+        their own (a thin reference trace) extend a change, never make one.
 
     Returns
     -------
@@ -146,6 +152,7 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
     """
     n = len(points)
     labels = np.full(n, -1, dtype=np.int64)
+    counts = np.ones(n) if seeds is None else np.asarray(seeds, dtype=np.float64)
     candidates: list[tuple[float, str, np.ndarray, float]] = []
     quiet = ~np.isnan(distance) & ~changed
     quiet_idx = np.flatnonzero(quiet)
@@ -161,12 +168,12 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
             # Every join takes in a component that is a change on its own:
             # joining fragments below the minimum to each other would let
             # noise pass it, so no join can make a region of its own.
-            own = np.bincount(comp, weights=np.maximum(footprint[idx], 0.0), minlength=count)
-            big = (own >= min_area) & (np.bincount(comp, minlength=count) >= min_points)
+            own = np.bincount(comp, weights=np.maximum(footprint[idx], 0.0) * counts[idx], minlength=count)
+            big = (own >= min_area) & (np.bincount(comp, weights=counts[idx], minlength=count) >= min_points)
             count, comp = bridge_components(points, idx, comp, bridge_radius, link_radius,
                                             quiet_tree, big)
-        area = np.bincount(comp, weights=np.maximum(footprint[idx], 0.0), minlength=count)
-        sizes = np.bincount(comp, minlength=count)
+        area = np.bincount(comp, weights=np.maximum(footprint[idx], 0.0) * counts[idx], minlength=count)
+        sizes = np.bincount(comp, weights=counts[idx], minlength=count)
         for c in np.flatnonzero((area >= min_area) & (sizes >= min_points)):
             members = idx[comp == c]
             measured = None
