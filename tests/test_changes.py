@@ -271,3 +271,62 @@ def test_deep_carve_found_at_half_millimetre_noise(box, reference_kind):
                                                        rel=0.2)
     assert [r.kind for r in result.regions] == ["removed"]
     assert result.regions[0].volume == pytest.approx(truth, rel=VOLUME_TOLERANCE)
+
+
+def _plane(rng: np.random.Generator, count: int, half_mm: float, z_mm: float,
+           sigma_mm: float = 0.05) -> np.ndarray:
+    xy = rng.uniform(-half_mm, half_mm, (count, 2))
+    return np.column_stack([xy, z_mm + rng.normal(0.0, sigma_mm, count)])
+
+
+def test_thin_reference_trace_is_measured_and_flagged():
+    """Where a grazing view left the reference a few points per cylinder, the distance is still measured.
+
+    The reference is a plane, one strip of it sampled seventeen times more
+    thinly; the scan lies 1 mm above it. Points over the dense part are
+    measured normally, points over the thin strip from the thin trace
+    (flagged), points where the reference has nothing stay NaN.
+    """
+    from core.m3c2 import compare_clouds
+
+    rng = np.random.default_rng(7)
+    dense = _plane(rng, 40_000, 10.0, 0.0)
+    dense = dense[(dense[:, 0] < 2.0) | (dense[:, 0] > 4.0)]
+    dense = dense[dense[:, 0] < 8.0]  # nothing at all beyond x = 8
+    strip = _plane(rng, 2400, 10.0, 0.0)  # about one point per cylinder
+    strip = strip[(strip[:, 0] >= 2.0) & (strip[:, 0] <= 4.0)]
+    reference = np.vstack([dense, strip])
+    scan = _plane(rng, 40_000, 10.0, 1.0)
+    up = np.tile([0.0, 0.0, 1.0], (len(scan), 1))
+    out = compare_clouds(scan, up, reference, np.tile([0.0, 0.0, 1.0], (len(reference), 1)),
+                         radius=0.25, max_depth=3.0, sigma_scan=0.05, sigma_reference=0.05)
+    x = scan[:, 0]
+    normal = (x < 1.5) & (x > -9.5)
+    over_strip = (x > 2.5) & (x < 3.5)
+    beyond = x > 8.5
+    assert np.nanmedian(np.abs(out.distance[normal] - 1.0)) < 0.05
+    assert not out.thin[normal].any()
+    measured = ~np.isnan(out.distance[over_strip])
+    assert measured.mean() > 0.5
+    assert out.thin[over_strip][measured].mean() > 0.6
+    assert np.median(np.abs(out.distance[over_strip][measured] - 1.0)) < 0.1
+    assert np.isnan(out.distance[beyond]).all()
+
+
+def test_thin_traces_alone_make_no_region():
+    """Changed points measured only on a thin trace extend regions; on their own they are dropped."""
+    from core.regions import group_regions
+
+    rng = np.random.default_rng(3)
+    points = _plane(rng, 20_000, 10.0, 0.0, sigma_mm=0.0)
+    distance = np.where(np.hypot(points[:, 0] - 4.0, points[:, 1]) < 3.0, 1.0, 0.0)
+    changed = distance > 0.5
+    footprint = np.full(len(points), (20.0 * 20.0) / len(points))
+    args = dict(link_radius=0.4, min_area=2.0, min_points=12)
+    _, all_seeds = group_regions(points, distance, changed, footprint, distance, **args)
+    _, no_seeds = group_regions(points, distance, changed, footprint, distance,
+                                seeds=np.zeros(len(points), dtype=bool), **args)
+    half = points[:, 0] < 4.0
+    _, half_seeds = group_regions(points, distance, changed, footprint, distance, seeds=half, **args)
+    assert len(all_seeds) == 1 and len(no_seeds) == 0
+    assert len(half_seeds) == 1 and half_seeds[0].points == all_seeds[0].points
