@@ -47,8 +47,6 @@ FILL_OPEN_RUN = 6
 #: ...and at least this many must meet the region itself (4 of 16: a
 #: quarter turn), so the gap borders the change and not only scanned surface.
 FILL_REGION_DIRECTIONS = 4
-#: Region points whose depth bounds the new surface under an unscanned gap.
-GAP_DEPTH_NEIGHBOURS = 8
 #: At most this many grid points per region (a few seconds of level set here).
 MAX_GRID_POINTS = 400_000
 
@@ -175,24 +173,14 @@ def _delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
     inside = weight > 0
     scan_sd = np.zeros(len(grid))
     scan_sd[inside] = patch.signed_distance(grid[inside])
-    gap_reach = None
     if region_patch is not None and gap.any():
         scan_sd[gap] = region_patch.signed_distance(grid[gap])
-        # Tangent planes carried past a curved floor (a ball's dimple) dive
-        # below it: under a gap the new surface goes no deeper than the
-        # region points around it (a slot's flat floor keeps its depth).
-        region_depth = model.signed_distance(region_patch.points)
-        _, nearest = region_patch.tree.query(grid[gap], k=int(min(GAP_DEPTH_NEIGHBOURS, len(region_depth))))
-        gap_reach = region_depth[nearest.reshape(int(gap.sum()), -1)].max(axis=1) + LIFT_CELLS * spec.cell
     if spec.kind == "removed":
         # New material = scan inside the footprint, the model dilated outside.
         new_sd = weight * scan_sd + (1.0 - weight) * (model_sd + lift)
         field = -new_sd
         # Never deeper than the region's reach below the old surface.
-        field = np.minimum(field, spec.reach - model_sd)
-        if gap_reach is not None:
-            field[gap] = np.minimum(field[gap], gap_reach - model_sd[gap])
-        return field
+        return np.minimum(field, spec.reach - model_sd)
     new_sd = weight * scan_sd + (1.0 - weight) * (model_sd - lift)
     return np.minimum(new_sd, spec.reach + model_sd)
 
