@@ -48,11 +48,10 @@ MAX_STEPS = 16
 NOISE_BAND_SIGMAS = 3.0
 #: Neighbour queries grow with the noise band by at most this factor.
 MAX_BAND_QUERY_FACTOR = 4.0
-#: Where a line met too few reference points to call it a surface, they
-#: are counted again in a cylinder this many times wider (a grazing view
-#: samples a surface sparsely).
-SPARSE_RADIUS_FACTOR = 1.0
-SPARSE_MIN_COUNT = 1
+#: Where a line met fewer reference points than a surface needs and no
+#: surface at all, this many are measured after all (a grazing view samples
+#: a surface sparsely; the points are flagged ``thin``).
+THIN_MIN_COUNT = 1
 #: Points per vectorised query, bounding the (m, k, 3) temporaries.
 CHUNK = 20_000
 
@@ -155,26 +154,18 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
                                                       scan_normals, scan_tree, radius, cos_min, k_query)
 
     distance = np.full(n, np.nan)
-    n_reference = np.zeros(n, dtype=np.int64)
-    ref_normal = np.full((n, 3), np.nan)
-    spread_ref = np.full(n, np.nan)
-    thin = np.zeros(n, dtype=bool)
     search = _ReferenceSearch(scan_points, scan_normals, reference_points, reference_normals,
                               reference_tree, scan_tree, scan_offset, radius=radius, step=step,
                               first_half=first_half, band=band, own_band=own_band,
                               max_depth=max_depth, min_count=min_count,
                               block_count=max(min_count, expected_count // 4), k_query=k_query)
-    found = search.run(np.arange(n), radius, k_query)
-    # A reference seen at a grazing angle holds fewer points than a cylinder
-    # needs: where a line met a few, a cylinder of twice the radius (four
-    # times the area) measures there. A line that met none stays a gap.
-    wide = search.widen(np.flatnonzero(np.isnan(found[0])), SPARSE_RADIUS_FACTOR * radius,
-                        int(k_query * SPARSE_RADIUS_FACTOR**2), SPARSE_MIN_COUNT)
-    for d, count, normal, spread in (found, wide):
-        ok = ~np.isnan(d) & np.isnan(distance)
-        distance[ok], n_reference[ok] = d[ok], count[ok]
-        ref_normal[ok], spread_ref[ok] = normal[ok], spread[ok]
-    thin[~np.isnan(wide[0]) & np.isnan(found[0])] = True
+    distance, n_reference, ref_normal, spread_ref = search.run(np.arange(n))
+    # A line that met only a thin trace of the reference is measured on it;
+    # a line that met none stays a gap.
+    trace = search.measure_thin(np.flatnonzero(np.isnan(distance)), THIN_MIN_COUNT)
+    thin = ~np.isnan(trace[0])
+    distance[thin], n_reference[thin] = trace[0][thin], trace[1][thin]
+    ref_normal[thin], spread_ref[thin] = trace[2][thin], trace[3][thin]
     n_scan = np.where(np.isnan(distance), 0, n_scan)
     logger.debug("cylinder comparison: %d of %d points have reference data (radius %.4g, depth %.4g)",
                  int(np.count_nonzero(~np.isnan(distance))), n, radius, max_depth)
@@ -187,8 +178,7 @@ class _ReferenceSearch:
     """The reference surface along each scan point's normal line (see the module docstring).
 
     Holds what every search shares; :meth:`run` searches for some of the
-    points with a given cylinder radius. Axial windows and the scan's own
-    blocking test keep the base radius whatever the search radius.
+    points, :meth:`measure_thin` measures where :meth:`run` met too few.
     """
 
     def __init__(self, scan_points, scan_normals, reference_points, reference_normals, reference_tree,
@@ -203,12 +193,10 @@ class _ReferenceSearch:
         self.min_count, self.block_count, self.k_query = min_count, block_count, k_query
         self.cos_min = float(np.cos(np.radians(COMPATIBLE_ANGLE_DEG)))
         # No reference point lies outside its bounding box: segments there need no query.
-        margin = SPARSE_RADIUS_FACTOR * radius
-        self.box_lo = reference_points.min(axis=0) - margin
-        self.box_hi = reference_points.max(axis=0) + margin
+        self.box_lo = reference_points.min(axis=0) - radius
+        self.box_hi = reference_points.max(axis=0) + radius
 
-    def run(self, points: np.ndarray, radius: float,
-            k_query: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def run(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Distance, reference count, reference normal and spread for scan points ``points``.
 
         Returns full-length arrays (one row per scan point), NaN / 0 except
@@ -221,8 +209,7 @@ class _ReferenceSearch:
         spread_ref = np.full(n, np.nan)
         if len(points) == 0:
             return distance, n_reference, ref_normal, spread_ref
-        shared = (self.scan_points, self.scan_normals, self.reference_points, self.reference_normals,
-                  self.reference_tree, radius, self.cos_min, k_query)
+        shared = self._shared()
         step, min_count, offset = self.step, self.min_count, self.scan_offset
         # The first window spans a whole step (or the noise band) either side of
         # the scan's surface: most points lie on an unchanged surface and are
@@ -230,7 +217,7 @@ class _ReferenceSearch:
         t0, count0, _, normal0, spread0 = _measure(points, offset[points], self.first_half, *shared)
         ok = count0 >= min_count
         # Where the reference was met too thinly to count: the nearest such
-        # place along each line (see :meth:`widen`).
+        # place along each line (see :meth:`measure_thin`).
         self.sparse_t = np.full(n, np.nan)
         thin = (count0 > 0) & ~ok
         self.sparse_t[points[thin]] = t0[thin]
@@ -283,15 +270,15 @@ class _ReferenceSearch:
             n_reference[good], ref_normal[good], spread_ref[good] = count[keep], normal_ref[keep], spread[keep]
         return distance, n_reference, ref_normal, spread_ref
 
-    def widen(self, points: np.ndarray, radius: float, k_query: int,
-              min_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Re-measure, with cylinders of ``radius``, where :meth:`run` met the reference too thinly.
+    def measure_thin(self, points: np.ndarray,
+                     min_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Measure, with ``min_count`` points enough, where :meth:`run` met the reference too thinly.
 
         Only at the place along each line where the last :meth:`run` found
-        some compatible reference points but fewer than it needs: a grazing
-        view samples a surface sparsely, and a wider cylinder there gathers
-        enough. Lines that met no reference point at all stay without data
-        (coverage is not change). Same returns as :meth:`run`.
+        some compatible reference points but fewer than a surface needs (a
+        grazing view samples a surface sparsely). Lines that met no
+        reference point at all stay without data (coverage is not change).
+        Same returns as :meth:`run`.
         """
         n = len(self.scan_points)
         distance = np.full(n, np.nan)
@@ -301,15 +288,18 @@ class _ReferenceSearch:
         points = points[~np.isnan(self.sparse_t[points])]
         if len(points) == 0:
             return distance, n_reference, ref_normal, spread_ref
-        shared = (self.scan_points, self.scan_normals, self.reference_points, self.reference_normals,
-                  self.reference_tree, radius, self.cos_min, k_query)
         t_ref, count, _, normal_ref, spread = _measure(points, self.sparse_t[points],
-                                                       max(self.step, self.band), *shared)
+                                                       max(self.step, self.band), *self._shared())
         keep = count >= min_count
         good = points[keep]
         distance[good] = self.scan_offset[good] - t_ref[keep]
         n_reference[good], ref_normal[good], spread_ref[good] = count[keep], normal_ref[keep], spread[keep]
         return distance, n_reference, ref_normal, spread_ref
+
+    def _shared(self) -> tuple:
+        """The arguments of :func:`_measure` after the per-point ones."""
+        return (self.scan_points, self.scan_normals, self.reference_points, self.reference_normals,
+                self.reference_tree, self.radius, self.cos_min, self.k_query)
 
 
 def _cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length: float,
