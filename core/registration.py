@@ -267,7 +267,8 @@ def _refine(candidates: list[Candidate], src: Level, tgt: Level, stages: list[Ic
     if runner_up_points is None or len(candidates) == 1 or len(src.sample) <= runner_up_points:
         poses = robust_icp(src.sample, tgt.points, tgt.normals, inits, stages, target_tree=tgt.tree)
     else:
-        few = src.sample[::-(-len(src.sample) // runner_up_points)]
+        stride = int(np.ceil(len(src.sample) / runner_up_points))
+        few = src.sample[::stride]  # the sample is random already: every stride-th point is too
         poses = np.concatenate([
             robust_icp(src.sample, tgt.points, tgt.normals, inits[:1], stages, target_tree=tgt.tree),
             robust_icp(few, tgt.points, tgt.normals, inits[1:], stages, target_tree=tgt.tree)])
