@@ -153,16 +153,16 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
         scan_offset, n_scan, spread_scan = _scan_side(np.arange(n), scan_offset, own_half, scan_points,
                                                       scan_normals, scan_tree, radius, cos_min, k_query)
 
-    distance = np.full(n, np.nan)
     search = _ReferenceSearch(scan_points, scan_normals, reference_points, reference_normals,
                               reference_tree, scan_tree, scan_offset, radius=radius, step=step,
                               first_half=first_half, band=band, own_band=own_band,
                               max_depth=max_depth, min_count=min_count,
-                              block_count=max(min_count, expected_count // 4), k_query=k_query)
-    distance, n_reference, ref_normal, spread_ref = search.run(np.arange(n))
+                              block_count=max(min_count, expected_count // 4), k_query=k_query,
+                              cos_min=cos_min)
+    (distance, n_reference, ref_normal, spread_ref), thin_t = search.run(np.arange(n))
     # A line that met only a thin trace of the reference is measured on it;
     # a line that met none stays a gap.
-    trace = search.measure_thin(np.flatnonzero(np.isnan(distance)), THIN_MIN_COUNT)
+    trace = search.measure_thin(np.flatnonzero(np.isnan(distance)), thin_t, THIN_MIN_COUNT)
     thin = ~np.isnan(trace[0])
     distance[thin], n_reference[thin] = trace[0][thin], trace[1][thin]
     ref_normal[thin], spread_ref[thin] = trace[2][thin], trace[3][thin]
@@ -172,6 +172,15 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
     return CylinderComparison(distance=distance, n_reference=n_reference, n_scan=n_scan,
                               reference_normals=ref_normal, spread_reference=spread_ref,
                               spread_scan=spread_scan, thin=thin)
+
+
+#: Per scan point: distance, reference count, reference normal (n, 3), spread.
+_Found = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _no_data(n: int) -> _Found:
+    """``_Found`` arrays for ``n`` points, all without data."""
+    return (np.full(n, np.nan), np.zeros(n, dtype=np.int64), np.full((n, 3), np.nan), np.full(n, np.nan))
 
 
 class _ReferenceSearch:
@@ -184,51 +193,49 @@ class _ReferenceSearch:
     def __init__(self, scan_points, scan_normals, reference_points, reference_normals, reference_tree,
                  scan_tree, scan_offset, *, radius: float, step: float, first_half: float, band: float,
                  own_band: float, max_depth: float, min_count: int, block_count: int,
-                 k_query: int) -> None:
+                 k_query: int, cos_min: float) -> None:
         self.scan_points, self.scan_normals = scan_points, scan_normals
         self.reference_points, self.reference_normals = reference_points, reference_normals
         self.reference_tree, self.scan_tree, self.scan_offset = reference_tree, scan_tree, scan_offset
         self.radius, self.step, self.first_half, self.band = radius, step, first_half, band
         self.own_band, self.max_depth = own_band, max_depth
         self.min_count, self.block_count, self.k_query = min_count, block_count, k_query
-        self.cos_min = float(np.cos(np.radians(COMPATIBLE_ANGLE_DEG)))
+        self.cos_min = cos_min
         # No reference point lies outside its bounding box: segments there need no query.
         self.box_lo = reference_points.min(axis=0) - radius
         self.box_hi = reference_points.max(axis=0) + radius
 
-    def run(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def run(self, points: np.ndarray) -> tuple[_Found, np.ndarray]:
         """Distance, reference count, reference normal and spread for scan points ``points``.
 
-        Returns full-length arrays (one row per scan point), NaN / 0 except
-        where a point of ``points`` found the reference surface.
+        Returns
+        -------
+        found : tuple of (n,) distance, (n,) count, (n, 3) normal, (n,) spread
+            Full-length arrays (one row per scan point), NaN / 0 except where
+            a point of ``points`` found the reference surface.
+        thin_t : (n,) float64
+            Where a line met the reference too thinly to count, the axial
+            offset of the nearest such place (NaN elsewhere), for
+            :meth:`measure_thin`.
         """
-        n = len(self.scan_points)
-        distance = np.full(n, np.nan)
-        n_reference = np.zeros(n, dtype=np.int64)
-        ref_normal = np.full((n, 3), np.nan)
-        spread_ref = np.full(n, np.nan)
+        found = _no_data(len(self.scan_points))
+        thin_t = np.full(len(self.scan_points), np.nan)
         if len(points) == 0:
-            return distance, n_reference, ref_normal, spread_ref
-        shared = self._shared()
-        step, min_count, offset = self.step, self.min_count, self.scan_offset
+            return found, thin_t
+        step, min_count = self.step, self.min_count
         # The first window spans a whole step (or the noise band) either side of
         # the scan's surface: most points lie on an unchanged surface and are
         # settled here.
-        t0, count0, _, normal0, spread0 = _measure(points, offset[points], self.first_half, *shared)
+        t0, count0 = self._settle(found, points, self.scan_offset[points], self.first_half, min_count)
         ok = count0 >= min_count
-        # Where the reference was met too thinly to count: the nearest such
-        # place along each line (see :meth:`measure_thin`).
-        self.sparse_t = np.full(n, np.nan)
         thin = (count0 > 0) & ~ok
-        self.sparse_t[points[thin]] = t0[thin]
-        settled = points[ok]
-        distance[settled] = offset[settled] - t0[ok]
-        n_reference[settled], ref_normal[settled], spread_ref[settled] = count0[ok], normal0[ok], spread0[ok]
+        thin_t[points[thin]] = t0[thin]
 
         # Walk outward only for points with nothing near t = 0.
-        hit_t = np.full(n, np.nan)
+        hit_t = np.full(len(self.scan_points), np.nan)
         open_dirs = {+1.0: points[~ok], -1.0: points[~ok]}
         steps = int(np.ceil(max(self.max_depth - self.first_half, 0.0) / step)) + 1
+        shared = self._shared()
         for k in range(1, steps + 1):
             for sign in (+1.0, -1.0):
                 idx = open_dirs[sign]
@@ -245,7 +252,7 @@ class _ReferenceSearch:
                 if len(idx) == 0:
                     open_dirs[sign] = waiting
                     continue
-                found, n_ok, n_away, _, _ = _measure(idx, centre_t, step / 2.0, *shared)
+                t_seg, n_ok, n_away, _, _ = _measure(idx, centre_t, step / 2.0, *shared)
                 (blocked_scan,) = _scan_crossing(idx, centre_t, step, self.scan_points, self.scan_normals,
                                                  self.scan_tree, self.radius, self.k_query,
                                                  self.block_count, self.own_band)
@@ -253,9 +260,9 @@ class _ReferenceSearch:
                 # reference points there are that surface's old state (the
                 # far face of a wall across a slot), not this point's.
                 hit = (n_ok >= min_count) & ~blocked_scan
-                hit_t[idx[hit]] = found[hit]
-                thin = (n_ok > 0) & ~hit & ~blocked_scan & np.isnan(self.sparse_t[idx])
-                self.sparse_t[idx[thin]] = found[thin]
+                hit_t[idx[hit]] = t_seg[hit]
+                thin = (n_ok > 0) & ~hit & ~blocked_scan & np.isnan(thin_t[idx])
+                thin_t[idx[thin]] = t_seg[thin]
                 blocked = ~hit & ((n_away >= min_count) | blocked_scan)
                 open_dirs[sign] = np.concatenate([idx[~hit & ~blocked], waiting])
 
@@ -263,38 +270,37 @@ class _ReferenceSearch:
         # that straddled two segments is not cut in half.
         hit = np.flatnonzero(~np.isnan(hit_t))
         if len(hit):
-            t_ref, count, _, normal_ref, spread = _measure(hit, hit_t[hit], max(step, self.band), *shared)
-            good = hit[count >= min_count]
-            keep = count >= min_count
-            distance[good] = offset[good] - t_ref[keep]
-            n_reference[good], ref_normal[good], spread_ref[good] = count[keep], normal_ref[keep], spread[keep]
-        return distance, n_reference, ref_normal, spread_ref
+            self._settle(found, hit, hit_t[hit], max(step, self.band), min_count)
+        return found, thin_t
 
-    def measure_thin(self, points: np.ndarray,
-                     min_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def measure_thin(self, points: np.ndarray, thin_t: np.ndarray, min_count: int) -> _Found:
         """Measure, with ``min_count`` points enough, where :meth:`run` met the reference too thinly.
 
-        Only at the place along each line where the last :meth:`run` found
-        some compatible reference points but fewer than a surface needs (a
-        grazing view samples a surface sparsely). Lines that met no
-        reference point at all stay without data (coverage is not change).
-        Same returns as :meth:`run`.
+        Only at the place along each line (``thin_t`` from :meth:`run`)
+        where some compatible reference points were found but fewer than a
+        surface needs (a grazing view samples a surface sparsely). Lines
+        that met no reference point at all stay without data (coverage is
+        not change). Returns like :meth:`run`'s ``found``.
         """
-        n = len(self.scan_points)
-        distance = np.full(n, np.nan)
-        n_reference = np.zeros(n, dtype=np.int64)
-        ref_normal = np.full((n, 3), np.nan)
-        spread_ref = np.full(n, np.nan)
-        points = points[~np.isnan(self.sparse_t[points])]
-        if len(points) == 0:
-            return distance, n_reference, ref_normal, spread_ref
-        t_ref, count, _, normal_ref, spread = _measure(points, self.sparse_t[points],
-                                                       max(self.step, self.band), *self._shared())
+        found = _no_data(len(self.scan_points))
+        points = points[~np.isnan(thin_t[points])]
+        if len(points):
+            self._settle(found, points, thin_t[points], max(self.step, self.band), min_count)
+        return found
+
+    def _settle(self, found: _Found, points: np.ndarray, centre_t: np.ndarray, half_length: float,
+                min_count: int) -> tuple[np.ndarray, np.ndarray]:
+        """Measure one window per point; where ``min_count`` compatible points lie in it, record them in ``found``.
+
+        Returns the window's median axial offsets and compatible counts.
+        """
+        t_ref, count, _, normal_ref, spread = _measure(points, centre_t, half_length, *self._shared())
         keep = count >= min_count
         good = points[keep]
+        distance, n_reference, ref_normal, spread_ref = found
         distance[good] = self.scan_offset[good] - t_ref[keep]
         n_reference[good], ref_normal[good], spread_ref[good] = count[keep], normal_ref[keep], spread[keep]
-        return distance, n_reference, ref_normal, spread_ref
+        return t_ref, count
 
     def _shared(self) -> tuple:
         """The arguments of :func:`_measure` after the per-point ones."""
