@@ -32,6 +32,7 @@ import manifold3d
 import numpy as np
 import trimesh
 
+from core.freespace import LinesOfSight
 from core.patch import SurfacePatch, footprint_weight
 
 logger = logging.getLogger(__name__)
@@ -47,6 +48,8 @@ FILL_OPEN_RUN = 6
 #: ...and at least this many must meet the region itself (4 of 16: a
 #: quarter turn), so the gap borders the change and not only scanned surface.
 FILL_REGION_DIRECTIONS = 4
+#: Lines of sight are not used within this many cells of a scan point.
+SIGHT_GUARD_CELLS = 2.0
 #: At most this many grid points per region (a few seconds of level set here).
 MAX_GRID_POINTS = 400_000
 
@@ -108,8 +111,13 @@ class DeltaSpec:
         ``fill_radius``, and enclosed by the region and scanned surface (see
         :func:`_unseen_inside`) takes the scan's shape too. That is the
         bottom of a slot or a dimple that no view saw, or the strip a wall
-        shadowed: what was seen around it says the material is gone (0
-        turns this off).
+        shadowed: what was seen around it says the material is gone. For
+        an added region the same test finds the old surface the addition
+        now covers (the root of a glued-on handle, where no scan point can
+        lie), so the new material reaches down to it (0 turns this off).
+    sight_margin : float
+        Lines of sight (see :mod:`core.freespace`) are used from this far
+        short of their points on.
     """
 
     kind: str
@@ -122,16 +130,25 @@ class DeltaSpec:
     reach: float
     fill_radius: float = 0.0
     empty_radius: float = 0.0
+    sight_margin: float = 0.0
 
 
 def delta_solid(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
-                region_patch: SurfacePatch | None = None) -> manifold3d.Manifold:
+                region_patch: SurfacePatch | None = None,
+                sight: LinesOfSight | None = None) -> manifold3d.Manifold:
     """The region's delta as a closed manifold solid (possibly empty).
 
     ``region_patch``, the region's own scan points without the unchanged
     rim, gives the new surface under unscanned gaps (see
     :func:`_unseen_inside`): the carve's floor carries on under the gap
     up to the scanned surface, instead of the rim's plane reaching over it.
+
+    ``sight``, the scan's lines of sight, overrules the points where they
+    cannot speak: space the scanner looked through holds no material, so an
+    added region's delta never reaches into it (the underside of a handle
+    no view saw is not bulged out by the side walls' tangent planes) and a
+    removed region's delta takes the old material in it, down to the
+    region's reach.
 
     Returns
     -------
@@ -146,7 +163,9 @@ def delta_solid(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
     if int(np.prod(shape)) > MAX_GRID_POINTS:
         raise ValueError(f"delta grid {shape} exceeds {MAX_GRID_POINTS} points; use a coarser cell")
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    values = _delta_field(spec, patch, model, grid, region_patch).reshape(shape)
+    empty = (sight.crossed(axes, margin=spec.sight_margin).reshape(-1)
+             if sight is not None and len(sight.points) else None)
+    values = _delta_field(spec, patch, model, grid, region_patch, empty).reshape(shape)
     # Outside the box the delta is empty, so the level set closes at the box.
     values[[0, -1], :, :] = values[:, [0, -1], :] = values[:, :, [0, -1]] = -spec.cell
     if not (values > 0).any():
@@ -160,15 +179,26 @@ def delta_solid(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
 
 
 def _delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
-                 grid: np.ndarray, region_patch: SurfacePatch | None = None) -> np.ndarray:
-    """The delta's field at grid points: positive inside the delta solid."""
+                 grid: np.ndarray, region_patch: SurfacePatch | None = None,
+                 empty: np.ndarray | None = None) -> np.ndarray:
+    """The delta's field at grid points: positive inside the delta solid.
+
+    ``empty`` (q,) bool marks grid points lines of sight crossed.
+    """
     model_sd = model.signed_distance(grid)
     feet, foot_normals = model.closest(grid)
     weight = footprint_weight(feet, spec.region_feet, full_radius=spec.full_radius, band=spec.band)
     gap = np.zeros(len(grid), dtype=bool)
-    if spec.kind == "removed" and spec.fill_radius > 0 and spec.empty_radius > 0:
+    if spec.fill_radius > 0 and spec.empty_radius > 0:
         gap = _unseen_inside(spec, patch, model, feet, foot_normals)
         weight[gap] = 1.0
+    if empty is not None and empty.any():
+        # Near scanned points the points themselves say where the surface is;
+        # lines grazing past them into the voxels around would shave it.
+        candidates = np.flatnonzero(empty)
+        clear, _ = patch.tree.query(grid[candidates], k=1, distance_upper_bound=SIGHT_GUARD_CELLS * spec.cell)
+        empty = np.zeros_like(empty)
+        empty[candidates[~np.isfinite(clear)]] = True
     lift = LIFT_CELLS * spec.cell
     inside = weight > 0
     scan_sd = np.zeros(len(grid))
@@ -179,9 +209,17 @@ def _delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
         # New material = scan inside the footprint, the model dilated outside.
         new_sd = weight * scan_sd + (1.0 - weight) * (model_sd + lift)
         field = -new_sd
+        if empty is not None:
+            # Old material a line of sight went through is gone. Only well
+            # inside the old surface: a grazing line is not evidence there.
+            seen_through = empty & (model_sd > SIGHT_GUARD_CELLS * spec.cell)
+            field[seen_through] = np.maximum(field[seen_through], spec.cell)
         # Never deeper than the region's reach below the old surface.
         return np.minimum(field, spec.reach - model_sd)
     new_sd = weight * scan_sd + (1.0 - weight) * (model_sd - lift)
+    if empty is not None:
+        seen_through = empty & (model_sd < 0.0)
+        new_sd[seen_through] = np.minimum(new_sd[seen_through], -spec.cell)
     return np.minimum(new_sd, spec.reach + model_sd)
 
 

@@ -30,6 +30,7 @@ import trimesh
 
 from core.delta import MAX_GRID_POINTS, DeltaSpec, ModelField, apply_delta, delta_solid
 from core.errors import ReflectionError
+from core.freespace import LinesOfSight
 from core.patch import (
     FIELD_NEIGHBOURS,
     MIN_PATCH_POINTS,
@@ -67,6 +68,9 @@ TOUCH_SEPARATION_SPACINGS = 0.002
 CELL_SPACINGS = 2.0
 #: Unchanged scan points within this many spacings of the box are patch rim.
 RIM_SPACINGS = 4.0
+#: Lines of sight count as free space from this many spacings short of
+#: their points (range noise, a surface's blur; see :mod:`core.freespace`).
+SIGHT_MARGIN_SPACINGS = 3.0
 
 
 @dataclass(frozen=True)
@@ -191,8 +195,13 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud, *, changes: Any = Non
     normals = getattr(changes, "aligned_normals", None)
     lod = getattr(changes, "level_of_detection", None)
     grow = float(lod) if lod is not None and np.isfinite(lod) and lod > 0 else None
+    sensors = scan.sensor_positions()
+    if sensors is not None:
+        pose = np.asarray(changes.transform, dtype=np.float64)
+        sensors = sensors @ pose[:3, :3].T + pose[:3, 3]
     mesh, actions = apply_regions(repaired.mesh, np.asarray(changes.aligned_points), normals,
-                                  labels, kinds, areas=areas, grow_threshold=grow)
+                                  labels, kinds, areas=areas, grow_threshold=grow,
+                                  sensors=sensors, views=scan.fields.get("view"))
     applied = any(a.action != "skipped" for a in actions)
     if not applied:
         return MeshReflection(mesh=model, changed=False, regions=tuple(actions),
@@ -207,7 +216,8 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud, *, changes: Any = Non
 def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray | None,
                   labels: np.ndarray, kinds: Mapping[int, str], *,
                   areas: Mapping[int, float] | None = None, spacing: float | None = None,
-                  grow_threshold: float | None = None) -> tuple[trimesh.Trimesh, list[RegionAction]]:
+                  grow_threshold: float | None = None, sensors: np.ndarray | None = None,
+                  views: np.ndarray | None = None) -> tuple[trimesh.Trimesh, list[RegionAction]]:
     """Apply labelled scan regions to a watertight mesh with manifold3d booleans.
 
     Parameters
@@ -232,6 +242,12 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
         to it that lie this far (or more) off the old surface the same way
         (:func:`core.patch.grow_region`); change detection's level of
         detection is the natural value.
+    sensors : (n, 3) float, optional
+        Where the sensor saw each point from, in the model's frame: the
+        lines of sight then say where there is no material
+        (:mod:`core.freespace`).
+    views : (n,) int, optional
+        View of each point (lines from one view are one piece of evidence).
 
     Returns
     -------
@@ -252,6 +268,7 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
     spacing = float(spacing) if spacing else point_spacing(points[finite])
     if not spacing > 0:
         raise ReflectionError("scan points have no spacing (all coincide)")
+    sight = LinesOfSight.of(points, sensors, views)
     model = ModelField(mesh)
     solid = to_manifold(mesh)
     pieces = len(solid.decompose())
@@ -291,7 +308,7 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
             continue
         spec, patch, region_patch = _region_delta_inputs(kind, mask, points, normals, finite, model,
                                                          spacing)
-        delta = delta_solid(spec, patch, model, region_patch)
+        delta = delta_solid(spec, patch, model, region_patch, sight)
         before = solid.volume()
         updated = apply_delta(solid, delta, kind)
         if updated.status().name != "NoError":
@@ -390,7 +407,8 @@ def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normal
     spec = DeltaSpec(kind=kind, region_feet=feet, lower=lower, upper=upper, cell=cell,
                      full_radius=full_radius, band=band, reach=depth + REACH_SPACINGS * spacing,
                      fill_radius=max(2.0 * depth, full_radius + band),
-                     empty_radius=EMPTY_SPACINGS * spacing)
+                     empty_radius=EMPTY_SPACINGS * spacing,
+                     sight_margin=SIGHT_MARGIN_SPACINGS * spacing)
     return spec, patch, region_patch
 
 

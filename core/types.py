@@ -12,6 +12,11 @@ import numpy as np
 if TYPE_CHECKING:
     import trimesh  # imported where used: it costs 0.4 s to import
 
+#: Per-point fields holding where the sensor looked from (its camera centre,
+#: in the cloud's frame): a line of sight from there to the point crossed
+#: nothing (see :mod:`core.freespace`). Written to PLY as vertex properties.
+SENSOR_FIELDS = ("sensor_x", "sensor_y", "sensor_z")
+
 
 @dataclass(frozen=True)
 class PointCloud:
@@ -24,7 +29,8 @@ class PointCloud:
     normals : (n, 3) float64 or None
         Unit normals when the source had them (sampled meshes always do).
     fields : mapping of str to (n,) arrays
-        Extra per-point properties (``view``, ``laser``, ``face_id``...).
+        Extra per-point properties (``view``, ``laser``, ``face_id``...);
+        :data:`SENSOR_FIELDS` are positions and move with the cloud.
     source : Path or None
         The file it was read from, for error messages.
     """
@@ -51,7 +57,19 @@ class PointCloud:
         rot = transform[:3, :3]
         pts = self.points @ rot.T + transform[:3, 3]
         nrm = None if self.normals is None else self.normals @ rot.T
-        return PointCloud(points=pts, normals=nrm, fields=dict(self.fields), source=self.source)
+        fields = dict(self.fields)
+        sensors = self.sensor_positions()
+        if sensors is not None:
+            moved = sensors @ rot.T + transform[:3, 3]
+            fields.update({name: moved[:, i] for i, name in enumerate(SENSOR_FIELDS)})
+        return PointCloud(points=pts, normals=nrm, fields=fields, source=self.source)
+
+    def sensor_positions(self) -> np.ndarray | None:
+        """``(n, 3)`` where the sensor saw each point from, or None when the scan does not say."""
+        if not all(name in self.fields for name in SENSOR_FIELDS):
+            return None
+        return np.column_stack([np.asarray(self.fields[name], dtype=np.float64)
+                                for name in SENSOR_FIELDS])
 
 
 @dataclass(frozen=True)

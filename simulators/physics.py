@@ -30,7 +30,7 @@ import open3d as o3d
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from core.types import PointCloud
+from core.types import SENSOR_FIELDS, PointCloud
 from simulators.noise import NOISE_PROFILES, NoiseModel, noise_model
 
 logger = logging.getLogger(__name__)
@@ -300,12 +300,20 @@ class TurntableBench:
 
 
 def merge_views(views: list[RangeView]) -> PointCloud:
-    """Concatenate views into one cloud with a ``view`` field (index in ``views``)."""
+    """Concatenate views into one cloud with a ``view`` field (index in ``views``).
+
+    The camera centre of each point's view goes into the fields
+    :data:`core.types.SENSOR_FIELDS`, as a real scanner's host software knows it.
+    """
     points = np.concatenate([v.points for v in views]) if views else np.zeros((0, 3))
     normals = np.concatenate([v.normals for v in views]) if views else np.zeros((0, 3))
     view = np.concatenate([np.full(len(v.points), k, dtype=np.int32) for k, v in enumerate(views)]) \
         if views else np.zeros(0, dtype=np.int32)
-    return PointCloud(points=points, normals=normals, fields={"view": view})
+    sensors = np.concatenate([np.broadcast_to(v.camera_mm, v.points.shape) for v in views]) \
+        if views else np.zeros((0, 3))
+    fields: dict[str, np.ndarray] = {"view": view}
+    fields.update({name: sensors[:, i].copy() for i, name in enumerate(SENSOR_FIELDS)})
+    return PointCloud(points=points, normals=normals, fields=fields)
 
 
 def simulate_scan(mesh: trimesh.Trimesh, *, pose: np.ndarray | None = None, views: int = 8,

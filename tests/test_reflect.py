@@ -212,6 +212,41 @@ def test_an_unscanned_strip_opening_onto_unscanned_surface_is_left_alone() -> No
     assert np.abs(ModelField(mesh).signed_distance(top)).max() < 0.05
 
 
+@pytest.fixture(scope="module")
+def bar_over_a_ledge():
+    """A 4 x 4 mm bar glued 8 mm out of a wall, 4 mm above a ledge: its underside faces the table.
+
+    The turntable's camera looks down at 20 degrees, so no view sees the
+    underside; lines of sight to the ledge pass under the bar's outer part.
+    """
+    plate = trimesh.creation.box(extents=[30.0, 20.0, 4.0]).apply_translation([0.0, 0.0, 2.0])
+    wall = trimesh.creation.box(extents=[6.0, 20.0, 14.0]).apply_translation([-12.0, 0.0, 7.0])
+    before = Workpiece.from_mesh(plate).glue(wall)
+    after = before.add_box(np.array([-6.0, 0.0, 10.0]), np.array([10.0, 4.0, 4.0]))
+    scan, pose = scan_of(after.mesh, angle_deg=30.0, seed=3)
+    return before, after, scan, pose
+
+
+def test_lines_of_sight_keep_an_unseen_underside_from_bulging(bar_over_a_ledge) -> None:
+    before, after, scan, pose = bar_over_a_ledge
+    assert scan.sensor_positions() is not None
+    blind = PointCloud(points=scan.points, normals=scan.normals, fields={"view": scan.fields["view"]})
+    true_change = after.volume - before.volume
+    errors = {}
+    for name, cloud in (("sight", scan), ("blind", blind)):
+        result = reflect_mesh(before.mesh, cloud, changes=changes_for(before.mesh, cloud, pose))
+        assert_closed_volume(result.mesh)
+        errors[name] = abs(result.checks["volume"] - before.volume - true_change)
+        if name == "sight":
+            assert errors[name] <= VOLUME_CHANGE_REL * true_change
+            assert surface_distances(result.mesh, after.mesh).mean() <= MEAN_DISTANCE_MM
+            # 0.7 mm under the underside, where the ledge was seen past it: no material.
+            probes = np.array([[-3.0, 0.0, 7.3], [-2.0, 1.0, 7.3], [-2.0, -1.0, 7.3]])
+            assert (ModelField(result.mesh).signed_distance(probes) < 0.0).all()
+    # The tangent planes of the bar's sides alone bulge the underside out.
+    assert errors["sight"] < errors["blind"]
+
+
 def test_regions_without_enough_points_are_skipped(blob: Workpiece) -> None:
     points = blob.mesh.vertices[:200] * 1.0
     labels = np.full(len(points), -1)

@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 
 from core.calibration import ScannerCalibration
-from core.triangulation import triangulate_view
-from core.types import PointCloud
+from core.triangulation import camera_to_turntable, triangulate_view
+from core.types import SENSOR_FIELDS, PointCloud
 from drivers.base import DeviceIdentity, ProgressCallback, Scan
 from drivers.digitizer.board import DigitizerBoard
 from drivers.digitizer.calibration import load_calibration
@@ -185,7 +185,8 @@ class DigitizerScanner:
                     pts, _, peak = triangulate_view(on - off, self.calibration, laser, angle,
                                                     threshold=self.stripe_threshold)
                     keep = self._in_volume(pts)
-                    parts.append((pts[keep], laser, view, angle, peak[keep]))
+                    parts.append((pts[keep], laser, view, angle, peak[keep],
+                                  camera_to_turntable(np.zeros((1, 3)), self.calibration, angle)[0]))
                 if progress is not None:
                     progress(view + 1, views)
         finally:
@@ -217,7 +218,7 @@ class DigitizerScanner:
                 & (radius < self.max_radius_mm))
 
     @staticmethod
-    def _merge(parts: list[tuple[np.ndarray, int, int, float, np.ndarray]]) -> PointCloud:
+    def _merge(parts: list[tuple[np.ndarray, int, int, float, np.ndarray, np.ndarray]]) -> PointCloud:
         if not parts:
             return PointCloud(points=np.zeros((0, 3)), fields={})
         points = np.vstack([p[0] for p in parts])
@@ -228,4 +229,7 @@ class DigitizerScanner:
             "angle_deg": np.repeat(np.array([p[3] for p in parts], dtype=np.float64), sizes),
             "intensity": np.concatenate([p[4] for p in parts]).astype(np.float32),
         }
+        # The camera centre of each view: lines of sight are free-space evidence (core.freespace).
+        sensor = np.repeat(np.array([p[5] for p in parts], dtype=np.float64), sizes, axis=0)
+        fields.update({name: sensor[:, i] for i, name in enumerate(SENSOR_FIELDS)})
         return PointCloud(points=points, normals=None, fields=fields)

@@ -31,7 +31,7 @@ import numpy as np
 import usb.core
 import usb.util
 
-from core.types import PointCloud
+from core.types import SENSOR_FIELDS, PointCloud
 from drivers.base import DeviceIdentity, ProgressCallback, Scan
 from drivers.errors import (
     CaptureError,
@@ -297,7 +297,9 @@ class NextEngineScanner:
                                 f"{begin.content}, id {begin.capture_id}; asked for {views}, {content}, "
                                 f"{self._capture_id}")
         clouds: list[tuple[np.ndarray, np.ndarray | None]] = []
+        sensors: list[np.ndarray] = []
         angles: list[float] = []
+        camera_mm, _ = calibration.rays()
         for k in range(views):
             frame = self._frame(expect_sequence=k + 1)
             if frame.view != k:
@@ -314,6 +316,7 @@ class NextEngineScanner:
             # The host assembles views: scanner (room) frame -> turntable frame by the angle.
             rot = _rot_z(-frame.angle_deg)
             clouds.append((points @ rot.T, None if normals is None else normals @ rot.T))
+            sensors.append(np.broadcast_to(rot @ camera_mm, points.shape))
             angles.append(frame.angle_deg)
             self.turntable_deg = frame.angle_deg
             if progress is not None:
@@ -333,7 +336,12 @@ class NextEngineScanner:
         identity = DeviceIdentity(driver=self.driver_name, model=self._identity.model,
                                   serial=self._identity.serial, firmware=self._identity.firmware,
                                   profile=mode, calibration_hash=_calibration_hash(calibration))
-        cloud = PointCloud(points=points, normals=normals, fields={"view": view_index})
+        # Where each view looked from: the lines of sight are evidence of free
+        # space where the points are silent (core.freespace).
+        sensor = np.concatenate(sensors) if sensors else np.zeros((0, 3))
+        fields: dict[str, np.ndarray] = {"view": view_index}
+        fields.update({name: sensor[:, i].copy() for i, name in enumerate(SENSOR_FIELDS)})
+        cloud = PointCloud(points=points, normals=normals, fields=fields)
         logger.info("%s: captured %d views, %d points in %.2f s", self.url, views, len(points),
                     finished_s - started_s)
         return Scan(cloud=cloud, identity=identity, mode=mode, views=views, started_s=started_s,
