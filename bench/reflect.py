@@ -49,6 +49,8 @@ SEEN_MM = 0.3
 #: A rest pose is redrawn while the changed spot's normal points this far
 #: down (an operator does not put the modified face on the table).
 FACING_TABLE_Z = -0.2
+#: A second placement's scan uses the seed plus this.
+PLACEMENT_SEED_STEP = 1000
 
 #: A tool: the modified workpiece and the outward normal where it worked.
 Tool = Callable[[Workpiece], tuple[Workpiece, np.ndarray]]
@@ -192,10 +194,23 @@ def scan(piece: Workpiece, spot_normal: np.ndarray, seed: int, quick: bool) -> t
 
 def reflect_case(name: str, model: trimesh.Trimesh, model_volume: float, truth: Workpiece,
                  spot_normal: np.ndarray, seed: int, true_pose: bool,
-                 quick: bool) -> tuple[Outcome, MeshReflection | None]:
-    cloud, pose = scan(truth, spot_normal, seed, quick)
+                 quick: bool, placements: int = 1) -> tuple[Outcome, MeshReflection | None]:
+    """Scan ``truth`` (in ``placements`` random rest poses) and reflect it into ``model``."""
+    scans = [scan(truth, spot_normal, seed + PLACEMENT_SEED_STEP * k, quick) for k in range(placements)]
+    cloud, pose = scans[0]
     started = time.perf_counter()
     changes = None
+    if placements > 1:
+        try:
+            result = reflect_mesh(model, [c for c, _ in scans], seed=seed)
+        except Exception as exc:  # a benchmark reports every failure and goes on
+            logger.exception("%s failed", name)
+            return Outcome(name, False, float("nan"), float("nan"), float("nan"), float("nan"),
+                           seen_fraction(scans, truth.mesh, model), truth.volume - model_volume,
+                           float("nan"), 0, time.perf_counter() - started,
+                           f"{type(exc).__name__}: {exc}"[:80]), None
+        return _outcome(name, result, model, model_volume, truth, scans,
+                        time.perf_counter() - started), result
     try:
         if true_pose:
             from core.changes import detect_changes
@@ -207,20 +222,25 @@ def reflect_case(name: str, model: trimesh.Trimesh, model_volume: float, truth: 
     except Exception as exc:  # a benchmark reports every failure and goes on
         logger.exception("%s failed", name)
         return Outcome(name, False, float("nan"), float("nan"), float("nan"), float("nan"),
-                       seen_fraction(cloud, pose, truth.mesh, model),
+                       seen_fraction(scans, truth.mesh, model),
                        truth.volume - model_volume,
                        float("nan"), 0, time.perf_counter() - started,
                        f"{type(exc).__name__}: {exc}"[:80]), None
-    seconds = time.perf_counter() - started
+    return _outcome(name, result, model, model_volume, truth, scans,
+                    time.perf_counter() - started), result
+
+
+def _outcome(name: str, result: MeshReflection, model: trimesh.Trimesh, model_volume: float,
+             truth: Workpiece, scans: list[tuple[PointCloud, np.ndarray]], seconds: float) -> Outcome:
     distance, changed = surface_distances(result.mesh, truth.mesh, model)
     checks = result.checks
     closed = bool(checks["watertight"] and checks["winding_consistent"] and checks["manifold"])
     applied = sum(1 for r in result.regions if r.action != "skipped")
     return Outcome(name, closed, float(distance.mean()), float(np.percentile(distance, 99)),
                    float(distance[changed].mean()), float(np.percentile(distance[changed], 99)),
-                   seen_fraction(cloud, pose, truth.mesh, model),
+                   seen_fraction(scans, truth.mesh, model),
                    truth.volume - model_volume, float(checks["volume"]) - model_volume,
-                   applied, seconds), result
+                   applied, seconds)
 
 
 def surface_distances(mesh: trimesh.Trimesh, truth: trimesh.Trimesh,
@@ -240,17 +260,21 @@ def surface_distances(mesh: trimesh.Trimesh, truth: trimesh.Trimesh,
     return distance, np.abs(old.signed_distance(both)) > CHANGED_MM
 
 
-def seen_fraction(cloud: PointCloud, pose: np.ndarray, truth: trimesh.Trimesh,
+def seen_fraction(scans: list[tuple[PointCloud, np.ndarray]], truth: trimesh.Trimesh,
                   before: trimesh.Trimesh) -> float:
     """Share of the truly changed surface with a scan point within :data:`SEEN_MM`.
 
     What the scanner never saw no reflection can know: this says how much
-    of a change the scan could carry.
+    of a change the scans (clouds with their model -> turntable poses)
+    could carry.
     """
     from scipy.spatial import cKDTree
 
-    inverse = np.linalg.inv(pose)
-    points = cloud.points @ inverse[:3, :3].T + inverse[:3, 3]
+    parts = []
+    for cloud, pose in scans:
+        inverse = np.linalg.inv(pose)
+        parts.append(cloud.points @ inverse[:3, :3].T + inverse[:3, 3])
+    points = np.vstack(parts)
     samples = sample_mesh(truth, count=DISTANCE_SAMPLES, seed=13).points
     changed = samples[np.abs(ModelField(before).signed_distance(samples)) > CHANGED_MM]
     if len(changed) == 0:
@@ -296,17 +320,19 @@ def main(argv: list[str] | None = None) -> int:
                                   args.true_pose, args.quick)
         logger.warning("%s", outcome)
         rows.append(outcome)
-    piece = knight()
-    model, model_volume = piece.mesh, piece.volume
-    for seed, (name, tool) in enumerate(sequence_steps(), start=101):
-        piece, normal = tool(piece)
-        outcome, result = reflect_case(name, model, model_volume, piece, normal, seed,
-                                       args.true_pose, args.quick)
-        logger.warning("%s", outcome)
-        rows.append(outcome)
-        if result is None:
-            break
-        model, model_volume = result.mesh, float(result.checks["volume"])
+    for placements in (1, 2):
+        piece = knight()
+        model, model_volume = piece.mesh, piece.volume
+        for seed, (name, tool) in enumerate(sequence_steps(), start=101):
+            piece, normal = tool(piece)
+            label = name if placements == 1 else f"{name}, {placements} placements"
+            outcome, result = reflect_case(label, model, model_volume, piece, normal, seed,
+                                           args.true_pose, args.quick, placements=placements)
+            logger.warning("%s", outcome)
+            rows.append(outcome)
+            if result is None:
+                break
+            model, model_volume = result.mesh, float(result.checks["volume"])
     headers = ["case", "watertight", "mean mm", "p99 mm", "changed mean mm", "changed p99 mm", "seen", "true ΔV mm³", "reflected ΔV mm³",
                "ΔV error", "regions", "s", "target"]
     pose = ("the true pose given to change detection" if args.true_pose
@@ -323,7 +349,11 @@ def main(argv: list[str] | None = None) -> int:
         f"*changed* = only the samples more than {CHANGED_MM} mm off the case's starting model. "
         f"*seen* = share of the truly changed surface with a scan point within {SEEN_MM} mm "
         "(what the scanner never saw, no reflection can know). "
-        "The knight sequence reflects each step into the previous step's result (errors accumulate). "
+        "The knight sequence reflects each step into the previous step's result (errors accumulate); "
+        "its second run scans every step in two random placements (the second with the seed + "
+        f"{PLACEMENT_SEED_STEP}) and reflects both (`reflect_mesh(model, [scan1, scan2])`, "
+        "`station reflect MODEL SCAN1 SCAN2`); *seen* is then over both. "
+        "Scans carry each point's sensor position (lines of sight: `core.freespace`). "
         f"Targets: watertight, mean ≤ {MEAN_TARGET_MM} mm, ΔV within {100 * VOLUME_TARGET_REL:.0f} %.",
         "",
         table(headers, [r.row() for r in rows]),

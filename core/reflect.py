@@ -148,7 +148,7 @@ class MeshReflection:
         return out
 
 
-def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud, *, changes: Any = None,
+def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud], *, changes: Any = None,
                  seed: int = 0, tolerance: float | None = None) -> MeshReflection:
     """Carry the changes a scan shows into a mesh model.
 
@@ -156,8 +156,10 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud, *, changes: Any = Non
     ----------
     model : trimesh.Trimesh
         The previous version's model (repaired first if it needs it).
-    scan : PointCloud
-        The modified object scanned in any pose.
+    scan : PointCloud or sequence of PointCloud
+        The modified object scanned in any pose; several scans are several
+        placements (each aligned on its own, then merged: see
+        :mod:`core.placements`), for surface one placement cannot see.
     changes : ChangeResult, optional
         Change detection already run against this model; computed when None.
     seed : int
@@ -181,11 +183,25 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud, *, changes: Any = Non
     from core.repair import mesh_checks, repair_mesh
 
     repaired = repair_mesh(model)
+    scans = [scan] if isinstance(scan, PointCloud) else list(scan)
+    if not scans:
+        raise ValueError("reflect_mesh needs at least one scan")
+    transform = None
+    if len(scans) > 1:
+        if changes is not None:
+            raise ValueError("changes can only be given for a single scan")
+        from core.placements import merge_placements
+
+        scan = merge_placements(Geometry(path=None, mesh=repaired.mesh), scans, seed=seed,
+                                tolerance=tolerance).cloud
+        transform = np.eye(4)
+    else:
+        scan = scans[0]
     if changes is None:
         from core.changes import detect_changes
 
         changes = detect_changes(Geometry(path=None, mesh=repaired.mesh), scan,
-                                 tolerance=tolerance, seed=seed)
+                                 tolerance=tolerance, seed=seed, transform=transform)
     labels = np.asarray(changes.region)
     kinds = {int(r.id): str(r.kind) for r in changes.regions}
     areas = {int(r.id): float(r.area) for r in changes.regions}

@@ -247,6 +247,26 @@ def test_lines_of_sight_keep_an_unseen_underside_from_bulging(bar_over_a_ledge) 
     assert errors["sight"] < errors["blind"]
 
 
+def test_a_carve_hidden_on_the_table_is_reflected_from_a_second_placement(blob: Workpiece) -> None:
+    """Carved into the underside: the upright scan cannot see it, the scan laid upside down can."""
+    bottom = blob.mesh.vertices[np.argmin(blob.mesh.vertices[:, 2])]
+    after = blob.carve_sphere(bottom - np.array([0.0, 0.0, 4.5]), 6.0)
+    upright, _ = scan_of(after.mesh, seed=1)
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    upside_down, _ = scan_of(after.mesh.copy().apply_transform(flip), angle_deg=60.0, seed=2)
+    true_change = after.volume - blob.volume  # about -30 mm^3
+
+    alone = reflect_mesh(blob.mesh, upright)
+    alone_change = alone.checks["volume"] - blob.volume
+    assert abs(alone_change) < 0.2 * abs(true_change)
+
+    both = reflect_mesh(blob.mesh, [upright, upside_down])
+    assert_closed_volume(both.mesh)
+    measured = both.checks["volume"] - blob.volume
+    assert abs(measured - true_change) <= VOLUME_CHANGE_REL * abs(true_change)
+    assert surface_distances(both.mesh, after.mesh).mean() <= MEAN_DISTANCE_MM
+
+
 def test_regions_without_enough_points_are_skipped(blob: Workpiece) -> None:
     points = blob.mesh.vertices[:200] * 1.0
     labels = np.full(len(points), -1)

@@ -50,6 +50,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         "model": folder / "model.stl",
         "carved": scan_file(carved.mesh, folder / "carved.ply", angle_deg=140.0, seed=1),
         "same": scan_file(part.mesh, folder / "same.ply", angle_deg=-60.0, seed=2),
+        "carved_again": scan_file(carved.mesh, folder / "carved_again.ply", angle_deg=30.0, seed=3),
         "dir": folder,
         "true_change": carved.volume - part.volume,
     }
@@ -76,6 +77,27 @@ def test_reflect_json_reports_regions_repairs_and_checks(files, capfd) -> None:
     assert np.allclose(updated.bounds, model.bounds, atol=0.5)
     true_change = files["true_change"]
     assert abs(checks["volume"] - mesh_checks(model)["volume"] - true_change) <= 0.1 * abs(true_change)
+
+
+def test_two_placements_are_merged_and_listed(files, capfd) -> None:
+    out_path = files["dir"] / "updated_two.stl"
+    assert main(["reflect", str(files["model"]), str(files["carved"]), str(files["carved_again"]),
+                 "-o", str(out_path), "--json"]) == 0
+    report = json.loads(capfd.readouterr()[0])
+    assert report["scans"] == [str(files["carved"]), str(files["carved_again"])]
+    assert report["scan"] == str(files["carved"])
+    model = read_mesh(files["model"])
+    change = report["checks"]["volume"] - mesh_checks(model)["volume"]
+    assert abs(change - files["true_change"]) <= 0.1 * abs(files["true_change"])
+
+
+def test_a_missing_second_placement_is_one_line_exit_2(files, capfd) -> None:
+    out_path = files["dir"] / "never.stl"
+    missing = files["dir"] / "nope.ply"
+    assert main(["reflect", str(files["model"]), str(files["carved"]), str(missing),
+                 "-o", str(out_path)]) == 2
+    assert "nope.ply" in one_line(capfd.readouterr()[1])
+    assert not out_path.exists()
 
 
 def test_unchanged_scan_writes_the_same_triangles(files, capfd) -> None:

@@ -1,4 +1,4 @@
-"""``station reflect MODEL SCAN -o UPDATED [--json] [--seed S] [--tolerance T]``."""
+"""``station reflect MODEL SCAN [SCAN ...] -o UPDATED [--json] [--seed S] [--tolerance T]``."""
 
 from __future__ import annotations
 
@@ -24,7 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Register SCAN to MODEL, find what was removed or added, and write the updated "
                     "model (closed, manifold, in MODEL's frame and units) to UPDATED.")
     p.add_argument("model", help="computer model: STL, OBJ, PLY, OFF, 3MF (or STEP)")
-    p.add_argument("scan", help="scan of the modified object, any pose (PLY, PCD, XYZ, ...)")
+    p.add_argument("scan", nargs="+",
+                   help="scan of the modified object, any pose (PLY, PCD, XYZ, ...); give several for "
+                        "several placements (e.g. laid on its side to see what faced the table)")
     p.add_argument("-o", "--output", required=True,
                    help="updated model; its suffix names the format (.stl .obj .ply .off .3mf, .step for STEP)")
     p.add_argument("--json", action="store_true", help="print one JSON object describing what was done")
@@ -38,21 +40,24 @@ def run(args: argparse.Namespace) -> int:
     if args.tolerance is not None and not args.tolerance > 0:
         raise InputError(f"--tolerance must be a positive number, got {args.tolerance}")
     with stdout_reserved() as out:
-        report = _reflect(Path(args.model), Path(args.scan), Path(args.output), args.seed,
-                          args.tolerance)
+        report = _reflect(Path(args.model), [Path(p) for p in args.scan], Path(args.output),
+                          args.seed, args.tolerance)
         if args.json:
             print_json(out, report)
     return 0
 
 
-def _reflect(model_path: Path, scan_path: Path, output: Path, seed: int,
+def _reflect(model_path: Path, scan_paths: list[Path], output: Path, seed: int,
              tolerance: float | None) -> dict[str, Any]:
     geometry = read_geometry(model_path)
     if geometry.kind == "cloud":
         raise InputError("is a point cloud; reflect needs a mesh or STEP model", model_path)
-    scan = read_cloud(scan_path)
+    scans = [read_cloud(path) for path in scan_paths]
     if geometry.kind == "brep":
-        return _reflect_step(geometry, scan, output, seed, tolerance)
+        if len(scans) > 1:
+            raise InputError("STEP reflection takes one scan (merge placements into a mesh model)",
+                             scan_paths[1])
+        return _reflect_step(geometry, scans[0], output, seed, tolerance)
     suffix = output.suffix.lower()
     if suffix not in OUTPUT_SUFFIXES:
         raise InputError(f"cannot write a mesh as {suffix or '(no suffix)'!r} "
@@ -60,10 +65,11 @@ def _reflect(model_path: Path, scan_path: Path, output: Path, seed: int,
     from core.reflect import reflect_mesh
 
     assert geometry.mesh is not None
-    result = reflect_mesh(geometry.mesh, scan, seed=seed, tolerance=tolerance)
+    result = reflect_mesh(geometry.mesh, scans, seed=seed, tolerance=tolerance)
     write_mesh(output, result.mesh)
     report = result.to_dict()
-    report.update({"model": str(model_path), "scan": str(scan_path), "output": str(output)})
+    report.update({"model": str(model_path), "scan": str(scan_paths[0]),
+                   "scans": [str(p) for p in scan_paths], "output": str(output)})
     applied = sum(1 for r in result.regions if r.action != "skipped")
     print(f"{applied} of {len(result.regions)} regions applied; wrote {output}", file=sys.stderr)
     return report

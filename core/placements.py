@@ -1,0 +1,90 @@
+"""Several scans of one object, each in its own placement, as one scan.
+
+A turntable scanner cannot see what faces the table, nor the inside of a
+crevice its camera's elevation does not reach; the usual remedy is to
+scan again with the object laid another way. Each placement is aligned
+to the reference on its own (its change detection refines the pose on the
+unchanged part), and the aligned points are merged in the reference's
+frame: views are renumbered so each placement's stay distinct, and sensor
+positions (:data:`core.types.SENSOR_FIELDS`) move with their points.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.errors import RegistrationError
+from core.types import SENSOR_FIELDS, Geometry, PointCloud
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MergedScan:
+    """Placements merged in the reference's frame.
+
+    Attributes
+    ----------
+    cloud : PointCloud
+        All points in the reference frame; field ``placement`` (n,) int32
+        says which scan each came from.
+    transforms : tuple of (4, 4) float64
+        Scan ``i``'s frame to the reference frame.
+    """
+
+    cloud: PointCloud
+    transforms: tuple[np.ndarray, ...]
+
+
+def merge_placements(reference: Geometry, scans: Sequence[PointCloud], *, seed: int = 0,
+                     tolerance: float | None = None) -> MergedScan:
+    """Align each scan to ``reference`` and merge them.
+
+    Raises
+    ------
+    RegistrationError
+        A scan does not match the reference (names the scan's file when known).
+    """
+    from core.changes import detect_changes
+
+    if not scans:
+        raise ValueError("merge_placements needs at least one scan")
+    transforms: list[np.ndarray] = []
+    moved: list[PointCloud] = []
+    for i, scan in enumerate(scans):
+        try:
+            changes = detect_changes(reference, scan, tolerance=tolerance, seed=seed)
+        except RegistrationError as exc:
+            where = scan.source if scan.source is not None else f"scan {i + 1}"
+            raise RegistrationError(f"{where}: {exc}") from exc
+        pose = np.asarray(changes.transform, dtype=np.float64)
+        transforms.append(pose)
+        moved.append(scan.transformed(pose))
+        logger.info("placement %d: %d points aligned (rmse %.3g)", i + 1, len(scan), changes.rmse)
+    points = np.vstack([c.points for c in moved])
+    normals = (np.vstack([c.normals for c in moved])
+               if all(c.normals is not None for c in moved) else None)
+    shared = set.intersection(*(set(c.fields) for c in moved))
+    fields: dict[str, np.ndarray] = {}
+    for name in sorted(shared):
+        if name == "view":
+            continue
+        fields[name] = np.concatenate([np.asarray(c.fields[name]) for c in moved])
+    views: list[np.ndarray] = []
+    next_view = 0
+    for c in moved:
+        view = np.asarray(c.fields.get("view", np.zeros(len(c), dtype=np.int64)), dtype=np.int64)
+        _, local = np.unique(view, return_inverse=True)
+        views.append(local.reshape(-1) + next_view)
+        next_view += int(local.max()) + 1 if len(local) else 0
+    fields["view"] = np.concatenate(views).astype(np.int32)
+    fields["placement"] = np.concatenate([np.full(len(c), i, dtype=np.int32) for i, c in enumerate(moved)])
+    if not all(name in fields for name in SENSOR_FIELDS):
+        for name in SENSOR_FIELDS:
+            fields.pop(name, None)
+    return MergedScan(cloud=PointCloud(points=points, normals=normals, fields=fields),
+                      transforms=tuple(transforms))
