@@ -49,7 +49,11 @@ FILL_OPEN_RUN = 6
 #: quarter turn), so the gap borders the change and not only scanned surface.
 FILL_REGION_DIRECTIONS = 4
 #: Lines of sight are not used within this many cells of a scan point.
-SIGHT_GUARD_CELLS = 2.0
+SIGHT_GUARD_CELLS = 1.0
+#: Field value (in cells, on the empty side) given to a grid point a line
+#: of sight passed: small, so the surface is put right at the point (the
+#: line may have passed up to half a cell from it).
+SIGHT_VALUE_CELLS = 0.1
 #: At most this many grid points per region (a few seconds of level set here).
 MAX_GRID_POINTS = 400_000
 
@@ -213,13 +217,13 @@ def _delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
             # Old material a line of sight went through is gone. Only well
             # inside the old surface: a grazing line is not evidence there.
             seen_through = empty & (model_sd > SIGHT_GUARD_CELLS * spec.cell)
-            field[seen_through] = np.maximum(field[seen_through], spec.cell)
+            field[seen_through] = np.maximum(field[seen_through], SIGHT_VALUE_CELLS * spec.cell)
         # Never deeper than the region's reach below the old surface.
         return np.minimum(field, spec.reach - model_sd)
     new_sd = weight * scan_sd + (1.0 - weight) * (model_sd - lift)
     if empty is not None:
         seen_through = empty & (model_sd < 0.0)
-        new_sd[seen_through] = np.minimum(new_sd[seen_through], -spec.cell)
+        new_sd[seen_through] = np.minimum(new_sd[seen_through], -SIGHT_VALUE_CELLS * spec.cell)
     return np.minimum(new_sd, spec.reach + model_sd)
 
 
@@ -234,7 +238,9 @@ def _unseen_inside(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, feet
     had the old surface still been there, the views that saw both sides
     would have seen it too. A gap that opens onto more unscanned surface
     (a side the scanner could not see, the face on the turntable) is left
-    alone. "Every side": walking over the old surface from the gap in each
+    alone. Under an added region only the first kind counts: the old
+    surface the addition covers (a handle's root) has the addition all
+    round it. "Every side": walking over the old surface from the gap in each
     of :data:`FILL_DIRECTIONS` directions, a region foot point or a scanned
     point is met within ``fill_radius`` in all but a narrow opening, and
     the region itself in at least :data:`FILL_REGION_DIRECTIONS` of them.
@@ -282,7 +288,9 @@ def _unseen_inside(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, feet
     met, _ = tree.query(on_surface, k=1, distance_upper_bound=hit)
     region = np.isfinite(met).reshape(shape).any(axis=2)
     scanned, _ = patch.tree.query(on_surface, k=1, distance_upper_bound=spec.empty_radius)
-    bounded = region | np.isfinite(scanned).reshape(shape).any(axis=2)
+    # Under an addition only the addition itself may enclose a gap: an
+    # unscanned strip beside it (its shadow) may be old surface still.
+    bounded = region if spec.kind == "added" else region | np.isfinite(scanned).reshape(shape).any(axis=2)
     enclosed = (_longest_open_run(bounded) <= FILL_OPEN_RUN) & (
         region.sum(axis=1) >= FILL_REGION_DIRECTIONS)
     unseen[near] = enclosed[inverse.reshape(-1)]

@@ -27,6 +27,8 @@ logger = logging.getLogger(__name__)
 #: Samples along a line of sight per grid cell (two: no cell is skipped
 #: along the line, a corner at most).
 SAMPLES_PER_CELL = 2
+#: A sample marks its nearest grid point when within this many cells of it.
+NEAR_CELLS = 0.5
 #: A line of sight proves a cell empty only when lines from at least this
 #: many different views cross it: one stray return (an outlier measured too
 #: far) would otherwise bore a tunnel through material.
@@ -77,7 +79,10 @@ class LinesOfSight:
         return cls(points=points[ok], sensors=sensors[ok], views=views[ok])
 
     def crossed(self, axes: list[np.ndarray], *, margin: float) -> np.ndarray:
-        """Which points of a regular grid lines of sight from :data:`MIN_VIEWS` views cross.
+        """Which points of a regular grid lines of sight from :data:`MIN_VIEWS` views pass.
+
+        A line passes a grid point when it comes within about half a cell
+        of it (:data:`NEAR_CELLS`).
 
         Parameters
         ----------
@@ -126,11 +131,15 @@ class LinesOfSight:
             first = np.repeat(np.cumsum(count) - count, count)
             t = enter[lines][line] + step * (np.arange(len(line)) - first)
             at = self.points[lines][line] + t[:, None] * direction[lines][line]
-            index = np.rint((at - lower - 0.5 * cell) / cell).astype(np.int64)
-            index = np.clip(index, 0, np.array(shape) - 1)
+            grid_at = (at - lower - 0.5 * cell) / cell
+            index = np.rint(grid_at).astype(np.int64)
+            # Only samples near a grid point mark it: a line passing a grid
+            # point at most half a cell away (the sample step is half a cell).
+            near = np.einsum("ij,ij->i", grid_at - index, grid_at - index) <= NEAR_CELLS**2
+            index = np.clip(index[near], 0, np.array(shape) - 1)
             flat = np.ravel_multi_index(index.T, shape)
             # One key per (cell, view): a view's many lines count once.
-            keys.append(np.unique(flat * (int(self.views.max()) + 1) + self.views[lines][line]))
+            keys.append(np.unique(flat * (int(self.views.max()) + 1) + self.views[lines][line][near]))
             start = stop
         pairs = np.unique(np.concatenate(keys))
         per_cell = np.bincount(pairs // (int(self.views.max()) + 1), minlength=len(found))

@@ -3,9 +3,12 @@
 A changed region is a set of scan points that left the model's surface.
 Instead of triangulating those points (ball pivoting leaves holes and
 seams), the patch is an implicit surface: the signed distance to the scan
-surface estimated from oriented scan points (Hoppe et al., "Surface
-reconstruction from unorganized points", 1992, with Gaussian weights over
-the ``k`` nearest points so scanner noise averages out). The delta solid
+surface estimated from oriented scan points, as the algebraic sphere fitted
+to the ``k`` nearest points and their normals with Gaussian weights
+(Guennebaud and Gross, "Algebraic point set surfaces", 2007), so scanner
+noise averages out and the surface keeps its curvature across gaps in the
+points; on flat parts it is Hoppe et al.'s blend of tangent planes ("Surface
+reconstruction from unorganized points", 1992). The delta solid
 (:mod:`core.delta`) blends this field with the model's own signed distance,
 so only the region's footprint takes the scanned shape.
 
@@ -67,8 +70,21 @@ class SurfacePatch:
             raise ValueError(f"spacing must be positive, got {self.spacing}")
         object.__setattr__(self, "tree", cKDTree(self.points))
 
-    def signed_distance(self, query: np.ndarray, *, k: int = FIELD_NEIGHBOURS) -> np.ndarray:
-        """Signed distance from ``query`` to the scanned surface, positive inside.
+    def _neighbours(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Weights ``(q, k)``, offsets from each query ``(q, k, 3)`` and normals of the nearest points."""
+        query = np.asarray(query, dtype=np.float64).reshape(-1, 3)
+        k = int(min(k, len(self.points)))
+        dist, index = self.tree.query(query, k=k)
+        dist = dist.reshape(len(query), k)
+        index = index.reshape(len(query), k)
+        # The bandwidth grows with the distance to the nearest point, so far
+        # queries (the middle of a deep carve) still average several points.
+        bandwidth = 2.0 * self.spacing + dist[:, :1]
+        weight = np.exp(-((dist**2 - dist[:, :1] ** 2) / bandwidth**2))
+        return weight, self.points[index] - query[:, None, :], self.normals[index]
+
+    def plane_distance(self, query: np.ndarray, *, k: int = FIELD_NEIGHBOURS) -> np.ndarray:
+        """Signed distance from ``query`` to the blended tangent planes, positive inside.
 
         Parameters
         ----------
@@ -82,18 +98,63 @@ class SurfacePatch:
             The Gaussian-weighted mean of the distances to the tangent
             planes of the ``k`` nearest scan points.
         """
-        query = np.asarray(query, dtype=np.float64).reshape(-1, 3)
-        k = int(min(k, len(self.points)))
-        dist, index = self.tree.query(query, k=k)
-        dist = dist.reshape(len(query), k)
-        index = index.reshape(len(query), k)
-        # The bandwidth grows with the distance to the nearest point, so far
-        # queries (the middle of a deep carve) still average several planes.
-        bandwidth = 2.0 * self.spacing + dist[:, :1]
-        weight = np.exp(-((dist**2 - dist[:, :1] ** 2) / bandwidth**2))
-        offset = self.points[index] - query[:, None, :]
-        plane = np.einsum("qkj,qkj->qk", offset, self.normals[index])
-        return (weight * plane).sum(axis=1) / weight.sum(axis=1)
+        weight, offset, normals = self._neighbours(query, k)
+        return _plane_blend(weight, offset, normals)
+
+    def signed_distance(self, query: np.ndarray, *, k: int = FIELD_NEIGHBOURS) -> np.ndarray:
+        """Signed distance from ``query`` to the scanned surface, positive inside.
+
+        The surface near each query is the algebraic sphere fitted to its
+        ``k`` nearest points and their normals by weighted least squares
+        (algebraic point set surfaces, Guennebaud and Gross, 2007). Where the points are silent (a gap no
+        view saw) it carries the surface on with its curvature: a tangent
+        plane leaves a concave carve's wall, or a convex bump's side, in a
+        straight line, which reaches into material (or out of it) as far
+        as the gap is wide. On a flat patch the sphere is a plane.
+
+        Parameters
+        ----------
+        query : (q, 3) float
+        k : int
+
+        Returns
+        -------
+        distance : (q,) float64
+            :meth:`plane_distance`'s value where the fit is degenerate.
+        """
+        weight, p, n = self._neighbours(query, k)
+        out = _plane_blend(weight, p, n)
+        weight = weight / weight.sum(axis=1, keepdims=True)
+        # Coordinates are relative to each query: the query is the origin.
+        sp = np.einsum("qk,qkj->qj", weight, p)
+        sn = np.einsum("qk,qkj->qj", weight, n)
+        spn = np.einsum("qk,qkj,qkj->q", weight, p, n)
+        spp = np.einsum("qk,qkj,qkj->q", weight, p, p)
+        spread = spp - np.einsum("qj,qj->q", sp, sp)
+        ok = spread > 1e-12 * (self.spacing**2)
+        u4 = np.zeros(len(out))
+        u4[ok] = 0.5 * (spn[ok] - np.einsum("qj,qj->q", sp[ok], sn[ok])) / spread[ok]
+        linear = sn - 2.0 * u4[:, None] * sp
+        u0 = -np.einsum("qj,qj->q", linear, sp) - u4 * spp
+        # s(x) = u0 + linear . x + u4 |x|^2 grows outward (normals face out).
+        gradient = np.linalg.norm(linear, axis=1)
+        # A radius beyond a thousand spacings is a plane to grid precision.
+        flat = ok & (np.abs(u4) * 1e3 * self.spacing <= gradient) & (gradient > 0)
+        out[flat] = -u0[flat] / gradient[flat]
+        round_ = ok & ~flat & (np.abs(u4) > 0)
+        centre = -linear[round_] / (2.0 * u4[round_, None])
+        radius2 = np.einsum("qj,qj->q", centre, centre) - u0[round_] / u4[round_]
+        good = radius2 > 0
+        value = np.sign(u4[round_]) * (np.sqrt(np.where(good, radius2, 0.0)) - np.linalg.norm(centre, axis=1))
+        target = np.flatnonzero(round_)[good]
+        out[target] = value[good]
+        return out
+
+
+def _plane_blend(weight: np.ndarray, offset: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Weighted mean distance to the neighbours' tangent planes, ``(q,)``."""
+    plane = np.einsum("qkj,qkj->qk", offset, normals)
+    return (weight * plane).sum(axis=1) / weight.sum(axis=1)
 
 
 def refit_normals(points: np.ndarray, normals: np.ndarray, *, k: int = FIELD_NEIGHBOURS) -> np.ndarray:

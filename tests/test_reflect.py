@@ -232,19 +232,22 @@ def test_lines_of_sight_keep_an_unseen_underside_from_bulging(bar_over_a_ledge) 
     assert scan.sensor_positions() is not None
     blind = PointCloud(points=scan.points, normals=scan.normals, fields={"view": scan.fields["view"]})
     true_change = after.volume - before.volume
-    errors = {}
+    # Under the bar's outer end, where lines of sight to the ledge passed.
+    under_end = np.array([[-1.5, 0.0, 7.0], [-1.2, 0.0, 7.5], [-1.5, -1.0, 7.3]])
+    mean = {}
     for name, cloud in (("sight", scan), ("blind", blind)):
         result = reflect_mesh(before.mesh, cloud, changes=changes_for(before.mesh, cloud, pose))
         assert_closed_volume(result.mesh)
-        errors[name] = abs(result.checks["volume"] - before.volume - true_change)
+        mean[name] = surface_distances(result.mesh, after.mesh).mean()
+        depth = ModelField(result.mesh).signed_distance(under_end)
         if name == "sight":
-            assert errors[name] <= VOLUME_CHANGE_REL * true_change
-            assert surface_distances(result.mesh, after.mesh).mean() <= MEAN_DISTANCE_MM
-            # 0.7 mm under the underside, where the ledge was seen past it: no material.
-            probes = np.array([[-3.0, 0.0, 7.3], [-2.0, 1.0, 7.3], [-2.0, -1.0, 7.3]])
-            assert (ModelField(result.mesh).signed_distance(probes) < 0.0).all()
-    # The tangent planes of the bar's sides alone bulge the underside out.
-    assert errors["sight"] < errors["blind"]
+            change = result.checks["volume"] - before.volume
+            assert abs(change - true_change) <= VOLUME_CHANGE_REL * true_change
+            assert (depth < 0.0).all()
+        else:
+            # The scan points alone carry the bar's sides on below it.
+            assert (depth > 0.0).any()
+    assert mean["sight"] < mean["blind"] <= MEAN_DISTANCE_MM
 
 
 def test_a_carve_hidden_on_the_table_is_reflected_from_a_second_placement(blob: Workpiece) -> None:
@@ -325,6 +328,30 @@ def test_patch_field_recovers_a_noisy_plane_offset() -> None:
     assert np.sqrt(np.mean(np.square(found))) < 0.05 and np.max(np.abs(found)) < 0.12
     far = np.array([[0.0, 0.0, -2.0], [2.0, 1.0, 3.0]])
     assert np.all(np.sign(patch.signed_distance(far)) == [1.0, -1.0])
+
+
+def test_sphere_field_carries_a_cavity_on_past_its_points() -> None:
+    """Half of a 3 mm ball's cavity scanned: the fitted spheres continue it where it was not."""
+    rng = np.random.default_rng(1)
+    direction = rng.normal(size=(6000, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    seen = direction[direction[:, 0] > 0.0]  # one side of the cavity only
+    points = 3.0 * seen + rng.normal(0.0, 0.02, (len(seen), 1)) * seen
+    # A cavity: the material is outside the ball, its normals face the centre.
+    patch = SurfacePatch(points=points, normals=-seen, spacing=0.12)
+    unseen = np.array([[-2.0, 0.0, 0.0], [-1.5, 1.5, 0.0], [-1.0, 0.0, -2.0], [-3.5, 0.0, 0.0]])
+    truth = np.linalg.norm(unseen, axis=1) - 3.0  # positive in the material
+    np.testing.assert_allclose(patch.signed_distance(unseen), truth, atol=0.1)
+    # The tangent planes at the seen side's edge carry it on straight: far off.
+    plane_error = np.abs(patch.plane_distance(unseen) - truth)
+    sphere_error = np.abs(patch.signed_distance(unseen) - truth)
+    assert plane_error.max() > 1.0 and np.all(sphere_error < plane_error)
+    # A flat patch is a plane to the fit.
+    xy = rng.uniform(-3.0, 3.0, (3000, 2))
+    flat = SurfacePatch(points=np.column_stack([xy, np.zeros(len(xy))]),
+                        normals=np.tile([0.0, 0.0, 1.0], (len(xy), 1)), spacing=0.1)
+    np.testing.assert_allclose(flat.signed_distance(np.array([[0.0, 0.0, -1.0], [5.0, 0.0, 0.5]])),
+                               [1.0, -0.5], atol=1e-6)
 
 
 def test_footprint_weight_is_one_inside_and_zero_outside() -> None:
