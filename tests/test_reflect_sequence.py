@@ -1,9 +1,11 @@
 """Issue 5's carving sequence: four changes to the repaired knight, each reflected into the last result.
 
 Each step changes the true workpiece (three carves, then a glued-on
-handle as in the paper), scans it on the simulated turntable in a new
-random rest pose with 0.1 mm noise, registers the scan to the previous
-*reflected* model (no ground truth pose) and reflects it. At every step the
+handle as in the paper), scans it on the simulated turntable in two new
+random rest poses (placements) with 0.1 mm noise, registers both scans to
+the previous *reflected* model (no ground truth pose) and reflects them.
+One placement cannot see all of step 2's carve, which cuts into both sides
+of a crevice (the benchmark's single-placement run shows what that costs). At every step the
 result must be a closed volume within issue 5's tolerances of the truth,
 with the volume change measured against the model the step started from.
 The steps and tools are the benchmark's (``bench/reflect.py``), so the
@@ -18,7 +20,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from bench.reflect import scan, sequence_steps, surface_distances
+from bench.reflect import PLACEMENT_SEED_STEP, scan, sequence_steps, surface_distances
 from core.errors import RegistrationError
 from core.reflect import reflect_mesh
 from core.repair import mesh_checks
@@ -55,8 +57,8 @@ def sequence(data_dir) -> list[Step]:
     steps = []
     for seed, (name, tool) in enumerate(sequence_steps(), start=101):
         piece, normal = tool(piece)
-        cloud, _ = scan(piece, normal, seed, quick=False)
-        result = reflect_mesh(model, cloud, seed=seed)
+        clouds = [scan(piece, normal, seed + PLACEMENT_SEED_STEP * k, quick=False)[0] for k in range(2)]
+        result = reflect_mesh(model, clouds, seed=seed)
         checks = dict(mesh_checks(result.mesh))
         distance, changed = surface_distances(result.mesh, piece.mesh, model)
         steps.append(Step(name, checks,
@@ -97,8 +99,6 @@ def test_every_step_is_within_the_mean_distance_of_the_truth(sequence: list[Step
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 5 shortfall: step 2's carve is less than half seen by the "
-                   "scanner; its volume change is off by more than 10 % (bench/RESULTS.md, reflect section)")
 def test_every_step_changes_the_volume_within_ten_percent(sequence: list[Step]) -> None:
     for step in sequence:
         error = abs(step.measured_change_mm3 - step.true_change_mm3)
