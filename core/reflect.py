@@ -27,6 +27,7 @@ from typing import Any
 import manifold3d
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
 from core.delta import MAX_GRID_POINTS, DeltaSpec, ModelField, apply_delta, delta_solid
 from core.errors import ReflectionError
@@ -40,7 +41,7 @@ from core.patch import (
     refit_normals,
 )
 from core.repair import separate_touching
-from core.sampling import point_spacing
+from core.sampling import point_spacing, sample_mesh
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -68,6 +69,13 @@ TOUCH_SEPARATION_SPACINGS = 0.002
 CELL_SPACINGS = 2.0
 #: Unchanged scan points within this many spacings of the box are patch rim.
 RIM_SPACINGS = 4.0
+#: At most this many samples of the old surface for the rim check.
+MAX_SURFACE_SAMPLES = 400_000
+#: A region whose surrounding ring is unscanned over more than this share
+#: gets a warning: the scan may not show all of the change.
+RIM_UNSEEN_WARN = 1.0 / 3.0
+#: The ring round a region's footprint, in footprint radii (full + band).
+RIM_RING_RADII = 1.0
 #: Lines of sight count as free space from this many spacings short of
 #: their points (range noise, a surface's blur; see :mod:`core.freespace`).
 SIGHT_MARGIN_SPACINGS = 3.0
@@ -92,6 +100,11 @@ class RegionAction:
         ``"subtracted"``, ``"united"`` or ``"skipped"``.
     reason : str
         Why it was skipped (empty otherwise).
+    rim_unseen : float
+        Share of the old surface in a ring round the region that no scan
+        point covers (NaN when not measured). A large share means the
+        change may go on where the scanner did not look: a second
+        placement would show it (see :data:`RIM_UNSEEN_WARN`).
     """
 
     id: int
@@ -101,10 +114,12 @@ class RegionAction:
     volume_change: float
     action: str
     reason: str = ""
+    rim_unseen: float = float("nan")
 
     def to_dict(self) -> dict[str, Any]:
         return {"id": self.id, "kind": self.kind, "points": self.points, "area": self.area,
-                "volume_change": self.volume_change, "action": self.action, "reason": self.reason}
+                "volume_change": self.volume_change, "action": self.action, "reason": self.reason,
+                "rim_unseen": None if not np.isfinite(self.rim_unseen) else self.rim_unseen}
 
 
 @dataclass(frozen=True)
@@ -285,6 +300,10 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
     if not spacing > 0:
         raise ReflectionError("scan points have no spacing (all coincide)")
     sight = LinesOfSight.of(points, sensors, views)
+    scanned = cKDTree(points[finite])
+    # The old surface, sampled about as densely as the scan.
+    surface = sample_mesh(mesh, count=int(min(max(mesh.area / spacing**2, 1000), MAX_SURFACE_SAMPLES)),
+                          seed=0).points
     model = ModelField(mesh)
     solid = to_manifold(mesh)
     pieces = len(solid.decompose())
@@ -307,13 +326,15 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
         group_areas = [region_area[i] for i in group if np.isfinite(region_area[i])]
         area = float(sum(group_areas)) if group_areas else float("nan")
 
+        rim = [float("nan")]
+
         def record(change: float, action: str, reason: str = "", group=group, first=first,
-                   kind=kind) -> None:
+                   kind=kind, rim=rim) -> None:
             # The group's change is reported on its first region.
             for i in group:
                 why = reason or ("" if i == first else f"one delta with region {first}")
                 actions.append(RegionAction(i, kind, int(masks[i].sum()), region_area[i],
-                                            change if i == first else 0.0, action, why))
+                                            change if i == first else 0.0, action, why, rim[0]))
 
         if count < MIN_PATCH_POINTS:
             record(0.0, "skipped", f"only {count} scan points")
@@ -324,6 +345,11 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
             continue
         spec, patch, region_patch = _region_delta_inputs(kind, mask, points, normals, finite, model,
                                                          spacing)
+        rim[0] = _rim_unseen(spec, surface, scanned)
+        if rim[0] > RIM_UNSEEN_WARN:
+            logger.warning("region %d: %.0f %% of the surface round it was not scanned; the change may "
+                           "go on where the scanner did not look (scan it again in another placement)",
+                           first, 100.0 * rim[0])
         delta = delta_solid(spec, patch, model, region_patch, sight)
         before = solid.volume()
         updated = apply_delta(solid, delta, kind)
@@ -359,8 +385,6 @@ def _nearby_groups(points: np.ndarray, masks: Mapping[int, np.ndarray], kinds: M
     delta is built from all their points, so the unscanned gap between
     them is enclosed (:func:`core.delta._unseen_inside`) and filled.
     """
-    from scipy.spatial import cKDTree
-
     ids = sorted(masks)
     reach: dict[int, float] = {}
     trees: dict[int, cKDTree] = {}
@@ -428,6 +452,29 @@ def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normal
     return spec, patch, region_patch
 
 
+def _rim_unseen(spec: DeltaSpec, surface: np.ndarray, scanned: cKDTree) -> float:
+    """Share of the old surface just outside a region's footprint with no scan point near.
+
+    Parameters
+    ----------
+    surface : (s, 3) float
+        Samples of the old model's surface.
+    scanned : cKDTree
+        All scan points.
+    """
+    reach = spec.full_radius + spec.band
+    box = np.all((surface >= spec.lower - reach) & (surface <= spec.upper + reach), axis=1)
+    candidates = surface[box]
+    if len(candidates) == 0:
+        return float("nan")
+    gap, _ = cKDTree(spec.region_feet).query(candidates, k=1)
+    ring = candidates[(gap > reach) & (gap <= (1.0 + RIM_RING_RADII) * reach)]
+    if len(ring) == 0:
+        return float("nan")
+    near, _ = scanned.query(ring, k=1, distance_upper_bound=spec.empty_radius)
+    return float(np.mean(~np.isfinite(near)))
+
+
 def _keep_pieces(solid: manifold3d.Manifold, count: int) -> manifold3d.Manifold:
     """Drop pieces a boolean created: specks and internal voids.
 
@@ -452,7 +499,6 @@ def _local_mean(points: np.ndarray, values: np.ndarray, k: int = FIELD_NEIGHBOUR
     a threshold for averaged distances: single noisy points pass it all
     over an unchanged surface, and would join a region through each other.
     """
-    from scipy.spatial import cKDTree
 
     if len(points) == 0:
         return values

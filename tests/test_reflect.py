@@ -17,7 +17,7 @@ from core.changes import detect_changes
 from core.delta import ModelField
 from core.errors import InputError, RegistrationError
 from core.patch import SurfacePatch, footprint_weight
-from core.reflect import apply_regions, reflect_mesh
+from core.reflect import RIM_UNSEEN_WARN, apply_regions, reflect_mesh
 from core.repair import mesh_checks
 from core.sampling import sample_mesh
 from core.types import Geometry, PointCloud
@@ -188,6 +188,8 @@ def test_a_slot_wall_no_view_saw_is_still_carved() -> None:
     block, after, points, normals, labels = _slot_scan(_shadowed_wall)
     mesh, actions = apply_regions(block.mesh, points, normals, labels, {0: "removed"})
     assert actions[0].action == "subtracted"
+    # The shadowed strip lies inside the region's footprint: the ring round it was scanned.
+    assert actions[0].rim_unseen < 0.1
     assert_closed_volume(mesh)
     true_change = after.volume - block.volume  # -96 mm^3
     assert abs(actions[0].volume_change - true_change) <= VOLUME_CHANGE_REL * abs(true_change)
@@ -207,6 +209,8 @@ def test_an_unscanned_strip_opening_onto_unscanned_surface_is_left_alone() -> No
     # Only what was seen is carved: less than the truth, and the top face
     # past the wall (never scanned) keeps its height, to well under the noise.
     assert true_change < actions[0].volume_change < 0.0
+    # ...and says so: much of the surface round the region went unscanned.
+    assert actions[0].rim_unseen > RIM_UNSEEN_WARN
     xs, ys = np.meshgrid(np.linspace(-9.0, 9.0, 37), np.linspace(-8.0, -3.0, 11))
     top = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 5.0)])
     assert np.abs(ModelField(mesh).signed_distance(top)).max() < 0.05

@@ -66,7 +66,8 @@ def test_reflect_json_reports_regions_repairs_and_checks(files, capfd) -> None:
     assert report["changed"] is True
     applied = [r for r in report["regions"] if r["action"] != "skipped"]
     assert applied and applied[0]["kind"] == "removed"
-    assert {"kind", "area", "volume_change"} <= set(applied[0])
+    assert {"kind", "area", "volume_change", "rim_unseen"} <= set(applied[0])
+    assert 0.0 <= applied[0]["rim_unseen"] <= 1.0
     assert isinstance(report["repairs"], list)
     checks = report["checks"]
     assert checks["watertight"] and checks["genus"] == 0
