@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -34,10 +35,13 @@ class MergedScan:
         says which scan each came from.
     transforms : tuple of (4, 4) float64
         Scan ``i``'s frame to the reference frame.
+    registrations : tuple
+        The registration core's result for each scan's initial alignment.
     """
 
     cloud: PointCloud
     transforms: tuple[np.ndarray, ...]
+    registrations: tuple[Any, ...] = ()
 
 
 def merge_placements(reference: Geometry, scans: Sequence[PointCloud], *, seed: int = 0,
@@ -54,6 +58,7 @@ def merge_placements(reference: Geometry, scans: Sequence[PointCloud], *, seed: 
     if not scans:
         raise ValueError("merge_placements needs at least one scan")
     transforms: list[np.ndarray] = []
+    registrations: list[Any] = []
     moved: list[PointCloud] = []
     for i, scan in enumerate(scans):
         try:
@@ -63,6 +68,7 @@ def merge_placements(reference: Geometry, scans: Sequence[PointCloud], *, seed: 
             raise RegistrationError(f"{where}: {exc}") from exc
         pose = np.asarray(changes.transform, dtype=np.float64)
         transforms.append(pose)
+        registrations.append(changes.registration)
         moved.append(scan.transformed(pose))
         logger.info("placement %d: %d points aligned (rmse %.3g)", i + 1, len(scan), changes.rmse)
     points = np.vstack([c.points for c in moved])
@@ -87,4 +93,4 @@ def merge_placements(reference: Geometry, scans: Sequence[PointCloud], *, seed: 
         for name in SENSOR_FIELDS:
             fields.pop(name, None)
     return MergedScan(cloud=PointCloud(points=points, normals=normals, fields=fields),
-                      transforms=tuple(transforms))
+                      transforms=tuple(transforms), registrations=tuple(registrations))

@@ -75,6 +75,8 @@ KEYS: tuple[Key, ...] = (
     Key("station", "tolerance", (int, float), 0.0, "change threshold in scan units; 0 lets the core derive it"),
     Key("station", "seed", int, 0, "seed for randomised registration steps"),
     Key("station", "serve_web", bool, False, "serve the bench display ([web]) from the daemon process"),
+    Key("station", "placements", int, 1, "scans per version: after each but the last, lay the part another "
+        "way and trigger again; the version uses them all (sees into crevices and what faced the table)"),
     Key("model", "path", str, "", "initial computer model (mesh or STEP); empty: reconstructed from scan 1", path=True),
     Key("control", "socket", str, "/run/scan-station/control.sock", "Unix control socket", path=True),
     Key("control", "group", str, "", "group owning the socket (empty: the daemon's group)"),
@@ -128,11 +130,16 @@ class StationConfig:
     scanner: Mapping[str, Any] = field(default_factory=dict)
     triggers: tuple[TriggerConfig, ...] = ()
     web: Mapping[str, Any] = field(default_factory=dict)
+    placements: int = 1
 
     @property
     def db_url(self) -> str:
         """The database URL, defaulting to SQLite in the data dir."""
         return self.database_url or f"sqlite:///{self.data_dir / 'history.sqlite3'}"
+
+
+#: More placements than this per version is a configuration mistake.
+MAX_PLACEMENTS = 6
 
 
 def defaults_table() -> str:
@@ -202,6 +209,8 @@ def config_from_dict(raw: Mapping[str, Any], path: Path | None = None) -> Statio
     for name in ("watchdog_s", "tolerance"):
         if station[name] < 0:
             raise ConfigError(f"{reader.where}: [station] {name}: must not be negative")
+    if not 1 <= station["placements"] <= MAX_PLACEMENTS:
+        raise ConfigError(f"{reader.where}: [station] placements: must be 1 to {MAX_PLACEMENTS}")
     scanner = raw.get("scanner", {})
     web = raw.get("web", {})
     for name, value in (("scanner", scanner), ("web", web)):
@@ -217,6 +226,7 @@ def config_from_dict(raw: Mapping[str, Any], path: Path | None = None) -> Statio
         tolerance=float(station["tolerance"]) or None,
         seed=int(station["seed"]),
         serve_web=bool(station["serve_web"]),
+        placements=int(station["placements"]),
         model_path=Path(model["path"]) if model["path"] else None,
         control_socket=Path(control["socket"]),
         control_group=control["group"],

@@ -12,7 +12,10 @@ Requests the daemon understands (see :meth:`station.daemon.Daemon.handle`):
     ``{"ok": true, "accepted": true, "queued": bool, "ticket": int}``, or
     ``{"ok": false, "refused": true, "error": "busy: ..."}``. With
     ``"wait": true`` a second line follows when the scan ends:
-    ``{"ok": true, "event": "committed", "version": id}`` or
+    ``{"ok": true, "event": "committed", "version": id}``,
+    ``{"ok": true, "event": "placement", "placement": k, "placements": n}``
+    (``[station] placements`` > 1: scan k of the n a version takes was kept,
+    lay the part another way and scan again) or
     ``{"ok": false, "event": "failed", "error": "..."}``.
 
 The socket is created with the configured mode (0660) and group, so

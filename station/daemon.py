@@ -79,9 +79,12 @@ class Ticket:
     done: threading.Event = field(default_factory=threading.Event)
     version: int | None = None
     error: str | None = None
+    #: ``(k, n)`` when the scan was kept as placement k of n, no version yet.
+    placement: tuple[int, int] | None = None
 
-    def finish(self, version: int | None = None, error: str | None = None) -> None:
-        self.version, self.error = version, error
+    def finish(self, version: int | None = None, error: str | None = None,
+               placement: tuple[int, int] | None = None) -> None:
+        self.version, self.error, self.placement = version, error, placement
         self.done.set()
 
 
@@ -117,6 +120,8 @@ class Daemon:
         self._heartbeat_s = time.monotonic()
         self._next_scanner_try_s = 0.0
         self._interruptible = False  # geometry stages may be interrupted by a signal at once
+        # Placements captured for the next version ([station] placements > 1).
+        self._placements: list[CapturedScan] = []
 
     # -- life cycle ---------------------------------------------------------
 
@@ -232,9 +237,16 @@ class Daemon:
         except (CoreError, StationError, OSError) as exc:
             self._fail(ticket, f"{type(exc).__name__}: {exc}")
         else:
-            ticket.finish(version=version)
-            self._publish("scan:committed", state="idle", status=self._idle_status(), progress=None,
-                          last_version=version, head=version, last_error=None, trigger=None)
+            if version is None:
+                done, total = len(self._placements), self.config.placements
+                ticket.finish(placement=(done, total))
+                self._publish("scan:placement", state="idle", status=self._idle_status(), progress=None,
+                              placements={"done": done, "total": total}, last_error=None, trigger=None)
+            else:
+                ticket.finish(version=version)
+                self._publish("scan:committed", state="idle", status=self._idle_status(), progress=None,
+                              last_version=version, head=version, last_error=None, trigger=None,
+                              placements=None)
         finally:
             self._interruptible = False
             shutil.rmtree(work, ignore_errors=True)
@@ -243,7 +255,8 @@ class Daemon:
                 queued = max(self._outstanding - 1, 0)
             self.bus.update("state:queue", queued=queued)
 
-    def _cycle(self, ticket: Ticket, work: Path) -> int:
+    def _cycle(self, ticket: Ticket, work: Path) -> int | None:
+        """Capture and process one trigger: the new version's id, or None for a kept placement."""
         event = ticket.event
         trigger = {"source": event.source, "detail": _plain(event.detail)}
         if event.kind == "file":
@@ -254,6 +267,11 @@ class Daemon:
         else:
             scan = self._capture(event, trigger)
         assert self.history is not None
+        if len(self._placements) + 1 < self.config.placements:
+            self._placements.append(scan)
+            logger.info("placement %d of %d captured", len(self._placements), self.config.placements)
+            return None
+        scans, self._placements = [*self._placements, scan], []
 
         def stage(name: str) -> None:
             if self._stop.is_set():
@@ -262,7 +280,7 @@ class Daemon:
             self._publish("state:changed", state=name, status=name)
 
         self._interruptible = True
-        new = self.pipeline.process(scan, work, stage)
+        new = self.pipeline.process(scans, work, stage)
         self._interruptible = False  # from here on a signal waits for the commit to finish
         if self._stop.is_set():
             raise ScanAbandoned("station stopping")
@@ -378,7 +396,10 @@ class Daemon:
             send({"ok": True, "accepted": True, "queued": result.queued, "ticket": result.number})
             if request.get("wait"):
                 result.done.wait()
-                if result.error is None:
+                if result.error is None and result.placement is not None:
+                    done, total = result.placement
+                    send({"ok": True, "event": "placement", "placement": done, "placements": total})
+                elif result.error is None:
                     send({"ok": True, "event": "committed", "version": result.version})
                 else:
                     send({"ok": False, "event": "failed", "error": result.error})
@@ -403,6 +424,9 @@ class Daemon:
         if self.scanner is None:
             return self.bus.snapshot()["status"]
         waiting = [t.describe() for t in self.triggers] or ["waiting for `station scan`"]
+        if self._placements:
+            return (f"placement {len(self._placements)} of {self.config.placements} scanned: lay the part "
+                    f"another way; " + "; ".join(waiting))
         return "; ".join(waiting)
 
     def _work_root(self) -> Path:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -92,25 +92,53 @@ class Pipeline:
         self.tolerance = tolerance
         self.seed = seed
 
-    def process(self, scan: CapturedScan, work_dir: Path, stage: StageCallback) -> NewVersion:
-        """Register, detect, reflect; write every file of the version into ``work_dir``."""
+    def process(self, scan: CapturedScan | Sequence[CapturedScan], work_dir: Path,
+                stage: StageCallback) -> NewVersion:
+        """Register, detect, reflect; write every file of the version into ``work_dir``.
+
+        Several scans are several placements of the part (``[station]
+        placements``): each is aligned to the reference on its own and the
+        change is found and reflected from all of them together. The
+        version keeps each one (files ``scan``, ``scan_2``, ...); its
+        transform is the first scan's.
+        """
+        scans = [scan] if isinstance(scan, CapturedScan) else list(scan)
+        if not scans:
+            raise ValueError("process needs at least one scan")
+        scan = scans[0]
         work_dir.mkdir(parents=True, exist_ok=True)
         head = self.history.head()
-        files: dict[str, Path] = {"scan": work_dir / "scan.ply"}
+        files: dict[str, Path] = {}
+        for i, each in enumerate(scans):
+            role = "scan" if i == 0 else f"scan_{i + 1}"
+            files[role] = work_dir / f"{role}.ply"
+            write_ply(files[role], each.cloud.points, each.cloud.normals, _point_fields(each.cloud))
         cloud = scan.cloud
-        write_ply(files["scan"], cloud.points, cloud.normals, _point_fields(cloud))
         reference = self._reference(head)
         if reference is None:
-            return self._first_from_scan(scan, work_dir, files, stage)
+            return self._first_from_scan(scans, work_dir, files, stage)
         from core.changes import detect_changes
         from core.reflect import reflect_mesh
         from core.registration import register_geometry
 
         stage("registering")
-        registration = register_geometry(Geometry(path=None, cloud=cloud), reference, seed=self.seed)
+        first_pose = np.eye(4)
+        if len(scans) == 1:
+            registration = register_geometry(Geometry(path=None, cloud=cloud), reference, seed=self.seed)
+        else:
+            from core.placements import merge_placements
+
+            merged = merge_placements(reference, [s.cloud for s in scans], seed=self.seed,
+                                      tolerance=self.tolerance)
+            registration, first_pose, cloud = merged.registrations[0], merged.transforms[0], merged.cloud
         stage("detecting")
-        changes = detect_changes(reference, cloud, tolerance=self.tolerance, seed=self.seed,
-                                 registration=registration)
+        if len(scans) == 1:
+            changes = detect_changes(reference, cloud, tolerance=self.tolerance, seed=self.seed,
+                                     registration=registration)
+        else:
+            # The merged points are in the reference's frame already.
+            changes = detect_changes(reference, cloud, tolerance=self.tolerance, seed=self.seed,
+                                     transform=np.eye(4))
         if getattr(changes, "units", None) is None and scan.units:
             # Model files rarely say their units; the scanner does.
             changes = dataclasses.replace(changes, units=scan.units)
@@ -140,8 +168,8 @@ class Pipeline:
         return NewVersion(
             parent=None if head is None else head.id, trigger=scan.trigger, files=files,
             identity=scan.identity, trigger_detail=scan.trigger_detail, units=scan.units,
-            points=len(cloud), transform=changes.transform, rmse=changes.rmse, fitness=changes.fitness,
-            ambiguous=bool(getattr(registration, "ambiguous", False)),
+            points=len(cloud), transform=np.asarray(changes.transform) @ first_pose, rmse=changes.rmse,
+            fitness=changes.fitness, ambiguous=bool(getattr(registration, "ambiguous", False)),
             level_of_detection=changes.level_of_detection, regions=regions,
             model_format=model_format, summary=summary)
 
@@ -162,18 +190,32 @@ class Pipeline:
             return Geometry(path=geometry.path, mesh=repair_mesh(geometry.mesh).mesh, meta=geometry.meta)
         return None
 
-    def _first_from_scan(self, scan: CapturedScan, work_dir: Path, files: dict[str, Path],
+    def _first_from_scan(self, scans: list[CapturedScan], work_dir: Path, files: dict[str, Path],
                          stage: StageCallback) -> NewVersion:
         try:
             from core.reconstruct import reconstruct_watertight
         except ImportError as exc:
             raise StationError("no [model] path is configured and this build cannot reconstruct "
                                "a model from the first scan (core.reconstruct missing)") from exc
+        scan = scans[0]
+        cloud = scan.cloud
+        if len(scans) > 1:
+            # No model yet: the other placements are aligned to the first scan.
+            from core.registration import register_geometry
+
+            stage("registering")
+            first = Geometry(path=None, cloud=cloud)
+            moved = [cloud] + [s.cloud.transformed(register_geometry(Geometry(path=None, cloud=s.cloud),
+                                                                     first, seed=self.seed).transform)
+                               for s in scans[1:]]
+            normals = (np.vstack([c.normals for c in moved])
+                       if all(c.normals is not None for c in moved) else None)
+            cloud = PointCloud(points=np.vstack([c.points for c in moved]), normals=normals)
         stage("reflecting")
-        mesh = reconstruct_watertight(scan.cloud)
+        mesh = reconstruct_watertight(cloud)
         files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", mesh)
         return NewVersion(parent=None, trigger=scan.trigger, files=files, identity=scan.identity,
-                          trigger_detail=scan.trigger_detail, units=scan.units, points=len(scan.cloud),
+                          trigger_detail=scan.trigger_detail, units=scan.units, points=len(cloud),
                           model_format=MODEL_SUFFIX.lstrip("."),
                           summary={"compared_with": "nothing: model reconstructed from this scan"})
 

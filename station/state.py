@@ -48,7 +48,7 @@ def initial_state() -> dict[str, Any]:
     return {"seq": 0, "time_s": now, "event": "station:starting", "state": "starting", "since_s": now,
             "status": "starting", "progress": None, "head": None, "last_version": None,
             "last_error": None, "scanner": {"connected": False, "identity": None, "problem": None},
-            "queued": 0, "trigger": None}
+            "queued": 0, "trigger": None, "placements": None}
 
 
 class StateBus:

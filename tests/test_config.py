@@ -55,6 +55,7 @@ path = "incoming"
     ('[control]\nmode = "0999"\n', "[control] mode"),
     ('[station]\nscanner_retry_s = true\n', "[station] scanner_retry_s: expected a number"),
     ('[station]\nscanner_retry_s = -1\n', "must be positive"),
+    ('[station]\nplacements = 0\n', "[station] placements: must be 1 to"),
     ('[trigger.x]\ntype = "laser"\n', "[trigger.x] type"),
     ('[trigger.x]\ntype = "serial-button"\n', "[trigger.x] port: missing"),
     ('[trigger.x]\ntype = "pedal"\nport = "/dev/tty"\n', "[trigger.x] port: unknown key"),

@@ -250,6 +250,43 @@ def test_carve_unchanged_and_branch(tmp_path: Path, knight: tuple[Path, Workpiec
     assert trimesh.load(out).volume == pytest.approx(carved.volume, rel=0.02)
 
 
+def test_two_placements_make_one_version(tmp_path: Path, knight: tuple[Path, Workpiece]) -> None:
+    """[station] placements = 2: the first scan is kept, the second (part laid another way) commits."""
+    workpiece_path, work = knight
+    model = tmp_path / "model.stl"
+    work.save(model)
+    carved = gouge(work)
+    carved.save(workpiece_path)
+    true_removed = work.volume - carved.volume
+    sim = Simulator(workpiece_path, tmp_path / "sim.toml", seed=7)
+    daemon = None
+    try:
+        config = station_config(tmp_path, sim, model, station={"placements": 2})
+        daemon = DaemonProcess(config)
+        daemon.wait_ready()
+        first = station(config, "scan", "--wait")
+        assert first.stdout.strip() == "" and "placement 1 of 2 scanned" in first.stderr
+        status = json.loads(station(config, "status", "--json").stdout)
+        assert status["status"].startswith("placement 1 of 2") and status["placements"] == {"done": 1, "total": 2}
+        assert history(config) == []
+        # Laid another way: the simulator puts a changed file back on the table in a new pose.
+        turned = carved.mesh.copy().apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+        Workpiece.from_mesh(turned).save(workpiece_path)
+        version = scan(config)
+        assert daemon.terminate() == 0
+    finally:
+        if daemon is not None:
+            daemon.kill()
+        sim.stop()
+    versions = history(config)
+    assert [v["id"] for v in versions] == [version]
+    shown = json.loads(station(config, "show", str(version), "--json").stdout)
+    assert {"scan", "scan_2", "model"} <= set(shown["files"])
+    removed = [r for r in versions[0]["regions"] if r["kind"] == "removed"]
+    biggest = max(removed, key=lambda r: r["volume"])
+    assert -biggest["model_volume_change"] == pytest.approx(true_removed, rel=0.25)
+
+
 def test_notify_protocol_and_sigterm_mid_scan(tmp_path: Path, knight: tuple[Path, Workpiece]) -> None:
     workpiece_path, _ = knight
     sim = Simulator(workpiece_path, tmp_path / "sim.toml", seed=6)

@@ -37,6 +37,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"station: scan refused: {first.get('error')}", file=sys.stderr)
         return 1
     if args.wait:
+        if last.get("ok") and last.get("event") == "placement":
+            print(f"placement {last.get('placement')} of {last.get('placements')} scanned: lay the part "
+                  "another way and scan again", file=sys.stderr)
+            return 0
         if not last.get("ok") or last.get("event") != "committed":
             print(f"station: scan failed: {last.get('error')}", file=sys.stderr)
             return 1
