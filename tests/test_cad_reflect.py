@@ -90,6 +90,18 @@ def test_filed_hole_in_a_random_pose(holder: Geometry, tmp_path: Path) -> None:
     assert not [u for u in result.report["unexplained"] if u["points"] > 0.01 * len(scan)]
 
 
+def test_filed_hole_from_two_placements(holder: Geometry, tmp_path: Path) -> None:
+    """Two scans of the filed holder in different poses, aligned one by one and reflected together."""
+    from core.placements import merge_placements
+
+    filed = parts.holder(hole_radius_mm=7.3)
+    scans = [_scan(filed, seed=seed)[0] for seed in (3, 4)]
+    merged = merge_placements(holder, scans)
+    assert len(merged.cloud) == sum(len(s) for s in scans)
+    result = reflect_step(holder, merged.cloud, seed=0)
+    _check_result(result, holder, {_face(holder, "cylinder"): -2.3}, tmp_path)
+
+
 def test_top_sanded_down(holder: Geometry, tmp_path: Path) -> None:
     top = _face(holder, "plane", normal_z=1.0, offset_mm=36.0)
     sanded = offset_faces(holder.brep, {top: -1.0}).shape

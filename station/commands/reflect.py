@@ -54,10 +54,14 @@ def _reflect(model_path: Path, scan_paths: list[Path], output: Path, seed: int,
         raise InputError("is a point cloud; reflect needs a mesh or STEP model", model_path)
     scans = [read_cloud(path) for path in scan_paths]
     if geometry.kind == "brep":
+        scan = scans[0]
         if len(scans) > 1:
-            raise InputError("STEP reflection takes one scan (merge placements into a mesh model)",
-                             scan_paths[1])
-        return _reflect_step(geometry, scans[0], output, seed, tolerance)
+            from core.placements import merge_placements
+
+            scan = merge_placements(geometry, scans, seed=seed, tolerance=tolerance).cloud
+        report = _reflect_step(geometry, scan, output, seed, tolerance)
+        report["scans"] = [str(p) for p in scan_paths]
+        return report
     suffix = output.suffix.lower()
     if suffix not in OUTPUT_SUFFIXES:
         raise InputError(f"cannot write a mesh as {suffix or '(no suffix)'!r} "
