@@ -44,3 +44,23 @@ def test_two_step_session(tmp_path: Path, data_dir: Path) -> None:
     for v in (1, 2):
         assert (demo_dir / "versions" / f"v{v}" / "model.stl").stat().st_size > 0
         assert (demo_dir / "versions" / f"v{v}" / "deviation.png").stat().st_size > 0
+
+
+def test_two_placements_per_version(tmp_path: Path, data_dir: Path) -> None:
+    demo_dir = tmp_path / "demo"
+    result = subprocess.run([sys.executable, "-m", "station.cli", "demo", "--data-dir", str(demo_dir),
+                             "--steps", "2", "--views", "4", "--seed", "4", "--placements", "2",
+                             "--workpiece", str(data_dir / "knight.stl")],
+                            cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stderr.count("laying the part another way for placement 2 of 2") == 2  # once per step
+    listing = subprocess.run([sys.executable, "-m", "station.cli", "--config", str(demo_dir / "station.toml"),
+                              "history", "--json"], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                             check=True)
+    versions = json.loads(listing.stdout)
+    assert [v["parent"] for v in versions] == [None, 1]
+    assert [r for r in versions[1]["regions"] if r["kind"] == "added"]
+    shown = subprocess.run([sys.executable, "-m", "station.cli", "--config", str(demo_dir / "station.toml"),
+                            "show", "2", "--json"], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                           check=True)
+    assert {"scan", "scan_2"} <= set(json.loads(shown.stdout)["files"])

@@ -55,6 +55,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="poses and noise of the simulated scans")
     p.add_argument("--workpiece", default=str(DEFAULT_WORKPIECE), help="the part to carve (mm)")
     p.add_argument("--views", type=int, default=6, help="turntable views per scan (default 6)")
+    p.add_argument("--placements", type=int, default=1,
+                   help="scans per version, the part laid another way between them (default 1)")
     p.set_defaults(func=run)
 
 
@@ -118,6 +120,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--steps must be at least 2, got {args.steps}")
     if args.views < 1:
         raise InputError(f"--views must be positive, got {args.views}")
+    from station.config import MAX_PLACEMENTS
+
+    if not 1 <= args.placements <= MAX_PLACEMENTS:
+        raise InputError(f"--placements must be 1 to {MAX_PLACEMENTS}, got {args.placements}")
     from simulators.workpiece import Workpiece
 
     data_dir = _fresh_dir(Path(args.data_dir))
@@ -129,8 +135,8 @@ def run(args: argparse.Namespace) -> int:
     model_path = work.save(data_dir / "model.stl")
     steps = session(work.mesh, args.steps)
     with _simulator(data_dir, workpiece_path, args.seed, args.views) as sim_config:
-        config_path = _write_config(data_dir, sim_config, model_path)
-        results = _session(config_path, data_dir, work, steps, workpiece_path)
+        config_path = _write_config(data_dir, sim_config, model_path, args.placements)
+        results = _session(config_path, data_dir, work, steps, workpiece_path, args.placements)
     _print_where(config_path, data_dir, results)
     return 0 if all(r["version"] is not None for r in results) else 1
 
@@ -176,7 +182,7 @@ def _simulator(data_dir: Path, workpiece: Path, seed: int, views: int):
             proc.wait()
 
 
-def _write_config(data_dir: Path, sim: dict[str, Any], model: Path) -> Path:
+def _write_config(data_dir: Path, sim: dict[str, Any], model: Path, placements: int = 1) -> Path:
     from station.config import load_config
 
     scanner = "\n".join(f"{k} = {_toml_value(v)}" for k, v in sim["scanner"].items())
@@ -184,6 +190,7 @@ def _write_config(data_dir: Path, sim: dict[str, Any], model: Path) -> Path:
 [station]
 data_dir = {_toml_value(sim['station']['data_dir'])}
 scanner_retry_s = 1.0
+placements = {placements}
 
 [scanner]
 {scanner}
@@ -212,7 +219,8 @@ def _toml_value(value: Any) -> str:
     return json.dumps(value)
 
 
-def _session(config_path: Path, data_dir: Path, work: Any, steps: list[Step], workpiece_path: Path) -> list[dict]:
+def _session(config_path: Path, data_dir: Path, work: Any, steps: list[Step], workpiece_path: Path,
+             placements: int = 1) -> list[dict]:
     from simulators.pedal import SimulatedPedal
     from station.config import load_config
     from station.daemon import Daemon
@@ -235,10 +243,17 @@ def _session(config_path: Path, data_dir: Path, work: Any, steps: list[Step], wo
                 work.save(workpiece_path)
             true_volume = abs(work.volume - before.volume)
             say(f"\nstep {number}/{len(steps)}: {step.title} — pressing the pedal")
-            while not events.empty():  # what happened before this press is not this scan's progress
-                events.get_nowait()
-            pedal.press()
-            final = _follow_scan(events, number, len(steps))
+            for placement in range(1, placements + 1):
+                if placement > 1:
+                    say(f"  laying the part another way for placement {placement} of {placements}"
+                        " — pressing the pedal")
+                    _lay_another_way(work, placement).save(workpiece_path)
+                while not events.empty():  # what happened before this press is not this scan's progress
+                    events.get_nowait()
+                pedal.press()
+                final = _follow_scan(events, number, len(steps))
+                if final["event"] != "scan:placement":
+                    break
             if final["event"] == "scan:failed":
                 say(f"  scan failed: {final['last_error']}")
                 results.append({"step": number, "title": step.title, "version": None})
@@ -252,6 +267,16 @@ def _session(config_path: Path, data_dir: Path, work: Any, steps: list[Step], wo
         daemon.shutdown()
         pedal.unplug()
     return results
+
+
+def _lay_another_way(work: Any, placement: int) -> Any:
+    """The same part turned a quarter turn per placement: the simulator puts it back in a new pose."""
+    import trimesh
+
+    from simulators.workpiece import Workpiece
+
+    turn = trimesh.transformations.rotation_matrix(np.pi / 2 * (placement - 1), [1.0, 0.0, 0.0])
+    return Workpiece.from_mesh(work.mesh.copy().apply_transform(turn), repair=False)
 
 
 def _wait(events: queue.Queue, done: Callable[[dict], bool], timeout_s: float, why: str) -> dict:
@@ -276,7 +301,7 @@ def _follow_scan(events: queue.Queue, number: int, total: int) -> dict:
             state = events.get(timeout=0.5)
         except queue.Empty:
             continue
-        if state["event"] in ("scan:committed", "scan:failed"):
+        if state["event"] in ("scan:committed", "scan:failed", "scan:placement"):
             if tty:
                 sys.stderr.write("\n")
             return state
