@@ -31,6 +31,7 @@ import trimesh
 from bench.results import machine, table, write_section
 from core.delta import ModelField
 from core.reflect import MeshReflection, reflect_mesh
+from core.repair import mesh_checks
 from core.sampling import sample_mesh
 from core.types import PointCloud
 from simulators.physics import SensorGeometry, random_rest_pose, simulate_scan
@@ -70,6 +71,8 @@ class Outcome:
     regions: int
     seconds: float
     note: str = ""
+    #: Genus of the result and of the true object (handles no carve made show as a difference).
+    genus: str = ""
 
     @property
     def volume_error(self) -> float:
@@ -84,7 +87,7 @@ class Outcome:
         return [self.case, "yes" if self.watertight else "NO", self.mean_mm, self.p99_mm,
                 self.changed_mean_mm, self.changed_p99_mm, f"{100 * self.seen:.0f} %",
                 self.true_change_mm3, self.measured_change_mm3, f"{100 * self.volume_error:.1f} %",
-                self.regions, self.seconds, "pass" if self.passed else f"FAIL {self.note}".strip()]
+                self.regions, self.genus, self.seconds, "pass" if self.passed else f"FAIL {self.note}".strip()]
 
 
 # -- objects -------------------------------------------------------------------
@@ -240,7 +243,7 @@ def _outcome(name: str, result: MeshReflection, model: trimesh.Trimesh, model_vo
                    float(distance[changed].mean()), float(np.percentile(distance[changed], 99)),
                    seen_fraction(scans, truth.mesh, model),
                    truth.volume - model_volume, float(checks["volume"]) - model_volume,
-                   applied, seconds)
+                   applied, seconds, genus=f"{checks.get('genus')} / {mesh_checks(truth.mesh)['genus']}")
 
 
 def surface_distances(mesh: trimesh.Trimesh, truth: trimesh.Trimesh,
@@ -334,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
                 break
             model, model_volume = result.mesh, float(result.checks["volume"])
     headers = ["case", "watertight", "mean mm", "p99 mm", "changed mean mm", "changed p99 mm", "seen", "true ΔV mm³", "reflected ΔV mm³",
-               "ΔV error", "regions", "s", "target"]
+               "ΔV error", "regions", "genus (truth)", "s", "target"]
     pose = ("the true pose given to change detection" if args.true_pose
             else "registered by the registration core (no ground truth pose)")
     md = "\n".join([
@@ -354,6 +357,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{PLACEMENT_SEED_STEP}) and reflects both (`reflect_mesh(model, [scan1, scan2])`, "
         "`station reflect MODEL SCAN1 SCAN2`); *seen* is then over both. "
         "Scans carry each point's sensor position (lines of sight: `core.freespace`). "
+        "*genus* is the result's against the true object's (extra handles are tunnels no carve made). "
         f"Targets: watertight, mean ≤ {MEAN_TARGET_MM} mm, ΔV within {100 * VOLUME_TARGET_REL:.0f} %.",
         "",
         table(headers, [r.row() for r in rows]),

@@ -31,6 +31,7 @@ from typing import Any
 import manifold3d
 import numpy as np
 import trimesh
+from scipy import ndimage
 
 from core.freespace import LinesOfSight
 from core.patch import SurfacePatch, footprint_weight
@@ -54,6 +55,10 @@ SIGHT_GUARD_CELLS = 1.0
 #: of sight passed: small, so the surface is put right at the point (the
 #: line may have passed up to half a cell from it).
 SIGHT_VALUE_CELLS = 0.1
+#: Holes and threads up to about twice this many cells across are cleaned up.
+SPECK_CELLS = 1
+#: Field value (in cells) given to grid points the topology clean-up flips.
+SPECK_VALUE_CELLS = 0.1
 #: At most this many grid points per region (a few seconds of level set here).
 MAX_GRID_POINTS = 400_000
 
@@ -104,7 +109,9 @@ class DeltaSpec:
         Grid spacing (model units).
     full_radius, band : float
         Footprint weight: 1 within ``full_radius`` of a foot point, falling to
-        0 over ``band`` further.
+        0 over ``band`` further; for a removed region likewise round its own
+        points themselves, so the scan decides next to them wherever the
+        closest old surface is (deep in a slot).
     reach : float
         How far from the old surface the delta may extend (deeper than the
         region's largest depth), so a nearest-plane guess on the far side of
@@ -167,9 +174,22 @@ def delta_solid(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
     if int(np.prod(shape)) > MAX_GRID_POINTS:
         raise ValueError(f"delta grid {shape} exceeds {MAX_GRID_POINTS} points; use a coarser cell")
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    empty = (sight.crossed(axes, margin=spec.sight_margin).reshape(-1)
-             if sight is not None and len(sight.points) else None)
-    values = _delta_field(spec, patch, model, grid, region_patch, empty).reshape(shape)
+    empty = None
+    if sight is not None and len(sight.points):
+        crossed = sight.crossed(axes, margin=spec.sight_margin)
+        if spec.kind == "removed":
+            # Free space taken out of old material counts only where its
+            # neighbours are free too: a line grazing a wall no point lies on
+            # marks single grid points just inside it, pitting it with pinholes.
+            crossed = ndimage.binary_erosion(crossed, structure=ndimage.generate_binary_structure(3, 1))
+        empty = crossed.reshape(-1)
+    model_sd = model.signed_distance(grid)
+    values = _delta_field(spec, patch, model, grid, region_patch, empty, model_sd).reshape(shape)
+    if spec.kind == "removed":
+        # The delta may take in the air, which its boolean leaves alone. (An
+        # addition's delta is left as it is: there the clean-up would also
+        # thin what the fitted spheres guess for a side no view saw.)
+        values = _without_specks(values, spec.cell, (model_sd < 0.0).reshape(shape))
     # Outside the box the delta is empty, so the level set closes at the box.
     values[[0, -1], :, :] = values[:, [0, -1], :] = values[:, :, [0, -1]] = -spec.cell
     if not (values > 0).any():
@@ -182,16 +202,48 @@ def delta_solid(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
     return solid
 
 
+def _without_specks(values: np.ndarray, cell: float, free: np.ndarray) -> np.ndarray:
+    """The field with holes and threads a cell or two wide closed and opened away.
+
+    The delta is a thick solid (the footprint's old surface to the new one
+    and beyond), so nothing of it is that thin; where its inside-outside
+    pattern is (a noisy patch field, a gap fill's edge), the booleans would
+    leave pinholes and threads: tunnels through the model, each a handle
+    that no carve made. Slits between the delta and ``free`` (grid points
+    the boolean ignores: the air, for a removal) are closed too: a sliver
+    of material left over a carve. Changed grid points are put just past
+    zero, so the surface elsewhere keeps its sub-cell position.
+    """
+    inside = values > 0
+    ball = ndimage.generate_binary_structure(3, 1)
+    closed = ndimage.binary_closing(inside | free, structure=ball, iterations=SPECK_CELLS) & ~free | inside
+    cleaned = ndimage.binary_opening(closed, structure=ball, iterations=SPECK_CELLS)
+    out = values.copy()
+    out[cleaned & ~inside] = SPECK_VALUE_CELLS * cell
+    out[inside & ~cleaned] = -SPECK_VALUE_CELLS * cell
+    return out
+
+
 def _delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
                  grid: np.ndarray, region_patch: SurfacePatch | None = None,
-                 empty: np.ndarray | None = None) -> np.ndarray:
+                 empty: np.ndarray | None = None, model_sd: np.ndarray | None = None) -> np.ndarray:
     """The delta's field at grid points: positive inside the delta solid.
 
-    ``empty`` (q,) bool marks grid points lines of sight crossed.
+    ``empty`` (q,) bool marks grid points lines of sight crossed;
+    ``model_sd`` (q,) is the model's signed distance there, if known.
     """
-    model_sd = model.signed_distance(grid)
+    if model_sd is None:
+        model_sd = model.signed_distance(grid)
     feet, foot_normals = model.closest(grid)
     weight = footprint_weight(feet, spec.region_feet, full_radius=spec.full_radius, band=spec.band)
+    if region_patch is not None and spec.kind == "removed":
+        # Near the region's own points the scan decides, whatever the foot:
+        # deep in a slot the closest old surface may be another face,
+        # outside the footprint. (Under an addition the gap fill below
+        # covers its root; there the points' own neighbourhood would also
+        # take in the unseen side's guesses.)
+        weight = np.maximum(weight, footprint_weight(grid, region_patch.points, full_radius=spec.full_radius,
+                                                     band=spec.band))
     gap = np.zeros(len(grid), dtype=bool)
     if spec.fill_radius > 0 and spec.empty_radius > 0:
         gap = _unseen_inside(spec, patch, model, feet, foot_normals)

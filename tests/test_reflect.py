@@ -92,7 +92,8 @@ def carved(blob: Workpiece):
 def test_carve_is_removed_watertight_and_close_to_truth(blob: Workpiece, carved) -> None:
     after, _, _, result = carved
     assert result.changed
-    assert_closed_volume(result.mesh)
+    # A dimple adds no handle: no tunnel the carve did not make.
+    assert assert_closed_volume(result.mesh)["genus"] == 0
     applied = [r for r in result.regions if r.action != "skipped"]
     assert [r.kind for r in applied] == ["removed"]
     true_change = after.volume - blob.volume
@@ -128,7 +129,7 @@ def test_added_material_is_united(blob: Workpiece) -> None:
     after = blob.add_sphere(top + np.array([4.0, 0.0, 1.0]), 3.0)
     scan, pose = scan_of(after.mesh, angle_deg=75.0, seed=2)
     result = reflect_mesh(blob.mesh, scan, changes=changes_for(blob.mesh, scan, pose))
-    assert_closed_volume(result.mesh)
+    assert assert_closed_volume(result.mesh)["genus"] == 0
     assert "added" in [r.kind for r in result.regions if r.action == "united"]
     true_change = after.volume - blob.volume
     measured = result.checks["volume"] - blob.volume
@@ -190,7 +191,7 @@ def test_a_slot_wall_no_view_saw_is_still_carved() -> None:
     assert actions[0].action == "subtracted"
     # The shadowed strip lies inside the region's footprint: the ring round it was scanned.
     assert actions[0].rim_unseen < 0.1
-    assert_closed_volume(mesh)
+    assert assert_closed_volume(mesh)["genus"] == 0  # a slot is no tunnel
     true_change = after.volume - block.volume  # -96 mm^3
     assert abs(actions[0].volume_change - true_change) <= VOLUME_CHANGE_REL * abs(true_change)
     assert surface_distances(mesh, after.mesh).mean() <= MEAN_DISTANCE_MM
