@@ -216,7 +216,7 @@ def _without_specks(values: np.ndarray, cell: float, free: np.ndarray) -> np.nda
     """
     inside = values > 0
     ball = ndimage.generate_binary_structure(3, 1)
-    closed = ndimage.binary_closing(inside | free, structure=ball, iterations=SPECK_CELLS) & ~free | inside
+    closed = (ndimage.binary_closing(inside | free, structure=ball, iterations=SPECK_CELLS) & ~free) | inside
     cleaned = ndimage.binary_opening(closed, structure=ball, iterations=SPECK_CELLS)
     out = values.copy()
     out[cleaned & ~inside] = SPECK_VALUE_CELLS * cell
@@ -339,10 +339,13 @@ def _unseen_inside(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, feet
     shape = (len(origin), FILL_DIRECTIONS, len(steps))
     met, _ = tree.query(on_surface, k=1, distance_upper_bound=hit)
     region = np.isfinite(met).reshape(shape).any(axis=2)
-    scanned, _ = patch.tree.query(on_surface, k=1, distance_upper_bound=spec.empty_radius)
-    # Under an addition only the addition itself may enclose a gap: an
-    # unscanned strip beside it (its shadow) may be old surface still.
-    bounded = region if spec.kind == "added" else region | np.isfinite(scanned).reshape(shape).any(axis=2)
+    if spec.kind == "added":
+        # Under an addition only the addition itself may enclose a gap: an
+        # unscanned strip beside it (its shadow) may be old surface still.
+        bounded = region
+    else:
+        scanned, _ = patch.tree.query(on_surface, k=1, distance_upper_bound=spec.empty_radius)
+        bounded = region | np.isfinite(scanned).reshape(shape).any(axis=2)
     enclosed = (_longest_open_run(bounded) <= FILL_OPEN_RUN) & (
         region.sum(axis=1) >= FILL_REGION_DIRECTIONS)
     unseen[near] = enclosed[inverse.reshape(-1)]

@@ -326,15 +326,13 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
         group_areas = [region_area[i] for i in group if np.isfinite(region_area[i])]
         area = float(sum(group_areas)) if group_areas else float("nan")
 
-        rim = [float("nan")]
-
-        def record(change: float, action: str, reason: str = "", group=group, first=first,
-                   kind=kind, rim=rim) -> None:
+        def record(change: float, action: str, reason: str = "", rim_unseen: float = float("nan"),
+                   group=group, first=first, kind=kind) -> None:
             # The group's change is reported on its first region.
             for i in group:
                 why = reason or ("" if i == first else f"one delta with region {first}")
                 actions.append(RegionAction(i, kind, int(masks[i].sum()), region_area[i],
-                                            change if i == first else 0.0, action, why, rim[0]))
+                                            change if i == first else 0.0, action, why, rim_unseen))
 
         if count < MIN_PATCH_POINTS:
             record(0.0, "skipped", f"only {count} scan points")
@@ -345,11 +343,11 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
             continue
         spec, patch, region_patch = _region_delta_inputs(kind, mask, points, normals, finite, model,
                                                          spacing)
-        rim[0] = _rim_unseen(spec, surface, scanned)
-        if rim[0] > RIM_UNSEEN_WARN:
+        rim_unseen = _rim_unseen(spec, surface, scanned)
+        if rim_unseen > RIM_UNSEEN_WARN:
             logger.warning("region %d: %.0f %% of the surface round it was not scanned; the change may "
                            "go on where the scanner did not look (scan it again in another placement)",
-                           first, 100.0 * rim[0])
+                           first, 100.0 * rim_unseen)
         delta = delta_solid(spec, patch, model, region_patch, sight)
         before = solid.volume()
         updated = apply_delta(solid, delta, kind)
@@ -358,12 +356,12 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
         updated = _keep_pieces(updated, pieces)
         change = updated.volume() - before
         if delta.is_empty() or abs(change) <= 0.0:
-            record(0.0, "skipped", "delta solid does not reach the model")
+            record(0.0, "skipped", "delta solid does not reach the model", rim_unseen)
             continue
         solid = updated
         verb = "subtracted" if kind == "removed" else "united"
         logger.info("regions %s (%s): %s, volume change %.4g", group, kind, verb, change)
-        record(float(change), verb)
+        record(float(change), verb, rim_unseen=rim_unseen)
     actions.sort(key=lambda a: a.id)
     if all(a.action == "skipped" for a in actions):
         return mesh, actions
