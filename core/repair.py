@@ -560,7 +560,7 @@ def _used(faces: np.ndarray, n_vertices: int) -> np.ndarray:
 
 
 def separate_touching(vertices: np.ndarray, faces: np.ndarray, distance: float) -> np.ndarray:
-    """Draw apart vertices that share a position but not their triangles.
+    """Draw apart vertices that share a position (or nearly) but not their triangles.
 
     Booleans and level sets (manifold3d) keep a closed, manifold mesh where
     two parts of a surface only touch, by giving the contact two vertices at
@@ -584,8 +584,10 @@ def separate_touching(vertices: np.ndarray, faces: np.ndarray, distance: float) 
     vertices = np.array(vertices, dtype=np.float64)
     if len(vertices) == 0 or distance <= 0:
         return vertices
-    _, inverse, counts = np.unique(vertices, axis=0, return_inverse=True, return_counts=True)
-    touching = np.flatnonzero(counts[inverse.reshape(-1)] > 1)
+    # Copies at one position, and vertices of other sheets closer than
+    # ``distance``: a reader welding vertices by a tolerance joins those too.
+    pairs = cKDTree(vertices).query_pairs(distance, output_type="ndarray")
+    touching = np.unique(pairs.ravel())
     if len(touching) == 0:
         return vertices
     faces = np.asarray(faces, dtype=np.int64)
