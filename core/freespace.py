@@ -120,6 +120,7 @@ class LinesOfSight:
             return found.reshape(shape)
         step = cell / SAMPLES_PER_CELL
         counts = np.ceil((leave[use] - enter[use]) / step).astype(np.int64)
+        views = int(self.views.max()) + 1
         keys: list[np.ndarray] = []
         start = 0
         while start < len(use):
@@ -139,10 +140,10 @@ class LinesOfSight:
             index = np.clip(index[near], 0, np.array(shape) - 1)
             flat = np.ravel_multi_index(index.T, shape)
             # One key per (cell, view): a view's many lines count once.
-            keys.append(np.unique(flat * (int(self.views.max()) + 1) + self.views[lines][line][near]))
+            keys.append(np.unique(flat * views + self.views[lines][line][near]))
             start = stop
         pairs = np.unique(np.concatenate(keys))
-        per_cell = np.bincount(pairs // (int(self.views.max()) + 1), minlength=len(found))
+        per_cell = np.bincount(pairs // views, minlength=len(found))
         found = per_cell >= MIN_VIEWS
         logger.debug("free space: %d lines through the grid, %d of %d cells seen empty",
                      len(use), int(found.sum()), len(found))

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from core.errors import RegistrationError
-from core.types import SENSOR_FIELDS, Geometry, PointCloud
+from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
 
@@ -71,26 +71,31 @@ def merge_placements(reference: Geometry, scans: Sequence[PointCloud], *, seed: 
         registrations.append(changes.registration)
         moved.append(scan.transformed(pose))
         logger.info("placement %d: %d points aligned (rmse %.3g)", i + 1, len(scan), changes.rmse)
-    points = np.vstack([c.points for c in moved])
-    normals = (np.vstack([c.normals for c in moved])
-               if all(c.normals is not None for c in moved) else None)
-    shared = set.intersection(*(set(c.fields) for c in moved))
-    fields: dict[str, np.ndarray] = {}
-    for name in sorted(shared):
-        if name == "view":
-            continue
-        fields[name] = np.concatenate([np.asarray(c.fields[name]) for c in moved])
+    return MergedScan(cloud=merge_clouds(moved), transforms=tuple(transforms),
+                      registrations=tuple(registrations))
+
+
+def merge_clouds(clouds: Sequence[PointCloud]) -> PointCloud:
+    """Clouds already in one frame as one cloud.
+
+    Normals are kept when every cloud has them, fields every cloud has are
+    concatenated, views are renumbered so each cloud's stay distinct, and
+    field ``placement`` (n,) int32 says which cloud a point came from.
+    """
+    if not clouds:
+        raise ValueError("merge_clouds needs at least one cloud")
+    points = np.vstack([c.points for c in clouds])
+    normals = (np.vstack([c.normals for c in clouds])
+               if all(c.normals is not None for c in clouds) else None)
+    shared = set.intersection(*(set(c.fields) for c in clouds)) - {"view"}
+    fields = {name: np.concatenate([np.asarray(c.fields[name]) for c in clouds]) for name in sorted(shared)}
     views: list[np.ndarray] = []
     next_view = 0
-    for c in moved:
+    for c in clouds:
         view = np.asarray(c.fields.get("view", np.zeros(len(c), dtype=np.int64)), dtype=np.int64)
         _, local = np.unique(view, return_inverse=True)
         views.append(local.reshape(-1) + next_view)
         next_view += int(local.max()) + 1 if len(local) else 0
     fields["view"] = np.concatenate(views).astype(np.int32)
-    fields["placement"] = np.concatenate([np.full(len(c), i, dtype=np.int32) for i, c in enumerate(moved)])
-    if not all(name in fields for name in SENSOR_FIELDS):
-        for name in SENSOR_FIELDS:
-            fields.pop(name, None)
-    return MergedScan(cloud=PointCloud(points=points, normals=normals, fields=fields),
-                      transforms=tuple(transforms), registrations=tuple(registrations))
+    fields["placement"] = np.concatenate([np.full(len(c), i, dtype=np.int32) for i, c in enumerate(clouds)])
+    return PointCloud(points=points, normals=normals, fields=fields)

@@ -205,12 +205,11 @@ class Pipeline:
 
             stage("registering")
             first = Geometry(path=None, cloud=cloud)
-            moved = [cloud] + [s.cloud.transformed(register_geometry(Geometry(path=None, cloud=s.cloud),
-                                                                     first, seed=self.seed).transform)
-                               for s in scans[1:]]
-            normals = (np.vstack([c.normals for c in moved])
-                       if all(c.normals is not None for c in moved) else None)
-            cloud = PointCloud(points=np.vstack([c.points for c in moved]), normals=normals)
+            from core.placements import merge_clouds
+
+            cloud = merge_clouds([cloud] + [
+                s.cloud.transformed(register_geometry(Geometry(path=None, cloud=s.cloud), first,
+                                                      seed=self.seed).transform) for s in scans[1:]])
         stage("reflecting")
         mesh = reconstruct_watertight(cloud)
         files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", mesh)
