@@ -4,7 +4,8 @@
 
     CoreError
      ├── InputError (also ValueError)   a file or array the core cannot use
-     │    └── UnsupportedFormatError    a suffix no reader knows
+     │    ├── UnsupportedFormatError    a suffix no reader knows
+     │    └── NotManifoldError          a mesh manifold3d will not take as a solid
      ├── RegistrationError              no trustworthy alignment was found
      └── ReflectionError                a change could not be carried into a model
 
@@ -40,6 +41,10 @@ class InputError(CoreError, ValueError):
 
 class UnsupportedFormatError(InputError):
     """A file whose suffix no reader or writer knows."""
+
+
+class NotManifoldError(InputError):
+    """A mesh that manifold3d refuses as a solid (open, or edges of four faces)."""
 
 
 class RegistrationError(CoreError):

@@ -216,18 +216,19 @@ def _largest_solid(mesh: trimesh.Trimesh):  # -> manifold3d.Manifold
     import manifold3d
 
     from core.errors import InputError
-    from core.repair import repair_mesh, to_manifold
+    from core.repair import manifold_refusal, repair_mesh, to_manifold
 
-    solid = to_manifold(_writable(mesh))
-    if solid.status() != manifold3d.Error.NoError:
+    mesh = _writable(mesh)
+    if manifold_refusal(mesh) is not None:
         # Poisson output is usually a valid manifold as it is; repair only when not.
         try:
-            repaired = repair_mesh(mesh).mesh
+            mesh = repair_mesh(mesh).mesh
         except InputError as exc:
             raise ReflectionError(f"Poisson surface is not a closed volume ({exc.problem})") from exc
-        solid = to_manifold(_writable(repaired))
-    if solid.status() != manifold3d.Error.NoError:
-        raise ReflectionError(f"Poisson surface rejected by manifold3d ({solid.status().name})")
+        refusal = manifold_refusal(_writable(mesh))
+        if refusal is not None:
+            raise ReflectionError(f"Poisson surface rejected by manifold3d ({refusal})")
+    solid = to_manifold(_writable(mesh))
     pieces = solid.decompose()
     if len(pieces) > 1:
         sizes = [p.num_tri() for p in pieces]

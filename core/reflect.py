@@ -30,7 +30,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from core.delta import MAX_GRID_POINTS, DeltaSpec, ModelField, apply_delta, delta_solid
-from core.errors import ReflectionError
+from core.errors import NotManifoldError, ReflectionError
 from core.freespace import LinesOfSight
 from core.patch import (
     FIELD_NEIGHBOURS,
@@ -305,7 +305,10 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
     surface = sample_mesh(mesh, count=int(min(max(mesh.area / spacing**2, 1000), MAX_SURFACE_SAMPLES)),
                           seed=0).points
     model = ModelField(mesh)
-    solid = to_manifold(mesh)
+    try:
+        solid = to_manifold(mesh)
+    except NotManifoldError as exc:
+        raise ReflectionError(f"the model is not a closed volume manifold3d takes ({exc.problem})") from exc
     pieces = len(solid.decompose())
     depth = np.full(len(points), np.nan)
     if grow_threshold is not None:

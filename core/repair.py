@@ -38,7 +38,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from core.errors import InputError
+from core.errors import InputError, NotManifoldError
 
 logger = logging.getLogger(__name__)
 
@@ -47,6 +47,11 @@ MERGE_TOLERANCE_REL = 1e-6
 #: Holes with more boundary edges than this stay open (and make repair fail)
 #: unless the caller passes ``max_hole_edges``.
 DEFAULT_MAX_HOLE_EDGES = 100
+#: What manifold3d raises on a mesh it refuses: ``ManifoldError`` from 4.0 on
+#: (earlier versions set ``status()`` instead); bad arrays raise the others.
+_MANIFOLD_ERRORS: tuple[type[BaseException], ...] = (
+    *((manifold3d.ManifoldError,) if hasattr(manifold3d, "ManifoldError") else ()),
+    ValueError, RuntimeError, TypeError)
 #: Closed pieces enclosing less than this fraction of the bounding box's
 #: volume are flat sheets or slivers, not material; they are dropped.
 MIN_PIECE_VOLUME_REL = 1e-9
@@ -161,9 +166,9 @@ def _repair(mesh: trimesh.Trimesh, max_hole_edges: int | None,
         raise InputError("cannot be repaired: encloses no volume", path)
 
     result = trimesh.Trimesh(vertices, faces, process=False)
-    status = to_manifold(result).status()
-    if status != manifold3d.Error.NoError:
-        raise InputError(f"cannot be repaired: manifold3d rejects the result ({status.name})", path)
+    refusal = manifold_refusal(result)
+    if refusal is not None:
+        raise InputError(f"cannot be repaired: manifold3d rejects the result ({refusal})", path)
     for step in steps:
         logger.info("%s: %s", path or "mesh", step)
     return RepairResult(mesh=result, steps=tuple(steps))
@@ -187,10 +192,7 @@ def mesh_checks(mesh: trimesh.Trimesh) -> dict[str, Any]:
     watertight = bool(len(faces)) and bool((counts == 2).all())
     _, directed_counts = _unique_rows(directed, return_counts=True)
     winding = watertight and bool((directed_counts == 1).all())
-    try:
-        manifold_ok = to_manifold(mesh).status() == manifold3d.Error.NoError
-    except (ValueError, RuntimeError, TypeError):
-        manifold_ok = False
+    manifold_ok = manifold_refusal(mesh) is None
     used = _used(faces, len(mesh.vertices))
     euler = int(len(used) - len(counts) + len(faces))
     pieces = _face_components(faces)[0] if len(faces) else 0
@@ -205,8 +207,41 @@ def mesh_checks(mesh: trimesh.Trimesh) -> dict[str, Any]:
     }
 
 
+def manifold_refusal(mesh: trimesh.Trimesh) -> str | None:
+    """Why manifold3d refuses ``mesh`` as a solid, or None when it takes it.
+
+    manifold3d before 4.0 reports a refused mesh through ``Manifold.status()``;
+    4.0 raises ``ManifoldError`` from the constructor instead. Both come out
+    here as the status name (``"NotManifold"``, ...) or the error's message.
+    """
+    try:
+        solid = _manifold_of(mesh)
+    except _MANIFOLD_ERRORS as exc:
+        return str(exc) or type(exc).__name__
+    status = solid.status()
+    return None if status == manifold3d.Error.NoError else status.name
+
+
 def to_manifold(mesh: trimesh.Trimesh) -> manifold3d.Manifold:
-    """The mesh as a manifold3d solid, vertex indices kept exactly (no merging)."""
+    """The mesh as a manifold3d solid, vertex indices kept exactly (no merging).
+
+    Raises
+    ------
+    NotManifoldError
+        manifold3d refuses the mesh (open edges, an edge of four faces, ...),
+        whichever way the installed manifold3d says so.
+    """
+    try:
+        solid = _manifold_of(mesh)
+    except _MANIFOLD_ERRORS as exc:
+        raise NotManifoldError(f"not a manifold solid ({exc or type(exc).__name__})") from exc
+    status = solid.status()
+    if status != manifold3d.Error.NoError:
+        raise NotManifoldError(f"not a manifold solid ({status.name})")
+    return solid
+
+
+def _manifold_of(mesh: trimesh.Trimesh) -> manifold3d.Manifold:
     # Fresh writeable copies: nanobind refuses trimesh's read-only cached arrays.
     m64 = manifold3d.Mesh64(
         vert_properties=np.array(mesh.vertices, dtype=np.float64, order="C"),
