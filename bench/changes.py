@@ -51,7 +51,7 @@ from simulators.physics import random_rest_pose, simulate_scan
 from simulators.workpiece import Workpiece
 
 logger = logging.getLogger("bench.changes")
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
 
 
 def blob() -> Workpiece:

@@ -39,7 +39,7 @@ from simulators.workpiece import Workpiece
 
 logger = logging.getLogger(__name__)
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
 MEAN_TARGET_MM = 0.2
 VOLUME_TARGET_REL = 0.10
 DISTANCE_SAMPLES = 50_000

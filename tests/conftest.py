@@ -1,4 +1,4 @@
-"""Shared fixtures: where the shared real data lives, hardware opt-in."""
+"""Shared fixtures: where the real data lives (``tests/data``), hardware opt-in."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = Path(os.environ.get("SCAN_STATION_DATA", ROOT.parent / "shared" / "data"))
+DATA = Path(os.environ.get("SCAN_STATION_DATA", ROOT / "tests" / "data"))
 ARTIFACTS = ROOT / "tests" / "artifacts"
 
 
@@ -30,7 +30,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     if not DATA.is_dir():
-        pytest.fail(f"shared data not found at {DATA} (set SCAN_STATION_DATA)")
+        pytest.fail(f"test data not found at {DATA} (set SCAN_STATION_DATA)")
     return DATA
 
 

@@ -2,8 +2,8 @@
 
 What it does, in order:
 
-1. repairs the knight (``../shared/data/knight.stl`` beside the repository,
-   or ``--workpiece``) and saves it as the workpiece and the initial model;
+1. repairs the knight (``simulators/data/knight.stl``, shipped with its MIT
+   licence, or ``--workpiece``) and saves it as the workpiece and the initial model;
 2. starts ``station simulate nextengine`` over that workpiece file;
 3. runs the daemon in this process, with a simulated foot pedal (real
    ``input_event`` records through a FIFO) as its trigger;
@@ -40,7 +40,7 @@ from core.errors import InputError
 logger = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_WORKPIECE = ROOT.parent / "shared" / "data" / "knight.stl"
+DEFAULT_WORKPIECE = ROOT / "simulators" / "data" / "knight.stl"
 MARKER = ".station-demo"
 SIM_START_TIMEOUT_S = 180.0
 STEP_TIMEOUT_S = 900.0
