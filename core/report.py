@@ -2,8 +2,9 @@
 
 ``changes.json`` (:meth:`core.changes.ChangeResult.to_dict`),
 ``scan_labels.ply`` (the scan in input order, aligned into the reference's
-frame, with float ``distance``, NaN where no data, and int ``region``, -1
-for none), ``deviation.png`` and ``histogram.png``. Every file is written
+frame, with float ``scalar_distance``, NaN where no data, int
+``scalar_region``, -1 for none, and ``quality`` = the distance: the names
+CloudCompare and MeshLab show, :mod:`core.labels`), ``deviation.png`` and ``histogram.png``. Every file is written
 under a temporary name and renamed into place.
 """
 
@@ -19,6 +20,7 @@ import numpy as np
 from core.atomic import atomic_write_bytes
 from core.changes import ChangeResult
 from core.io import write_ply
+from core.labels import label_properties
 from core.render import render_deviation, render_histogram
 from core.types import Geometry
 
@@ -80,8 +82,7 @@ def write_change_outputs(result: ChangeResult, out_dir: str | Path, *,
     paths = {name: out / name for name in OUTPUT_NAMES}
     atomic_write_bytes(paths["changes.json"], (changes_json(result) + "\n").encode())
     write_ply(paths["scan_labels.ply"], result.aligned_points, result.aligned_normals,
-              {"distance": result.distance.astype(np.float32),
-               "region": result.region.astype(np.int32)})
+              label_properties(result.distance, result.region))
     render_deviation(paths["deviation.png"], result.aligned_points, result.aligned_normals,
                      result.distance, result.region, level_of_detection=result.level_of_detection,
                      regions=result.regions, units=result.units, title=title)

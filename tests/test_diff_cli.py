@@ -72,8 +72,10 @@ def test_scan_labels_ply_has_the_documented_properties(json_run, files):
     ply = PlyData.read(str(out_dir / "scan_labels.ply"))
     vertex = ply["vertex"].data
     names = vertex.dtype.names
-    assert {"x", "y", "z", "distance", "region"} <= set(names)
-    assert vertex.dtype["distance"].kind == "f" and vertex.dtype["region"].kind == "i"
+    # CloudCompare shows scalar_<name> as the scalar field <name>; MeshLab shows quality.
+    assert {"x", "y", "z", "scalar_distance", "scalar_region", "quality"} <= set(names)
+    assert vertex.dtype["scalar_distance"].kind == "f" and vertex.dtype["scalar_region"].kind == "i"
+    np.testing.assert_array_equal(vertex["quality"], vertex["scalar_distance"])
     scan = PlyData.read(str(files["scan"]))["vertex"].data
     assert len(vertex) == len(scan)
     # Input order, moved into the reference frame by the reported transform.
@@ -82,8 +84,8 @@ def test_scan_labels_ply_has_the_documented_properties(json_run, files):
     moved = raw @ transform[:3, :3].T + transform[:3, 3]
     got = np.column_stack([vertex["x"], vertex["y"], vertex["z"]])
     assert np.abs(got - moved).max() < 1e-3
-    region = np.asarray(vertex["region"])
-    distance = np.asarray(vertex["distance"])
+    region = np.asarray(vertex["scalar_region"])
+    distance = np.asarray(vertex["scalar_distance"])
     assert set(np.unique(region)) <= {-1, *range(len(data["regions"]))}
     assert (region[np.isnan(distance)] == -1).all()
     assert (distance[region == 0] < 0).all()

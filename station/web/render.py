@@ -68,16 +68,12 @@ class Labels:
 
 
 def read_labels(path: str | Path) -> Labels:
-    """Read ``scan_labels.ply`` (``distance``, ``region`` and optionally ``no_data`` fields)."""
+    """Read ``scan_labels.ply``: distance and region, by today's names or older files' (:mod:`core.labels`)."""
     from core.io import read_cloud
+    from core.labels import label_arrays
 
     cloud = read_cloud(path)
-    n = len(cloud)
-    fields = cloud.fields
-    distance = np.asarray(fields.get("distance", np.zeros(n)), dtype=np.float64).copy()
-    if "no_data" in fields:
-        distance[np.asarray(fields["no_data"]).astype(bool)] = np.nan
-    region = np.asarray(fields.get("region", np.full(n, -1)), dtype=np.int64)
+    distance, region = label_arrays(cloud.fields, len(cloud))
     return Labels(points=np.asarray(cloud.points, dtype=np.float64), distance=distance, region=region,
                   normals=cloud.normals)
 
