@@ -68,7 +68,9 @@ class Key:
 #: trigger keys marked so in their doc, "not set" otherwise.
 KEYS: tuple[Key, ...] = (
     Key("station", "data_dir", str, "/var/lib/scan-station", "history database and blob store", path=True),
-    Key("station", "database_url", str, "", "SQLAlchemy URL; empty means sqlite:///<data_dir>/history.sqlite3"),
+    Key("station", "database_url", str, "", "SQLAlchemy URL; empty means sqlite:///<data_dir>/history.sqlite3; "
+        "a shop's stations share one 'postgresql+psycopg://user@host/db'"),
+    Key("station", "name", str, "", "this station's name, recorded on every version; empty: the host name"),
     Key("station", "scanner_retry_s", (int, float), 5.0, "seconds between attempts to reach a missing scanner"),
     Key("station", "busy_policy", str, "queue", "a trigger while scanning: 'queue' (one is kept) or 'refuse'"),
     Key("station", "watchdog_s", (int, float), 0.0, "WATCHDOG=1 interval; 0 takes WATCHDOG_USEC from systemd"),
@@ -131,11 +133,19 @@ class StationConfig:
     triggers: tuple[TriggerConfig, ...] = ()
     web: Mapping[str, Any] = field(default_factory=dict)
     placements: int = 1
+    name: str = ""
 
     @property
     def db_url(self) -> str:
         """The database URL, defaulting to SQLite in the data dir."""
         return self.database_url or f"sqlite:///{self.data_dir / 'history.sqlite3'}"
+
+    @property
+    def station_name(self) -> str:
+        """``[station] name``, or the host name."""
+        import socket
+
+        return self.name or socket.gethostname()
 
 
 #: More placements than this per version is a configuration mistake.
@@ -227,6 +237,7 @@ def config_from_dict(raw: Mapping[str, Any], path: Path | None = None) -> Statio
         seed=int(station["seed"]),
         serve_web=bool(station["serve_web"]),
         placements=int(station["placements"]),
+        name=station["name"],
         model_path=Path(model["path"]) if model["path"] else None,
         control_socket=Path(control["socket"]),
         control_group=control["group"],

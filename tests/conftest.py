@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+from pg import pg_url, postgres_server  # noqa: F401  (a real PostgreSQL for the shop tests)
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("SCAN_STATION_DATA", ROOT / "tests" / "data"))

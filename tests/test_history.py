@@ -1,4 +1,9 @@
-"""Version history: commit order, tree and head, recovery, schema from migrations."""
+"""Version history: commit order, tree and head, recovery, schema from migrations.
+
+The ``history`` fixture runs each test on SQLite and on a real PostgreSQL
+(``tests/pg.py``); the shop's own behaviour (parts, compare-and-set head,
+files in the database, migrations) is in ``test_history_shop.py``.
+"""
 
 from __future__ import annotations
 
@@ -33,9 +38,22 @@ def commit(history: History, tmp_path: Path, tag: str, parent: int | None) -> in
     return history.commit(new).id
 
 
+@pytest.fixture(params=["sqlite", "postgresql"])
+def history_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'db' / 'h.sqlite3'}"
+    return request.getfixturevalue("pg_url")
+
+
 @pytest.fixture
-def history(tmp_path: Path) -> History:
+def sqlite_history(tmp_path: Path) -> History:
     with History(f"sqlite:///{tmp_path / 'db' / 'h.sqlite3'}", tmp_path / "data") as h:
+        yield h
+
+
+@pytest.fixture
+def history(history_url: str, tmp_path: Path) -> History:
+    with History(history_url, tmp_path / "data", station="bench-1") as h:
         yield h
 
 
@@ -76,10 +94,13 @@ def test_unknown_versions_are_refused(history: History, tmp_path: Path) -> None:
     with pytest.raises(UnknownVersionError):
         commit(history, tmp_path, "x", 42)
     # The refused commit's blobs are orphans until recovery removes them.
-    assert history.recover().orphans_removed
+    if not history.shared:
+        assert history.recover().orphans_removed
 
 
-def test_recovery_finds_missing_corrupt_and_removes_orphans(history: History, tmp_path: Path) -> None:
+def test_recovery_finds_missing_corrupt_and_removes_orphans(sqlite_history: History, tmp_path: Path) -> None:
+    # Files on disk are SQLite's; the database-held files' recovery is in test_history_shop.py.
+    history = sqlite_history
     v1 = commit(history, tmp_path, "a", None)
     orphan = history.blobs.root / "ab" / ("ab" * 32 + ".ply")
     orphan.parent.mkdir(parents=True, exist_ok=True)
@@ -99,7 +120,8 @@ def test_recovery_finds_missing_corrupt_and_removes_orphans(history: History, tm
     assert len(report.corrupt) == 1 and "model" in report.corrupt[0]
 
 
-def test_wal_mode_and_concurrent_reader(history: History, tmp_path: Path) -> None:
+def test_wal_mode_and_concurrent_reader(sqlite_history: History, tmp_path: Path) -> None:
+    history = sqlite_history
     commit(history, tmp_path, "a", None)
     db = tmp_path / "db" / "h.sqlite3"
     with sqlite3.connect(db) as conn:

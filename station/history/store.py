@@ -1,206 +1,118 @@
-"""The version history: a database of versions plus a blob store of their files.
+"""The version history: a database of parts and versions plus a blob store of their files.
 
-A :class:`History` is opened on a database URL and a data dir. The daemon
-is the only writer (:meth:`History.commit`, :meth:`History.recover`); the
-CLI's read commands and ``checkout`` open the same database alongside it,
-which SQLite allows thanks to WAL mode and a busy timeout.
+A :class:`History` is opened on a database URL, a data dir and the
+station's name. On SQLite (one station) the files live in
+``<data_dir>/blobs``; on PostgreSQL (a shop: several stations, one
+database, nothing else shared) they live in the database's ``blobs`` and
+``blob_chunks`` tables (:mod:`station.history.dbblobs`) and the data dir
+only caches them.
+
+Each part has its own tree and ``head``; every version records its part
+and the station that scanned it; each station has a current part (the one
+its next scan belongs to, :meth:`History.use_part`).
 
 Commit order (what makes a SIGKILL at any instant harmless):
 
-1. every file is copied into the blob store: temp name, fsync, rename;
-2. one transaction inserts the version, its file rows and moves ``head``.
+1. every file is stored: into the blob store (temp name, fsync, rename),
+   or on PostgreSQL into ``blobs``/``blob_chunks`` in a transaction of its own;
+2. one transaction inserts the version and its file rows and moves the
+   part's ``head`` by compare-and-set: ``UPDATE refs SET version_id = new
+   WHERE part_id = P AND name = 'head' AND version_id = parent``. If head
+   moved meanwhile (another station, a check-out) no row matches: the
+   version is still committed, as a branch beside head, and the caller is
+   told (:class:`Committed`).
 
 A crash before 2 commits leaves orphan blobs, removed by
-:meth:`History.recover` at the next start-up; it never leaves a row
+:meth:`History.recover` at a later start-up; it never leaves a row
 naming a missing blob.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, is_dataclass
+import re
+import socket
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import create_engine, event, inspect, select, text
-from sqlalchemy.engine import Connection, Engine
+from sqlalchemy import and_, func, inspect, select, text, update
+from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from station.errors import HistoryError, UnknownVersionError
 from station.history.blobs import BlobStore
-from station.history.models import RefRow, VersionFileRow, VersionRow
+from station.history.dbblobs import DatabaseBlobs
+from station.history.models import PartRow, RefRow, StationRow, VersionFileRow, VersionRow
+from station.history.records import (
+    Committed,
+    NewVersion,
+    Part,
+    RecoveryReport,
+    Version,
+    VersionFile,
+    finite_float,
+    identity_dict,
+    plain,
+)
+from station.history.schema import SchemaTooNewError, make_engine, migrate_engine
+from station.history.schema import safe_url as _safe
 
 logger = logging.getLogger(__name__)
 
-MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
-BUSY_TIMEOUT_MS = 10_000
 HEAD = "head"
+DEFAULT_PART = "default"
+_PART_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+__all__ = ["Committed", "History", "NewVersion", "Part", "RecoveryReport", "Version", "VersionFile"]
 
 
-@dataclass(frozen=True)
-class VersionFile:
-    """One stored file of a version; ``path`` is its blob."""
-
-    role: str
-    sha256: str
-    suffix: str
-    size_bytes: int
-    path: Path
-
-
-@dataclass(frozen=True)
-class Version:
-    """A committed version, as read back from the history.
-
-    ``transform`` is the ``(4, 4)`` scan-to-parent-model transform as nested
-    lists (``None`` for version 1 without an initial model); ``regions`` are
-    the change regions with the fields of ``changes.json``.
-    """
-
-    id: int
-    parent: int | None
-    created: datetime
-    trigger: str
-    trigger_detail: Mapping[str, Any]
-    device: Mapping[str, str]
-    units: str
-    points: int
-    transform: list[list[float]] | None
-    rmse: float | None
-    fitness: float | None
-    ambiguous: bool
-    level_of_detection: float | None
-    regions: list[dict[str, Any]]
-    model_format: str
-    summary: Mapping[str, Any]
-    files: Mapping[str, VersionFile]
-
-    def file(self, role: str) -> Path:
-        """The blob path of a file role (``scan``, ``model``, ``deviation``...)."""
-        try:
-            return self.files[role].path
-        except KeyError:
-            raise HistoryError(f"version {self.id} has no {role} file "
-                               f"(it has: {', '.join(sorted(self.files)) or 'none'})") from None
-
-    def to_dict(self) -> dict[str, Any]:
-        """The JSON form printed by ``history --json`` and ``show --json``."""
-        return {
-            "id": self.id, "parent": self.parent, "created": self.created.isoformat(),
-            "trigger": self.trigger, "trigger_detail": dict(self.trigger_detail),
-            "device": dict(self.device), "units": self.units, "points": self.points,
-            "registration": {"transform": self.transform, "rmse": self.rmse,
-                             "fitness": self.fitness, "ambiguous": self.ambiguous},
-            "rmse": self.rmse, "fitness": self.fitness,
-            "level_of_detection": self.level_of_detection,
-            "regions": self.regions, "model_format": self.model_format,
-            "summary": dict(self.summary),
-            "files": {role: {"sha256": f.sha256, "path": str(f.path), "size_bytes": f.size_bytes}
-                      for role, f in sorted(self.files.items())},
-        }
-
-
-@dataclass
-class NewVersion:
-    """What the pipeline hands to :meth:`History.commit`.
-
-    ``files`` maps a role to a finished file anywhere on disk (the pipeline's
-    work dir); the history copies it into the blob store. ``identity`` is a
-    :class:`drivers.base.DeviceIdentity` or a dict of its fields.
-    """
-
-    parent: int | None
-    trigger: str
-    files: Mapping[str, Path]
-    identity: Any = None
-    trigger_detail: Mapping[str, Any] = field(default_factory=dict)
-    units: str = "mm"
-    points: int = 0
-    transform: Any = None
-    rmse: float | None = None
-    fitness: float | None = None
-    ambiguous: bool = False
-    level_of_detection: float | None = None
-    regions: list[dict[str, Any]] = field(default_factory=list)
-    model_format: str = ""
-    summary: Mapping[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class RecoveryReport:
-    """What the start-up check found (and removed)."""
-
-    integrity: str
-    versions: int
-    missing: list[str]
-    corrupt: list[str]
-    orphans_removed: list[Path]
-
-    @property
-    def ok(self) -> bool:
-        return self.integrity == "ok" and not self.missing and not self.corrupt
-
-
-def make_engine(url: str) -> Engine:
-    """An engine with WAL, busy timeout and foreign keys on SQLite."""
-    if url.startswith("sqlite:///") and url != "sqlite:///:memory:":
-        Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
-    engine = create_engine(url)
-    if engine.dialect.name == "sqlite":
-        @event.listens_for(engine, "connect")
-        def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
-            cursor = dbapi_connection.cursor()
-            cursor.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
-            cursor.execute("PRAGMA journal_mode = WAL")
-            # FULL: a committed version survives power loss, not only a crash.
-            cursor.execute("PRAGMA synchronous = FULL")
-            cursor.execute("PRAGMA foreign_keys = ON")
-            cursor.close()
-    return engine
-
-
-def migrate(connection: Connection) -> None:
-    """Bring the schema to the latest Alembic revision (idempotent)."""
-    from alembic import command
-    from alembic.config import Config
-
-    config = Config()
-    config.set_main_option("script_location", str(MIGRATIONS_DIR))
-    config.attributes["connection"] = connection
-    command.upgrade(config, "head")
+class UnknownPartError(HistoryError, LookupError):
+    """No part has that name."""
 
 
 class History:
-    """The version tree of one station.
+    """The version trees of a station, or of a shop of stations sharing one database.
 
     Parameters
     ----------
     url : str
-        SQLAlchemy database URL (``sqlite:////var/lib/scan-station/history.sqlite3``).
+        SQLAlchemy URL (``sqlite:////var/lib/scan-station/history.sqlite3`` or
+        ``postgresql+psycopg://user@host/db``).
     data_dir : Path
-        Blobs live in ``data_dir / "blobs"``.
+        Blobs (SQLite) or the blob cache (PostgreSQL) live in ``data_dir / "blobs"``.
+    station : str, optional
+        This station's name, recorded on its versions (default: the host name).
     """
 
-    def __init__(self, url: str, data_dir: str | Path) -> None:
+    def __init__(self, url: str, data_dir: str | Path, *, station: str | None = None) -> None:
         self.url = url
         self.data_dir = Path(data_dir)
+        self.station = station or socket.gethostname()
         self.blobs = BlobStore(self.data_dir / "blobs")
-        self.engine = make_engine(url)
         try:
-            with self.engine.begin() as conn:
-                migrate(conn)
+            self.engine = make_engine(url)
+        except (SQLAlchemyError, ImportError, ValueError) as exc:
+            raise HistoryError(f"{_safe(url)}: cannot use this database URL: {exc}") from None
+        try:
+            migrate_engine(self.engine, url)
+        except SchemaTooNewError:
+            self.engine.dispose()
+            raise
         except Exception as exc:
             self.engine.dispose()
-            raise HistoryError(f"{url}: cannot open the history database: {exc}") from exc
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise HistoryError(f"{_safe(url)}: cannot open the history database: {first}") from exc
+        self.shared = self.engine.dialect.name != "sqlite"
+        self.db_blobs = DatabaseBlobs(self.engine, self.blobs) if self.shared else None
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self._part_names: dict[int, str] = {}
 
     @classmethod
     def from_config(cls, config: Any) -> History:
         """Open the history a :class:`station.config.StationConfig` names."""
-        return cls(config.db_url, config.data_dir)
+        return cls(config.db_url, config.data_dir, station=config.station_name)
 
     def close(self) -> None:
         self.engine.dispose()
@@ -211,31 +123,120 @@ class History:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    # -- parts --------------------------------------------------------------
+
+    def parts(self) -> list[Part]:
+        """Every part, by name, with its head and number of versions."""
+        with self._sessions() as session:
+            counts = dict(session.execute(
+                select(VersionRow.part_id, func.count()).group_by(VersionRow.part_id)).all())
+            heads = dict(session.execute(
+                select(RefRow.part_id, RefRow.version_id).where(RefRow.name == HEAD)).all())
+            rows = session.scalars(select(PartRow).order_by(PartRow.name)).all()
+            return [self._part(row, heads.get(row.id), counts.get(row.id, 0)) for row in rows]
+
+    def part(self, name: str | None = None) -> Part:
+        """One part (default: this station's current part)."""
+        with self._sessions() as session:
+            row = self._part_row(session, name)
+            head = session.scalar(select(RefRow.version_id).where(RefRow.part_id == row.id,
+                                                                    RefRow.name == HEAD))
+            count = session.scalar(select(func.count()).where(VersionRow.part_id == row.id)) or 0
+            return self._part(row, head, count)
+
+    def current_part_name(self) -> str:
+        """The part this station's next scan belongs to (``default`` until one is chosen)."""
+        with self._sessions() as session:
+            return self._current_part_name(session)
+
+    def _current_part_name(self, session: Session) -> str:
+        name = session.scalar(select(PartRow.name).join(StationRow, StationRow.part_id == PartRow.id)
+                              .where(StationRow.name == self.station))
+        return name or DEFAULT_PART
+
+    def use_part(self, name: str) -> Part:
+        """Make ``name`` this station's current part."""
+        with self._sessions.begin() as session:
+            row = self._part_row(session, name)
+            station = session.get(StationRow, self.station)
+            if station is None:
+                session.add(StationRow(name=self.station, part_id=row.id))
+            else:
+                station.part_id = row.id
+        logger.info("station %s: current part is %s", self.station, name)
+        return self.part(name)
+
+    def new_part(self, name: str, model: str | Path | None = None) -> Part:
+        """Create a part, optionally with its starting model (mesh or STEP file)."""
+        if not _PART_NAME.match(name):
+            raise HistoryError(f"{name!r} is not a part name (letters, digits, . _ -; up to 128)")
+        sha, suffix = None, ""
+        if model is not None:
+            sha, _ = self._put_file(model)
+            suffix = Path(model).suffix.lower()
+        try:
+            with self._sessions.begin() as session:
+                row = PartRow(name=name, created=datetime.now(UTC), station=self.station,
+                              model_sha256=sha, model_suffix=suffix)
+                session.add(row)
+                session.flush()
+                session.add(RefRow(part_id=row.id, name=HEAD, version_id=None))
+        except IntegrityError:
+            raise HistoryError(f"part {name} exists already") from None
+        logger.info("part %s created%s", name, f" with model {Path(model).name}" if model else "")
+        return self.part(name)
+
+    def stations(self) -> list[str]:
+        """Every station name that committed a version or chose a part."""
+        with self._sessions() as session:
+            names = set(session.scalars(select(VersionRow.station).distinct()))
+            names |= set(session.scalars(select(StationRow.name)))
+        return sorted(n for n in names if n)
+
     # -- reading ----------------------------------------------------------
 
-    def versions(self) -> list[Version]:
-        """Every version, oldest first."""
+    def versions(self, part: str | None = None, *, station: str | None = None) -> list[Version]:
+        """Versions oldest first: every part's, or one part's (and/or one station's)."""
         with self._sessions() as session:
-            rows = session.scalars(select(VersionRow).order_by(VersionRow.id)).all()
-            return [self._version(row) for row in rows]
+            query = self._filtered(session, part, station).order_by(VersionRow.id)
+            return [self._version(row) for row in session.scalars(query).all()]
 
-    def head_id(self) -> int | None:
+    def page(self, part: str | None = None, *, station: str | None = None, limit: int = 50,
+             before: int | None = None) -> tuple[list[Version], int]:
+        """Newest first, at most ``limit`` versions with ids below ``before``; and the total count."""
         with self._sessions() as session:
-            ref = session.get(RefRow, HEAD)
-            return None if ref is None else ref.version_id
+            query = self._filtered(session, part, station)
+            total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
+            if before is not None:
+                query = query.where(VersionRow.id < before)
+            rows = session.scalars(query.order_by(VersionRow.id.desc()).limit(limit)).all()
+            return [self._version(row) for row in rows], total
 
-    def head(self) -> Version | None:
-        head = self.head_id()
+    def children(self, version_id: int) -> list[int]:
+        with self._sessions() as session:
+            return list(session.scalars(select(VersionRow.id).where(VersionRow.parent_id == version_id)
+                                        .order_by(VersionRow.id)))
+
+    def head_id(self, part: str | None = None) -> int | None:
+        """The head of a part (default: this station's current part)."""
+        with self._sessions() as session:
+            row = self._part_row(session, part)
+            return session.scalar(select(RefRow.version_id).where(RefRow.part_id == row.id,
+                                                                  RefRow.name == HEAD))
+
+    def head(self, part: str | None = None) -> Version | None:
+        head = self.head_id(part)
         return None if head is None else self.get(head)
 
-    def resolve(self, ref: int | str) -> int:
-        """A version id from ``3``, ``"3"``, ``"v3"`` or ``"head"``."""
+    def resolve(self, ref: int | str, part: str | None = None) -> int:
+        """A version id from ``3``, ``"3"``, ``"v3"`` or ``"head"`` (of ``part``)."""
         if isinstance(ref, str):
             text_ref = ref.strip().lower()
             if text_ref == HEAD:
-                head = self.head_id()
+                head = self.head_id(part)
                 if head is None:
-                    raise UnknownVersionError("the history is empty: there is no head")
+                    raise UnknownVersionError(f"part {part or self.current_part_name()} has no versions: "
+                                              "there is no head")
                 return head
             text_ref = text_ref.removeprefix("v")
             if not text_ref.isdigit():
@@ -243,86 +244,101 @@ class History:
             ref = int(text_ref)
         return int(ref)
 
-    def get(self, ref: int | str) -> Version:
-        version_id = self.resolve(ref)
+    def get(self, ref: int | str, part: str | None = None) -> Version:
+        version_id = self.resolve(ref, part)
         with self._sessions() as session:
             row = session.get(VersionRow, version_id)
             if row is None:
-                raise UnknownVersionError(f"no version {version_id} in {self.url}")
+                raise UnknownVersionError(f"no version {version_id} in the history")
             return self._version(row)
 
     # -- writing ----------------------------------------------------------
 
     def commit(self, new: NewVersion, *, move_head: bool = True) -> Version:
-        """Store the files, then insert the version (and move head) in one transaction."""
+        """:meth:`commit_version`, returning only the version."""
+        return self.commit_version(new, move_head=move_head).version
+
+    def commit_version(self, new: NewVersion, *, move_head: bool = True) -> Committed:
+        """Store the files, then insert the version and compare-and-set head in one transaction."""
         stored = {}
         for role, path in new.files.items():
-            sha, size = self.blobs.put_file(path)
+            sha, size = self._put_file(path)
             stored[role] = (sha, Path(path).suffix.lower(), size)
-        identity = _identity_dict(new.identity)
-        transform = None if new.transform is None else np.asarray(new.transform, dtype=float).reshape(4, 4).tolist()
-        row = VersionRow(
-            parent_id=new.parent, created=datetime.now(UTC), trigger=new.trigger,
-            trigger_detail=_plain(dict(new.trigger_detail)),
-            device_driver=identity.get("driver", ""), device_model=identity.get("model", ""),
-            device_serial=identity.get("serial", ""), device_firmware=identity.get("firmware", ""),
-            device_profile=identity.get("profile", ""),
-            device_calibration_hash=identity.get("calibration_hash", ""),
-            scan_units=new.units, scan_points=int(new.points), transform=transform,
-            rmse=_float(new.rmse), fitness=_float(new.fitness), ambiguous=bool(new.ambiguous),
-            level_of_detection=_float(new.level_of_detection), regions=_plain(list(new.regions)),
-            model_format=new.model_format, summary=_plain(dict(new.summary)),
-            files=[VersionFileRow(role=role, sha256=sha, suffix=suffix, size_bytes=size)
-                   for role, (sha, suffix, size) in sorted(stored.items())],
-        )
         with self._sessions.begin() as session:
-            if new.parent is not None and session.get(VersionRow, new.parent) is None:
-                raise UnknownVersionError(f"parent version {new.parent} does not exist")
+            part = self._part_row(session, new.part)
+            if new.parent is not None:
+                parent = session.get(VersionRow, new.parent)
+                if parent is None:
+                    raise UnknownVersionError(f"parent version {new.parent} does not exist")
+                if parent.part_id != part.id:
+                    raise HistoryError(f"parent version {new.parent} belongs to another part than "
+                                       f"{part.name}")
+            row = self._new_row(new, part.id, stored)
             session.add(row)
             session.flush()
-            if move_head:
-                self._set_head(session, row.id)
+            moved = move_head and self._move_head(session, part.id, row.id, expected=new.parent)
+            head = session.scalar(select(RefRow.version_id).where(RefRow.part_id == part.id,
+                                                                  RefRow.name == HEAD))
             version = self._version(row)
-        logger.info("committed version %d (parent %s)", version.id, version.parent)
-        return version
+        committed = Committed(version, moved, head)
+        if move_head and not moved:
+            logger.warning("%s", committed.branch_note)
+        logger.info("committed version %d (part %s, parent %s)", version.id, version.part, version.parent)
+        return committed
 
-    def checkout(self, ref: int | str) -> Version:
-        """Move head to a version; the next scan's parent is it (a branch if not a leaf)."""
-        version = self.get(ref)
+    def checkout(self, ref: int | str, part: str | None = None) -> Version:
+        """Move its part's head to a version; the next scan's parent is it (a branch if not a leaf)."""
+        version = self.get(ref, part)
         with self._sessions.begin() as session:
-            self._set_head(session, version.id)
-        logger.info("head moved to version %d", version.id)
+            part_id = session.scalar(select(VersionRow.part_id).where(VersionRow.id == version.id))
+            session.execute(update(RefRow).where(RefRow.part_id == part_id, RefRow.name == HEAD)
+                            .values(version_id=version.id))
+        logger.info("head of part %s moved to version %d", version.part, version.id)
         return version
 
     # -- recovery ---------------------------------------------------------
 
     def integrity_check(self) -> str:
-        """``"ok"`` or SQLite's first complaint (``"not applicable"`` off SQLite)."""
-        if self.engine.dialect.name != "sqlite":
-            return "not applicable"
+        """``"ok"`` or the first complaints (SQLite's own check; on PostgreSQL, the file rows)."""
+        if self.db_blobs is not None:
+            problems = self.db_blobs.shallow_problems()
+            return "ok" if not problems else "; ".join(problems[:5])
         with self.engine.connect() as conn:
             rows = conn.execute(text("PRAGMA integrity_check")).scalars().all()
         return "ok" if rows == ["ok"] else "; ".join(str(r) for r in rows[:5])
 
-    def recover(self, *, remove_orphans: bool = True) -> RecoveryReport:
-        """The start-up check: DB integrity, every named blob present and matching.
+    def recover(self, *, remove_orphans: bool = True, deep: bool | None = None) -> RecoveryReport:
+        """The start-up check: integrity, every named blob present and matching its hash.
 
         With ``remove_orphans`` (the daemon, before it writes anything),
-        blobs no row names are deleted: they are an interrupted commit.
+        blobs no row names are deleted: they are an interrupted commit. On
+        PostgreSQL only blobs older than an hour go (another station may be
+        committing), and by default only sizes are checked (``deep`` hashes
+        every blob, streaming it).
         """
+        deep = not self.shared if deep is None else deep
         integrity = self.integrity_check()
-        missing, corrupt, referenced = [], [], []
-        versions = self.versions()
-        for version in versions:
-            for f in version.files.values():
-                referenced.append(f.path)
-                problem = self.blobs.verify(f.sha256, f.suffix)
-                if problem is None:
-                    continue
-                (missing if problem.endswith("missing") else corrupt).append(
-                    f"version {version.id} {f.role}: {problem}")
-        removed = self.blobs.remove_orphans(referenced) if remove_orphans else []
-        report = RecoveryReport(integrity, len(versions), missing, corrupt, removed)
+        missing: list[str] = []
+        corrupt: list[str] = []
+        files = self._all_files()
+        count = len({vid for vid, _ in files})
+        checked: dict[str, str | None] = {}
+        for vid, f in files:
+            if self.shared and not deep:
+                continue
+            if f.sha256 not in checked:
+                checked[f.sha256] = (self.db_blobs.verify(f.sha256) if self.db_blobs is not None
+                                     else self.blobs.verify(f.sha256, f.suffix))
+            problem = checked[f.sha256]
+            if problem is not None:
+                label = f"version {vid} {f.role}" if vid else f"part model {f.role}"
+                (missing if problem.endswith("missing") else corrupt).append(f"{label}: {problem}")
+        removed: list[Path] = []
+        if remove_orphans:
+            if self.db_blobs is not None:
+                self.db_blobs.remove_orphans()
+            removed = self.blobs.remove_orphans([f.cache_path for _, f in files])
+        report = RecoveryReport(integrity, count, missing, corrupt, removed)
         if not report.ok:
             logger.error("history check failed: integrity %s, %d missing, %d corrupt blobs",
                          integrity, len(missing), len(corrupt))
@@ -333,19 +349,90 @@ class History:
 
     # -- helpers ----------------------------------------------------------
 
+    def _put_file(self, path: str | Path) -> tuple[str, int]:
+        if self.db_blobs is not None:
+            return self.db_blobs.put_file(path)
+        return self.blobs.put_file(path)
+
+    def _file(self, role: str, sha256: str, suffix: str, size_bytes: int) -> VersionFile:
+        cache = self.blobs.path_for(sha256, suffix)
+        fetch = None
+        if self.db_blobs is not None:
+            db_blobs = self.db_blobs
+
+            def fetch() -> Path:
+                return db_blobs.fetch(sha256, suffix)
+        return VersionFile(role, sha256, suffix, size_bytes, cache, fetch)
+
+    def _all_files(self) -> list[tuple[int, VersionFile]]:
+        """Every file row and part model, as ``(version id or 0, file)``."""
+        with self._sessions() as session:
+            rows = session.execute(select(VersionFileRow.version_id, VersionFileRow.role, VersionFileRow.sha256,
+                                          VersionFileRow.suffix, VersionFileRow.size_bytes)).all()
+            models = session.execute(select(PartRow.name, PartRow.model_sha256, PartRow.model_suffix)
+                                     .where(PartRow.model_sha256.is_not(None))).all()
+        out = [(vid, self._file(role, sha, suffix, size)) for vid, role, sha, suffix, size in rows]
+        out += [(0, self._file(f"{name} model", sha, suffix, 0)) for name, sha, suffix in models]
+        return out
+
+    def _part_row(self, session: Session, name: str | None) -> PartRow:
+        name = name or self._current_part_name(session)
+        row = session.scalar(select(PartRow).where(PartRow.name == name))
+        if row is None:
+            raise UnknownPartError(f"no part {name} (see `station part list`; `station part new {name}`)")
+        return row
+
+    def _part(self, row: PartRow, head: int | None, count: int) -> Part:
+        model = None if row.model_sha256 is None else self._file("model", row.model_sha256,
+                                                                 row.model_suffix, 0)
+        return Part(row.id, row.name, _utc(row.created), row.station, head, count, model)
+
+    def _filtered(self, session: Session, part: str | None, station: str | None) -> Any:
+        query = select(VersionRow)
+        if part is not None:
+            query = query.where(VersionRow.part_id == self._part_row(session, part).id)
+        if station is not None:
+            query = query.where(VersionRow.station == station)
+        return query
+
     @staticmethod
-    def _set_head(session: Session, version_id: int) -> None:
-        ref = session.get(RefRow, HEAD)
-        if ref is None:
-            session.add(RefRow(name=HEAD, version_id=version_id))
-        else:
-            ref.version_id = version_id
+    def _move_head(session: Session, part_id: int, new_id: int, *, expected: int | None) -> bool:
+        """Compare-and-set: head becomes ``new_id`` only if it still is ``expected``."""
+        current = RefRow.version_id.is_(None) if expected is None else RefRow.version_id == expected
+        result = session.execute(update(RefRow).where(and_(RefRow.part_id == part_id, RefRow.name == HEAD,
+                                                           current)).values(version_id=new_id))
+        return result.rowcount == 1
+
+    def _new_row(self, new: NewVersion, part_id: int, stored: dict[str, tuple[str, str, int]]) -> VersionRow:
+        identity = identity_dict(new.identity)
+        transform = (None if new.transform is None
+                     else np.asarray(new.transform, dtype=float).reshape(4, 4).tolist())
+        return VersionRow(
+            part_id=part_id, station=self.station,
+            parent_id=new.parent, created=datetime.now(UTC), trigger=new.trigger,
+            trigger_detail=plain(dict(new.trigger_detail)),
+            device_driver=identity.get("driver", ""), device_model=identity.get("model", ""),
+            device_serial=identity.get("serial", ""), device_firmware=identity.get("firmware", ""),
+            device_profile=identity.get("profile", ""),
+            device_calibration_hash=identity.get("calibration_hash", ""),
+            scan_units=new.units, scan_points=int(new.points), transform=transform,
+            rmse=finite_float(new.rmse), fitness=finite_float(new.fitness), ambiguous=bool(new.ambiguous),
+            level_of_detection=finite_float(new.level_of_detection), regions=plain(list(new.regions)),
+            model_format=new.model_format, summary=plain(dict(new.summary)),
+            files=[VersionFileRow(role=role, sha256=sha, suffix=suffix, size_bytes=size)
+                   for role, (sha, suffix, size) in sorted(stored.items())],
+        )
+
+    def _part_name(self, part_id: int) -> str:
+        if part_id not in self._part_names:
+            with self._sessions() as session:
+                self._part_names = dict(session.execute(select(PartRow.id, PartRow.name)).all())
+        return self._part_names.get(part_id, "?")
 
     def _version(self, row: VersionRow) -> Version:
-        created = row.created if row.created.tzinfo else row.created.replace(tzinfo=UTC)
         transform = None if row.transform is None else [list(r) for r in row.transform]
         return Version(
-            id=row.id, parent=row.parent_id, created=created, trigger=row.trigger,
+            id=row.id, parent=row.parent_id, created=_utc(row.created), trigger=row.trigger,
             trigger_detail=row.trigger_detail or {},
             device={"driver": row.device_driver, "model": row.device_model, "serial": row.device_serial,
                     "firmware": row.device_firmware, "profile": row.device_profile,
@@ -353,28 +440,11 @@ class History:
             units=row.scan_units, points=row.scan_points, transform=transform, rmse=row.rmse,
             fitness=row.fitness, ambiguous=row.ambiguous, level_of_detection=row.level_of_detection,
             regions=list(row.regions or []), model_format=row.model_format, summary=row.summary or {},
-            files={f.role: VersionFile(f.role, f.sha256, f.suffix, f.size_bytes,
-                                       self.blobs.path_for(f.sha256, f.suffix)) for f in row.files},
+            files={f.role: self._file(f.role, f.sha256, f.suffix, f.size_bytes) for f in row.files},
+            part=self._part_name(row.part_id), station=row.station,
         )
 
 
-def _identity_dict(identity: Any) -> dict[str, str]:
-    if identity is None:
-        return {}
-    if is_dataclass(identity) and not isinstance(identity, type):
-        identity = asdict(identity)
-    return {str(k): str(v) for k, v in dict(identity).items()}
+def _utc(value: datetime) -> datetime:
+    return value if value.tzinfo else value.replace(tzinfo=UTC)
 
-
-def _float(value: Any) -> float | None:
-    if value is None:
-        return None
-    value = float(value)
-    return value if np.isfinite(value) else None
-
-
-def _plain(value: Any) -> Any:
-    """JSON-safe copy (numpy values become Python numbers; NaN becomes None)."""
-    from station.output import to_jsonable
-
-    return to_jsonable(value)
