@@ -1,14 +1,28 @@
 #!/usr/bin/env bash
 # Set up everything Scan Station needs on a Debian/Ubuntu machine. Idempotent.
-#   scripts/setup.sh [--test]
+#   scripts/setup.sh [--test] [--latest]
 # System packages via apt when run as root; otherwise say exactly which to install.
 # Then a virtualenv in .venv with the package and all its extras, and the web
 # viewer's npm packages.
+#
+# Python packages are installed at the versions in scripts/constraints.txt, the
+# set CI last passed with, so a green run stays green whatever the package index
+# serves that day. --latest instead installs the newest versions pyproject.toml
+# allows, into .venv-latest (the locked .venv is left alone): that is how the
+# next break is found by us, not by a user. Refresh the lock on purpose, in a
+# commit of its own, with scripts/lock.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$here"
 want_test=0
-[ "${1:-}" = "--test" ] && want_test=1
+want_latest=0
+for arg in "$@"; do
+  case "$arg" in
+    --test) want_test=1 ;;
+    --latest) want_latest=1 ;;
+    *) printf 'setup: unknown option %s (use --test, --latest)\n' "$arg" >&2; exit 2 ;;
+  esac
+done
 
 log() { printf 'setup: %s\n' "$*" >&2; }
 
@@ -56,17 +70,29 @@ if ! "$py" -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
   log "Python 3.11 or newer is needed; $("$py" --version 2>&1) found"
   exit 1
 fi
-if [ ! -x .venv/bin/python ]; then
-  log "creating virtualenv .venv"
-  "$py" -m venv .venv
+venv=.venv
+[ "$want_latest" = 1 ] && venv=.venv-latest
+if [ ! -x "$venv/bin/python" ]; then
+  log "creating virtualenv $venv"
+  "$py" -m venv "$venv"
 fi
-stamp=".venv/.scan-station-installed"
-sig="$(sha256sum pyproject.toml | cut -d' ' -f1)"
-if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$sig" ] || ! .venv/bin/python -c 'import station, core' 2>/dev/null; then
-  log "installing scan-station and its dependencies into .venv"
-  .venv/bin/python -m pip install -q --upgrade pip setuptools wheel >&2
-  .venv/bin/python -m pip install -q -e ".[all]" >&2
-  echo "$sig" > "$stamp"
+stamp="$venv/.scan-station-installed"
+if [ "$want_latest" = 1 ]; then
+  # Always re-resolved: the point is whatever the index serves today.
+  log "installing the newest allowed versions into $venv"
+  "$venv/bin/python" -m pip install -q --upgrade pip setuptools wheel >&2
+  "$venv/bin/python" -m pip install -q --upgrade --upgrade-strategy eager -e ".[all]" >&2
+  "$venv/bin/python" -m pip freeze --all --exclude-editable > "$venv/versions.txt"
+  log "installed (differences from scripts/constraints.txt):"
+  diff <(grep -v '^#' scripts/constraints.txt | sort) <(sort "$venv/versions.txt") >&2 || true
+else
+  sig="$(cat pyproject.toml scripts/constraints.txt | sha256sum | cut -d' ' -f1)"
+  if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$sig" ] || ! "$venv/bin/python" -c 'import station, core' 2>/dev/null; then
+    log "installing scan-station and its dependencies into $venv (versions from scripts/constraints.txt)"
+    "$venv/bin/python" -m pip install -q -c scripts/constraints.txt pip setuptools wheel >&2
+    "$venv/bin/python" -m pip install -q -c scripts/constraints.txt -e ".[all]" >&2
+    echo "$sig" > "$stamp"
+  fi
 fi
 
 # -- web viewer (three.js from the npm registry) ----------------------------------

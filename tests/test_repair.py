@@ -207,3 +207,23 @@ def test_touching_parts_of_a_boolean_survive_stl() -> None:
     checks = mesh_checks(back)
     assert checks["watertight"] and checks["winding_consistent"] and checks["manifold"]
     assert back.volume == pytest.approx(2000.0, rel=1e-4)
+
+
+@pytest.mark.parametrize("broken", ["open", "three_faces_on_an_edge"])
+def test_a_mesh_manifold3d_refuses_is_an_answer_not_an_exception(broken: str) -> None:
+    """manifold3d 4.0 raises ManifoldError from its constructor where 3.x set status():
+    either way the core answers (mesh_checks, manifold_refusal) or raises its own error."""
+    from core.errors import NotManifoldError
+    from core.repair import manifold_refusal
+
+    box = trimesh.creation.box((10.0, 10.0, 10.0))
+    if broken == "open":
+        mesh = trimesh.Trimesh(box.vertices, box.faces[:-1], process=False)
+    else:  # a face given twice: its edges have three faces each
+        mesh = trimesh.Trimesh(box.vertices, np.vstack([box.faces, box.faces[:1]]), process=False)
+    assert manifold_refusal(mesh) is not None
+    assert mesh_checks(mesh)["manifold"] is False
+    with pytest.raises(NotManifoldError, match="not a manifold solid"):
+        to_manifold(mesh)
+    assert isinstance(NotManifoldError("x"), InputError)
+    assert manifold_refusal(box) is None and mesh_checks(box)["manifold"] is True
