@@ -75,6 +75,7 @@ class Scanner(Protocol):
 SCANNER_FACTORIES: dict[str, str] = {
     "nextengine": "drivers.nextengine.scanner:NextEngineScanner.from_config",
     "digitizer": "drivers.digitizer.scanner:DigitizerScanner.from_config",
+    "ciclop": "drivers.ciclop.scanner:CiclopScanner.from_config",
 }
 
 

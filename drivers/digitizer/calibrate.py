@@ -44,8 +44,8 @@ from core.triangulation import (
     rotation_about,
     stripe_peaks,
 )
-from drivers.digitizer.board import DigitizerBoard
 from drivers.digitizer.camera import Camera
+from drivers.digitizer.turntable import TurntableBoard
 from drivers.errors import CaptureError
 
 logger = logging.getLogger(__name__)
@@ -242,7 +242,7 @@ def _on_plate(local: np.ndarray, plate: ChessboardPlate, margin_mm: float) -> np
     return inside & ~dark & ~near_edge
 
 
-def _capture(board: DigitizerBoard, camera: Camera, lasers: Sequence[int], angles_deg: Sequence[float],
+def _capture(board: TurntableBoard, camera: Camera, lasers: Sequence[int], angles_deg: Sequence[float],
              frame_timeout_s: float, progress: CaptureProgress | None = None
              ) -> list[tuple[float, np.ndarray, dict[int, np.ndarray]]]:
     """``(angle reached, ambient frame, {laser: laser-on minus ambient})`` per angle; all off after."""
@@ -288,7 +288,7 @@ def _fit_intrinsics(corners: list[np.ndarray], plate: ChessboardPlate, width: in
                             width=width, height=height)
 
 
-def calibrate(board: DigitizerBoard, camera: Camera, plate: ChessboardPlate, *,
+def calibrate(board: TurntableBoard, camera: Camera, plate: ChessboardPlate, *,
               intrinsics: CameraIntrinsics | None = None, lasers: Sequence[int] = (1, 2),
               angles_deg: Sequence[float] = DEFAULT_ANGLES_DEG, stripe_threshold: float = 25.0,
               frame_timeout_s: float = 5.0, progress: CaptureProgress | None = None) -> CalibrationReport:

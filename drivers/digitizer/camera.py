@@ -138,12 +138,17 @@ class UvcCamera:
         queues a few, taken before the laser switched.
     channel : int
         Colour channel of the laser in OpenCV's BGR order (2 = red).
+    exposure : float or None
+        Manual exposure in the V4L2 driver's ``exposure_absolute`` units (100 us);
+        ``None`` leaves the camera's automatic exposure. A laser stripe wants a
+        short one (Horus scans the Ciclop's C270 at a few ms), the chessboard a longer one.
     """
 
     def __init__(self, device: str, *, width: int | None = None, height: int | None = None,
-                 flush_frames: int = 2, channel: int = 2) -> None:
+                 flush_frames: int = 2, channel: int = 2, exposure: float | None = None) -> None:
         self.url = device
         self.width, self.height = width, height
+        self.exposure = exposure
         self.flush_frames = flush_frames
         self.channel = channel
         self._cap = None
@@ -162,6 +167,19 @@ class UvcCamera:
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
         cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
         self._cap = cap
+        if self.exposure is not None:
+            self.set_exposure(self.exposure)
+
+    def set_exposure(self, exposure: float) -> None:
+        """Manual exposure (V4L2 ``exposure_auto`` = 1, manual; then ``exposure_absolute``)."""
+        import cv2
+
+        if self._cap is None:
+            raise DeviceDisconnectedError(f"{self.url}: camera is not open")
+        self._cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)
+        if not self._cap.set(cv2.CAP_PROP_EXPOSURE, float(exposure)):
+            logger.warning("%s: the camera refused exposure %s", self.url, exposure)
+        self.exposure = exposure
 
     def close(self) -> None:
         cap, self._cap = self._cap, None
@@ -189,8 +207,9 @@ class UvcCamera:
         return np.ascontiguousarray(frame, dtype=np.uint8)
 
 
-def camera_from_url(url: str, *, timeout_s: float = 5.0) -> Camera:
-    """``sim://...`` -> :class:`SocketCamera`; anything else is a V4L2 device path."""
+def camera_from_url(url: str, *, timeout_s: float = 5.0, width: int | None = None, height: int | None = None,
+                    exposure: float | None = None) -> Camera:
+    """``sim://...`` -> :class:`SocketCamera`; anything else is a V4L2 device path (or index)."""
     if url.startswith("sim://"):
         return SocketCamera(url, timeout_s=timeout_s)
-    return UvcCamera(url)
+    return UvcCamera(url, width=width, height=height, exposure=exposure)

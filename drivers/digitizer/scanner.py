@@ -17,7 +17,7 @@ import logging
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
@@ -28,6 +28,7 @@ from drivers.base import DeviceIdentity, ProgressCallback, Scan
 from drivers.digitizer.board import DigitizerBoard
 from drivers.digitizer.calibration import load_calibration
 from drivers.digitizer.camera import Camera, camera_from_url
+from drivers.digitizer.turntable import TurntableBoard
 from drivers.errors import CaptureError, DeviceError, DeviceTimeoutError, DriverConfigError
 
 logger = logging.getLogger(__name__)
@@ -51,11 +52,12 @@ SETTINGS: dict[str, tuple[type, Any]] = {
 
 
 class DigitizerScanner:
-    """The station's scanner for a Digitizer-style turntable.
+    """The station's scanner for a laser turntable; the board's dialect is pluggable.
 
     Parameters
     ----------
-    board : DigitizerBoard
+    board : TurntableBoard
+        :class:`DigitizerBoard` here; :class:`drivers.ciclop.scanner.CiclopScanner` plugs in the Ciclop's.
     camera : Camera
     calibration : ScannerCalibration
     views : int
@@ -67,7 +69,11 @@ class DigitizerScanner:
     frame_timeout_s : float
     """
 
-    def __init__(self, board: DigitizerBoard, camera: Camera, calibration: ScannerCalibration, *,
+    #: The ``[scanner] driver`` name, and the table of settings ``from_config`` reads.
+    driver_name = "digitizer"
+    settings_schema: Mapping[str, tuple[type, Any]] = SETTINGS
+
+    def __init__(self, board: TurntableBoard, camera: Camera, calibration: ScannerCalibration, *,
                  views: int = 90, stripe_threshold: float = 25.0, min_height_mm: float = 1.0,
                  max_height_mm: float = 200.0, max_radius_mm: float = 100.0,
                  frame_timeout_s: float = 5.0, lasers: Sequence[int] | None = None) -> None:
@@ -82,7 +88,7 @@ class DigitizerScanner:
         self.lasers = tuple(sorted(calibration.lasers)) if lasers is None else tuple(lasers)
 
     @classmethod
-    def from_config(cls, settings: Mapping[str, Any]) -> DigitizerScanner:
+    def from_config(cls, settings: Mapping[str, Any]) -> Self:
         """Build from the station's ``[scanner]`` table (without ``driver``).
 
         Raises
@@ -92,21 +98,40 @@ class DigitizerScanner:
         InputError
             The calibration file is missing or bad (names the file).
         """
+        values = cls.read_settings(settings)
+        calibration = load_calibration(Path(values["calibration"]))
+        board = cls.board_from_settings(values)
+        camera = cls.camera_from_settings(values)
+        return cls(board, camera, calibration, views=values["views"],
+                   stripe_threshold=values["stripe_threshold"], min_height_mm=values["min_height_mm"],
+                   max_height_mm=values["max_height_mm"], max_radius_mm=values["max_radius_mm"],
+                   frame_timeout_s=values["frame_timeout_s"])
+
+    @classmethod
+    def read_settings(cls, settings: Mapping[str, Any]) -> dict[str, Any]:
+        """Type- and range-check a ``[scanner]`` table against :attr:`settings_schema`, defaults filled in.
+
+        Raises
+        ------
+        DriverConfigError
+            An unknown key, a missing required key, or a value of the wrong type or range.
+        """
+        name, schema = cls.driver_name, cls.settings_schema
         values: dict[str, Any] = {}
         for key, value in settings.items():
-            if key not in SETTINGS:
-                raise DriverConfigError(key, f"unknown setting for the digitizer driver "
-                                             f"(known: {', '.join(sorted(SETTINGS))})")
-            kind = SETTINGS[key][0]
+            if key not in schema:
+                raise DriverConfigError(key, f"unknown setting for the {name} driver "
+                                             f"(known: {', '.join(sorted(schema))})")
+            kind = schema[key][0]
             if kind is float and isinstance(value, int) and not isinstance(value, bool):
                 value = float(value)
             if not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
                 raise DriverConfigError(key, f"must be {kind.__name__}, got {value!r}")
             values[key] = value
-        for key, (_, default) in SETTINGS.items():
+        for key, (_, default) in schema.items():
             if key not in values:
                 if default is None:
-                    raise DriverConfigError(key, "required by the digitizer driver")
+                    raise DriverConfigError(key, f"required by the {name} driver")
                 values[key] = default
         if not 1 <= values["views"] <= 6400:
             raise DriverConfigError("views", f"must be 1..6400, got {values['views']}")
@@ -114,15 +139,18 @@ class DigitizerScanner:
                     "max_radius_mm", "max_height_mm"):
             if not values[key] > 0:
                 raise DriverConfigError(key, f"must be positive, got {values[key]}")
-        calibration = load_calibration(Path(values["calibration"]))
-        board = DigitizerBoard(values["port"], timeout_s=values["timeout_s"],
-                               boot_timeout_s=values["boot_timeout_s"], line_numbers=values["line_numbers"],
-                               speed_deg_s=values["speed_deg_s"])
-        camera = camera_from_url(values["camera"], timeout_s=values["frame_timeout_s"])
-        return cls(board, camera, calibration, views=values["views"],
-                   stripe_threshold=values["stripe_threshold"], min_height_mm=values["min_height_mm"],
-                   max_height_mm=values["max_height_mm"], max_radius_mm=values["max_radius_mm"],
-                   frame_timeout_s=values["frame_timeout_s"])
+        return values
+
+    @classmethod
+    def board_from_settings(cls, values: Mapping[str, Any]) -> TurntableBoard:
+        """This dialect's board, from checked settings (not opened)."""
+        return DigitizerBoard(values["port"], timeout_s=values["timeout_s"],
+                              boot_timeout_s=values["boot_timeout_s"], line_numbers=values["line_numbers"],
+                              speed_deg_s=values["speed_deg_s"])
+
+    @classmethod
+    def camera_from_settings(cls, values: Mapping[str, Any]) -> Camera:
+        return camera_from_url(values["camera"], timeout_s=values["frame_timeout_s"])
 
     # -- life cycle ----------------------------------------------------------------------
 
@@ -140,7 +168,7 @@ class DigitizerScanner:
         finally:
             self.camera.close()
 
-    def __enter__(self) -> DigitizerScanner:
+    def __enter__(self) -> Self:
         self.open()
         return self
 
@@ -149,7 +177,7 @@ class DigitizerScanner:
 
     def identify(self) -> DeviceIdentity:
         banner = self.board.banner
-        return DeviceIdentity(driver="digitizer", model=banner.name if banner else "DGZ",
+        return DeviceIdentity(driver=self.driver_name, model=banner.name if banner else self.driver_name,
                               serial=self.board.port, firmware=banner.version_text if banner else "",
                               profile=f"{self.views} views, {len(self.lasers)} lasers",
                               calibration_hash=self.calibration.digest())
@@ -196,7 +224,8 @@ class DigitizerScanner:
         if len(cloud) == 0:
             raise CaptureError(f"{self.board.port}: no laser stripe seen in {views} views (empty table?)")
         finished_s = time.time()
-        logger.info("digitizer scan: %d points from %d views in %.1f s", len(cloud), views, finished_s - started_s)
+        logger.info("%s scan: %d points from %d views in %.1f s", self.driver_name, len(cloud), views,
+                    finished_s - started_s)
         return Scan(cloud=cloud, identity=self.identify(), mode="turntable", views=views, started_s=started_s,
                     finished_s=finished_s, units="mm",
                     meta={"start_angle_deg": start_deg, "steps_per_rev": self.board.steps_per_rev,

@@ -100,12 +100,16 @@ class DigitizerSimulator:
             self._place(self._file.current().mesh)
         else:
             self._build_scene(None)
-        self.board = PtyBoard(self.faults.board, reset_delay_s=reset_delay_s, clock=clock, seed=seed)
+        self.board = self._make_board(reset_delay_s, clock, seed)
         self.camera = CameraServer(socket_path, self._frame,
                                    stop_after_frames=self.faults.camera_stop_after_frames)
         self.watch_interval_s = watch_interval_s
         self._stop = threading.Event()
         self._watcher = threading.Thread(target=self._watch, name="digitizer-workpiece", daemon=True)
+
+    def _make_board(self, reset_delay_s: float, clock: Clock | None, seed: int) -> PtyBoard:
+        """The board's far end on a pty; a bench with another board dialect overrides this."""
+        return PtyBoard(self.faults.board, reset_delay_s=reset_delay_s, clock=clock, seed=seed)
 
     # -- the scene ---------------------------------------------------------------------
 

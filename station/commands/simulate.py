@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-DEVICES = ("nextengine", "digitizer")
+DEVICES = ("nextengine", "digitizer", "ciclop")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
