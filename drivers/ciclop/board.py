@@ -105,6 +105,7 @@ class CiclopBoard:
         self.lasers: dict[int, bool] = dict.fromkeys(CICLOP_LASERS, False)
         self.motor_on = False
         self.resends = 0      # the Horus dialect has no resends; kept for the scanner's report
+        self.noise_lines = 0  # garbled lines discarded (a wrong baud rate, a bad cable)
         self.alarm_locked = False   # the board said "'$H'|'$X' to unlock" (reset mid-move)
         self._laser_modal = False  # the firmware's M70/M71 modal state: M50T<n> applies it to laser n
         self._failures = 0
@@ -277,6 +278,7 @@ class CiclopBoard:
         try:
             return protocol.parse_reply(raw)
         except ProtocolError as exc:
+            self.noise_lines += 1
             logger.warning("%s: discarding line noise %r (%s)", self.port, raw[:40], exc)
             return None
 

@@ -79,6 +79,7 @@ class DigitizerBoard:
         self.lasers: dict[int, bool] = dict.fromkeys(LASERS, False)
         self.motor_on = False
         self.resends = 0
+        self.noise_lines = 0  # garbled lines discarded (a wrong baud rate, a bad cable)
         self._line = 0
         self._failures = 0
         self._gone: str | None = None   # why the board is taken to be gone; commands then fail at once
@@ -213,6 +214,7 @@ class DigitizerBoard:
             try:
                 reply = protocol.parse_reply(raw)
             except ProtocolError as exc:
+                self.noise_lines += 1
                 logger.warning("%s: discarding line noise %r (%s)", self.port, raw[:40], exc)
                 continue
             if reply.kind == "ok":
