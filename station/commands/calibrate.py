@@ -85,6 +85,8 @@ class _Rig:
     speed_deg_s: float
     line_numbers: bool
     stripe_threshold: float
+    driver: str = "digitizer"
+    acceleration_deg_s2: float = 0.0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -108,8 +110,14 @@ def run(args: argparse.Namespace) -> int:
     intrinsics = load_intrinsics(args.intrinsics) if args.intrinsics else None
     previous = _previous(output, load_calibration)
 
-    board = DigitizerBoard(rig.port, timeout_s=rig.timeout_s, boot_timeout_s=rig.boot_timeout_s,
-                           line_numbers=rig.line_numbers, speed_deg_s=rig.speed_deg_s)
+    if rig.driver == "ciclop":
+        from drivers.ciclop.board import CiclopBoard
+
+        board: Any = CiclopBoard(rig.port, timeout_s=rig.timeout_s, boot_timeout_s=rig.boot_timeout_s,
+                                 speed_deg_s=rig.speed_deg_s, acceleration_deg_s2=rig.acceleration_deg_s2 or None)
+    else:
+        board = DigitizerBoard(rig.port, timeout_s=rig.timeout_s, boot_timeout_s=rig.boot_timeout_s,
+                               line_numbers=rig.line_numbers, speed_deg_s=rig.speed_deg_s)
     camera = camera_from_url(rig.camera_url, timeout_s=rig.frame_timeout_s)
     progress = _progress if sys.stderr.isatty() else None
     with stdout_reserved() as out:
@@ -236,16 +244,18 @@ def _lasers(text: str) -> tuple[int, ...]:
 
 def _rig(settings: Mapping[str, Any], path: Path | None) -> _Rig:
     """Check the [scanner] table as the digitizer driver would, except that its calibration may not exist yet."""
-    from drivers.digitizer.scanner import SETTINGS
+    from drivers.ciclop.scanner import SETTINGS as CICLOP_SETTINGS
+    from drivers.digitizer.scanner import SETTINGS as DIGITIZER_SETTINGS
 
     where = f"{path}: [scanner]" if path is not None else "[scanner]"
     values = dict(settings)
     driver = values.pop("driver", None)
-    if driver != "digitizer":
+    SETTINGS = CICLOP_SETTINGS if driver == "ciclop" else DIGITIZER_SETTINGS
+    if driver not in ("digitizer", "ciclop"):
         raise ConfigError(f"{where} driver is {driver!r}: station calibrate is for driver = \"digitizer\"")
     for key, value in values.items():
         if key not in SETTINGS:
-            raise ConfigError(f"{where} {key}: unknown setting for the digitizer driver")
+            raise ConfigError(f"{where} {key}: unknown setting for the {driver} driver")
         kind = SETTINGS[key][0]
         if kind is float and isinstance(value, int) and not isinstance(value, bool):
             values[key] = value = float(value)
@@ -253,7 +263,7 @@ def _rig(settings: Mapping[str, Any], path: Path | None) -> _Rig:
             raise ConfigError(f"{where} {key}: must be {kind.__name__}, got {value!r}")
     for key in ("port", "camera"):
         if key not in values:
-            raise ConfigError(f"{where} {key}: required by the digitizer driver")
+            raise ConfigError(f"{where} {key}: required by the {driver} driver")
     for key in ("timeout_s", "boot_timeout_s", "frame_timeout_s", "speed_deg_s", "stripe_threshold"):
         values.setdefault(key, SETTINGS[key][1])
         if not values[key] > 0:
@@ -262,8 +272,9 @@ def _rig(settings: Mapping[str, Any], path: Path | None) -> _Rig:
     return _Rig(port=values["port"], camera_url=values["camera"],
                 calibration=Path(calibration) if calibration else None, timeout_s=values["timeout_s"],
                 boot_timeout_s=values["boot_timeout_s"], frame_timeout_s=values["frame_timeout_s"],
-                speed_deg_s=values["speed_deg_s"], line_numbers=values.get("line_numbers", SETTINGS["line_numbers"][1]),
-                stripe_threshold=values["stripe_threshold"])
+                speed_deg_s=values["speed_deg_s"], line_numbers=values.get("line_numbers", True),
+                stripe_threshold=values["stripe_threshold"], driver=driver,
+                acceleration_deg_s2=values.get("acceleration_deg_s2", 0.0))
 
 
 def _check_writable(output: Path) -> None:
