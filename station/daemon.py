@@ -22,8 +22,16 @@
   callback raises), the driver is closed (motor and lasers off); geometry
   stages are interrupted at once; a commit in progress finishes first, so
   nothing is half-written.
-* WATCHDOG=1 is sent by a helper thread only while the main loop's
-  heartbeat is fresh (see :data:`BUSY_STALL_S`).
+* A scan cycle that fails for any reason (our errors, a library's, a
+  MemoryError, even a stray BaseException) ends as a failed cycle: a
+  ``scan:failed`` event, the status line, the waiting client told why, the
+  traceback in the journal. Only SIGTERM/SIGINT (:class:`ScanAbandoned`),
+  SystemExit and KeyboardInterrupt end the daemon, and they too tell the
+  waiting client first.
+* WATCHDOG=1 is sent by a helper thread only while the main loop shows
+  progress (:mod:`station.progress`): idle, a fresh heartbeat of the loop;
+  scanning, a view captured within the watchdog window; in a geometry stage,
+  the process using CPU; and no stage longer than :data:`BUSY_STALL_S`.
 """
 
 from __future__ import annotations
@@ -48,17 +56,22 @@ from drivers.triggers.base import Trigger, TriggerEvent, trigger_from_config
 from station.config import StationConfig, check_scanner
 from station.control import ControlServer
 from station.errors import StationError
-from station.history import History
+from station.history import Committed, History, NewVersion
 from station.notify import Notifier
-from station.pipeline import CapturedScan, Pipeline, scan_from_file
-from station.state import BUSY_STATES, StateBus
+from station.pipeline import CapturedScan, Pipeline, PipelineSteps, scan_from_file
+from station.progress import ProgressMonitor
+from station.state import StateBus
 
 logger = logging.getLogger(__name__)
 
 #: The loop counts as stalled when idle and silent for this long...
 IDLE_STALL_S = 10.0
-#: ...or busy in one step for this long (registration of a big scan is slow).
+#: ...or in one stage for this long, whatever progress it shows (a runaway loop).
 BUSY_STALL_S = 600.0
+#: Exceptions that end the daemon rather than one scan: the process is asked to stop.
+STOPPING = (SystemExit, KeyboardInterrupt)
+#: Our own error trees: the message is enough, no traceback in the journal.
+EXPECTED = (CoreError, StationError, OSError)
 
 
 class ScanAbandoned(BaseException):
@@ -81,10 +94,12 @@ class Ticket:
     error: str | None = None
     #: ``(k, n)`` when the scan was kept as placement k of n, no version yet.
     placement: tuple[int, int] | None = None
+    #: Set when the version committed as a branch (head moved while it was scanned).
+    branch: str | None = None
 
     def finish(self, version: int | None = None, error: str | None = None,
-               placement: tuple[int, int] | None = None) -> None:
-        self.version, self.error, self.placement = version, error, placement
+               placement: tuple[int, int] | None = None, branch: str | None = None) -> None:
+        self.version, self.error, self.placement, self.branch = version, error, placement, branch
         self.done.set()
 
 
@@ -99,12 +114,24 @@ class Daemon:
     notifier : Notifier, optional
     bus : StateBus, optional
         Pass one to watch the state from the same process (the web page).
+    steps : PipelineSteps, optional
+        The geometry steps (default: the core's), passed to the pipeline.
+    commit : callable, optional
+        ``commit(history, new_version) -> Committed`` (or a Version); default
+        ``history.commit_version(new_version)``: head moves by compare-and-set.
     """
 
     def __init__(self, config: StationConfig, *, scanner_factory: Callable[[], Any] | None = None,
-                 notifier: Notifier | None = None, bus: StateBus | None = None) -> None:
+                 notifier: Notifier | None = None, bus: StateBus | None = None,
+                 steps: PipelineSteps | None = None,
+                 commit: Callable[[History, NewVersion], Any] | None = None) -> None:
         self.config = config
         self.bus = bus or StateBus()
+        self._steps = steps
+        self._commit = commit or (lambda history, new: history.commit_version(new))
+        self._committed: Committed | None = None
+        self.progress = ProgressMonitor()
+        self._stage = "idle"
         self.notifier = notifier or Notifier()
         self._scanner_factory = scanner_factory or (lambda: check_scanner(config))
         self.scanner: Any = None
@@ -117,7 +144,6 @@ class Daemon:
         self._outstanding = 0
         self._tickets = 0
         self._stop = threading.Event()
-        self._heartbeat_s = time.monotonic()
         self._next_scanner_try_s = 0.0
         self._interruptible = False  # geometry stages may be interrupted by a signal at once
         # Placements captured for the next version ([station] placements > 1).
@@ -146,7 +172,7 @@ class Daemon:
             problem = "; ".join([report.integrity, *report.missing, *report.corrupt][:3])
             self.bus.update("station:recovery", last_error=f"history check failed: {problem}")
         self.pipeline = Pipeline(self.history, initial_model=config.model_path,
-                                 tolerance=config.tolerance, seed=config.seed)
+                                 tolerance=config.tolerance, seed=config.seed, steps=self._steps)
         self.control = ControlServer(config.control_socket, self.handle, mode=config.control_mode,
                                      group=config.control_group)
         self.control.start()
@@ -213,7 +239,7 @@ class Daemon:
 
     def loop(self) -> None:
         while not self._stop.is_set():
-            self._heartbeat_s = time.monotonic()
+            self.progress.stage("idle")  # the loop's heartbeat
             if self.scanner is None and time.monotonic() >= self._next_scanner_try_s:
                 self._connect_scanner()
             self._refresh_idle_status()
@@ -225,6 +251,7 @@ class Daemon:
 
     def _run_ticket(self, ticket: Ticket) -> None:
         work = self._work_root() / uuid.uuid4().hex
+        self._stage = "capturing"
         try:
             version = self._cycle(ticket, work)
         except ScanAbandoned:
@@ -234,8 +261,17 @@ class Daemon:
             self._close_scanner()
             self._fail(ticket, f"scanner: {exc}")
             self._scanner_missing(str(exc))
-        except (CoreError, StationError, OSError) as exc:
-            self._fail(ticket, f"{type(exc).__name__}: {exc}")
+        except EXPECTED as exc:
+            self._fail(ticket, f"{self._stage}: {type(exc).__name__}: {exc}")
+        except STOPPING as exc:
+            # The process is asked to end: the waiting client still hears why, then we stop.
+            logger.error("scan ended by %s while %s: stopping", type(exc).__name__, self._stage)
+            self._fail(ticket, f"{self._stage}: {type(exc).__name__}: the station is stopping")
+            self._stop.set()
+            raise
+        except BaseException as exc:  # any library's error, MemoryError, ...: one scan, not the daemon
+            logger.error("scan failed while %s", self._stage, exc_info=exc)
+            self._fail(ticket, f"{self._stage}: {_describe(exc)}")
         else:
             if version is None:
                 done, total = len(self._placements), self.config.placements
@@ -243,12 +279,19 @@ class Daemon:
                 self._publish("scan:placement", state="idle", status=self._idle_status(), progress=None,
                               placements={"done": done, "total": total}, last_error=None, trigger=None)
             else:
-                ticket.finish(version=version)
-                self._publish("scan:committed", state="idle", status=self._idle_status(), progress=None,
-                              last_version=version, head=version, last_error=None, trigger=None,
-                              placements=None)
+                committed, self._committed = self._committed, None
+                branch = committed.branch_note if committed is not None and committed.branch_note else None
+                ticket.finish(version=version, branch=branch)
+                # A lost compare-and-set race: head stays where the other station (or checkout) put it.
+                self._publish("scan:committed", state="idle", status=branch or self._idle_status(),
+                              progress=None, last_version=version,
+                              head=committed.head if committed is not None else version,
+                              last_error=None, trigger=None, placements=None, branch=branch,
+                              part=committed.version.part if committed is not None else None)
         finally:
             self._interruptible = False
+            self._stage = "idle"
+            self.progress.stage("idle")
             shutil.rmtree(work, ignore_errors=True)
             with self._lock:
                 self._outstanding -= 1
@@ -261,6 +304,7 @@ class Daemon:
         trigger = {"source": event.source, "detail": _plain(event.detail)}
         if event.kind == "file":
             assert event.path is not None
+            self._enter("reading")
             self._publish("state:changed", state="capturing", status=f"reading {event.path.name}",
                           trigger=trigger, progress=None)
             scan = scan_from_file(event.path, event.source, dict(event.detail))
@@ -276,7 +320,7 @@ class Daemon:
         def stage(name: str) -> None:
             if self._stop.is_set():
                 raise ScanAbandoned("station stopping")
-            self._heartbeat_s = time.monotonic()
+            self._enter(name)
             self._publish("state:changed", state=name, status=name)
 
         self._interruptible = True
@@ -284,17 +328,25 @@ class Daemon:
         self._interruptible = False  # from here on a signal waits for the commit to finish
         if self._stop.is_set():
             raise ScanAbandoned("station stopping")
+        self._enter("committing")
         self._publish("state:changed", state="committing", status="committing")
-        return self.history.commit(new).id
+        done = self._commit(self.history, new)
+        self._committed = done if isinstance(done, Committed) else None
+        return int(done.version.id if isinstance(done, Committed) else done.id)
+
+    def _enter(self, stage: str) -> None:
+        self._stage = stage
+        self.progress.stage(stage)
 
     def _capture(self, event: TriggerEvent, trigger: dict[str, Any]) -> CapturedScan:
         if self.scanner is None:
             raise DeviceError(f"scanner missing: {self.bus.snapshot()['scanner']['problem']}")
+        self._enter("capturing")
         self._publish("state:changed", state="capturing", status="scanning", trigger=trigger,
                       progress=None)
 
         def progress(done: int, total: int) -> None:
-            self._heartbeat_s = time.monotonic()
+            self.progress.advance()
             if self._stop.is_set():
                 raise ScanAbandoned("station stopping")
             self._publish("scan:progress", status=f"scanning {done}/{total}",
@@ -312,11 +364,11 @@ class Daemon:
 
     def _fail(self, ticket: Ticket, message: str) -> None:
         logger.error("scan failed: %s", message)
-        ticket.finish(error=message)
         self._publish("scan:failed", state="error", status=f"scan failed: {message}", last_error=message,
                       progress=None)
         self._publish("state:changed", state="idle" if self.scanner is not None else "scanner-missing",
                       status=self._idle_status(), trigger=None)
+        ticket.finish(error=message)  # last: whoever waits sees the station ready again
 
     # -- scanner --------------------------------------------------------------
 
@@ -327,11 +379,13 @@ class Daemon:
             scanner = self._scanner_factory()
             scanner.open()
             identity = scanner.identify()
-        except DeviceError as exc:
+        except Exception as exc:  # a driver's stray library error must not end the daemon either
+            if not isinstance(exc, DeviceError):
+                logger.error("scanner open failed", exc_info=exc)
             if scanner is not None:
                 with contextlib.suppress(Exception):
                     scanner.close()
-            self._scanner_missing(str(exc))
+            self._scanner_missing(str(exc) if isinstance(exc, DeviceError) else _describe(exc))
             return
         self.scanner = scanner
         logger.info("scanner connected: %s", identity)
@@ -400,7 +454,8 @@ class Daemon:
                     done, total = result.placement
                     send({"ok": True, "event": "placement", "placement": done, "placements": total})
                 elif result.error is None:
-                    send({"ok": True, "event": "committed", "version": result.version})
+                    send({"ok": True, "event": "committed", "version": result.version,
+                          "branch": result.branch})
                 else:
                     send({"ok": False, "event": "failed", "error": result.error})
         else:
@@ -436,13 +491,23 @@ class Daemon:
         interval_s = self.notifier.watchdog_interval_s(self.config.watchdog_s)
         if interval_s <= 0:
             return
+        # systemd's WatchdogSec is twice the interval: progress must show within that window.
+        window_s = 2.0 * interval_s
         while not self._stop.wait(interval_s):
-            busy = self.bus.snapshot()["state"] in BUSY_STATES
-            age_s = time.monotonic() - self._heartbeat_s
-            if age_s < (BUSY_STALL_S if busy else IDLE_STALL_S):
+            problem = self.progress.stalled(window_s=window_s, idle_window_s=max(IDLE_STALL_S, window_s),
+                                            stage_limit_s=BUSY_STALL_S)
+            if problem is None:
                 self.notifier.watchdog()
             else:
-                logger.error("main loop silent for %.0f s: withholding WATCHDOG=1", age_s)
+                logger.error("%s: withholding WATCHDOG=1", problem)
+
+
+def _describe(exc: BaseException) -> str:
+    """``Type: message`` naming a library's module, so the reader knows whose error it is."""
+    kind = type(exc)
+    name = kind.__qualname__ if kind.__module__ == "builtins" else f"{kind.__module__}.{kind.__qualname__}"
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else "(no message)"
+    return f"{name}: {text}"
 
 
 def _plain(value: Any) -> Any:

@@ -9,9 +9,14 @@ scratch dir, which the daemon removes.
 
 What each version is compared with:
 
-* head exists → its model (mesh): the scan is registered to it, changes are
-  detected against it and carried into it (:func:`core.reflect.reflect_mesh`);
-* no head, ``[model] path`` set → that initial model, the same way;
+Each cycle belongs to the station's current part (``station part use``),
+read once at its start:
+
+* the part's head exists → its model (mesh): the scan is registered to it,
+  changes are detected against it and carried into it
+  (:func:`core.reflect.reflect_mesh`); the version's parent is that head;
+* no head, the part has a starting model (``station part new --model``), or
+  for part ``default`` the ``[model] path`` → that model, the same way;
 * no head, no model → version 1's model is reconstructed from the scan
   (:func:`core.reconstruct.reconstruct_watertight`) and has no regions.
 """
@@ -30,13 +35,42 @@ import numpy as np
 from core.io import read_geometry, write_mesh, write_ply
 from core.types import Geometry, PointCloud
 from station.errors import StationError
-from station.history import History, NewVersion
+from station.history import History, NewVersion, Part
+from station.history.store import DEFAULT_PART
 
 logger = logging.getLogger(__name__)
 
 #: ``stage(name)``: called as each step starts ("registering", "detecting", ...).
 StageCallback = Callable[[str], None]
 MODEL_SUFFIX = ".stl"
+
+
+@dataclass(frozen=True)
+class PipelineSteps:
+    """The geometry steps a cycle runs; None takes the core's own (imported when first used).
+
+    A seam like a driver's transport: the daemon passes these through, so a
+    caller (a test, a bench) can wrap a real step, e.g. to make it raise.
+    Signatures are those of :func:`core.registration.register_geometry`,
+    :func:`core.changes.detect_changes`, :func:`core.reflect.reflect_mesh`
+    and :func:`core.cad.reflect.reflect_step`.
+    """
+
+    register: Callable[..., Any] | None = None
+    detect: Callable[..., Any] | None = None
+    reflect_mesh: Callable[..., Any] | None = None
+    reflect_step: Callable[..., Any] | None = None
+
+    def resolved(self) -> PipelineSteps:
+        """These steps with the core's filled in (the STEP one stays lazy: OCP is slow to import)."""
+        register, detect, reflect_mesh = self.register, self.detect, self.reflect_mesh
+        if register is None:
+            from core.registration import register_geometry as register
+        if detect is None:
+            from core.changes import detect_changes as detect
+        if reflect_mesh is None:
+            from core.reflect import reflect_mesh
+        return PipelineSteps(register, detect, reflect_mesh, self.reflect_step)
 
 
 @dataclass(frozen=True)
@@ -83,14 +117,17 @@ class Pipeline:
     tolerance : float, optional
         Fixed change threshold (scan units); None lets the core derive it.
     seed : int
+    steps : PipelineSteps, optional
+        The geometry steps (default: the core's).
     """
 
     def __init__(self, history: History, *, initial_model: Path | None = None,
-                 tolerance: float | None = None, seed: int = 0) -> None:
+                 tolerance: float | None = None, seed: int = 0, steps: PipelineSteps | None = None) -> None:
         self.history = history
         self.initial_model = initial_model
         self.tolerance = tolerance
         self.seed = seed
+        self.steps = steps or PipelineSteps()
 
     def process(self, scan: CapturedScan | Sequence[CapturedScan], work_dir: Path,
                 stage: StageCallback) -> NewVersion:
@@ -107,24 +144,23 @@ class Pipeline:
             raise ValueError("process needs at least one scan")
         scan = scans[0]
         work_dir.mkdir(parents=True, exist_ok=True)
-        head = self.history.head()
+        part = self.history.part()  # the station's current part, fixed for the whole cycle
+        head = None if part.head is None else self.history.get(part.head)
         files: dict[str, Path] = {}
         for i, each in enumerate(scans):
             role = "scan" if i == 0 else f"scan_{i + 1}"
             files[role] = work_dir / f"{role}.ply"
             write_ply(files[role], each.cloud.points, each.cloud.normals, _point_fields(each.cloud))
         cloud = scan.cloud
-        reference = self._reference(head)
+        starting_model = self._starting_model(part)
+        reference = self._reference(head, starting_model)
         if reference is None:
-            return self._first_from_scan(scans, work_dir, files, stage)
-        from core.changes import detect_changes
-        from core.reflect import reflect_mesh
-        from core.registration import register_geometry
-
+            return self._first_from_scan(scans, work_dir, files, stage, part.name)
+        steps = self.steps.resolved()
         stage("registering")
         first_pose = np.eye(4)
         if len(scans) == 1:
-            registration = register_geometry(Geometry(path=None, cloud=cloud), reference, seed=self.seed)
+            registration = steps.register(Geometry(path=None, cloud=cloud), reference, seed=self.seed)
         else:
             from core.placements import merge_placements
 
@@ -133,33 +169,34 @@ class Pipeline:
             registration, first_pose, cloud = merged.registrations[0], merged.transforms[0], merged.cloud
         stage("detecting")
         if len(scans) == 1:
-            changes = detect_changes(reference, cloud, tolerance=self.tolerance, seed=self.seed,
-                                     registration=registration)
+            changes = steps.detect(reference, cloud, tolerance=self.tolerance, seed=self.seed,
+                                   registration=registration)
         else:
             # The merged points are in the reference's frame already.
-            changes = detect_changes(reference, cloud, tolerance=self.tolerance, seed=self.seed,
-                                     transform=np.eye(4))
+            changes = steps.detect(reference, cloud, tolerance=self.tolerance, seed=self.seed,
+                                   transform=np.eye(4))
         if getattr(changes, "units", None) is None and scan.units:
             # Model files rarely say their units; the scanner does.
             changes = dataclasses.replace(changes, units=scan.units)
         stage("reflecting")
         if reference.kind == "brep":
             # A STEP model stays a STEP model: the change becomes face offsets.
-            from core.cad.reflect import reflect_step
-
+            reflect_step = steps.reflect_step
+            if reflect_step is None:
+                from core.cad.reflect import reflect_step
             cad = reflect_step(reference, cloud, changes=changes, seed=self.seed, tolerance=self.tolerance)
             files["model"] = cad.write(work_dir / "model.step")
             reflection_dict, actions, model_format = dict(cad.report), (), "step"
         else:
-            reflection = reflect_mesh(reference.mesh, cloud, changes=changes, seed=self.seed,
-                                      tolerance=self.tolerance)
+            reflection = steps.reflect_mesh(reference.mesh, cloud, changes=changes, seed=self.seed,
+                                            tolerance=self.tolerance)
             files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", reflection.mesh)
             if reflection.changed:
                 _check_written_model(files["model"])
             reflection_dict, actions = reflection.to_dict(), reflection.regions
             model_format = MODEL_SUFFIX.lstrip(".")
         title = (f"new scan vs version {head.id}'s model" if head is not None
-                 else f"first scan vs the initial model {self.initial_model.name if self.initial_model else ''}")
+                 else f"first scan vs the initial model {starting_model.name if starting_model else ''}")
         files.update(_change_outputs(changes, work_dir, reference, title))
         changes_dict = changes.to_dict()
         regions = _with_model_change(changes_dict["regions"], actions, cad=model_format == "step")
@@ -171,16 +208,22 @@ class Pipeline:
             points=len(cloud), transform=np.asarray(changes.transform) @ first_pose, rmse=changes.rmse,
             fitness=changes.fitness, ambiguous=bool(getattr(registration, "ambiguous", False)),
             level_of_detection=changes.level_of_detection, regions=regions,
-            model_format=model_format, summary=summary)
+            model_format=model_format, summary=summary, part=part.name)
 
-    def _reference(self, head: Any) -> Geometry | None:
+    def _starting_model(self, part: Part) -> Path | None:
+        """A part's own model (``station part new --model``); part ``default`` falls back to [model] path."""
+        if part.model is not None:
+            return part.model.path
+        return self.initial_model if part.name == DEFAULT_PART else None
+
+    def _reference(self, head: Any, starting_model: Path | None) -> Geometry | None:
         if head is not None:
             path = head.file("model")
             return read_geometry(path)
-        if self.initial_model is not None:
-            geometry = read_geometry(self.initial_model)
+        if starting_model is not None:
+            geometry = read_geometry(starting_model)
             if geometry.mesh is None:
-                raise StationError(f"{self.initial_model}: [model] path must be a mesh or STEP model, "
+                raise StationError(f"{starting_model}: [model] path must be a mesh or STEP model, "
                                    "not a point cloud")
             if geometry.kind == "brep":
                 return geometry
@@ -191,7 +234,7 @@ class Pipeline:
         return None
 
     def _first_from_scan(self, scans: list[CapturedScan], work_dir: Path, files: dict[str, Path],
-                         stage: StageCallback) -> NewVersion:
+                         stage: StageCallback, part: str) -> NewVersion:
         try:
             from core.reconstruct import reconstruct_watertight
         except ImportError as exc:
@@ -216,7 +259,7 @@ class Pipeline:
         return NewVersion(parent=None, trigger=scan.trigger, files=files, identity=scan.identity,
                           trigger_detail=scan.trigger_detail, units=scan.units, points=len(cloud),
                           model_format=MODEL_SUFFIX.lstrip("."),
-                          summary={"compared_with": "nothing: model reconstructed from this scan"})
+                          summary={"compared_with": "nothing: model reconstructed from this scan"}, part=part)
 
 
 def _point_fields(cloud: PointCloud) -> dict[str, np.ndarray]:

@@ -41,9 +41,17 @@ def run(args: argparse.Namespace) -> int:
             print(f"placement {last.get('placement')} of {last.get('placements')} scanned: lay the part "
                   "another way and scan again", file=sys.stderr)
             return 0
+        if last.get("event") is None:
+            # The first reply only: the daemon went away mid-scan (killed, crashed, restarted).
+            print(f"station: scan failed: the daemon closed the connection before the scan ended "
+                  f"(ticket {first.get('ticket')}; see its log, e.g. journalctl -u scan-station)",
+                  file=sys.stderr)
+            return 1
         if not last.get("ok") or last.get("event") != "committed":
             print(f"station: scan failed: {last.get('error')}", file=sys.stderr)
             return 1
+        if last.get("branch"):
+            print(f"station: {last['branch']}", file=sys.stderr)
         if not args.json:
             print(last["version"])
     elif not args.json:
