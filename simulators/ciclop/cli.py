@@ -53,7 +53,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="width the camera sees at the turntable axis, mm")
     p.add_argument("--supersample", type=int, default=None,
                    help="rays per pixel side (default 2 with --plate, else 1)")
-    p.add_argument("--reset-delay-s", type=float, default=2.0, help="board boot time after the port opens")
+    p.add_argument("--reset-delay-s", type=float, default=1.0,
+                   help="board boot time after the port opens (the bootloader waits about a second)")
     faults = p.add_argument_group("fault knobs")
     faults.add_argument("--no-banner", action="store_true", help="never print the firmware banner")
     faults.add_argument("--banner", default=BANNER, help="banner text (e.g. \"Horus 0.1 ['$' for help]\")")
