@@ -115,7 +115,7 @@ class Status:
         return self.state in ("Run", "Hold", "Queue")
 
 
-_BANNER = re.compile(r"^(?P<name>[A-Za-z][\w-]*) (?P<ver>\d+(?:\.\d+)+) \['\$' for help\]$")
+_BANNER = re.compile(r"^(?P<name>[A-Za-z][\w-]*) (?P<ver>\d+(?:\.\d+)+[a-z]?) \['\$' for help\]$")
 _ERROR_CODE = re.compile(r"^error:\s*(\d+)$")
 _ERROR_ID = re.compile(r"^error: Invalid gcode ID:(\d+)$")
 _STATUS = re.compile(r"^<(?P<state>[A-Za-z]+)(?P<fields>(?:,[^<>]*)?)>$")
