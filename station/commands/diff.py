@@ -49,6 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tolerance", type=float, default=None,
                    help="fixed threshold in the data's units instead of the measured level of detection")
     p.add_argument("--seed", type=int, default=0, help="seed for registration (same seed, same result)")
+    p.add_argument("--part", default=None,
+                   help="with two versions: the part 'head' means (default: this station's current part)")
     p.set_defaults(func=run)
 
 

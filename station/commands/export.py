@@ -10,6 +10,7 @@ from pathlib import Path
 from core.atomic import atomic_path
 from core.errors import InputError
 from station.cli import add_config_option
+from station.commands.history import add_part_option
 from station.config import config_from_args
 from station.history import History
 
@@ -19,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Copy a version's model (default) or scan out of the store. A model "
                                    "may be converted by suffix (STL, OBJ, OFF, PLY, 3MF).")
     add_config_option(p)
-    p.add_argument("version", help="version id, v<id> or head")
+    p.add_argument("version", help="version id, v<id> or head (of --part)")
+    add_part_option(p)
     p.add_argument("-o", "--output", required=True, help="file to write")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--model", dest="role", action="store_const", const="model", default="model")
@@ -30,8 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     with History.from_config(config) as history:
-        version = history.get(args.version)
-    source = version.file(args.role)
+        version = history.get(args.version, args.part)
+        source = version.file(args.role)  # from the shop database, the first time, streamed
     output = Path(args.output)
     if output.suffix.lower() == source.suffix.lower():
         with atomic_path(output) as tmp:

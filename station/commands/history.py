@@ -1,4 +1,4 @@
-"""``station history [--json]``: the versions, read straight from the database."""
+"""``station history [--part NAME | --all] [--station NAME] [--json]``: the versions, from the database."""
 
 from __future__ import annotations
 
@@ -12,12 +12,22 @@ from station.output import print_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("history", help="list the versions",
-                       description="List every version (a tree: parent ids show branches); * marks head.")
+    p = sub.add_parser("history", help="list the versions of a part",
+                       description="List the versions of a part (default: this station's current part) "
+                                   "as a tree: parent ids show branches; * marks the part's head.")
     add_config_option(p)
+    add_part_option(p)
+    p.add_argument("--all", action="store_true", help="every part's versions")
+    p.add_argument("--station", default=None, help="only versions scanned at this station")
     p.add_argument("--json", action="store_true",
-                   help="a JSON list; each version has id, parent, created, rmse, regions, ...")
+                   help="a JSON list; each version has id, parent, part, station, created, rmse, regions, ...")
     p.set_defaults(func=run)
+
+
+def add_part_option(parser: argparse.ArgumentParser) -> None:
+    """``--part NAME``: which part ``head`` means (default: this station's current part)."""
+    parser.add_argument("--part", default=None,
+                        help="part name (default: this station's current part, see `station part use`)")
 
 
 def summary_line(version: Version) -> str:
@@ -34,18 +44,22 @@ def summary_line(version: Version) -> str:
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     with History.from_config(config) as history:
-        versions = history.versions()
-        head = history.head_id()
+        part = None if args.all else (args.part or history.current_part_name())
+        if part is not None:
+            history.part(part)  # an unknown part is an error, not an empty list
+        versions = history.versions(part, station=args.station)
+        heads = {p.name: p.head for p in history.parts()}
     if args.json:
-        print_json(sys.stdout, [{**v.to_dict(), "head": v.id == head} for v in versions])
+        print_json(sys.stdout, [{**v.to_dict(), "head": v.id == heads.get(v.part)} for v in versions])
         return 0
     if not versions:
-        print("no versions yet", file=sys.stderr)
+        print(f"no versions yet{'' if part is None else f' of part {part}'}", file=sys.stderr)
         return 0
-    print(f"{'':1} {'id':>4} {'parent':>6}  {'created (UTC)':19}  {'trigger':10} {'rmse':>8}  changes")
+    print(f"{'':1} {'id':>5} {'parent':>6}  {'part':12} {'station':12} {'created (UTC)':19}  "
+          f"{'trigger':10} {'rmse':>8}  changes")
     for v in versions:
         rmse = "" if v.rmse is None else f"{v.rmse:.3f}"
         parent = "" if v.parent is None else str(v.parent)
-        print(f"{'*' if v.id == head else ' '} {v.id:>4} {parent:>6}  {v.created:%Y-%m-%d %H:%M:%S}  "
-              f"{v.trigger:10} {rmse:>8}  {summary_line(v)}")
+        print(f"{'*' if v.id == heads.get(v.part) else ' '} {v.id:>5} {parent:>6}  {v.part:12} {v.station:12} "
+              f"{v.created:%Y-%m-%d %H:%M:%S}  {v.trigger:10} {rmse:>8}  {summary_line(v)}")
     return 0

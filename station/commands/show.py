@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from station.cli import add_config_option
-from station.commands.history import summary_line
+from station.commands.history import add_part_option, summary_line
 from station.config import config_from_args
 from station.history import History
 from station.output import print_json
@@ -16,7 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("show", help="show one version",
                        description="A version's device, registration, regions and files (V: id, v3 or head).")
     add_config_option(p)
-    p.add_argument("version", help="version id, v<id> or head")
+    p.add_argument("version", help="version id, v<id> or head (of --part)")
+    add_part_option(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)
 
@@ -24,14 +25,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     with History.from_config(config) as history:
-        v = history.get(args.version)
-        head = history.head_id()
+        v = history.get(args.version, args.part)
+        head = history.head_id(v.part)
     if args.json:
         print_json(sys.stdout, {**v.to_dict(), "head": v.id == head})
         return 0
     device = v.device
     lines = [
         f"version {v.id}{' (head)' if v.id == head else ''}, parent {v.parent if v.parent is not None else '-'}",
+        f"part      {v.part}, scanned at station {v.station or '-'}",
         f"created   {v.created.isoformat()}  by {v.trigger}",
         f"device    {device['driver']} {device['model']} serial {device['serial']} firmware {device['firmware']}"
         + (f" profile {device['profile']}" if device["profile"] else ""),

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from station.cli import add_config_option
+from station.commands.history import add_part_option
 from station.config import config_from_args
 from station.history import History
 from station.history.diff import diff_versions
@@ -20,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("older", help="version id, v<id> or head")
     p.add_argument("newer", help="version id, v<id> or head")
     p.add_argument("--out", required=True, help="output folder")
+    add_part_option(p)
     p.add_argument("--tolerance", type=float, default=None, help="fixed threshold, scan units")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print changes.json to stdout")
@@ -30,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     with stdout_reserved() as out, History.from_config(config) as history:
         result, paths = diff_versions(history, args.older, args.newer, args.out,
-                                      tolerance=args.tolerance, seed=args.seed)
+                                      tolerance=args.tolerance, seed=args.seed, part=args.part)
         if args.json:
             print_json(out, result.to_dict())
     for region in result.regions:

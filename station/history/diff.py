@@ -18,14 +18,18 @@ logger = logging.getLogger(__name__)
 
 
 def diff_versions(history: History, older: int | str, newer: int | str, out_dir: str | Path, *,
-                  tolerance: float | None = None, seed: int = 0) -> tuple[Any, dict[str, Path]]:
+                  tolerance: float | None = None, seed: int = 0,
+                  part: str | None = None) -> tuple[Any, dict[str, Path]]:
     """Detect the changes from version ``older`` to version ``newer``; write the outputs.
 
     Parameters
     ----------
     history : History
     older, newer : int or str
-        Version ids (``3``, ``"v3"``, ``"head"``).
+        Version ids (``3``, ``"v3"``, ``"head"``); ids are the shop's, so the two
+        may belong to different parts.
+    part : str, optional
+        The part ``head`` means (default: the station's current part).
     out_dir : Path
         Receives ``changes.json``, ``scan_labels.ply``, ``deviation.png``,
         ``histogram.png`` (:func:`core.report.write_change_outputs`).
@@ -48,7 +52,7 @@ def diff_versions(history: History, older: int | str, newer: int | str, out_dir:
     from core.io import read_cloud, read_geometry
     from core.report import write_change_outputs
 
-    v_old, v_new = history.get(older), history.get(newer)
+    v_old, v_new = history.get(older, part), history.get(newer, part)
     reference_path = v_old.files["model"].path if "model" in v_old.files else v_old.file("scan")
     reference = read_geometry(reference_path)
     scan = read_cloud(v_new.file("scan"))

@@ -172,7 +172,7 @@ class History:
             raise HistoryError(f"{name!r} is not a part name (letters, digits, . _ -; up to 128)")
         sha, suffix = None, ""
         if model is not None:
-            sha, _ = self._put_file(model)
+            sha, _ = self.put_file(model)
             suffix = Path(model).suffix.lower()
         try:
             with self._sessions.begin() as session:
@@ -262,7 +262,7 @@ class History:
         """Store the files, then insert the version and compare-and-set head in one transaction."""
         stored = {}
         for role, path in new.files.items():
-            sha, size = self._put_file(path)
+            sha, size = self.put_file(path)
             stored[role] = (sha, Path(path).suffix.lower(), size)
         with self._sessions.begin() as session:
             part = self._part_row(session, new.part)
@@ -320,7 +320,7 @@ class History:
         integrity = self.integrity_check()
         missing: list[str] = []
         corrupt: list[str] = []
-        files = self._all_files()
+        files = self.all_files()
         count = len({vid for vid, _ in files})
         checked: dict[str, str | None] = {}
         for vid, f in files:
@@ -349,7 +349,7 @@ class History:
 
     # -- helpers ----------------------------------------------------------
 
-    def _put_file(self, path: str | Path) -> tuple[str, int]:
+    def put_file(self, path: str | Path) -> tuple[str, int]:
         if self.db_blobs is not None:
             return self.db_blobs.put_file(path)
         return self.blobs.put_file(path)
@@ -364,7 +364,7 @@ class History:
                 return db_blobs.fetch(sha256, suffix)
         return VersionFile(role, sha256, suffix, size_bytes, cache, fetch)
 
-    def _all_files(self) -> list[tuple[int, VersionFile]]:
+    def all_files(self) -> list[tuple[int, VersionFile]]:
         """Every file row and part model, as ``(version id or 0, file)``."""
         with self._sessions() as session:
             rows = session.execute(select(VersionFileRow.version_id, VersionFileRow.role, VersionFileRow.sha256,

@@ -37,8 +37,11 @@ def upgrade() -> None:
     op.bulk_insert(parts, [{"id": DEFAULT_PART_ID, "name": "default", "created": datetime.now(UTC),
                             "station": "", "model_sha256": None, "model_suffix": ""}])
     if op.get_bind().dialect.name == "postgresql":
-        # The explicit id above did not advance the serial's sequence.
+        # Explicit ids (the one above, rows copied in by hand) do not advance a serial's sequence.
         op.execute("SELECT setval(pg_get_serial_sequence('parts', 'id'), 1)")
+        for table in ("versions", "version_files"):
+            op.execute(f"SELECT setval(pg_get_serial_sequence('{table}', 'id'), "
+                       f"coalesce((SELECT max(id) FROM {table}), 0) + 1, false)")
     op.create_table(
         "stations",
         sa.Column("name", sa.String(128), primary_key=True),
