@@ -372,7 +372,9 @@ class CiclopBoard:
         target = self.quantise(angle_deg)
         speed = min(self.speed_deg_s, self.max_rate_deg_s)
         travel_s = move_time_s(target - self.angle_deg, speed, self.board_acceleration_deg_s2) + IDLE_LOCK_S
-        self.command(protocol.move_command(target), timeout_s=self.timeout_s + 1.5 * travel_s)
+        # The angle as asked (as Horus sends it): the board rounds to its own exact steps per degree,
+        # of which $$ prints only 3 decimals; where it stopped is read back below.
+        self.command(protocol.move_command(angle_deg), timeout_s=self.timeout_s + 1.5 * travel_s)
         reported = self.status().machine_deg
         if abs(reported - target) > 1.0 / self.steps_per_deg + 1e-3:
             raise ProtocolError(f"{self.port}: table asked to {target:.3f} deg reports {reported:.3f} deg")
