@@ -29,6 +29,7 @@ from core.cad.faces import FaceInfo, describe_faces
 from core.cad.offset import offset_faces
 from core.cad.peak import WINDOW_SIGMAS, Peak, robust_peak
 from core.cad.step import bounding_diagonal_mm
+from core.cad.step_attributes import StepAttributes
 from core.errors import InputError, ReflectionError
 from core.types import Geometry, PointCloud
 
@@ -76,13 +77,15 @@ class CadReflection:
     report: dict[str, Any]
     face_distances: dict[int, np.ndarray] = field(default_factory=dict)
     histograms: list[Path] = field(default_factory=list)
+    #: The model's product name, unit, colour and layers, written with the shape.
+    attributes: StepAttributes | None = None
 
     def write(self, output_step_path: str | Path) -> Path:
         """Write the STEP and, beside it, one histogram PNG per affected face."""
         from core.cad.figures import write_face_histogram
         from core.cad.step import write_step
 
-        out = write_step(output_step_path, self.shape)
+        out = write_step(output_step_path, self.shape, self.attributes)
         paths: list[Path] = []
         faces = {f["face_id"]: f for f in self.report["faces"]}
         for face_id, distance in sorted(self.face_distances.items()):
@@ -183,7 +186,8 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
     }
     logger.info("CAD reflection: %d faces offset %s, %d unexplained regions",
                 len(report["offsets"]), report["offsets"], len(leftovers))
-    return CadReflection(shape=new_shape, report=report, face_distances=distances)
+    return CadReflection(shape=new_shape, report=report, face_distances=distances,
+                         attributes=model.meta.get("step_attributes"))
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,9 @@
 OpenCascade's STEP translator converts every length to millimetres when it
 reads (its default ``xstep.cascade.unit``) and writes millimetres, so B-reps in
 the station are always in mm; the file's own length unit is reported in
-``meta["file_units"]``.
+``meta["file_units"]``. The product name, unit, colour and layers the file
+gives its part are read into ``meta["step_attributes"]``
+(:mod:`core.cad.step_attributes`) and written again with an updated shape.
 """
 
 from __future__ import annotations
@@ -19,6 +21,15 @@ import numpy as np
 import trimesh
 
 from core.atomic import atomic_path
+from core.cad.step_attributes import (
+    StepAttributes,
+    caf_reader,
+    caf_writer,
+    document_for,
+    document_shape,
+    new_document,
+    read_attributes,
+)
 from core.errors import InputError
 from core.types import Geometry
 
@@ -40,8 +51,9 @@ def read_step_geometry(path: str | Path) -> Geometry:
     -------
     Geometry
         ``brep`` the OCP shape (mm), ``mesh`` its triangulation, ``meta`` with
-        ``units`` ("mm"), ``file_units``, ``solids``, ``faces`` and
-        ``triangle_face`` ((m,) int64, the face id of each triangle).
+        ``units`` ("mm"), ``file_units``, ``solids``, ``faces``,
+        ``triangle_face`` ((m,) int64, the face id of each triangle) and
+        ``step_attributes`` (:class:`~core.cad.step_attributes.StepAttributes`).
 
     Raises
     ------
@@ -49,22 +61,23 @@ def read_step_geometry(path: str | Path) -> Geometry:
         Unreadable, truncated, empty or holding no solid.
     """
     from OCP.IFSelect import IFSelect_RetDone
-    from OCP.STEPControl import STEPControl_Reader
 
     path = Path(path)
-    reader = STEPControl_Reader()
+    caf, doc = caf_reader(), new_document()
     with quiet_occt():
-        status = reader.ReadFile(str(path))
+        status = caf.ReadFile(str(path))
         if status != IFSelect_RetDone:
             raise InputError(f"unreadable STEP file (OpenCascade read status {status.name})", path)
-        file_units = _file_length_units(reader)
-        if reader.TransferRoots() == 0:
+        file_units = _file_length_units(caf.Reader())
+        if not caf.Transfer(doc):
             raise InputError("STEP file holds no shape (nothing transferred)", path)
-        shape = reader.OneShape()
+        shape = document_shape(doc)
+        attributes = read_attributes(doc, file_units)
     if shape is None or shape.IsNull():
         raise InputError("STEP file holds no shape", path)
     solid, n_solids = _as_solid(shape, path)
-    geometry = brep_geometry(solid, path=path, file_units=file_units, solids=n_solids)
+    geometry = brep_geometry(solid, path=path, file_units=file_units, solids=n_solids,
+                             step_attributes=attributes)
     if len(geometry.mesh.faces) == 0:
         raise InputError("STEP solid has no surface that can be triangulated", path)
     logger.debug("read %s: %d solids, %d faces, %d triangles", path, n_solids, geometry.meta["faces"],
@@ -86,8 +99,17 @@ def brep_geometry(shape: Any, *, path: Path | None = None, **meta: Any) -> Geome
     return Geometry(path=path, mesh=mesh, brep=shape, meta=meta)
 
 
-def write_step(path: str | Path, shape: Any) -> Path:
-    """Write ``shape`` as an AP214 STEP file in mm, atomically.
+def write_step(path: str | Path, shape: Any, attributes: StepAttributes | None = None) -> Path:
+    """Write ``shape`` as an AP214 STEP file, atomically.
+
+    Parameters
+    ----------
+    path : Path
+    shape : OCP TopoDS_Shape
+        In mm.
+    attributes : StepAttributes, optional
+        Product name, length unit, colour and layers to write (those of the
+        model the shape was updated from); default: no name, mm.
 
     Raises
     ------
@@ -96,16 +118,17 @@ def write_step(path: str | Path, shape: Any) -> Path:
     """
     from OCP.IFSelect import IFSelect_RetDone
     from OCP.Interface import Interface_Static
-    from OCP.STEPControl import STEPControl_AsIs, STEPControl_Writer
+    from OCP.STEPControl import STEPControl_AsIs
 
     from core.errors import CoreError
 
     path = Path(path)
-    writer = STEPControl_Writer()
+    attributes = attributes or StepAttributes()
+    writer = caf_writer()
     Interface_Static.SetCVal_s("write.step.schema", "AP214IS")
-    Interface_Static.SetCVal_s("write.step.unit", "MM")
+    Interface_Static.SetCVal_s("write.step.unit", attributes.length_unit)
     with quiet_occt():
-        if writer.Transfer(shape, STEPControl_AsIs) != IFSelect_RetDone:
+        if not writer.Transfer(document_for(shape, attributes), STEPControl_AsIs):
             raise CoreError(f"{path}: OpenCascade could not translate the shape to STEP")
         with atomic_path(path) as tmp:
             if writer.Write(str(tmp)) != IFSelect_RetDone:
