@@ -32,6 +32,8 @@ command -v node >/dev/null 2>&1 || pkgs+=(nodejs)
 command -v npm >/dev/null 2>&1 || pkgs+=(npm)
 if [ "$want_test" = 1 ]; then
   pkgs+=(chromium)
+  # The programs the interop tests open our files in (tests/test_interop_*.py).
+  pkgs+=(xvfb xauth cloudcompare prusa-slicer admesh)
 fi
 missing=()
 for p in "${pkgs[@]}"; do
