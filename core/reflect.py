@@ -40,7 +40,7 @@ from core.patch import (
     orient_like_model,
     refit_normals,
 )
-from core.repair import separate_touching
+from core.repair import drop_stray_shells, separate_touching
 from core.sampling import point_spacing, sample_mesh
 from core.types import Geometry, PointCloud
 
@@ -368,7 +368,8 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
     actions.sort(key=lambda a: a.id)
     if all(a.action == "skipped" for a in actions):
         return mesh, actions
-    updated = from_manifold(solid)
+    # As many shells as the model had: no bubbles inside the material, no specks.
+    updated, _ = drop_stray_shells(from_manifold(solid), like=mesh)
     # Own, writable copies: manifold3d hands out read-only arrays, which
     # manifold3d itself then refuses to take back as an operand.
     vertices = separate_touching(np.array(updated.vertices), np.array(updated.faces),

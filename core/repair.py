@@ -55,6 +55,9 @@ _MANIFOLD_ERRORS: tuple[type[BaseException], ...] = (
 #: Closed pieces enclosing less than this fraction of the bounding box's
 #: volume are flat sheets or slivers, not material; they are dropped.
 MIN_PIECE_VOLUME_REL = 1e-9
+#: A closed shell enclosing less than this fraction of the largest shell's
+#: volume is a speck, not a part (a glued-on part is far larger).
+MIN_SHELL_VOLUME_REL = 1e-4
 
 
 @dataclass(frozen=True)
@@ -640,3 +643,77 @@ def separate_touching(vertices: np.ndarray, faces: np.ndarray, distance: float) 
     vertices[has_ring[ok]] += towards[ok] * (step / length[ok])[:, None]
     logger.debug("separated %d touching vertices by up to %.3g", int(ok.sum()), distance)
     return vertices
+
+
+def drop_stray_shells(mesh: trimesh.Trimesh, *, like: trimesh.Trimesh | None = None,
+                      min_volume_rel: float = MIN_SHELL_VOLUME_REL) -> tuple[trimesh.Trimesh, int]:
+    """Keep the shells of the real object: drop bubbles inside the material and specks.
+
+    A closed shell nested inside another one is a void no scanner could have
+    seen, and a shell a tiny fraction of the object's volume is noise; both
+    come out of booleans on scanned surfaces. Slicers print the first as a
+    hole and admesh counts both as parts.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        A closed, outward-oriented mesh (shells may share no edges).
+    like : trimesh.Trimesh, optional
+        The object before the change: as many outer shells and voids as it
+        has are kept (the largest), so a hollow part stays hollow.
+    min_volume_rel : float
+        Shells enclosing less than this fraction of the largest shell's volume are dropped.
+
+    Returns
+    -------
+    mesh : trimesh.Trimesh
+        ``mesh`` itself when nothing was dropped.
+    dropped : int
+        Shells removed.
+    """
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    keep = _real_shells(vertices, faces, like, min_volume_rel)
+    if keep is None:
+        return mesh, 0
+    labels, kept, count = keep
+    faces = faces[np.isin(labels, kept)]
+    used = _used(faces, len(vertices))
+    remap = np.full(len(vertices), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    dropped = count - len(kept)
+    logger.info("dropped %d stray shells (voids inside the material or specks)", dropped)
+    return trimesh.Trimesh(vertices[used], remap[faces], process=False), dropped
+
+
+def shell_counts(mesh: trimesh.Trimesh) -> tuple[int, int]:
+    """``(outer, inner)``: closed shells of a mesh not nested in another, and those nested (voids)."""
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if len(faces) == 0:
+        return 0, 0
+    count, labels = _face_components(faces)
+    depth = _nesting_depth(np.asarray(mesh.vertices, dtype=np.float64), faces, labels, count) \
+        if count > 1 else np.zeros(1, dtype=int)
+    inner = int((depth > 0).sum())
+    return count - inner, inner
+
+
+def _real_shells(vertices: np.ndarray, faces: np.ndarray, like: trimesh.Trimesh | None,
+                 min_volume_rel: float) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """Labels per face, the shell labels to keep and the shell count; None to keep all."""
+    if len(faces) == 0:
+        return None
+    count, labels = _face_components(faces)
+    if count == 1:
+        return None
+    volumes = np.abs([_signed_volume(vertices, faces[labels == k]) for k in range(count)])
+    depth = _nesting_depth(vertices, faces, labels, count)
+    outer_wanted, inner_wanted = shell_counts(like) if like is not None else (count, 0)
+    big = volumes >= min_volume_rel * volumes.max()
+    kept: list[int] = []
+    for nested, wanted in ((False, outer_wanted), (True, inner_wanted)):
+        candidates = [k for k in np.argsort(-volumes) if big[k] and (depth[k] > 0) == nested]
+        kept += [int(k) for k in candidates[:max(wanted, 1 if not nested else 0)]]
+    if len(kept) == count:
+        return None
+    return labels, np.array(sorted(kept)), count
