@@ -71,6 +71,9 @@ def configure_logging(verbose: int) -> None:
     level = logging.WARNING - 10 * min(verbose, 2)
     logging.basicConfig(stream=sys.stderr, level=level,
                         format="%(levelname)s %(name)s: %(message)s")
+    # Alembic logs INFO on every start (its plugins, "Running upgrade ..."): it
+    # follows -v, whatever level a command gives the root logger.
+    logging.getLogger("alembic").setLevel(level)
     wire_level = logging.DEBUG if verbose >= 2 else logging.INFO
     for name in logging.root.manager.loggerDict:
         if name.endswith(".wire"):
