@@ -30,6 +30,8 @@ class _Element:
     count: int
     scalars: list[tuple[str, type]] = field(default_factory=list)
     lists: list[str] = field(default_factory=list)
+    #: Fewest bytes a binary row can take (a list costs at least its count field).
+    min_row_bytes: int = 0
 
 
 @dataclass(frozen=True)
@@ -95,23 +97,54 @@ def _header(lines: list[str], path: Path) -> tuple[list[_Element], list[str], in
             obj_info.append(" ".join(words[1:]))
         elif key == "element" and len(words) == 3:
             try:
-                elements.append(_Element(words[1], int(words[2])))
+                count = int(words[2])
             except ValueError:
                 raise InputError(f"bad PLY header line {i + 1}: {line[:60]!r}", path) from None
+            if count < 0:
+                raise InputError(f"PLY header declares a negative count for element {words[1]!r} "
+                                 f"({count})", path)
+            elements.append(_Element(words[1], count))
         elif key == "property" and elements:
-            if words[1] == "list" and len(words) == 5:
+            if words[1] == "list" and len(words) == 5 and words[2] in _TYPES:
                 elements[-1].lists.append(words[4])
+                elements[-1].min_row_bytes += np.dtype(_TYPES[words[2]]).itemsize
             elif len(words) == 3 and words[1] in _TYPES:
                 elements[-1].scalars.append((words[2], _TYPES[words[1]]))
+                elements[-1].min_row_bytes += np.dtype(_TYPES[words[1]]).itemsize
             else:
                 raise InputError(f"bad PLY header line {i + 1}: {line[:60]!r}", path)
     raise InputError("PLY header has no end_header line", path)
+
+
+def check_binary_ply_header(path: Path) -> None:
+    """Refuse a binary PLY whose header declares negative counts or more rows than the file holds.
+
+    plyfile would try to allocate what the header declares; the smallest
+    size each row can take (its scalars, a list's count field) bounds the
+    body from below.
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    end = head.find(b"end_header")
+    if end < 0:
+        raise InputError("PLY header has no end_header line", path)
+    body_start = head.find(b"\n", end) + 1
+    lines = head[:end + len(b"end_header")].decode("ascii", errors="replace").splitlines()
+    elements, _, _ = _header(lines, path)
+    body = path.stat().st_size - body_start
+    needed = sum(e.count * e.min_row_bytes for e in elements)
+    if needed > body:
+        declared = ", ".join(f"{e.count} {e.name}" for e in elements)
+        raise InputError(f"binary PLY cut short: its header declares {declared} rows, at least "
+                         f"{needed} bytes, the file holds {body}", path)
 
 
 def _scalar_rows(rows: list[str], element: _Element, path: Path) -> dict[str, np.ndarray]:
     if element.lists:
         raise InputError("PLY vertex element has list properties (not supported in ASCII)", path)
     width = len(element.scalars)
+    if width == 0:
+        raise InputError("PLY vertex element declares no properties", path)
     try:
         flat = np.array(" ".join(rows).split(), dtype=np.float64)
     except ValueError:

@@ -32,6 +32,11 @@ metres, the knight in millimetres):
    spread across the whole window (surfaces that cross rather than
    coincide), raise :class:`core.errors.RegistrationError`: a different
    object, say.
+9. Each cloud must lie on the other where they meet (:func:`core.registration_checks.check_surfaces_meet`):
+   of either cloud's points within a band around the other, nearly all must
+   be within the inlier distance. Points scattered through space (a target
+   that is mostly noise, which any source "fits" with fitness 1) fill the
+   band evenly and are refused.
 """
 
 from __future__ import annotations
@@ -57,17 +62,19 @@ from core.icp import (
 from core.kdtree import KDTree
 from core.normals import estimate_normals
 from core.polish import SiteNormals, polish
+from core.registration_checks import check_surfaces_meet
 from core.registration_inputs import (
     FINE_DIVISIONS,
     MIN_POINTS,
     Scales,
+    check_spread,
     derive_scales,
     model_size,
     sample_model,
     usable_points,
 )
 from core.registration_result import Registration
-from core.sampling import density_for_spacing, point_spacing
+from core.sampling import density_for_spacing, surface_stats
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -159,7 +166,8 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
             raise InputError(f"init must be a finite (4, 4) transform, got shape {init.shape}")
     # One tree over the raw target serves the scale estimate and the polish.
     tgt_tree = KDTree(tgt_points)
-    scales = derive_scales(src_points, tgt_points, target_tree=tgt_tree)
+    scales = derive_scales(src_points, tgt_points, target_tree=tgt_tree,
+                           sources=(source.source, target.source))
     logger.debug("registration scales: %s", scales)
     clock.lap("scales")
 
@@ -212,6 +220,9 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     final, polished = _polish_best(final, src_points, tgt_points, tgt_tree, fine_src, fine_tgt, scales,
                                    inlier, seed)
     clock.lap("polish")
+    check_surfaces_meet(src_points, tgt_points, tgt_tree, final[0][0].transform, inlier,
+                        (source.source, target.source), seed=seed, limit=POLISH_POINTS["target"])
+    clock.lap("surface check")
     return _result(final, scales, inlier, polished, clock)
 
 
@@ -244,13 +255,28 @@ def register_geometry(source: Geometry, target: Geometry, *, seed: int = 0) -> R
         return register(src_cloud, tgt_cloud, seed=seed)  # nothing to sample
     reference = src_cloud if src_cloud is not None else tgt_cloud
     if reference is not None:
-        spacing = point_spacing(reference.points)
+        spacing = _reference_spacing(reference, "source" if reference is src_cloud else "target")
     else:
         spacing = max(model_size(source), model_size(target)) / FINE_DIVISIONS
     density = density_for_spacing(spacing)
     src = src_cloud if src_cloud is not None else sample_model(source, density, seed)
     tgt = tgt_cloud if tgt_cloud is not None else sample_model(target, density, seed + 1)
     return register(src, tgt, seed=seed)
+
+
+def _reference_spacing(cloud: PointCloud, role: str) -> float:
+    """The spacing a model is sampled to match, from a cloud checked first (it may be degenerate).
+
+    Points saved twice give a nearest-neighbour gap of 0: the gap between
+    distinct points is meant.
+    """
+    points, _ = usable_points(cloud, None, role)
+    spacing, noise = surface_stats(points)
+    if not spacing > 0:
+        points = np.unique(points, axis=0)
+        spacing, noise = surface_stats(points)
+    check_spread(points, noise, role, cloud.source)
+    return spacing
 
 
 # -- steps ----------------------------------------------------------------------

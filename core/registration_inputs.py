@@ -9,6 +9,7 @@ residual, and the three voxel grids follow from them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -32,6 +33,20 @@ NOISE_VOXELS = 2.5
 #: Final inlier distance, in fine voxels (a voxel grid's nearest neighbour
 #: on a surface is up to ~0.7 voxel away even when aligned perfectly).
 INLIER_VOXELS = 2.0
+#: A cloud whose spread across a principal direction is within this many
+#: times its own plane-fit noise is flat in that direction: a plane (or a
+#: line) leaves its pose within itself undetermined. A plane with noise
+#: sigma spreads sigma across; a plate of thickness t scanned on both sides
+#: spreads t / 2, so it counts as flat only when its sides are within a few
+#: noise widths of each other, where no scan could tell them apart.
+FLAT_NOISE_RATIO = 3.0
+#: Relative floor for exactly flat data (a line or plane written out in
+#: floating point spreads ~1e-16 of its size across).
+FLAT_RELATIVE = 1e-9
+#: Largest coordinate magnitude accepted (see :data:`core.io.MAX_COORDINATE`).
+MAX_COORDINATE = 1e6
+#: Points the principal spread is measured on (a random subset).
+SPREAD_POINTS = 20000
 
 
 @dataclass(frozen=True)
@@ -61,27 +76,53 @@ class Scales:
         return INLIER_VOXELS * self.fine
 
 
-def derive_scales(src: np.ndarray, tgt: np.ndarray, *, target_tree: KDTree | None = None) -> Scales:
+def derive_scales(src: np.ndarray, tgt: np.ndarray, *, target_tree: KDTree | None = None,
+                  sources: tuple[Path | None, Path | None] = (None, None)) -> Scales:
     """The :class:`Scales` of two ``(n, 3)`` and ``(m, 3)`` clouds.
 
-    ``target_tree``, when given, is a kd-tree over ``tgt`` to measure it with.
+    ``target_tree``, when given, is a kd-tree over ``tgt`` to measure it with;
+    ``sources`` are the files the clouds came from, named in errors.
 
     Raises
     ------
     InputError
-        All points of either cloud coincide.
+        Either cloud's points coincide, lie on a line or in a plane.
     """
-    for role, points in (("source", src), ("target", tgt)):
+    for role, points, path in (("source", src, sources[0]), ("target", tgt, sources[1])):
         if not bounding_diagonal(points) > 0:
-            raise InputError(f"all {role} points coincide: nothing to align")
+            raise InputError(f"all {role} points coincide: nothing to align", path)
     size = max(bounding_diagonal(src), bounding_diagonal(tgt))
     (src_spacing, src_noise), (tgt_spacing, tgt_noise) = surface_stats(src), surface_stats(tgt, tree=target_tree)
+    check_spread(src, src_noise, "source", sources[0])
+    check_spread(tgt, tgt_noise, "target", sources[1])
     spacing, noise = max(src_spacing, tgt_spacing), max(src_noise, tgt_noise)
     # A grid finer than the noise would fit normals (and ICP) to the noise.
     fine = max(size / FINE_DIVISIONS, spacing, NOISE_VOXELS * noise)
     middle = max(size / MIDDLE_DIVISIONS, 1.5 * fine)
     coarse = max(size / COARSE_DIVISIONS, 1.5 * middle)
     return Scales(size=size, spacing=spacing, noise=noise, coarse=coarse, middle=middle, fine=fine)
+
+
+def check_spread(points: np.ndarray, noise: float, role: str, path: Path | None) -> None:
+    """Refuse ``(n, 3)`` points that coincide, lie on a line or in a plane (see :data:`FLAT_NOISE_RATIO`).
+
+    ``noise`` is the cloud's plane-fit residual (:func:`core.sampling.surface_stats`).
+    """
+    if len(points) > SPREAD_POINTS:
+        rng = np.random.default_rng(0)
+        points = points[rng.choice(len(points), SPREAD_POINTS, replace=False)]
+    centred = points - points.mean(axis=0)
+    # Principal standard deviations, largest first.
+    spread = np.linalg.svd(centred, compute_uv=False) / np.sqrt(len(points))
+    floor = FLAT_NOISE_RATIO * noise + FLAT_RELATIVE * spread[0]
+    if spread[0] <= floor:
+        raise InputError(f"all {role} points coincide: nothing to align", path)
+    if spread[1] <= floor:
+        raise InputError(f"all {len(points)} {role} points lie on a line (spread across it "
+                         f"{spread[1]:.3g}, noise {noise:.3g}): no pose can be found from a line", path)
+    if spread[2] <= floor:
+        raise InputError(f"all {role} points lie in a plane (thickness {spread[2]:.3g}, noise "
+                         f"{noise:.3g}): a plane leaves the pose within it undetermined", path)
 
 
 def usable_points(cloud: PointCloud, exclude: np.ndarray | None,
@@ -106,6 +147,9 @@ def usable_points(cloud: PointCloud, exclude: np.ndarray | None,
         normals = None if normals is None else normals[~exclude]
     if not np.isfinite(points).all():
         raise InputError(f"{role} has NaN or infinite coordinates", cloud.source)
+    largest = float(np.abs(points).max(initial=0.0))
+    if largest > MAX_COORDINATE:
+        raise InputError(f"{role} coordinates up to {largest:.3g}, beyond any physical size", cloud.source)
     if len(points) < MIN_POINTS:
         raise InputError(f"only {len(points)} {role} points, registration needs at least {MIN_POINTS}",
                          cloud.source)

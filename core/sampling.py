@@ -2,16 +2,23 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from core.errors import InputError
 from core.kdtree import KDTree
 from core.types import PointCloud
 
 if TYPE_CHECKING:
     import trimesh  # imported where used: it costs 0.4 s to import
+
+#: Peak bytes :func:`sample_mesh` holds per point drawn: the (n, 3, 3) corner
+#: gather (72), points, normals and their temporaries (~120), face indices,
+#: barycentric draws (~40), rounded up.
+SAMPLE_BYTES_PER_POINT = 256
 
 
 @dataclass(frozen=True)
@@ -55,17 +62,60 @@ def sample_mesh(mesh: trimesh.Trimesh, *, density: float | None = None, count: i
     """
     if (density is None) == (count is None):
         raise ValueError("give exactly one of density and count")
-    areas = np.asarray(mesh.area_faces, dtype=np.float64)
-    total = float(areas.sum())
+    with np.errstate(all="ignore"):  # overflowing coordinates give inf areas: refused below
+        areas = np.asarray(mesh.area_faces, dtype=np.float64)
+        total = float(areas.sum())
+    if not np.isfinite(total):
+        raise InputError("mesh surface area is not finite (coordinates overflow)")
     if total <= 0:
-        raise ValueError("mesh has zero surface area")
+        raise InputError("mesh has zero surface area (every triangle degenerate)")
     if density is not None:
-        if not density > 0:
+        if not (density > 0 and np.isfinite(density)):
             raise ValueError(f"density must be positive, got {density}")
-        count = max(1, round(density * total))
+        wanted = density * total
+        if wanted > np.iinfo(np.int64).max:
+            raise InputError(f"density {density:.3g} on an area of {total:.3g} asks for {wanted:.3g} points")
+        count = max(1, round(wanted))
     assert count is not None
     if count <= 0:
         raise ValueError(f"count must be positive, got {count}")
+    check_sample_memory(count)
+    try:
+        return _draw(mesh, areas, total, count, seed)
+    except MemoryError:
+        raise InputError(f"{count} points do not fit in memory") from None
+
+
+def check_sample_memory(count: int) -> None:
+    """Raise :class:`InputError` when drawing ``count`` points would need more memory than is free.
+
+    The bound is the memory the system reports available (``MemAvailable``),
+    so a count that would push the machine into swap or the OOM killer is
+    refused up front with one line instead of failing half-way.
+    """
+    needed = count * SAMPLE_BYTES_PER_POINT
+    available = available_memory_bytes()
+    if available is not None and needed > available:
+        raise InputError(f"{count} points need about {needed / 2**30:.3g} GiB, "
+                         f"{available / 2**30:.3g} GiB of memory is available")
+
+
+def available_memory_bytes() -> int | None:
+    """Memory the system can give this process without swapping, or None where unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _draw(mesh: trimesh.Trimesh, areas: np.ndarray, total: float, count: int, seed: int) -> MeshSample:
     rng = np.random.default_rng(seed)
     cumulative = np.cumsum(areas)
     face = np.searchsorted(cumulative, rng.random(count) * total, side="right")

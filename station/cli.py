@@ -111,7 +111,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         if type(exc).__module__.startswith(("drivers", "simulators")):
             print(f"station: error: {exc}", file=sys.stderr)
             return EXIT_FAILURE
-        raise
+        return _unexpected(exc, args.verbose)
+
+
+def _unexpected(exc: BaseException, verbose: int) -> int:
+    """One line for an error no layer mapped (the traceback with ``-v``).
+
+    A file system error naming a path is the user's path (exit 2); running
+    out of memory says so; anything else is a bug of ours, said as such.
+    """
+    if isinstance(exc, OSError) and exc.filename is not None:
+        print(f"station: error: {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
+        code = EXIT_BAD_INPUT
+    elif isinstance(exc, MemoryError):
+        print("station: error: out of memory (the input is too large for this machine)", file=sys.stderr)
+        code = EXIT_FAILURE
+    else:
+        text = " ".join(str(exc).split())[:200]
+        print(f"station: internal error: {type(exc).__name__}: {text} (run with -v for the traceback)",
+              file=sys.stderr)
+        code = EXIT_FAILURE
+    if verbose:
+        logger.error("traceback of the error above", exc_info=exc)
+    return code
 
 
 if __name__ == "__main__":

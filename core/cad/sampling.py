@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 
 from core.cad.faces import face_area_mm2, face_list
+from core.errors import InputError
+from core.sampling import check_sample_memory
 from core.types import PointCloud
 
 logger = logging.getLogger(__name__)
@@ -74,7 +76,7 @@ def sample_brep(shape: Any, *, density: float | None = None, count: int | None =
     areas = np.array([face_area_mm2(f) for f in faces])
     total = float(areas.sum())
     if not total > 0:
-        raise ValueError("shape has zero surface area")
+        raise InputError("shape has zero surface area")
     if density is not None:
         if not density > 0:
             raise ValueError(f"density must be positive, got {density}")
@@ -82,6 +84,7 @@ def sample_brep(shape: Any, *, density: float | None = None, count: int | None =
     assert count is not None
     if count <= 0:
         raise ValueError(f"count must be positive, got {count}")
+    check_sample_memory(count)
     shares = _apportion(areas, count)
     rng = np.random.default_rng(seed)
     points, normals, owners = [], [], []

@@ -55,8 +55,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from station.output import check_output_dir
+
     if args.tolerance is not None and not (math.isfinite(args.tolerance) and args.tolerance > 0):
         raise InputError(f"--tolerance must be a positive number, got {args.tolerance}")
+    check_output_dir(args.out)
     if is_version_ref(args.reference) and is_version_ref(args.scan):
         from station.commands import vdiff
 

@@ -13,6 +13,7 @@ from station.cli import add_config_option
 from station.commands.history import add_part_option
 from station.config import config_from_args
 from station.history import History
+from station.output import check_output_file
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,6 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output_file(args.output, what=f"exported {args.role}")
     config = config_from_args(args)
     with History.from_config(config) as history:
         version = history.get(args.version, args.part)

@@ -10,12 +10,14 @@ from typing import Any
 
 from core.errors import InputError
 from core.io import MESH_SUFFIXES, read_cloud, read_geometry, write_mesh
-from station.output import print_json, stdout_reserved
+from station.output import check_output_file, naming, print_json, stdout_reserved
 
 logger = logging.getLogger(__name__)
 
 #: Formats an updated mesh model can be written as.
 OUTPUT_SUFFIXES = (*MESH_SUFFIXES, ".ply")
+#: A STEP model is updated as STEP.
+STEP_SUFFIXES = (".step", ".stp")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -39,6 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.tolerance is not None and not args.tolerance > 0:
         raise InputError(f"--tolerance must be a positive number, got {args.tolerance}")
+    step_model = Path(args.model).suffix.lower() in STEP_SUFFIXES
+    check_output_file(args.output, STEP_SUFFIXES if step_model else OUTPUT_SUFFIXES, what="updated model")
     with stdout_reserved() as out:
         report = _reflect(Path(args.model), [Path(p) for p in args.scan], Path(args.output),
                           args.seed, args.tolerance)
@@ -59,7 +63,8 @@ def _reflect(model_path: Path, scan_paths: list[Path], output: Path, seed: int,
             from core.placements import merge_placements
 
             scan = merge_placements(geometry, scans, seed=seed, tolerance=tolerance).cloud
-        report = _reflect_step(geometry, scan, output, seed, tolerance)
+        with naming(model_path):
+            report = _reflect_step(geometry, scan, output, seed, tolerance)
         report["scans"] = [str(p) for p in scan_paths]
         return report
     suffix = output.suffix.lower()
@@ -69,7 +74,8 @@ def _reflect(model_path: Path, scan_paths: list[Path], output: Path, seed: int,
     from core.reflect import reflect_mesh
 
     assert geometry.mesh is not None
-    result = reflect_mesh(geometry.mesh, scans, seed=seed, tolerance=tolerance)
+    with naming(model_path):
+        result = reflect_mesh(geometry.mesh, scans, seed=seed, tolerance=tolerance)
     write_mesh(output, result.mesh)
     report = result.to_dict()
     report.update({"model": str(model_path), "scan": str(scan_paths[0]),

@@ -6,7 +6,12 @@ import argparse
 import sys
 from typing import TYPE_CHECKING
 
-from station.output import print_json, stdout_reserved
+from station.output import check_output_file, print_json, stdout_reserved
+
+#: Formats the aligned source is written in, by the suffix of ``-o``: a
+#: cloud only as PLY (its normals and fields kept), a mesh as any mesh format.
+CLOUD_OUTPUT = (".ply",)
+MESH_OUTPUT = (".ply", ".stl", ".obj", ".off", ".3mf")
 
 if TYPE_CHECKING:  # the geometry stack (scipy, trimesh; Open3D when registering) loads in run()
     import numpy as np
@@ -25,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("target", help="scan or model that stays put")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     p.add_argument("--seed", type=int, default=0, help="seed for the feature-matching step (default 0)")
-    p.add_argument("-o", "--output", help="write the aligned SOURCE here (PLY)")
+    p.add_argument("-o", "--output",
+                   help="write the aligned SOURCE here: a cloud as .ply, a model as .ply .stl .obj .off .3mf")
     p.set_defaults(func=run)
 
 
@@ -35,8 +41,12 @@ def run(args: argparse.Namespace) -> int:
     from core.io import read_geometry
     from core.registration import register_geometry
 
+    if args.output:
+        check_output_file(args.output, MESH_OUTPUT, what="aligned source")
     with stdout_reserved() as stdout:
         source = read_geometry(args.source)
+        if args.output and source.mesh is None:
+            check_output_file(args.output, CLOUD_OUTPUT, what="aligned source (a point cloud)")
         target = read_geometry(args.target)
         result = register_geometry(source, target, seed=args.seed)
         if args.output:

@@ -10,7 +10,7 @@ from station.commands.history import add_part_option
 from station.config import config_from_args
 from station.history import History
 from station.history.diff import diff_versions
-from station.output import print_json, stdout_reserved
+from station.output import check_output_dir, print_json, stdout_reserved
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output_dir(args.out)
     config = config_from_args(args)
     with stdout_reserved() as out, History.from_config(config) as history:
         result, paths = diff_versions(history, args.older, args.newer, args.out,
