@@ -5,7 +5,8 @@ the core; when it does not (a build without the core's report, or version
 1 which has no change), the page still needs something to look at, so
 these are drawn here from ``scan_labels.ply`` (per-point ``scalar_distance``
 and ``scalar_region``, or older files' ``distance``, ``region``,
-``no_data``) or from the model mesh. Everything is a pure function of immutable blobs, so the server caches results by hash.
+``no_data``) or from the model mesh. Everything is a pure function of
+immutable blobs, so the server caches results by hash.
 
 Colours (one convention everywhere on the page): material **removed** is
 blue, **added** red, a point the reference had **no data** for grey, and
