@@ -61,6 +61,7 @@ from station.notify import Notifier
 from station.pipeline import CapturedScan, Pipeline, PipelineSteps, scan_from_file
 from station.progress import ProgressMonitor
 from station.state import StateBus
+from station.timings import StageClock, cycle_summary, reset_peak_memory
 
 logger = logging.getLogger(__name__)
 
@@ -131,6 +132,7 @@ class Daemon:
         self._commit = commit or (lambda history, new: history.commit_version(new))
         self._committed: Committed | None = None
         self.progress = ProgressMonitor()
+        self.clock = StageClock()  # the cycle's stage times, recorded in each version's summary
         self._stage = "idle"
         self.notifier = notifier or Notifier()
         self._scanner_factory = scanner_factory or (lambda: check_scanner(config))
@@ -252,6 +254,8 @@ class Daemon:
     def _run_ticket(self, ticket: Ticket) -> None:
         work = self._work_root() / uuid.uuid4().hex
         self._stage = "capturing"
+        self.clock.reset()
+        reset_peak_memory()  # the version's peak memory is this cycle's
         try:
             version = self._cycle(ticket, work)
         except ScanAbandoned:
@@ -324,6 +328,7 @@ class Daemon:
             self._publish("state:changed", state=name, status=name)
 
         self._interruptible = True
+        self._enter("registering")  # reading the reference and writing the scan count as registering
         new = self.pipeline.process(scans, work, stage)
         self._interruptible = False  # from here on a signal waits for the commit to finish
         if self._stop.is_set():
@@ -331,12 +336,24 @@ class Daemon:
         self._enter("committing")
         self._publish("state:changed", state="committing", status="committing")
         done = self._commit(self.history, new)
+        self.clock.stop()
         self._committed = done if isinstance(done, Committed) else None
-        return int(done.version.id if isinstance(done, Committed) else done.id)
+        version_id = int(done.version.id if isinstance(done, Committed) else done.id)
+        self._record_timings(version_id)
+        return version_id
+
+    def _record_timings(self, version_id: int) -> None:
+        """Stage times and peak memory into the committed version's summary (see station.timings)."""
+        assert self.history is not None
+        try:
+            self.history.update_summary(version_id, cycle_summary(self.clock))
+        except Exception as exc:  # a database error here must not fail a committed version's cycle
+            logger.warning("version %d: stage timings not recorded: %s", version_id, exc)
 
     def _enter(self, stage: str) -> None:
         self._stage = stage
         self.progress.stage(stage)
+        self.clock.enter(stage)
 
     def _capture(self, event: TriggerEvent, trigger: dict[str, Any]) -> CapturedScan:
         if self.scanner is None:
@@ -464,6 +481,7 @@ class Daemon:
     # -- helpers ------------------------------------------------------------------
 
     def _publish(self, event: str, **changes: Any) -> None:
+        changes.setdefault("timings", self.clock.live())
         snap = self.bus.update(event, **changes)
         self.notifier.status(snap["status"])
 

@@ -40,7 +40,7 @@ from station.history.store import DEFAULT_PART
 
 logger = logging.getLogger(__name__)
 
-#: ``stage(name)``: called as each step starts ("registering", "detecting", ...).
+#: ``stage(name)``: called as each step starts ("registering", "detecting", "reflecting", "rendering").
 StageCallback = Callable[[str], None]
 MODEL_SUFFIX = ".stl"
 
@@ -197,6 +197,7 @@ class Pipeline:
             model_format = MODEL_SUFFIX.lstrip(".")
         title = (f"new scan vs version {head.id}'s model" if head is not None
                  else f"first scan vs the initial model {starting_model.name if starting_model else ''}")
+        stage("rendering")
         files.update(_change_outputs(changes, work_dir, reference, title))
         changes_dict = changes.to_dict()
         regions = _with_model_change(changes_dict["regions"], actions, cad=model_format == "step")

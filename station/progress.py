@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable
 
 #: Stages whose progress is CPU use (no callbacks inside the core's steps).
-CPU_STAGES = frozenset({"reading", "registering", "detecting", "reflecting"})
+CPU_STAGES = frozenset({"reading", "registering", "detecting", "reflecting", "rendering"})
 #: Share of one core a computing stage uses at least (measured: one busy core is ~1.0).
 MIN_CPU_SHARE = 0.2
 

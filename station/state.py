@@ -25,6 +25,9 @@ State dict fields (all JSON-safe)::
     scanner       {"connected": bool, "identity": {...} or None, "problem": str or None}
     queued        int     triggers waiting (0 or 1)
     trigger       {"source": str, "detail": {...}} or None   what started the current scan
+    timings       {"stage": str or None, "elapsed_s": float or None, "started_at_s": float or None,
+                   "done_s": {stage: s}} or None   the current (or last) cycle's stage times
+                  (:mod:`station.timings`: capture, register, detect, reflect, render, commit)
 """
 
 from __future__ import annotations
@@ -38,9 +41,9 @@ from typing import Any
 
 logger = logging.getLogger(__name__)
 
-STATES = ("starting", "idle", "capturing", "registering", "detecting", "reflecting",
+STATES = ("starting", "idle", "capturing", "registering", "detecting", "reflecting", "rendering",
           "committing", "error", "scanner-missing", "stopping")
-BUSY_STATES = frozenset({"capturing", "registering", "detecting", "reflecting", "committing"})
+BUSY_STATES = frozenset({"capturing", "registering", "detecting", "reflecting", "rendering", "committing"})
 
 
 def initial_state() -> dict[str, Any]:
@@ -48,7 +51,7 @@ def initial_state() -> dict[str, Any]:
     return {"seq": 0, "time_s": now, "event": "station:starting", "state": "starting", "since_s": now,
             "status": "starting", "progress": None, "head": None, "last_version": None,
             "last_error": None, "scanner": {"connected": False, "identity": None, "problem": None},
-            "queued": 0, "trigger": None, "placements": None}
+            "queued": 0, "trigger": None, "placements": None, "timings": None}
 
 
 class StateBus:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Mapping
+from typing import Any
 
 from station.cli import add_config_option
 from station.config import config_from_args
@@ -20,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--all", action="store_true", help="every part's versions")
     p.add_argument("--station", default=None, help="only versions scanned at this station")
     p.add_argument("--json", action="store_true",
-                   help="a JSON list; each version has id, parent, part, station, created, rmse, regions, ...")
+                   help="a JSON list; each version has id, parent, part, station, created, rmse, regions, "
+                        "summary (with timings_s, cycle_s, peak_memory_mb), ...")
     p.set_defaults(func=run)
 
 
@@ -39,6 +42,20 @@ def summary_line(version: Version) -> str:
     if added:
         parts.append(f"{len(added)} added ({sum(float(r.get('volume') or 0) for r in added):.1f} {version.units}³)")
     return ", ".join(parts) or ("first version" if version.parent is None else "no change")
+
+
+def timings_line(summary: Mapping[str, Any]) -> str:
+    """``capture 3.1 s, register 0.8 s, ... (cycle 9.2 s, peak 812 MiB)`` from a version's summary."""
+    stages = summary.get("timings_s") or {}
+    if not stages:
+        return ""
+    text = ", ".join(f"{name} {float(s):.2f} s" for name, s in stages.items())
+    extra = []
+    if summary.get("cycle_s") is not None:
+        extra.append(f"cycle {float(summary['cycle_s']):.2f} s")
+    if summary.get("peak_memory_mb") is not None:
+        extra.append(f"peak memory {float(summary['peak_memory_mb']):.0f} MiB")
+    return text + (f" ({', '.join(extra)})" if extra else "")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from station.cli import add_config_option
-from station.commands.history import add_part_option, summary_line
+from station.commands.history import add_part_option, summary_line, timings_line
 from station.config import config_from_args
 from station.history import History
 from station.output import print_json
@@ -48,6 +48,9 @@ def run(args: argparse.Namespace) -> int:
     for r in v.regions:
         lines.append(f"  region {r.get('id')}: {r.get('kind')}, volume {float(r.get('volume') or 0):.2f} "
                      f"{v.units}³, depth {float(r.get('max_depth') or 0):.2f} {v.units}, {r.get('points')} points")
+    timing = timings_line(v.summary)
+    if timing:
+        lines.append(f"timings   {timing}")
     for role, f in sorted(v.files.items()):
         lines.append(f"file      {role:10} {f.path}")
     print("\n".join(lines))

@@ -37,6 +37,13 @@ def run(args: argparse.Namespace) -> int:
     ]
     if state.get("progress"):
         lines.append(f"progress: {state['progress']['done']}/{state['progress']['total']} views")
+    timings = state.get("timings") or {}
+    if timings.get("stage"):
+        # Elapsed from the stage's start, now: the state may be a few seconds old.
+        elapsed_s = time.time() - timings["started_at_s"] if timings.get("started_at_s") else timings["elapsed_s"]
+        lines.append(f"stage:    {timings['stage']} for {elapsed_s:.1f} s")
+    if timings.get("done_s"):
+        lines.append("stages:   " + ", ".join(f"{k} {v:.2f} s" for k, v in timings["done_s"].items()))
     if state.get("last_error"):
         lines.append(f"last error: {state['last_error']}")
     print("\n".join(lines))

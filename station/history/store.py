@@ -286,6 +286,15 @@ class History:
         logger.info("committed version %d (part %s, parent %s)", version.id, version.part, version.parent)
         return committed
 
+    def update_summary(self, version_id: int, values: dict[str, Any]) -> None:
+        """Merge ``values`` into a committed version's ``summary`` (what is known only after its
+        commit: the commit's own duration, the cycle's peak memory). Files, tree and head are untouched."""
+        with self._sessions.begin() as session:
+            row = session.get(VersionRow, version_id)
+            if row is None:
+                raise UnknownVersionError(f"no version {version_id}")
+            row.summary = {**(row.summary or {}), **plain(dict(values))}
+
     def checkout(self, ref: int | str, part: str | None = None) -> Version:
         """Move its part's head to a version; the next scan's parent is it (a branch if not a leaf)."""
         version = self.get(ref, part)

@@ -17,7 +17,8 @@ const page = {
 
 const STATE_LABELS = {
   starting: "starting", idle: "ready", capturing: "scanning", registering: "registering",
-  detecting: "finding changes", reflecting: "updating model", committing: "saving",
+  detecting: "finding changes", reflecting: "updating model", rendering: "drawing the change",
+  committing: "saving",
   error: "error", "scanner-missing": "scanner missing", stopping: "stopping", offline: "offline",
 };
 
@@ -78,6 +79,14 @@ async function action(path, payload = {}) {
 
 // ---- live state ----------------------------------------------------------------------
 
+// "detect 2.1 s · done: capture 3.0 s, register 0.8 s" from the state's timings (station.timings).
+function stageTimes(timings) {
+  if (!timings) return "";
+  const done = Object.entries(timings.done_s || {}).map(([k, s]) => `${k} ${fmt(s, 2)} s`).join(", ");
+  const now = timings.stage && timings.started_at_s ? `${timings.stage} ${fmt(Date.now() / 1000 - timings.started_at_s, 2)} s` : "";
+  return [now, done && `${timings.stage ? "done: " : "last scan: "}${done}`].filter(Boolean).join(" · ");
+}
+
 function renderState(state) {
   page.state = state;
   const bar = $("status-bar");
@@ -106,7 +115,8 @@ function renderState(state) {
   th.hidden = triggers.length === 0;
   th.replaceChildren(...triggers.map((t) => el("span", { class: `trigger ${t.ok ? "ok" : "bad"}` },
     `${t.type === "pedal" ? "pedal" : t.name}: ${t.ok ? "ok" : (t.problem || t.status)}`)));
-  const busy = ["capturing", "registering", "detecting", "reflecting", "committing"].includes(state.state);
+  const busy = ["capturing", "registering", "detecting", "reflecting", "rendering", "committing"].includes(state.state);
+  $("stage-times").textContent = stageTimes(state.timings);
   $("scan-now").disabled = busy || !scanner.connected || state.state === "offline";
   $("scan-now").textContent = busy ? (state.queued ? "Scan queued" : "Scanning…") : "Scan now";
   if (state.event === "scan:failed" && state.last_error) showMessage(`Scan failed: ${state.last_error}`);
@@ -260,6 +270,12 @@ async function showVersion(id) {
     ["trigger", detail.trigger],
     ["scanner", [detail.device.model || detail.device.driver, detail.device.serial].filter(Boolean).join(" · ") || "–"],
   ];
+  const summary = detail.summary || {};
+  if (summary.timings_s) {
+    quality.push(["stage times", Object.entries(summary.timings_s).map(([k, s]) => `${k} ${fmt(s, 2)} s`).join(", ")]);
+    if (summary.cycle_s !== undefined) quality.push(["cycle", `${fmt(summary.cycle_s, 3)} s`]);
+  }
+  if (summary.peak_memory_mb !== undefined) quality.push(["peak memory", `${fmt(summary.peak_memory_mb, 4)} MiB`]);
   $("quality").replaceChildren(...quality.flatMap(([k, v]) => [el("dt", {}, k), el("dd", {}, v)]));
   const body = $("regions").querySelector("tbody");
   body.replaceChildren(...detail.regions.map((r) => el("tr", { class: r.kind, dataset: { region: r.id } },
