@@ -56,9 +56,10 @@ def start_simulator(work: Path, seed: int) -> tuple[subprocess.Popen, dict[str, 
     from simulators.workpiece import Workpiece
 
     workpiece = work / "workpiece.stl"
-    # A stepped block with a knob: a cycle of seconds, so the kills are many and spread over stages.
-    part = Workpiece.from_mesh(trimesh.creation.box([40, 25, 15]))
-    part.add_box([12, 8, 10], [10, 8, 8]).add_sphere([-12, -6, 7], 5).save(workpiece)
+    # A small stepped block with a knob (some 13,000 points a scan): a cycle of seconds, so the
+    # kills are many and spread over the stages.
+    part = Workpiece.from_mesh(trimesh.creation.box([20, 12.5, 7.5]))
+    part.add_box([6, 4, 5], [5, 4, 4]).add_sphere([-6, -3, 3.5], 2.5).save(workpiece)
     sim_config = work / "sim.toml"
     log = (work / "sim.log").open("w")
     proc = subprocess.Popen([*STATION, "simulate", "nextengine", "--workpiece", str(workpiece),
@@ -185,6 +186,7 @@ def soak(kills: int, seed: int, work: Path) -> dict[str, Any]:
         cycle_s, first = timed_scan(sock)  # version 1, and how long a cycle takes
         if first.get("event") != "committed":
             raise SystemExit(f"the first scan failed: {first}")
+        print(f"a whole cycle takes {cycle_s:.1f} s", flush=True)
         daemon.stop()
         known, _ = check_history(url, data_dir, {})
         for k in range(kills):

@@ -83,6 +83,8 @@ KEYS: tuple[Key, ...] = (
     Key("control", "socket", str, "/run/scan-station/control.sock", "Unix control socket", path=True),
     Key("control", "group", str, "", "group owning the socket (empty: the daemon's group)"),
     Key("control", "mode", str, "0660", "socket permissions, octal"),
+    Key("control", "timeout_s", (int, float), 10.0, "a connection that has not sent its request by then is closed"),
+    Key("control", "workers", int, 16, "connections served at once; more are answered 'busy'"),
     Key("trigger", "type", str, None, "required: " + " | ".join(TRIGGER_TYPES)),
     Key("trigger.pedal", "device", str, "", "evdev device: name, 'vendor:product' or /dev/input/... path"),
     Key("trigger.pedal", "key", str, "", "key that triggers (e.g. KEY_B); empty: any key"),
@@ -134,6 +136,8 @@ class StationConfig:
     web: Mapping[str, Any] = field(default_factory=dict)
     placements: int = 1
     name: str = ""
+    control_timeout_s: float = 10.0
+    control_workers: int = 16
 
     @property
     def db_url(self) -> str:
@@ -211,6 +215,10 @@ def config_from_dict(raw: Mapping[str, Any], path: Path | None = None) -> Statio
         raise ConfigError(f"{reader.where}: [control] mode: {mode_text!r} is not an octal mode") from None
     if not 0 <= mode <= 0o777:
         raise ConfigError(f"{reader.where}: [control] mode: {mode_text!r} is out of range")
+    if not 0.05 <= control["timeout_s"] <= 3600:
+        raise ConfigError(f"{reader.where}: [control] timeout_s: must be 0.05 to 3600")
+    if not 1 <= control["workers"] <= 256:
+        raise ConfigError(f"{reader.where}: [control] workers: must be 1 to 256")
     if station["busy_policy"] not in ("queue", "refuse"):
         raise ConfigError(f"{reader.where}: [station] busy_policy: must be 'queue' or 'refuse'")
     for name in ("scanner_retry_s",):
@@ -242,6 +250,8 @@ def config_from_dict(raw: Mapping[str, Any], path: Path | None = None) -> Statio
         control_socket=Path(control["socket"]),
         control_group=control["group"],
         control_mode=mode,
+        control_timeout_s=float(control["timeout_s"]),
+        control_workers=int(control["workers"]),
         scanner=dict(scanner),
         triggers=reader.triggers(raw.get("trigger", {})),
         web=dict(web),

@@ -20,6 +20,12 @@ Requests the daemon understands (see :meth:`station.daemon.Daemon.handle`):
 
 The socket is created with the configured mode (0660) and group, so
 workshop users in that group can trigger scans without root.
+
+Bounds (:mod:`station.bounded`): at most ``workers`` connections are
+served at once (more get ``{"ok": false, "error": "busy: ..."}`` and are
+closed); a request not complete ``timeout_s`` after the connection opened
+is dropped; a request line is at most :data:`MAX_REQUEST_BYTES` and nested
+at most :data:`station.bounded.MAX_JSON_DEPTH` deep, else a one-line error.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from station.bounded import Deadlines, RequestError, WorkerPool, loads_bounded
 from station.errors import DaemonError
 
 logger = logging.getLogger(__name__)
@@ -42,19 +49,39 @@ logger = logging.getLogger(__name__)
 #: ``handler(request, send)``: answers by calling ``send(dict)`` one or more times.
 Handler = Callable[[dict[str, Any], Callable[[dict[str, Any]], None]], None]
 MAX_REQUEST_BYTES = 64 * 1024
+#: Defaults of ``[control] timeout_s`` and ``[control] workers``.
+TIMEOUT_S = 10.0
+WORKERS = 16
 
 
 class ControlServer:
-    """Serves :data:`Handler` on a Unix socket, one thread per connection."""
+    """Serves :data:`Handler` on a Unix socket with a bounded pool of worker threads.
 
-    def __init__(self, path: str | Path, handler: Handler, *, mode: int = 0o660, group: str = "") -> None:
+    Parameters
+    ----------
+    path : path
+    handler : Handler
+    mode : int
+    group : str
+    timeout_s : float
+        A connection that has not sent its whole request by then is closed.
+    workers : int
+        Connections served at once.
+    """
+
+    def __init__(self, path: str | Path, handler: Handler, *, mode: int = 0o660, group: str = "",
+                 timeout_s: float = TIMEOUT_S, workers: int = WORKERS) -> None:
         self.path = Path(path)
         self.handler = handler
         self.mode = mode
         self.group = group
+        self.timeout_s = timeout_s
+        self.workers = workers
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._pool: WorkerPool | None = None
+        self._deadlines: Deadlines | None = None
 
     def start(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -75,9 +102,11 @@ class ControlServer:
                 os.chown(self.path, -1, grp.getgrnam(self.group).gr_gid)
             except (KeyError, PermissionError) as exc:
                 logger.warning("cannot give %s to group %s: %s", self.path, self.group, exc)
-        sock.listen(8)
+        sock.listen(64)
         sock.settimeout(0.2)
         self._sock = sock
+        self._pool = WorkerPool(self.workers, "control-conn")
+        self._deadlines = Deadlines("control-deadlines")
         self._thread = threading.Thread(target=self._serve, name="control", daemon=True)
         self._thread.start()
         logger.info("control socket at %s", self.path)
@@ -86,6 +115,10 @@ class ControlServer:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
+        if self._pool is not None:
+            self._pool.close()
+        if self._deadlines is not None:
+            self._deadlines.close()
         if self._sock is not None:
             self._sock.close()
             self._sock = None
@@ -101,12 +134,24 @@ class ControlServer:
                 continue
             except OSError:
                 return
-            threading.Thread(target=self._connection, args=(conn,), name="control-conn", daemon=True).start()
+            assert self._pool is not None and self._deadlines is not None
+            conn.settimeout(self.timeout_s)  # also bounds a send to a client that stopped reading
+            self._deadlines.arm(conn, self.timeout_s)
+            if not self._pool.submit(lambda conn=conn: self._connection(conn)):
+                self._busy(conn)
+
+    def _busy(self, conn: socket.socket) -> None:
+        assert self._deadlines is not None
+        self._deadlines.disarm(conn)
+        with conn:
+            conn.setblocking(False)
+            with contextlib.suppress(OSError):
+                conn.send(b'{"ok": false, "error": "busy: too many connections to the control socket"}\n')
 
     def _connection(self, conn: socket.socket) -> None:
         # One request per connection; closing it tells the client the answer is complete.
+        assert self._deadlines is not None
         with conn, conn.makefile("rb") as reader:
-            conn.settimeout(None)
             lock = threading.Lock()
 
             def send(reply: dict[str, Any]) -> None:
@@ -115,17 +160,22 @@ class ControlServer:
                     conn.sendall(data)
 
             try:
-                line = reader.readline(MAX_REQUEST_BYTES + 1)
-                if not line:
+                try:
+                    line = reader.readline(MAX_REQUEST_BYTES + 1)
+                except TimeoutError:
                     return
+                if not line or (not line.endswith(b"\n") and len(line) <= MAX_REQUEST_BYTES):
+                    return  # closed, or cut off by its deadline, before the request was whole
+                self._deadlines.disarm(conn)
+                conn.settimeout(None)  # answering may take a whole scan (--wait)
                 if len(line) > MAX_REQUEST_BYTES:
-                    send({"ok": False, "error": "request too long"})
+                    send({"ok": False, "error": f"bad request: over {MAX_REQUEST_BYTES} bytes"})
                     return
                 try:
-                    request = json.loads(line)
+                    request = loads_bounded(line, max_bytes=MAX_REQUEST_BYTES)
                     if not isinstance(request, dict):
-                        raise ValueError("not an object")
-                except ValueError as exc:
+                        raise RequestError("not a JSON object")
+                except RequestError as exc:
                     send({"ok": False, "error": f"bad request: {exc}"})
                     return
                 try:

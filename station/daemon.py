@@ -176,7 +176,8 @@ class Daemon:
         self.pipeline = Pipeline(self.history, initial_model=config.model_path,
                                  tolerance=config.tolerance, seed=config.seed, steps=self._steps)
         self.control = ControlServer(config.control_socket, self.handle, mode=config.control_mode,
-                                     group=config.control_group)
+                                     group=config.control_group, timeout_s=config.control_timeout_s,
+                                     workers=config.control_workers)
         self.control.start()
         for trig in config.triggers:
             trigger = trigger_from_config(trig.name, trig.type, trig.settings)

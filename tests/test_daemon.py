@@ -261,6 +261,7 @@ def test_dropped_scan_file_becomes_a_version(tmp_path: Path, block: Path) -> Non
 
 
 def test_bench_display_served_from_the_daemon(tmp_path: Path, block: Path) -> None:
+    import urllib.error
     import urllib.request
 
     raw = {"station": {"data_dir": str(tmp_path / "data"), "serve_web": True},
@@ -269,7 +270,11 @@ def test_bench_display_served_from_the_daemon(tmp_path: Path, block: Path) -> No
                     scanner_factory=lambda: BenchScanner(block))
     running = Running(daemon)
     try:
-        with urllib.request.urlopen(daemon.web.url + "api/state", timeout=10) as reply:
+        token = (tmp_path / "web-token").read_text().strip()  # beside the control socket, 0640
+        with pytest.raises(urllib.error.HTTPError, match="401"):
+            urllib.request.urlopen(daemon.web.url + "api/state", timeout=10)
+        asked = urllib.request.Request(daemon.web.url + "api/state", headers={"Authorization": f"Bearer {token}"})
+        with urllib.request.urlopen(asked, timeout=10) as reply:
             state = json.loads(reply.read())
         assert state["scanner"]["connected"] is True
     finally:

@@ -63,8 +63,10 @@ def station(tmp_path: Path) -> Iterator[dict[str, Any]]:
                scanner={"connected": True, "identity": {"model": "sim"}, "problem": None})
     control = Control()
     handle = start_web_server(config, history, bus, control)
+    token = handle.settings.token
     yield {"config": config, "history": history, "bus": bus, "control": control, "handle": handle,
-           "port": handle.port, "csrf": http(handle.port, "GET", "/api/session").json()["csrf"]}
+           "port": handle.port, "token": token,
+           "csrf": http(handle.port, "GET", "/api/session", token=token).json()["csrf"]}
     handle.stop()
     history.close()
 
@@ -72,25 +74,25 @@ def station(tmp_path: Path) -> Iterator[dict[str, Any]]:
 def post(station: dict[str, Any], path: str, body: Any = None, **headers: str) -> Any:
     base = {CSRF_HEADER: station["csrf"], "Origin": f"http://127.0.0.1:{station['port']}"}
     return http(station["port"], "POST", path, body=body if body is not None else {},
-                headers={**base, **headers})
+                headers={**base, **headers}, token=station["token"])
 
 
 def test_versions_tree_and_detail(station: dict[str, Any]) -> None:
-    data = http(station["port"], "GET", "/api/versions").json()
+    data = http(station["port"], "GET", "/api/versions", token=station["token"]).json()
     assert data["head"] == 4
     by_id = {v["id"]: v for v in data["versions"]}
     assert by_id[2]["children"] == [3, 4]  # the branch after the undo
     assert by_id[4]["is_head"] and not by_id[3]["is_head"]
     assert by_id[3]["ambiguous"] is True
-    detail = http(station["port"], "GET", "/api/versions/2").json()
+    detail = http(station["port"], "GET", "/api/versions/2", token=station["token"]).json()
     assert detail["regions"][0]["kind"] == "removed"
     assert detail["registration"]["rmse"] == pytest.approx(0.05)
-    body = http(station["port"], "GET", "/api/versions/2").body.decode()
+    body = http(station["port"], "GET", "/api/versions/2", token=station["token"]).body.decode()
     assert str(station["config"].data_dir) not in body  # blob paths stay private
 
 
 def test_deviation_map_is_drawn_blue_where_material_was_removed(station: dict[str, Any]) -> None:
-    reply = http(station["port"], "GET", "/api/versions/2/deviation.png")
+    reply = http(station["port"], "GET", "/api/versions/2/deviation.png", token=station["token"])
     assert reply.status == 200 and reply.headers["Content-Type"] == "image/png"
     image = np.asarray(Image.open(io.BytesIO(reply.body)).convert("RGB")).astype(int)
 
@@ -101,17 +103,17 @@ def test_deviation_map_is_drawn_blue_where_material_was_removed(station: dict[st
     assert blue > 500
     assert red < 0.002 * image.shape[0] * image.shape[1] < blue
     for name in ("histogram.png", "thumb.png"):
-        assert http(station["port"], "GET", f"/api/versions/2/{name}").body[:8] == b"\x89PNG\r\n\x1a\n"
+        assert http(station["port"], "GET", f"/api/versions/2/{name}", token=station["token"]).body[:8] == b"\x89PNG\r\n\x1a\n"
     # Version 1 has no labels: its thumbnail is the model, and it has no histogram.
-    assert http(station["port"], "GET", "/api/versions/1/thumb.png").status == 200
-    assert http(station["port"], "GET", "/api/versions/1/histogram.png").status == 404
+    assert http(station["port"], "GET", "/api/versions/1/thumb.png", token=station["token"]).status == 200
+    assert http(station["port"], "GET", "/api/versions/1/histogram.png", token=station["token"]).status == 404
 
 
 def test_cloud_payload_carries_every_point_with_its_region(station: dict[str, Any]) -> None:
     history = station["history"]
     labels = read_labels(history.get(2).file("labels"))
     points, colours, region, scale = parse_cloud_payload(
-        http(station["port"], "GET", "/api/versions/2/cloud.bin").body)
+        http(station["port"], "GET", "/api/versions/2/cloud.bin", token=station["token"]).body)
     np.testing.assert_allclose(points, labels.points, atol=1e-4)
     np.testing.assert_array_equal(region, labels.region)
     # Colour saturates at the dent's depth (95th percentile of the changed points' depth).
@@ -126,20 +128,20 @@ def test_downloads_are_the_stored_files(station: dict[str, Any]) -> None:
     history = station["history"]
     for vid in (1, 3):
         version = history.get(vid)
-        model = http(station["port"], "GET", f"/api/versions/{vid}/download/model")
+        model = http(station["port"], "GET", f"/api/versions/{vid}/download/model", token=station["token"])
         assert model.status == 200
         assert hashlib.sha256(model.body).hexdigest() == version.files["model"].sha256
         assert model.headers["Content-Disposition"] == f'attachment; filename="v{vid}-model.stl"'
-        scan = http(station["port"], "GET", f"/api/versions/{vid}/download/scan")
+        scan = http(station["port"], "GET", f"/api/versions/{vid}/download/scan", token=station["token"])
         assert hashlib.sha256(scan.body).hexdigest() == version.files["scan"].sha256
-    three_mf = http(station["port"], "GET", "/api/versions/3/download/model.3mf")
+    three_mf = http(station["port"], "GET", "/api/versions/3/download/model.3mf", token=station["token"])
     assert three_mf.status == 200
     vertices, faces, unit = read_3mf_mesh(three_mf.body)
     stl = trimesh.load(history.get(3).file("model"), force="mesh")
     assert unit == "millimeter"
     assert trimesh.Trimesh(vertices, faces).volume == pytest.approx(stl.volume, rel=1e-6)
     # No STEP form of a mesh model exists: a clear 404, not a wrong file.
-    reply = http(station["port"], "GET", "/api/versions/3/download/model.step")
+    reply = http(station["port"], "GET", "/api/versions/3/download/model.step", token=station["token"])
     assert reply.status == 404 and "STL" in reply.json()["error"]
 
 
@@ -159,7 +161,7 @@ def test_downloads_are_the_stored_files(station: dict[str, Any]) -> None:
     ("/api/nothing", 404),
 ])
 def test_bad_requests_get_json_4xx(station: dict[str, Any], path: str, status: int) -> None:
-    reply = http(station["port"], "GET", path)
+    reply = http(station["port"], "GET", path, token=station["token"])
     assert reply.status == status, reply.body
     assert reply.headers["Content-Type"] == "application/json"
     assert reply.json()["error"]
@@ -196,7 +198,7 @@ def test_bad_actions_change_nothing(station: dict[str, Any], body: Any, headers:
 
 
 def test_rebinding_host_is_refused(station: dict[str, Any]) -> None:
-    reply = http(station["port"], "GET", "/api/versions", host="evil.example")
+    reply = http(station["port"], "GET", "/api/versions", host="evil.example", token=station["token"])
     assert reply.status == 421
     reply = post(station, "/api/scan", Host="evil.example")
     assert reply.status in (403, 421) and station["control"].scans == []
@@ -216,7 +218,7 @@ def test_events_stream_pushes_each_state(station: dict[str, Any]) -> None:
     import http.client as httplib
 
     conn = httplib.HTTPConnection("127.0.0.1", station["port"], timeout=10)
-    conn.request("GET", "/api/events")
+    conn.request("GET", "/api/events", headers={"Authorization": f"Bearer {station['token']}"})
     response = conn.getresponse()
     assert response.status == 200 and response.getheader("Content-Type") == "text/event-stream"
 
@@ -275,23 +277,29 @@ def test_station_web_process_polls_the_daemon(tmp_path: Path) -> None:
     try:
         assert proc.stdout is not None
         url = proc.stdout.readline().strip()
-        port = int(url.rsplit(":", 1)[1].strip("/"))
-        state = http(port, "GET", "/api/state").json()
+        # Printed as Jupyter prints it: the address with the token, which is in the token file.
+        address, token = url.split("?token=")
+        port = int(address.rsplit(":", 1)[1].strip("/"))
+        token_file = config.control_socket.parent / "web-token"
+        assert token_file.read_text().strip() == token and token_file.stat().st_mode & 0o777 == 0o640
+        assert http(port, "GET", "/api/state").status == 401
+        state = http(port, "GET", "/api/state", token=token).json()
         assert state["state"] == "offline" and "daemon not answering" in state["status"]
-        assert http(port, "GET", "/api/versions").json()["head"] == 4
+        assert http(port, "GET", "/api/versions", token=token).json()["head"] == 4
         control = Control()
         control.state = {"state": "idle", "status": "waiting for pedal", "head": 4,
                          "scanner": {"connected": True, "identity": None, "problem": None}}
         server = ControlServer(config.control_socket, control)
         server.start()
         deadline = time.monotonic() + 10
-        while http(port, "GET", "/api/state").json()["state"] != "idle":
+        while http(port, "GET", "/api/state", token=token).json()["state"] != "idle":
             assert time.monotonic() < deadline, "station web never saw the daemon"
             time.sleep(0.1)
-        csrf = http(port, "GET", "/api/session").json()["csrf"]
-        reply = http(port, "POST", "/api/scan", body={}, headers={CSRF_HEADER: csrf})
+        csrf = http(port, "GET", "/api/session", token=token).json()["csrf"]
+        reply = http(port, "POST", "/api/scan", body={}, headers={CSRF_HEADER: csrf}, token=token)
         assert reply.status == 202 and len(control.scans) == 1
-        reply = http(port, "POST", "/api/checkout", body={"version": 1}, headers={CSRF_HEADER: csrf})
+        reply = http(port, "POST", "/api/checkout", body={"version": 1}, headers={CSRF_HEADER: csrf},
+                     token=token)
         assert reply.status == 200 and reply.json()["branches_beside"] == [2]
     finally:
         proc.terminate()
@@ -327,15 +335,16 @@ def test_served_inside_the_daemon_degraded_start(tmp_path: Path) -> None:
     handle = None
     try:
         handle = start_web_server(config, daemon.history, daemon.bus, daemon.handle, triggers=daemon.triggers)
-        state = http(handle.port, "GET", "/api/state").json()
+        token = handle.settings.token
+        state = http(handle.port, "GET", "/api/state", token=token).json()
         assert state["state"] == "scanner-missing"
         assert "no device on the bus" in state["scanner"]["problem"]
         assert state["triggers"] == [{"name": "drop", "type": "dropfolder", "ok": True,
                                       "status": f"waiting for files in {tmp_path / 'drop'}", "problem": None}]
-        csrf = http(handle.port, "GET", "/api/session").json()["csrf"]
-        reply = http(handle.port, "POST", "/api/scan", body={}, headers={CSRF_HEADER: csrf})
+        csrf = http(handle.port, "GET", "/api/session", token=token).json()["csrf"]
+        reply = http(handle.port, "POST", "/api/scan", body={}, headers={CSRF_HEADER: csrf}, token=token)
         assert reply.status == 409 and "scanner missing" in reply.json()["error"]
-        assert http(handle.port, "GET", "/api/versions").json() == {"head": None, "versions": []}
+        assert http(handle.port, "GET", "/api/versions", token=token).json() == {"head": None, "versions": []}
     finally:
         if handle is not None:
             handle.stop()

@@ -41,13 +41,18 @@ class Reply:
 
 
 def http(port: int, method: str, path: str, *, body: Any = None, headers: dict[str, str] | None = None,
-         host: str | None = None, timeout_s: float = 30.0) -> Reply:
-    """One request with a raw path (no normalisation, so path tricks reach the server as sent)."""
+         host: str | None = None, timeout_s: float = 30.0, token: str | None = None) -> Reply:
+    """One request with a raw path (no normalisation, so path tricks reach the server as sent).
+
+    ``token``: the station's access token, sent as ``Authorization: Bearer``.
+    """
     conn = httplib.HTTPConnection("127.0.0.1", port, timeout=timeout_s)
     try:
         data = None if body is None else (body if isinstance(body, bytes) else json.dumps(body).encode())
         conn.putrequest(method, path, skip_host=True, skip_accept_encoding=True)
         conn.putheader("Host", host if host is not None else f"127.0.0.1:{port}")
+        if token is not None:
+            conn.putheader("Authorization", f"Bearer {token}")
         for key, value in (headers or {}).items():
             conn.putheader(key, value)
         if data is not None:

@@ -136,8 +136,13 @@ def bench(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[
         assert found is not None
         url = found.group(1)
         assert url.startswith("http://127.0.0.1:"), url
-        yield {"url": url, "config": config, "workpiece": workpiece, "work": work, "root": root,
-               "procs": procs, "data_dir": Path(settings["station"]["data_dir"])}
+        # The page lets in only who may read the token file (the control socket's group), as
+        # `station web --print-url` does; the log names the file, never the token.
+        token = (control.parent / "web-token").read_text().strip()
+        assert token not in daemon.log.read_text()
+        yield {"url": url, "login": f"{url}?token={token}", "token": token, "config": config,
+               "workpiece": workpiece, "work": work, "root": root, "procs": procs,
+               "data_dir": Path(settings["station"]["data_dir"])}
     finally:
         for proc in reversed(procs):
             proc.stop()
@@ -207,7 +212,10 @@ def test_scan_carve_undo_download(bench: dict[str, Any], browser: Any, artifacts
     page = context.new_page()
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
-    page.goto(bench["url"])
+    response = page.goto(bench["url"])
+    assert response is not None and response.status == 401  # no token, no page
+    page.goto(bench["login"])
+    assert page.url == bench["url"]  # the token went into a cookie, not the address bar
     # Live state over server-sent events: the daemon is idle and its scanner connected.
     page.wait_for_selector("#live.ok", timeout=20_000)
     page.wait_for_selector('#status-bar[data-state="idle"]', timeout=30_000)
@@ -297,7 +305,7 @@ def test_page_shows_maps_without_webgl(bench: dict[str, Any], playwright: Any, a
     chromium = playwright.chromium.launch(executable_path=str(CHROMIUM), args=[*CHROMIUM_ARGS, "--disable-3d-apis"])
     try:
         page = chromium.new_page(viewport=WIDE)
-        page.goto(bench["url"])
+        page.goto(bench["login"])
         page.wait_for_selector("#live.ok", timeout=20_000)
         page.click('.tab[data-tab="view3d"]')
         page.wait_for_selector("#viewer-fallback:not([hidden])", timeout=20_000)
@@ -313,10 +321,15 @@ def test_bad_requests_from_outside_change_nothing(bench: dict[str, Any]) -> None
     head, versions = stored_history(bench)
     for path, status in (("/api/versions/999", 404), ("/api/versions/1/download/..%2f..%2fhistory.sqlite3", 404),
                          ("/vendor/three/../../../../etc/passwd", 404)):
-        reply = http(port, "GET", path)
+        reply = http(port, "GET", path, token=bench["token"])
         assert reply.status == status and json.loads(reply.body)["error"]
+        assert "sqlite" not in reply.body.decode() and str(bench["data_dir"]) not in reply.body.decode()
+        assert http(port, "GET", path).status == 401
     target = min(versions) if versions else 1
     reply = http(port, "POST", "/api/checkout", body={"version": target},
-                 headers={"Origin": "http://evil.example"})
+                 headers={"Origin": "http://evil.example"}, token=bench["token"])
     assert reply.status == 403
+    # Without the token even the CSRF token is out of reach, and so is every action.
+    assert http(port, "GET", "/api/session").status == 401
+    assert http(port, "POST", "/api/scan", body={}).status == 401
     assert stored_history(bench)[0] == head

@@ -5,6 +5,11 @@ The daemon can also serve the page in-process
 does not, or for a second page on another port. Live state is polled from
 the daemon's control socket; the history is read from the database (and
 check-out writes head there, as ``station checkout`` does).
+
+It prints the address to open with ``?token=...`` (the token from the
+token file, readable by the control socket's group only), as Jupyter
+does; ``station web --print-url`` prints that address for the page the
+daemon serves itself, and serves nothing.
 """
 
 from __future__ import annotations
@@ -29,7 +34,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_option(p)
     p.add_argument("--host", help="address to bind (overrides [web] host)")
     p.add_argument("--port", type=int, help="TCP port (overrides [web] port; 0 picks a free one)")
+    p.add_argument("--print-url", action="store_true",
+                   help="print the address (with ?token=) of the page already served, and exit")
     p.set_defaults(func=run)
+
+
+def print_url(config: Any, args: argparse.Namespace) -> int:
+    from station.web.security import login_url, read_token_file, token_file_path, web_settings
+
+    settings = web_settings(config.web, str(config.path), host=args.host, port=args.port)
+    path = token_file_path(settings, config.control_socket)
+    token = settings.token or read_token_file(path)
+    if not token:
+        print(f"station: error: {path}: no access token to read (is the page served, and are you in "
+              "the control socket's group?)", file=sys.stderr)
+        return 2
+    if settings.port == 0:
+        print("station: error: [web] port is 0 (any free port): the address is in the daemon's log",
+              file=sys.stderr)
+        return 2
+    host = f"[{settings.host}]" if ":" in settings.host else settings.host
+    print(login_url(f"http://{host}:{settings.port}/", token))
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.verbose:
         logging.getLogger().setLevel(logging.INFO)
     config = config_from_args(args)
+    if args.print_url:
+        return print_url(config, args)
     # Check [web] before opening anything, so a bad table is one clear line.
     web_settings(config.web, str(config.path), host=args.host, port=args.port)
     stop = threading.Event()
@@ -60,8 +88,9 @@ def run(args: argparse.Namespace) -> int:
                   f"{args.port if args.port is not None else config.web.get('port', 8470)}: {exc.strerror}",
                   file=sys.stderr)
             return 1
-        # The URL on stdout, so a script (or a test) can find an ephemeral port.
-        print(handle.url, flush=True)
+        # The address to open on stdout (with the token, as Jupyter prints it), so a person can
+        # open it and a script (or a test) can find an ephemeral port.
+        print(handle.login_url, flush=True)
         try:
             stop.wait()
         finally:

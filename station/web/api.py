@@ -1,6 +1,8 @@
 """The bench display's HTTP API, independent of the server plumbing.
 
-Routes (all JSON unless noted; errors are ``{"error": "..."}`` with a 4xx/5xx)::
+Routes (all JSON unless noted; errors are ``{"error": "..."}`` with a 4xx/5xx).
+Every one needs the access token (:mod:`station.web.security`), the
+session with its CSRF token too::
 
     GET  /api/session                      {"csrf": ..., "units": ...}  (same-origin scripts only)
     GET  /api/state                        the daemon's state dict (+ "triggers" health)
@@ -34,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from station.bounded import RequestError, loads_bounded
 from station.errors import HistoryError, UnknownVersionError
 from station.web import render
 from station.web.backend import ActionRefused, Backend
@@ -113,10 +116,12 @@ class WebApi:
             return error(exc.status, str(exc))
         except ActionRefused as exc:
             return error(exc.status, str(exc))
-        except UnknownVersionError as exc:
-            return error(404, str(exc))
+        except UnknownVersionError:
+            return error(404, f"no such version: {path}")
         except HistoryError as exc:
-            return error(404, str(exc))
+            # The store's messages may name the database URL or blob paths: the log gets them.
+            logger.warning("web: %s %s: %s", method, path, exc)
+            return error(404, f"{path}: {redact(str(exc))}")
 
     def state(self) -> dict[str, Any]:
         """The live state with the trigger (pedal) health added."""
@@ -304,13 +309,19 @@ def summary(version: Any, head: int | None, children: list[int]) -> dict[str, An
     }
 
 
+def redact(message: str) -> str:
+    """``message`` without database URLs and absolute paths (what only the server should see)."""
+    message = re.sub(r"\b[a-z][a-z0-9+.-]*://\S+", "<database>", message)
+    return re.sub(r"(?<![\w<])/(?:[^\s/]+/)+[^\s/]*", "<path>", message)
+
+
 def _json_body(body: bytes) -> dict[str, Any]:
     if len(body) > MAX_BODY_BYTES:
         raise ApiError(413, f"request body over {MAX_BODY_BYTES} bytes")
     try:
-        value = json.loads(body or b"{}")
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise ApiError(400, f"request body is not JSON: {exc}") from None
+        value = loads_bounded(body or b"{}", max_bytes=MAX_BODY_BYTES)
+    except RequestError as exc:
+        raise ApiError(400, f"request body: {exc}") from None
     if not isinstance(value, dict):
         raise ApiError(400, "request body must be a JSON object")
     return value

@@ -1,4 +1,4 @@
-"""The bench display's HTTP server (stdlib ``ThreadingHTTPServer``).
+"""The bench display's HTTP server (stdlib ``http.server`` with bounds).
 
 Serves the page (``static/``), three.js's ES modules from the npm
 ``node_modules/three`` that ``scripts/setup.sh`` installs (never copied
@@ -14,11 +14,19 @@ Two ways to run it:
 
 Security checks happen here, before the API sees a request
 (:mod:`station.web.security`): Host, token, and for POSTs Origin + CSRF.
+
+Bounds (:mod:`station.bounded`, ``[web] workers`` and ``timeout_s``): a
+fixed pool of worker threads (a connection beyond it gets a 503 from the
+accepting thread and is closed); a request (line, headers, body) not
+whole ``timeout_s`` after it began is cut off, as is an idle keep-alive
+connection; bodies over 16 KiB and JSON nested too deep get one-line
+errors. Each open page holds one worker for its event stream.
 """
 
 from __future__ import annotations
 
 import base64
+import contextlib
 import functools
 import hashlib
 import json
@@ -29,13 +37,14 @@ import re
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler, HTTPServer
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
+from station.bounded import Deadlines, WorkerPool
 from station.web import security
-from station.web.api import Response, WebApi, error
+from station.web.api import MAX_BODY_BYTES, Response, WebApi, error
 from station.web.backend import Backend, InProcessBackend
 from station.web.security import WebSettings, web_settings
 
@@ -55,11 +64,53 @@ KEEPALIVE_S = 15.0
 HEALTH_POLL_S = 1.0
 
 
+class BoundedHTTPServer(HTTPServer):
+    """``HTTPServer`` whose requests run on a :class:`WorkerPool`, each timed by :class:`Deadlines`."""
+
+    daemon_threads = True
+    request_queue_size = 64
+
+    def __init__(self, address: tuple[str, int], handler: type[BaseHTTPRequestHandler], *,
+                 workers: int, timeout_s: float) -> None:
+        self.timeout_s = timeout_s
+        self.pool = WorkerPool(workers, "web-conn")
+        self.deadlines = Deadlines("web-deadlines")
+        super().__init__(address, handler)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        request.settimeout(self.timeout_s)  # also bounds a send to a client that stopped reading
+        if not self.pool.submit(lambda: self._work(request, client_address)):
+            with contextlib.suppress(OSError):
+                request.setblocking(False)
+                body = b'{"error": "busy: too many connections to the bench display", "status": 503}'
+                request.send(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+                             b"Connection: close\r\nContent-Length: " + str(len(body)).encode() +
+                             b"\r\n\r\n" + body)
+            self.shutdown_request(request)
+
+    def _work(self, request: Any, client_address: Any) -> None:
+        try:
+            self.finish_request(request, client_address)
+        except Exception:
+            self.handle_error(request, client_address)
+        finally:
+            self.deadlines.disarm(request)
+            self.shutdown_request(request)
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        logger.exception("web: connection from %s failed", client_address)
+
+    def server_close(self) -> None:
+        super().server_close()
+        self.pool.close()
+        self.deadlines.close()
+
+
 @dataclass
 class WebServerHandle:
     """A running server: ``url`` to open, ``stop()`` to end it (idempotent)."""
 
-    server: ThreadingHTTPServer
+    server: BoundedHTTPServer
     thread: threading.Thread
     settings: WebSettings
     backend: Backend
@@ -74,6 +125,11 @@ class WebServerHandle:
         host = self.settings.host
         host = f"[{host}]" if ":" in host else host
         return f"http://{host}:{self.port}/"
+
+    @property
+    def login_url(self) -> str:
+        """The address with ``?token=``: open it once (as Jupyter prints its own)."""
+        return security.login_url(self.url, self.settings.token)
 
     def stop(self) -> None:
         if self.closing.is_set():
@@ -110,12 +166,14 @@ def start_web_server(config: Any, history: Any, state_bus: Any = None, control: 
     Raises
     ------
     ConfigError
-        A bad ``[web]`` table, or a non-loopback host without a token.
+        A bad ``[web]`` table, a non-loopback host without a token, or a
+        token file that can be neither read nor written.
     OSError
         The port cannot be bound.
     """
     where = str(getattr(config, "path", None) or "config")
     settings = web_settings(getattr(config, "web", {}) or {}, where, host=host, port=port)
+    settings = security.ensure_token(settings, config.control_socket, config.control_group, where=where)
     if backend is None:
         if state_bus is None:
             raise ValueError("start_web_server needs the daemon's state_bus or a backend")
@@ -126,13 +184,14 @@ def start_web_server(config: Any, history: Any, state_bus: Any = None, control: 
     api = WebApi(history, backend, settings.csrf, _trigger_health(triggers) if triggers is not None else None)
     closing = threading.Event()
     handler = type("BoundHandler", (_Handler,), {"api": api, "settings": settings, "closing": closing})
-    server = ThreadingHTTPServer((settings.host, settings.port), handler)
-    server.daemon_threads = True  # open SSE streams must not hold up shutdown
+    server = BoundedHTTPServer((settings.host, settings.port), handler, workers=settings.workers,
+                               timeout_s=settings.timeout_s)
     thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, name="web",
                               daemon=True)
     thread.start()
     handle = WebServerHandle(server, thread, settings, backend, closing)
-    logger.info("bench display at %s%s", handle.url, "" if settings.loopback else " (token required)")
+    logger.info("bench display at %s (log in with the token in %s: station web --print-url)", handle.url,
+                security.token_file_path(settings, config.control_socket))
     return handle
 
 
@@ -160,6 +219,21 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, format: str, *args: Any) -> None:
         logger.debug("%s %s", self.address_string(), format % args)
 
+    def setup(self) -> None:
+        super().setup()
+        self.timeout_s = float(getattr(self.server, "timeout_s", 30.0))
+
+    def handle_one_request(self) -> None:
+        # The request (line, headers, body) must be whole within timeout_s of its first byte's
+        # turn: idle keep-alive and half-sent requests alike are cut off.
+        deadlines: Deadlines | None = getattr(self.server, "deadlines", None)
+        if deadlines is not None:
+            deadlines.arm(self.connection, self.timeout_s)
+        try:
+            super().handle_one_request()
+        except (TimeoutError, ConnectionError, OSError):
+            self.close_connection = True
+
     # -- entry points -------------------------------------------------------------
 
     def do_GET(self) -> None:
@@ -181,7 +255,13 @@ class _Handler(BaseHTTPRequestHandler):
             self._route(method)
         except Exception as exc:  # one broken request must not take the page down
             logger.exception("web: %s %s failed", method, self.path)
-            self._send(error(500, f"internal error: {type(exc).__name__}: {exc}"))
+            # The details go to the log only: they may name files and the database.
+            self._send(error(500, f"internal error ({type(exc).__name__}; see the station's log)"))
+
+    def _request_read(self) -> None:
+        deadlines: Deadlines | None = getattr(self.server, "deadlines", None)
+        if deadlines is not None:
+            deadlines.disarm(self.connection)
 
     def _route(self, method: str) -> None:
         url = urlsplit(self.path)
@@ -190,16 +270,17 @@ class _Handler(BaseHTTPRequestHandler):
         body = self._read_body() if method == "POST" else b""
         if body is None:
             return
-        if not security.host_allowed(self.settings, self.headers.get("Host"), self.server.server_address[1]):
+        self._request_read()
+        port = int(self.server.server_address[1])
+        if not security.host_allowed(self.settings, self.headers.get("Host"), port):
             self._send(error(421, f"Host {self.headers.get('Host')!r} is not this station's address"))
             return
         query = parse_qs(url.query)
-        if method == "GET" and path == "/" and "token" in query and self.settings.token:
-            self._login(query["token"][0])
+        if method == "GET" and path == "/" and "token" in query:
+            self._login(query["token"][0], port)
             return
-        if not security.token_ok(self.settings, headers):
-            self._send(error(401, "this station needs its access token: open /?token=<token> once "
-                                  "or send Authorization: Bearer <token>"))
+        if not security.token_ok(self.settings, headers, port):
+            self._send(_login_needed(path))
             return
         if method == "POST":
             problem = security.action_problem(self.settings, headers)
@@ -225,19 +306,22 @@ class _Handler(BaseHTTPRequestHandler):
         except ValueError:
             self._send(error(400, "bad Content-Length"))
             return None
-        if length > 16 * 1024:
-            self._send(error(413, "request body too large"))
+        if length < 0 or length > MAX_BODY_BYTES:
+            self.close_connection = True  # the unread body must not be taken for the next request
+            self._send(error(413, f"request body over {MAX_BODY_BYTES} bytes"))
             return None
-        return self.rfile.read(length) if length > 0 else b""
+        body = self.rfile.read(length) if length > 0 else b""
+        if len(body) < length:
+            self.close_connection = True
+            return None  # cut off (deadline) or closed mid-body: nothing to answer
+        return body
 
-    def _login(self, given: str) -> None:
-        import hmac
-
-        if not hmac.compare_digest(given, self.settings.token):
+    def _login(self, given: str, port: int) -> None:
+        if not security.same_secret(given, self.settings.token):
             self._send(error(401, "wrong access token"))
             return
         self._send(Response(303, b"", "text/plain", {"Location": "/", "Set-Cookie":
-                                                     security.token_cookie(self.settings)}))
+                                                     security.token_cookie(self.settings, port)}))
 
     def _static(self, path: str) -> Response:
         name = STATIC_FILES.get(path)
@@ -315,6 +399,16 @@ class _Handler(BaseHTTPRequestHandler):
             self.wfile.write(response.body)
         except (BrokenPipeError, ConnectionResetError):
             pass
+
+
+def _login_needed(path: str) -> Response:
+    message = ("this station needs its access token: open the address `station web --print-url` "
+               "prints (it ends in ?token=...) or send Authorization: Bearer <token>")
+    if path.startswith("/api/"):
+        return error(401, message)
+    page = ("<!doctype html><meta charset=utf-8><title>Scan Station</title>"
+            f"<p>{message.replace('`', '<code>', 1).replace('`', '</code>', 1)}</p>")
+    return Response(401, page.encode(), "text/html; charset=utf-8", {"Cache-Control": "no-store"})
 
 
 @functools.cache
