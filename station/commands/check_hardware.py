@@ -74,6 +74,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     where.add_argument("--url", help="NextEngine-style unit: usb:0xVID:0xPID[:SERIAL] or sim:///socket")
     p.add_argument("--camera", help="camera device (/dev/video0, /dev/v4l/by-id/...) or sim:///socket")
     p.add_argument("--timeout-s", type=float, default=2.0, help="reply timeout per command (a move adds its time)")
+    p.add_argument("--boot-timeout-s", type=float, default=None,
+                   help="wait this long for the banner after the port opens (default: the config's, else 4)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.set_defaults(func=run)
 
@@ -89,8 +91,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _target(args: argparse.Namespace) -> Target:
-    if not args.timeout_s > 0:
-        raise InputError(f"--timeout-s must be positive, got {args.timeout_s}")
+    for name in ("timeout_s", "boot_timeout_s"):
+        value = getattr(args, name)
+        if value is not None and not value > 0:
+            raise InputError(f"--{name.replace('_', '-')} must be positive, got {value}")
     settings: dict[str, Any] = {}
     driver = args.driver
     if getattr(args, "config", None) is not None:
@@ -117,6 +121,8 @@ def _target(args: argparse.Namespace) -> Target:
         if not where:
             raise InputError(f"the {driver} driver needs --port (e.g. /dev/ttyUSB0)")
     camera = args.camera or settings.get("camera")
+    if args.boot_timeout_s is not None:
+        settings["boot_timeout_s"] = args.boot_timeout_s
     return Target(driver=driver, where=str(where), camera=camera, settings=settings)
 
 
