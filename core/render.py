@@ -94,6 +94,10 @@ def splat(points: np.ndarray, normals: np.ndarray | None, rgb: np.ndarray, rotat
         # neutral surface could be taken for the grey of "no data".
         shade = 0.78 + 0.22 * np.clip(np.abs(facing), 0.0, 1.0)
     colour = rgb * shade[:, None]
+    # Nearest to the viewer wins: sorted by depth once (not once per square
+    # offset), the last write to a pixel is the nearest point's.
+    order = np.argsort(cam[:, 2], kind="stable")
+    row, col, z, colour = row[order], col[order], cam[order, 2], colour[order]
     image = np.tile(BACKGROUND_RGB, (pixels, pixels, 1))
     depth = np.full((pixels, pixels), -np.inf)
     size = int(np.clip(np.ceil(1.5 * spacing * scale), 1, 6))
@@ -101,12 +105,9 @@ def splat(points: np.ndarray, normals: np.ndarray | None, rgb: np.ndarray, rotat
         for dc in range(size):
             r, c = row + dr, col + dc
             ok = (r >= 0) & (r < pixels) & (c >= 0) & (c < pixels)
-            r, c, z, rgb_ok = r[ok], c[ok], cam[ok, 2], colour[ok]
-            # Nearest to the viewer wins: sort by depth, keep the last write.
-            order = np.argsort(z, kind="stable")
-            r, c, z, rgb_ok = r[order], c[order], z[order], rgb_ok[order]
-            closer = z > depth[r, c]
-            depth[r[closer], c[closer]] = z[closer]
+            r, c, z_ok, rgb_ok = r[ok], c[ok], z[ok], colour[ok]
+            closer = z_ok > depth[r, c]
+            depth[r[closer], c[closer]] = z_ok[closer]
             image[r[closer], c[closer]] = rgb_ok[closer]
     return image
 
