@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
+import subprocess
 from pathlib import Path
+from typing import Any
 
 import pytest
 from pg import pg_url, postgres_server  # noqa: F401  (a real PostgreSQL for the shop tests)
@@ -44,3 +47,67 @@ def hw_url(request: pytest.FixtureRequest) -> str | None:
 def artifacts_dir() -> Path:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     return ARTIFACTS
+
+
+#: The demo session every bare-clone and interop test looks at: short, so CI stays fast.
+DEMO_ARGS = ("--steps", "2", "--views", "4", "--seed", "5")
+
+
+@pytest.fixture(scope="session")
+def bare_clone_demo(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """``./scripts/demo`` run once on a fresh clone of the committed HEAD, with nothing beside it.
+
+    The clone borrows this checkout's virtualenv and web packages (symlinks;
+    installing them again would take minutes and the network) but imports
+    its own code (``PYTHONPATH``), so every file the demo reads must be in
+    the clone. Run under umask 022.
+
+    Returns
+    -------
+    dict
+        ``clone``, ``demo_dir``, ``config``, ``versions`` (the version folders),
+        ``stdout``, ``stderr``, ``returncode``.
+    """
+    parent = tmp_path_factory.mktemp("bare")
+    clone = parent / "scan-station"
+    subprocess.run(["git", "clone", "--quiet", str(ROOT), str(clone)], check=True, timeout=300,
+                   capture_output=True)
+    if (parent / "shared").exists() or (parent.parent / "shared").exists():
+        pytest.fail(f"{parent} has a shared/ folder beside it: not a bare clone")
+    _borrow_installs(clone)
+    env = {k: v for k, v in os.environ.items() if k not in ("SCAN_STATION_DATA", "PYTHONPATH")}
+    env["PYTHONPATH"] = str(clone)
+    demo_dir = clone / "station-demo"
+    done = subprocess.run(["bash", str(clone / "scripts" / "demo"), "--data-dir", str(demo_dir), *DEMO_ARGS],
+                          cwd=clone, env=env, capture_output=True, text=True, timeout=1800, umask=0o022)
+    versions = sorted((demo_dir / "versions").glob("v*"), key=lambda p: int(p.name[1:]))
+    return {"clone": clone, "demo_dir": demo_dir, "config": demo_dir / "station.toml",
+            "versions": versions, "stdout": done.stdout, "stderr": done.stderr,
+            "returncode": done.returncode, "env": env}
+
+
+def _borrow_installs(clone: Path) -> None:
+    """Link this checkout's .venv and npm packages into ``clone``, refusing a venv for another pyproject."""
+    venv = ROOT / ".venv"
+    stamp = venv / ".scan-station-installed"
+    # setup.sh's signature of what it installed from (pyproject.toml, then the pins).
+    want = _sha256_of(clone, "pyproject.toml", "scripts/constraints.txt")
+    if not stamp.is_file() or stamp.read_text().strip() != want:
+        # The clone's setup would reinstall into this shared venv, pointing it at the clone.
+        pytest.fail(f"{venv} was not installed from the committed pyproject.toml and "
+                    "scripts/constraints.txt: commit them and run scripts/setup.sh --test")
+    (clone / ".venv").symlink_to(venv)
+    web = clone / "station" / "web"
+    modules = ROOT / "station" / "web" / "node_modules"
+    if modules.is_dir() and (web / "package.json").is_file():
+        npm_stamp = modules / ".scan-station-installed"
+        want = _sha256_of(web, "package.json", "package-lock.json")
+        if not npm_stamp.is_file() or npm_stamp.read_text().strip() != want:
+            pytest.fail(f"{modules} was not installed from the committed package.json: "
+                        "commit it and run scripts/setup.sh --test")
+        (web / "node_modules").symlink_to(modules)
+
+
+def _sha256_of(folder: Path, *names: str) -> str:
+    """SHA-256 of the named files run together, as ``cat A B | sha256sum`` (missing ones skipped)."""
+    return hashlib.sha256(b"".join((folder / n).read_bytes() for n in names if (folder / n).is_file())).hexdigest()
