@@ -34,6 +34,8 @@ if [ "$want_test" = 1 ]; then
   pkgs+=(chromium)
   # The programs the interop tests open our files in (tests/test_interop_*.py).
   pkgs+=(xvfb xauth cloudcompare prusa-slicer admesh)
+  # systemd-analyze verify/security on the rendered unit (tests/test_hardening_systemd.py).
+  pkgs+=(systemd)
   # A throwaway PostgreSQL server for the shop history tests (tests/pg.py runs initdb/pg_ctl).
   pkgs+=(postgresql)
 fi

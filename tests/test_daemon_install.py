@@ -26,7 +26,8 @@ def test_install_under_a_prefix_and_dry_run(tmp_path: Path) -> None:
     assert service["NoNewPrivileges"] == "yes" and service["ProtectSystem"] == "strict"
     assert "@STATION@" not in service["ExecStart"] and service["ExecStart"].endswith(" run --config /etc/scan-station/station.toml")
     rules = (tmp_path / "etc/udev/rules.d/70-scan-station.rules").read_text()
-    assert 'SUBSYSTEM=="input"' in rules and 'SUBSYSTEM=="usb"' in rules and 'SUBSYSTEM=="tty"' in rules
+    # The example config's scanner (USB) and pedal, and no serial port: it names none.
+    assert 'SUBSYSTEM=="input"' in rules and 'SUBSYSTEM=="usb"' in rules and 'SUBSYSTEM=="tty"' not in rules
     config_path = tmp_path / "etc/scan-station/station.toml"
     config = load_config(config_path)  # the example is a valid config
     assert config.scanner["driver"] == "nextengine" and config.triggers[0].type == "pedal"

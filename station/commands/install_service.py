@@ -1,14 +1,19 @@
-"""``station install-service [--prefix DIR] [--dry-run]``: the systemd unit, udev rules, a config.
+"""``station install-service [--prefix DIR] [--dry-run] [--device ROLE=VID:PID[:SERIAL]] [--pin-devices]``.
 
 Files written (under ``--prefix``, default ``/``):
 
-* ``etc/systemd/system/scan-station.service`` (``ExecStart`` pointing at this ``station``),
-* ``etc/udev/rules.d/70-scan-station.rules``,
-* ``etc/scan-station/station.toml``, an example config, only if none exists.
+* ``etc/scan-station/station.toml``, an example config, only if none exists;
+* ``etc/systemd/system/scan-station.service``, rendered from
+  ``scan-station.service.in`` for that config (``ExecStart`` pointing at
+  this ``station``; devices, paths and network from the config, see
+  :mod:`station.systemd.render`);
+* ``etc/udev/rules.d/70-scan-station.rules``: the configured devices only,
+  by vendor, product and serial, one ``/dev/scan-station/<role>`` symlink each.
 
-With the real root as prefix (and root privileges) it also creates the
-``scan-station`` system user and reloads systemd and udev; otherwise it
-prints those commands.
+The config read is ``--config`` if given, else the one under the prefix
+(the example when it was just written). With the real root as prefix (and
+root privileges) it also creates the ``scan-station`` system user and
+reloads systemd and udev; otherwise it prints those commands.
 """
 
 from __future__ import annotations
@@ -19,11 +24,12 @@ import shlex
 import shutil
 import subprocess
 import sys
-from importlib import resources
 from pathlib import Path
 
 from core.atomic import atomic_write_bytes
-from station.config import DEFAULT_CONFIG_PATH, defaults_table
+from station.config import DEFAULT_CONFIG_PATH, config_from_dict, defaults_table, load_config
+from station.errors import ConfigError
+from station.systemd.render import render_unit, station_devices, udev_rules
 
 UNIT = "scan-station.service"
 RULES = "70-scan-station.rules"
@@ -49,7 +55,7 @@ group = "scan-station"
 
 [trigger.pedal]
 type = "pedal"
-device = "/dev/scan-station/pedal"
+device = "0c45:7403"        # your pedal's vendor:product (lsusb), or its name
 """
 
 
@@ -58,6 +64,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Install scan-station.service, the udev rules and an example config.")
     p.add_argument("--prefix", default="/", help="install under this root (default /)")
     p.add_argument("--dry-run", action="store_true", help="print what would be done, change nothing")
+    p.add_argument("--device", action="append", default=[], metavar="ROLE=VID:PID[:SERIAL]",
+                   help="identify a configured device that is not plugged in now (role: scanner, camera "
+                        "or a trigger's name)")
+    p.add_argument("--pin-devices", action="store_true",
+                   help="DeviceAllow= the /dev/scan-station/ nodes themselves, not their device classes "
+                        "(they must be plugged in when the service starts)")
     p.set_defaults(func=run)
 
 
@@ -69,22 +81,48 @@ def station_command() -> str:
     return f"{shlex.quote(sys.executable)} -m station.cli"
 
 
-def planned_files(prefix: Path) -> list[tuple[Path, bytes, bool]]:
-    """``(path, content, overwrite)`` for every file to install."""
-    package = resources.files("station.systemd")
-    unit = package.joinpath(UNIT).read_text(encoding="utf-8").replace("@STATION@", station_command())
-    rules = package.joinpath(RULES).read_bytes()
+def planned_files(prefix: Path, config_path: Path | None = None, devices: dict[str, str] | None = None,
+                  *, pin_devices: bool = False) -> tuple[list[tuple[Path, bytes, bool]], list[str]]:
+    """``(path, content, overwrite)`` for every file to install, and warnings for the user.
+
+    Raises
+    ------
+    ConfigError
+        The config is bad, or names a device that cannot be identified.
+    """
+    config_file = prefix / str(DEFAULT_CONFIG_PATH).lstrip("/")
+    if config_path is not None:
+        config = load_config(config_path)
+    elif config_file.exists():
+        config = load_config(config_file)
+    else:
+        import tomllib
+
+        config = config_from_dict(tomllib.loads(EXAMPLE_CONFIG), DEFAULT_CONFIG_PATH)
+    found = station_devices(config, devices)
+    rules, warnings = udev_rules(found)
+    unit = render_unit(config, found, station_command(), pin_devices=pin_devices)
     return [
+        (config_file, EXAMPLE_CONFIG.encode(), False),
         (prefix / "etc/systemd/system" / UNIT, unit.encode(), True),
-        (prefix / "etc/udev/rules.d" / RULES, rules, True),
-        (prefix / str(DEFAULT_CONFIG_PATH).lstrip("/"), EXAMPLE_CONFIG.encode(), False),
-    ]
+        (prefix / "etc/udev/rules.d" / RULES, rules.encode(), True),
+    ], warnings
 
 
 def run(args: argparse.Namespace) -> int:
     prefix = Path(args.prefix)
     real_root = prefix.resolve() == Path("/")
-    for path, content, overwrite in planned_files(prefix):
+    devices = {}
+    for spec in args.device:
+        role, sep, ident = spec.partition("=")
+        if not sep:
+            raise ConfigError(f"--device {spec}: expected ROLE=VID:PID[:SERIAL]")
+        devices[role] = ident
+    config_path = Path(args.config) if getattr(args, "config", None) else None
+    files, warnings = planned_files(prefix, config_path, devices, pin_devices=args.pin_devices)
+    for warning in warnings:
+        print(f"warning: {warning}", file=sys.stderr)
+    for path, content, overwrite in files:
         if path.exists() and not overwrite:
             print(f"keep    {path} (exists)", file=sys.stderr)
             continue
@@ -93,8 +131,9 @@ def run(args: argparse.Namespace) -> int:
             atomic_write_bytes(path, content)
             os.chmod(path, 0o644)
     commands = [
+        # No supplementary groups: the udev rules give the configured devices to this user's group.
         ["useradd", "--system", "--home-dir", "/var/lib/scan-station", "--shell", "/usr/sbin/nologin",
-         "--user-group", "--groups", "plugdev,dialout,input", USER],
+         "--user-group", USER],
         ["systemctl", "daemon-reload"],
         ["udevadm", "control", "--reload"],
         ["udevadm", "trigger"],
