@@ -1,305 +1,431 @@
-"""Change detection benchmark (issue 4): IoU, sign and false regions on simulated turntable scans.
+"""Change detection benchmark (issue 15): procedural parts nobody tuned for, fresh seeds every run.
 
-Objects: an organic blob, the repaired chess knight, a mechanical bracket
-with holes and sharp edges. For each, a ball-end carve (removed) and a
-blob of filler (added) at random spots the old scan saw, plus the
-unchanged object, at 0.1 mm and at 0.5 mm noise; each new version is
-scanned in a random pose with the shared scanner model
-(:func:`simulators.physics.simulate_scan`), and
-compared both to the old scan (scan-to-scan) and to the old model
-(model-to-scan), aligned by the registration core (no ground truth pose).
+Usage (from the repository root)::
 
-Ground truth, from the noise-free geometry: a scan point is truly changed
-when its noise-free position (the closest point of the new model) lies
-farther than the reported level of detection from the old model; its true
-sign is the side of the old surface it lies on. Against a reference scan,
-the score is taken over the *scored* scan points only: those whose true
-old surface (the old model's closest point to the clean position) has a
-reference-scan point within the reference's 12-neighbour radius. The same
-rule leaves points out of the truth and out of the detections, so a
-coverage gap counts neither as a miss nor as a false positive; detections
-outside the scored set are counted in their own column (``det unseen``)
-so that a method labelling what its reference never saw still shows.
+    .venv/bin/python bench/changes.py --parts 12 --quick   # ~5 min signal; prints, RESULTS.md untouched
+    .venv/bin/python bench/changes.py                      # full run: 40 parts + 14 unchanged pairs,
+                                                           # writes the "changes" section of RESULTS.md
+    .venv/bin/python bench/changes.py --seed S             # replay a whole run (master seed S)
+    .venv/bin/python bench/changes.py --case SEED --keep /tmp/case   # replay one case, keep its files
 
-Run ``.venv/bin/python -m bench.changes [--quick]``; writes the
-``changes`` section of ``bench/RESULTS.md``.
+Every run draws a fresh master seed (printed first) and from it one seed
+per case (printed on every row). A case's seed alone decides everything
+about it: ``seed % 10`` its type (0-5: removed/added at 0.1 mm noise,
+6-7: removed/added at 0.5 mm, 8-9: an unchanged pair at 0.1/0.5 mm), then
+the part (:mod:`bench.generate.parts`), the change (tool, spot anywhere
+on the surface, size), both stable rest poses and the scanner noise.
+
+Each case scans the old part and the new one (or the old one again) on the
+simulated turntable (:mod:`simulators.physics`, ~80k points, 8 views, a
+new stable rest pose each; the change's face not on the table in the new
+scan, though it may have been in the old one), then runs ``station diff``
+as a user does, once against the old scan (scan-to-scan) and once against
+the old model (model-to-scan), and scores its ``changes.json`` and
+``scan_labels.ply`` against the ground truth (:mod:`bench.generate.scans`).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import math
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-import trimesh
-from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.results import machine, table, write_section
-from core.changes import NEIGHBOURHOOD_POINTS, ChangeResult, detect_changes
-from core.errors import RegistrationError
-from core.mesh_distance import MeshDistance
-from core.noise import neighbourhood_radius
-from core.sampling import sample_mesh
-from core.types import Geometry, PointCloud
-from simulators.physics import random_rest_pose, simulate_scan
-from simulators.workpiece import Workpiece
+from bench.generate.changes import make_change
+from bench.generate.parts import make_part
+from bench.generate.scans import (
+    coverage_radius,
+    point_truth,
+    rest_pose,
+    scan,
+    seen_by,
+    to_model,
+)
+from bench.generate.station import run_station
+from bench.generate.surface import Surface
 
+SECTION = "changes"
 logger = logging.getLogger("bench.changes")
-DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
 
-
-def blob() -> Workpiece:
-    """A smooth organic shape: an icosphere with low-frequency bumps, about 46 x 40 x 52 mm."""
-    mesh = trimesh.creation.icosphere(subdivisions=5, radius=20.0)
-    v = np.asarray(mesh.vertices)
-    # Bumps in all three coordinates, so no rotation maps the shape onto itself.
-    bump = (1.0 + 0.15 * np.sin(3.0 * v[:, 0] / 20.0) * np.cos(2.0 * v[:, 1] / 20.0)
-            + 0.08 * np.sin(2.5 * v[:, 2] / 20.0 + 0.7))
-    mesh.vertices = v * bump[:, None] * np.array([1.0, 1.0, 1.3])
-    return Workpiece.from_mesh(mesh)
-
-
-def bracket() -> Workpiece:
-    """A mechanical part: an L bracket with two through holes, a slot and sharp edges (mm)."""
-    import manifold3d as mf
-
-    base = mf.Manifold.cube((50.0, 30.0, 8.0))
-    wall = mf.Manifold.cube((8.0, 30.0, 30.0))
-    part = base + wall
-    for x in (20.0, 38.0):
-        part = part - mf.Manifold.cylinder(12.0, 4.0, 4.0, 64).translate((x, 15.0, -2.0))
-    part = part - mf.Manifold.cube((12.0, 6.0, 12.0)).translate((-2.0, 12.0, 16.0))
-    mesh = part.to_mesh()
-    return Workpiece.from_mesh(trimesh.Trimesh(np.asarray(mesh.vert_properties)[:, :3],
-                                               np.asarray(mesh.tri_verts)))
-
-
-def knight() -> Workpiece:
-    return Workpiece.from_file(DATA / "knight.stl")
-
-
-OBJECTS = {"blob": blob, "knight": knight, "bracket": bracket}
+#: ``seed % 10`` -> (change, noise profile).
+CASE_TYPES = ([("removed", "nextengine-macro"), ("added", "nextengine-macro")] * 3
+              + [("removed", "digitizer"), ("added", "digitizer"),
+                 ("unchanged", "nextengine-macro"), ("unchanged", "digitizer")])
+SIGMA_MM = {"nextengine-macro": 0.1, "digitizer": 0.5}
+NOISE = {"nextengine-macro": "0.1 mm", "digitizer": "0.5 mm"}
+#: Nominal tool depth (or height) drawn per profile, mm.
+DEPTH_MM = {"nextengine-macro": (1.0, 3.0), "digitizer": (3.0, 6.0)}
+#: Truth bands in noise sigmas: changed surface at >= 3 sigma off the old
+#: surface, unchanged at <= 1 sigma, in between not scored.
+BAND_SIGMAS = (1.0, 3.0)
+#: Fewer truly changed scored points than this: the case has no IoU (the scan or reference did not see it).
+MIN_TRUTH_POINTS = 30
+IOU_TARGET = 0.85
+IOU_TARGET_COARSE = 0.6
+COARSE_DEPTH_MM = 3.0
+UNCHANGED_VOLUME_SHARE = 0.005
 
 
 @dataclass
-class Case:
-    obj: str
+class Row:
+    """One ``station diff`` of one case."""
+
+    seed: int
+    part_kind: str
+    part: str
     change: str
+    tool: str
+    what: str
     profile: str
     reference: str
-    alignment: str
     depth_mm: float
+    true_volume_mm3: float
+    part_volume_mm3: float
     scan_points: int
-    reference_points: int
-    iou: float
-    sign: float
-    regions: int
-    truth_points: int
-    unseen_points: int
-    detected_unseen: int
-    rot_err_deg: float
-    lod: float
-    volume_err_pct: float
-    seconds: float
+    truth_points: int = 0
+    unseen_points: int = 0
+    iou: float = float("nan")
+    sign: float = float("nan")
+    regions: int = 0
+    false_regions: int = 0
+    found_volume_mm3: float = 0.0
+    region_volume_mm3: float = 0.0
+    refinements: int | None = None
+    lod_mm: float = float("nan")
+    seconds: float = 0.0
+    exit: int = 0
+    error: str = ""
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def volume_err_pct(self) -> float:
+        if self.true_volume_mm3 <= 0:
+            return float("nan")
+        return 100.0 * (self.found_volume_mm3 - self.true_volume_mm3) / self.true_volume_mm3
+
+    @property
+    def measurable(self) -> bool:
+        return self.change != "unchanged" and (self.truth_points >= MIN_TRUTH_POINTS or self.exit != 0)
 
 
-def spot(old: Workpiece, old_scan: PointCloud, old_pose: np.ndarray, rng: np.random.Generator):
-    """A random surface point of the old model that the old scan saw, and its outward normal."""
-    sample = sample_mesh(old.mesh, count=4000, seed=int(rng.integers(1 << 30)))
-    seen_model = (old_scan.points - old_pose[:3, 3]) @ old_pose[:3, :3]
-    d, _ = cKDTree(seen_model).query(sample.points)
-    ok = np.flatnonzero(d < 0.5)
-    pick = int(rng.choice(ok))
-    return sample.points[pick], sample.normals[pick]
+def plan(master: int, parts: int) -> list[int]:
+    """Case seeds of a run: ``parts`` changed cases cycling the 8 changed types, a third as many unchanged pairs."""
+    rng = np.random.default_rng(master)
+    seeds = [int(rng.integers(1, 10**8)) * 10 + i % 8 for i in range(parts)]
+    seeds += [int(rng.integers(1, 10**8)) * 10 + (9 if j % 3 == 2 else 8)
+              for j in range(max(1, math.ceil(parts / 3)))]
+    return seeds
 
 
-def modify(old: Workpiece, change: str, depth_mm: float, where, normal, radius_mm: float) -> Workpiece:
-    """A ball of ``radius_mm`` carved (removed) or filled on (added) ``depth_mm`` deep at ``where``."""
-    radius = radius_mm
-    if change == "removed":
-        return old.carve_sphere(where + normal * (radius - depth_mm), radius)
-    if change == "added":
-        return old.add_sphere(where - normal * (radius - depth_mm), radius)
-    return old
+def run_case(seed: int, *, points: int, keep: Path | None = None) -> list[Row]:
+    """Both comparisons of one case (see the module docstring)."""
+    from core.io import write_mesh, write_ply
 
-
-def visible_pose(mesh: trimesh.Trimesh, where, normal, rng) -> np.ndarray:
-    """A random rest pose in which the changed spot does not face the table."""
-    for _ in range(50):
-        pose = random_rest_pose(mesh, rng)
-        if (pose[:3, :3] @ normal)[2] > -0.2:
-            return pose
-    return pose
-
-
-def truth(result: ChangeResult, scan: PointCloud, pose_new: np.ndarray, new: MeshDistance,
-          old: MeshDistance, seen: cKDTree | None, seen_radius: float):
-    """(truly changed, true sign, scored) of every scan point.
-
-    ``seen`` holds the reference scan's points in the model frame (None for a
-    model reference, which covers everything): a point is *scored* when the
-    old surface under its clean position has a reference point within
-    ``seen_radius``. The others cannot be compared, by design (coverage is
-    not change); :func:`score` leaves them out of truth and detection alike.
-    """
-    import open3d as o3d
-
-    model_pts = scan.points @ np.linalg.inv(pose_new)[:3, :3].T + np.linalg.inv(pose_new)[:3, 3]
-    clean = new.scene.compute_closest_points(
-        o3d.core.Tensor(model_pts.astype(np.float32)))["points"].numpy().astype(np.float64)
-    d_old, _, _ = old.signed(clean)
-    unseen = np.zeros(len(scan), dtype=bool)
-    if seen is not None:
-        foot = old.scene.compute_closest_points(
-            o3d.core.Tensor(clean.astype(np.float32)))["points"].numpy().astype(np.float64)
-        gap, _ = seen.query(foot, workers=-1)
-        unseen = gap > seen_radius
-    changed = np.abs(d_old) > result.level_of_detection
-    return changed, np.sign(d_old), ~unseen
-
-
-def score(result: ChangeResult, changed_true: np.ndarray, sign_true: np.ndarray,
-          scored: np.ndarray):
-    """IoU and sign agreement over the scored points (truth and detection alike)."""
-    det = (result.region >= 0) & scored
-    changed_true = changed_true & scored
-    union = int((det | changed_true).sum())
-    iou = float((det & changed_true).sum() / union) if union else float("nan")
-    both = det & changed_true
-    sign = float(np.mean(np.sign(result.distance[both]) == sign_true[both])) if both.any() else float("nan")
-    return iou, sign
-
-
-def rotation_error_deg(a: np.ndarray, b: np.ndarray) -> float:
-    r = a[:3, :3] @ b[:3, :3].T
-    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))))
-
-
-def run_object(name: str, profile: str, depth_range_mm: tuple[float, float], seed: int,
-               changes) -> list[Case]:
-    """All cases of one object at one noise profile; depths and ball sizes drawn at random."""
-    rng = np.random.default_rng(seed)
-    old = OBJECTS[name]()
-    old_scan, old_pose = simulate_scan(old.mesh, profile=profile, seed=int(rng.integers(1 << 30)))
-    old_query = MeshDistance(old.mesh)
-    # The old scan in the model frame, for what the reference saw.
-    seen = cKDTree((old_scan.points - old_pose[:3, 3]) @ old_pose[:3, :3])
-    seen_radius = neighbourhood_radius(old_scan.points, NEIGHBOURHOOD_POINTS)
-    cases = []
-    for change in changes:
-        where, normal = spot(old, old_scan, old_pose, rng)
-        depth = float(rng.uniform(*depth_range_mm)) if change != "unchanged" else 0.0
-        new = modify(old, change, depth, where, normal, float(rng.uniform(1.5, 2.5)) * depth)
-        true_volume = abs(new.volume - old.volume)
-        pose_new = visible_pose(new.mesh, where, normal, rng)
-        scan, _ = simulate_scan(new.mesh, pose=pose_new, profile=profile, seed=int(rng.integers(1 << 30)))
-        new_query = MeshDistance(new.mesh)
-        for ref_kind in ("scan", "model"):
-            if ref_kind == "scan":
-                reference = Geometry(path=None, cloud=old_scan)
-                true_t = old_pose @ np.linalg.inv(pose_new)
+    kind, profile = CASE_TYPES[seed % 10]
+    rng = np.random.default_rng([seed, 1])
+    part = make_part(seed)
+    sigma = SIGMA_MM[profile]
+    band = (BAND_SIGMAS[0] * sigma, BAND_SIGMAS[1] * sigma)
+    if kind == "unchanged":
+        new_mesh, show, tool, what, depth, volume = part.mesh, None, "-", "unchanged", 0.0, 0.0
+    else:
+        change = make_change(part, seed, kind=kind, depth_mm=DEPTH_MM[profile])
+        new_mesh, show, tool, what = change.mesh, change.normal, change.tool, change.description
+        depth, volume = change.depth_mm, change.volume_mm3
+    old_pose = rest_pose(part.mesh, rng)
+    new_pose = rest_pose(new_mesh, rng, show=show)
+    old_scan = scan(part.mesh, old_pose, profile=profile, seed=int(rng.integers(1 << 30)), points=points)
+    new_scan = scan(new_mesh, new_pose, profile=profile, seed=int(rng.integers(1 << 30)), points=points)
+    work = Path(tempfile.mkdtemp(prefix=f"bench-changes-{seed}-")) if keep is None else keep
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        files = {"scan": work / "old_scan.ply", "model": work / "old_model.stl"}
+        new_path = work / "new_scan.ply"
+        for cloud, path in ((old_scan, files["scan"]), (new_scan, new_path)):
+            write_ply(path, cloud.points, cloud.normals, dict(cloud.fields))
+        write_mesh(files["model"], part.mesh)
+        if keep is not None:
+            write_mesh(work / "new_model.stl", new_mesh)
+        old_surface, new_surface = Surface(part.mesh), Surface(new_mesh)
+        truth = point_truth(to_model(new_scan.points, new_pose), old_surface, new_surface, band)
+        old_model_points = to_model(old_scan.points, old_pose)
+        covered = seen_by(old_model_points, coverage_radius(old_model_points, rng), truth.foot)
+        rows = []
+        for reference in ("scan", "model"):
+            row = Row(seed, part.kind, part.name, kind, tool, what, profile, reference, depth, volume,
+                      part.volume, len(new_scan))
+            out = work / f"diff_{reference}"
+            run = run_station(["diff", str(files[reference]), str(new_path), "--out", str(out)])
+            row.seconds, row.exit = run.seconds, run.code
+            if not run.ok:
+                row.error = (run.traceback.strip().splitlines() or [""])[-1] if run.traceback else \
+                    (run.stderr.strip().splitlines() or [""])[-1]
+                row.iou = 0.0 if kind != "unchanged" else float("nan")
+                row.truth_points = int((truth.changed & ~truth.ambiguous).sum())
             else:
-                reference = Geometry(path=None, mesh=old.mesh, meta={"units": "mm"})
-                true_t = np.linalg.inv(pose_new)
-            alignment = "registered"
-            started = time.perf_counter()
-            try:
-                result = detect_changes(reference, scan, seed=seed)
-            except RegistrationError as exc:
-                # Reported as such; the change detection itself is then
-                # measured with the true pose so its figures are not lost.
-                logger.warning("%s %s %s %s: %s", name, change, profile, ref_kind, exc)
-                alignment = "registration failed; true pose"
-                started = time.perf_counter()
-                result = detect_changes(reference, scan, seed=seed, transform=true_t)
-            seconds = time.perf_counter() - started
-            changed_true, sign_true, scored = truth(
-                result, scan, pose_new, new_query, old_query, seen if ref_kind == "scan" else None,
-                seen_radius)
-            if change == "unchanged":
-                changed_true = np.zeros(len(scan), dtype=bool)
-            iou, sign = score(result, changed_true, sign_true, scored)
-            unseen = changed_true & ~scored
-            detected_unseen = int(((result.region >= 0) & ~scored).sum())
-            found = sum(r.volume for r in result.regions if r.kind == change)
-            volume_err = 100.0 * (found - true_volume) / true_volume if true_volume > 0 else float("nan")
-            ref_points = len(reference.cloud) if reference.cloud is not None else 0
-            cases.append(Case(name, change, profile, ref_kind, alignment, depth, len(scan), ref_points,
-                              iou, sign, len(result.regions), int((changed_true & scored).sum()),
-                              int(unseen.sum()), detected_unseen,
-                              rotation_error_deg(result.transform, true_t), result.level_of_detection,
-                              volume_err, seconds))
-            logger.info("%s", cases[-1])
-    return cases
+                score(row, out, truth, covered if reference == "scan" else np.ones(len(new_scan), bool))
+            rows.append(row)
+        return rows
+    finally:
+        if keep is None:
+            shutil.rmtree(work, ignore_errors=True)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="first object, 0.1 mm noise only")
-    parser.add_argument("--objects", nargs="*", default=list(OBJECTS))
-    parser.add_argument("--no-write", action="store_true", help="print, do not touch RESULTS.md")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
-    logging.getLogger("core").setLevel(logging.WARNING)
-    objects = args.objects[:1] if args.quick else args.objects
-    cases: list[Case] = []
-    for i, name in enumerate(objects):
-        cases += run_object(name, "nextengine-macro", (1.5, 3.0), seed=10 + i,
-                            changes=("removed", "added", "unchanged"))
-        if not args.quick:
-            cases += run_object(name, "digitizer", (3.5, 5.0), seed=20 + i,
-                                changes=("removed", "added", "unchanged"))
-    rows = [[c.obj, c.change, c.profile, c.reference, c.alignment, c.depth_mm, c.scan_points,
-             c.reference_points or "model", c.truth_points, c.unseen_points, c.detected_unseen, c.iou, c.sign, c.regions, c.rot_err_deg,
-             c.lod, c.volume_err_pct, c.seconds] for c in cases]
-    timed = [c for c in cases if c.alignment == "registered"]
+def score(row: Row, out: Path, truth, covered: np.ndarray) -> None:
+    """Fill ``row`` from one ``station diff`` output directory against the truth."""
+    from core.io import read_cloud
+    from core.labels import label_arrays
 
-    def median_s(ref: str) -> float:
-        values = [c.seconds for c in timed if c.reference == ref]
-        return float(np.median(values)) if values else float("nan")
+    report = json.loads((out / "changes.json").read_text())
+    labels = read_cloud(out / "scan_labels.ply")
+    distance, region = label_arrays(labels.fields, len(labels))
+    if len(distance) != len(truth.changed):
+        raise RuntimeError(f"scan_labels.ply holds {len(distance)} points, the scan {len(truth.changed)}")
+    regions = report.get("regions", [])
+    refinements = report.get("refinements")
+    row.refinements = None if refinements is None else len(refinements)
+    row.lod_mm = float(report.get("level_of_detection") or float("nan"))
+    row.regions = len(regions)
+    row.region_volume_mm3 = float(sum(float(r.get("volume") or 0.0) for r in regions))
+    row.found_volume_mm3 = float(sum(float(r.get("volume") or 0.0) for r in regions if r.get("kind") == row.change))
+    # A region is false when most of its points lie on truly unchanged surface.
+    unchanged = ~truth.changed & ~truth.ambiguous
+    for r in regions:
+        members = region == int(r["id"])
+        if members.any() and unchanged[members].mean() > 0.5:
+            row.false_regions += 1
+    if row.change == "unchanged":
+        return
+    scored = covered & ~truth.ambiguous
+    changed = truth.changed & scored
+    row.truth_points = int(changed.sum())
+    row.unseen_points = int((truth.changed & ~covered).sum())
+    if row.truth_points < MIN_TRUTH_POINTS:
+        row.notes.append("change not seen by both scans" if row.reference == "scan" else "change not seen")
+        return
+    detected = (region >= 0) & scored
+    union = int((detected | changed).sum())
+    row.iou = float((detected & changed).sum() / union) if union else float("nan")
+    both = detected & changed
+    if both.any():
+        row.sign = float(np.mean(np.sign(distance[both]) == truth.sign[both]))
 
-    md = "\n".join([
+
+# -- the report ----------------------------------------------------------------------------
+
+def summary_tables(rows: list[Row]) -> list[str]:
+    from bench.generate.tables import grouped, median, share, verdict
+    from bench.results import table
+
+    changed = [r for r in rows if r.change != "unchanged"]
+    fine = [r for r in changed if r.profile == "nextengine-macro" and r.measurable]
+    coarse = [r for r in changed if r.profile == "digitizer" and r.measurable and r.depth_mm > COARSE_DEPTH_MM]
+    unchanged = [r for r in rows if r.change == "unchanged"]
+    lines = []
+    targets = []
+    for ref in ("scan", "model"):
+        for kind in ("removed", "added"):
+            group = [r for r in fine if r.reference == ref and r.change == kind]
+            ok = [r.iou >= IOU_TARGET for r in group]
+            targets.append([f"0.1 mm, {ref}-to-scan, {kind}: IoU ≥ {IOU_TARGET} on ≥ 95 %", share(ok),
+                            verdict(bool(group) and sum(ok) >= 0.95 * len(group) if group else None)])
+    zero = [r.regions == 0 for r in unchanged]
+    worst = max((r.region_volume_mm3 / r.part_volume_mm3 for r in unchanged), default=0.0)
+    targets.append(["unchanged pairs: 0 regions in ≥ 98 %", share(zero),
+                    verdict(sum(zero) >= 0.98 * len(zero) if zero else None)])
+    targets.append([f"unchanged pairs: region volume ≤ {100 * UNCHANGED_VOLUME_SHARE} % of the part",
+                    f"worst {100 * worst:.2f} %", verdict(worst <= UNCHANGED_VOLUME_SHARE if unchanged else None)])
+    for ref in ("scan", "model"):
+        group = [r for r in coarse if r.reference == ref]
+        ok = [r.iou >= IOU_TARGET_COARSE for r in group]
+        targets.append([f"0.5 mm, {ref}-to-scan, deeper than {COARSE_DEPTH_MM:.0f} mm: IoU ≥ {IOU_TARGET_COARSE}",
+                        share(ok), verdict(all(ok) if group else None)])
+    crashed = [r for r in rows if r.exit not in (0, 1)]
+    targets.append(["no traceback / crash of `station diff`", f"{len(crashed)} of {len(rows)} runs",
+                    verdict(not crashed)])
+    lines += ["### Targets (issue 15)", "", table(["target", "measured", ""], targets), ""]
+
+    def summarise(group: list[Row]) -> list[object]:
+        meas = [r for r in group if r.measurable]
+        target = [r.iou >= (IOU_TARGET if r.profile == "nextengine-macro" else IOU_TARGET_COARSE) for r in meas]
+        return [len(group), len(meas), median([r.iou for r in meas]), share(target),
+                median([r.sign for r in meas]), median([abs(r.volume_err_pct) for r in meas]),
+                sum(r.false_regions for r in group), median([r.seconds for r in group])]
+
+    head = ["cases", "measurable", "median IoU", "IoU ≥ target", "sign", "median |vol err| %",
+            "false regions", "median s"]
+    def by_part(r: Row) -> tuple:
+        return (NOISE[r.profile], r.reference, r.part_kind)
+
+    def by_change(r: Row) -> tuple:
+        return (NOISE[r.profile], r.reference, r.change, r.tool)
+
+    lines += ["### Per class of part (changed cases)", "",
+              table(["noise", "reference", "part", *head], grouped(changed, by_part, summarise)), ""]
+    lines += ["### Per class of change", "",
+              table(["noise", "reference", "change", "tool", *head], grouped(changed, by_change, summarise)), ""]
+
+    def unchanged_summary(group: list[Row]) -> list[object]:
+        return [len(group), share([r.regions == 0 for r in group]),
+                max(100 * r.region_volume_mm3 / r.part_volume_mm3 for r in group),
+                median([r.seconds for r in group])]
+
+    lines += ["### Unchanged pairs", "",
+              table(["noise", "reference", "part", "pairs", "0 regions", "max region volume % of part",
+                     "median s"], grouped(unchanged, by_part, unchanged_summary)), ""]
+    return lines
+
+
+def case_table(rows: list[Row]) -> str:
+    from bench.results import table
+
+    def fmt(r: Row) -> list[object]:
+        return [r.seed, r.part_kind, r.part, r.what, "0.1" if r.profile == "nextengine-macro" else "0.5",
+                r.reference, r.depth_mm, r.true_volume_mm3, r.scan_points, r.truth_points, r.unseen_points,
+                r.iou, r.sign, r.regions, r.false_regions, r.found_volume_mm3, r.volume_err_pct,
+                "n/a" if r.refinements is None else r.refinements, r.lod_mm, r.seconds,
+                "; ".join([*r.notes, r.error] if r.error else r.notes)]
+
+    return table(["seed", "part", "shape", "change", "σ mm", "ref", "depth mm", "true ΔV mm³", "scan pts",
+                  "true changed", "unseen", "IoU", "sign", "regions", "false", "found ΔV mm³", "vol err %",
+                  "refinements", "LoD mm", "s", "notes"], [fmt(r) for r in rows])
+
+
+def commit() -> str:
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
+                              capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "core", "station"], cwd=Path(__file__).parent,
+                               capture_output=True, text=True).stdout.strip()
+        return head + (" (with uncommitted changes in core/ or station/)" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall_s: float) -> str:
+    from bench.results import machine
+
+    n_parts = len({r.seed for r in rows if r.change != "unchanged"})
+    n_pairs = len({r.seed for r in rows if r.change == "unchanged"})
+    replay = f"`--seed {master}`" if master is not None else "the case seeds below (`--case SEED`)"
+    return "\n".join([
         "## Change detection (`bench/changes.py`)",
         "",
-        f"Machine: {machine()}.",
+        f"Machine: {machine()}; commit {commit()}; wall {wall_s / 60:.1f} min "
+        f"({'quick, ' if args.quick else ''}{args.points} points per scan).",
         "",
-        "Simulated turntable scans (`simulate_scan`, 8 views; `nextengine-macro` = 0.1 mm range noise, "
-        "`digitizer` = 0.5 mm with twice the grazing-angle growth, 0.3 % outliers), old and new version "
-        "each in a random rest pose, aligned by `core.registration` (no ground-truth pose; when it "
-        "refuses the pair the row says so and the detection is measured with the true pose). "
-        "Objects: `blob` (organic), `knight` (the shared knight.stl), `bracket` (L bracket with two "
-        "through holes, a slot and sharp edges). Changes: ball carved out (removed) or filled on (added) "
-        "at a random spot the old scan saw, depth drawn from 1.5-3 mm at 0.1 mm noise and 3.5-5 mm at "
-        "0.5 mm, ball radius 1.5-2.5 x depth. "
-        "IoU of detected changed scan points against the truth from the noise-free geometry "
-        "(|distance of the clean point to the old model| > reported LoD). Against a reference scan "
-        "IoU is taken over the *scored* scan points only: those whose true old surface (the old "
-        "model's closest point to the clean position) has a reference-scan point within the "
-        "reference's 12-neighbour radius. The same rule applies to truth and detections, so a "
-        "coverage gap counts neither as a miss nor as a false positive; *unseen* = truly changed "
-        "points left out that way, *det unseen* = detected points left out that way (they should "
-        "be few: the method must call them no data); true changed = truly changed scored points; "
-        "sign = fraction of "
-        "true detections with the right sign; regions = regions reported (must be 0 for unchanged); "
-        "vol err = summed region volume of the change's kind against the true volume change.",
+        f"Master seed {master} (replay: {replay}); {n_parts} changed parts and {n_pairs} unchanged pairs, "
+        "each compared scan-to-scan and model-to-scan by `station diff` (in process, the command's own "
+        "code path; outputs read back from `changes.json` and `scan_labels.ply`).",
         "",
-        f"Time per pair (`detect_changes`: registration, noise, normals, distances, refinement, regions), "
-        f"median over the registered rows: scan-to-scan {median_s('scan'):.1f} s, model-to-scan "
-        f"{median_s('model'):.1f} s for scans of the sizes listed (about 110k-180k points each), on a "
-        "2-core machine shared with other jobs.",
+        "Parts from `bench/generate/parts.py` (prismatic: blocks, brackets, channels with bores, "
+        "counterbores, pockets, slots, bosses, ribs, thin walls, chamfers, fillets; turned: stepped "
+        "shafts and bushes with bores, cross holes, grooves, flats, flanges; organic: smooth unions of "
+        "random ellipsoids with noise; figure: lathe pieces and the knight at a random scale), 20-120 mm. "
+        "Changes from `bench/generate/changes.py` anywhere on the surface (faces that stood on the table "
+        "included): ball, slot, file stroke, drill, pocket removed; block, blob, handle glued on. "
+        "Nominal depth 1-3 mm at 0.1 mm noise (`nextengine-macro`), 3-6 mm at 0.5 mm (`digitizer`). "
+        "Each scan in a new stable rest pose (a hull facet the centre of mass falls inside), the "
+        "changed face not on the table in the new scan.",
         "",
-        table(["object", "change", "noise", "reference", "alignment", "depth mm", "scan pts", "ref pts",
-               "true changed", "unseen", "det unseen", "IoU", "sign", "regions", "rot err °", "LoD mm", "vol err %", "s"], rows),
+        "Truth per scan point: clean position = closest point of the new surface, depth = its distance "
+        f"to the old surface; changed at ≥ {BAND_SIGMAS[1]:.0f} σ, unchanged at ≤ {BAND_SIGMAS[0]:.0f} σ, "
+        "between not scored. Scan-to-scan scores only points whose old surface the reference scan saw "
+        "(a reference point within its 12-neighbour radius; *unseen* = truly changed points left out). "
+        f"A case with fewer than {MIN_TRUTH_POINTS} truly changed scored points is not measurable "
+        "(its IoU is n/a). *false* = regions whose points lie mostly on truly unchanged surface; "
+        "*vol err* = summed volume of the regions of the change's kind against the boolean's volume; "
+        "*refinements* = length of `changes.json`'s `refinements` (n/a: the field is absent). "
+        "A `station diff` that exits 1 (registration refused) scores IoU 0.",
+        "",
+        *summary_tables(rows),
+        "### Every case",
+        "",
+        case_table(rows),
     ])
+
+
+def save_rows(args: argparse.Namespace, rows: list[Row], master: int | None, wall_s: float) -> None:
+    data = {"master": master, "quick": args.quick, "points": args.points, "wall_s": wall_s,
+            "rows": [asdict(r) for r in rows]}
+    args.json.write_text(json.dumps(data, indent=1, default=str))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--parts", type=int, default=40, help="changed parts (default 40); a third as many unchanged pairs")
+    parser.add_argument("--quick", action="store_true", help="45k points per scan instead of 80k")
+    parser.add_argument("--seed", type=int, default=None, help="master seed to replay (default: fresh)")
+    parser.add_argument("--case", type=int, action="append", default=None, help="replay only this case seed (repeatable)")
+    parser.add_argument("--keep", type=Path, default=None, help="keep each case's files under this directory")
+    parser.add_argument("--write", action="store_true", help="update RESULTS.md even for a small or quick run")
+    parser.add_argument("--no-write", action="store_true", help="never update RESULTS.md")
+    parser.add_argument("--json", type=Path, default=None, help="also write every row as JSON here (after each case)")
+    parser.add_argument("--from-json", type=Path, default=None,
+                        help="no run: the report of rows saved by --json (a stopped run's too)")
+    args = parser.parse_args(argv)
+    args.points = 45_000 if args.quick else 80_000
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    for noisy in ("core", "station", "simulators", "trimesh"):
+        logging.getLogger(noisy).setLevel(logging.ERROR)
+    master = None
+    if args.from_json:
+        saved = json.loads(args.from_json.read_text())
+        rows = [Row(**r) for r in saved["rows"]]
+        args.quick, args.points = saved["quick"], saved["points"]
+        md = markdown(rows, saved["master"], args, saved["wall_s"])
+        print(md)
+        if args.write:
+            from bench.results import write_section
+
+            write_section(SECTION, md)
+        return 0
+    if args.case:
+        seeds = args.case
+    else:
+        master = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % 10**9)
+        seeds = plan(master, args.parts)
+        print(f"master seed {master}: {len(seeds)} cases: {' '.join(map(str, seeds))}", flush=True)
+    started = time.perf_counter()
+    rows: list[Row] = []
+    for i, seed in enumerate(seeds, 1):
+        keep = args.keep / str(seed) if args.keep else None
+        try:
+            case_rows = run_case(seed, points=args.points, keep=keep)
+        except Exception:  # a benchmark reports a broken case and goes on
+            logger.exception("case %d: failed", seed)
+            continue
+        rows += case_rows
+        if args.json:  # after every case, so a stopped run keeps what it measured
+            save_rows(args, rows, master, time.perf_counter() - started)
+        for r in case_rows:
+            print(f"[{i}/{len(seeds)}] case {seed} {r.part_kind} '{r.what}' {r.profile} {r.reference}: "
+                  f"IoU {r.iou:.3f} sign {r.sign:.2f} regions {r.regions} (false {r.false_regions}) "
+                  f"vol {r.found_volume_mm3:.0f}/{r.true_volume_mm3:.0f} mm³ "
+                  f"refinements {'n/a' if r.refinements is None else r.refinements} {r.seconds:.1f} s"
+                  f"{' ' + r.error if r.error else ''}", flush=True)
+    wall = time.perf_counter() - started
+    md = markdown(rows, master, args, wall)
     print(md)
-    if not args.no_write:
-        write_section("changes", md)
+    print(f"\n{len(seeds)} cases in {wall / 60:.1f} min (master seed {master})", file=sys.stderr)
+    if args.json:
+        save_rows(args, rows, master, wall)
+    full = args.parts >= 40 and not args.quick and not args.case
+    if (full or args.write) and not args.no_write:
+        from bench.results import write_section
+
+        write_section(SECTION, md)
     return 0
 
 

@@ -1,376 +1,330 @@
-"""Benchmark: mesh reflection against the true modified object (issue 5).
+"""Reflection benchmark (issue 15): ``station reflect`` on procedural parts, fresh seeds every run.
 
-Synthetic carve cases on three kinds of object (a smooth organic shape, the
-repaired knight, a mechanical block), removed and added material, scanned
-on the simulated turntable with the 0.1 mm ``nextengine-macro`` profile in a
-new random rest pose (as ``bench/changes.py`` does); then a four-step carving sequence on the knight, each step
-reflected into the previous result, the last one additive (a glued-on
-handle). Per case: is the result a closed volume, mean and 99th-percentile
-surface distance to the truth (both directions, sampled; over the whole
-surface, and over the changed part alone, where the whole-surface mean is
-diluted by the untouched triangles), and the error of the volume change. Targets: watertight every time, mean <= 0.2 mm, volume
-change within 10 %.
+Usage (from the repository root)::
 
-Run: ``.venv/bin/python -m bench.reflect [--true-pose] [--quick]``; writes the
-``reflect`` section of ``bench/RESULTS.md``.
+    .venv/bin/python bench/reflect.py --parts 12 --quick   # a few minutes; prints, RESULTS.md untouched
+    .venv/bin/python bench/reflect.py                      # full run: 40 parts + 8 unchanged scans,
+                                                           # writes the "reflect" section of RESULTS.md
+    .venv/bin/python bench/reflect.py --seed S             # replay a whole run (master seed S)
+    .venv/bin/python bench/reflect.py --case SEED --keep /tmp/case   # replay one case, keep its files
+
+Each run draws a fresh master seed (printed) and one seed per case
+(printed on every row); ``seed % 5`` is the case's type (0, 2 removed;
+1, 3 added; 4 unchanged), the seed decides the rest: part, change (any
+tool, spot anywhere on the surface), the stable rest pose of the scan (the
+changed face not on the table) and the noise (0.1 mm, ``nextengine-macro``,
+~80k points, 8 views). The true old model and the scan go through
+``station reflect MODEL SCAN -o UPDATED --json`` in process, and the updated
+model is measured against the true new part: volume change against the
+boolean's, distance of the truly changed surface to the result, closed
+volume. *seen* = share of the truly changed surface (≥ 0.1 mm off the old)
+with a scan point within 0.3 mm: where less than 60 % was seen the volume
+target does not apply (no reflection can know what no scan saw).
+
+Issue 5's fixed knight sequence, which ``tests/test_reflect_sequence.py``
+runs, is :mod:`bench.generate.knight_sequence` (re-exported here).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import math
+import shutil
+import sys
+import tempfile
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
-import trimesh
 
-from bench.results import machine, table, write_section
-from core.delta import ModelField
-from core.reflect import MeshReflection, reflect_mesh
-from core.repair import mesh_checks
-from core.sampling import sample_mesh
-from core.types import PointCloud
-from simulators.physics import SensorGeometry, random_rest_pose, simulate_scan
-from simulators.workpiece import Workpiece
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-logger = logging.getLogger(__name__)
+from bench.generate import scans
+from bench.generate.changes import make_change
+from bench.generate.knight_sequence import (  # the issue-5 sequence its test runs (names kept)
+    PLACEMENT_SEED_STEP,
+    scan,
+    sequence_steps,
+    surface_distances,
+)
+from bench.generate.parts import make_part
+from bench.generate.scans import changed_surface_seen, rest_pose, to_model
+from bench.generate.station import run_station
+from bench.generate.surface import Surface, sample_surface
 
-DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
-MEAN_TARGET_MM = 0.2
-VOLUME_TARGET_REL = 0.10
-DISTANCE_SAMPLES = 50_000
-#: Samples farther than this from the starting model are on changed surface.
-CHANGED_MM = 0.05
-#: A changed place counts as seen with a scan point this close (3 sigma of the noise).
+SECTION = "reflect"
+logger = logging.getLogger("bench.reflect")
+__all__ = ["PLACEMENT_SEED_STEP", "main", "run_case", "scan", "sequence_steps", "surface_distances"]
+
+PROFILE = "nextengine-macro"
+CASE_TYPES = ("removed", "added", "removed", "added", "unchanged")
+DEPTH_MM = (1.0, 3.0)
+CHANGED_MM = 0.1
 SEEN_MM = 0.3
-#: A rest pose is redrawn while the changed spot's normal points this far
-#: down (an operator does not put the modified face on the table).
-FACING_TABLE_Z = -0.2
-#: A second placement's scan uses the seed plus this.
-PLACEMENT_SEED_STEP = 1000
-
-#: A tool: the modified workpiece and the outward normal where it worked.
-Tool = Callable[[Workpiece], tuple[Workpiece, np.ndarray]]
+SEEN_TARGET = 0.6
+VOLUME_TARGET = 0.10
+#: Surface samples of the truly changed part for the distance to the result.
+DISTANCE_SAMPLES = 30_000
 
 
-@dataclass(frozen=True)
-class Outcome:
-    case: str
-    watertight: bool
-    mean_mm: float
-    p99_mm: float
-    changed_mean_mm: float
-    changed_p99_mm: float
-    seen: float
-    true_change_mm3: float
-    measured_change_mm3: float
-    regions: int
-    seconds: float
-    note: str = ""
-    #: Genus of the result and of the true object (handles no carve made show as a difference).
-    genus: str = ""
+@dataclass
+class Row:
+    seed: int
+    part_kind: str
+    part: str
+    change: str
+    tool: str
+    what: str
+    depth_mm: float
+    true_dv_mm3: float
+    model_volume_mm3: float
+    scan_points: int
+    seen: float = float("nan")
+    closed: bool = False
+    reflected_dv_mm3: float = float("nan")
+    changed_mean_mm: float = float("nan")
+    changed_p95_mm: float = float("nan")
+    regions: int = 0
+    applied: int = 0
+    refinements: int | None = None
+    seconds: float = 0.0
+    exit: int = 0
+    error: str = ""
 
     @property
     def volume_error(self) -> float:
-        return abs(self.measured_change_mm3 - self.true_change_mm3) / max(abs(self.true_change_mm3), 1e-12)
+        if self.change == "unchanged":
+            return abs(self.reflected_dv_mm3) / self.model_volume_mm3
+        return abs(self.reflected_dv_mm3 - self.true_dv_mm3) / abs(self.true_dv_mm3)
 
     @property
-    def passed(self) -> bool:
-        return (self.watertight and self.mean_mm <= MEAN_TARGET_MM
-                and self.volume_error <= VOLUME_TARGET_REL)
+    def applies(self) -> bool:
+        """The volume target applies: a change, at least 60 % of it seen."""
+        return self.change != "unchanged" and self.seen >= SEEN_TARGET
 
-    def row(self) -> list[object]:
-        return [self.case, "yes" if self.watertight else "NO", self.mean_mm, self.p99_mm,
-                self.changed_mean_mm, self.changed_p99_mm, f"{100 * self.seen:.0f} %",
-                self.true_change_mm3, self.measured_change_mm3, f"{100 * self.volume_error:.1f} %",
-                self.regions, self.genus, self.seconds, "pass" if self.passed else f"FAIL {self.note}".strip()]
-
-
-# -- objects -------------------------------------------------------------------
-
-def organic() -> Workpiece:
-    """A smooth egg with a nose (no rotational symmetry), about 34 x 20 x 16 mm."""
-    sphere = trimesh.creation.icosphere(subdivisions=5, radius=1.0)
-    body = Workpiece.from_mesh(trimesh.Trimesh(sphere.vertices * [15.0, 10.0, 8.0], sphere.faces,
-                                               process=False))
-    return body.add_sphere(np.array([11.0, 5.0, 2.0]), 4.0)
+    @property
+    def passed(self) -> bool | None:
+        if self.change == "unchanged":
+            return self.exit == 0 and self.closed and self.volume_error <= 1e-6
+        if not self.applies:
+            return None
+        return self.exit == 0 and self.closed and self.volume_error <= VOLUME_TARGET
 
 
-def knight() -> Workpiece:
-    """The repaired knight, stood upright (its height is the file's y axis)."""
-    piece = Workpiece.from_file(DATA / "knight.stl")
-    upright = np.eye(4)
-    upright[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]
-    return Workpiece.from_mesh(piece.mesh.copy().apply_transform(upright))
+def plan(master: int, parts: int) -> list[int]:
+    rng = np.random.default_rng(master)
+    seeds = [int(rng.integers(1, 10**8)) * 5 + i % 4 for i in range(parts)]
+    seeds += [int(rng.integers(1, 10**8)) * 5 + 4 for _ in range(max(1, math.ceil(parts / 5)))]
+    return seeds
 
 
-def block() -> Workpiece:
-    """A mechanical part: a 40 x 24 x 12 mm block with a boss, sharp edges."""
-    base = trimesh.creation.box(extents=[40.0, 24.0, 12.0])
-    boss = trimesh.creation.cylinder(radius=5.0, height=8.0, sections=64).apply_translation([12.0, 5.0, 8.0])
-    return Workpiece.from_mesh(base).glue(boss)
+def run_case(seed: int, *, points: int, keep: Path | None = None) -> Row:
+    from core.io import read_mesh, write_mesh, write_ply
+    from core.repair import mesh_checks
 
-
-# -- where a tool can reach: a visible surface point ----------------------------
-
-def surface_point(mesh: trimesh.Trimesh, azimuth_deg: float, height_frac: float,
-                  elevation_deg: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
-    """The first surface point a ray from outside hits, and the outward normal there."""
-    lo, hi = mesh.bounds
-    centre = 0.5 * (lo + hi)
-    target = np.array([centre[0], centre[1], lo[2] + height_frac * (hi[2] - lo[2])])
-    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
-    direction = -np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
-    origin = target - 3.0 * float(np.linalg.norm(hi - lo)) * direction
-    # Open3D's ray caster (trimesh's needs the optional rtree package).
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-    ray = np.hstack([origin, direction]).astype(np.float32)[None, :]
-    hit = scene.cast_rays(o3d.core.Tensor(ray))
-    t_hit = float(hit["t_hit"].numpy()[0])
-    if not np.isfinite(t_hit):
-        raise RuntimeError(f"no surface at azimuth {azimuth_deg}, height {height_frac}")
-    face = int(hit["primitive_ids"].numpy()[0])
-    return origin + t_hit * direction, mesh.face_normals[face]
-
-
-def carve(depth_mm: float, radius_mm: float, azimuth: float, height: float,
-          elevation: float = 20.0) -> Tool:
-    def tool(piece: Workpiece) -> tuple[Workpiece, np.ndarray]:
-        point, normal = surface_point(piece.mesh, azimuth, height, elevation)
-        return piece.carve_sphere(point + normal * (radius_mm - depth_mm), radius_mm), normal
-    return tool
-
-
-def blob_on(height_mm: float, radius_mm: float, azimuth: float, height: float,
-            elevation: float = 20.0) -> Tool:
-    def tool(piece: Workpiece) -> tuple[Workpiece, np.ndarray]:
-        point, normal = surface_point(piece.mesh, azimuth, height, elevation)
-        return piece.add_sphere(point + normal * (height_mm - radius_mm), radius_mm), normal
-    return tool
-
-
-def slot(width_mm: float, depth_mm: float, length_mm: float, azimuth: float,
-         height: float, elevation: float = 60.0) -> Tool:
-    def tool(piece: Workpiece) -> tuple[Workpiece, np.ndarray]:
-        point, normal = surface_point(piece.mesh, azimuth, height, elevation)
-        return piece.saw_cut(point, normal, width_mm=width_mm, depth_mm=depth_mm,
-                             length_mm=length_mm), normal
-    return tool
-
-
-def handle(azimuth: float, height: float) -> Tool:
-    """A glued-on handle: a 4 x 4 x 12 mm bar standing out of the surface."""
-    def tool(piece: Workpiece) -> tuple[Workpiece, np.ndarray]:
-        point, normal = surface_point(piece.mesh, azimuth, height, 0.0)
-        axis = normal / np.linalg.norm(normal)
-        frame = np.column_stack([np.cross([0.0, 0.0, 1.0], axis), [0.0, 0.0, 1.0], axis])
-        frame[:, 0] /= np.linalg.norm(frame[:, 0])
-        frame[:, 1] = np.cross(axis, frame[:, 0])
-        return piece.add_box(point + axis * 4.0, np.array([4.0, 4.0, 12.0]), rotation=frame), axis
-    return tool
-
-
-# -- one reflection -------------------------------------------------------------
-
-def scan(piece: Workpiece, spot_normal: np.ndarray, seed: int, quick: bool) -> tuple[PointCloud, np.ndarray]:
-    """Scan ``piece`` in a random rest pose (any rotation) that does not hide the change.
-
-    Returns the cloud (turntable frame) and the pose (model -> turntable).
-    """
-    rng = np.random.default_rng(seed)
-    for _ in range(100):
-        pose = random_rest_pose(piece.mesh, rng)
-        if (pose[:3, :3] @ spot_normal)[2] > FACING_TABLE_Z:
-            break
-    placed = piece.mesh.copy().apply_transform(pose)
-    size = {"width_px": 240, "height_px": 180} if quick else {}
-    sensor = SensorGeometry.fitting(placed, **size)
-    cloud, _ = simulate_scan(placed, pose=np.eye(4), views=8, seed=seed, sensor=sensor)
-    return cloud, pose
-
-
-def reflect_case(name: str, model: trimesh.Trimesh, model_volume: float, truth: Workpiece,
-                 spot_normal: np.ndarray, seed: int, true_pose: bool,
-                 quick: bool, placements: int = 1) -> tuple[Outcome, MeshReflection | None]:
-    """Scan ``truth`` (in ``placements`` random rest poses) and reflect it into ``model``."""
-    scans = [scan(truth, spot_normal, seed + PLACEMENT_SEED_STEP * k, quick) for k in range(placements)]
-    cloud, pose = scans[0]
-    started = time.perf_counter()
-    changes = None
-    if placements > 1:
-        try:
-            result = reflect_mesh(model, [c for c, _ in scans], seed=seed)
-        except Exception as exc:  # a benchmark reports every failure and goes on
-            logger.exception("%s failed", name)
-            return Outcome(name, False, float("nan"), float("nan"), float("nan"), float("nan"),
-                           seen_fraction(scans, truth.mesh, model), truth.volume - model_volume,
-                           float("nan"), 0, time.perf_counter() - started,
-                           f"{type(exc).__name__}: {exc}"[:80]), None
-        return _outcome(name, result, model, model_volume, truth, scans,
-                        time.perf_counter() - started), result
+    kind = CASE_TYPES[seed % 5]
+    rng = np.random.default_rng([seed, 2])
+    part = make_part(seed)
+    if kind == "unchanged":
+        new_mesh, show, tool, what, depth, dv = part.mesh, None, "-", "unchanged", 0.0, 0.0
+    else:
+        change = make_change(part, seed, kind=kind, depth_mm=DEPTH_MM)
+        new_mesh, show, tool, what = change.mesh, change.normal, change.tool, change.description
+        depth, dv = change.depth_mm, change.signed_volume_mm3
+    pose = rest_pose(new_mesh, rng, show=show)
+    cloud = scans.scan(new_mesh, pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=points)
+    row = Row(seed, part.kind, part.name, kind, tool, what, depth, dv, part.volume, len(cloud))
+    old_surface = Surface(part.mesh)
+    if kind != "unchanged":
+        row.seen = changed_surface_seen(new_mesh, old_surface, [to_model(cloud.points, pose)], CHANGED_MM,
+                                        SEEN_MM, rng)
+    work = Path(tempfile.mkdtemp(prefix=f"bench-reflect-{seed}-")) if keep is None else keep
+    work.mkdir(parents=True, exist_ok=True)
     try:
-        if true_pose:
-            from core.changes import detect_changes
-            from core.types import Geometry
-
-            changes = detect_changes(Geometry(path=None, mesh=model), cloud,
-                                     transform=np.linalg.inv(pose), seed=seed)
-        result = reflect_mesh(model, cloud, changes=changes, seed=seed)
-    except Exception as exc:  # a benchmark reports every failure and goes on
-        logger.exception("%s failed", name)
-        return Outcome(name, False, float("nan"), float("nan"), float("nan"), float("nan"),
-                       seen_fraction(scans, truth.mesh, model),
-                       truth.volume - model_volume,
-                       float("nan"), 0, time.perf_counter() - started,
-                       f"{type(exc).__name__}: {exc}"[:80]), None
-    return _outcome(name, result, model, model_volume, truth, scans,
-                    time.perf_counter() - started), result
-
-
-def _outcome(name: str, result: MeshReflection, model: trimesh.Trimesh, model_volume: float,
-             truth: Workpiece, scans: list[tuple[PointCloud, np.ndarray]], seconds: float) -> Outcome:
-    distance, changed = surface_distances(result.mesh, truth.mesh, model)
-    checks = result.checks
-    closed = bool(checks["watertight"] and checks["winding_consistent"] and checks["manifold"])
-    applied = sum(1 for r in result.regions if r.action != "skipped")
-    return Outcome(name, closed, float(distance.mean()), float(np.percentile(distance, 99)),
-                   float(distance[changed].mean()), float(np.percentile(distance[changed], 99)),
-                   seen_fraction(scans, truth.mesh, model),
-                   truth.volume - model_volume, float(checks["volume"]) - model_volume,
-                   applied, seconds, genus=f"{checks.get('genus')} / {mesh_checks(truth.mesh)['genus']}")
-
-
-def surface_distances(mesh: trimesh.Trimesh, truth: trimesh.Trimesh,
-                      before: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
-    """Unsigned distances both ways, ``(2 * DISTANCE_SAMPLES,)``, and which lie on changed surface.
-
-    A sample is on changed surface when it is more than
-    :data:`CHANGED_MM` off ``before`` (the model the case started from):
-    on the truth that is the real change, on the result what was reflected.
-    """
-    a = sample_mesh(mesh, count=DISTANCE_SAMPLES, seed=11).points
-    b = sample_mesh(truth, count=DISTANCE_SAMPLES, seed=12).points
-    old = ModelField(before)
-    both = np.vstack([a, b])
-    distance = np.concatenate([np.abs(ModelField(truth).signed_distance(a)),
-                               np.abs(ModelField(mesh).signed_distance(b))])
-    return distance, np.abs(old.signed_distance(both)) > CHANGED_MM
+        model, scan_path, out = work / "model.stl", work / "scan.ply", work / "updated.stl"
+        write_mesh(model, part.mesh)
+        write_ply(scan_path, cloud.points, cloud.normals, dict(cloud.fields))
+        if keep is not None:
+            write_mesh(work / "truth.stl", new_mesh)
+        run = run_station(["reflect", str(model), str(scan_path), "-o", str(out), "--json"])
+        row.seconds, row.exit = run.seconds, run.code
+        if not run.ok:
+            lines = (run.traceback or run.stderr).strip().splitlines()
+            row.error = lines[-1] if lines else f"exit {run.code}"
+            return row
+        report = json.loads(run.stdout.strip().splitlines()[-1])
+        regions = report.get("regions", [])
+        row.regions = len(regions)
+        row.applied = sum(1 for r in regions if r.get("action") != "skipped")
+        refinements = report.get("refinements")
+        row.refinements = None if refinements is None else len(refinements)
+        # The file as a user's next program reads it.
+        written = read_mesh(out)
+        checks = mesh_checks(written)
+        row.closed = bool(checks["watertight"] and checks["winding_consistent"])
+        model_volume = float(mesh_checks(read_mesh(model))["volume"])
+        row.reflected_dv_mm3 = float(checks["volume"]) - model_volume
+        if kind != "unchanged":
+            pts, _ = sample_surface(new_mesh, DISTANCE_SAMPLES, rng)
+            changed = pts[old_surface.distance(pts) >= CHANGED_MM]
+            if len(changed):
+                d = Surface(written).distance(changed)
+                row.changed_mean_mm, row.changed_p95_mm = float(d.mean()), float(np.percentile(d, 95))
+        return row
+    finally:
+        if keep is None:
+            shutil.rmtree(work, ignore_errors=True)
 
 
-def seen_fraction(scans: list[tuple[PointCloud, np.ndarray]], truth: trimesh.Trimesh,
-                  before: trimesh.Trimesh) -> float:
-    """Share of the truly changed surface with a scan point within :data:`SEEN_MM`.
+def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall_s: float) -> str:
+    from bench.changes import commit
+    from bench.generate.tables import grouped, median, share, verdict
+    from bench.results import machine, table
 
-    What the scanner never saw no reflection can know: this says how much
-    of a change the scans (clouds with their model -> turntable poses)
-    could carry.
-    """
-    from scipy.spatial import cKDTree
+    changed = [r for r in rows if r.change != "unchanged"]
+    unchanged = [r for r in rows if r.change == "unchanged"]
+    targets = []
+    for kind in ("removed", "added"):
+        group = [r for r in changed if r.change == kind and r.applies]
+        ok = [bool(r.passed) for r in group]
+        targets.append([f"{kind}: ΔV within {100 * VOLUME_TARGET:.0f} % where ≥ {100 * SEEN_TARGET:.0f} % seen",
+                        share(ok), verdict(all(ok) if group else None)])
+    closed = [r.closed for r in rows if r.exit == 0]
+    targets.append(["every updated model a closed volume", share(closed), verdict(all(closed) if closed else None)])
+    same = [bool(r.passed) for r in unchanged]
+    targets.append(["unchanged scan: model written unchanged (|ΔV| ≤ 1e-6 V)", share(same),
+                    verdict(all(same) if same else None)])
+    crashed = [r for r in rows if r.exit not in (0, 1)]
+    targets.append(["no traceback / crash of `station reflect`", f"{len(crashed)} of {len(rows)} runs",
+                    verdict(not crashed)])
 
-    parts = []
-    for cloud, pose in scans:
-        inverse = np.linalg.inv(pose)
-        parts.append(cloud.points @ inverse[:3, :3].T + inverse[:3, 3])
-    points = np.vstack(parts)
-    samples = sample_mesh(truth, count=DISTANCE_SAMPLES, seed=13).points
-    changed = samples[np.abs(ModelField(before).signed_distance(samples)) > CHANGED_MM]
-    if len(changed) == 0:
-        return float("nan")
-    gap, _ = cKDTree(points).query(changed, k=1)
-    return float(np.mean(gap <= SEEN_MM))
+    def summarise(group: list[Row]) -> list[object]:
+        applies = [r for r in group if r.applies]
+        return [len(group), len(applies), share([bool(r.passed) for r in applies]),
+                median([100 * r.volume_error for r in applies]),
+                median([100 * r.volume_error for r in group if r.exit == 0]),
+                median([r.seen for r in group]), median([r.changed_mean_mm for r in group]),
+                median([r.seconds for r in group])]
+
+    head = ["cases", "≥ 60 % seen", "ΔV within 10 %", "median ΔV err % (seen)", "median ΔV err % (all)",
+            "median seen", "changed surface mean mm", "median s"]
+
+    def fmt(r: Row) -> list[object]:
+        return [r.seed, r.part_kind, r.part, r.what, r.depth_mm, r.scan_points, f"{100 * r.seen:.0f} %"
+                if np.isfinite(r.seen) else "-", r.true_dv_mm3, r.reflected_dv_mm3,
+                f"{100 * r.volume_error:.1f} %" if np.isfinite(r.reflected_dv_mm3) else "-",
+                r.changed_mean_mm, r.changed_p95_mm, "yes" if r.closed else "NO", f"{r.applied}/{r.regions}",
+                "n/a" if r.refinements is None else r.refinements, r.seconds,
+                {None: "n/a", True: "pass", False: "FAIL"}[r.passed], r.error]
+
+    replay = f"`--seed {master}`" if master is not None else "the case seeds below (`--case SEED`)"
+    return "\n".join([
+        "## Mesh reflection (`bench/reflect.py`)",
+        "",
+        f"Machine: {machine()}; commit {commit()}; wall {wall_s / 60:.1f} min "
+        f"({'quick, ' if args.quick else ''}{args.points} points per scan).",
+        "",
+        f"Master seed {master} (replay: {replay}); {len(changed)} changed parts, {len(unchanged)} unchanged "
+        "scans. Procedural parts and changes as in the change-detection section (nominal depth 1-3 mm), "
+        "one 0.1 mm scan (`nextengine-macro`, 8 views) in a new stable rest pose with the changed face "
+        "not on the table, reflected by `station reflect MODEL SCAN -o UPDATED --json` (in process). "
+        "ΔV = volume of the updated file as read back minus the model's, against the boolean's; *seen* = "
+        f"share of the truly changed surface (≥ {CHANGED_MM} mm off the old) with a scan point within "
+        f"{SEEN_MM} mm; the {100 * VOLUME_TARGET:.0f} % target applies where ≥ {100 * SEEN_TARGET:.0f} % was "
+        "seen. *changed surface mean* = mean distance of the truly changed surface to the result. "
+        "*applied* = regions whose boolean ran, of those found.",
+        "",
+        "### Targets (issue 15)",
+        "",
+        table(["target", "measured", ""], targets),
+        "",
+        "### Per class of part",
+        "",
+        table(["change", "part", *head], grouped(changed, lambda r: (r.change, r.part_kind), summarise)),
+        "",
+        "### Per class of change",
+        "",
+        table(["change", "tool", *head], grouped(changed, lambda r: (r.change, r.tool), summarise)),
+        "",
+        "### Every case",
+        "",
+        table(["seed", "part", "shape", "change", "depth mm", "scan pts", "seen", "true ΔV mm³",
+               "reflected ΔV mm³", "ΔV error", "changed mean mm", "changed p95 mm", "closed", "applied",
+               "refinements", "s", "target", "error"], [fmt(r) for r in rows]),
+    ])
 
 
-def single_cases() -> list[tuple[str, Callable[[], Workpiece], Tool]]:
-    return [
-        ("organic: ball carved 1.5 mm", organic, carve(1.5, 6.0, 200.0, 0.8, 50.0)),
-        ("organic: blob added 2 mm", organic, blob_on(2.0, 3.0, 250.0, 0.6)),
-        ("knight: ball carved 1.2 mm", knight, carve(1.2, 4.0, 0.0, 0.45)),
-        ("knight: blob added 1.5 mm", knight, blob_on(1.5, 3.0, 180.0, 0.3)),
-        ("block: slot 4 x 2 x 14 mm", block, slot(4.0, 2.0, 14.0, 200.0, 0.4)),
-        ("block: ball carved 2 mm", block, carve(2.0, 5.0, 250.0, 0.6, 60.0)),
-        ("block: blob added 2 mm", block, blob_on(2.0, 4.0, 90.0, 0.3, 0.0)),
-    ]
-
-
-def sequence_steps() -> list[tuple[str, Tool]]:
-    return [
-        ("knight step 1: carve", carve(1.5, 5.0, 30.0, 0.5)),
-        ("knight step 2: carve", carve(1.0, 3.0, 150.0, 0.7)),
-        ("knight step 3: carve", carve(1.2, 4.0, 270.0, 0.35)),
-        ("knight step 4: glued handle", handle(90.0, 0.3)),
-    ]
+def save_rows(args: argparse.Namespace, rows: list[Row], master: int | None, wall_s: float) -> None:
+    data = {"master": master, "quick": args.quick, "points": args.points, "wall_s": wall_s,
+            "rows": [asdict(r) for r in rows]}
+    args.json.write_text(json.dumps(data, indent=1, default=str))
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--true-pose", action="store_true",
-                        help="give change detection the true pose (measures reflection alone)")
-    parser.add_argument("--quick", action="store_true", help="smaller range images")
-    parser.add_argument("--no-write", action="store_true", help="print, do not update RESULTS.md")
+    parser.add_argument("--parts", type=int, default=40, help="changed parts (default 40); a fifth as many unchanged scans")
+    parser.add_argument("--quick", action="store_true", help="45k points per scan instead of 80k")
+    parser.add_argument("--seed", type=int, default=None, help="master seed to replay (default: fresh)")
+    parser.add_argument("--case", type=int, action="append", default=None, help="replay only this case seed (repeatable)")
+    parser.add_argument("--keep", type=Path, default=None, help="keep each case's files under this directory")
+    parser.add_argument("--write", action="store_true", help="update RESULTS.md even for a small or quick run")
+    parser.add_argument("--no-write", action="store_true", help="never update RESULTS.md")
+    parser.add_argument("--json", type=Path, default=None, help="also write every row as JSON here (after each case)")
+    parser.add_argument("--from-json", type=Path, default=None,
+                        help="no run: the report of rows saved by --json (a stopped run's too)")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    rows: list[Outcome] = []
-    for seed, (name, make, tool) in enumerate(single_cases(), start=1):
-        before = make()
-        after, normal = tool(before)
-        outcome, _ = reflect_case(name, before.mesh, before.volume, after, normal, seed,
-                                  args.true_pose, args.quick)
-        logger.warning("%s", outcome)
-        rows.append(outcome)
-    for placements in (1, 2):
-        piece = knight()
-        model, model_volume = piece.mesh, piece.volume
-        for seed, (name, tool) in enumerate(sequence_steps(), start=101):
-            piece, normal = tool(piece)
-            label = name if placements == 1 else f"{name}, {placements} placements"
-            outcome, result = reflect_case(label, model, model_volume, piece, normal, seed,
-                                           args.true_pose, args.quick, placements=placements)
-            logger.warning("%s", outcome)
-            rows.append(outcome)
-            if result is None:
-                break
-            model, model_volume = result.mesh, float(result.checks["volume"])
-    headers = ["case", "watertight", "mean mm", "p99 mm", "changed mean mm", "changed p99 mm", "seen", "true ΔV mm³", "reflected ΔV mm³",
-               "ΔV error", "regions", "genus (truth)", "s", "target"]
-    pose = ("the true pose given to change detection" if args.true_pose
-            else "registered by the registration core (no ground truth pose)")
-    md = "\n".join([
-        "## Mesh reflection (`bench/reflect.py`)",
-        "",
-        f"Machine: {machine()}",
-        "",
-        "Simulated turntable scans, `nextengine-macro` noise (0.1 mm), 8 views, each in a new random "
-        f"rest pose (any rotation; the changed spot not facing the table), {pose}"
-        f"{', small range images' if args.quick else ''}. Distances are unsigned, sampled "
-        f"{DISTANCE_SAMPLES} points each way between the reflected model and the true object; "
-        f"*changed* = only the samples more than {CHANGED_MM} mm off the case's starting model. "
-        f"*seen* = share of the truly changed surface with a scan point within {SEEN_MM} mm "
-        "(what the scanner never saw, no reflection can know). "
-        "The knight sequence reflects each step into the previous step's result (errors accumulate); "
-        "its second run scans every step in two random placements (the second with the seed + "
-        f"{PLACEMENT_SEED_STEP}) and reflects both (`reflect_mesh(model, [scan1, scan2])`, "
-        "`station reflect MODEL SCAN1 SCAN2`); *seen* is then over both. "
-        "Scans carry each point's sensor position (lines of sight: `core.freespace`). "
-        "*genus* is the result's against the true object's (extra handles are tunnels no carve made). "
-        f"Targets: watertight, mean ≤ {MEAN_TARGET_MM} mm, ΔV within {100 * VOLUME_TARGET_REL:.0f} %.",
-        "",
-        table(headers, [r.row() for r in rows]),
-        "",
-        f"Passed {sum(r.passed for r in rows)} of {len(rows)}.",
-    ])
-    if args.no_write:
+    args.points = 45_000 if args.quick else 80_000
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    for noisy in ("core", "station", "simulators", "trimesh"):
+        logging.getLogger(noisy).setLevel(logging.ERROR)
+    master = None
+    if args.from_json:
+        saved = json.loads(args.from_json.read_text())
+        rows = [Row(**r) for r in saved["rows"]]
+        args.quick, args.points = saved["quick"], saved["points"]
+        md = markdown(rows, saved["master"], args, saved["wall_s"])
         print(md)
+        if args.write:
+            from bench.results import write_section
+
+            write_section(SECTION, md)
+        return 0
+    if args.case:
+        seeds = args.case
     else:
-        write_section("reflect", md)
-        print(md)
+        master = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % 10**9)
+        seeds = plan(master, args.parts)
+        print(f"master seed {master}: {len(seeds)} cases: {' '.join(map(str, seeds))}", flush=True)
+    started = time.perf_counter()
+    rows: list[Row] = []
+    for i, seed in enumerate(seeds, 1):
+        try:
+            row = run_case(seed, points=args.points, keep=args.keep / str(seed) if args.keep else None)
+        except Exception:  # a benchmark reports a broken case and goes on
+            logger.exception("case %d: failed", seed)
+            continue
+        rows.append(row)
+        if args.json:  # after every case, so a stopped run keeps what it measured
+            save_rows(args, rows, master, time.perf_counter() - started)
+        print(f"[{i}/{len(seeds)}] case {seed} {row.part_kind} '{row.what}': seen {row.seen:.2f} "
+              f"ΔV {row.reflected_dv_mm3:.1f}/{row.true_dv_mm3:.1f} mm³ ({100 * row.volume_error:.1f} %) "
+              f"closed {row.closed} {row.seconds:.1f} s {row.error}", flush=True)
+    wall = time.perf_counter() - started
+    md = markdown(rows, master, args, wall)
+    print(md)
+    print(f"\n{len(seeds)} cases in {wall / 60:.1f} min (master seed {master})", file=sys.stderr)
+    if args.json:
+        save_rows(args, rows, master, wall)
+    full = args.parts >= 40 and not args.quick and not args.case
+    if (full or args.write) and not args.no_write:
+        from bench.results import write_section
+
+        write_section(SECTION, md)
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

@@ -25,7 +25,7 @@ import logging
 import struct
 import threading
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -113,12 +113,17 @@ class VirtualNextEngine:
     timing : DeviceTiming, optional
     vendor_id, product_id : int
         Default: the SIMULATED placeholder IDs.
+    rest_pose : callable, optional
+        ``rest_pose(mesh, rng) -> (4, 4)``: how a changed workpiece is put
+        back on the table; default :func:`~simulators.physics.random_rest_pose`.
     """
 
     def __init__(self, workpiece: Workpiece | WorkpieceFile, *, serial: str = "NXS-SIM-0001",
                  firmware: str = "1.4.0-sim", profile: str | NoiseModel | None = None, seed: int = 0,
                  clock: Clock | None = None, timing: DeviceTiming | None = None,
-                 vendor_id: int = c.SIM_VENDOR_ID, product_id: int = c.SIM_PRODUCT_ID) -> None:
+                 vendor_id: int = c.SIM_VENDOR_ID, product_id: int = c.SIM_PRODUCT_ID,
+                 rest_pose: Callable[[Any, np.random.Generator], np.ndarray] = random_rest_pose) -> None:
+        self.rest_pose = rest_pose
         self.serial = serial
         self.firmware = firmware
         self.model = "NXS-1 SIMULATED"  # at most 16 ASCII bytes
@@ -352,7 +357,7 @@ class VirtualNextEngine:
             self._benches.clear()
             # Putting the part back after carving: a new pose, seeded by generation.
             rng = np.random.default_rng([self.seed, self._generation])
-            self.pose = random_rest_pose(workpiece.mesh, rng)
+            self.pose = self.rest_pose(workpiece.mesh, rng)
             logger.info("workpiece generation %d on the table (%.1f mm³)", self._generation,
                         workpiece.volume)
         bench = self._benches.get(self._mode)
