@@ -45,6 +45,9 @@ MAX_COORDINATE = 1e6
 #: reader a BadZipFile, plyfile a struct.error, Open3D a RuntimeError).
 _LIBRARY_ERRORS = (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError,
                    RuntimeError, EOFError, struct.error, zipfile.BadZipFile, UnicodeError)
+#: Packages whose own exception types (OpenCascade's ``Standard_Failure``,
+#: say, a plain ``Exception``) are also a malformed file when a reader raises them.
+_LIBRARY_PACKAGES = ("OCP", "open3d", "trimesh", "plyfile", "manifold3d", "numpy", "lxml")
 
 
 def register_reader(suffixes: tuple[str, ...], reader: Reader) -> None:
@@ -78,7 +81,9 @@ def read_geometry(path: str | Path) -> Geometry:
     except MemoryError:
         raise InputError(f"{path.suffix[1:].upper()} file declares more data than memory holds",
                          path) from None
-    except _LIBRARY_ERRORS as exc:
+    except Exception as exc:
+        if not isinstance(exc, _LIBRARY_ERRORS) and not type(exc).__module__.startswith(_LIBRARY_PACKAGES):
+            raise
         raise InputError(f"unreadable {path.suffix[1:].upper()} file ({_short(exc)})", path) from exc
     _validate(geometry, path)
     return geometry

@@ -188,3 +188,83 @@ def test_cloud_is_not_a_mesh(tmp_path: Path) -> None:
     path = write_ply(tmp_path / "c.ply", POINTS)
     with pytest.raises(InputError, match="holds a point cloud, not a mesh"):
         read_mesh(path)
+
+
+# -- bad files the readers name precisely (issue 16) ---------------------------------------
+
+def _binary_stl(triangles: np.ndarray, declared: int | None = None, header: bytes = b"binary") -> bytes:
+    tris = np.asarray(triangles, dtype="<f4").reshape(-1, 3, 3)
+    record = np.zeros(len(tris), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
+    record["v"] = tris
+    count = len(tris) if declared is None else declared
+    return header.ljust(80, b" ") + np.uint32(count).tobytes() + record.tobytes()
+
+
+TETRA = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float)[
+    np.array([(0, 2, 1), (0, 1, 3), (0, 3, 2), (1, 2, 3)])]
+
+
+def test_binary_stl_whose_header_says_solid_still_reads(tmp_path: Path) -> None:
+    # Some exporters start a binary header with "solid": the size decides.
+    path = tmp_path / "solid_header.stl"
+    path.write_bytes(_binary_stl(TETRA, header=b"solid exported by something"))
+    assert len(read_mesh(path).faces) == 4
+
+
+@pytest.mark.parametrize(("data", "problem"), [
+    (_binary_stl(TETRA)[:84 + 50 + 7], "binary STL cut short: it declares 4 triangles, the file holds 1.14"),
+    (_binary_stl(TETRA, declared=1000), "binary STL cut short: it declares 1000 triangles, the file holds 4"),
+    (_binary_stl(np.concatenate([TETRA] * 3), declared=2), "binary STL triangle count is wrong: it declares 2"),
+    (_binary_stl(TETRA)[:60], "less than its 84-byte header"),
+    (_binary_stl(np.repeat(TETRA[:, :1], 3, axis=1)), "zero surface area (all 4 triangles degenerate)"),
+    (_binary_stl(TETRA * 1e30), "beyond any physical size"),
+])
+def test_bad_stl_says_what_is_wrong(tmp_path: Path, data: bytes, problem: str) -> None:
+    path = tmp_path / "bad.stl"
+    path.write_bytes(data)
+    with pytest.raises(InputError, match=r"bad\.stl: ") as info:
+        read_geometry(path)
+    assert problem in str(info.value)
+
+
+def test_negative_and_impossible_ply_counts(tmp_path: Path) -> None:
+    text = ascii_ply(tmp_path / "a.ply").read_text()
+    (tmp_path / "neg.ply").write_text(text.replace(f"element vertex {len(POINTS)}", "element vertex -3"))
+    with pytest.raises(InputError, match=r"neg\.ply: PLY header declares a negative count for element 'vertex'"):
+        read_geometry(tmp_path / "neg.ply")
+    write_ply(tmp_path / "b.ply", POINTS)
+    data = (tmp_path / "b.ply").read_bytes()
+    (tmp_path / "huge.ply").write_bytes(data.replace(f"element vertex {len(POINTS)}".encode(),
+                                                     b"element vertex 99999999999"))
+    with pytest.raises(InputError, match=r"huge\.ply: binary PLY cut short: .*99999999999 vertex"):
+        read_geometry(tmp_path / "huge.ply")
+
+
+def test_pcd_declaring_more_points_than_it_holds(tmp_path: Path) -> None:
+    body = "".join(f"{x} {y} {z}\n" for x, y, z in POINTS.tolist())
+    (tmp_path / "huge.pcd").write_text(
+        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 10000000000\nHEIGHT 1\n"
+        "POINTS 10000000000\nDATA ascii\n" + body)
+    with pytest.raises(InputError, match=r"huge\.pcd: PCD header declares 10000000000 points"):
+        read_geometry(tmp_path / "huge.pcd")
+
+
+def test_links_and_degenerate_clouds(tmp_path: Path) -> None:
+    (tmp_path / "loop.ply").symlink_to("loop.ply")
+    with pytest.raises(InputError, match=r"loop\.ply: symbolic link loop"):
+        read_geometry(tmp_path / "loop.ply")
+    (tmp_path / "dangling.ply").symlink_to(tmp_path / "nowhere.ply")
+    with pytest.raises(InputError, match=r"dangling\.ply: no such file \(a symbolic link to nothing\)"):
+        read_geometry(tmp_path / "dangling.ply")
+    (tmp_path / "same.xyz").write_text("1 2 3\n" * 100)
+    with pytest.raises(InputError, match=r"same\.xyz: all 100 points coincide"):
+        read_geometry(tmp_path / "same.xyz")
+    (tmp_path / "far.xyz").write_text("".join(f"{x} {y} {z}\n" for x, y, z in (POINTS * 1e7).tolist()))
+    with pytest.raises(InputError, match=r"far\.xyz: coordinates up to .*beyond any physical size"):
+        read_geometry(tmp_path / "far.xyz")
+
+
+def test_garbage_3mf_is_unreadable_not_a_crash(tmp_path: Path) -> None:
+    (tmp_path / "g.3mf").write_bytes(b"PK\x03\x04" + bytes(range(256)) * 4)
+    with pytest.raises(InputError, match=r"g\.3mf: unreadable 3MF file"):
+        read_geometry(tmp_path / "g.3mf")
