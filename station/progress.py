@@ -30,8 +30,9 @@ from collections.abc import Callable
 
 #: Stages whose progress is CPU use (no callbacks inside the core's steps).
 CPU_STAGES = frozenset({"reading", "registering", "detecting", "reflecting", "rendering"})
-#: Share of one core a computing stage uses at least (measured: one busy core is ~1.0).
-MIN_CPU_SHARE = 0.2
+#: Share of one core a computing stage uses at least: a busy core is ~1.0, a blocked daemon
+#: (its idle threads) well under 0.01; low, so a machine shared with other work still counts.
+MIN_CPU_SHARE = 0.05
 
 
 def process_cpu_s() -> float:
