@@ -302,6 +302,20 @@ def case_table(rows: list[Row]) -> str:
                   "refinements", "LoD mm", "s", "notes"], [fmt(r) for r in rows])
 
 
+def cpu_seconds() -> float:
+    """CPU time of this process so far (user + system, all threads), s."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def cpu_text(args: argparse.Namespace) -> str:
+    """How much CPU the run took: on a shared machine this, not the wall, says what it costs."""
+    cpu = getattr(args, "cpu_s", None)
+    return "CPU time not recorded" if cpu is None else f"CPU {cpu / 60:.1f} min"
+
+
 def commit() -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
@@ -322,8 +336,8 @@ def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall
     return "\n".join([
         "## Change detection (`bench/changes.py`)",
         "",
-        f"Machine: {machine()}; commit {commit()}; wall {wall_s / 60:.1f} min "
-        f"({'quick, ' if args.quick else ''}{args.points} points per scan).",
+        f"Machine: {machine()}; commit {commit()}; wall {wall_s / 60:.1f} min, "
+        f"{cpu_text(args)} ({'quick, ' if args.quick else ''}{args.points} points per scan).",
         "",
         f"Master seed {master} (replay: {replay}); {n_parts} changed parts and {n_pairs} unchanged pairs, "
         "each compared scan-to-scan and model-to-scan by `station diff` (in process, the command's own "
@@ -358,7 +372,7 @@ def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall
 
 def save_rows(args: argparse.Namespace, rows: list[Row], master: int | None, wall_s: float) -> None:
     data = {"master": master, "quick": args.quick, "points": args.points, "wall_s": wall_s,
-            "rows": [asdict(r) for r in rows]}
+            "cpu_s": cpu_seconds(), "rows": [asdict(r) for r in rows]}
     args.json.write_text(json.dumps(data, indent=1, default=str))
 
 
@@ -384,6 +398,7 @@ def main(argv: list[str] | None = None) -> int:
         saved = json.loads(args.from_json.read_text())
         rows = [Row(**r) for r in saved["rows"]]
         args.quick, args.points = saved["quick"], saved["points"]
+        args.cpu_s = saved.get("cpu_s")
         md = markdown(rows, saved["master"], args, saved["wall_s"])
         print(md)
         if args.write:
@@ -416,6 +431,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"refinements {'n/a' if r.refinements is None else r.refinements} {r.seconds:.1f} s"
                   f"{' ' + r.error if r.error else ''}", flush=True)
     wall = time.perf_counter() - started
+    args.cpu_s = cpu_seconds()
     md = markdown(rows, master, args, wall)
     print(md)
     print(f"\n{len(seeds)} cases in {wall / 60:.1f} min (master seed {master})", file=sys.stderr)

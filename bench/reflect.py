@@ -161,11 +161,11 @@ def run_case(seed: int, *, points: int, keep: Path | None = None) -> Row:
         row.applied = sum(1 for r in regions if r.get("action") != "skipped")
         refinements = report.get("refinements")
         row.refinements = None if refinements is None else len(refinements)
-        # The file as a user's next program reads it.
-        written = read_mesh(out)
+        # The file as a user's next program reads it (an STL's triangles joined by position).
+        written = _joined(read_mesh(out))
         checks = mesh_checks(written)
         row.closed = bool(checks["watertight"] and checks["winding_consistent"])
-        model_volume = float(mesh_checks(read_mesh(model))["volume"])
+        model_volume = float(mesh_checks(_joined(read_mesh(model)))["volume"])
         row.reflected_dv_mm3 = float(checks["volume"]) - model_volume
         if kind != "unchanged":
             pts, _ = sample_surface(new_mesh, DISTANCE_SAMPLES, rng)
@@ -179,8 +179,14 @@ def run_case(seed: int, *, points: int, keep: Path | None = None) -> Row:
             shutil.rmtree(work, ignore_errors=True)
 
 
+def _joined(mesh):
+    import trimesh
+
+    return trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
+
+
 def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall_s: float) -> str:
-    from bench.changes import commit
+    from bench.changes import commit, cpu_text
     from bench.generate.tables import grouped, median, share, verdict
     from bench.results import machine, table
 
@@ -224,8 +230,8 @@ def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall
     return "\n".join([
         "## Mesh reflection (`bench/reflect.py`)",
         "",
-        f"Machine: {machine()}; commit {commit()}; wall {wall_s / 60:.1f} min "
-        f"({'quick, ' if args.quick else ''}{args.points} points per scan).",
+        f"Machine: {machine()}; commit {commit()}; wall {wall_s / 60:.1f} min, "
+        f"{cpu_text(args)} ({'quick, ' if args.quick else ''}{args.points} points per scan).",
         "",
         f"Master seed {master} (replay: {replay}); {len(changed)} changed parts, {len(unchanged)} unchanged "
         "scans. Procedural parts and changes as in the change-detection section (nominal depth 1-3 mm), "
@@ -257,9 +263,15 @@ def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall
     ])
 
 
+def cpu_seconds() -> float:
+    from bench.changes import cpu_seconds as seconds
+
+    return seconds()
+
+
 def save_rows(args: argparse.Namespace, rows: list[Row], master: int | None, wall_s: float) -> None:
     data = {"master": master, "quick": args.quick, "points": args.points, "wall_s": wall_s,
-            "rows": [asdict(r) for r in rows]}
+            "cpu_s": cpu_seconds(), "rows": [asdict(r) for r in rows]}
     args.json.write_text(json.dumps(data, indent=1, default=str))
 
 
@@ -285,6 +297,7 @@ def main(argv: list[str] | None = None) -> int:
         saved = json.loads(args.from_json.read_text())
         rows = [Row(**r) for r in saved["rows"]]
         args.quick, args.points = saved["quick"], saved["points"]
+        args.cpu_s = saved.get("cpu_s")
         md = markdown(rows, saved["master"], args, saved["wall_s"])
         print(md)
         if args.write:
@@ -313,6 +326,7 @@ def main(argv: list[str] | None = None) -> int:
               f"ΔV {row.reflected_dv_mm3:.1f}/{row.true_dv_mm3:.1f} mm³ ({100 * row.volume_error:.1f} %) "
               f"closed {row.closed} {row.seconds:.1f} s {row.error}", flush=True)
     wall = time.perf_counter() - started
+    args.cpu_s = cpu_seconds()
     md = markdown(rows, master, args, wall)
     print(md)
     print(f"\n{len(seeds)} cases in {wall / 60:.1f} min (master seed {master})", file=sys.stderr)

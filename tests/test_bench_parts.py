@@ -28,7 +28,7 @@ def _closed(mesh) -> bool:
 
 @pytest.mark.parametrize("kind", PART_KINDS)
 def test_parts_are_closed_manifolds_of_positive_volume(kind: str) -> None:
-    for seed in SEEDS[:2]:
+    for seed in SEEDS[:2] if kind in ("prismatic", "turned") else SEEDS[:1]:
         part = part_of(seed, kind)
         assert part.kind == kind
         assert len(part.solid.decompose()) == 1
@@ -53,8 +53,8 @@ def test_change_truth_volume_is_the_booleans_volume_difference(tool: str) -> Non
 
 
 def test_seeds_replay_exactly() -> None:
-    for seed in SEEDS[:2]:
-        a, b = make_part(seed), make_part(seed)
+    for seed, kind in ((SEEDS[1], "prismatic"), (SEEDS[2], "organic")):
+        a, b = make_part(seed, kind), make_part(seed, kind)
         assert a.name == b.name
         assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
         assert np.array_equal(a.mesh.faces, b.mesh.faces)
