@@ -283,3 +283,14 @@ def test_a_second_account_cannot_read_the_token(tmp_path: Path) -> None:
         import shutil
 
         shutil.rmtree(shared, ignore_errors=True)
+
+
+def test_print_url_gives_the_login_address(web: dict[str, Any], tmp_path: Path, capsys: Any) -> None:
+    from station.cli import main
+
+    config = web["config"]
+    (tmp_path / "print.toml").write_text(
+        f'[station]\ndata_dir = "{config.data_dir}"\n[control]\nsocket = "{config.control_socket}"\n'
+        "[web]\nport = 8499\n")
+    assert main(["--config", str(tmp_path / "print.toml"), "web", "--print-url"]) == 0
+    assert capsys.readouterr().out.strip() == f"http://127.0.0.1:8499/?token={web['token']}"
