@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import trimesh
 from simulator_process import simulator
+from test_daemon_integration import Simulator as NextEngineProcess
 
 from simulators.ciclop.bench import CiclopSimulator
 from simulators.ciclop.firmware import HorusFaults
@@ -71,14 +72,16 @@ def test_digitizer_simulator_passes(tmp_path: Path) -> None:
 
 def test_nextengine_simulator_passes(tmp_path: Path) -> None:
     config = tmp_path / "station.toml"
-    with simulator(["nextengine", "--workpiece", str(_part(tmp_path)), "--write-config", str(config),
-                    "--exposure-s", "0.01"]):
+    sim = NextEngineProcess(_part(tmp_path), config)   # it prints no "ready": waits for its config instead
+    try:
         result = _check("--config", str(config), "--json")
-        assert result.returncode == 0, result.stderr
-        report = json.loads(result.stdout)
-        assert report["ok"] is True and report["firmware"]
-        assert [c["name"] for c in report["checks"]] == ["identify", "turn", "view"]
-        assert report["checks"][-1]["detail"].endswith("points in one view")
+    finally:
+        sim.stop()
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["ok"] is True and report["firmware"]
+    assert [c["name"] for c in report["checks"]] == ["identify", "turn", "view"]
+    assert report["checks"][-1]["detail"].endswith("points in one view")
 
 
 @pytest.mark.parametrize(("faults", "expected"), [
