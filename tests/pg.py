@@ -9,6 +9,7 @@ the tests: they are installed by ``scripts/setup.sh --test`` and must never
 be skipped silently.
 
 :func:`pg_url` (per test) is a fresh, empty database on that server.
+``bench/history.py`` uses :func:`start_server` and :func:`stop_server` directly.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ class PostgresServer:
                                  "-v", "ON_ERROR_STOP=1", "-At", "-c", sql],
                                 capture_output=True, text=True, timeout=60, check=False)
         if result.returncode != 0:
-            raise AssertionError(f"psql {sql!r}: {result.stderr.strip()}")
+            raise RuntimeError(f"psql {sql!r}: {result.stderr.strip()}")
         return result.stdout.strip()
 
     def new_database(self) -> str:
@@ -63,8 +64,8 @@ def _bin(name: str) -> Path:
     on_path = shutil.which(name)
     if on_path:
         return Path(on_path)
-    pytest.fail(f"PostgreSQL's {name} not found in /usr/lib/postgresql/*/bin: "
-                "install it with scripts/setup.sh --test (Debian package postgresql)")
+    raise RuntimeError(f"PostgreSQL's {name} not found in /usr/lib/postgresql/*/bin: "
+                       "install it with scripts/setup.sh --test (Debian package postgresql)")
 
 
 def _as_server_user(args: list[str]) -> list[str]:
@@ -73,9 +74,14 @@ def _as_server_user(args: list[str]) -> list[str]:
     return ["runuser", "-u", SERVER_USER, "--", *args]
 
 
-@pytest.fixture(scope="session")
-def postgres_server() -> Iterator[PostgresServer]:
-    """initdb + pg_ctl start in a temp folder; stopped and removed at the end of the session."""
+def start_server() -> tuple[PostgresServer, Path]:
+    """initdb + pg_ctl start in a new temp folder; returns the server and its data folder.
+
+    Raises
+    ------
+    RuntimeError
+        The binaries are missing or the server did not start (the message says why).
+    """
     root = Path(tempfile.mkdtemp(prefix="station-pg-"))
     data = root / "data"
     if os.geteuid() == 0:
@@ -98,13 +104,28 @@ def postgres_server() -> Iterator[PostgresServer]:
         detail = (exc.stderr or b"").decode(errors="replace").strip()
         tail = log.read_text()[-1500:] if log.exists() else ""
         shutil.rmtree(root, ignore_errors=True)
-        pytest.fail(f"could not start PostgreSQL: {detail} {tail}")
+        raise RuntimeError(f"could not start PostgreSQL: {detail} {tail}") from None
+    return PostgresServer(root, user), data
+
+
+def stop_server(server: PostgresServer, data: Path) -> None:
+    """Stop the server at once and remove its folder."""
+    subprocess.run(_as_server_user([str(_bin("pg_ctl")), "-D", str(data), "-m", "immediate", "-w", "stop"]),
+                   capture_output=True, timeout=60, check=False)
+    shutil.rmtree(server.socket_dir, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def postgres_server() -> Iterator[PostgresServer]:
+    """A server for the whole session; a missing or broken PostgreSQL fails the tests, never skips."""
     try:
-        yield PostgresServer(root, user)
+        server, data = start_server()
+    except RuntimeError as exc:
+        pytest.fail(str(exc))
+    try:
+        yield server
     finally:
-        subprocess.run(_as_server_user([str(_bin("pg_ctl")), "-D", str(data), "-m", "immediate", "-w",
-                                        "stop"]), capture_output=True, timeout=60, check=False)
-        shutil.rmtree(root, ignore_errors=True)
+        stop_server(server, data)
 
 
 @pytest.fixture

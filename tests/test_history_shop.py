@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
+import subprocess
+import sys
 import tarfile
 import threading
 from pathlib import Path
@@ -172,6 +174,25 @@ def test_a_newer_schema_is_refused_in_one_line(url: str, tmp_path: Path) -> None
         station(url, tmp_path, "old")
     message = str(caught.value)
     assert "\n" not in message and "0099" in message and "upgrade scan-station" in message
+
+
+def test_a_station_on_older_code_refuses_to_start_in_one_line(url: str, tmp_path: Path) -> None:
+    """``station run`` (and every command) on a database a newer station migrated: one line, exit 1."""
+    config = write_config(tmp_path, tmp_path / "d", url if url.startswith("postgresql") else "")
+    db_url = url if url.startswith("postgresql") else f"sqlite:///{tmp_path / 'd' / 'history.sqlite3'}"
+    with station(db_url, tmp_path, "new"):
+        pass
+    engine = create_engine(db_url)
+    with engine.begin() as conn:
+        conn.execute(text("UPDATE alembic_version SET version_num = '0099'"))
+    engine.dispose()
+    for command in (["run"], ["history"]):
+        result = subprocess.run([sys.executable, "-m", "station.cli", "--config", str(config), *command],
+                                capture_output=True, text=True, timeout=120, check=False)
+        assert result.returncode == 1, (command, result.stderr)
+        lines = [line for line in result.stderr.splitlines() if line.strip()]
+        assert lines[-1].startswith("station: error:") and "newer than this station's code" in lines[-1]
+        assert "Traceback" not in result.stderr, result.stderr
 
 
 def test_files_live_in_the_database_and_stream(pg_url: str, tmp_path: Path) -> None:
