@@ -46,6 +46,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
+from concurrent.futures import Executor
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -58,7 +59,7 @@ from station.control import ControlServer
 from station.errors import StationError
 from station.history import Committed, History, NewVersion
 from station.notify import Notifier
-from station.pipeline import CapturedScan, Pipeline, PipelineSteps, scan_from_file
+from station.pipeline import CapturedScan, Pipeline, PipelineSteps, render_worker, scan_from_file
 from station.progress import ProgressMonitor
 from station.state import StateBus
 from station.timings import StageClock, cycle_summary, reset_peak_memory
@@ -133,6 +134,7 @@ class Daemon:
         self._committed: Committed | None = None
         self.progress = ProgressMonitor()
         self.clock = StageClock()  # the cycle's stage times, recorded in each version's summary
+        self._renderer: Executor | None = None
         self._stage = "idle"
         self.notifier = notifier or Notifier()
         self._scanner_factory = scanner_factory or (lambda: check_scanner(config))
@@ -222,6 +224,8 @@ class Daemon:
                 self._jobs.get_nowait().finish(error="station stopped before this scan")
             except queue.Empty:
                 break
+        if self._renderer is not None:
+            self._renderer.shutdown(wait=True, cancel_futures=True)
         if self.history is not None:
             self.history.close()
         self.notifier.close()

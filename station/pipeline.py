@@ -26,6 +26,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Callable, Sequence
+from concurrent.futures import BrokenExecutor, Executor, Future
+from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,6 +45,8 @@ logger = logging.getLogger(__name__)
 #: ``stage(name)``: called as each step starts ("registering", "detecting", "reflecting", "rendering").
 StageCallback = Callable[[str], None]
 MODEL_SUFFIX = ".stl"
+#: While the renderer draws, the stage is re-entered this often (progress for the watchdog).
+RENDER_POLL_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -119,15 +123,22 @@ class Pipeline:
     seed : int
     steps : PipelineSteps, optional
         The geometry steps (default: the core's).
+    renderer : Executor, optional
+        Where the change outputs (changes.json, labels, the two PNGs) are
+        written: given one (the daemon's worker process), they are drawn
+        while the model is reflected, which does not need them; None
+        writes them inline after the reflection.
     """
 
     def __init__(self, history: History, *, initial_model: Path | None = None,
-                 tolerance: float | None = None, seed: int = 0, steps: PipelineSteps | None = None) -> None:
+                 tolerance: float | None = None, seed: int = 0, steps: PipelineSteps | None = None,
+                 renderer: Executor | None = None) -> None:
         self.history = history
         self.initial_model = initial_model
         self.tolerance = tolerance
         self.seed = seed
         self.steps = steps or PipelineSteps()
+        self.renderer = renderer
 
     def process(self, scan: CapturedScan | Sequence[CapturedScan], work_dir: Path,
                 stage: StageCallback) -> NewVersion:
@@ -178,6 +189,9 @@ class Pipeline:
         if getattr(changes, "units", None) is None and scan.units:
             # Model files rarely say their units; the scanner does.
             changes = dataclasses.replace(changes, units=scan.units)
+        title = (f"new scan vs version {head.id}'s model" if head is not None
+                 else f"first scan vs the initial model {starting_model.name if starting_model else ''}")
+        outputs = self._start_outputs(changes, work_dir, reference, title)
         stage("reflecting")
         if reference.kind == "brep":
             # A STEP model stays a STEP model: the change becomes face offsets.
@@ -195,10 +209,8 @@ class Pipeline:
                 _check_written_model(files["model"])
             reflection_dict, actions = reflection.to_dict(), reflection.regions
             model_format = MODEL_SUFFIX.lstrip(".")
-        title = (f"new scan vs version {head.id}'s model" if head is not None
-                 else f"first scan vs the initial model {starting_model.name if starting_model else ''}")
         stage("rendering")
-        files.update(_change_outputs(changes, work_dir, reference, title))
+        files.update(self._finish_outputs(outputs, changes, work_dir, reference, title, stage))
         changes_dict = changes.to_dict()
         regions = _with_model_change(changes_dict["regions"], actions, cad=model_format == "step")
         summary = {"reflection": reflection_dict, "compared_with": "head" if head else "initial model",
@@ -210,6 +222,31 @@ class Pipeline:
             fitness=changes.fitness, ambiguous=bool(getattr(registration, "ambiguous", False)),
             level_of_detection=changes.level_of_detection, regions=regions,
             model_format=model_format, summary=summary, part=part.name)
+
+    def _start_outputs(self, changes: Any, work_dir: Path, reference: Geometry,
+                       title: str) -> Future[dict[str, Path]] | None:
+        """Hand the change outputs to the renderer, if there is one (they need only ``changes``)."""
+        if self.renderer is None:
+            return None
+        try:
+            return self.renderer.submit(_change_outputs, changes, work_dir, None, title)
+        except (BrokenExecutor, RuntimeError) as exc:  # a dead or shut-down worker: draw them inline
+            logger.warning("change outputs drawn inline: the render worker is gone (%s)", exc)
+            return None
+
+    def _finish_outputs(self, outputs: Future[dict[str, Path]] | None, changes: Any, work_dir: Path,
+                        reference: Geometry, title: str, stage: StageCallback) -> dict[str, Path]:
+        """The change outputs' files, waiting for the renderer (re-entering the stage shows progress)."""
+        if outputs is not None:
+            while True:
+                try:
+                    return outputs.result(timeout=RENDER_POLL_S)
+                except FutureTimeout:
+                    stage("rendering")  # the watchdog's progress, and a stop request is seen here
+                except BrokenExecutor as exc:
+                    logger.warning("change outputs drawn inline: the render worker died (%s)", exc)
+                    break
+        return _change_outputs(changes, work_dir, reference, title)
 
     def _starting_model(self, part: Part) -> Path | None:
         """A part's own model (``station part new --model``); part ``default`` falls back to [model] path."""
@@ -268,7 +305,31 @@ def _point_fields(cloud: PointCloud) -> dict[str, np.ndarray]:
             if np.asarray(values).ndim == 1 and len(values) == len(cloud)}
 
 
-def _change_outputs(changes: Any, work_dir: Path, reference: Geometry, title: str) -> dict[str, Path]:
+def render_worker() -> Executor:
+    """One worker process for the change outputs, its imports (matplotlib) made at once.
+
+    A process, not a thread: drawing is Python holding the GIL, which would
+    slow the reflection it runs beside. Spawned, not forked, so it does not
+    inherit the daemon's threads and locks.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    executor.submit(_warm_renderer)
+    return executor
+
+
+def _warm_renderer() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot
+
+    import core.report  # noqa: F401
+
+
+def _change_outputs(changes: Any, work_dir: Path, reference: Geometry | None, title: str) -> dict[str, Path]:
     """changes.json, scan_labels.ply, deviation.png, histogram.png, by version file role."""
     from core.report import write_change_outputs
 
