@@ -175,8 +175,10 @@ class Daemon:
         if not report.ok:
             problem = "; ".join([report.integrity, *report.missing, *report.corrupt][:3])
             self.bus.update("station:recovery", last_error=f"history check failed: {problem}")
+        self._renderer = render_worker()  # draws a version's pictures while its model is reflected
         self.pipeline = Pipeline(self.history, initial_model=config.model_path,
-                                 tolerance=config.tolerance, seed=config.seed, steps=self._steps)
+                                 tolerance=config.tolerance, seed=config.seed, steps=self._steps,
+                                 renderer=self._renderer)
         self.control = ControlServer(config.control_socket, self.handle, mode=config.control_mode,
                                      group=config.control_group, timeout_s=config.control_timeout_s,
                                      workers=config.control_workers)
