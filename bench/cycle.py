@@ -55,6 +55,7 @@ class Cycle:
     step: str
     kind: str
     timings_s: dict[str, float]
+    cpu_s: dict[str, float]
     cycle_s: float
     peak_memory_mb: float
     points: int
@@ -180,7 +181,7 @@ def run_session(folder: Path, seed: int, cycles: int, views: int,
                 assert daemon.history is not None and ticket.version is not None
                 v = daemon.history.get(ticket.version)
                 s = v.summary
-                cycle = Cycle(title, kind, dict(s["timings_s"]), float(s["cycle_s"]),
+                cycle = Cycle(title, kind, dict(s["timings_s"]), dict(s.get("cpu_s", {})), float(s["cycle_s"]),
                               float(s["peak_memory_mb"]), v.points, len(v.regions))
                 out.append(cycle)
                 stages = " ".join(f"{k} {t:.2f}" for k, t in cycle.timings_s.items())
@@ -206,12 +207,16 @@ def report(cycles: list[Cycle], seed: int, views: int, load: str, commit: str, p
     rows = []
     for stage in STAGES:
         values = [c.timings_s[stage] for c in cycles if stage in c.timings_s]
+        cpu = [c.cpu_s[stage] for c in cycles if stage in c.cpu_s]
         if values:
-            rows.append([stage, *stats(values), max(values), len(values)])
+            rows.append([stage, *stats(values), max(values), float(np.median(cpu)) if cpu else "–",
+                         len(values)])
+    after_cpu = [sum(v for k, v in c.cpu_s.items() if k != "capture") for c in cycles]
     rows.append(["end of capture → committed", *stats([c.after_capture_s for c in cycles]),
-                 max(c.after_capture_s for c in cycles), len(cycles)])
+                 max(c.after_capture_s for c in cycles), float(np.median(after_cpu)), len(cycles)])
     rows.append(["whole cycle (capture included)", *stats([c.cycle_s for c in cycles]),
-                 max(c.cycle_s for c in cycles), len(cycles)])
+                 max(c.cycle_s for c in cycles), float(np.median([sum(c.cpu_s.values()) for c in cycles])),
+                 len(cycles)])
     by_kind = []
     for kind in ("none", "removed", "added"):
         group = [c for c in cycles if c.kind == kind]
@@ -231,7 +236,10 @@ def report(cycles: list[Cycle], seed: int, views: int, load: str, commit: str, p
         f"~{points} points per scan), the knight: untouched, carves alternating with unchanged "
         "re-scans, a glued-on handle last. Seconds per stage from each version's `summary.timings_s`:",
         "",
-        table(["stage", "median s", "p95 s", "max s", "cycles"], rows),
+        table(["stage", "median s", "p95 s", "max s", "median CPU s", "cycles"], rows),
+        "",
+        "CPU s: the daemon process's CPU seconds in that stage, all threads, median (the render "
+        "worker's own CPU is not in it: it draws while the model is reflected).",
         "",
         table(["step kind", "cycles", "after capture median s", "p95 s", "capture median s"], by_kind),
         "",

@@ -5,6 +5,8 @@ Each committed version records, in its ``summary``::
     timings_s           {"capture": s, "register": s, "detect": s, "reflect": s,
                          "render": s, "commit": s}   wall seconds per stage
     cycle_s             wall seconds from the trigger's start of capture to committed
+    cpu_s               {stage: s}: the daemon process's CPU seconds (all its threads) per
+                        stage; beside the wall times they tell a loaded machine from slow code
     peak_memory_mb      the process's peak resident memory during the cycle (MiB)
     peak_memory_source  "VmHWM" (Linux, reset at the cycle's start) or "ru_maxrss"
                         (peak since the process started: an upper bound)
@@ -16,6 +18,7 @@ to these six by :data:`STAGE_OF_STATE`; a stage the cycle did not run
 
 from __future__ import annotations
 
+import os
 import resource
 import sys
 import threading
@@ -31,6 +34,14 @@ STAGE_OF_STATE = {"capturing": "capture", "reading": "capture", "registering": "
                   "detecting": "detect", "reflecting": "reflect", "rendering": "render",
                   "committing": "commit"}
 _STATUS = Path("/proc/self/status")
+
+
+def process_cpu_s() -> float:
+    """User + system CPU seconds of this process, all threads."""
+    times = os.times()
+    return times.user + times.system
+
+
 _CLEAR_REFS = Path("/proc/self/clear_refs")
 
 
@@ -46,8 +57,12 @@ class StageClock:
         Monotonic seconds (injected by tests).
     """
 
-    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, clock: Callable[[], float] = time.monotonic,
+                 cpu: Callable[[], float] = process_cpu_s) -> None:
         self._clock = clock
+        self._cpu = cpu
+        self._cpu_since = 0.0
+        self._cpu_done: dict[str, float] = {}
         self._lock = threading.Lock()
         self._done: dict[str, float] = {}
         self._current: str | None = None
@@ -58,6 +73,7 @@ class StageClock:
     def reset(self) -> None:
         with self._lock:
             self._done, self._current, self._started, self._ended = {}, None, None, None
+            self._cpu_done = {}
 
     def enter(self, state: str) -> None:
         """The cycle enters daemon state ``state``; states that are no stage (idle) just stop the clock."""
@@ -66,7 +82,7 @@ class StageClock:
             self._close(now)
             stage = STAGE_OF_STATE.get(state)
             if stage is not None:
-                self._current, self._since = stage, now
+                self._current, self._since, self._cpu_since = stage, now, self._cpu()
                 if self._started is None:
                     self._started = now
 
@@ -76,6 +92,11 @@ class StageClock:
         with self._lock:
             self._close(now)
             self._ended = now
+
+    def cpu_s(self) -> dict[str, float]:
+        """Finished stages' process CPU seconds, in :data:`STAGES` order."""
+        with self._lock:
+            return {s: self._cpu_done[s] for s in STAGES if s in self._cpu_done}
 
     def durations_s(self) -> dict[str, float]:
         """Finished stages' seconds, in :data:`STAGES` order."""
@@ -103,6 +124,8 @@ class StageClock:
     def _close(self, now: float) -> None:
         if self._current is not None:
             self._done[self._current] = self._done.get(self._current, 0.0) + (now - self._since)
+            used = self._cpu() - self._cpu_since
+            self._cpu_done[self._current] = self._cpu_done.get(self._current, 0.0) + used
             self._current = None
 
 
@@ -137,4 +160,5 @@ def cycle_summary(clock: StageClock) -> dict[str, Any]:
     peak_mb, source = peak_memory_mb()
     return {"timings_s": {k: round(v, 4) for k, v in clock.durations_s().items()},
             "cycle_s": round(clock.total_s(), 4),
+            "cpu_s": {k: round(v, 4) for k, v in clock.cpu_s().items()},
             "peak_memory_mb": round(peak_mb, 1), "peak_memory_source": source}

@@ -37,7 +37,7 @@ class FakeClock:
 
 def test_stage_clock_adds_each_stage_and_the_wall_time() -> None:
     tick = FakeClock()
-    clock = StageClock(tick)
+    clock = StageClock(tick, cpu=lambda: tick.now_s / 2)  # half a core busy
     clock.enter("capturing")
     tick.now_s += 3.0
     clock.enter("registering")
@@ -55,6 +55,7 @@ def test_stage_clock_adds_each_stage_and_the_wall_time() -> None:
     tick.now_s += 10.0  # after stop nothing more is counted
     assert clock.durations_s() == {"capture": 3.0, "register": 0.75, "commit": 0.125}
     assert clock.total_s() == pytest.approx(4.875)
+    assert clock.cpu_s() == {"capture": 1.5, "register": 0.375, "commit": 0.0625}
     clock.reset()
     assert clock.live() is None and clock.total_s() == 0.0
 
@@ -116,6 +117,7 @@ def test_committed_version_records_six_stage_times(tmp_path: Path, data_dir: Pat
     assert list(timings) == list(STAGES), timings
     assert all(seconds > 0 for seconds in timings.values()), timings
     assert sum(timings.values()) <= summary["cycle_s"] + 1e-3 <= wall_s + 1e-3, (timings, summary, wall_s)
+    assert set(summary["cpu_s"]) == set(STAGES) and all(s >= 0 for s in summary["cpu_s"].values())
     assert summary["peak_memory_mb"] > 50 and summary["peak_memory_source"] in ("VmHWM", "ru_maxrss")
     listed = {v["id"]: v for v in json.loads(station(config, "history", "--json").stdout)}
     assert listed[version]["summary"]["timings_s"] == timings
