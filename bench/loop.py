@@ -269,8 +269,7 @@ def _score(record: Scan, version, change, current: Part, pose: np.ndarray, v1_fr
                     record.model_change_mm3 = (record.model_change_mm3 or 0.0) + float(r["model_volume_change"])
 
 
-def markdown(seed: int, part: Part, results: list[Scan], wall_s: float) -> str:
-    from bench.changes import commit
+def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured: str) -> str:
     from bench.generate.tables import share, verdict
     from bench.results import machine, table
 
@@ -298,7 +297,7 @@ def markdown(seed: int, part: Part, results: list[Scan], wall_s: float) -> str:
     return "\n".join([
         "## Daemon loop without a model (`bench/loop.py`)",
         "",
-        f"Machine: {machine()}; commit {commit()}; wall {wall_s / 60:.1f} min.",
+        f"Machine: {machine()}; code measured: {measured}; wall {wall_s / 60:.1f} min.",
         "",
         f"Seed {seed} (replay: `--seed {seed}`): part {part.kind}, '{part.name}', {part.volume:.0f} mm³. "
         "The real daemon with no `[model] path` (version 1 reconstructed from the first scan), the "
@@ -327,9 +326,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % 10**9)
+    from bench.changes import commit
+
+    measured = commit()  # at the start: the tree may move while the loop runs
     started = time.perf_counter()
     part, results = run(seed, args.steps, args.views, args.keep)
-    md = markdown(seed, part, results, time.perf_counter() - started)
+    md = markdown(seed, part, results, time.perf_counter() - started, measured)
     print(md)
     if not args.no_write and args.steps >= 5:
         from bench.results import write_section

@@ -186,7 +186,7 @@ def _joined(mesh):
 
 
 def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall_s: float) -> str:
-    from bench.changes import commit, cpu_text
+    from bench.changes import cpu_text
     from bench.generate.tables import grouped, median, share, verdict
     from bench.results import machine, table
 
@@ -230,7 +230,7 @@ def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall
     return "\n".join([
         "## Mesh reflection (`bench/reflect.py`)",
         "",
-        f"Machine: {machine()}; commit {commit()}; wall {wall_s / 60:.1f} min, "
+        f"Machine: {machine()}; code measured: {args.commit}; wall {wall_s / 60:.1f} min, "
         f"{cpu_text(args)} ({'quick, ' if args.quick else ''}{args.points} points per scan).",
         "",
         f"Master seed {master} (replay: {replay}); {len(changed)} changed parts, {len(unchanged)} unchanged "
@@ -263,6 +263,12 @@ def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall
     ])
 
 
+def commit() -> str:
+    from bench.changes import commit as head
+
+    return head()
+
+
 def cpu_seconds() -> float:
     from bench.changes import cpu_seconds as seconds
 
@@ -271,7 +277,7 @@ def cpu_seconds() -> float:
 
 def save_rows(args: argparse.Namespace, rows: list[Row], master: int | None, wall_s: float) -> None:
     data = {"master": master, "quick": args.quick, "points": args.points, "wall_s": wall_s,
-            "cpu_s": cpu_seconds(), "rows": [asdict(r) for r in rows]}
+            "cpu_s": cpu_seconds(), "commit": args.commit, "rows": [asdict(r) for r in rows]}
     args.json.write_text(json.dumps(data, indent=1, default=str))
 
 
@@ -285,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--write", action="store_true", help="update RESULTS.md even for a small or quick run")
     parser.add_argument("--no-write", action="store_true", help="never update RESULTS.md")
     parser.add_argument("--json", type=Path, default=None, help="also write every row as JSON here (after each case)")
+    parser.add_argument("--measured", default=None, help="with --from-json: what code the rows measured")
     parser.add_argument("--from-json", type=Path, default=None,
                         help="no run: the report of rows saved by --json (a stopped run's too)")
     args = parser.parse_args(argv)
@@ -293,11 +300,13 @@ def main(argv: list[str] | None = None) -> int:
     for noisy in ("core", "station", "simulators", "trimesh"):
         logging.getLogger(noisy).setLevel(logging.ERROR)
     master = None
+    args.commit = commit()  # at the start: the tree may move while the run goes on
     if args.from_json:
         saved = json.loads(args.from_json.read_text())
         rows = [Row(**r) for r in saved["rows"]]
         args.quick, args.points = saved["quick"], saved["points"]
         args.cpu_s = saved.get("cpu_s")
+        args.commit = args.measured or saved.get("commit") or "not recorded"
         md = markdown(rows, saved["master"], args, saved["wall_s"])
         print(md)
         if args.write:
