@@ -43,6 +43,10 @@ ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_WORKPIECE = ROOT / "simulators" / "data" / "knight.stl"
 MARKER = ".station-demo"
 SIM_START_TIMEOUT_S = 180.0
+#: How long the daemon waits for the simulated scanner's answer: it ray-casts
+#: each view on the CPU the daemon shares, so a loaded machine is slower than a
+#: real unit (whose default is a few seconds).
+SIM_ANSWER_TIMEOUT_MS = 120_000
 STEP_TIMEOUT_S = 900.0
 
 
@@ -185,7 +189,8 @@ def _simulator(data_dir: Path, workpiece: Path, seed: int, views: int):
 def _write_config(data_dir: Path, sim: dict[str, Any], model: Path, placements: int = 1) -> Path:
     from station.config import load_config
 
-    scanner = "\n".join(f"{k} = {_toml_value(v)}" for k, v in sim["scanner"].items())
+    settings = {"timeout_ms": SIM_ANSWER_TIMEOUT_MS, **sim["scanner"]}
+    scanner = "\n".join(f"{k} = {_toml_value(v)}" for k, v in settings.items())
     text = f"""# Written by `station demo`: the demo's simulated station.
 [station]
 data_dir = {_toml_value(sim['station']['data_dir'])}
