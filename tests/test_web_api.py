@@ -344,7 +344,8 @@ def test_served_inside_the_daemon_degraded_start(tmp_path: Path) -> None:
         csrf = http(handle.port, "GET", "/api/session", token=token).json()["csrf"]
         reply = http(handle.port, "POST", "/api/scan", body={}, headers={CSRF_HEADER: csrf}, token=token)
         assert reply.status == 409 and "scanner missing" in reply.json()["error"]
-        assert http(handle.port, "GET", "/api/versions", token=token).json() == {"head": None, "versions": []}
+        listed = http(handle.port, "GET", "/api/versions", token=token).json()
+        assert (listed["head"], listed["versions"], listed["total"]) == (None, [], 0)
     finally:
         if handle is not None:
             handle.stop()

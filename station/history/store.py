@@ -37,11 +37,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import and_, func, inspect, select, text, update
+from sqlalchemy import and_, func, inspect, select, update
 from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from station.errors import HistoryError, UnknownVersionError
+from station.history import recovery
 from station.history.blobs import BlobStore
 from station.history.dbblobs import DatabaseBlobs
 from station.history.models import PartRow, RefRow, StationRow, VersionFileRow, VersionRow
@@ -212,6 +213,14 @@ class History:
             rows = session.scalars(query.order_by(VersionRow.id.desc()).limit(limit)).all()
             return [self._version(row) for row in rows], total
 
+    def parent_links(self, part: str | None = None) -> list[tuple[int, int | None]]:
+        """``(id, parent id)`` of every version of a part (default: the current part), oldest first."""
+        with self._sessions() as session:
+            part_id = self._part_row(session, part).id
+            return [(vid, parent) for vid, parent in session.execute(
+                select(VersionRow.id, VersionRow.parent_id).where(VersionRow.part_id == part_id)
+                .order_by(VersionRow.id)).all()]
+
     def children(self, version_id: int) -> list[int]:
         with self._sessions() as session:
             return list(session.scalars(select(VersionRow.id).where(VersionRow.parent_id == version_id)
@@ -309,49 +318,11 @@ class History:
 
     def integrity_check(self) -> str:
         """``"ok"`` or the first complaints (SQLite's own check; on PostgreSQL, the file rows)."""
-        if self.db_blobs is not None:
-            problems = self.db_blobs.shallow_problems()
-            return "ok" if not problems else "; ".join(problems[:5])
-        with self.engine.connect() as conn:
-            rows = conn.execute(text("PRAGMA integrity_check")).scalars().all()
-        return "ok" if rows == ["ok"] else "; ".join(str(r) for r in rows[:5])
+        return recovery.integrity_check(self)
 
     def recover(self, *, remove_orphans: bool = True, deep: bool | None = None) -> RecoveryReport:
-        """The start-up check: integrity, every named blob present and matching its hash.
-
-        With ``remove_orphans`` (the daemon, before it writes anything),
-        blobs no row names are deleted: they are an interrupted commit. On
-        PostgreSQL only blobs older than an hour go (another station may be
-        committing), and by default only sizes are checked (``deep`` hashes
-        every blob, streaming it).
-        """
-        deep = not self.shared if deep is None else deep
-        integrity = self.integrity_check()
-        missing: list[str] = []
-        corrupt: list[str] = []
-        files = self.all_files()
-        count = len({vid for vid, _ in files})
-        checked: dict[str, str | None] = {}
-        for vid, f in files:
-            if self.shared and not deep:
-                continue
-            if f.sha256 not in checked:
-                checked[f.sha256] = (self.db_blobs.verify(f.sha256) if self.db_blobs is not None
-                                     else self.blobs.verify(f.sha256, f.suffix))
-            problem = checked[f.sha256]
-            if problem is not None:
-                label = f"version {vid} {f.role}" if vid else f"part model {f.role}"
-                (missing if problem.endswith("missing") else corrupt).append(f"{label}: {problem}")
-        removed: list[Path] = []
-        if remove_orphans:
-            if self.db_blobs is not None:
-                self.db_blobs.remove_orphans()
-            removed = self.blobs.remove_orphans([f.cache_path for _, f in files])
-        report = RecoveryReport(integrity, count, missing, corrupt, removed)
-        if not report.ok:
-            logger.error("history check failed: integrity %s, %d missing, %d corrupt blobs",
-                         integrity, len(missing), len(corrupt))
-        return report
+        """The start-up check (:func:`station.history.recovery.recover`)."""
+        return recovery.recover(self, remove_orphans=remove_orphans, deep=deep)
 
     def schema_tables(self) -> set[str]:
         return set(inspect(self.engine).get_table_names())

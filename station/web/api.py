@@ -7,7 +7,11 @@ session with its CSRF token too::
     GET  /api/session                      {"csrf": ..., "units": ...}  (same-origin scripts only)
     GET  /api/state                        the daemon's state dict (+ "triggers" health)
     GET  /api/events                       text/event-stream of state dicts (server.py)
-    GET  /api/versions                     {"head": id, "versions": [summary, ...]} oldest first
+    GET  /api/parts                        {"parts": [...], "current": name, "station": name, "stations": [...]}
+    GET  /api/versions?part=&station=&limit=&before=
+                                           {"head": id, "part": name, "versions": [summary, ...] oldest
+                                            first, "total": n, "next_before": id | null} (one page,
+                                            newest versions first; next_before asks for older ones)
     GET  /api/versions/<id>                one version in full (regions, registration, files)
     GET  /api/versions/<id>/deviation.png  the stored map, else drawn from scan_labels.ply
     GET  /api/versions/<id>/histogram.png  likewise
@@ -17,6 +21,7 @@ session with its CSRF token too::
     GET  /api/versions/<id>/download/<what>   what: model | model.stl | model.3mf | model.step | scan
     POST /api/scan                         {"accepted": true, "queued": bool, "ticket": n}
     POST /api/checkout   {"version": id}   {"head": id, "branches_beside": [...]}
+    POST /api/part       {"part": name}    {"current": name}: this station's next scans belong to it
 
 Version ids are parsed as plain positive integers before the history is
 asked, and files are served only as blobs named by the version's rows: no
@@ -49,6 +54,9 @@ MAX_BODY_BYTES = 16 * 1024
 #: Rendered pictures kept in memory (keyed by blob hash, so never stale).
 CACHE_ENTRIES = 96
 DOWNLOADS = ("model", "model.stl", "model.3mf", "model.step", "scan")
+#: Versions per page of ``/api/versions`` (the page asks for older ones on demand).
+PAGE_VERSIONS = 50
+MAX_PAGE_VERSIONS = 500
 
 
 @dataclass
@@ -104,11 +112,12 @@ class WebApi:
 
     # -- dispatch -------------------------------------------------------------
 
-    def handle(self, method: str, path: str, body: bytes = b"") -> Response:
+    def handle(self, method: str, path: str, body: bytes = b"",
+               query: Mapping[str, list[str]] | None = None) -> Response:
         """Answer one request whose security checks the server has already made."""
         try:
             if method == "GET":
-                return self._get(path)
+                return self._get(path, query or {})
             if method == "POST":
                 return self._post(path, body)
             return error(405, f"method {method} not allowed")
@@ -132,13 +141,15 @@ class WebApi:
             state = {**state, "triggers": self.triggers() if self.triggers else []}
         return state
 
-    def _get(self, path: str) -> Response:
+    def _get(self, path: str, query: Mapping[str, list[str]]) -> Response:
         if path == "/api/session":
             return json_response(200, {"csrf": self.csrf}, {"Cache-Control": "no-store"})
         if path == "/api/state":
             return json_response(200, self.state(), {"Cache-Control": "no-store"})
         if path == "/api/versions":
-            return json_response(200, self.versions(), {"Cache-Control": "no-store"})
+            return json_response(200, self.versions(query), {"Cache-Control": "no-store"})
+        if path == "/api/parts":
+            return json_response(200, self.parts(), {"Cache-Control": "no-store"})
         match = _VERSION_ROUTE.match(path)
         if not match:
             raise ApiError(404, f"no such API route: {path}")
@@ -167,24 +178,43 @@ class WebApi:
             ref = request.get("version")
             version = self._version(str(ref) if isinstance(ref, int) and not isinstance(ref, bool) else ref)
             version = self.backend.checkout(self.history, version.id)
-            children = [v.id for v in self.history.versions() if v.parent == version.id]
+            children = self.history.children(version.id)
             return json_response(200, {"head": version.id, "branches_beside": children})
+        if path == "/api/part":
+            name = _json_body(body).get("part")
+            if not isinstance(name, str) or not name:
+                raise ApiError(400, "give the part's name: {\"part\": \"NAME\"}")
+            part = self.history.use_part(name)
+            logger.info("web: station %s now scans part %s", self.history.station, part.name)
+            return json_response(200, {"current": part.name, "head": part.head})
         raise ApiError(404, f"no such action: {path}")
 
     # -- versions -------------------------------------------------------------
 
-    def versions(self) -> dict[str, Any]:
-        versions = self.history.versions()
-        head = self.history.head_id()
+    def versions(self, query: Mapping[str, list[str]] | None = None) -> dict[str, Any]:
+        """One page of a part's versions (newest first, returned oldest first), filtered by station."""
+        query = query or {}
+        part = _query_text(query, "part") or self.history.current_part_name()
+        station = _query_text(query, "station")
+        limit = _query_int(query, "limit", PAGE_VERSIONS, 1, MAX_PAGE_VERSIONS)
+        before = _query_int(query, "before", None, 1, None)
+        page, total = self.history.page(part, station=station, limit=limit, before=before)
+        head = self.history.head_id(part)
         children: dict[int, list[int]] = {}
-        for v in versions:
-            if v.parent is not None:
-                children.setdefault(v.parent, []).append(v.id)
-        return {"head": head, "versions": [summary(v, head, children.get(v.id, [])) for v in versions]}
+        for vid, parent in self.history.parent_links(part):  # ids only: cheap for a long history
+            if parent is not None:
+                children.setdefault(parent, []).append(vid)
+        older = page[-1].id if len(page) == limit and total > limit else None
+        return {"head": head, "part": part, "station": station, "total": total, "next_before": older,
+                "versions": [summary(v, head, children.get(v.id, [])) for v in reversed(page)]}
+
+    def parts(self) -> dict[str, Any]:
+        return {"parts": [p.to_dict() for p in self.history.parts()], "current": self.history.current_part_name(),
+                "station": self.history.station, "stations": self.history.stations()}
 
     def detail(self, version: Any) -> dict[str, Any]:
-        head = self.history.head_id()
-        children = [v.id for v in self.history.versions() if v.parent == version.id]
+        head = self.history.head_id(version.part)
+        children = self.history.children(version.id)
         out = summary(version, head, children)
         out.update({
             "registration": {"transform": version.transform, "rmse": version.rmse, "fitness": version.fitness,
@@ -297,6 +327,7 @@ def summary(version: Any, head: int | None, children: list[int]) -> dict[str, An
         downloads["scan"] = f"/api/versions/{version.id}/download/scan"
     return {
         "id": version.id, "parent": version.parent, "children": children, "is_head": version.id == head,
+        "part": version.part, "station": version.station,
         "created": version.created.isoformat(), "trigger": version.trigger, "units": version.units,
         "points": version.points, "rmse": version.rmse, "fitness": version.fitness,
         "ambiguous": version.ambiguous, "level_of_detection": version.level_of_detection,
@@ -313,6 +344,22 @@ def redact(message: str) -> str:
     """``message`` without database URLs and absolute paths (what only the server should see)."""
     message = re.sub(r"\b[a-z][a-z0-9+.-]*://\S+", "<database>", message)
     return re.sub(r"(?<![\w<])/(?:[^\s/]+/)+[^\s/]*", "<path>", message)
+
+
+def _query_text(query: Mapping[str, list[str]], name: str) -> str | None:
+    values = query.get(name) or []
+    return values[0] if values and values[0] else None
+
+
+def _query_int(query: Mapping[str, list[str]], name: str, default: int | None, low: int,
+               high: int | None) -> int | None:
+    text = _query_text(query, name)
+    if text is None:
+        return default
+    if not _ID.match(text):
+        raise ApiError(400, f"{name}={text[:20]!r}: use a positive whole number")
+    value = int(text)
+    return max(low, value) if high is None else min(max(low, value), high)
 
 
 def _json_body(body: bytes) -> dict[str, Any]:

@@ -291,7 +291,7 @@ class _Handler(BaseHTTPRequestHandler):
             if path == "/api/events" and method == "GET":
                 self._events()
                 return
-            self._send(self.api.handle(method, path, body))
+            self._send(self.api.handle(method, path, body, query))
             return
         if method != "GET":
             self._send(error(405, f"{method} {path}: not an action"))

@@ -13,6 +13,10 @@ const page = {
   detail: null,
   viewer: null,       // the 3D viewer once started, or an Error why it could not
   lastCommitted: null,
+  part: null,         // the part whose history is shown: this station's current part
+  stationFilter: "",  // "" for every station
+  nextBefore: null,   // id to ask for the next (older) page, null when all are loaded
+  total: 0,
 };
 
 const STATE_LABELS = {
@@ -121,6 +125,8 @@ function renderState(state) {
   $("scan-now").textContent = busy ? (state.queued ? "Scan queued" : "Scanning…") : "Scan now";
   if (state.event === "scan:failed" && state.last_error) showMessage(`Scan failed: ${state.last_error}`);
   if (state.event === "trigger:refused" && state.last_error) showMessage(state.last_error);
+  // Head moved while this scan ran (another station, a check-out): the version is a branch.
+  if (state.event === "scan:committed" && state.branch) showMessage(state.branch, "info");
   // A commit or a check-out changes the history: fetch it again.
   const committed = state.last_version;
   if ((committed !== null && committed !== page.lastCommitted) || state.head !== page.head) {
@@ -144,16 +150,76 @@ function connectEvents() {
 
 // ---- history ---------------------------------------------------------------------------
 
+function versionsUrl(before = null) {
+  const query = new URLSearchParams();
+  if (page.part) query.set("part", page.part);
+  if (page.stationFilter) query.set("station", page.stationFilter);
+  if (before !== null) query.set("before", String(before));
+  const text = query.toString();
+  return `/api/versions${text ? `?${text}` : ""}`;
+}
+
+function takePage(data, older) {
+  page.versions = older ? [...data.versions, ...page.versions] : data.versions;
+  page.head = data.head;
+  page.part = data.part;
+  page.total = data.total;
+  page.nextBefore = data.next_before;
+  $("older").hidden = page.nextBefore === null;
+  $("history-count").textContent = `${page.versions.length} of ${page.total} versions of ${page.part}`;
+}
+
+async function refreshParts() {
+  let data;
+  try {
+    data = await api("/api/parts");
+  } catch (err) {
+    showMessage(`Cannot read the parts: ${err.message}`);
+    return;
+  }
+  page.part = data.current;
+  $("station-name").textContent = `station: ${data.station}`;
+  $("part-picker").replaceChildren(...data.parts.map((p) =>
+    el("option", { value: p.name, ...(p.name === data.current ? { selected: "" } : {}) },
+      `${p.name} (${p.versions})`)));
+  const filter = $("station-filter");
+  filter.replaceChildren(el("option", { value: "" }, "all stations"), ...data.stations.map((name) =>
+    el("option", { value: name, ...(name === page.stationFilter ? { selected: "" } : {}) }, name)));
+}
+
+async function usePart(name) {
+  try {
+    await action("/api/part", { part: name });
+    page.part = name;
+    page.shown = null;
+    showMessage(`Next scans belong to part ${name}`, "info");
+    await refreshParts();
+    await refreshHistory();
+  } catch (err) {
+    showMessage(`Part not changed: ${err.message}`);
+  }
+}
+
+async function showOlder() {
+  if (page.nextBefore === null) return;
+  try {
+    takePage(await api(versionsUrl(page.nextBefore)), true);
+  } catch (err) {
+    showMessage(`Cannot read older versions: ${err.message}`);
+    return;
+  }
+  renderTree();
+}
+
 async function refreshHistory(showId = null) {
   let data;
   try {
-    data = await api("/api/versions");
+    data = await api(versionsUrl());
   } catch (err) {
     showMessage(`Cannot read the history: ${err.message}`);
     return;
   }
-  page.versions = data.versions;
-  page.head = data.head;
+  takePage(data, false);
   renderTree();
   $("no-versions").hidden = page.versions.length > 0;
   $("change").hidden = page.versions.length === 0;
@@ -162,10 +228,12 @@ async function refreshHistory(showId = null) {
 }
 
 // Depth-first order: a version's first child continues its line, later children are branches.
+// A version whose parent is on a page not loaded yet starts a line of its own.
 function treeRows() {
   const byParent = new Map();
+  const loaded = new Set(page.versions.map((v) => v.id));
   for (const v of page.versions) {
-    const key = v.parent ?? "root";
+    const key = v.parent !== null && loaded.has(v.parent) ? v.parent : "root";
     if (!byParent.has(key)) byParent.set(key, []);
     byParent.get(key).push(v);
   }
@@ -175,7 +243,7 @@ function treeRows() {
     const kids = byParent.get(v.id) || [];
     kids.forEach((kid, i) => walk(kid, depth + (i > 0 ? 1 : 0), i > 0));
   };
-  (byParent.get("root") || []).forEach((root, i) => walk(root, i, i > 0));
+  (byParent.get("root") || []).forEach((root, i) => walk(root, i, i > 0 && root.parent === null));
   return rows.reverse(); // newest at the top, where the eye lands
 }
 
@@ -207,7 +275,7 @@ function renderTree() {
           v.is_head ? el("span", { class: "badge head" }, "HEAD") : null,
           branch ? el("span", { class: "badge branch" }, `branch from v${v.parent}`) : null,
           v.ambiguous ? el("span", { class: "badge warn" }, "ambiguous") : null),
-        el("div", { class: "tree-sub" }, `${when} · ${v.trigger} · ${regionSummary(v)}`),
+        el("div", { class: "tree-sub" }, `${when} · ${v.station || "?"} · ${v.trigger} · ${regionSummary(v)}`),
         el("div", { class: "tree-links" }, ...links)),
       el("div", { class: "tree-actions" },
         el("button", { type: "button", class: "action", onclick: () => { page.follow = false; showVersion(v.id); selectTab("change"); } }, "Show"),
@@ -378,7 +446,13 @@ function start() {
   });
   $("deviation-img").addEventListener("error", (event) => { event.target.alt = "no deviation map for this version"; });
   api("/api/session").then((s) => { page.csrf = s.csrf; }).catch((err) => showMessage(err.message));
-  refreshHistory();
+  $("part-picker").addEventListener("change", (event) => usePart(event.target.value));
+  $("station-filter").addEventListener("change", (event) => {
+    page.stationFilter = event.target.value;
+    refreshHistory();
+  });
+  $("older").addEventListener("click", showOlder);
+  refreshParts().then(() => refreshHistory());
   connectEvents();
 }
 
