@@ -409,8 +409,10 @@ def write_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | None =
     normals : (n, 3) float, optional
         Written as ``nx ny nz``.
     properties : mapping of name to (n,) array, optional
-        Floats are written as ``float``, integers as ``int`` (both open in
-        CloudCompare as scalar fields and in MeshLab as vertex quality).
+        Floats are written as ``float``, integers as ``int``, under the names
+        given. CloudCompare shows only ``scalar_<name>`` properties (as
+        ``<name>``) and MeshLab only ``quality``: :func:`core.labels.label_properties`
+        names a change detection's labels so.
 
     The file is written under a temporary name and renamed into place.
     """
