@@ -67,14 +67,14 @@ from core.registration_inputs import (
     FINE_DIVISIONS,
     MIN_POINTS,
     Scales,
-    check_spread,
     derive_scales,
     model_size,
+    reference_spacing,
     sample_model,
     usable_points,
 )
 from core.registration_result import Registration
-from core.sampling import density_for_spacing, surface_stats
+from core.sampling import density_for_spacing
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -143,14 +143,23 @@ def register(source: PointCloud, target: PointCloud, *, seed: int = 0,
     Raises
     ------
     InputError
-        Too few points, non-finite coordinates, a bad mask or ``init``.
+        Too few points, non-finite or past-physical coordinates, points that
+        coincide, lie on a line or in a plane, a bad mask or ``init``, more
+        points than memory holds.
     RegistrationError
-        No pose lays enough of the source onto the target.
+        No pose lays enough of the source onto the target, or the points near
+        either aligned cloud are mostly scatter (a cloud that is mostly noise).
     """
     started = time.perf_counter()
     # Open3D prints warnings (RANSAC's "too few correspondences") on stdout.
     with open3d_errors_only():
-        return _register(source, target, seed, exclude_source, init, started)
+        try:
+            return _register(source, target, seed, exclude_source, init, started)
+        except MemoryError:
+            raise InputError(f"{len(source)} source and {len(target)} target points need more memory "
+                             f"than is available", source.source) from None
+        except np.linalg.LinAlgError as exc:
+            raise RegistrationError(f"no alignment: a least-squares solve failed ({exc})") from exc
 
 
 def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source: np.ndarray | None,
@@ -255,28 +264,13 @@ def register_geometry(source: Geometry, target: Geometry, *, seed: int = 0) -> R
         return register(src_cloud, tgt_cloud, seed=seed)  # nothing to sample
     reference = src_cloud if src_cloud is not None else tgt_cloud
     if reference is not None:
-        spacing = _reference_spacing(reference, "source" if reference is src_cloud else "target")
+        spacing = reference_spacing(reference, "source" if reference is src_cloud else "target")
     else:
         spacing = max(model_size(source), model_size(target)) / FINE_DIVISIONS
     density = density_for_spacing(spacing)
     src = src_cloud if src_cloud is not None else sample_model(source, density, seed)
     tgt = tgt_cloud if tgt_cloud is not None else sample_model(target, density, seed + 1)
     return register(src, tgt, seed=seed)
-
-
-def _reference_spacing(cloud: PointCloud, role: str) -> float:
-    """The spacing a model is sampled to match, from a cloud checked first (it may be degenerate).
-
-    Points saved twice give a nearest-neighbour gap of 0: the gap between
-    distinct points is meant.
-    """
-    points, _ = usable_points(cloud, None, role)
-    spacing, noise = surface_stats(points)
-    if not spacing > 0:
-        points = np.unique(points, axis=0)
-        spacing, noise = surface_stats(points)
-    check_spread(points, noise, role, cloud.source)
-    return spacing
 
 
 # -- steps ----------------------------------------------------------------------

@@ -179,3 +179,18 @@ def sample_model(geometry: Geometry, density: float, seed: int) -> PointCloud:
         raise InputError("holds neither a point cloud nor a model", geometry.path)
     return PointCloud(points=sample.points, normals=sample.normals,
                       fields={"face_id": sample.face_index}, source=geometry.path)
+
+
+def reference_spacing(cloud: PointCloud, role: str) -> float:
+    """The spacing a model is sampled to match, from a cloud checked first (it may be degenerate).
+
+    Points saved twice give a nearest-neighbour gap of 0: the gap between
+    distinct points is meant.
+    """
+    points, _ = usable_points(cloud, None, role)
+    spacing, noise = surface_stats(points)
+    if not spacing > 0:
+        points = np.unique(points, axis=0)
+        spacing, noise = surface_stats(points)
+    check_spread(points, noise, role, cloud.source)
+    return spacing

@@ -147,3 +147,22 @@ def test_a_command_imports_only_what_it_needs() -> None:
     listed = subprocess.run([sys.executable, "-m", "station.cli", "--help"], capture_output=True, text=True,
                             timeout=120, cwd=Path(__file__).resolve().parents[1]).stdout
     assert all(name in listed for name in ("register", "diff", "reflect", "run", "demo", "scan-once", "web"))
+
+
+def test_register_onto_noise_is_refused(data_dir: Path, tmp_path: Path,
+                                        capfd: pytest.CaptureFixture[str]) -> None:
+    # Issue 16: the knight's points onto random points filling its bounding box
+    # once exited 0 with fitness 1.0 (every point has noise nearby).
+    knight = trimesh.load(str(data_dir / "knight.stl"), force="mesh")
+    points, _ = trimesh.sample.sample_surface(knight, 3000, seed=5)
+    write_ply(tmp_path / "knight3k.ply", np.asarray(points))
+    lo, hi = knight.bounds
+    write_ply(tmp_path / "noise.ply", lo + np.random.default_rng(6).random((200_000, 3)) * (hi - lo))
+    code = main(["register", str(tmp_path / "knight3k.ply"), str(tmp_path / "noise.ply"), "--json",
+                 "-o", str(tmp_path / "aligned.ply")])
+    out, err = capfd.readouterr()
+    assert code == 1 and out == ""
+    line = one_line(err)
+    assert line.startswith(f"station: registration failed: {tmp_path / 'noise.ply'}: ")
+    assert "target mostly noise" in line
+    assert not (tmp_path / "aligned.ply").exists()

@@ -422,3 +422,78 @@ def test_normals_face_the_viewpoint() -> None:
     points = np.c_[rng.random((800, 2)), 0.01 * rng.random(800)]  # a noisy plane z ~ 0
     normals = estimate_normals(points, k=10, viewpoint=np.array([0.5, 0.5, -5.0]))
     assert (normals[:, 2] < -0.9).all()
+
+
+# -- degenerate and noise clouds (issue 16) -------------------------------------------
+
+def scatter(mesh: trimesh.Trimesh, count: int, seed: int) -> np.ndarray:
+    """``count`` uniform random points in the mesh's bounding box."""
+    lo, hi = mesh.bounds
+    return lo + np.random.default_rng(seed).random((count, 3)) * (hi - lo)
+
+
+@pytest.mark.parametrize("noise_is", ["target", "source"])
+def test_a_cloud_that_is_mostly_noise_is_refused(bracket: trimesh.Trimesh, noise_is: str) -> None:
+    # Any source "fits" points scattered densely through its bounding box
+    # (every source point has one nearby: fitness 1); the points near the
+    # aligned source fill the band around it evenly instead of lying on it.
+    part = cloud_of(bracket, 2000, 1)
+    noise = PointCloud(points=scatter(bracket, 100_000, 2), source=Path("noise.ply"))
+    source, target = (part, noise) if noise_is == "target" else (noise, part)
+    # Noise as the source already fails the residual check; as the target,
+    # only the surface check sees it (fitness and residual look perfect).
+    match = r"noise\.ply: .*target mostly noise" if noise_is == "target" else "no trustworthy alignment"
+    with pytest.raises(RegistrationError, match=match):
+        register(source, target)
+
+
+def test_a_scan_with_some_scattered_outliers_is_still_aligned(bracket: trimesh.Trimesh) -> None:
+    # A tenth of the points strays through the box (a scanner's outliers): the
+    # points near the source are still mostly on it, and the pose is found.
+    size = float(np.linalg.norm(bracket.extents))
+    part = cloud_of(bracket, 5000, 3)
+    target = PointCloud(points=np.concatenate([cloud_of(bracket, 5000, 4).points, scatter(bracket, 500, 5)]))
+    pose = random_pose(6, size)
+    result = register(part.transformed(pose), target)
+    estimate = result.transform @ pose
+    assert rotation_angle_deg(estimate, np.eye(4)) < 0.5
+    assert max_displacement(estimate, np.eye(4), part.points) < 0.005 * size
+
+
+@pytest.mark.parametrize(("layout", "problem"), [("plane", "lie in a plane"), ("line", "lie on a line"),
+                                                 ("noisy plane", "lie in a plane")])
+def test_flat_clouds_are_refused_naming_the_file(bracket: trimesh.Trimesh, layout: str, problem: str) -> None:
+    rng = np.random.default_rng(7)
+    rotation = Rotation.random(random_state=8).as_matrix()
+    if layout == "line":
+        local = np.column_stack([rng.random(800) * 50.0, np.zeros(800), np.zeros(800)])
+    else:
+        local = np.column_stack([rng.random(800) * 50.0, rng.random(800) * 30.0, np.zeros(800)])
+        if layout == "noisy plane":
+            local[:, 2] = rng.normal(0.0, 0.2, 800)  # a flat plate seen by a scanner with 0.2 mm noise
+    flat = PointCloud(points=local @ rotation.T + [5.0, -3.0, 12.0], source=Path("flat.xyz"))
+    part = cloud_of(bracket, 2000, 9)
+    for source, target in ((flat, part), (part, flat)):
+        with pytest.raises(InputError, match=rf"flat\.xyz: .*{problem}"):
+            register(source, target)
+
+
+def test_a_thin_plate_is_not_flat() -> None:
+    # Both sides of a 2 mm plate, 0.05 mm noise, points 0.5 mm apart: thin,
+    # but its sides are 40 noise widths apart, so it is a solid and registers.
+    # (Sampled coarser than its thickness, neighbourhoods would span both
+    # sides and measure the plate itself as noise.)
+    plate = trimesh.creation.box([60.0, 40.0, 2.0]).union(
+        trimesh.creation.cylinder(radius=3.0, height=2.0).apply_translation([20.0, 10.0, 2.0]))
+    source = noisy(cloud_of(plate, 20000, 1), 0.05, 1)
+    target = cloud_of(plate, 20000, 2)
+    pose = random_pose(3, 30.0)
+    result = register(source.transformed(pose), target)
+    assert rotation_angle_deg(result.transform @ pose, np.eye(4)) < 1.0
+
+
+def test_coordinates_past_physical_size_are_refused() -> None:
+    points = np.random.default_rng(0).random((500, 3)) * 1e30
+    with pytest.raises(InputError, match=r"huge\.xyz: .*beyond any physical size"):
+        register(PointCloud(points=points, source=Path("huge.xyz")),
+                 PointCloud(points=np.random.default_rng(1).random((500, 3))))
