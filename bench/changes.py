@@ -123,8 +123,11 @@ def plan(master: int, parts: int) -> list[int]:
     """Case seeds of a run: ``parts`` changed cases cycling the 8 changed types, a third as many unchanged pairs."""
     rng = np.random.default_rng(master)
     seeds = [int(rng.integers(1, 10**8)) * 10 + i % 8 for i in range(parts)]
-    seeds += [int(rng.integers(1, 10**8)) * 10 + (9 if j % 3 == 2 else 8)
-              for j in range(max(1, math.ceil(parts / 3)))]
+    unchanged = [int(rng.integers(1, 10**8)) * 10 + (9 if j % 3 == 2 else 8)
+                 for j in range(max(1, math.ceil(parts / 3)))]
+    # An unchanged pair after every third changed case: a run stopped early has some of each.
+    for j, seed in enumerate(unchanged):
+        seeds.insert(min(4 * j + 3, len(seeds)), seed)
     return seeds
 
 

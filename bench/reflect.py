@@ -117,7 +117,10 @@ class Row:
 def plan(master: int, parts: int) -> list[int]:
     rng = np.random.default_rng(master)
     seeds = [int(rng.integers(1, 10**8)) * 5 + i % 4 for i in range(parts)]
-    seeds += [int(rng.integers(1, 10**8)) * 5 + 4 for _ in range(max(1, math.ceil(parts / 5)))]
+    unchanged = [int(rng.integers(1, 10**8)) * 5 + 4 for _ in range(max(1, math.ceil(parts / 5)))]
+    # An unchanged scan after every fourth changed case: a run stopped early has some of each.
+    for j, seed in enumerate(unchanged):
+        seeds.insert(min(5 * j + 4, len(seeds)), seed)
     return seeds
 
 
