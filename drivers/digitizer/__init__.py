@@ -6,4 +6,6 @@
 - :mod:`drivers.digitizer.calibration`: calibration files (JSON, loaded by the station).
 - :mod:`drivers.digitizer.calibrate`: the chessboard calibration routine.
 - :mod:`drivers.digitizer.scanner`: :class:`DigitizerScanner`, the station's scanner.
+- :mod:`drivers.digitizer.turntable`: what the scanner pipeline needs of a board; the
+  board's dialect is the pluggable part (the BQ Ciclop's is :mod:`drivers.ciclop`).
 """
