@@ -18,7 +18,8 @@ changed face not on the table) and the noise (0.1 mm, ``nextengine-macro``,
 model is measured against the true new part: volume change against the
 boolean's, distance of the truly changed surface to the result, closed
 volume. *seen* = share of the truly changed surface (≥ 0.1 mm off the old)
-with a scan point within 0.3 mm: where less than 60 % was seen the volume
+with a scan point within the scan's sampling radius (median distance to
+the 6th neighbour, 0.3 mm at least): where less than 60 % was seen the volume
 target does not apply (no reflection can know what no scan saw).
 
 Issue 5's fixed knight sequence, which ``tests/test_reflect_sequence.py``
@@ -51,7 +52,7 @@ from bench.generate.knight_sequence import (  # the issue-5 sequence its test ru
     surface_distances,
 )
 from bench.generate.parts import make_part
-from bench.generate.scans import changed_surface_seen, rest_pose, to_model
+from bench.generate.scans import changed_surface_seen, coverage_radius, rest_pose, to_model
 from bench.generate.station import run_station
 from bench.generate.surface import Surface, sample_surface
 
@@ -64,6 +65,7 @@ CASE_TYPES = ("removed", "added", "removed", "added", "unchanged")
 DEPTH_MM = (1.0, 3.0)
 CHANGED_MM = 0.1
 SEEN_MM = 0.3
+SEEN_NEIGHBOURS = 6
 SEEN_TARGET = 0.6
 VOLUME_TARGET = 0.10
 #: Surface samples of the truly changed part for the distance to the result.
@@ -142,8 +144,10 @@ def run_case(seed: int, *, points: int, keep: Path | None = None) -> Row:
     row = Row(seed, part.kind, part.name, kind, tool, what, depth, dv, part.volume, len(cloud))
     old_surface = Surface(part.mesh)
     if kind != "unchanged":
-        row.seen = changed_surface_seen(new_mesh, old_surface, [to_model(cloud.points, pose)], CHANGED_MM,
-                                        SEEN_MM, rng)
+        seen_points = to_model(cloud.points, pose)
+        # Seen: a scan point within the scan's own sampling (its 6th neighbour), 0.3 mm at least.
+        seen_mm = max(SEEN_MM, coverage_radius(seen_points, rng, k=SEEN_NEIGHBOURS))
+        row.seen = changed_surface_seen(new_mesh, old_surface, [seen_points], CHANGED_MM, seen_mm, rng)
     work = Path(tempfile.mkdtemp(prefix=f"bench-reflect-{seed}-")) if keep is None else keep
     work.mkdir(parents=True, exist_ok=True)
     try:
@@ -242,7 +246,7 @@ def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall
         "not on the table, reflected by `station reflect MODEL SCAN -o UPDATED --json` (in process). "
         "ΔV = volume of the updated file as read back minus the model's, against the boolean's; *seen* = "
         f"share of the truly changed surface (≥ {CHANGED_MM} mm off the old) with a scan point within "
-        f"{SEEN_MM} mm; the {100 * VOLUME_TARGET:.0f} % target applies where ≥ {100 * SEEN_TARGET:.0f} % was "
+        f"the scan's sampling radius (median 6th-neighbour distance, ≥ {SEEN_MM} mm); the {100 * VOLUME_TARGET:.0f} % target applies where ≥ {100 * SEEN_TARGET:.0f} % was "
         "seen. *changed surface mean* = mean distance of the truly changed surface to the result. "
         "*applied* = regions whose boolean ran, of those found.",
         "",

@@ -182,11 +182,11 @@ def point_truth(points_model: np.ndarray, old: Surface, new: Surface, band_mm: t
                       sign=np.sign(signed), depth=depth, foot=foot)
 
 
-def coverage_radius(points: np.ndarray, rng: np.random.Generator) -> float:
-    """Median distance to the :data:`COVERAGE_NEIGHBOURS`-th neighbour over a sample of ``points``."""
+def coverage_radius(points: np.ndarray, rng: np.random.Generator, k: int = COVERAGE_NEIGHBOURS) -> float:
+    """Median distance to the ``k``-th neighbour over a sample of ``points``."""
     tree = cKDTree(points)
     pick = rng.choice(len(points), size=min(2000, len(points)), replace=False)
-    d, _ = tree.query(points[pick], k=COVERAGE_NEIGHBOURS + 1)
+    d, _ = tree.query(points[pick], k=k + 1)
     return float(np.median(d[:, -1]))
 
 
