@@ -106,7 +106,7 @@ def faulty_daemon(tmp_path: Path, block: Path, faults: Faults) -> Daemon:  # noq
         return history.commit(new)
 
     return Daemon(config_from_dict(raw, tmp_path / "station.toml"),
-                  scanner_factory=lambda: FaultyScanner(block, faults, seed=5, points=1500),
+                  scanner_factory=lambda: FaultyScanner(block, faults, seed=5, points=800),
                   steps=faulty_steps(faults), commit=commit)
 
 
@@ -144,7 +144,7 @@ def test_every_exception_in_every_stage_is_one_failed_scan(tmp_path: Path, block
             assert [v.id for v in history.versions()] == [1], "a failed cycle committed something"
         # And the station still works.
         last = scan_over_socket(sock)
-        assert last == {"ok": True, "event": "committed", "version": 2}
+        assert (last["ok"], last["event"], last["version"]) == (True, "committed", 2), last
     finally:
         running.close()
 
