@@ -176,3 +176,22 @@ def test_stop_requests_end_the_daemon_after_telling_the_client(tmp_path: Path, b
         daemon.stop()
         thread.join(timeout=30)
         daemon.shutdown()
+
+
+def test_station_scan_wait_prints_the_real_reason(tmp_path: Path, block: Path,  # noqa: F811
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    from station.cli import main
+
+    faults = Faults()
+    daemon = faulty_daemon(tmp_path, block, faults)
+    (tmp_path / "station.toml").write_text(
+        f'[station]\ndata_dir = "{tmp_path / "data"}"\n[control]\nsocket = "{tmp_path / "control.sock"}"\n')
+    running = Running(daemon)
+    try:
+        faults.arm("registering", library_error())
+        assert main(["--config", str(tmp_path / "station.toml"), "scan", "--wait"]) == 1
+        err = capsys.readouterr().err.strip()
+        assert err == ("station: scan failed: registering: manifold3d.ManifoldError: the library refused "
+                       "the mesh"), err
+    finally:
+        running.close()
