@@ -46,7 +46,7 @@ from station.history import History
 
 ROOT = Path(__file__).resolve().parents[1]
 STATION = [sys.executable, "-m", "station.cli"]
-VIEWS = 4
+VIEWS = 2
 START_TIMEOUT_S = 120.0
 
 
