@@ -1,1 +1,1 @@
-"""Alembic migrations of the history schema, run programmatically by :func:`station.history.store.migrate`."""
+"""Alembic migrations of the history schema, run programmatically by :func:`station.history.schema.migrate_engine`."""
