@@ -23,6 +23,7 @@ figures in the ``crash soak`` section of ``bench/RESULTS.md``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import os
@@ -124,6 +125,9 @@ class Daemon:
         if self.proc.poll() is None:
             os.kill(self.proc.pid, signal.SIGKILL)
         self.proc.wait()
+        # What is left of its session (the render worker), as systemd ends a unit's cgroup.
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
 
     def stop(self) -> int:
         if self.proc.poll() is None:
