@@ -5,7 +5,7 @@ The real daemon (in this process, as ``station demo`` runs it) against
 trigger through :meth:`station.daemon.Daemon.accept`, exactly what a pedal
 press does. The session: a first scan of the untouched part against its
 model, then carves (the demo's gouge, slot, hole, groove) alternating with
-unchanged re-scans, and a glued-on handle as the last step. Every version's
+unchanged re-scans, with a handle glued on at step 4. Every version's
 ``summary`` holds its stage times (:mod:`station.timings`); this script reads
 them back from the history and reports per-stage medians and 95th
 percentiles, the cycle from the end of capture to the committed version
@@ -27,6 +27,7 @@ import logging
 import os
 import pstats
 import secrets
+import signal
 import subprocess
 import sys
 import tempfile
@@ -43,9 +44,13 @@ from bench.results import machine, table, write_section
 from station.timings import STAGES
 
 logger = logging.getLogger(__name__)
+#: Set by SIGTERM: the session ends after the current cycle and reports what it has.
+STOP = threading.Event()
 
 ROOT = Path(__file__).resolve().parents[1]
 CYCLE_TIMEOUT_S = 900.0
+#: The session's step that glues on the handle.
+HANDLE_STEP = 4
 
 
 @dataclass(frozen=True)
@@ -68,21 +73,23 @@ class Cycle:
 
 
 def plan(mesh: Any, cycles: int) -> list[tuple[str, str, Callable[[Any], Any]]]:
-    """(title, kind, change) per cycle: untouched, carves alternating with re-scans, the handle last."""
+    """(title, kind, change) per cycle: untouched, carves alternating with re-scans, the handle
+    glued on as the fourth step (so a run stopped early has it too)."""
     from station.commands.demo import session
 
     demo = session(mesh, 6)  # untouched, the four carves, the handle
     untouched, carves, handle = demo[0], demo[1:-1], demo[-1]
     steps = [(untouched.title, "none", untouched.apply)]
     k = 0
-    while len(steps) < cycles - 1:
-        if len(steps) % 2:
+    while len(steps) < cycles:
+        if len(steps) == HANDLE_STEP - 1:
+            steps.append((handle.title, "added", handle.apply))
+        elif len(steps) % 2:
             carve = carves[k % len(carves)]
             steps.append((carve.title, "removed", carve.apply))
             k += 1
         else:
             steps.append(("re-scan, unchanged", "none", lambda w: w))
-    steps.append((handle.title, "added", handle.apply))
     return steps
 
 
@@ -166,6 +173,9 @@ def run_session(folder: Path, seed: int, cycles: int, views: int,
             time.sleep(0.2)
         try:
             for number, (title, kind, change) in enumerate(steps, start=1):
+                if STOP.is_set():
+                    print(f"stopped after {number - 1} cycles (SIGTERM)", file=sys.stderr)
+                    break
                 before = work
                 work = change(work)
                 if work is not before:
@@ -203,7 +213,8 @@ def stats(values: list[float]) -> tuple[float, float]:
     return float(np.median(values)), float(np.percentile(values, 95))
 
 
-def report(cycles: list[Cycle], seed: int, views: int, load: str, commit: str, profile_text: str) -> str:
+def report(cycles: list[Cycle], seed: int, views: int, load: str, commit: str, profile_text: str,
+           planned: int) -> str:
     rows = []
     for stage in STAGES:
         values = [c.timings_s[stage] for c in cycles if stage in c.timings_s]
@@ -232,9 +243,9 @@ def report(cycles: list[Cycle], seed: int, views: int, load: str, commit: str, p
         "",
         f"Machine: {machine()}; load average at the start {load} (other jobs were running on it: "
         "times are wall times on shared cores). Commit " + commit + f"; seed {seed}; {len(cycles)} "
-        f"cycles of the daemon against the simulated NextEngine-style scanner ({views} views, "
+        f"{'' if len(cycles) >= planned else f'(of {planned} planned: stopped early) '}cycles of the daemon against the simulated NextEngine-style scanner ({views} views, "
         f"~{points} points per scan), the knight: untouched, carves alternating with unchanged "
-        "re-scans, a glued-on handle last. Seconds per stage from each version's `summary.timings_s`:",
+        "re-scans, a handle glued on at step 4. Seconds per stage from each version's `summary.timings_s`:",
         "",
         table(["stage", "median s", "p95 s", "max s", "median CPU s", "cycles"], rows),
         "",
@@ -287,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     seed = args.seed if args.seed is not None else secrets.randbelow(2**31)
     load = " ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"bench.cycle: seed {seed}, {args.cycles} cycles, load average {load}", file=sys.stderr)
+    signal.signal(signal.SIGTERM, lambda *_: STOP.set())
     profile = cProfile.Profile() if args.profile else None
     with tempfile.TemporaryDirectory(prefix="bench-cycle-") as tmp:
         cycles = run_session(Path(tmp), seed, args.cycles, args.views, profile)
@@ -297,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     if profile is not None:
         profile.dump_stats(args.profile)
         print(profile_summary(profile), file=sys.stderr)
-    markdown = report(cycles, seed, args.views, load, git_commit(), profile_text)
+    markdown = report(cycles, seed, args.views, load, git_commit(), profile_text, args.cycles)
     print(markdown)
     if not args.no_write:
         write_section("cycle", markdown)
