@@ -266,7 +266,7 @@ def summary_tables(rows: list[Row]) -> list[str]:
                 median([r.sign for r in meas]), median([abs(r.volume_err_pct) for r in meas]),
                 sum(r.false_regions for r in group), median([r.seconds for r in group])]
 
-    head = ["cases", "measurable", "median IoU", "IoU ≥ target", "sign", "median |vol err| %",
+    head = ["cases", "measurable", "median IoU", "IoU ≥ target", "sign", "median abs vol err %",
             "false regions", "median s"]
     def by_part(r: Row) -> tuple:
         return (NOISE[r.profile], r.reference, r.part_kind)
