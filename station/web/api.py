@@ -184,7 +184,7 @@ class WebApi:
             name = _json_body(body).get("part")
             if not isinstance(name, str) or not name:
                 raise ApiError(400, "give the part's name: {\"part\": \"NAME\"}")
-            part = self.history.use_part(name)
+            part = self.backend.use_part(self.history, name)
             logger.info("web: station %s now scans part %s", self.history.station, part.name)
             return json_response(200, {"current": part.name, "head": part.head})
         raise ApiError(404, f"no such action: {path}")

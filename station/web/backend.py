@@ -51,6 +51,7 @@ class Backend(Protocol):
     def unsubscribe(self, q: queue.Queue[dict[str, Any]]) -> None: ...
     def scan(self) -> dict[str, Any]: ...
     def checkout(self, history: Any, version_id: int) -> Any: ...
+    def use_part(self, history: Any, name: str) -> Any: ...
     def close(self) -> None: ...
 
 
@@ -107,6 +108,12 @@ class InProcessBackend:
         self.bus.update("history:checkout", head=version.id)
         return version
 
+    def use_part(self, history: Any, name: str) -> Any:
+        """This station's next scans belong to part ``name``; the page hears its head."""
+        part = history.use_part(name)
+        self.bus.update("history:part", head=part.head, part=part.name)
+        return part
+
     def close(self) -> None:
         pass
 
@@ -149,6 +156,13 @@ class SocketBackend:
             self._state = {**self._state, "head": version.id, "event": "history:checkout"}
         self._fan_out()
         return version
+
+    def use_part(self, history: Any, name: str) -> Any:
+        part = history.use_part(name)
+        with self._lock:
+            self._state = {**self._state, "head": part.head, "part": part.name, "event": "history:part"}
+        self._fan_out()
+        return part
 
     def close(self) -> None:
         self._stop.set()
