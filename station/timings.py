@@ -119,7 +119,7 @@ class StageClock:
             return {"stage": self._current,
                     "elapsed_s": round(now - self._since, 3) if self._current else None,
                     "started_at_s": time.time() - (now - self._since) if self._current else None,
-                    "done_s": {s: round(self._done[s], 3) for s in STAGES if s in self._done}}
+                    "done_s": {s: round(self._done[s], 6) for s in STAGES if s in self._done}}
 
     def _close(self, now: float) -> None:
         if self._current is not None:
@@ -158,7 +158,8 @@ def peak_memory_mb() -> tuple[float, str]:
 def cycle_summary(clock: StageClock) -> dict[str, Any]:
     """The ``summary`` fields a committed version records (see the module docstring)."""
     peak_mb, source = peak_memory_mb()
-    return {"timings_s": {k: round(v, 4) for k, v in clock.durations_s().items()},
+    # Microseconds: a stage can be that short (the render wait when the worker is done first).
+    return {"timings_s": {k: round(v, 6) for k, v in clock.durations_s().items()},
             "cycle_s": round(clock.total_s(), 4),
             "cpu_s": {k: round(v, 4) for k, v in clock.cpu_s().items()},
             "peak_memory_mb": round(peak_mb, 1), "peak_memory_source": source}
