@@ -58,14 +58,19 @@ PAINT_LIMIT_S = 2.0
 BATCH = 2000
 
 
-def fake_file(rng: np.random.Generator, role: str, size: float) -> tuple[bytes, str]:
-    """Small stand-ins for a version's files; the model is a real STL (thumbnails draw it)."""
-    if role == "model":
-        import trimesh
+def box_stl() -> bytes:
+    import trimesh
 
-        buffer = io.BytesIO()
-        trimesh.creation.box(extents=(size, 20.0, 10.0)).export(buffer, file_type="stl")
-        return buffer.getvalue(), ".stl"
+    buffer = io.BytesIO()
+    trimesh.creation.box(extents=(40.0, 20.0, 10.0)).export(buffer, file_type="stl")
+    return buffer.getvalue()
+
+
+def fake_file(rng: np.random.Generator, role: str, version_id: int, model: bytes) -> tuple[bytes, str]:
+    """Small stand-ins for a version's files; the model is a real binary STL (thumbnails draw it),
+    told apart by its 80-byte header."""
+    if role == "model":
+        return f"version {version_id}".encode().ljust(80, b" ") + model[80:], ".stl"
     suffix = {"scan": ".ply", "labels": ".ply", "changes": ".json", "deviation": ".png", "histogram": ".png"}[role]
     return rng.bytes(int(rng.integers(200, 2000))), suffix
 
@@ -81,10 +86,11 @@ def populate(url: str, data_dir: Path, parts: int, per_part: int, rng: np.random
     created = datetime.now(UTC) - timedelta(days=90)
     versions, files, blobs, chunks, heads = [], [], [], [], {}
     seen: set[str] = set()
+    model = box_stl()
     vid = 0
     for name in names:
         chain: list[int] = []
-        for k in range(per_part):
+        for _ in range(per_part):
             vid += 1
             parent = None if not chain else (chain[-1] if rng.random() > 0.1 else int(rng.choice(chain)))
             chain.append(vid)
@@ -103,7 +109,7 @@ def populate(url: str, data_dir: Path, parts: int, per_part: int, rng: np.random
                 "fitness": 0.95, "ambiguous": False, "level_of_detection": 0.2, "regions": regions,
                 "model_format": "stl", "summary": {"removed_volume": 10.0, "timings_s": {"capture": 30.0}}})
             for role in ROLES:
-                data, suffix = fake_file(rng, role, 40.0 + k * 0.01 + vid * 1e-4)
+                data, suffix = fake_file(rng, role, vid, model)
                 sha = hashlib.sha256(data).hexdigest()
                 files.append({"version_id": vid, "role": role, "sha256": sha, "suffix": suffix,
                               "size_bytes": len(data)})
@@ -147,6 +153,34 @@ def time_history_cli(config: Path, parts: list[str], runs: int, per_part: int,
         assert len(entries) == per_part and {e["part"] for e in entries} == {str(part)}
         times.append((str(part), elapsed, cpu_s))
     return times
+
+
+def time_startup(runs: int) -> list[float]:
+    """CPU s of ``station history --help``: interpreter and imports, no database."""
+    out = []
+    for _ in range(runs):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        subprocess.run([sys.executable, "-m", "station.cli", "history", "--help"], cwd=ROOT,
+                       capture_output=True, timeout=60, check=True)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        out.append((after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))
+    return out
+
+
+def time_in_process(config: Path, parts: list[str], runs: int, rng: np.random.Generator) -> list[float]:
+    """Wall s of what ``history --part P --json`` does once started: query, versions, JSON."""
+    from station.config import load_config
+
+    out = []
+    with History.from_config(load_config(config)) as history:
+        for part in rng.choice(parts, size=runs, replace=False):
+            started = time.perf_counter()
+            heads = {p.name: p.head for p in history.parts()}
+            text = json.dumps([{**v.to_dict(), "head": v.id == heads.get(v.part)}
+                               for v in history.versions(str(part))])
+            out.append(time.perf_counter() - started)
+            assert text.startswith("[{")
+    return out
 
 
 def time_page(config_path: Path, url: str, data_dir: Path, parts: list[str], runs: int,
@@ -220,6 +254,10 @@ def main() -> int:
             cli = time_history_cli(config, names, args.runs, args.versions, rng)
             for part, s, cpu_s in cli:
                 print(f"station history --part {part} --json: {s:.3f} s wall, {cpu_s:.3f} s CPU", flush=True)
+            startup = time_startup(args.runs)
+            inside = time_in_process(config, names, args.runs, rng)
+            print(f"start-up CPU {statistics.median(startup):.3f} s; in-process query+JSON "
+                  f"{statistics.median(inside):.3f} s", flush=True)
             page = time_page(config, url, scratch_dir / "data", names, args.runs, rng)
             for part, fcp, listed, rows in page:
                 print(f"page for {part}: first paint {fcp:.3f} s, history listed {listed:.3f} s ({rows} rows)",
@@ -236,6 +274,10 @@ def main() -> int:
         ["`station history --part P --json` (new process)", statistics.median(cli_s), max(cli_s),
          f"< {HISTORY_LIMIT_S:g} s"],
         ["... its CPU time (user + system)", statistics.median(cpu_s), max(cpu_s), "—"],
+        ["... of which start-up: CPU of `station history --help` (no database)", statistics.median(startup),
+         max(startup), "—"],
+        [f"... and the history's share: parts, {args.versions} versions and JSON in-process", statistics.median(inside),
+         max(inside), "—"],
         ["bench page first contentful paint (Chromium)", statistics.median(fcp_s), max(fcp_s),
          f"< {PAINT_LIMIT_S:g} s"],
         ["bench page: first history page (50 versions) in the tree", statistics.median(listed_s), max(listed_s),
