@@ -58,7 +58,7 @@ VOLUME_TARGET = 0.20
 NEAR_MM = 3.0
 #: A surface sample counts as seen by a scan with a point this close.
 SEEN_MM = 0.3
-SCAN_TIMEOUT_S = 1200.0
+SCAN_TIMEOUT_S = 3600.0
 
 
 @dataclass
@@ -191,7 +191,12 @@ def run(seed: int, steps: int, views: int, keep: Path | None) -> tuple[Part, lis
                     if phase != "first":
                         turn = _random_turn(rng)
                         _save(current, turn, workpiece)
-                    state, seconds = station.scan()
+                    try:
+                        state, seconds = station.scan()
+                    except TimeoutError as exc:  # reported, and the loop ends here
+                        results.append(Scan(step, "scan", phase, 0.0, error=str(exc)))
+                        print(f"step {step} {phase}: {exc}", flush=True)
+                        return part, results
                     pose = station.device.pose @ turn  # model frame -> this scan's table frame
                     if v1_frame is None:
                         v1_frame = pose
