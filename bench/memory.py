@@ -70,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=1_000_000)
     parser.add_argument("--scan-to-scan", action="store_true", help="also diff two scans of that size")
+    parser.add_argument("--only", choices=("diff", "reflect"), default=None, help="run just this command")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args(argv)
@@ -90,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
         make_scan(carved.mesh, args.points, seed, scan)
         runs = [("station diff model→scan", ["diff", str(model), str(scan), "--out", str(folder / "d1")]),
                 ("station reflect", ["reflect", str(model), str(scan), "-o", str(folder / "updated.stl")])]
+        if args.only is not None:
+            runs = [run for run in runs if run[1][0] == args.only]
         if args.scan_to_scan:
             before = folder / "before.ply"
             make_scan(work.mesh, args.points, seed + 1, before)
