@@ -79,7 +79,7 @@ class Scan:
 
     @property
     def volume_error(self) -> float:
-        if self.kind not in ("removed", "added"):
+        if self.kind not in ("removed", "added") or self.true_volume_mm3 <= 0:
             return float("nan")
         return abs(self.found_volume_mm3 - self.true_volume_mm3) / self.true_volume_mm3
 
@@ -274,7 +274,8 @@ def _score(record: Scan, version, change, current: Part, pose: np.ndarray, v1_fr
                     record.model_change_mm3 = (record.model_change_mm3 or 0.0) + float(r["model_volume_change"])
 
 
-def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured: str) -> str:
+def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured: str,
+             views: int = 8) -> str:
     from bench.generate.tables import share, verdict
     from bench.results import machine, table
 
@@ -288,8 +289,8 @@ def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured
         [f"every step's region volume within {100 * VOLUME_TARGET:.0f} % of the truth",
          share([r.volume_error <= VOLUME_TARGET for r in steps]),
          verdict(all(r.volume_error <= VOLUME_TARGET for r in steps) if steps else None)],
-        ["no region away from the change", share([r.regions == r.at_change for r in steps]),
-         verdict(all(r.regions == r.at_change for r in steps) if steps else None)],
+        ["no region away from the change", share([r.version is not None and r.regions == r.at_change for r in steps]),
+         verdict(all(r.version is not None and r.regions == r.at_change for r in steps) if steps else None)],
         ["surface first seen (≥ 1 % of the part) shows as refinements",
          share([bool(r.refinements) for r in refined]) if have_field else "n/a (no `refinements` in changes.json)",
          verdict(all(bool(r.refinements) for r in refined) if have_field and refined else None)],
@@ -306,7 +307,7 @@ def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured
         "",
         f"Seed {seed} (replay: `--seed {seed}`): part {part.kind}, '{part.name}', {part.volume:.0f} mm³. "
         "The real daemon with no `[model] path` (version 1 reconstructed from the first scan), the "
-        "simulated NextEngine-style scanner over its socket (8 views, `nextengine-macro`, the fixed macro "
+        f"simulated NextEngine-style scanner over its socket ({views} views, `nextengine-macro`, the fixed macro "
         "sensor) and the simulated pedal; each step changes the part and is scanned in a new stable rest "
         "pose, then the untouched part is put back another way and scanned again. *at change* = regions "
         f"whose centroid lies within {NEAR_MM:.0f} mm + half the change's size of its true surface; "
@@ -336,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     measured = commit()  # at the start: the tree may move while the loop runs
     started = time.perf_counter()
     part, results = run(seed, args.steps, args.views, args.keep)
-    md = markdown(seed, part, results, time.perf_counter() - started, measured)
+    md = markdown(seed, part, results, time.perf_counter() - started, measured, args.views)
     print(md)
     if not args.no_write and args.steps >= 5:
         from bench.results import write_section
