@@ -15,10 +15,18 @@ The paper's step 4, made trustworthy:
 4. The threshold is the level of detection (:mod:`core.noise`) from each
    input's measured noise and the registration error, unless a tolerance
    is given; changed points are grouped into regions (:mod:`core.regions`).
+5. **A guess proved wrong is not a change**: against a model that says
+   how well each of its faces was measured (:mod:`core.provenance`), a
+   region whose points mostly differ from the old surface by no more than
+   its uncertainty plus their level of detection (inferred surface: the face a reconstruction closed
+   where the part stood on the table; surface seen only at a grazing
+   angle) is a *refinement*: reported apart, carried into the model,
+   never a region the user made.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -37,6 +45,7 @@ from core.noise import (
     plane_fit_noise,
     registration_error,
 )
+from core.provenance import uncertainty_at
 from core.regions import Region, area_per_point, group_regions
 from core.sampling import bounding_diagonal, point_spacing, sample_mesh
 from core.types import Geometry, PointCloud
@@ -108,6 +117,11 @@ class ChangeResult:
         The registration core's result for the initial alignment (None when
         a transform was given).
     seconds : float
+    refinement : (n,) int64 or None
+        Refinement id per scan point, -1 for none (None when the reference
+        had no provenance).
+    refinements : tuple of Region
+        Differences from inferred surface, ids indexing this tuple.
     """
 
     transform: np.ndarray
@@ -124,6 +138,8 @@ class ChangeResult:
     registration: Any = None
     seconds: float = 0.0
     reference_kind: str = field(default="cloud")
+    refinement: np.ndarray | None = None
+    refinements: tuple[Region, ...] = ()
 
     @property
     def no_data(self) -> np.ndarray:
@@ -145,6 +161,7 @@ class ChangeResult:
             "noise": dict(self.noise),
             "points": counts,
             "regions": [r.to_dict() for r in self.regions],
+            "refinements": [r.to_dict() for r in self.refinements],
             "registration": reg.to_dict() if hasattr(reg, "to_dict") else None,
             "seconds": float(self.seconds),
         }
@@ -152,7 +169,8 @@ class ChangeResult:
 
 def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | None = None,
                    seed: int = 0, registration: Any = None,
-                   transform: np.ndarray | None = None) -> ChangeResult:
+                   transform: np.ndarray | None = None,
+                   provenance: np.ndarray | None = None) -> ChangeResult:
     """Find material removed and added between ``reference`` and ``scan``.
 
     Parameters
@@ -170,6 +188,10 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
         REFERENCE); skips the registration core.
     transform : (4, 4) float, optional
         A known SCAN to REFERENCE pose, e.g. ground truth in tests.
+    provenance : (f,) float, optional
+        Per face of a mesh reference, the uncertainty of its position
+        (:mod:`core.provenance`, infinite where inferred); regions that
+        mostly stay within it become refinements. None: the model is exact.
 
     Returns
     -------
@@ -315,6 +337,12 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
                                     bridge_radius=BRIDGE_RADII * radius,
                                     column=mesh_query.column if mesh_query is not None else None,
                                     seeds=~current.thin)
+    refinement, refinements = None, ()
+    if provenance is not None and mesh is not None:
+        # The old surface was known to within its uncertainty, the new
+        # distance to within its LoD: only beyond both is it contradicted.
+        within = np.abs(np.nan_to_num(distance)) <= uncertainty_at(mesh, provenance, points) + lod
+        labels, regions, refinement, refinements = split_refinements(labels, regions, within)
     has_data = ~np.isnan(distance)
     calm = has_data & (labels < 0) & ~changed
     rmse = float(np.sqrt(np.mean(distance[calm] ** 2))) if calm.any() else float("nan")
@@ -324,13 +352,50 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
              "radius": radius, "max_depth": max_depth, "tolerance_given": tolerance is not None}
     units = reference.meta.get("units") if reference.meta else None
     seconds = time.perf_counter() - started
-    logger.info("changes: %d regions, LoD %.4g, %d of %d points without reference data, %.2f s",
-                len(regions), lod_value, int((~has_data).sum()), len(distance), seconds)
+    logger.info("changes: %d regions, %d refinements, LoD %.4g, %d of %d points without reference data, %.2f s",
+                len(regions), len(refinements), lod_value, int((~has_data).sum()), len(distance), seconds)
     return ChangeResult(transform=pose, rmse=rmse, fitness=float(has_data.mean()),
                         level_of_detection=lod_value, units=units, noise=noise,
                         aligned_points=points, aligned_normals=normals, distance=distance,
                         region=labels, regions=regions, registration=reg_result, seconds=seconds,
-                        reference_kind=reference.kind)
+                        reference_kind=reference.kind, refinement=refinement, refinements=refinements)
+
+
+def split_refinements(labels: np.ndarray, regions: tuple[Region, ...], within: np.ndarray,
+                      ) -> tuple[np.ndarray, tuple[Region, ...], np.ndarray, tuple[Region, ...]]:
+    """Regions whose points mostly stay within the old surface's uncertainty become refinements.
+
+    Parameters
+    ----------
+    labels : (n,) int
+        Region id per scan point, -1 for none.
+    regions : tuple of Region
+    within : (n,) bool
+        Each scan point's distance is within the uncertainty of its closest
+        model face plus its level of detection (always for inferred faces).
+
+    Returns
+    -------
+    labels : (n,) int64
+        The remaining regions, renumbered from 0.
+    regions : tuple of Region
+    refinement : (n,) int64
+        Refinement id per point, -1 for none.
+    refinements : tuple of Region
+    """
+    labels = np.asarray(labels)
+    new_labels = np.full(len(labels), -1, dtype=np.int64)
+    refinement = np.full(len(labels), -1, dtype=np.int64)
+    kept: list[Region] = []
+    refined: list[Region] = []
+    for region in regions:
+        mask = labels == region.id
+        # The majority decides: a carve's rim on measured surface does not
+        # make a refinement a change, nor the reverse.
+        to, out = (refinement, refined) if within[mask].mean() > 0.5 else (new_labels, kept)
+        to[mask] = len(out)
+        out.append(dataclasses.replace(region, id=len(out)))
+    return new_labels, tuple(kept), refinement, tuple(refined)
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from core import provenance as provenance_of
 from core.delta import MAX_GRID_POINTS, DeltaSpec, ModelField, apply_delta, delta_solid
 from core.errors import NotManifoldError, ReflectionError
 from core.freespace import LinesOfSight
@@ -140,6 +141,13 @@ class MeshReflection:
         :func:`core.repair.mesh_checks` of ``mesh``.
     changes : ChangeResult or None
         The change detection the reflection was based on.
+    refinements : tuple of RegionAction
+        What was done with each refinement (a difference from inferred
+        surface, :mod:`core.provenance`): carried into the model like a
+        region, reported apart.
+    provenance : (f,) float or None
+        Per face of ``mesh``, the uncertainty of its position, infinite
+        where inferred (:func:`core.provenance.updated`).
     """
 
     mesh: trimesh.Trimesh
@@ -148,11 +156,14 @@ class MeshReflection:
     repairs: tuple[str, ...]
     checks: Mapping[str, Any]
     changes: Any = field(default=None, repr=False)
+    refinements: tuple[RegionAction, ...] = ()
+    provenance: np.ndarray | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {
             "changed": self.changed,
             "regions": [r.to_dict() for r in self.regions],
+            "refinements": [r.to_dict() for r in self.refinements],
             "repairs": list(self.repairs),
             "checks": dict(self.checks),
         }
@@ -164,7 +175,8 @@ class MeshReflection:
 
 
 def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud], *, changes: Any = None,
-                 seed: int = 0, tolerance: float | None = None) -> MeshReflection:
+                 seed: int = 0, tolerance: float | None = None,
+                 provenance: np.ndarray | None = None) -> MeshReflection:
     """Carry the changes a scan shows into a mesh model.
 
     Parameters
@@ -181,6 +193,11 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
         For the change detection's random choices.
     tolerance : float, optional
         Passed to change detection (smallest change to report, model units).
+    provenance : (f,) float, optional
+        Per face of ``model``, the uncertainty of its position
+        (:mod:`core.provenance`, infinite where inferred); None: the model
+        is exact. Differences within it are refinements; the result
+        carries the values on, bettered by this scan.
 
     Returns
     -------
@@ -212,17 +229,44 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
         transform = np.eye(4)
     else:
         scan = scans[0]
+    measured = provenance
+    if provenance is not None and repaired.mesh is not model:
+        measured = provenance_of.transfer(model, provenance, repaired.mesh)
     if changes is None:
         from core.changes import detect_changes
 
         changes = detect_changes(Geometry(path=None, mesh=repaired.mesh), scan,
-                                 tolerance=tolerance, seed=seed, transform=transform)
-    labels = np.asarray(changes.region)
-    kinds = {int(r.id): str(r.kind) for r in changes.regions}
-    areas = {int(r.id): float(r.area) for r in changes.regions}
-    if not kinds:
-        return MeshReflection(mesh=model, changed=False, regions=(), repairs=repaired.steps,
-                              checks=mesh_checks(model), changes=changes)
+                                 tolerance=tolerance, seed=seed, transform=transform,
+                                 provenance=measured)
+    points = np.asarray(changes.aligned_points)
+    reg_error = float(getattr(changes, "noise", {}).get("registration_error", 0.0) or 0.0)
+    # Changes first, then refinements on the result: a refinement beside a
+    # change of the same kind must not be merged into its delta.
+    mesh, actions = _apply_labelled(repaired.mesh, scan, changes, changes.region, changes.regions)
+    refinement = getattr(changes, "refinement", None)
+    mesh, refined = _apply_labelled(mesh, scan, changes, refinement, getattr(changes, "refinements", ()))
+    applied = any(a.action != "skipped" for a in (*actions, *refined))
+    if not applied:
+        flags = provenance_of.updated(model, provenance, model, points, registration_error=reg_error)
+        return MeshReflection(mesh=model, changed=False, regions=tuple(actions),
+                              repairs=repaired.steps, checks=mesh_checks(model), changes=changes,
+                              refinements=tuple(refined), provenance=flags)
+    checks = mesh_checks(mesh)
+    if not (checks["watertight"] and checks["winding_consistent"] and checks["manifold"]):
+        raise ReflectionError(f"the updated model is not a closed manifold volume ({checks})")
+    flags = provenance_of.updated(repaired.mesh, measured, mesh, points, registration_error=reg_error)
+    return MeshReflection(mesh=mesh, changed=True, regions=tuple(actions),
+                          repairs=repaired.steps, checks=checks, changes=changes,
+                          refinements=tuple(refined), provenance=flags)
+
+
+def _apply_labelled(mesh: trimesh.Trimesh, scan: PointCloud, changes: Any, labels: np.ndarray | None,
+                    regions: Sequence[Any]) -> tuple[trimesh.Trimesh, list[RegionAction]]:
+    """:func:`apply_regions` for one labelling of the change detection's points (regions or refinements)."""
+    kinds = {int(r.id): str(r.kind) for r in regions}
+    if labels is None or not kinds:
+        return mesh, []
+    areas = {int(r.id): float(r.area) for r in regions}
     normals = getattr(changes, "aligned_normals", None)
     lod = getattr(changes, "level_of_detection", None)
     grow = float(lod) if lod is not None and np.isfinite(lod) and lod > 0 else None
@@ -230,18 +274,9 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
     if sensors is not None:
         pose = np.asarray(changes.transform, dtype=np.float64)
         sensors = sensors @ pose[:3, :3].T + pose[:3, 3]
-    mesh, actions = apply_regions(repaired.mesh, np.asarray(changes.aligned_points), normals,
-                                  labels, kinds, areas=areas, grow_threshold=grow,
-                                  sensors=sensors, views=scan.fields.get("view"))
-    applied = any(a.action != "skipped" for a in actions)
-    if not applied:
-        return MeshReflection(mesh=model, changed=False, regions=tuple(actions),
-                              repairs=repaired.steps, checks=mesh_checks(model), changes=changes)
-    checks = mesh_checks(mesh)
-    if not (checks["watertight"] and checks["winding_consistent"] and checks["manifold"]):
-        raise ReflectionError(f"the updated model is not a closed manifold volume ({checks})")
-    return MeshReflection(mesh=mesh, changed=True, regions=tuple(actions),
-                          repairs=repaired.steps, checks=checks, changes=changes)
+    return apply_regions(mesh, np.asarray(changes.aligned_points), normals, np.asarray(labels), kinds,
+                         areas=areas, grow_threshold=grow, sensors=sensors,
+                         views=scan.fields.get("view"))
 
 
 def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray | None,

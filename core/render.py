@@ -2,8 +2,9 @@
 
 * :func:`render_deviation` — the aligned scan from several sides, removed
   material blue, added red (deeper colour, larger change), unchanged an
-  off-white, no data grey, each region labelled, with a colour bar in the
-  data's units.
+  off-white, no data grey, refinements (the model was only a guess there:
+  :mod:`core.provenance`) green, each region labelled, with a colour bar
+  in the data's units.
 * :func:`render_histogram` — the histogram of signed distances with the
   level of detection marked (the paper's Figure 6, with the band the
   threshold leaves out shaded).
@@ -27,6 +28,8 @@ logger = logging.getLogger(__name__)
 
 UNCHANGED_RGB = np.array([0.96, 0.92, 0.80])
 NO_DATA_RGB = np.array([0.50, 0.50, 0.50])
+#: Refinements: the model refined where first seen (not a change).
+REFINED_RGB = np.array([0.30, 0.69, 0.29])
 BACKGROUND_RGB = np.array([1.0, 1.0, 1.0])
 #: (name, azimuth_deg, elevation_deg) of the views, as a camera circling the object.
 VIEWS: tuple[tuple[str, float, float], ...] = (
@@ -115,7 +118,8 @@ def splat(points: np.ndarray, normals: np.ndarray | None, rgb: np.ndarray, rotat
 def render_deviation(path: str | Path, points: np.ndarray, normals: np.ndarray | None,
                      distance: np.ndarray, region: np.ndarray, *, level_of_detection: float,
                      regions: Sequence = (), units: str | None = None, title: str = "",
-                     views: Sequence[tuple[str, float, float]] = VIEWS) -> Path:
+                     views: Sequence[tuple[str, float, float]] = VIEWS,
+                     refinement: np.ndarray | None = None, refinements: Sequence = ()) -> Path:
     """Write the deviation map PNG.
 
     Parameters
@@ -126,6 +130,10 @@ def render_deviation(path: str | Path, points: np.ndarray, normals: np.ndarray |
     level_of_detection : float
     regions : sequence of Region
         Labelled on the panels where their centroid faces the viewer.
+    refinement : (n,) int, optional
+        Refinement id per point, -1 for none: drawn in :data:`REFINED_RGB`.
+    refinements : sequence of Region
+        Named in the title ("model refined where first seen").
     """
     import matplotlib
 
@@ -143,6 +151,8 @@ def render_deviation(path: str | Path, points: np.ndarray, normals: np.ndarray |
         else 4.0 * level_of_detection
     vmax = max(vmax, 2.0 * level_of_detection, 1e-300)
     rgb = point_colours(distance, region, vmax)
+    if refinement is not None:
+        rgb[np.asarray(refinement) >= 0] = REFINED_RGB
     centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
     half = 0.55 * float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
     from core.sampling import point_spacing
@@ -171,12 +181,18 @@ def render_deviation(path: str | Path, points: np.ndarray, normals: np.ndarray |
         ax.set_axis_off()
     summary = "; ".join(f"{r.id}: {r.kind} {r.volume:.3g} {unit}³, depth {r.max_depth:.3g}"
                         for r in list(regions)[:4])
+    if refinements:
+        summary += ("; " if summary else "") + (
+            f"model refined where first seen: {len(refinements)} place(s), "
+            f"{sum(r.volume for r in refinements):.3g} {unit}³ (not a change)")
     fig.suptitle(title + ("\n" + summary if summary else "\nno change above the level of detection"),
                  fontsize=10)
     legend = [Patch(color=UNCHANGED_RGB, label=f"unchanged (|d| < LoD {level_of_detection:.3g} {unit})"),
               Patch(color=NO_DATA_RGB, label="no data in reference"),
               Patch(color=plt.get_cmap("RdBu_r")(0.1), label="removed"),
               Patch(color=plt.get_cmap("RdBu_r")(0.9), label="added")]
+    if refinement is not None and (np.asarray(refinement) >= 0).any():
+        legend.append(Patch(color=REFINED_RGB, label="model refined where first seen"))
     fig.legend(handles=legend, loc="lower left", ncol=2, fontsize=9, frameon=False)
     cax = fig.add_axes((0.55, 0.06, 0.4, 0.02))
     bar = fig.colorbar(ScalarMappable(Normalize(-vmax, vmax), "RdBu_r"), cax=cax, orientation="horizontal")

@@ -85,7 +85,8 @@ def write_change_outputs(result: ChangeResult, out_dir: str | Path, *,
               label_properties(result.distance, result.region))
     render_deviation(paths["deviation.png"], result.aligned_points, result.aligned_normals,
                      result.distance, result.region, level_of_detection=result.level_of_detection,
-                     regions=result.regions, units=result.units, title=title)
+                     regions=result.regions, units=result.units, title=title,
+                     refinement=result.refinement, refinements=result.refinements)
     render_histogram(paths["histogram.png"], result.distance,
                      level_of_detection=result.level_of_detection, units=result.units, title=title)
     logger.info("wrote %s", ", ".join(str(p) for p in paths.values()))

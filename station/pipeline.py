@@ -167,6 +167,9 @@ class Pipeline:
         reference = self._reference(head, starting_model)
         if reference is None:
             return self._first_from_scan(scans, work_dir, files, stage, part.name)
+        # What of the head's model was measured (None: all of it, e.g. a CAD model).
+        provenance = _head_provenance(head, reference)
+        known = {} if provenance is None else {"provenance": provenance}
         steps = self.steps.resolved()
         stage("registering")
         first_pose = np.eye(4)
@@ -181,11 +184,11 @@ class Pipeline:
         stage("detecting")
         if len(scans) == 1:
             changes = steps.detect(reference, cloud, tolerance=self.tolerance, seed=self.seed,
-                                   registration=registration)
+                                   registration=registration, **known)
         else:
             # The merged points are in the reference's frame already.
             changes = steps.detect(reference, cloud, tolerance=self.tolerance, seed=self.seed,
-                                   transform=np.eye(4))
+                                   transform=np.eye(4), **known)
         if getattr(changes, "units", None) is None and scan.units:
             # Model files rarely say their units; the scanner does.
             changes = dataclasses.replace(changes, units=scan.units)
@@ -194,8 +197,8 @@ class Pipeline:
         outputs = self._start_outputs(changes, work_dir, reference, title)
         try:
             stage("reflecting")
-            reflection_dict, actions, model_format = self._reflect(steps, reference, cloud, changes,
-                                                                   work_dir, files)
+            reflection_dict, actions, refined, model_format = self._reflect(
+                steps, reference, cloud, changes, work_dir, files, known)
             stage("rendering")
             files.update(self._finish_outputs(outputs, changes, work_dir, reference, title, stage))
         except BaseException:
@@ -203,8 +206,12 @@ class Pipeline:
             raise
         changes_dict = changes.to_dict()
         regions = _with_model_change(changes_dict["regions"], actions, cad=model_format == "step")
+        # Differences from surface the model had only inferred: carried in, never a region.
+        refinements = _with_model_change(changes_dict.get("refinements", []), refined,
+                                         cad=model_format == "step")
         summary = {"reflection": reflection_dict, "compared_with": "head" if head else "initial model",
-                   "registration": registration.to_dict(), **_volumes(regions)}
+                   "registration": registration.to_dict(), **_volumes(regions),
+                   "refinements": refinements}
         return NewVersion(
             parent=None if head is None else head.id, trigger=scan.trigger, files=files,
             identity=scan.identity, trigger_detail=scan.trigger_detail, units=scan.units,
@@ -214,8 +221,13 @@ class Pipeline:
             model_format=model_format, summary=summary, part=part.name)
 
     def _reflect(self, steps: PipelineSteps, reference: Geometry, cloud: PointCloud, changes: Any,
-                 work_dir: Path, files: dict[str, Path]) -> tuple[dict[str, Any], Any, str]:
-        """The change carried into the model, written as ``files["model"]``: (report, actions, format)."""
+                 work_dir: Path, files: dict[str, Path],
+                 known: dict[str, Any]) -> tuple[dict[str, Any], Any, Any, str]:
+        """The change carried into the model, written as ``files["model"]``.
+
+        Returns (report, region actions, refinement actions, format); the
+        model's provenance goes into ``files["provenance"]``.
+        """
         if reference.kind == "brep":
             # A STEP model stays a STEP model: the change becomes face offsets.
             reflect_step = steps.reflect_step
@@ -223,14 +235,20 @@ class Pipeline:
                 from core.cad.reflect import reflect_step
             cad = reflect_step(reference, cloud, changes=changes, seed=self.seed, tolerance=self.tolerance)
             files["model"] = cad.write(work_dir / "model.step")
-            return dict(cad.report), (), "step"
+            return dict(cad.report), (), (), "step"
         assert steps.reflect_mesh is not None
         reflection = steps.reflect_mesh(reference.mesh, cloud, changes=changes, seed=self.seed,
-                                        tolerance=self.tolerance)
+                                        tolerance=self.tolerance, **known)
         files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", reflection.mesh)
         if reflection.changed:
             _check_written_model(files["model"])
-        return reflection.to_dict(), reflection.regions, MODEL_SUFFIX.lstrip(".")
+        flags = getattr(reflection, "provenance", None)
+        if flags is not None:
+            from core.provenance import PROVENANCE_FILE, save
+
+            files["provenance"] = save(work_dir / PROVENANCE_FILE, flags)
+        return (reflection.to_dict(), reflection.regions, getattr(reflection, "refinements", ()),
+                MODEL_SUFFIX.lstrip("."))
 
     def _start_outputs(self, changes: Any, work_dir: Path, reference: Geometry,
                        title: str) -> Future[dict[str, Path]] | None:
@@ -303,10 +321,24 @@ class Pipeline:
         stage("reflecting")
         mesh = reconstruct_watertight(cloud)
         files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", mesh)
+        from core.provenance import PROVENANCE_FILE, measured_faces, save
+
+        # Poisson closed what the scan did not see (the face on the table):
+        # a later scan that finds it elsewhere refines the model, it is no change.
+        files["provenance"] = save(work_dir / PROVENANCE_FILE, measured_faces(mesh, cloud.points))
         return NewVersion(parent=None, trigger=scan.trigger, files=files, identity=scan.identity,
                           trigger_detail=scan.trigger_detail, units=scan.units, points=len(cloud),
                           model_format=MODEL_SUFFIX.lstrip("."),
                           summary={"compared_with": "nothing: model reconstructed from this scan"}, part=part)
+
+
+def _head_provenance(head: Any, reference: Geometry) -> np.ndarray | None:
+    """The head model's per-face provenance (:mod:`core.provenance`), None without one."""
+    if head is None or reference.mesh is None or "provenance" not in head.files:
+        return None
+    from core.provenance import load
+
+    return load(head.file("provenance"), reference.mesh)
 
 
 def _point_fields(cloud: PointCloud) -> dict[str, np.ndarray]:

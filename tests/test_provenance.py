@@ -1,0 +1,138 @@
+"""Provenance: what a model measured and what it inferred, and refinement told from change.
+
+The headline case of issue 15: the station with no ``[model] path``
+reconstructs version 1 from the first scan, whose face on the turntable
+Poisson only guessed. The next scan, the part carved and laid upside
+down, sees that face: the difference there is a *refinement* (carried
+into the model, reported apart), the carve is the one region, and the
+scan after that, of the untouched part in yet another pose, finds no
+region at all. The part's size, its bore and boss, the carve and the
+poses come from a seed drawn fresh on each run (printed on failure).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import manifold3d as mf
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from core import provenance
+from core.io import read_mesh
+from simulators.physics import SensorGeometry, simulate_scan
+from simulators.workpiece import Workpiece
+from station.history import History
+from station.pipeline import CapturedScan, Pipeline
+
+#: Detected volume within this share of the truth (the issue's daemon-loop bar).
+VOLUME_TOLERANCE = 0.20
+SEED = int(np.random.SeedSequence().entropy % 2**32)
+
+
+def bored_block(rng: np.random.Generator) -> Workpiece:
+    """A block with a through bore, a corner notch and a boss on top, sizes drawn from ``rng`` (mm)."""
+    sx, sy, sz = rng.uniform(28, 42), rng.uniform(20, 32), rng.uniform(12, 20)
+    box = mf.Manifold.cube((sx, sy, sz), center=True)
+    bore = mf.Manifold.cylinder(2 * sz, rng.uniform(2.5, 4.0), quality=64).translate(
+        (sx * rng.uniform(0.15, 0.3), sy * rng.uniform(-0.15, 0.15), -sz))
+    boss = mf.Manifold.cylinder(rng.uniform(3, 5), rng.uniform(3, 4.5), quality=64).translate(
+        (-sx * rng.uniform(0.2, 0.3), sy * rng.uniform(-0.15, 0.15), sz / 2))
+    # A corner notch, so that no turn of the block looks like another.
+    notch = mf.Manifold.cube((0.25 * sx, 0.3 * sy, 2 * sz)).translate((0.25 * sx, 0.2 * sy, -sz))
+    mesh = (box - bore - notch + boss).to_mesh()
+    return Workpiece.from_mesh(trimesh.Trimesh(np.asarray(mesh.vert_properties)[:, :3],
+                                               np.asarray(mesh.tri_verts)))
+
+
+def face_down(mesh: trimesh.Trimesh, down: np.ndarray, turn_deg: float) -> np.ndarray:
+    """Model -> turntable pose resting on the face whose outward normal is ``down``."""
+    rotation = Rotation.from_euler("z", turn_deg, degrees=True) * \
+        Rotation.align_vectors([[0.0, 0.0, -1.0]], [down])[0]
+    pose = np.eye(4)
+    pose[:3, :3] = rotation.as_matrix()
+    placed = np.asarray(mesh.vertices) @ pose[:3, :3].T
+    lo, hi = placed.min(axis=0), placed.max(axis=0)
+    pose[:3, 3] = [-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]]
+    return pose
+
+
+def captured(part: Workpiece, pose: np.ndarray, seed: int) -> CapturedScan:
+    placed = part.mesh.copy().apply_transform(pose)
+    sensor = SensorGeometry.fitting(placed, width_px=200, height_px=150)
+    cloud, _ = simulate_scan(part.mesh, pose=pose, views=8, seed=seed, sensor=sensor)
+    return CapturedScan(cloud=cloud, identity={"driver": "simulator"}, units="mm", trigger="test")
+
+
+def test_faces_a_scan_lies_on_are_measured_and_the_rest_inferred() -> None:
+    rng = np.random.default_rng(SEED)
+    part = bored_block(rng)
+    pose = face_down(part.mesh, np.array([0.0, 0.0, -1.0]), rng.uniform(0, 360))
+    scan = captured(part, pose, SEED).cloud.transformed(np.linalg.inv(pose))
+    dense = part.mesh.subdivide_to_size(1.0)
+    values = provenance.measured_faces(dense, scan.points)
+    centres, normals = dense.triangles_center, dense.face_normals
+    bottom = (normals[:, 2] < -0.99) & (centres[:, 2] < part.mesh.bounds[0, 2] + 1e-6)
+    # The block's top face (below the boss's top): in view, but for what the
+    # boss shades from the laser and the bore's rim.
+    lo, hi = part.mesh.bounds
+    top = (normals[:, 2] > 0.99) & (centres[:, 2] > lo[2] + 1.0) & (centres[:, 2] < hi[2] - 1.0)
+    # (A stray noisy point at the rim may vouch for a sliver of it.)
+    assert np.isinf(values[bottom]).mean() > 0.99, f"seed {SEED}: the face on the table is inferred"
+    area = dense.area_faces
+    share = area[top & np.isfinite(values)].sum() / area[top].sum()
+    assert share > 0.75, f"seed {SEED}: {share:.2f} of the top face is measured"
+    # The uncertainty is a level of detection: a fraction of the noise sigma.
+    assert 0.0 < np.median(values[top]) < 0.2
+    # Carried over to a copy with its faces split, the values stay where they were.
+    carried = provenance.transfer(dense, values, dense.subdivide())
+    split = dense.subdivide()
+    split_bottom = (split.face_normals[:, 2] < -0.99) & (split.triangles_center[:, 2] < lo[2] + 1e-6)
+    assert np.isinf(carried[split_bottom]).mean() > 0.99
+
+
+@pytest.mark.parametrize("seed", [SEED])
+def test_reconstructed_model_refined_where_first_seen_and_the_carve_a_change(tmp_path: Path,
+                                                                                 seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    part = bored_block(rng)
+    # A ball carve into a side wall (seen in every pose below), clear of the bore.
+    lo, hi = part.mesh.bounds
+    height = part.mesh.bounds[1, 2] - part.mesh.bounds[0, 2]
+    centre = np.array([rng.uniform(-0.1, 0.1) * (hi[0] - lo[0]), lo[1] - 3.0,
+                       rng.uniform(-0.1, 0.1) * height])
+    carved = part.carve_sphere(centre, 4.6)
+    truth = part.volume - carved.volume
+    z_down, z_up, x_down = (np.array(v, dtype=float) for v in ([0, 0, -1], [0, 0, 1], [-1, 0, 0]))
+    with History(f"sqlite:///{tmp_path / 'h.sqlite3'}", tmp_path / "data") as history:
+        pipeline = Pipeline(history, seed=0)
+
+        def cycle(workpiece: Workpiece, down: np.ndarray, step: int):
+            pose = face_down(workpiece.mesh, down, rng.uniform(0, 360))
+            new = pipeline.process(captured(workpiece, pose, seed + step), tmp_path / f"w{step}",
+                                   lambda _: None)
+            return new, history.commit(new)
+
+        _, v1 = cycle(part, z_down, 1)
+        values = np.load(v1.file("provenance"))
+        assert len(values) == len(read_mesh(v1.file("model")).faces)
+        assert np.isinf(values).any() and np.isfinite(values).any()
+
+        # Carved, then laid upside down: the face Poisson closed is seen now.
+        # (The block is centred at z = 0, so the carve is on the wall's middle.)
+        new, v2 = cycle(carved, z_up, 2)
+        where = f"seed {seed}: regions {new.regions}, refinements {new.summary['refinements']}"
+        assert [r["kind"] for r in new.regions] == ["removed"], where
+        assert abs(new.regions[0]["volume"] - truth) <= VOLUME_TOLERANCE * truth, where
+        assert new.summary["refinements"], where
+        assert all(r["action"] in ("united", "subtracted", "skipped") for r in new.summary["refinements"])
+        changes = json.loads(v2.file("changes").read_text())
+        assert changes["refinements"] and len(changes["regions"]) == 1
+        assert "provenance" in v2.files
+
+        # The untouched part in a third pose: nothing changed.
+        new, _ = cycle(carved, x_down, 3)
+        assert new.regions == [], f"seed {seed}: {new.regions}"
