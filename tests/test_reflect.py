@@ -364,3 +364,18 @@ def test_footprint_weight_is_one_inside_and_zero_outside() -> None:
     query = np.array([[0.5, 0.0, 0.0], [0.5, 0.35, 0.0], [0.5, 2.0, 0.0]])
     weight = footprint_weight(query, region, full_radius=0.2, band=0.3)
     assert weight[0] == 1.0 and 0.0 < weight[1] < 1.0 and weight[2] == 0.0
+
+
+def test_a_model_manifold3d_refuses_is_a_reflection_error_not_a_library_one() -> None:
+    """A face given twice (three faces on each of its edges): manifold3d 4.0 raises its own
+    ManifoldError from the constructor; the core maps it to ReflectionError."""
+    from core.errors import ReflectionError
+
+    box = trimesh.creation.box((10.0, 10.0, 10.0))
+    broken = trimesh.Trimesh(box.vertices, np.vstack([box.faces, box.faces[:1]]), process=False)
+    rng = np.random.default_rng()
+    points = rng.uniform(-5.0, 5.0, (400, 3))
+    points[:, 2] = 5.0 + 0.5  # a sheet above the top face: "added"
+    labels = np.zeros(len(points), dtype=np.int64)
+    with pytest.raises(ReflectionError, match="manifold3d"):
+        apply_regions(broken, points, np.tile([0.0, 0.0, 1.0], (len(points), 1)), labels, {0: "added"})
