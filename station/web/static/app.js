@@ -131,6 +131,7 @@ function renderState(state) {
   const committed = state.last_version;
   if ((committed !== null && committed !== page.lastCommitted) || state.head !== page.head) {
     page.lastCommitted = committed;
+    refreshParts(); // the picker shows each part's number of versions
     refreshHistory(committed !== null && page.follow ? committed : null);
   }
 }
