@@ -124,9 +124,9 @@ def test_calibrate_scan_carve_scan_finds_the_carve(tmp_path: Path, data_dir: Pat
     assert np.linalg.norm(np.asarray(biggest["centroid"]) - dimple) < CENTRE_TOLERANCE_MM, (report, dimple)
     assert biggest["max_depth"] == pytest.approx(GOUGE_DEPTH_MM, abs=DEPTH_TOLERANCE_MM), report
     # Not asserted: the model's volume change. One placement on a laser turntable leaves the gouge's
-    # walls and the part's top and bottom thinly seen, and the reflection removes about 2.4 times the
-    # true volume here (recorded in tests/artifacts/ciclop_session.json), where the NextEngine-style
-    # scanner's session comes within 25 %.
+    # walls and the part's top and bottom thinly seen; in our runs the reflection removed between 0.6
+    # and 2.4 times the true volume (recorded in tests/artifacts/ciclop_session.json), where the
+    # NextEngine-style scanner's session comes within 25 %.
     assert biggest["model_volume_change"] < 0, report
 
 
