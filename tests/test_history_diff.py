@@ -58,9 +58,11 @@ def test_diff_of_two_versions_finds_the_carve(tmp_path: Path, data_dir: Path) ->
     assert [r["kind"] for r in again["regions"]] == [r["kind"] for r in written["regions"]]
 
 
+@pytest.mark.parametrize("engine", ["sqlite", "postgresql"])
 @pytest.mark.parametrize("ref", ["head", "v1"])
-def test_refs_resolve(tmp_path: Path, ref: str) -> None:
+def test_refs_resolve(tmp_path: Path, ref: str, engine: str, request: pytest.FixtureRequest) -> None:
     (tmp_path / "a.ply").write_bytes(b"x")
-    with History(f"sqlite:///{tmp_path / 'h.sqlite3'}", tmp_path) as history:
+    url = f"sqlite:///{tmp_path / 'h.sqlite3'}" if engine == "sqlite" else request.getfixturevalue("pg_url")
+    with History(url, tmp_path) as history:
         history.commit(NewVersion(parent=None, trigger="t", files={"scan": tmp_path / "a.ply"}))
         assert history.resolve(ref) == 1
