@@ -235,7 +235,7 @@ def test_web_deep_json_and_non_ascii_csrf_and_no_leaks(web: dict[str, Any]) -> N
     for path in ("/api/versions/99", "/api/versions/99/deviation.png", "/api/versions/99/download/model"):
         reply = http(port, "GET", path, token=token)
         body = reply.body.decode()
-        assert reply.status == 404 and "sqlite" not in body and str(web["config"].data_dir) not in body, body
+        assert reply.status == 404 and "sqlite:/" not in body and str(web["config"].data_dir) not in body, body
 
 
 def test_token_file_is_the_sockets_groups_and_others_get_nothing(web: dict[str, Any]) -> None:

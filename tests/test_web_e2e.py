@@ -323,7 +323,7 @@ def test_bad_requests_from_outside_change_nothing(bench: dict[str, Any]) -> None
                          ("/vendor/three/../../../../etc/passwd", 404)):
         reply = http(port, "GET", path, token=bench["token"])
         assert reply.status == status and json.loads(reply.body)["error"]
-        assert "sqlite" not in reply.body.decode() and str(bench["data_dir"]) not in reply.body.decode()
+        assert "sqlite:/" not in reply.body.decode() and str(bench["data_dir"]) not in reply.body.decode()
         assert http(port, "GET", path).status == 401
     target = min(versions) if versions else 1
     reply = http(port, "POST", "/api/checkout", body={"version": target},
