@@ -208,7 +208,7 @@ def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall
     closed = [r.closed for r in rows if r.exit == 0]
     targets.append(["every updated model a closed volume", share(closed), verdict(all(closed) if closed else None)])
     same = [bool(r.passed) for r in unchanged]
-    targets.append(["unchanged scan: model written unchanged (|ΔV| ≤ 1e-6 V)", share(same),
+    targets.append(["unchanged scan: model written unchanged (abs ΔV ≤ 1e-6 V)", share(same),
                     verdict(all(same) if same else None)])
     crashed = [r for r in rows if r.exit not in (0, 1)]
     targets.append(["no traceback / crash of `station reflect`", f"{len(crashed)} of {len(rows)} runs",
