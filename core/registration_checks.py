@@ -1,9 +1,13 @@
-"""Acceptance checks on a found pose beyond overlap and residual: do the two clouds lie on each other?
+"""Acceptance checks on a found pose beyond overlap and residual: are both clouds surfaces?
 
-A target that is mostly noise (points scattered through the part's
-bounding box) is "fitted" by any source with fitness 1: every source point
-has a noise point nearby. What tells it from a surface is how the points
-near the aligned source spread away from it.
+A cloud that is mostly noise (points scattered through the part's bounding
+box) is "fitted" by any source with fitness 1: every source point has a
+noise point nearby. What tells scatter from a surface is the cloud's own
+local dimension: around a point of a surface sampled at any density, twice
+the radius holds about 2**2 times the points; in scatter, 2**3 times; along
+one laser line of a sparse scan, 2**1. The test looks at the cloud alone, so
+it does not mistake a sparse scan (lines far apart) for scatter, as a test
+of distances between the two clouds does.
 """
 
 from __future__ import annotations
@@ -18,25 +22,29 @@ from core.kdtree import KDTree
 
 logger = logging.getLogger(__name__)
 
-#: The band around each aligned cloud, in inlier distances, whose points the
-#: surface test counts (:func:`check_surfaces_meet`).
-SURFACE_BAND = 2.0
-#: Below this share of the band's points within the inlier distance, the
-#: points near the other cloud are mostly scatter. Points spread through
-#: space fill the band in proportion to its width: 1 / SURFACE_BAND of them
-#: lie in the inner inlier distance; points on a matching surface, all of
-#: them. With S surface and V scattered points in the band the share is
-#: (S + V / 2) / (S + V), which is below 3/4 exactly when V > S: when most
-#: of what lies there is noise.
-MIN_SURFACE_SHARE = 0.5 * (1.0 + 1.0 / SURFACE_BAND)
-#: Most points of each cloud the surface test queries (random subsets).
-SURFACE_POINTS = 100000
+#: The radius (a fraction of the cloud's bounding diagonal) at which the local
+#: dimension is measured: wide against scanner noise (a noisy surface still
+#: counts as two-dimensional) and narrow against the part.
+DIMENSION_RADIUS_REL = 1.0 / 30.0
+#: Local dimension above this is volume (scatter): halfway from a surface (2)
+#: to space (3).
+SCATTER_DIMENSION = 2.5
+#: More than this share of a cloud's points in scatter: the cloud is mostly noise.
+MAX_SCATTER_SHARE = 0.5
+#: Points the dimension is measured on (a random subset), neighbours counted
+#: among at most DIMENSION_POINTS of the cloud (the count is a ratio, so a
+#: subset measures the same dimension).
+QUERY_POINTS = 2000
+DIMENSION_POINTS = 20000
+#: Most neighbours counted at twice the radius (a surface saturates below this
+#: only where it is dense, which lowers its measured dimension, never raises it).
+MAX_NEIGHBOURS = 400
 
 
 def check_surfaces_meet(src_points: np.ndarray, tgt_points: np.ndarray, tgt_tree: KDTree,
                         transform: np.ndarray, inlier: float, sources: tuple[Path | None, Path | None],
                         *, seed: int = 0, limit: int = 400000) -> None:
-    """Refuse the pose unless each cloud lies on the other where they meet (see :data:`MIN_SURFACE_SHARE`).
+    """Refuse the pose when either cloud is mostly scatter (see :func:`scatter_share`).
 
     Parameters
     ----------
@@ -49,31 +57,59 @@ def check_surfaces_meet(src_points: np.ndarray, tgt_points: np.ndarray, tgt_tree
     sources : the files the clouds came from, named in the error.
     limit : most aligned source points the tree over them holds.
 
+    ``tgt_tree``, ``transform``, ``inlier`` and ``limit`` are kept for the
+    callers; the test is on each cloud alone.
+
     Raises
     ------
     RegistrationError
-        Of one cloud's points within ``SURFACE_BAND`` inlier distances of the
-        other, too few are within one: scatter, or surfaces that cross.
+        More than :data:`MAX_SCATTER_SHARE` of a cloud's points lie in scatter.
     """
     rng = np.random.default_rng(seed)
-    moved = src_points @ transform[:3, :3].T + transform[:3, 3]
-    band = SURFACE_BAND * inlier
-    checks = (("target", sources[1], KDTree(_subset(moved, limit, rng)), tgt_points),
-              ("source", sources[0], tgt_tree, moved))
-    for role, path, other_tree, points in checks:
-        distance, _ = other_tree.query(_subset(points, SURFACE_POINTS, rng), k=1, distance_upper_bound=band)
-        near = int(np.isfinite(distance).sum())
-        on = int((distance <= inlier).sum())
-        share = on / near if near else 0.0
-        logger.debug("%s points near the other cloud: %d, %.1f%% of them within %.3g", role, near,
-                     100 * share, inlier)
-        if share < MIN_SURFACE_SHARE:
+    for role, path, points in (("target", sources[1], tgt_points), ("source", sources[0], src_points)):
+        share = scatter_share(points, rng)
+        logger.debug("%s: %.1f%% of the points in scatter", role, 100 * share)
+        if share > MAX_SCATTER_SHARE:
             named = f"{path}: " if path is not None else ""
             raise RegistrationError(
-                f"{named}no trustworthy alignment: of the {role} points within {band:.3g} of the "
-                f"aligned {'source' if role == 'target' else 'target'}, only {share:.0%} lie on it "
-                f"(a surface gives nearly all, scatter {1 / SURFACE_BAND:.0%}); is the {role} "
-                f"mostly noise, or a different object?")
+                f"{named}no trustworthy alignment: {share:.0%} of the {role} points lie in scatter "
+                f"(local dimension over {SCATTER_DIMENSION:g}, a surface is 2); is the {role} "
+                f"mostly noise?")
+
+
+def scatter_share(points: np.ndarray, rng: np.random.Generator) -> float:
+    """Share of a cloud's points whose neighbourhood fills space rather than a surface.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    rng : random generator for the subsets measured.
+
+    Returns
+    -------
+    float
+        Of up to :data:`QUERY_POINTS` points with at least 4 neighbours within
+        the radius, the share whose local dimension ``log2(N(2r) / N(r))``
+        exceeds :data:`SCATTER_DIMENSION`; 0 for a cloud too small to tell.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    points = points[np.isfinite(points).all(axis=1)]
+    if len(points) < 50:
+        return 0.0
+    sample = _subset(points, DIMENSION_POINTS, rng)
+    radius = DIMENSION_RADIUS_REL * float(np.linalg.norm(sample.max(axis=0) - sample.min(axis=0)))
+    if not radius > 0:
+        return 0.0
+    k = min(len(sample), MAX_NEIGHBOURS)
+    distance, _ = KDTree(sample).query(_subset(sample, QUERY_POINTS, rng), k=k,
+                                       distance_upper_bound=2.0 * radius)
+    inner = (distance <= radius).sum(axis=1)
+    outer = np.isfinite(distance).sum(axis=1)
+    counted = inner >= 4
+    if not counted.any():
+        return 0.0
+    dimension = np.log2(outer[counted] / inner[counted])
+    return float((dimension > SCATTER_DIMENSION).mean())
 
 
 def _subset(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
