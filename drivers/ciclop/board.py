@@ -11,13 +11,10 @@ whole steps are the truth. ``PROTOCOL.md`` beside this file is the protocol.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import time
 from typing import Any
-
-import serial
 
 from drivers.ciclop import protocol
 from drivers.ciclop.constants import (
@@ -34,21 +31,10 @@ from drivers.ciclop.constants import (
     SOFT_RESET,
     STATUS_QUERY,
 )
-from drivers.digitizer.board import Transport
-from drivers.errors import (
-    DeviceDisconnectedError,
-    DeviceError,
-    DeviceNotFoundError,
-    DeviceTimeoutError,
-    FirmwareError,
-    ProtocolError,
-)
+from drivers.errors import DeviceDisconnectedError, FirmwareError, ProtocolError
+from drivers.serialboard import BoardRefusedError, SerialBoard, Transport
 
 logger = logging.getLogger(__name__)
-wire = logging.getLogger(__name__ + ".wire")
-
-#: Consecutive failed commands after which the board is taken to be gone.
-MAX_CONSECUTIVE_FAILURES = 3
 #: The firmware holds the stepper this long after a move before it answers (``$1``, ms).
 IDLE_LOCK_S = 0.025
 
@@ -69,7 +55,7 @@ def round_half_away(value: float) -> int:
     return math.floor(abs(value) + 0.5) * (1 if value >= 0 else -1)
 
 
-class CiclopBoard:
+class CiclopBoard(SerialBoard):
     """Turntable stepper, two line lasers and the light sensors of a Ciclop.
 
     Parameters
@@ -87,14 +73,14 @@ class CiclopBoard:
     """
 
     lasers_wired = CICLOP_LASERS
+    baudrate = BAUDRATE
+    read_timeout_s = 0.05
+    laser_ids = CICLOP_LASERS
+    flush_on_retry = True  # a late reply to the abandoned try must not answer the next
 
     def __init__(self, port: str | Transport, *, timeout_s: float = 1.0, boot_timeout_s: float = 3.0,
                  speed_deg_s: float = 90.0, acceleration_deg_s2: float | None = None) -> None:
-        self.port = port if isinstance(port, str) else repr(port)
-        self._given: Transport | None = None if isinstance(port, str) else port
-        self._serial: Transport | None = None
-        self.timeout_s = timeout_s
-        self.boot_timeout_s = boot_timeout_s
+        super().__init__(port, timeout_s=timeout_s, boot_timeout_s=boot_timeout_s)
         self.speed_deg_s = speed_deg_s
         self.acceleration_deg_s2 = acceleration_deg_s2
         self.banner: protocol.Banner | None = None
@@ -104,37 +90,15 @@ class CiclopBoard:
         self.angle_deg = 0.0
         self.lasers: dict[int, bool] = dict.fromkeys(CICLOP_LASERS, False)
         self.motor_on = False
-        self.resends = 0      # the Horus dialect has no resends; kept for the scanner's report
-        self.noise_lines = 0  # garbled lines discarded (a wrong baud rate, a bad cable)
+        # self.resends stays 0: the Horus dialect has no resends; kept for the scanner's report.
         self.alarm_locked = False   # the board said "'$H'|'$X' to unlock" (reset mid-move)
         self._laser_modal = False  # the firmware's M70/M71 modal state: M50T<n> applies it to laser n
-        self._failures = 0
-        self._gone: str | None = None
 
     @property
     def steps_per_rev(self) -> int:
         return round_half_away(360.0 * self.steps_per_deg)
 
-    # -- life cycle ----------------------------------------------------------------------------
-
-    def open(self) -> None:
-        """Open the port, wait for the banner, check the firmware, read settings, zero the table."""
-        if self._serial is not None:
-            return
-        self._gone, self._failures = None, 0
-        if self._given is not None:
-            self._serial = self._given
-        else:
-            try:
-                self._serial = serial.serial_for_url(self.port, baudrate=BAUDRATE, bytesize=8, parity="N",
-                                                     stopbits=1, timeout=0.05)
-            except (serial.SerialException, OSError, ValueError) as exc:
-                raise DeviceNotFoundError(f"{self.port}: cannot open serial port ({exc})") from exc
-        try:
-            self._handshake()
-        except BaseException:
-            self._close_port()
-            raise
+    # -- the dialect's hooks ---------------------------------------------------------------------
 
     def _handshake(self) -> None:
         banner = self._wait_banner(self.boot_timeout_s, "the banner after the port opened")
@@ -170,84 +134,8 @@ class CiclopBoard:
         self.set_speed(self.speed_deg_s)
         self.set_origin()
 
-    def close(self) -> None:
-        """Lasers off, motor off, port closed. Safe to call twice, and after errors."""
-        if self._serial is None:
-            return
-        try:
-            self.safe_off()
-        finally:
-            self._close_port()
-
-    def safe_off(self) -> None:
-        """Switch lasers and motor off, ignoring a board that no longer answers."""
-        if self._serial is None:
-            return
-        for laser in CICLOP_LASERS:
-            with contextlib.suppress(DeviceError):
-                self.set_laser(laser, False, force=True)
-        with contextlib.suppress(DeviceError):
-            self.set_motor(False, force=True)
-
-    def _close_port(self) -> None:
-        port, self._serial = self._serial, None
-        if port is not None and self._given is None:
-            with contextlib.suppress(Exception):
-                port.close()
-
-    def __enter__(self) -> CiclopBoard:
-        self.open()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    # -- commands -------------------------------------------------------------------------------
-
-    def command(self, text: str, *, timeout_s: float | None = None) -> list[str]:
-        """Send one command line; return its data lines once ``ok`` arrives.
-
-        Timeouts and garbled replies are retried (the commands this driver
-        sends are idempotent: absolute moves, laser and motor states); the
-        third consecutive failure raises :class:`DeviceDisconnectedError`.
-
-        Raises
-        ------
-        ProtocolError
-            The board answered ``error: ...`` (not retried: it will say so again).
-        DeviceDisconnectedError
-            The port went away, the board reset, or three commands in a row failed.
-        """
-        timeout_s = self.timeout_s if timeout_s is None else timeout_s
-        if self._gone is not None:
-            raise DeviceDisconnectedError(f"{self.port}: board is gone ({self._gone})")
-        retry = False
-        while True:
-            try:
-                lines = self._exchange(text, timeout_s, flush=retry)
-            except DeviceDisconnectedError as exc:
-                self._gone = str(exc)
-                raise
-            except (DeviceTimeoutError, ProtocolError) as exc:
-                if isinstance(exc, BoardRefusedError):
-                    self._failures = 0
-                    raise
-                self._failures += 1
-                logger.warning("%s: %s failed (%s), %d in a row", self.port, text, exc, self._failures)
-                if self._failures >= MAX_CONSECUTIVE_FAILURES:
-                    self._gone = f"{self._failures} consecutive failures"
-                    raise DeviceDisconnectedError(
-                        f"{self.port}: {self._failures} consecutive failures, last: {exc}") from exc
-                retry = True
-                continue
-            self._failures = 0
-            return lines
-
-    def _exchange(self, text: str, timeout_s: float, *, flush: bool = False) -> list[str]:
+    def _exchange(self, text: str, timeout_s: float) -> list[str]:
         port = self._require_open()
-        if flush:
-            with contextlib.suppress(Exception):
-                port.reset_input_buffer()  # a late reply to the abandoned try must not answer this one
         self._write(protocol.encode_line(text))
         data: list[str] = []
         deadline = time.monotonic() + timeout_s
@@ -273,54 +161,8 @@ class CiclopBoard:
                 continue  # a late answer to a '?' of ours
             data.append(reply.text)
 
-    def _next_reply(self, port: Transport, deadline: float, what: str) -> protocol.Reply | None:
-        raw = self._readline(port, deadline, what)
-        try:
-            return protocol.parse_reply(raw)
-        except ProtocolError as exc:
-            self.noise_lines += 1
-            logger.warning("%s: discarding line noise %r (%s)", self.port, raw[:40], exc)
-            return None
-
-    def _readline(self, port: Transport, deadline: float, what: str) -> bytes:
-        buffer = b""
-        while True:
-            try:
-                chunk = port.readline()
-            except (serial.SerialException, OSError) as exc:
-                raise DeviceDisconnectedError(f"{self.port}: port went away ({exc})") from exc
-            if chunk:
-                wire.debug("%s <- %r", self.port, chunk)
-                buffer += chunk
-                if buffer.endswith(b"\n"):
-                    return buffer
-            if time.monotonic() > deadline:
-                raise DeviceTimeoutError(f"{self.port}: no reply to {what!r} within the timeout")
-
-    def _wait_banner(self, timeout_s: float, what: str) -> str | None:
-        port = self._require_open()
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                reply = self._next_reply(port, deadline, what)
-            except DeviceTimeoutError:
-                return None
-            if reply is not None and reply.kind == "banner":
-                return reply.text
-        return None
-
-    def _write(self, data: bytes) -> None:
-        port = self._require_open()
-        wire.debug("%s -> %r", self.port, data)
-        try:
-            port.write(data)
-        except (serial.SerialException, OSError) as exc:
-            raise DeviceDisconnectedError(f"{self.port}: port went away ({exc})") from exc
-
-    def _require_open(self) -> Transport:
-        if self._serial is None:
-            raise DeviceDisconnectedError(f"{self.port}: board is not open")
-        return self._serial
+    def _parse_reply(self, raw: bytes) -> protocol.Reply:
+        return protocol.parse_reply(raw)
 
     # -- typed operations -----------------------------------------------------------------------
 
@@ -398,6 +240,3 @@ class CiclopBoard:
         return {"port": self.port, "firmware": self.banner.version_text if self.banner else "",
                 "steps_per_rev": self.steps_per_rev, "angle_deg": self.angle_deg}
 
-
-class BoardRefusedError(ProtocolError):
-    """``error: ...``: the board understood and refused; retrying will not help."""

@@ -9,45 +9,21 @@ the lasers on the host. ``PROTOCOL.md`` beside this file is the protocol.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import time
-from typing import Any, Protocol
-
-import serial
+from typing import Any
 
 from drivers.digitizer import protocol
 from drivers.digitizer.constants import BAUDRATE, FIRMWARE_NAME, LASERS, MIN_FIRMWARE_VERSION
-from drivers.errors import (
-    DeviceDisconnectedError,
-    DeviceError,
-    DeviceNotFoundError,
-    DeviceTimeoutError,
-    FirmwareError,
-    ProtocolError,
-)
+from drivers.errors import DeviceDisconnectedError, FirmwareError, ProtocolError
+from drivers.serialboard import BoardRefusedError, SerialBoard, Transport
 
 logger = logging.getLogger(__name__)
-wire = logging.getLogger(__name__ + ".wire")
-
-#: Consecutive failed commands after which the board is taken to be gone.
-MAX_CONSECUTIVE_FAILURES = 3
 #: Resend requests answered for one command before giving up on it.
 MAX_RESENDS = 5
 
 
-class Transport(Protocol):
-    """What the board needs from a pyserial ``Serial`` (or anything like it)."""
-
-    timeout: float | None
-
-    def write(self, data: bytes) -> int | None: ...
-    def readline(self) -> bytes: ...
-    def reset_input_buffer(self) -> None: ...
-    def close(self) -> None: ...
-
-
-class DigitizerBoard:
+class DigitizerBoard(SerialBoard):
     """Turntable stepper and two line lasers.
 
     Parameters
@@ -64,13 +40,14 @@ class DigitizerBoard:
         Table speed set at open.
     """
 
+    baudrate = BAUDRATE
+    read_timeout_s = 0.1
+    laser_ids = LASERS
+    count_banner_noise = False
+
     def __init__(self, port: str | Transport, *, timeout_s: float = 1.0, boot_timeout_s: float = 3.0,
                  line_numbers: bool = True, speed_deg_s: float = 90.0) -> None:
-        self.port = port if isinstance(port, str) else repr(port)
-        self._given: Transport | None = None if isinstance(port, str) else port
-        self._serial: Transport | None = None
-        self.timeout_s = timeout_s
-        self.boot_timeout_s = boot_timeout_s
+        super().__init__(port, timeout_s=timeout_s, boot_timeout_s=boot_timeout_s)
         self.line_numbers = line_numbers
         self.speed_deg_s = speed_deg_s
         self.banner: protocol.Banner | None = None
@@ -78,32 +55,9 @@ class DigitizerBoard:
         self.angle_deg = 0.0
         self.lasers: dict[int, bool] = dict.fromkeys(LASERS, False)
         self.motor_on = False
-        self.resends = 0
-        self.noise_lines = 0  # garbled lines discarded (a wrong baud rate, a bad cable)
         self._line = 0
-        self._failures = 0
-        self._gone: str | None = None   # why the board is taken to be gone; commands then fail at once
 
-    # -- life cycle --------------------------------------------------------------------
-
-    def open(self) -> None:
-        """Open the port, wait for the banner, check the firmware, read settings."""
-        if self._serial is not None:
-            return
-        self._gone, self._failures = None, 0
-        if self._given is not None:
-            self._serial = self._given
-        else:
-            try:
-                self._serial = serial.serial_for_url(self.port, baudrate=BAUDRATE, bytesize=8, parity="N",
-                                                     stopbits=1, timeout=0.1)
-            except (serial.SerialException, OSError, ValueError) as exc:
-                raise DeviceNotFoundError(f"{self.port}: cannot open serial port ({exc})") from exc
-        try:
-            self._handshake()
-        except BaseException:
-            self._close_port()
-            raise
+    # -- the dialect's hooks -------------------------------------------------------------
 
     def _handshake(self) -> None:
         banner = self._wait_banner(self.boot_timeout_s)
@@ -128,76 +82,6 @@ class DigitizerBoard:
         self.steps_per_rev = int(self.settings().get(0, 3200))
         self.command(protocol.speed_command(self.speed_deg_s))
 
-    def close(self) -> None:
-        """Lasers off, motor off, port closed. Safe to call twice, and after errors."""
-        if self._serial is None:
-            return
-        try:
-            self.safe_off()
-        finally:
-            self._close_port()
-
-    def safe_off(self) -> None:
-        """Switch lasers and motor off, ignoring a board that no longer answers."""
-        if self._serial is None:
-            return
-        for laser in LASERS:
-            with contextlib.suppress(DeviceError):
-                self.set_laser(laser, False, force=True)
-        with contextlib.suppress(DeviceError):
-            self.set_motor(False, force=True)
-
-    def _close_port(self) -> None:
-        port, self._serial = self._serial, None
-        if port is not None and self._given is None:
-            with contextlib.suppress(Exception):
-                port.close()
-
-    def __enter__(self) -> DigitizerBoard:
-        self.open()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    # -- commands --------------------------------------------------------------------
-
-    def command(self, text: str, *, timeout_s: float | None = None) -> list[str]:
-        """Send one command; return its data lines once ``ok`` arrives.
-
-        Timeouts and garbled replies are retried (every command is idempotent);
-        the third consecutive failure raises :class:`DeviceDisconnectedError`.
-
-        Raises
-        ------
-        ProtocolError
-            The board answered ``error:<code>`` (not retried: it will say so again).
-        DeviceDisconnectedError
-            The port went away, or three commands in a row failed.
-        """
-        timeout_s = self.timeout_s if timeout_s is None else timeout_s
-        if self._gone is not None:
-            raise DeviceDisconnectedError(f"{self.port}: board is gone ({self._gone})")
-        while True:
-            try:
-                lines = self._exchange(text, timeout_s)
-            except DeviceDisconnectedError as exc:
-                self._gone = str(exc)
-                raise
-            except (DeviceTimeoutError, ProtocolError) as exc:
-                if isinstance(exc, _BoardError):
-                    self._failures = 0
-                    raise
-                self._failures += 1
-                logger.warning("%s: %s failed (%s), %d in a row", self.port, text, exc, self._failures)
-                if self._failures >= MAX_CONSECUTIVE_FAILURES:
-                    self._gone = f"{self._failures} consecutive failures"
-                    raise DeviceDisconnectedError(
-                        f"{self.port}: {self._failures} consecutive failures, last: {exc}") from exc
-                continue
-            self._failures = 0
-            return lines
-
     def _exchange(self, text: str, timeout_s: float) -> list[str]:
         port = self._require_open()
         if self.line_numbers:
@@ -210,17 +94,13 @@ class DigitizerBoard:
         resends = 0
         deadline = time.monotonic() + timeout_s
         while True:
-            raw = self._readline(port, deadline, text)
-            try:
-                reply = protocol.parse_reply(raw)
-            except ProtocolError as exc:
-                self.noise_lines += 1
-                logger.warning("%s: discarding line noise %r (%s)", self.port, raw[:40], exc)
+            reply = self._next_reply(port, deadline, text)
+            if reply is None:
                 continue
             if reply.kind == "ok":
                 return data
             if reply.kind == "error":
-                raise _BoardError(f"{self.port}: {text!r} answered error:{reply.code} ({reply.error_message})")
+                raise BoardRefusedError(f"{self.port}: {text!r} answered error:{reply.code} ({reply.error_message})")
             if reply.kind == "resend":
                 resends += 1
                 self.resends += 1
@@ -236,49 +116,8 @@ class DigitizerBoard:
                 raise DeviceDisconnectedError(f"{self.port}: board reset during {text!r}")
             data.append(reply.text)
 
-    def _readline(self, port: Transport, deadline: float, text: str) -> bytes:
-        buffer = b""
-        while True:
-            try:
-                chunk = port.readline()
-            except serial.SerialException as exc:
-                raise DeviceDisconnectedError(f"{self.port}: port went away ({exc})") from exc
-            except OSError as exc:
-                raise DeviceDisconnectedError(f"{self.port}: port went away ({exc})") from exc
-            if chunk:
-                wire.debug("%s <- %r", self.port, chunk)
-                buffer += chunk
-                if buffer.endswith(b"\n"):
-                    return buffer
-            if time.monotonic() > deadline:
-                raise DeviceTimeoutError(f"{self.port}: no reply to {text!r} within the timeout")
-
-    def _wait_banner(self, timeout_s: float) -> str | None:
-        port = self._require_open()
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                raw = self._readline(port, deadline, "the banner")
-            except DeviceTimeoutError:
-                return None
-            with contextlib.suppress(ProtocolError):
-                reply = protocol.parse_reply(raw)
-                if reply.kind == "banner":
-                    return reply.text
-        return None
-
-    def _write(self, data: bytes) -> None:
-        port = self._require_open()
-        wire.debug("%s -> %r", self.port, data)
-        try:
-            port.write(data)
-        except (serial.SerialException, OSError) as exc:
-            raise DeviceDisconnectedError(f"{self.port}: port went away ({exc})") from exc
-
-    def _require_open(self) -> Transport:
-        if self._serial is None:
-            raise DeviceDisconnectedError(f"{self.port}: board is not open")
-        return self._serial
+    def _parse_reply(self, raw: bytes) -> protocol.Reply:
+        return protocol.parse_reply(raw)
 
     # -- typed operations ----------------------------------------------------------------
 
@@ -336,6 +175,3 @@ class DigitizerBoard:
         return {"port": self.port, "firmware": self.banner.version_text if self.banner else "",
                 "steps_per_rev": self.steps_per_rev, "angle_deg": self.angle_deg}
 
-
-class _BoardError(ProtocolError):
-    """``error:<code>``: the board understood and refused; retrying will not help."""
