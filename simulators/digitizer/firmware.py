@@ -13,14 +13,9 @@ Fault knobs (:class:`FirmwareFaults`) follow OctoPrint's virtual printer.
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import os
 import re
-import select
 import threading
-import time
-import tty
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -28,6 +23,7 @@ import numpy as np
 
 from drivers.digitizer.constants import LASERS, SOFT_RESET, STEPS_PER_REV_CHOICES
 from simulators.clock import Clock, SystemClock
+from simulators.ptyserve import PtyServer
 
 logger = logging.getLogger(__name__)
 wire = logging.getLogger(__name__ + ".wire")
@@ -281,7 +277,7 @@ class Firmware:
                     f"M:{int(s.motor_on)},L:{lasers}>")
 
 
-class PtyBoard:
+class PtyBoard(PtyServer):
     """Serve a :class:`Firmware` on a pty until :meth:`stop`.
 
     Parameters
@@ -295,76 +291,8 @@ class PtyBoard:
 
     def __init__(self, faults: FirmwareFaults | None = None, *, reset_delay_s: float = 0.05,
                  clock: Clock | None = None, seed: int = 0) -> None:
-        self.reset_delay_s = reset_delay_s
-        self._master, slave = os.openpty()
-        tty.setraw(slave)  # raw from the start: no echo of our banner back at us
-        self.path = os.ttyname(slave)
-        os.close(slave)  # only the driver holds the slave open, so we can see it open and close
+        super().__init__(reset_delay_s=reset_delay_s, thread_name="digitizer-pty")
         self.firmware = Firmware(self._write, faults, clock, seed)
-        self.opens = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="digitizer-pty", daemon=True)
 
-    def start(self) -> PtyBoard:
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
-        self._close_master()
-
-    def __enter__(self) -> PtyBoard:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    def _close_master(self) -> None:
-        if self._master >= 0:
-            with contextlib.suppress(OSError):
-                os.close(self._master)
-            self._master = -1
-
-    def _write(self, data: bytes) -> None:
-        if self._master >= 0:
-            with contextlib.suppress(OSError):
-                os.write(self._master, data)
-
-    def _run(self) -> None:
-        connected = False
-        banner_due: float | None = None
-        while not self._stop.is_set():
-            if self.firmware.dropped:
-                logger.info("simulated board: connection dropped (fault knob)")
-                self._close_master()
-                return
-            ready, _, _ = select.select([self._master], [], [], 0.02)
-            if not ready:
-                if not connected:
-                    # select blocks only while someone holds the slave open: the port was opened.
-                    connected = True
-                    self.opens += 1
-                    banner_due = time.monotonic() + self.reset_delay_s
-                if banner_due is not None and time.monotonic() >= banner_due:
-                    banner_due = None
-                    self.firmware.reset()
-                continue
-            try:
-                data = os.read(self._master, 4096)
-            except OSError:
-                # EIO: nobody holds the slave open (port closed). Poll gently.
-                connected, banner_due = False, None
-                time.sleep(0.01)
-                continue
-            if not connected:
-                connected = True
-                self.opens += 1
-                banner_due = time.monotonic() + self.reset_delay_s
-            if banner_due is not None:
-                if time.monotonic() < banner_due:
-                    continue  # the bootloader swallows bytes while the board restarts
-                banner_due = None
-                self.firmware.reset()
-            self.firmware.feed(data)
+    def _power_up(self) -> None:
+        self.firmware.reset()
