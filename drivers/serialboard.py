@@ -220,6 +220,16 @@ class SerialBoard:
             if time.monotonic() > deadline:
                 raise DeviceTimeoutError(f"{self.port}: no reply to {what!r} within the timeout")
 
+    def _banner_or_reset(self, soft_reset: bytes, what: str = "the banner",
+                         what_after_reset: str = "the banner") -> str | None:
+        """The banner after the port opened, else after asking the board to reset; ``None`` if neither."""
+        banner = self._wait_banner(self.boot_timeout_s, what)
+        if banner is None:
+            # Some USB adapters keep DTR and the board does not reset on open: ask it to.
+            self._write(soft_reset)
+            banner = self._wait_banner(self.boot_timeout_s, what_after_reset)
+        return banner
+
     def _wait_banner(self, timeout_s: float, what: str = "the banner") -> str | None:
         """The banner's text, or ``None`` when none arrives within ``timeout_s``."""
         port = self._require_open()

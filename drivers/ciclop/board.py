@@ -101,11 +101,8 @@ class CiclopBoard(SerialBoard):
     # -- the dialect's hooks ---------------------------------------------------------------------
 
     def _handshake(self) -> None:
-        banner = self._wait_banner(self.boot_timeout_s, "the banner after the port opened")
-        if banner is None:
-            # Some USB adapters keep DTR and the board does not reset on open: ask it to (Horus does so too).
-            self._write(SOFT_RESET)
-            banner = self._wait_banner(self.boot_timeout_s, "the banner after Ctrl-X")
+        # Ctrl-X when the board did not reset on open: Horus does so too.
+        banner = self._banner_or_reset(SOFT_RESET, "the banner after the port opened", "the banner after Ctrl-X")
         if banner is None:
             raise FirmwareError(f"{self.port}: no firmware banner within {self.boot_timeout_s:g} s "
                                 "after the port opened, nor after Ctrl-X (not a Horus board, or it is not running)")

@@ -60,11 +60,7 @@ class DigitizerBoard(SerialBoard):
     # -- the dialect's hooks -------------------------------------------------------------
 
     def _handshake(self) -> None:
-        banner = self._wait_banner(self.boot_timeout_s)
-        if banner is None:
-            # Perhaps it did not reset on open (some USB adapters keep DTR): ask it to.
-            self._write(protocol.SOFT_RESET)
-            banner = self._wait_banner(self.boot_timeout_s)
+        banner = self._banner_or_reset(protocol.SOFT_RESET)
         if banner is None:
             raise FirmwareError(f"{self.port}: no firmware banner within {self.boot_timeout_s:g} s "
                                 "(not a DGZ board, or it is not running)")
