@@ -47,10 +47,16 @@ class SerialBoard:
     """A board on a serial port answering one command line at a time, ending each answer with ``ok``.
 
     Subclasses set :attr:`baudrate`, :attr:`read_timeout_s`, :attr:`laser_ids` and
-    :attr:`flush_on_retry`, and implement the hooks named in the module docstring plus
-    ``set_laser`` / ``set_motor`` (used by :meth:`safe_off`). Log records go to the
-    subclass's module logger and its ``.wire`` child.
+    :attr:`flush_on_retry`, implement the hooks named in the module docstring plus
+    ``set_laser`` (used by :meth:`safe_off`), and keep ``banner``, ``steps_per_rev``,
+    ``angle_deg`` and ``motor_on``. Log records go to the subclass's module logger and
+    its ``.wire`` child.
     """
+
+    banner: Any
+    steps_per_rev: int
+    angle_deg: float
+    motor_on: bool
 
     baudrate: ClassVar[int] = 115200
     #: pyserial's read timeout: how often the line reader looks at the deadline.
@@ -89,8 +95,20 @@ class SerialBoard:
     def set_laser(self, laser: int, on: bool, *, force: bool = False) -> None:
         raise NotImplementedError
 
+    # -- what both dialects say alike (M17/M18 motor, G50 origin) -------------------------------
+
     def set_motor(self, on: bool, *, force: bool = False) -> None:
-        raise NotImplementedError
+        if force or on != self.motor_on:
+            self.command("M17" if on else "M18")
+        self.motor_on = on
+
+    def set_origin(self) -> None:
+        self.command("G50")
+        self.angle_deg = 0.0
+
+    def describe(self) -> dict[str, Any]:
+        return {"port": self.port, "firmware": self.banner.version_text if self.banner else "",
+                "steps_per_rev": self.steps_per_rev, "angle_deg": self.angle_deg}
 
     # -- life cycle ------------------------------------------------------------------------------
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from typing import Any
 
 from drivers.ciclop import protocol
 from drivers.ciclop.constants import (
@@ -179,11 +178,6 @@ class CiclopBoard(SerialBoard):
             if reply is not None and reply.kind in ("banner", "alarm"):
                 raise DeviceDisconnectedError(f"{self.port}: board reset during '?' ({reply.text})")
 
-    def set_motor(self, on: bool, *, force: bool = False) -> None:
-        if force or on != self.motor_on:
-            self.command("M17" if on else "M18")
-        self.motor_on = on
-
     def set_laser(self, laser: int, on: bool, *, force: bool = False) -> None:
         if force or self.lasers.get(laser) != on:
             self.command(protocol.laser_command(laser, on))
@@ -193,10 +187,6 @@ class CiclopBoard(SerialBoard):
     def set_speed(self, speed_deg_s: float) -> None:
         self.command(protocol.speed_command(speed_deg_s))
         self.speed_deg_s = speed_deg_s
-
-    def set_origin(self) -> None:
-        self.command("G50")
-        self.angle_deg = 0.0
 
     def quantise(self, angle_deg: float) -> float:
         """The angle the board reaches for ``angle_deg``: the nearest whole step."""
@@ -232,8 +222,3 @@ class CiclopBoard(SerialBoard):
         if not lines:
             raise ProtocolError(f"{self.port}: no light reading in the reply to M50T{sensor}")
         return protocol.parse_light(lines[-1])
-
-    def describe(self) -> dict[str, Any]:
-        return {"port": self.port, "firmware": self.banner.version_text if self.banner else "",
-                "steps_per_rev": self.steps_per_rev, "angle_deg": self.angle_deg}
-

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Any
 
 from drivers.digitizer import protocol
 from drivers.digitizer.constants import BAUDRATE, FIRMWARE_NAME, LASERS, MIN_FIRMWARE_VERSION
@@ -124,11 +123,6 @@ class DigitizerBoard(SerialBoard):
         self.command(protocol.setting_command(0, steps))
         self.steps_per_rev = int(steps)
 
-    def set_motor(self, on: bool, *, force: bool = False) -> None:
-        if force or on != self.motor_on:
-            self.command("M17" if on else "M18")
-        self.motor_on = on
-
     def set_laser(self, laser: int, on: bool, *, force: bool = False) -> None:
         if force or self.lasers.get(laser) != on:
             self.command(protocol.laser_command(laser, on))
@@ -137,10 +131,6 @@ class DigitizerBoard(SerialBoard):
     def set_speed(self, speed_deg_s: float) -> None:
         self.command(protocol.speed_command(speed_deg_s))
         self.speed_deg_s = speed_deg_s
-
-    def set_origin(self) -> None:
-        self.command("G50")
-        self.angle_deg = 0.0
 
     def move_to(self, angle_deg: float) -> float:
         """Turn to an absolute angle and wait until the move is done; returns the angle reached.
@@ -166,8 +156,3 @@ class DigitizerBoard(SerialBoard):
         if not lines:
             raise ProtocolError(f"{self.port}: no status line in the reply to '?'")
         return protocol.parse_status(lines[-1])
-
-    def describe(self) -> dict[str, Any]:
-        return {"port": self.port, "firmware": self.banner.version_text if self.banner else "",
-                "steps_per_rev": self.steps_per_rev, "angle_deg": self.angle_deg}
-
