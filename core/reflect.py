@@ -463,9 +463,13 @@ def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normal
     cell = CELL_SPACINGS * spacing
     margin = full_radius + band + 2.0 * cell
     lower, upper = both.min(axis=0) - margin, both.max(axis=0) + margin
-    # Keep the grid bounded: big regions get a coarser cell.
-    cells = float(np.prod((upper - lower) / cell + 3.0))
-    if cells > MAX_GRID_POINTS:
+    # Keep the grid bounded: big regions get a coarser cell. The grid has up to
+    # (upper - lower) / cell + 4 points an axis (core.delta pads by a cell below
+    # and two above), and a coarser cell widens the margin, so settle it in turns.
+    for _ in range(8):
+        cells = float(np.prod((upper - lower) / cell + 4.0))
+        if cells <= MAX_GRID_POINTS:
+            break
         cell *= (cells / (0.9 * MAX_GRID_POINTS)) ** (1.0 / 3.0)
         margin = full_radius + band + 2.0 * cell
         lower, upper = both.min(axis=0) - margin, both.max(axis=0) + margin
