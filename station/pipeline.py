@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import BrokenExecutor, Executor, Future, wait
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -362,9 +364,26 @@ def render_worker() -> Executor:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_end_with_parent, initargs=(os.getpid(),))
     executor.submit(_warm_renderer)
     return executor
+
+
+def _end_with_parent(parent_pid: int) -> None:
+    """In the worker: exit once the daemon is gone (a SIGKILLed daemon cannot stop its pool).
+
+    Polled from a thread rather than PR_SET_PDEATHSIG, which fires when the
+    *thread* that started the worker ends, not the daemon.
+    """
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def _warm_renderer() -> None:
