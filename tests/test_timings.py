@@ -12,7 +12,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from test_daemon_integration import (
     DaemonProcess,
@@ -24,7 +23,7 @@ from test_daemon_integration import (
 )
 
 from simulators.workpiece import Workpiece
-from station.timings import STAGES, StageClock, peak_memory_mb, reset_peak_memory
+from station.timings import STAGES, StageClock
 
 
 class FakeClock:
@@ -60,15 +59,32 @@ def test_stage_clock_adds_each_stage_and_the_wall_time() -> None:
     assert clock.live() is None and clock.total_s() == 0.0
 
 
+#: Measured in a fresh interpreter: in the long-lived test process the kernel may
+#: reclaim cold pages of earlier tests between the reset and the allocation, so
+#: its resident size, and with it the high-water mark, says little of one block.
+_PEAK_PROBE = """
+import json, numpy as np
+from station.timings import peak_memory_mb, reset_peak_memory
+reset_peak_memory()
+before_mb, source = peak_memory_mb()
+block = np.ones(64 * 2**20 // 8)  # 64 MiB, touched
+during_mb, _ = peak_memory_mb()
+del block
+reset = source == "VmHWM" and reset_peak_memory()
+after_mb = peak_memory_mb()[0] if reset else None
+print(json.dumps([before_mb, during_mb, source, after_mb]))
+"""
+
+
 def test_peak_memory_follows_an_allocation_and_resets() -> None:
-    reset_peak_memory()
-    before_mb, source = peak_memory_mb()
-    block = np.ones(64 * 2**20 // 8)  # 64 MiB, touched
-    during_mb, _ = peak_memory_mb()
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _PEAK_PROBE], capture_output=True, text=True,
+                         check=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+    before_mb, during_mb, source, after_mb = json.loads(out.stdout)
     assert during_mb >= before_mb + 60, (before_mb, during_mb, source)
-    del block
-    if source == "VmHWM" and reset_peak_memory():
-        after_mb, _ = peak_memory_mb()
+    if after_mb is not None:
         assert after_mb < during_mb - 50
 
 
