@@ -90,6 +90,19 @@ def wait_all_closed(socks: list[socket.socket], timeout_s: float) -> tuple[int, 
     return closed, list(got.values())
 
 
+def _connect_past_a_full_backlog(sock: socket.socket, path: Path, timeout_s: float = 10.0) -> None:
+    """Connect as a client does: a Unix socket's full listen backlog answers EAGAIN, so wait and retry."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            sock.connect(str(path))
+            return
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)
+
+
 def test_control_socket_1000_idle_connections(control: ControlServer) -> None:
     before = os_threads()
     socks = []
@@ -98,7 +111,7 @@ def test_control_socket_1000_idle_connections(control: ControlServer) -> None:
         for _ in range(CONNECTIONS):
             sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
             sock.settimeout(5.0)
-            sock.connect(str(control.path))
+            _connect_past_a_full_backlog(sock, control.path)
             socks.append(sock)
             peak = max(peak, os_threads())
         # A worker pool, not a thread per connection.

@@ -35,7 +35,12 @@ def test_station_register_does_not_import_dash(tmp_path):
     from core.io import write_ply
 
     rng = np.random.default_rng(0)
-    points = rng.normal(size=(3000, 3)) * np.array([3.0, 2.0, 1.0])
+    # A surface (an ellipsoid with a bump, so the pose is unique), not a blob of points:
+    # registration refuses a cloud that fills space as scatter.
+    directions = rng.normal(size=(3000, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    bump = 1.0 + 0.5 * np.exp(-np.sum((directions - [0.6, 0.6, 0.53]) ** 2, axis=1) / 0.05)
+    points = directions * bump[:, None] * np.array([3.0, 2.0, 1.0])
     write_ply(tmp_path / "a.ply", points)
     write_ply(tmp_path / "b.ply", points + np.array([0.1, 0.0, 0.0]))
     out = subprocess.run([sys.executable, "-c", probe, "register", str(tmp_path / "a.ply"),
