@@ -42,7 +42,7 @@ from core.types import PointCloud
 logger = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT / "tests" / "data"
+DATA = ROOT.parent / "shared" / "data"
 #: What ``station register`` imports before it can work: its CLI module and the
 #: geometry stack (numpy, plyfile through core.io, Open3D without its plotly
 #: helpers, as the CLI loads it: :mod:`station.lazy_imports`).

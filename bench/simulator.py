@@ -33,7 +33,7 @@ from simulators.noise import NOISE_PROFILES
 from simulators.physics import SensorGeometry, TurntableBench, random_rest_pose, simulate_scan
 from simulators.workpiece import Workpiece
 
-DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 #: A bent file stroke, relative to its start (mm).
 STROKE_MM = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [5.0, 0.0, 5.0]])
 

@@ -26,7 +26,7 @@ from simulators.digitizer.scene import BenchOptics
 
 logger = logging.getLogger(__name__)
 
-DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 RESOLUTIONS = ((320, 240), (640, 480), (1280, 960))
 
 

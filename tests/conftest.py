@@ -1,4 +1,4 @@
-"""Shared fixtures: where the real data lives (``tests/data``), hardware opt-in."""
+"""Shared fixtures: where the real data lives (``../shared/data``, or SCAN_STATION_DATA), hardware opt-in."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 from pg import pg_url, postgres_server  # noqa: F401  (a real PostgreSQL for the shop tests)
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = Path(os.environ.get("SCAN_STATION_DATA", ROOT / "tests" / "data"))
+DATA = Path(os.environ.get("SCAN_STATION_DATA", ROOT.parent / "shared" / "data"))
 ARTIFACTS = ROOT / "tests" / "artifacts"
 
 

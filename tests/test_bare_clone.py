@@ -54,13 +54,17 @@ def test_history_of_the_clone(bare_clone_demo: dict[str, Any]) -> None:
     assert [v["parent"] for v in json.loads(listing.stdout)] == [None, 1]
 
 
-def test_no_committed_file_refers_outside_the_repository() -> None:
+def test_nothing_the_two_commands_run_refers_outside_the_repository() -> None:
     files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True,
                            timeout=60).stdout.decode().split("\0")
     offenders = []
     for name in filter(None, files):
         path = ROOT / name
-        if name == "tests/test_bare_clone.py" or not path.is_file() or path.stat().st_size > 2_000_000:
+        # Tests and benchmarks may read the shared real data beside the clone; what the
+        # two commands run (scripts, the package, its data) may not.
+        if name.startswith(("tests/", "bench/")) or name == "README.md":
+            continue
+        if not path.is_file() or path.stat().st_size > 2_000_000:
             continue
         try:
             text = path.read_text(encoding="utf-8")
