@@ -31,17 +31,16 @@ import json
 import logging
 import math
 import shutil
-import subprocess
 import sys
 import tempfile
-import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.generate import runner
 from bench.generate.changes import make_change
 from bench.generate.parts import make_part
 from bench.generate.scans import (
@@ -305,31 +304,6 @@ def case_table(rows: list[Row]) -> str:
                   "refinements", "LoD mm", "s", "notes"], [fmt(r) for r in rows])
 
 
-def cpu_seconds() -> float:
-    """CPU time of this process so far (user + system, all threads), s."""
-    import resource
-
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
-
-
-def cpu_text(args: argparse.Namespace) -> str:
-    """How much CPU the run took: on a shared machine this, not the wall, says what it costs."""
-    cpu = getattr(args, "cpu_s", None)
-    return "CPU time not recorded" if cpu is None else f"CPU {cpu / 60:.1f} min"
-
-
-def commit() -> str:
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
-                              capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "core", "station"], cwd=Path(__file__).parent,
-                               capture_output=True, text=True).stdout.strip()
-        return head + (" plus uncommitted changes in core/ or station/" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall_s: float) -> str:
     from bench.results import machine
 
@@ -340,7 +314,7 @@ def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall
         "## Change detection (`bench/changes.py`)",
         "",
         f"Machine: {machine()}; code measured: {args.commit}; wall {wall_s / 60:.1f} min, "
-        f"{cpu_text(args)} ({'quick, ' if args.quick else ''}{args.points} points per scan).",
+        f"{runner.cpu_text(args)} ({'quick, ' if args.quick else ''}{args.points} points per scan).",
         "",
         f"Master seed {master} (replay: {replay}); {n_parts} changed parts and {n_pairs} unchanged pairs, "
         "each compared scan-to-scan and model-to-scan by `station diff` (in process, the command's own "
@@ -373,82 +347,18 @@ def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall
     ])
 
 
-def save_rows(args: argparse.Namespace, rows: list[Row], master: int | None, wall_s: float) -> None:
-    data = {"master": master, "quick": args.quick, "points": args.points, "wall_s": wall_s,
-            "cpu_s": cpu_seconds(), "commit": args.commit, "rows": [asdict(r) for r in rows]}
-    args.json.write_text(json.dumps(data, indent=1, default=str))
+def describe(r: Row) -> str:
+    return (f"{r.part_kind} '{r.what}' {r.profile} {r.reference}: "
+            f"IoU {r.iou:.3f} sign {r.sign:.2f} regions {r.regions} (false {r.false_regions}) "
+            f"vol {r.found_volume_mm3:.0f}/{r.true_volume_mm3:.0f} mm³ "
+            f"refinements {'n/a' if r.refinements is None else r.refinements} {r.seconds:.1f} s"
+            f"{' ' + r.error if r.error else ''}")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--parts", type=int, default=40, help="changed parts (default 40); a third as many unchanged pairs")
-    parser.add_argument("--quick", action="store_true", help="45k points per scan instead of 80k")
-    parser.add_argument("--seed", type=int, default=None, help="master seed to replay (default: fresh)")
-    parser.add_argument("--case", type=int, action="append", default=None, help="replay only this case seed (repeatable)")
-    parser.add_argument("--keep", type=Path, default=None, help="keep each case's files under this directory")
-    parser.add_argument("--write", action="store_true", help="update RESULTS.md even for a small or quick run")
-    parser.add_argument("--no-write", action="store_true", help="never update RESULTS.md")
-    parser.add_argument("--json", type=Path, default=None, help="also write every row as JSON here (after each case)")
-    parser.add_argument("--measured", default=None, help="with --from-json: what code the rows measured")
-    parser.add_argument("--from-json", type=Path, default=None,
-                        help="no run: the report of rows saved by --json (a stopped run's too)")
-    args = parser.parse_args(argv)
-    args.points = 45_000 if args.quick else 80_000
-    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
-    for noisy in ("core", "station", "simulators", "trimesh"):
-        logging.getLogger(noisy).setLevel(logging.ERROR)
-    master = None
-    args.commit = commit()  # at the start: the tree may move while the run goes on
-    if args.from_json:
-        saved = json.loads(args.from_json.read_text())
-        rows = [Row(**r) for r in saved["rows"]]
-        args.quick, args.points = saved["quick"], saved["points"]
-        args.cpu_s = saved.get("cpu_s")
-        args.commit = args.measured or saved.get("commit") or "not recorded"
-        md = markdown(rows, saved["master"], args, saved["wall_s"])
-        print(md)
-        if args.write:
-            from bench.results import write_section
-
-            write_section(SECTION, md)
-        return 0
-    if args.case:
-        seeds = args.case
-    else:
-        master = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % 10**9)
-        seeds = plan(master, args.parts)
-        print(f"master seed {master}: {len(seeds)} cases: {' '.join(map(str, seeds))}", flush=True)
-    started = time.perf_counter()
-    rows: list[Row] = []
-    for i, seed in enumerate(seeds, 1):
-        keep = args.keep / str(seed) if args.keep else None
-        try:
-            case_rows = run_case(seed, points=args.points, keep=keep)
-        except Exception:  # a benchmark reports a broken case and goes on
-            logger.exception("case %d: failed", seed)
-            continue
-        rows += case_rows
-        if args.json:  # after every case, so a stopped run keeps what it measured
-            save_rows(args, rows, master, time.perf_counter() - started)
-        for r in case_rows:
-            print(f"[{i}/{len(seeds)}] case {seed} {r.part_kind} '{r.what}' {r.profile} {r.reference}: "
-                  f"IoU {r.iou:.3f} sign {r.sign:.2f} regions {r.regions} (false {r.false_regions}) "
-                  f"vol {r.found_volume_mm3:.0f}/{r.true_volume_mm3:.0f} mm³ "
-                  f"refinements {'n/a' if r.refinements is None else r.refinements} {r.seconds:.1f} s"
-                  f"{' ' + r.error if r.error else ''}", flush=True)
-    wall = time.perf_counter() - started
-    args.cpu_s = cpu_seconds()
-    md = markdown(rows, master, args, wall)
-    print(md)
-    print(f"\n{len(seeds)} cases in {wall / 60:.1f} min (master seed {master})", file=sys.stderr)
-    if args.json:
-        save_rows(args, rows, master, wall)
-    full = args.parts >= 40 and not args.quick and not args.case
-    if (full or args.write) and not args.no_write:
-        from bench.results import write_section
-
-        write_section(SECTION, md)
-    return 0
+    return runner.run(argv, doc=__doc__ or "", parts_help="changed parts (default 40); a third as many unchanged pairs",
+                      section=SECTION, row_type=Row, plan=plan, run_case=run_case, markdown=markdown,
+                      describe=describe)
 
 
 if __name__ == "__main__":

@@ -332,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % 10**9)
-    from bench.changes import commit
+    from bench.generate.runner import commit
 
     measured = commit()  # at the start: the tree may move while the loop runs
     started = time.perf_counter()

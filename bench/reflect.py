@@ -35,15 +35,14 @@ import math
 import shutil
 import sys
 import tempfile
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.generate import scans
+from bench.generate import runner, scans
 from bench.generate.changes import make_change
 from bench.generate.knight_sequence import (  # the issue-5 sequence its test runs (names kept)
     PLACEMENT_SEED_STEP,
@@ -193,7 +192,6 @@ def _joined(mesh):
 
 
 def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall_s: float) -> str:
-    from bench.changes import cpu_text
     from bench.generate.tables import grouped, median, share, verdict
     from bench.results import machine, table
 
@@ -238,7 +236,7 @@ def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall
         "## Mesh reflection (`bench/reflect.py`)",
         "",
         f"Machine: {machine()}; code measured: {args.commit}; wall {wall_s / 60:.1f} min, "
-        f"{cpu_text(args)} ({'quick, ' if args.quick else ''}{args.points} points per scan).",
+        f"{runner.cpu_text(args)} ({'quick, ' if args.quick else ''}{args.points} points per scan).",
         "",
         f"Master seed {master} (replay: {replay}); {len(changed)} changed parts, {len(unchanged)} unchanged "
         "scans. Procedural parts and changes as in the change-detection section (nominal depth 1-3 mm), "
@@ -270,90 +268,17 @@ def markdown(rows: list[Row], master: int | None, args: argparse.Namespace, wall
     ])
 
 
-def commit() -> str:
-    from bench.changes import commit as head
-
-    return head()
-
-
-def cpu_seconds() -> float:
-    from bench.changes import cpu_seconds as seconds
-
-    return seconds()
-
-
-def save_rows(args: argparse.Namespace, rows: list[Row], master: int | None, wall_s: float) -> None:
-    data = {"master": master, "quick": args.quick, "points": args.points, "wall_s": wall_s,
-            "cpu_s": cpu_seconds(), "commit": args.commit, "rows": [asdict(r) for r in rows]}
-    args.json.write_text(json.dumps(data, indent=1, default=str))
+def describe(row: Row) -> str:
+    return (f"{row.part_kind} '{row.what}': seen {row.seen:.2f} "
+            f"ΔV {row.reflected_dv_mm3:.1f}/{row.true_dv_mm3:.1f} mm³ ({100 * row.volume_error:.1f} %) "
+            f"closed {row.closed} {row.seconds:.1f} s {row.error}")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--parts", type=int, default=40, help="changed parts (default 40); a fifth as many unchanged scans")
-    parser.add_argument("--quick", action="store_true", help="45k points per scan instead of 80k")
-    parser.add_argument("--seed", type=int, default=None, help="master seed to replay (default: fresh)")
-    parser.add_argument("--case", type=int, action="append", default=None, help="replay only this case seed (repeatable)")
-    parser.add_argument("--keep", type=Path, default=None, help="keep each case's files under this directory")
-    parser.add_argument("--write", action="store_true", help="update RESULTS.md even for a small or quick run")
-    parser.add_argument("--no-write", action="store_true", help="never update RESULTS.md")
-    parser.add_argument("--json", type=Path, default=None, help="also write every row as JSON here (after each case)")
-    parser.add_argument("--measured", default=None, help="with --from-json: what code the rows measured")
-    parser.add_argument("--from-json", type=Path, default=None,
-                        help="no run: the report of rows saved by --json (a stopped run's too)")
-    args = parser.parse_args(argv)
-    args.points = 45_000 if args.quick else 80_000
-    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
-    for noisy in ("core", "station", "simulators", "trimesh"):
-        logging.getLogger(noisy).setLevel(logging.ERROR)
-    master = None
-    args.commit = commit()  # at the start: the tree may move while the run goes on
-    if args.from_json:
-        saved = json.loads(args.from_json.read_text())
-        rows = [Row(**r) for r in saved["rows"]]
-        args.quick, args.points = saved["quick"], saved["points"]
-        args.cpu_s = saved.get("cpu_s")
-        args.commit = args.measured or saved.get("commit") or "not recorded"
-        md = markdown(rows, saved["master"], args, saved["wall_s"])
-        print(md)
-        if args.write:
-            from bench.results import write_section
-
-            write_section(SECTION, md)
-        return 0
-    if args.case:
-        seeds = args.case
-    else:
-        master = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % 10**9)
-        seeds = plan(master, args.parts)
-        print(f"master seed {master}: {len(seeds)} cases: {' '.join(map(str, seeds))}", flush=True)
-    started = time.perf_counter()
-    rows: list[Row] = []
-    for i, seed in enumerate(seeds, 1):
-        try:
-            row = run_case(seed, points=args.points, keep=args.keep / str(seed) if args.keep else None)
-        except Exception:  # a benchmark reports a broken case and goes on
-            logger.exception("case %d: failed", seed)
-            continue
-        rows.append(row)
-        if args.json:  # after every case, so a stopped run keeps what it measured
-            save_rows(args, rows, master, time.perf_counter() - started)
-        print(f"[{i}/{len(seeds)}] case {seed} {row.part_kind} '{row.what}': seen {row.seen:.2f} "
-              f"ΔV {row.reflected_dv_mm3:.1f}/{row.true_dv_mm3:.1f} mm³ ({100 * row.volume_error:.1f} %) "
-              f"closed {row.closed} {row.seconds:.1f} s {row.error}", flush=True)
-    wall = time.perf_counter() - started
-    args.cpu_s = cpu_seconds()
-    md = markdown(rows, master, args, wall)
-    print(md)
-    print(f"\n{len(seeds)} cases in {wall / 60:.1f} min (master seed {master})", file=sys.stderr)
-    if args.json:
-        save_rows(args, rows, master, wall)
-    full = args.parts >= 40 and not args.quick and not args.case
-    if (full or args.write) and not args.no_write:
-        from bench.results import write_section
-
-        write_section(SECTION, md)
-    return 0
+    return runner.run(argv, doc=__doc__ or "", parts_help="changed parts (default 40); a fifth as many unchanged scans",
+                      section=SECTION, row_type=Row, plan=plan,
+                      run_case=lambda seed, **kw: [run_case(seed, **kw)], markdown=markdown,
+                      describe=describe)
 
 
 if __name__ == "__main__":
