@@ -32,11 +32,10 @@ metres, the knight in millimetres):
    spread across the whole window (surfaces that cross rather than
    coincide), raise :class:`core.errors.RegistrationError`: a different
    object, say.
-9. Each cloud must lie on the other where they meet (:func:`core.registration_checks.check_surfaces_meet`):
-   of either cloud's points within a band around the other, nearly all must
-   be within the inlier distance. Points scattered through space (a target
-   that is mostly noise, which any source "fits" with fitness 1) fill the
-   band evenly and are refused.
+9. Neither cloud may be mostly scatter (:func:`core.registration_checks.check_not_scatter`,
+   checked before the search): points scattered through space, which any
+   source "fits" with fitness 1, have a local dimension of 3 where a
+   surface has 2.
 """
 
 from __future__ import annotations
@@ -62,7 +61,7 @@ from core.icp import (
 from core.kdtree import KDTree
 from core.normals import estimate_normals
 from core.polish import SiteNormals, polish
-from core.registration_checks import check_surfaces_meet
+from core.registration_checks import check_not_scatter
 from core.registration_inputs import (
     FINE_DIVISIONS,
     MIN_POINTS,
@@ -173,6 +172,9 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
         init = np.asarray(init, dtype=np.float64)
         if init.shape != (4, 4) or not np.isfinite(init).all():
             raise InputError(f"init must be a finite (4, 4) transform, got shape {init.shape}")
+    # Before any search: a cloud that is mostly scatter is refused whatever the pose.
+    check_not_scatter(src_points, tgt_points, (source.source, target.source), seed=seed)
+    clock.lap("scatter check")
     # One tree over the raw target serves the scale estimate and the polish.
     tgt_tree = KDTree(tgt_points)
     scales = derive_scales(src_points, tgt_points, target_tree=tgt_tree,
@@ -229,9 +231,6 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     final, polished = _polish_best(final, src_points, tgt_points, tgt_tree, fine_src, fine_tgt, scales,
                                    inlier, seed)
     clock.lap("polish")
-    check_surfaces_meet(src_points, tgt_points, tgt_tree, final[0][0].transform, inlier,
-                        (source.source, target.source), seed=seed, limit=POLISH_POINTS["target"])
-    clock.lap("surface check")
     return _result(final, scales, inlier, polished, clock)
 
 

@@ -1,4 +1,4 @@
-"""Acceptance checks on a found pose beyond overlap and residual: are both clouds surfaces?
+"""Acceptance checks on the clouds of a registration: are both surfaces, not scatter?
 
 A cloud that is mostly noise (points scattered through the part's bounding
 box) is "fitted" by any source with fitness 1: every source point has a
@@ -41,24 +41,16 @@ DIMENSION_POINTS = 20000
 MAX_NEIGHBOURS = 400
 
 
-def check_surfaces_meet(src_points: np.ndarray, tgt_points: np.ndarray, tgt_tree: KDTree,
-                        transform: np.ndarray, inlier: float, sources: tuple[Path | None, Path | None],
-                        *, seed: int = 0, limit: int = 400000) -> None:
-    """Refuse the pose when either cloud is mostly scatter (see :func:`scatter_share`).
+def check_not_scatter(src_points: np.ndarray, tgt_points: np.ndarray,
+                      sources: tuple[Path | None, Path | None], *, seed: int = 0) -> None:
+    """Refuse a pair when either cloud is mostly scatter (see :func:`scatter_share`).
 
     Parameters
     ----------
     src_points, tgt_points : (n, 3) and (m, 3) float
-        The raw clouds; ``tgt_tree`` a kd-tree over ``tgt_points``.
-    transform : (4, 4) float
-        The pose found (source -> target).
-    inlier : float
-        The final inlier distance (data units).
+        The raw clouds.
     sources : the files the clouds came from, named in the error.
-    limit : most aligned source points the tree over them holds.
-
-    ``tgt_tree``, ``transform``, ``inlier`` and ``limit`` are kept for the
-    callers; the test is on each cloud alone.
+    seed : for the random subsets measured.
 
     Raises
     ------
