@@ -132,7 +132,7 @@ def plan(master: int, parts: int) -> list[int]:
 
 def run_case(seed: int, *, points: int, keep: Path | None = None) -> list[Row]:
     """Both comparisons of one case (see the module docstring)."""
-    from core.io import write_mesh, write_ply
+    from core.io.files import write_mesh, write_ply
 
     kind, profile = CASE_TYPES[seed % 10]
     rng = np.random.default_rng([seed, 1])
@@ -186,8 +186,8 @@ def run_case(seed: int, *, points: int, keep: Path | None = None) -> list[Row]:
 
 def score(row: Row, out: Path, truth, covered: np.ndarray) -> None:
     """Fill ``row`` from one ``station diff`` output directory against the truth."""
-    from core.io import read_cloud
-    from core.labels import label_arrays
+    from core.changes.labels import label_arrays
+    from core.io.files import read_cloud
 
     report = json.loads((out / "changes.json").read_text())
     labels = read_cloud(out / "scan_labels.ply")

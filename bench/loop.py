@@ -229,14 +229,14 @@ def _random_turn(rng: np.random.Generator) -> np.ndarray:
 
 
 def _save(part: Part, turn: np.ndarray, path: Path) -> None:
-    from core.io import write_mesh
+    from core.io.files import write_mesh
 
     write_mesh(path, part.mesh.copy().apply_transform(turn))
 
 
 def _score(record: Scan, version, change, current: Part, pose: np.ndarray, v1_frame: np.ndarray,
            seen_model: list[np.ndarray], rng: np.random.Generator) -> None:
-    from core.io import read_cloud
+    from core.io.files import read_cloud
 
     record.version = version.id
     regions = list(version.regions)

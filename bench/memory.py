@@ -40,8 +40,8 @@ def make_scan(mesh, count: int, seed: int, path: Path) -> None:
     """``count`` noisy points of ``mesh`` in a random pose, with normals, as PLY."""
     from scipy.spatial.transform import Rotation
 
-    from core.io import write_ply
-    from core.sampling import sample_mesh
+    from core.io.files import write_ply
+    from core.points.sampling import sample_mesh
 
     rng = np.random.default_rng(seed)
     sample = sample_mesh(mesh, count=count, seed=seed)

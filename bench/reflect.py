@@ -126,8 +126,8 @@ def plan(master: int, parts: int) -> list[int]:
 
 
 def run_case(seed: int, *, points: int, keep: Path | None = None) -> Row:
-    from core.io import read_mesh, write_mesh, write_ply
-    from core.repair import mesh_checks
+    from core.io.files import read_mesh, write_mesh, write_ply
+    from core.mesh.repair import mesh_checks
 
     kind = CASE_TYPES[seed % 5]
     rng = np.random.default_rng([seed, 2])

@@ -33,10 +33,10 @@ from scipy.spatial.transform import Rotation
 
 from bench import registration_open3d
 from bench.results import machine, table, write_section
-from core.icp import rotation_angle_deg
-from core.io import quiet_open3d, read_cloud, write_ply
-from core.registration import register
-from core.sampling import bounding_diagonal
+from core.io.files import quiet_open3d, read_cloud, write_ply
+from core.points.sampling import bounding_diagonal
+from core.registration.align import register
+from core.registration.icp import rotation_angle_deg
 from core.types import PointCloud
 
 logger = logging.getLogger(__name__)
@@ -44,10 +44,10 @@ logger = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 #: What ``station register`` imports before it can work: its CLI module and the
-#: geometry stack (numpy, plyfile through core.io, Open3D without its plotly
+#: geometry stack (numpy, plyfile through core.io.files, Open3D without its plotly
 #: helpers, as the CLI loads it: :mod:`station.lazy_imports`).
 STARTUP_IMPORTS = ("import station.lazy_imports as lazy; lazy.defer_open3d_plotly(); "
-                   "import station.cli, station.commands.register, core.io, core.registration, open3d")
+                   "import station.cli, station.commands.register, core.io.files, core.registration.align, open3d")
 ROTATION_OK_DEG = 1.0
 TRANSLATION_OK_FRACTION = 0.005
 
@@ -137,7 +137,7 @@ def data_fit(case: Case, transform: np.ndarray) -> DataFit:
     """
     from scipy.spatial import cKDTree
 
-    from core.normals import estimate_normals
+    from core.points.normals import estimate_normals
 
     target = case.target.points
     normals = estimate_normals(target, k=20)
@@ -191,7 +191,7 @@ def paper_method(source: PointCloud, target: PointCloud, seed: int,
     """
     import open3d as o3d
 
-    from core.candidates import principal_frame
+    from core.registration.candidates import principal_frame
 
     reg = o3d.pipelines.registration
     rng = np.random.default_rng(seed)

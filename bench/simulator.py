@@ -22,7 +22,7 @@ import open3d as o3d
 import trimesh
 
 from bench.results import machine, table, write_section
-from core.repair import mesh_checks, repair_mesh
+from core.mesh.repair import mesh_checks, repair_mesh
 from drivers.nextengine.backend import SocketBackend
 from drivers.nextengine.scanner import NextEngineScanner
 from simulators.clock import FakeClock

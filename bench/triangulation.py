@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.results import machine, table, write_section
-from core.triangulation import triangulate_view
+from core.capture.triangulation import triangulate_view
 from simulators.digitizer.bench import DigitizerSimulator, load_workpiece
 from simulators.digitizer.scene import BenchOptics
 

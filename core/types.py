@@ -14,7 +14,7 @@ if TYPE_CHECKING:
 
 #: Per-point fields holding where the sensor looked from (its camera centre,
 #: in the cloud's frame): a line of sight from there to the point crossed
-#: nothing (see :mod:`core.freespace`). Written to PLY as vertex properties.
+#: nothing (see :mod:`core.points.freespace`). Written to PLY as vertex properties.
 SENSOR_FIELDS = ("sensor_x", "sensor_y", "sensor_z")
 
 

@@ -19,9 +19,9 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from core.atomic import atomic_write_bytes
-from core.calibration import ChessboardPlate
+from core.capture.calibration import ChessboardPlate
 from core.errors import InputError
+from core.io.atomic import atomic_write_bytes
 from drivers.digitizer.calibration import save_calibration
 from simulators.digitizer.scene import BenchOptics, plate_object
 

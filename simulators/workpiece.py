@@ -22,8 +22,8 @@ import numpy as np
 import trimesh
 
 from core.errors import InputError
-from core.io import read_mesh, write_mesh
-from core.repair import from_manifold, mesh_checks, repair_mesh, to_manifold
+from core.io.files import read_mesh, write_mesh
+from core.mesh.repair import from_manifold, mesh_checks, repair_mesh, to_manifold
 
 logger = logging.getLogger(__name__)
 
@@ -46,7 +46,7 @@ class Workpiece:
     units : str
         Always ``"mm"``.
     repair_steps : tuple of str
-        What :func:`core.repair.repair_mesh` did when it was loaded.
+        What :func:`core.mesh.repair.repair_mesh` did when it was loaded.
     """
 
     mesh: trimesh.Trimesh

@@ -14,11 +14,11 @@ read once at its start:
 
 * the part's head exists → its model (mesh): the scan is registered to it,
   changes are detected against it and carried into it
-  (:func:`core.reflect.reflect_mesh`); the version's parent is that head;
+  (:func:`core.reflect.mesh.reflect_mesh`); the version's parent is that head;
 * no head, the part has a starting model (``station part new --model``), or
   for part ``default`` the ``[model] path`` → that model, the same way;
 * no head, no model → version 1's model is reconstructed from the scan
-  (:func:`core.reconstruct.reconstruct_watertight`) and has no regions.
+  (:func:`core.mesh.reconstruct.reconstruct_watertight`) and has no regions.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from core.io import read_geometry, write_mesh, write_ply
+from core.io.files import read_geometry, write_mesh, write_ply
 from core.types import Geometry, PointCloud
 from station.errors import StationError
 from station.history import History, NewVersion, Part
@@ -57,8 +57,8 @@ class PipelineSteps:
 
     A seam like a driver's transport: the daemon passes these through, so a
     caller (a test, a bench) can wrap a real step, e.g. to make it raise.
-    Signatures are those of :func:`core.registration.register_geometry`,
-    :func:`core.changes.detect_changes`, :func:`core.reflect.reflect_mesh`
+    Signatures are those of :func:`core.registration.align.register_geometry`,
+    :func:`core.changes.detect.detect_changes`, :func:`core.reflect.mesh.reflect_mesh`
     and :func:`core.cad.reflect.reflect_step`.
     """
 
@@ -71,11 +71,11 @@ class PipelineSteps:
         """These steps with the core's filled in (the STEP one stays lazy: OCP is slow to import)."""
         register, detect, reflect_mesh = self.register, self.detect, self.reflect_mesh
         if register is None:
-            from core.registration import register_geometry as register
+            from core.registration.align import register_geometry as register
         if detect is None:
-            from core.changes import detect_changes as detect
+            from core.changes.detect import detect_changes as detect
         if reflect_mesh is None:
-            from core.reflect import reflect_mesh
+            from core.reflect.mesh import reflect_mesh
         return PipelineSteps(register, detect, reflect_mesh, self.reflect_step)
 
 
@@ -178,7 +178,7 @@ class Pipeline:
         if len(scans) == 1:
             registration = steps.register(Geometry(path=None, cloud=cloud), reference, seed=self.seed)
         else:
-            from core.placements import merge_placements
+            from core.reflect.placements import merge_placements
 
             merged = merge_placements(reference, [s.cloud for s in scans], seed=self.seed,
                                       tolerance=self.tolerance)
@@ -246,7 +246,7 @@ class Pipeline:
             _check_written_model(files["model"])
         flags = getattr(reflection, "provenance", None)
         if flags is not None:
-            from core.provenance import PROVENANCE_FILE, save
+            from core.mesh.provenance import PROVENANCE_FILE, save
 
             files["provenance"] = save(work_dir / PROVENANCE_FILE, flags)
         return (reflection.to_dict(), reflection.regions, getattr(reflection, "refinements", ()),
@@ -294,7 +294,7 @@ class Pipeline:
                                    "not a point cloud")
             if geometry.kind == "brep":
                 return geometry
-            from core.repair import repair_mesh
+            from core.mesh.repair import repair_mesh
 
             # Shipped models are often not closed volumes; every version's model must be.
             return Geometry(path=geometry.path, mesh=repair_mesh(geometry.mesh).mesh, meta=geometry.meta)
@@ -303,19 +303,19 @@ class Pipeline:
     def _first_from_scan(self, scans: list[CapturedScan], work_dir: Path, files: dict[str, Path],
                          stage: StageCallback, part: str) -> NewVersion:
         try:
-            from core.reconstruct import reconstruct_watertight
+            from core.mesh.reconstruct import reconstruct_watertight
         except ImportError as exc:
             raise StationError("no [model] path is configured and this build cannot reconstruct "
-                               "a model from the first scan (core.reconstruct missing)") from exc
+                               "a model from the first scan (core.mesh.reconstruct missing)") from exc
         scan = scans[0]
         cloud = scan.cloud
         if len(scans) > 1:
             # No model yet: the other placements are aligned to the first scan.
-            from core.registration import register_geometry
+            from core.registration.align import register_geometry
 
             stage("registering")
             first = Geometry(path=None, cloud=cloud)
-            from core.placements import merge_clouds
+            from core.reflect.placements import merge_clouds
 
             cloud = merge_clouds([cloud] + [
                 s.cloud.transformed(register_geometry(Geometry(path=None, cloud=s.cloud), first,
@@ -323,7 +323,7 @@ class Pipeline:
         stage("reflecting")
         mesh = reconstruct_watertight(cloud)
         files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", mesh)
-        from core.provenance import PROVENANCE_FILE, measured_faces, save
+        from core.mesh.provenance import PROVENANCE_FILE, measured_faces, save
 
         # Poisson closed what the scan did not see (the face on the table):
         # a later scan that finds it elsewhere refines the model, it is no change.
@@ -335,10 +335,10 @@ class Pipeline:
 
 
 def _head_provenance(head: Any, reference: Geometry) -> np.ndarray | None:
-    """The head model's per-face provenance (:mod:`core.provenance`), None without one."""
+    """The head model's per-face provenance (:mod:`core.mesh.provenance`), None without one."""
     if head is None or reference.mesh is None or "provenance" not in head.files:
         return None
-    from core.provenance import load
+    from core.mesh.provenance import load
 
     return load(head.file("provenance"), reference.mesh)
 
@@ -392,18 +392,18 @@ def _warm_renderer() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot
 
-    import core.report  # noqa: F401
+    import core.changes.report  # noqa: F401
 
 
 def _change_outputs(changes: Any, work_dir: Path, reference: Geometry | None, title: str) -> dict[str, Path]:
     """changes.json, scan_labels.ply, deviation.png, histogram.png, by version file role."""
-    from core.report import write_change_outputs
+    from core.changes.report import write_change_outputs
 
     written = write_change_outputs(changes, work_dir / "changes", reference=reference, title=title)
     return {_ROLE_BY_STEM.get(Path(p).stem, Path(p).stem): Path(p) for p in written.values()}
 
 
-#: File stems of :func:`core.report.write_change_outputs` → version file roles.
+#: File stems of :func:`core.changes.report.write_change_outputs` → version file roles.
 _ROLE_BY_STEM = {"changes": "changes", "scan_labels": "labels", "deviation": "deviation",
                  "histogram": "histogram"}
 
@@ -452,8 +452,8 @@ def _check_written_model(path: Path) -> None:
     """
     import trimesh
 
-    from core.io import read_mesh
-    from core.repair import mesh_checks
+    from core.io.files import read_mesh
+    from core.mesh.repair import mesh_checks
 
     raw = read_mesh(path)
     # Vertices shared by position, as a slicer joins the triangles of an STL.

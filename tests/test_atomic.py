@@ -1,4 +1,4 @@
-"""core.atomic: whole files or none, with the mode open() would give them."""
+"""core.io.atomic: whole files or none, with the mode open() would give them."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from core.atomic import atomic_path, atomic_write_bytes, current_umask
+from core.io.atomic import atomic_path, atomic_write_bytes, current_umask
 
 
 @pytest.fixture

@@ -11,7 +11,7 @@ from bench.generate.changes import ADD_TOOLS, REMOVE_TOOLS, make_change
 from bench.generate.parts import PART_KINDS, make_part
 from bench.generate.scans import point_truth, rest_pose, stable_faces
 from bench.generate.surface import Surface
-from core.repair import mesh_checks
+from core.mesh.repair import mesh_checks
 
 #: Seeds of this test (any would do: the generator must hold for all).
 SEEDS = (3, 41, 977)

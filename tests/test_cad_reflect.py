@@ -92,7 +92,7 @@ def test_filed_hole_in_a_random_pose(holder: Geometry, tmp_path: Path) -> None:
 
 def test_filed_hole_from_two_placements(holder: Geometry, tmp_path: Path) -> None:
     """Two scans of the filed holder in different poses, aligned one by one and reflected together."""
-    from core.placements import merge_placements
+    from core.reflect.placements import merge_placements
 
     filed = parts.holder(hole_radius_mm=7.3)
     scans = [_scan(filed, seed=seed)[0] for seed in (3, 4)]

@@ -11,7 +11,7 @@ from core.cad import parts
 from core.cad.faces import describe_faces
 from core.cad.step import quiet_occt, read_step_geometry, triangulate, write_step
 from core.errors import InputError
-from core.io import read_geometry
+from core.io.files import read_geometry
 
 
 def _write_raw(path: Path, shape, unit: str = "MM") -> None:
@@ -30,7 +30,7 @@ def _write_raw(path: Path, shape, unit: str = "MM") -> None:
 def test_round_trip_keeps_faces_and_volume(tmp_path: Path) -> None:
     shape = parts.holder(hole_radius_mm=4.0)
     out = write_step(tmp_path / "holder.step", shape)
-    geometry = read_geometry(out)  # through core.io's suffix registry
+    geometry = read_geometry(out)  # through core.io.files's suffix registry
     assert geometry.kind == "brep"
     assert geometry.meta["units"] == "mm" and geometry.meta["solids"] == 1
     assert parts.volume_mm3(geometry.brep) == pytest.approx(parts.volume_mm3(shape), rel=1e-9)

@@ -212,6 +212,6 @@ def test_a_plate_of_another_size_is_described_by_its_options(tmp_path: Path) -> 
     assert no_margin.plate_min_mm == (-10.0, -10.0) and no_margin.plate_max_mm == (90.0, 60.0)
     standard = _plate(argparse.Namespace(plate_squares="9x6", square_mm=8.0, corner_height_mm=None,
                                          plate_margin_mm=None))
-    from core.calibration import ChessboardPlate
+    from core.capture.calibration import ChessboardPlate
 
     assert standard == ChessboardPlate()

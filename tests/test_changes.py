@@ -8,7 +8,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from core.changes import ChangeResult, detect_changes
+from core.changes.detect import ChangeResult, detect_changes
 from core.errors import InputError
 from core.types import Geometry, PointCloud
 
@@ -287,7 +287,7 @@ def test_thin_reference_trace_is_measured_and_flagged():
     measured normally, points over the thin strip from the thin trace
     (flagged), points where the reference has nothing stay NaN.
     """
-    from core.m3c2 import compare_clouds
+    from core.changes.m3c2 import compare_clouds
 
     rng = np.random.default_rng(7)
     dense = _plane(rng, 40_000, 10.0, 0.0)
@@ -315,7 +315,7 @@ def test_thin_reference_trace_is_measured_and_flagged():
 
 def test_thin_traces_alone_make_no_region():
     """Changed points measured only on a thin trace extend regions; on their own they are dropped."""
-    from core.regions import group_regions
+    from core.changes.regions import group_regions
 
     rng = np.random.default_rng(3)
     points = _plane(rng, 20_000, 10.0, 0.0, sigma_mm=0.0)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.m3c2 import masked_median
-from core.noise import (
+from core.changes.m3c2 import masked_median
+from core.points.noise import (
     distance_spread,
     level_of_detection,
     neighbourhood_radius,

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.changes import detect_changes
+from core.changes.detect import detect_changes
 from core.types import Geometry
 from simulators.physics import simulate_scan
 from simulators.workpiece import Workpiece

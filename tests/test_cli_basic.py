@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.io import read_cloud, write_mesh, write_ply
-from core.mesh_distance import MeshDistance
-from core.registration import MIN_POINTS
+from core.changes.mesh_distance import MeshDistance
+from core.io.files import read_cloud, write_mesh, write_ply
+from core.registration.align import MIN_POINTS
 from station.cli import main
 
 

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from test_daemon_integration import DaemonProcess, Simulator, knight_file, scan, station_config
 
-from core.io import write_ply
+from core.io.files import write_ply
 from simulators.physics import random_rest_pose, simulate_scan
 from station.control import request
 from station.errors import DaemonError

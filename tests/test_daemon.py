@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.io import read_mesh, write_ply
+from core.io.files import read_mesh, write_ply
 from drivers.base import DeviceIdentity, Scan
 from drivers.errors import DeviceNotFoundError
 from drivers.triggers.base import TriggerEvent
@@ -285,7 +285,7 @@ def test_a_step_model_stays_a_step_model(tmp_path: Path) -> None:
     from core.cad import parts
     from core.cad.faces import describe_faces
     from core.cad.step import brep_geometry, read_step_geometry, write_step
-    from core.io import write_mesh
+    from core.io.files import write_mesh
 
     model = write_step(tmp_path / "holder.step", parts.holder(hole_radius_mm=5.0))
     workpiece = write_mesh(tmp_path / "filed.stl", brep_geometry(parts.holder(hole_radius_mm=7.3)).mesh)

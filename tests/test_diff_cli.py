@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from test_changes import POSE_NEW, POSE_OLD, block, cap_carve, trimesh_of, turntable_scan
 
-from core.io import write_mesh, write_ply
+from core.io.files import write_mesh, write_ply
 from station.cli import main
 
 

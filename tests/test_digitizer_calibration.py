@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.calibration import ChessboardPlate, ScannerCalibration
-from core.registration import register
-from core.sampling import bounding_diagonal, sample_mesh
+from core.capture.calibration import ChessboardPlate, ScannerCalibration
+from core.points.sampling import bounding_diagonal, sample_mesh
+from core.registration.align import register
 from core.types import PointCloud
 from drivers.base import scanner_from_config
 from drivers.digitizer.board import DigitizerBoard

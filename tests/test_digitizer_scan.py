@@ -15,8 +15,8 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from core.errors import InputError
-from core.registration import register
-from core.sampling import bounding_diagonal, point_spacing, sample_mesh
+from core.points.sampling import bounding_diagonal, point_spacing, sample_mesh
+from core.registration.align import register
 from core.types import PointCloud
 from drivers.base import scanner_from_config
 from drivers.digitizer.calibration import save_calibration

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.freespace import LinesOfSight
-from core.io import read_cloud, write_ply
+from core.io.files import read_cloud, write_ply
+from core.points.freespace import LinesOfSight
 from core.types import SENSOR_FIELDS, PointCloud
 
 CELL_MM = 0.5

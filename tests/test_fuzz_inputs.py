@@ -32,7 +32,7 @@ import pytest
 import trimesh
 from fuzz_corpus import CORPUS_NAMES, write_corpus
 
-from core.io import write_mesh, write_ply
+from core.io.files import write_mesh, write_ply
 from station.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]

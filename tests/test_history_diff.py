@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.io import write_mesh, write_ply
+from core.io.files import write_mesh, write_ply
 from simulators.physics import random_rest_pose, simulate_scan
 from simulators.workpiece import Workpiece
 from station.cli import main

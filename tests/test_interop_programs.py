@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from core.io import read_cloud
-from core.labels import label_arrays
+from core.changes.labels import label_arrays
+from core.io.files import read_cloud
 
 #: Parts of the knight, the demo's real object.
 REAL_PARTS = 1

@@ -21,7 +21,7 @@ from core.cad import parts
 from core.cad.faces import describe_faces
 from core.cad.step import brep_geometry, read_step_geometry, write_step
 from core.cad.step_attributes import StepAttributes
-from core.io import write_ply
+from core.io.files import write_ply
 from simulators.physics import simulate_scan
 
 ROOT = Path(__file__).resolve().parents[1]

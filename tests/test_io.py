@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from core.errors import InputError, UnsupportedFormatError
-from core.io import read_cloud, read_geometry, read_mesh, write_mesh, write_ply
+from core.io.files import read_cloud, read_geometry, read_mesh, write_mesh, write_ply
 
 RNG = np.random.default_rng(0)
 POINTS = RNG.random((50, 3))

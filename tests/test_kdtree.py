@@ -1,4 +1,4 @@
-"""core.kdtree answers like scipy's cKDTree (the conventions the registration code relies on)."""
+"""core.points.kdtree answers like scipy's cKDTree (the conventions the registration code relies on)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from core.kdtree import KDTree
+from core.points.kdtree import KDTree
 
 
 @pytest.fixture(scope="module")

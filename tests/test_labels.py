@@ -1,4 +1,4 @@
-"""core.labels: scan_labels.ply written with the names CloudCompare and MeshLab show, old files still read."""
+"""core.changes.labels: scan_labels.ply written with the names CloudCompare and MeshLab show, old files still read."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.io import read_cloud, write_ply
-from core.labels import label_arrays, label_properties
+from core.changes.labels import label_arrays, label_properties
+from core.io.files import read_cloud, write_ply
 from station.web.render import read_labels
 
 

@@ -32,7 +32,7 @@ def test_station_register_does_not_import_dash(tmp_path):
              "assert 'dash' not in sys.modules, 'dash was imported'; sys.exit(code)")
     import numpy as np
 
-    from core.io import write_ply
+    from core.io.files import write_ply
 
     rng = np.random.default_rng(0)
     # A surface (an ellipsoid with a bump, so the pose is unique), not a blob of points:

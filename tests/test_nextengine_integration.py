@@ -17,8 +17,8 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from core.registration import register
-from core.sampling import sample_mesh
+from core.points.sampling import sample_mesh
+from core.registration.align import register
 from core.types import PointCloud
 from drivers.errors import ChecksumError, DeviceDisconnectedError, DeviceTimeoutError
 from drivers.nextengine.scanner import NextEngineScanner

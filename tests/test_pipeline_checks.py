@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import trimesh
 
-from core.io import write_mesh
+from core.io.files import write_mesh
 from station.errors import StationError
 from station.pipeline import _check_written_model
 

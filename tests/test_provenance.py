@@ -21,8 +21,8 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from core import provenance
-from core.io import read_mesh
+from core.io.files import read_mesh
+from core.mesh import provenance
 from simulators.physics import SensorGeometry, simulate_scan
 from simulators.workpiece import Workpiece
 from station.history import History

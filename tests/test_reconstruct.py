@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.delta import ModelField
 from core.errors import InputError
-from core.reconstruct import find_open_side, reconstruct_watertight
-from core.repair import mesh_checks
-from core.sampling import sample_mesh
+from core.mesh.reconstruct import find_open_side, reconstruct_watertight
+from core.mesh.repair import mesh_checks
+from core.points.sampling import sample_mesh
+from core.reflect.delta import ModelField
 from core.types import PointCloud
 from simulators.physics import SensorGeometry, simulate_scan
 from simulators.workpiece import Workpiece

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.changes import detect_changes
-from core.delta import ModelField
+from core.changes.detect import detect_changes
 from core.errors import InputError, RegistrationError
-from core.patch import SurfacePatch, footprint_weight
-from core.reflect import RIM_UNSEEN_WARN, apply_regions, reflect_mesh
-from core.repair import mesh_checks
-from core.sampling import sample_mesh
+from core.mesh.repair import mesh_checks
+from core.points.sampling import sample_mesh
+from core.reflect.delta import ModelField
+from core.reflect.mesh import RIM_UNSEEN_WARN, apply_regions, reflect_mesh
+from core.reflect.patch import SurfacePatch, footprint_weight
 from core.types import Geometry, PointCloud
 from simulators.physics import SensorGeometry, simulate_scan
 from simulators.workpiece import Workpiece
@@ -293,7 +293,7 @@ def test_a_different_object_is_refused(blob: Workpiece) -> None:
 
 
 def test_knight_repair_steps_are_reported(data_dir) -> None:
-    from core.io import read_mesh
+    from core.io.files import read_mesh
 
     knight = read_mesh(data_dir / "knight.stl")
     repaired = Workpiece.from_mesh(knight).mesh

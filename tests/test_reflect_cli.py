@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.io import read_geometry, read_mesh, write_mesh, write_ply
-from core.repair import mesh_checks
+from core.io.files import read_geometry, read_mesh, write_mesh, write_ply
+from core.mesh.repair import mesh_checks
 from simulators.physics import SensorGeometry, simulate_scan
 from simulators.workpiece import Workpiece
 from station.cli import main

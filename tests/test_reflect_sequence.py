@@ -22,8 +22,8 @@ import trimesh
 
 from bench.reflect import PLACEMENT_SEED_STEP, scan, sequence_steps, surface_distances
 from core.errors import RegistrationError
-from core.reflect import reflect_mesh
-from core.repair import mesh_checks
+from core.mesh.repair import mesh_checks
+from core.reflect.mesh import reflect_mesh
 from simulators.workpiece import Workpiece
 
 MEAN_DISTANCE_MM = 0.2

@@ -17,11 +17,11 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from core.errors import InputError, RegistrationError
-from core.icp import rotation_angle_deg
-from core.io import read_cloud, read_mesh
-from core.polish import polish
-from core.registration import MIN_POINTS, estimate_normals, register, register_geometry
-from core.sampling import point_spacing, sample_mesh
+from core.io.files import read_cloud, read_mesh
+from core.points.sampling import point_spacing, sample_mesh
+from core.registration.align import MIN_POINTS, estimate_normals, register, register_geometry
+from core.registration.icp import rotation_angle_deg
+from core.registration.polish import polish
 from core.types import Geometry, PointCloud
 
 # -- helpers -------------------------------------------------------------------

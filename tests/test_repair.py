@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 from core.errors import InputError
-from core.repair import from_manifold, mesh_checks, repair_mesh, to_manifold
+from core.mesh.repair import from_manifold, mesh_checks, repair_mesh, to_manifold
 
 
 def _sphere() -> trimesh.Trimesh:
@@ -167,7 +167,7 @@ def test_knight_repairs_and_keeps_its_geometry(data_dir) -> None:
 
 
 def test_stanford_bunny_model_with_open_base_is_closed(data_dir) -> None:
-    from core.io import read_mesh
+    from core.io.files import read_mesh
 
     bunny = read_mesh(data_dir / "bun_zipper_res2.ply")  # metres, holes at the base
     assert not mesh_checks(bunny)["watertight"]
@@ -191,7 +191,7 @@ def test_stanford_bunny_model_with_open_base_is_closed(data_dir) -> None:
 def test_touching_parts_of_a_boolean_survive_stl() -> None:
     import io
 
-    from core.repair import separate_touching
+    from core.mesh.repair import separate_touching
 
     # Two cubes united along one shared edge: manifold3d keeps the contact as
     # two vertex copies per position, which an STL file welds into one edge.
@@ -214,7 +214,7 @@ def test_a_mesh_manifold3d_refuses_is_an_answer_not_an_exception(broken: str) ->
     """manifold3d 4.0 raises ManifoldError from its constructor where 3.x set status():
     either way the core answers (mesh_checks, manifold_refusal) or raises its own error."""
     from core.errors import NotManifoldError
-    from core.repair import manifold_refusal
+    from core.mesh.repair import manifold_refusal
 
     box = trimesh.creation.box((10.0, 10.0, 10.0))
     if broken == "open":

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.sampling import (
+from core.points.sampling import (
     bounding_diagonal,
     density_for_spacing,
     point_spacing,

@@ -30,7 +30,7 @@ from test_daemon_integration import (
     station,
 )
 
-from core.io import read_mesh
+from core.io.files import read_mesh
 from drivers.triggers.base import TriggerEvent
 from station.cli import main
 from station.config import load_config

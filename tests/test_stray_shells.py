@@ -1,4 +1,4 @@
-"""core.repair.drop_stray_shells: an updated model has as many shells as the real object."""
+"""core.mesh.repair.drop_stray_shells: an updated model has as many shells as the real object."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.repair import drop_stray_shells, mesh_checks, shell_counts
+from core.mesh.repair import drop_stray_shells, mesh_checks, shell_counts
 
 
 def _shell(mesh: trimesh.Trimesh, *, inward: bool = False) -> trimesh.Trimesh:

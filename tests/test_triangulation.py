@@ -1,12 +1,12 @@
-"""core.triangulation and core.calibration: known geometry in, the same geometry out."""
+"""core.capture.triangulation and core.capture.calibration: known geometry in, the same geometry out."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from core.calibration import CameraIntrinsics, LaserPlane, ScannerCalibration, TurntableAxis
-from core.triangulation import (
+from core.capture.calibration import CameraIntrinsics, LaserPlane, ScannerCalibration, TurntableAxis
+from core.capture.triangulation import (
     camera_to_turntable,
     fit_axis,
     fit_plane,

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.io import write_ply
+from core.io.files import write_ply
 from drivers.triggers.base import TriggerEvent
 from drivers.triggers.dropfolder import DropFolderTrigger
 from drivers.triggers.pedal import INPUT_EVENT, InputEventDecoder, PedalTrigger, PressDetector

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from core.io import write_mesh, write_ply
+from core.io.files import write_mesh, write_ply
 from station.config import config_from_dict
 from station.history import History, NewVersion
 

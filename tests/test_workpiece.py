@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from core.errors import InputError
-from core.repair import mesh_checks
+from core.mesh.repair import mesh_checks
 from simulators.workpiece import Workpiece, WorkpieceFile
 
 # Polygonal tools match the true tool's volume; allow 0.5 % for where they overlap.

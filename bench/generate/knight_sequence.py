@@ -15,8 +15,8 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
-from core.delta import ModelField
-from core.sampling import sample_mesh
+from core.points.sampling import sample_mesh
+from core.reflect.delta import ModelField
 from core.types import PointCloud
 from simulators.physics import SensorGeometry, random_rest_pose, simulate_scan
 from simulators.workpiece import Workpiece

@@ -9,4 +9,8 @@
 
 Face ids are 0-based positions in OCP's indexed face map of the shape
 (:func:`core.cad.faces.face_list`); every module uses that one numbering.
+
+May import: OCP, numpy, trimesh, :mod:`core.io`, :mod:`core.points`, :mod:`core.mesh`,
+:mod:`core.changes` (the change detection a B-rep's offsets are measured from),
+:mod:`core.types`, :mod:`core.errors`.
 """

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.atomic import atomic_path
+from core.io.atomic import atomic_path
 
 
 def write_face_histogram(path: str | Path, distance: np.ndarray, *, title: str,

@@ -1,6 +1,6 @@
 """The measured change carried into a B-rep as face offsets (the paper's step 5, CAD).
 
-1. Detect changes against the model's triangulation (:mod:`core.changes`:
+1. Detect changes against the model's triangulation (:mod:`core.changes.detect`:
    registration, stable-part refinement, level of detection, regions).
 2. Assign every scan point to its closest compatible face with the exact
    point-to-face distance (:mod:`core.cad.assign`).
@@ -134,7 +134,7 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
     """
     if model.kind != "brep":
         raise InputError(f"is a {model.kind}, not a STEP model; CAD reflection needs a B-rep", model.path)
-    from core.changes import detect_changes
+    from core.changes.detect import detect_changes
 
     if changes is None:
         changes = detect_changes(model, scan, tolerance=tolerance, seed=seed, transform=transform)
@@ -215,7 +215,7 @@ def _settle_pose(model: Geometry, scan: PointCloud, changes: Any, infos: list[Fa
     Lengths in mm: ``lod`` the level of detection, ``sigma`` the scan noise
     with the registration error, ``bandwidth`` the kernel width for peaks.
     """
-    from core.changes import detect_changes
+    from core.changes.detect import detect_changes
 
     max_distance = MAX_DISTANCE_FRACTION * size_mm
     redetected = False

@@ -18,7 +18,7 @@ import numpy as np
 
 from core.cad.faces import face_area_mm2, face_list
 from core.errors import InputError
-from core.sampling import check_sample_memory
+from core.points.sampling import check_sample_memory
 from core.types import PointCloud
 
 logger = logging.getLogger(__name__)

@@ -20,7 +20,6 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from core.atomic import atomic_path
 from core.cad.step_attributes import (
     StepAttributes,
     caf_reader,
@@ -31,6 +30,7 @@ from core.cad.step_attributes import (
     read_attributes,
 )
 from core.errors import InputError
+from core.io.atomic import atomic_path
 from core.types import Geometry
 
 logger = logging.getLogger(__name__)

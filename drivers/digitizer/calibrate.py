@@ -1,6 +1,6 @@
 """Measuring a Digitizer-style scanner's calibration with a chessboard plate.
 
-The plate (:class:`core.calibration.ChessboardPlate`) stands on the table,
+The plate (:class:`core.capture.calibration.ChessboardPlate`) stands on the table,
 its printed face a little in front of the axis. The table turns it through
 a range of angles; at each one (as Horus / BQ Ciclop do):
 
@@ -28,14 +28,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.calibration import (
+from core.capture.calibration import (
     CameraIntrinsics,
     ChessboardPlate,
     LaserPlane,
     ScannerCalibration,
     TurntableAxis,
 )
-from core.triangulation import (
+from core.capture.triangulation import (
     fit_axis,
     fit_plane,
     intersect_plane,

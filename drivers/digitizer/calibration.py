@@ -1,6 +1,6 @@
 """Calibration files for the Digitizer-style scanner.
 
-A calibration is data (:class:`core.calibration.ScannerCalibration`: camera
+A calibration is data (:class:`core.capture.calibration.ScannerCalibration`: camera
 intrinsics, laser planes, turntable axis) kept in a JSON file the station
 loads at start-up::
 
@@ -27,9 +27,9 @@ import math
 from pathlib import Path
 from typing import Any
 
-from core.atomic import atomic_write_bytes
-from core.calibration import CameraIntrinsics, ScannerCalibration
+from core.capture.calibration import CameraIntrinsics, ScannerCalibration
 from core.errors import InputError
+from core.io.atomic import atomic_write_bytes
 
 logger = logging.getLogger(__name__)
 

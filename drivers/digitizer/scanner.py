@@ -2,7 +2,7 @@
 
 For each of ``views`` table angles: a frame with the lasers off, then one
 per laser with only that laser on; laser-on minus laser-off gives the
-stripe, :mod:`core.triangulation` turns it into turntable-frame points. Both
+stripe, :mod:`core.capture.triangulation` turns it into turntable-frame points. Both
 lasers' points are merged, with per-point ``laser``, ``view`` and ``angle_deg``
 fields. Points outside the scan volume (the table top itself, beyond the
 platter) are dropped.
@@ -21,8 +21,8 @@ from typing import Any, Self
 
 import numpy as np
 
-from core.calibration import ScannerCalibration
-from core.triangulation import camera_to_turntable, triangulate_view
+from core.capture.calibration import ScannerCalibration
+from core.capture.triangulation import camera_to_turntable, triangulate_view
 from core.types import SENSOR_FIELDS, PointCloud
 from drivers.base import DeviceIdentity, ProgressCallback, Scan
 from drivers.digitizer.board import DigitizerBoard
@@ -258,7 +258,7 @@ class DigitizerScanner:
             "angle_deg": np.repeat(np.array([p[3] for p in parts], dtype=np.float64), sizes),
             "intensity": np.concatenate([p[4] for p in parts]).astype(np.float32),
         }
-        # The camera centre of each view: lines of sight are free-space evidence (core.freespace).
+        # The camera centre of each view: lines of sight are free-space evidence (core.points.freespace).
         sensor = np.repeat(np.array([p[5] for p in parts], dtype=np.float64), sizes, axis=0)
         fields.update({name: sensor[:, i] for i, name in enumerate(SENSOR_FIELDS)})
         return PointCloud(points=points, normals=None, fields=fields)

@@ -337,7 +337,7 @@ class NextEngineScanner:
                                   serial=self._identity.serial, firmware=self._identity.firmware,
                                   profile=mode, calibration_hash=_calibration_hash(calibration))
         # Where each view looked from: the lines of sight are evidence of free
-        # space where the points are silent (core.freespace).
+        # space where the points are silent (core.points.freespace).
         sensor = np.concatenate(sensors) if sensors else np.zeros((0, 3))
         fields: dict[str, np.ndarray] = {"view": view_index}
         fields.update({name: sensor[:, i].copy() for i, name in enumerate(SENSOR_FIELDS)})

@@ -4,7 +4,7 @@ ScanStudio and similar tools write PLY/OBJ/STL files into a folder. A file
 is *complete* when its size and modification time have not changed for
 ``settle_s`` (watchdog reports the writes; a periodic sweep covers files
 present at start-up or missed events). A complete file is then checked by
-reading it (:func:`core.io.read_geometry`):
+reading it (:func:`core.io.files.read_geometry`):
 
 * readable → moved to ``<folder>/ingested/`` and emitted as a ``"file"``
   event with its new path, so it is ingested exactly once;
@@ -100,7 +100,7 @@ class DropFolderTrigger(Trigger):
 
     def _settled(self, path: Path) -> Path | None:
         from core.errors import CoreError
-        from core.io import read_geometry
+        from core.io.files import read_geometry
 
         try:
             geometry = read_geometry(path)

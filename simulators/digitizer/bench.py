@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from core.calibration import ScannerCalibration
+from core.capture.calibration import ScannerCalibration
 from core.errors import InputError
 from simulators.clock import Clock
 from simulators.digitizer.camera import CameraServer

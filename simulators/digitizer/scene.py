@@ -23,14 +23,14 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
-from core.calibration import (
+from core.capture.calibration import (
     CameraIntrinsics,
     ChessboardPlate,
     LaserPlane,
     ScannerCalibration,
     TurntableAxis,
 )
-from core.triangulation import rotation_about
+from core.capture.triangulation import rotation_about
 
 #: An albedo function: hit points ``(m, 3)`` in the object's (turntable) frame -> ``(m,)`` in [0, 1].
 Albedo = Callable[[np.ndarray], np.ndarray]

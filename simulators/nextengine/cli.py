@@ -9,8 +9,8 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from core.atomic import atomic_write_bytes
 from core.errors import InputError
+from core.io.atomic import atomic_write_bytes
 from drivers.nextengine import constants as c
 from simulators.nextengine.device import DeviceTiming, VirtualNextEngine
 from simulators.nextengine.server import NextEngineServer

@@ -17,8 +17,8 @@ import tarfile
 import tempfile
 from pathlib import Path
 
-from core.atomic import atomic_path
 from core.errors import InputError
+from core.io.atomic import atomic_path
 from station.cli import add_config_option
 from station.config import config_from_args
 from station.errors import HistoryError

@@ -33,7 +33,7 @@ from station.output import print_json, stdout_reserved
 
 logger = logging.getLogger(__name__)
 
-#: The standard plate (:class:`core.calibration.ChessboardPlate` defaults): 9 x 6 squares of 8 mm.
+#: The standard plate (:class:`core.capture.calibration.ChessboardPlate` defaults): 9 x 6 squares of 8 mm.
 STANDARD_SQUARES = (9, 6)
 STANDARD_SQUARE_MM = 8.0
 
@@ -153,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _plate(args: argparse.Namespace) -> Any:
-    from core.calibration import ChessboardPlate
+    from core.capture.calibration import ChessboardPlate
 
     text = args.plate_squares.lower().replace(" ", "")
     cols_text, sep, rows_text = text.partition("x")
@@ -280,7 +280,7 @@ def _rig(settings: Mapping[str, Any], path: Path | None) -> _Rig:
 def _check_writable(output: Path) -> None:
     """Refuse an output the atomic write would fail on, before a minutes-long capture.
 
-    Tries a temporary file where :func:`core.atomic.atomic_path` will make
+    Tries a temporary file where :func:`core.io.atomic.atomic_path` will make
     one (beside the output), and removes it; creates no directories.
     """
     if output.is_dir():

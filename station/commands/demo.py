@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from core.atomic import atomic_path
 from core.errors import InputError
+from core.io.atomic import atomic_path
 
 logger = logging.getLogger(__name__)
 

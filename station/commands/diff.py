@@ -78,9 +78,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _diff(args: argparse.Namespace) -> str:
     """Run the comparison, write the outputs, return changes.json's text."""
-    from core.changes import detect_changes
-    from core.io import quiet_open3d, read_cloud, read_geometry
-    from core.report import changes_json, write_change_outputs
+    from core.changes.detect import detect_changes
+    from core.changes.report import changes_json, write_change_outputs
+    from core.io.files import quiet_open3d, read_cloud, read_geometry
 
     reference = read_geometry(args.reference)
     scan = read_cloud(args.scan)

@@ -7,8 +7,8 @@ import shutil
 import sys
 from pathlib import Path
 
-from core.atomic import atomic_path
 from core.errors import InputError
+from core.io.atomic import atomic_path
 from station.cli import add_config_option
 from station.commands.history import add_part_option
 from station.config import config_from_args
@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
         with atomic_path(output) as tmp:
             shutil.copyfile(source, tmp)
     elif args.role == "model":
-        from core.io import read_mesh, write_mesh
+        from core.io.files import read_mesh, write_mesh
 
         write_mesh(output, read_mesh(source))
     else:

@@ -26,7 +26,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from core.atomic import atomic_write_bytes
+from core.io.atomic import atomic_write_bytes
 from station.config import DEFAULT_CONFIG_PATH, config_from_dict, defaults_table, load_config
 from station.errors import ConfigError
 from station.systemd.render import render_unit, station_devices, udev_rules

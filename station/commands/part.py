@@ -71,7 +71,7 @@ def _check_model(path: Path) -> None:
     if path.suffix.lower() not in MODEL_SUFFIXES:
         raise InputError(f"a starting model is a mesh or STEP file ({', '.join(MODEL_SUFFIXES)}), "
                          f"not {path.suffix or 'a file without suffix'}", path)
-    from core.io import read_geometry
+    from core.io.files import read_geometry
 
     geometry = read_geometry(path)
     if geometry.mesh is None and geometry.kind != "brep":

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from core.errors import InputError
-from core.io import MESH_SUFFIXES, read_cloud, read_geometry, write_mesh
+from core.io.files import MESH_SUFFIXES, read_cloud, read_geometry, write_mesh
 from station.output import check_output_file, naming, print_json, stdout_reserved
 
 logger = logging.getLogger(__name__)
@@ -60,7 +60,7 @@ def _reflect(model_path: Path, scan_paths: list[Path], output: Path, seed: int,
     if geometry.kind == "brep":
         scan = scans[0]
         if len(scans) > 1:
-            from core.placements import merge_placements
+            from core.reflect.placements import merge_placements
 
             scan = merge_placements(geometry, scans, seed=seed, tolerance=tolerance).cloud
         with naming(model_path):
@@ -71,7 +71,7 @@ def _reflect(model_path: Path, scan_paths: list[Path], output: Path, seed: int,
     if suffix not in OUTPUT_SUFFIXES:
         raise InputError(f"cannot write a mesh as {suffix or '(no suffix)'!r} "
                          f"(use one of {', '.join(OUTPUT_SUFFIXES)})", output)
-    from core.reflect import reflect_mesh
+    from core.reflect.mesh import reflect_mesh
 
     assert geometry.mesh is not None
     with naming(model_path):

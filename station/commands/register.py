@@ -16,7 +16,7 @@ MESH_OUTPUT = (".ply", ".stl", ".obj", ".off", ".3mf")
 if TYPE_CHECKING:  # the geometry stack (scipy, trimesh; Open3D when registering) loads in run()
     import numpy as np
 
-    from core.registration import Registration
+    from core.registration.align import Registration
     from core.types import Geometry
 
 
@@ -38,8 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     # Imported here, not at the top: building the parser (``station --help``,
     # any other command's start-up) should not pay for the geometry stack.
-    from core.io import read_geometry
-    from core.registration import register_geometry
+    from core.io.files import read_geometry
+    from core.registration.align import register_geometry
 
     if args.output:
         check_output_file(args.output, MESH_OUTPUT, what="aligned source")
@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _write_aligned(path: str, source: Geometry, transform: np.ndarray) -> None:
-    from core.io import write_mesh, write_ply
+    from core.io.files import write_mesh, write_ply
 
     if source.mesh is not None:
         mesh = source.mesh.copy()

@@ -7,8 +7,8 @@ import math
 import sys
 
 from core.errors import InputError
-from core.io import read_geometry, write_ply
-from core.sampling import check_sample_memory, sample_mesh
+from core.io.files import read_geometry, write_ply
+from core.points.sampling import check_sample_memory, sample_mesh
 from station.output import check_output_file, naming
 
 

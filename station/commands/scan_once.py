@@ -12,7 +12,7 @@ import sys
 import tomllib
 from pathlib import Path
 
-from core.io import write_ply
+from core.io.files import write_ply
 from station.cli import add_config_option
 from station.errors import ConfigError
 from station.output import print_json, stdout_reserved

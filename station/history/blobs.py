@@ -2,7 +2,7 @@
 
 Layout: ``<root>/<first two hex digits>/<64 hex digits><suffix>``. A blob is
 written under a temporary name in the same directory, fsynced and renamed
-(:mod:`core.atomic`), so a name in the store always holds complete
+(:mod:`core.io.atomic`), so a name in the store always holds complete
 content. Blobs are written *before* the database row naming them commits;
 a crash between the two leaves an orphan that
 :meth:`BlobStore.remove_orphans` deletes at the next start-up.
@@ -18,7 +18,7 @@ import shutil
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from core.atomic import atomic_path
+from core.io.atomic import atomic_path
 
 logger = logging.getLogger(__name__)
 

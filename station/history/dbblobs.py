@@ -26,7 +26,7 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.engine import Engine
 
-from core.atomic import atomic_path
+from core.io.atomic import atomic_path
 from station.errors import HistoryError
 from station.history.blobs import BlobStore, sha256_file
 from station.history.models import BlobChunkRow, BlobRow, PartRow, VersionFileRow

@@ -32,13 +32,13 @@ def diff_versions(history: History, older: int | str, newer: int | str, out_dir:
         The part ``head`` means (default: the station's current part).
     out_dir : Path
         Receives ``changes.json``, ``scan_labels.ply``, ``deviation.png``,
-        ``histogram.png`` (:func:`core.report.write_change_outputs`).
+        ``histogram.png`` (:func:`core.changes.report.write_change_outputs`).
     tolerance : float, optional
         Fixed change threshold in scan units (default: the level of detection).
 
     Returns
     -------
-    result : core.changes.ChangeResult
+    result : core.changes.detect.ChangeResult
     paths : dict of str to Path
 
     Raises
@@ -48,9 +48,9 @@ def diff_versions(history: History, older: int | str, newer: int | str, out_dir:
     InputError, RegistrationError
         From the core.
     """
-    from core.changes import detect_changes
-    from core.io import read_cloud, read_geometry
-    from core.report import write_change_outputs
+    from core.changes.detect import detect_changes
+    from core.changes.report import write_change_outputs
+    from core.io.files import read_cloud, read_geometry
 
     v_old, v_new = history.get(older, part), history.get(newer, part)
     reference_path = v_old.files["model"].path if "model" in v_old.files else v_old.file("scan")

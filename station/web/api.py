@@ -284,7 +284,7 @@ class WebApi:
             def draw_model() -> bytes:
                 import trimesh
 
-                from core.io import read_mesh
+                from core.io.files import read_mesh
 
                 mesh: trimesh.Trimesh = read_mesh(model.path)
                 return render.model_png(mesh.vertices, mesh.faces, 240 if kind == "thumb" else 720)
@@ -393,7 +393,7 @@ def _file_response(version: Any, role: str, stem: str, attachment: bool) -> Resp
 
 
 def _mesh_as(path: Path, file_type: str, units: str) -> bytes:
-    from core.io import read_mesh
+    from core.io.files import read_mesh
 
     mesh = read_mesh(path)
     if file_type == "3mf":

@@ -69,9 +69,9 @@ class Labels:
 
 
 def read_labels(path: str | Path) -> Labels:
-    """Read ``scan_labels.ply``: distance and region, by today's names or older files' (:mod:`core.labels`)."""
-    from core.io import read_cloud
-    from core.labels import label_arrays
+    """Read ``scan_labels.ply``: distance and region, by today's names or older files' (:mod:`core.changes.labels`)."""
+    from core.changes.labels import label_arrays
+    from core.io.files import read_cloud
 
     cloud = read_cloud(path)
     distance, region = label_arrays(cloud.fields, len(cloud))
@@ -230,7 +230,7 @@ def model_png(vertices: np.ndarray, faces: np.ndarray, size_px: int = 200) -> by
     import trimesh
     from PIL import Image
 
-    from core.sampling import sample_mesh
+    from core.points.sampling import sample_mesh
 
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     sample = sample_mesh(mesh, count=min(40_000, max(4000, size_px * size_px)), seed=0)

@@ -3,19 +3,19 @@
 The pipeline, with every distance derived from the data (the bunny is in
 metres, the knight in millimetres):
 
-1. Scales (:mod:`core.registration_inputs`): ``size`` is the larger
+1. Scales (:mod:`core.registration.inputs`): ``size`` is the larger
    bounding diagonal, ``spacing`` the larger median nearest-neighbour gap,
    ``noise`` the larger plane-fit residual. Three voxel grids: coarse
    (``size / COARSE_DIVISIONS``), middle and fine (never finer than the
    spacing or a few noise widths).
 2. Candidates on the coarse grid: the 24 PCA frame rotations (the
    paper's sign flips plus axis permutations) and a seeded FPFH + RANSAC
-   pose (:mod:`core.candidates`).
+   pose (:mod:`core.registration.candidates`).
 3. Each candidate gets a short robust ICP on the coarse grid and a cheap
    score; only the best few *distinct* poses go on.
 4. Those are refined coarse to fine with Tukey point-to-plane ICP whose
    correspondence distance shrinks stage by stage, so carved regions and
-   areas only one cloud saw fall out as outliers (:mod:`core.icp`).
+   areas only one cloud saw fall out as outliers (:mod:`core.registration.icp`).
 5. The best fine score wins; a different pose (rotation more than
    ``DISTINCT_DEG`` away) scoring within ``AMBIGUOUS_RATIO`` of it marks
    the result ambiguous (a symmetric part: ask the user).
@@ -25,14 +25,14 @@ metres, the knight in millimetres):
    spacing hides from neighbour fits, and would otherwise be cut off by
    the window and look like a misfit.
 7. The winner is polished at full resolution on the mutual overlap
-   (:mod:`core.polish`): raw source points against raw target points, so
+   (:mod:`core.registration.polish`): raw source points against raw target points, so
    the centroids' tangent planes no longer shift the pose on curved
    partial overlaps; kept only when its robust score improves.
 8. Too little overlap at the final inlier distance, or inlier residuals
    spread across the whole window (surfaces that cross rather than
    coincide), raise :class:`core.errors.RegistrationError`: a different
    object, say.
-9. Neither cloud may be mostly scatter (:func:`core.registration_checks.check_not_scatter`,
+9. Neither cloud may be mostly scatter (:func:`core.registration.checks.check_not_scatter`,
    checked before the search): points scattered through space, which any
    source "fits" with fitness 1, have a local dimension of 3 where a
    surface has 2.
@@ -45,9 +45,13 @@ import time
 
 import numpy as np
 
-from core.candidates import Candidate, fpfh_candidate, pca_candidates
 from core.errors import InputError, RegistrationError
-from core.icp import (
+from core.points.kdtree import KDTree
+from core.points.normals import estimate_normals
+from core.points.sampling import density_for_spacing
+from core.registration.candidates import Candidate, fpfh_candidate, pca_candidates
+from core.registration.checks import check_not_scatter
+from core.registration.icp import (
     IcpStage,
     Level,
     PoseScore,
@@ -58,11 +62,7 @@ from core.icp import (
     rotation_angle_deg,
     score_pose,
 )
-from core.kdtree import KDTree
-from core.normals import estimate_normals
-from core.polish import SiteNormals, polish
-from core.registration_checks import check_not_scatter
-from core.registration_inputs import (
+from core.registration.inputs import (
     FINE_DIVISIONS,
     MIN_POINTS,
     Scales,
@@ -72,8 +72,8 @@ from core.registration_inputs import (
     sample_model,
     usable_points,
 )
-from core.registration_result import Registration
-from core.sampling import density_for_spacing
+from core.registration.polish import SiteNormals, polish
+from core.registration.result import Registration
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -342,7 +342,7 @@ def _polish_best(final: list[tuple[Candidate, PoseScore]], src_points: np.ndarra
                  tgt_points: np.ndarray, tgt_tree: KDTree, fine_src: Level, fine_tgt: Level,
                  scales: Scales, inlier: float,
                  seed: int) -> tuple[list[tuple[Candidate, PoseScore]], bool]:
-    """The winner polished at full resolution (:mod:`core.polish`), re-scored on the fine grid.
+    """The winner polished at full resolution (:mod:`core.registration.polish`), re-scored on the fine grid.
 
     Raw target points take the normal of their nearest fine-grid centroid:
     fitted over a few noise widths, where a per-point fit would tilt with

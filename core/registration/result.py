@@ -1,4 +1,4 @@
-"""What :func:`core.registration.register` returns: the pose and how far to trust it."""
+"""What :func:`core.registration.align.register` returns: the pose and how far to trust it."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ class Registration:
     voxel_size : float
         Fine voxel the final alignment ran on.
     polished : bool
-        True when the full-resolution refinement (:mod:`core.polish`) was taken.
+        True when the full-resolution refinement (:mod:`core.registration.polish`) was taken.
     seconds : float
         Wall time of :func:`register`.
     timings : dict of str to float

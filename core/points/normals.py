@@ -13,7 +13,7 @@ import logging
 
 import numpy as np
 
-from core.kdtree import KDTree
+from core.points.kdtree import KDTree
 
 logger = logging.getLogger(__name__)
 
@@ -76,7 +76,7 @@ def orient_outward(points: np.ndarray, normals: np.ndarray, *, k: int = 16,
     """
     import open3d as o3d
 
-    from core.io import quiet_open3d
+    from core.io.files import quiet_open3d
 
     points = np.asarray(points, dtype=np.float64)
     normals = np.asarray(normals, dtype=np.float64).copy()

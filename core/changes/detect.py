@@ -9,14 +9,14 @@ The paper's step 4, made trustworthy:
 2. Signed distances, negative inside the old surface (material removed):
    against a mesh (or a B-rep's triangulation) the point-to-surface
    distance, smoothed over each point's neighbourhood; against a scan the
-   normal-directed cylinder comparison of :mod:`core.m3c2`.
+   normal-directed cylinder comparison of :mod:`core.changes.m3c2`.
 3. **Coverage is not change**: a scan point where the reference has no data
    gets NaN, never a label.
-4. The threshold is the level of detection (:mod:`core.noise`) from each
+4. The threshold is the level of detection (:mod:`core.points.noise`) from each
    input's measured noise and the registration error, unless a tolerance
-   is given; changed points are grouped into regions (:mod:`core.regions`).
+   is given; changed points are grouped into regions (:mod:`core.changes.regions`).
 5. **A guess proved wrong is not a change**: against a model that says
-   how well each of its faces was measured (:mod:`core.provenance`), a
+   how well each of its faces was measured (:mod:`core.mesh.provenance`), a
    region whose points mostly differ from the old surface by no more than
    its uncertainty plus their level of detection (inferred surface: the face a reconstruction closed
    where the part stood on the table; surface seen only at a grazing
@@ -35,19 +35,19 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from core.changes.m3c2 import compare_clouds
+from core.changes.mesh_distance import MeshDistance, mesh_distances
+from core.changes.regions import Region, area_per_point, group_regions
 from core.errors import InputError
-from core.m3c2 import compare_clouds
-from core.mesh_distance import MeshDistance, mesh_distances
-from core.noise import (
+from core.mesh.provenance import uncertainty_at
+from core.points.noise import (
     distance_spread,
     level_of_detection,
     neighbourhood_radius,
     plane_fit_noise,
     registration_error,
 )
-from core.provenance import uncertainty_at
-from core.regions import Region, area_per_point, group_regions
-from core.sampling import bounding_diagonal, point_spacing, sample_mesh
+from core.points.sampling import bounding_diagonal, point_spacing, sample_mesh
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -190,7 +190,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
         A known SCAN to REFERENCE pose, e.g. ground truth in tests.
     provenance : (f,) float, optional
         Per face of a mesh reference, the uncertainty of its position
-        (:mod:`core.provenance`, infinite where inferred); regions that
+        (:mod:`core.mesh.provenance`, infinite where inferred); regions that
         mostly stay within it become refinements. None: the model is exact.
 
     Returns
@@ -241,7 +241,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     elif registration is not None:
         pose = np.asarray(registration.transform, dtype=np.float64)
     else:
-        from core.registration import register
+        from core.registration.align import register
 
         moving = PointCloud(points=scan.points, normals=scan_normals, source=scan.source)
         reg_result = register(moving, reference_cloud, seed=seed)
@@ -449,7 +449,7 @@ def outward_normals(cloud: PointCloud) -> np.ndarray:
         norm = np.linalg.norm(normals, axis=1, keepdims=True)
         if np.all(np.isfinite(normals)) and np.all(norm > 0):
             return normals / norm
-    from core.normals import estimate_normals
+    from core.points.normals import estimate_normals
 
     return estimate_normals(np.asarray(cloud.points, dtype=np.float64), k=16)
 

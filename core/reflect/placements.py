@@ -53,7 +53,7 @@ def merge_placements(reference: Geometry, scans: Sequence[PointCloud], *, seed: 
     RegistrationError
         A scan does not match the reference (names the scan's file when known).
     """
-    from core.changes import detect_changes
+    from core.changes.detect import detect_changes
 
     if not scans:
         raise ValueError("merge_placements needs at least one scan")

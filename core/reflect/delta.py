@@ -14,7 +14,7 @@ which always returns a manifold) of one field on a grid around the region::
 
 where ``scan`` and ``model`` are signed distances (positive inside) to the
 scanned patch and to the old model, and ``w`` is the footprint weight of
-:func:`core.patch.footprint_weight`. Outside the footprint the field is the
+:func:`core.reflect.patch.footprint_weight`. Outside the footprint the field is the
 model dilated (for removal) or eroded (for addition) by ``lift``, so the
 delta cannot touch the model there even with the grid's interpolation
 error; inside the footprint it is the scan. ``lift`` is a couple of grid
@@ -33,8 +33,8 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
-from core.freespace import LinesOfSight
-from core.patch import SurfacePatch, footprint_weight
+from core.points.freespace import LinesOfSight
+from core.reflect.patch import SurfacePatch, footprint_weight
 
 logger = logging.getLogger(__name__)
 
@@ -127,7 +127,7 @@ class DeltaSpec:
         now covers (the root of a glued-on handle, where no scan point can
         lie), so the new material reaches down to it (0 turns this off).
     sight_margin : float
-        Lines of sight (see :mod:`core.freespace`) are used from this far
+        Lines of sight (see :mod:`core.points.freespace`) are used from this far
         short of their points on.
     """
 

@@ -1,10 +1,10 @@
 """Writing a change detection's output directory.
 
-``changes.json`` (:meth:`core.changes.ChangeResult.to_dict`),
+``changes.json`` (:meth:`core.changes.detect.ChangeResult.to_dict`),
 ``scan_labels.ply`` (the scan in input order, aligned into the reference's
 frame, with float ``scalar_distance``, NaN where no data, int
 ``scalar_region``, -1 for none, and ``quality`` = the distance: the names
-CloudCompare and MeshLab show, :mod:`core.labels`), ``deviation.png`` and ``histogram.png``. Every file is written
+CloudCompare and MeshLab show, :mod:`core.changes.labels`), ``deviation.png`` and ``histogram.png``. Every file is written
 under a temporary name and renamed into place.
 """
 
@@ -17,11 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from core.atomic import atomic_write_bytes
-from core.changes import ChangeResult
-from core.io import write_ply
-from core.labels import label_properties
-from core.render import render_deviation, render_histogram
+from core.changes.detect import ChangeResult
+from core.changes.labels import label_properties
+from core.changes.render import render_deviation, render_histogram
+from core.io.atomic import atomic_write_bytes
+from core.io.files import write_ply
 from core.types import Geometry
 
 logger = logging.getLogger(__name__)

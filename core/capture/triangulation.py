@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.calibration import CameraIntrinsics, LaserPlane, ScannerCalibration, TurntableAxis
+from core.capture.calibration import CameraIntrinsics, LaserPlane, ScannerCalibration, TurntableAxis
 
 #: Rays closer to parallel with a laser plane than this (|cos|) give no point:
 #: the intersection is too sensitive to a pixel's error there.

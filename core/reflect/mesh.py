@@ -2,7 +2,7 @@
 
 The paper cut the changed faces out and ball-pivoted a patch in, which
 leaves holes and seams. Here each changed region becomes a closed *delta*
-solid (:mod:`core.delta`: the scanned surface of the region, closed
+solid (:mod:`core.reflect.delta`: the scanned surface of the region, closed
 against the old surface) and is subtracted from (material removed) or
 united with (material added) the model by manifold3d. So:
 
@@ -12,8 +12,8 @@ united with (material added) the model by manifold3d. So:
 - a region the scan did not see is never a region, so it stays untouched;
 - no region at all returns the input mesh object itself.
 
-Flow: repair the model (``core.repair``) → detect changes against it
-(``core.changes``, unless given) → one delta per region → booleans →
+Flow: repair the model (``core.mesh.repair``) → detect changes against it
+(``core.changes.detect``, unless given) → one delta per region → booleans →
 checks.
 """
 
@@ -29,11 +29,13 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from core import provenance as provenance_of
-from core.delta import MAX_GRID_POINTS, DeltaSpec, ModelField, apply_delta, delta_solid
 from core.errors import NotManifoldError, ReflectionError
-from core.freespace import LinesOfSight
-from core.patch import (
+from core.mesh import provenance as provenance_of
+from core.mesh.repair import drop_stray_shells, separate_touching
+from core.points.freespace import LinesOfSight
+from core.points.sampling import point_spacing, sample_mesh
+from core.reflect.delta import MAX_GRID_POINTS, DeltaSpec, ModelField, apply_delta, delta_solid
+from core.reflect.patch import (
     FIELD_NEIGHBOURS,
     MIN_PATCH_POINTS,
     SurfacePatch,
@@ -41,8 +43,6 @@ from core.patch import (
     orient_like_model,
     refit_normals,
 )
-from core.repair import drop_stray_shells, separate_touching
-from core.sampling import point_spacing, sample_mesh
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -78,7 +78,7 @@ RIM_UNSEEN_WARN = 1.0 / 3.0
 #: The ring round a region's footprint, in footprint radii (full + band).
 RIM_RING_RADII = 1.0
 #: Lines of sight count as free space from this many spacings short of
-#: their points (range noise, a surface's blur; see :mod:`core.freespace`).
+#: their points (range noise, a surface's blur; see :mod:`core.points.freespace`).
 SIGHT_MARGIN_SPACINGS = 3.0
 
 
@@ -138,16 +138,16 @@ class MeshReflection:
     repairs : tuple of str
         Repair steps applied to the input model before the booleans.
     checks : dict
-        :func:`core.repair.mesh_checks` of ``mesh``.
+        :func:`core.mesh.repair.mesh_checks` of ``mesh``.
     changes : ChangeResult or None
         The change detection the reflection was based on.
     refinements : tuple of RegionAction
         What was done with each refinement (a difference from inferred
-        surface, :mod:`core.provenance`): carried into the model like a
+        surface, :mod:`core.mesh.provenance`): carried into the model like a
         region, reported apart.
     provenance : (f,) float or None
         Per face of ``mesh``, the uncertainty of its position, infinite
-        where inferred (:func:`core.provenance.updated`).
+        where inferred (:func:`core.mesh.provenance.updated`).
     """
 
     mesh: trimesh.Trimesh
@@ -186,7 +186,7 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
     scan : PointCloud or sequence of PointCloud
         The modified object scanned in any pose; several scans are several
         placements (each aligned on its own, then merged: see
-        :mod:`core.placements`), for surface one placement cannot see.
+        :mod:`core.reflect.placements`), for surface one placement cannot see.
     changes : ChangeResult, optional
         Change detection already run against this model; computed when None.
     seed : int
@@ -195,7 +195,7 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
         Passed to change detection (smallest change to report, model units).
     provenance : (f,) float, optional
         Per face of ``model``, the uncertainty of its position
-        (:mod:`core.provenance`, infinite where inferred); None: the model
+        (:mod:`core.mesh.provenance`, infinite where inferred); None: the model
         is exact. Differences within it are refinements; the result
         carries the values on, bettered by this scan.
 
@@ -212,7 +212,7 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
     ReflectionError
         A region's boolean failed or the result is not a closed volume.
     """
-    from core.repair import mesh_checks, repair_mesh
+    from core.mesh.repair import mesh_checks, repair_mesh
 
     repaired = repair_mesh(model)
     scans = [scan] if isinstance(scan, PointCloud) else list(scan)
@@ -222,7 +222,7 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
     if len(scans) > 1:
         if changes is not None:
             raise ValueError("changes can only be given for a single scan")
-        from core.placements import merge_placements
+        from core.reflect.placements import merge_placements
 
         scan = merge_placements(Geometry(path=None, mesh=repaired.mesh), scans, seed=seed,
                                 tolerance=tolerance).cloud
@@ -233,7 +233,7 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
     if provenance is not None and repaired.mesh is not model:
         measured = provenance_of.transfer(model, provenance, repaired.mesh)
     if changes is None:
-        from core.changes import detect_changes
+        from core.changes.detect import detect_changes
 
         changes = detect_changes(Geometry(path=None, mesh=repaired.mesh), scan,
                                  tolerance=tolerance, seed=seed, transform=transform,
@@ -289,7 +289,7 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
     Parameters
     ----------
     mesh : trimesh.Trimesh
-        Watertight, outward-facing, manifold (as :func:`core.repair.repair_mesh` returns).
+        Watertight, outward-facing, manifold (as :func:`core.mesh.repair.repair_mesh` returns).
     points : (n, 3) float
         The whole scan, aligned into the model's frame.
     normals : (n, 3) float or None
@@ -306,12 +306,12 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
     grow_threshold : float, optional
         When given, each region also takes the unlabelled scan points joined
         to it that lie this far (or more) off the old surface the same way
-        (:func:`core.patch.grow_region`); change detection's level of
+        (:func:`core.reflect.patch.grow_region`); change detection's level of
         detection is the natural value.
     sensors : (n, 3) float, optional
         Where the sensor saw each point from, in the model's frame: the
         lines of sight then say where there is no material
-        (:mod:`core.freespace`).
+        (:mod:`core.points.freespace`).
     views : (n,) int, optional
         View of each point (lines from one view are one piece of evidence).
 
@@ -321,7 +321,7 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
         The updated model (the input object when every region was skipped).
     actions : list of RegionAction
     """
-    from core.repair import from_manifold, to_manifold
+    from core.mesh.repair import from_manifold, to_manifold
 
     points = np.asarray(points, dtype=np.float64)
     labels = np.asarray(labels)
@@ -420,7 +420,7 @@ def _nearby_groups(points: np.ndarray, masks: Mapping[int, np.ndarray], kinds: M
     (the far side of a dimple, a shadowed floor). Regions of the same kind
     closer than twice the deeper one's depth are one tool's work: their
     delta is built from all their points, so the unscanned gap between
-    them is enclosed (:func:`core.delta._unseen_inside`) and filled.
+    them is enclosed (:func:`core.reflect.delta._unseen_inside`) and filled.
     """
     ids = sorted(masks)
     reach: dict[int, float] = {}
@@ -464,7 +464,7 @@ def _region_delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normal
     margin = full_radius + band + 2.0 * cell
     lower, upper = both.min(axis=0) - margin, both.max(axis=0) + margin
     # Keep the grid bounded: big regions get a coarser cell. The grid has up to
-    # (upper - lower) / cell + 4 points an axis (core.delta pads by a cell below
+    # (upper - lower) / cell + 4 points an axis (core.reflect.delta pads by a cell below
     # and two above), and a coarser cell widens the margin, so settle it in turns.
     for _ in range(8):
         cells = float(np.prod((upper - lower) / cell + 4.0))
@@ -548,7 +548,7 @@ def _local_mean(points: np.ndarray, values: np.ndarray, k: int = FIELD_NEIGHBOUR
 
 
 def _estimate_normals(points: np.ndarray, finite: np.ndarray) -> np.ndarray:
-    from core.normals import estimate_normals
+    from core.points.normals import estimate_normals
 
     normals = np.zeros_like(points)
     normals[finite] = estimate_normals(points[finite])

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import InputError
-from core.kdtree import KDTree
-from core.sampling import bounding_diagonal, surface_stats
+from core.points.kdtree import KDTree
+from core.points.sampling import bounding_diagonal, surface_stats
 from core.types import Geometry, PointCloud
 
 # -- tolerances, all relative to the data's scale, in one place ---------------
@@ -43,7 +43,7 @@ FLAT_NOISE_RATIO = 3.0
 #: Relative floor for exactly flat data (a line or plane written out in
 #: floating point spreads ~1e-16 of its size across).
 FLAT_RELATIVE = 1e-9
-#: Largest coordinate magnitude accepted (see :data:`core.io.MAX_COORDINATE`).
+#: Largest coordinate magnitude accepted (see :data:`core.io.files.MAX_COORDINATE`).
 MAX_COORDINATE = 1e6
 #: Points the principal spread is measured on (a random subset).
 SPREAD_POINTS = 20000
@@ -106,7 +106,7 @@ def derive_scales(src: np.ndarray, tgt: np.ndarray, *, target_tree: KDTree | Non
 def check_spread(points: np.ndarray, noise: float, role: str, path: Path | None) -> None:
     """Refuse ``(n, 3)`` points that coincide, lie on a line or in a plane (see :data:`FLAT_NOISE_RATIO`).
 
-    ``noise`` is the cloud's plane-fit residual (:func:`core.sampling.surface_stats`).
+    ``noise`` is the cloud's plane-fit residual (:func:`core.points.sampling.surface_stats`).
     """
     if len(points) > SPREAD_POINTS:
         rng = np.random.default_rng(0)
@@ -172,7 +172,7 @@ def sample_model(geometry: Geometry, density: float, seed: int) -> PointCloud:
 
         sample = sample_brep(geometry.brep, density=density, count=None, seed=seed)
     elif geometry.mesh is not None:
-        from core.sampling import sample_mesh
+        from core.points.sampling import sample_mesh
 
         sample = sample_mesh(geometry.mesh, density=density, seed=seed)
     else:

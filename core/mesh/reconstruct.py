@@ -18,8 +18,8 @@ import numpy as np
 import trimesh
 
 from core.errors import ReflectionError
-from core.io import quiet_open3d, require_points
-from core.sampling import bounding_diagonal, point_spacing
+from core.io.files import quiet_open3d, require_points
+from core.points.sampling import bounding_diagonal, point_spacing
 from core.types import PointCloud
 
 logger = logging.getLogger(__name__)
@@ -191,7 +191,7 @@ def _outward_normals(cloud: PointCloud, seed: int) -> np.ndarray:
         length = np.linalg.norm(normals, axis=1)
         if (length > 0.5).all():
             return normals / length[:, None]
-    from core.normals import estimate_normals
+    from core.points.normals import estimate_normals
 
     return estimate_normals(cloud.points)
 
@@ -216,7 +216,7 @@ def _largest_solid(mesh: trimesh.Trimesh):  # -> manifold3d.Manifold
     import manifold3d
 
     from core.errors import InputError
-    from core.repair import manifold_refusal, repair_mesh, to_manifold
+    from core.mesh.repair import manifold_refusal, repair_mesh, to_manifold
 
     mesh = _writable(mesh)
     if manifold_refusal(mesh) is not None:
@@ -244,7 +244,7 @@ def _writable(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 
 
 def _to_trimesh(solid) -> trimesh.Trimesh:  # solid: manifold3d.Manifold
-    from core.repair import from_manifold
+    from core.mesh.repair import from_manifold
 
     if solid.is_empty():
         raise ReflectionError("nothing left after closing the unseen side")
@@ -252,7 +252,7 @@ def _to_trimesh(solid) -> trimesh.Trimesh:  # solid: manifold3d.Manifold
 
 
 def _check(mesh: trimesh.Trimesh) -> None:
-    from core.repair import mesh_checks
+    from core.mesh.repair import mesh_checks
 
     checks = mesh_checks(mesh)
     if not (checks["watertight"] and checks["winding_consistent"] and checks["manifold"]):

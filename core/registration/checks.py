@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import RegistrationError
-from core.kdtree import KDTree
+from core.points.kdtree import KDTree
 
 logger = logging.getLogger(__name__)
 

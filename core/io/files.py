@@ -20,9 +20,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from core.atomic import atomic_path, atomic_write_bytes
 from core.errors import InputError, UnsupportedFormatError
-from core.ply_ascii import check_binary_ply_header, is_ascii_ply, read_ascii_ply
+from core.io.atomic import atomic_path, atomic_write_bytes
+from core.io.ply_ascii import check_binary_ply_header, is_ascii_ply, read_ascii_ply
 from core.types import Geometry, PointCloud
 
 if TYPE_CHECKING:
@@ -411,7 +411,7 @@ def write_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | None =
     properties : mapping of name to (n,) array, optional
         Floats are written as ``float``, integers as ``int``, under the names
         given. CloudCompare shows only ``scalar_<name>`` properties (as
-        ``<name>``) and MeshLab only ``quality``: :func:`core.labels.label_properties`
+        ``<name>``) and MeshLab only ``quality``: :func:`core.changes.labels.label_properties`
         names a change detection's labels so.
 
     The file is written under a temporary name and renamed into place.

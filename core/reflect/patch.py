@@ -9,7 +9,7 @@ to the ``k`` nearest points and their normals with Gaussian weights
 noise averages out and the surface keeps its curvature across gaps in the
 points; on flat parts it is Hoppe et al.'s blend of tangent planes ("Surface
 reconstruction from unorganized points", 1992). The delta solid
-(:mod:`core.delta`) blends this field with the model's own signed distance,
+(:mod:`core.reflect.delta`) blends this field with the model's own signed distance,
 so only the region's footprint takes the scanned shape.
 
 The footprint is measured on the *old* surface: every region point has a

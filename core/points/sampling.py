@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from core.errors import InputError
-from core.kdtree import KDTree
+from core.points.kdtree import KDTree
 from core.types import PointCloud
 
 if TYPE_CHECKING:
@@ -163,7 +163,7 @@ def surface_stats(points: np.ndarray, *, k: int = 16, sample: int = 1000,
                   seed: int = 0, tree: KDTree | None = None) -> tuple[float, float]:
     """Point spacing and surface noise (see those functions) from one kd-tree.
 
-    ``tree``, when given, is a :class:`core.kdtree.KDTree` over ``points``
+    ``tree``, when given, is a :class:`core.points.kdtree.KDTree` over ``points``
     (the caller keeps it for later queries).
 
     Returns

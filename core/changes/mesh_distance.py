@@ -18,7 +18,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from core.m3c2 import masked_median
+from core.changes.m3c2 import masked_median
 
 logger = logging.getLogger(__name__)
 

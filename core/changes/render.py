@@ -3,7 +3,7 @@
 * :func:`render_deviation` — the aligned scan from several sides, removed
   material blue, added red (deeper colour, larger change), unchanged an
   off-white, no data grey, refinements (the model was only a guess there:
-  :mod:`core.provenance`) green, each region labelled, with a colour bar
+  :mod:`core.mesh.provenance`) green, each region labelled, with a colour bar
   in the data's units.
 * :func:`render_histogram` — the histogram of signed distances with the
   level of detection marked (the paper's Figure 6, with the band the
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.atomic import atomic_path
+from core.io.atomic import atomic_path
 
 logger = logging.getLogger(__name__)
 
@@ -155,7 +155,7 @@ def render_deviation(path: str | Path, points: np.ndarray, normals: np.ndarray |
         rgb[np.asarray(refinement) >= 0] = REFINED_RGB
     centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
     half = 0.55 * float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
-    from core.sampling import point_spacing
+    from core.points.sampling import point_spacing
 
     spacing = point_spacing(points)
     cols = 3

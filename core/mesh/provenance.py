@@ -40,8 +40,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from core.noise import distance_spread, level_of_detection, plane_fit_noise
-from core.sampling import bounding_diagonal, point_spacing
+from core.points.noise import distance_spread, level_of_detection, plane_fit_noise
+from core.points.sampling import bounding_diagonal, point_spacing
 
 logger = logging.getLogger(__name__)
 
@@ -52,7 +52,7 @@ PROVENANCE_FILE = "provenance.npy"
 #: A face sample is covered by its nearest scan point when that is this many point spacings away.
 MEASURED_SPACINGS = 2.0
 #: A point's distance to the surface is the median over this many nearest
-#: scan points (change detection's neighbourhood, :mod:`core.changes`).
+#: scan points (change detection's neighbourhood, :mod:`core.changes.detect`).
 NEIGHBOURHOOD_POINTS = 12
 #: A point vouches for faces within this angle of its own closest face.
 SAME_FACE_COS = float(np.cos(np.radians(30.0)))

@@ -1,6 +1,6 @@
 """The last registration step: robust point-to-plane ICP at full resolution, on the mutual overlap.
 
-Why a separate stage. The coarse-to-fine ICP of :mod:`core.registration`
+Why a separate stage. The coarse-to-fine ICP of :mod:`core.registration.align`
 runs on voxel centroids. A centroid's tangent plane stands in for the
 surface up to half a voxel away, and on a curved surface that plane lies
 outside it by ``d² / 2R`` (``d`` the sideways offset, ``R`` the radius of
@@ -41,8 +41,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.icp import se3_exp, tukey
-from core.kdtree import KDTree
+from core.points.kdtree import KDTree
+from core.registration.icp import se3_exp, tukey
 
 logger = logging.getLogger(__name__)
 
@@ -195,7 +195,7 @@ def _geometric_tail(last: np.ndarray | None, increment: np.ndarray, lever: float
 
 def _gauss_newton(source: np.ndarray, pairs: _Pairs, pose: np.ndarray, max_distance: float,
                   steps: int) -> np.ndarray:
-    """``steps`` robust point-to-plane steps from ``pose`` on fixed pairs (as :func:`core.icp.robust_icp`)."""
+    """``steps`` robust point-to-plane steps from ``pose`` on fixed pairs (as :func:`core.registration.icp.robust_icp`)."""
     points = source[pairs.source]
     for _ in range(steps):
         moved = points @ pose[:3, :3].T + pose[:3, 3]

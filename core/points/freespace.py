@@ -7,7 +7,7 @@ unknown to the points, but not to the segments: space that segments from
 two different views pass through is empty. This is the space-carving
 evidence of volumetric scan fusion (Curless and Levoy's "space carving";
 KinectFusion's free-space update), used here on the grid of one changed
-region's delta solid (:mod:`core.delta`).
+region's delta solid (:mod:`core.reflect.delta`).
 
 Scans say where the sensor was through the per-point fields
 :data:`core.types.SENSOR_FIELDS` (drivers and the simulator write them;

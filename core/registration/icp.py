@@ -1,8 +1,8 @@
 """Robust point-to-plane ICP, coarse to fine, and the scores that compare poses.
 
 Vectorised numpy ICP (many poses stepped together) and Open3D's voxel grid
-and normals behind typed helpers: :mod:`core.registration` calls these with
-distances derived from the data's own scale; :mod:`core.polish` reuses the
+and normals behind typed helpers: :mod:`core.registration.align` calls these with
+distances derived from the data's own scale; :mod:`core.registration.polish` reuses the
 kernel and the SE(3) step.
 """
 
@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from core.kdtree import KDTree
+from core.points.kdtree import KDTree
 
 logger = logging.getLogger(__name__)
 

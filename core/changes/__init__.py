@@ -1,0 +1,14 @@
+"""What changed between a reference (a scan or a model) and a new scan.
+
+``detect``        :func:`core.changes.detect.detect_changes`, the whole stage.
+``mesh_distance`` signed distances from scan points to the model's triangles.
+``m3c2``          normal-directed comparison with a reference scan (after M3C2).
+``regions``       changed points grouped into regions and measured.
+``labels``        the per-point properties of ``scan_labels.ply``.
+``report``        a change detection's output directory.
+``render``        the deviation map and histogram, rendered headless.
+
+May import: :mod:`core.points`, :mod:`core.mesh` (repair, provenance),
+:mod:`core.io`, :mod:`core.types`, :mod:`core.errors`, and
+:mod:`core.registration` only to align a scan that arrives without a pose.
+"""

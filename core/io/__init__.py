@@ -1,0 +1,10 @@
+"""Files in and out: scans and models read, clouds written, nothing half-written.
+
+``files``     reading scans (PLY, XYZ, PCD...) and models (STL, OBJ, 3MF...), writing PLY.
+``ply_ascii`` a fast reader for ASCII PLY.
+``atomic``    writing a file so that a reader never sees half of it.
+
+May import: numpy, trimesh, plyfile, Open3D, :mod:`core.types`, :mod:`core.errors`,
+and :mod:`core.cad.step` when a STEP model is read. Every later stage reads and
+writes through here.
+"""

@@ -1,0 +1,13 @@
+"""Aligning a scan onto a scan or a model from any pose (the paper's steps 2-3).
+
+``align``      :func:`core.registration.align.register`, the whole stage.
+``inputs``     usable points and the scales every distance derives from.
+``checks``     acceptance checks on the clouds (surfaces, not scatter).
+``candidates`` initial poses: PCA frames with flips, FPFH + RANSAC.
+``icp``        robust point-to-plane ICP, coarse to fine, and the pose scores.
+``polish``     the last step: full-resolution ICP on the mutual overlap.
+``result``     :class:`~core.registration.result.Registration`, the pose and its trust.
+
+May import: :mod:`core.points`, :mod:`core.types`, :mod:`core.errors`. Nothing
+downstream (changes, reflect) is imported from here.
+"""
