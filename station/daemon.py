@@ -47,11 +47,12 @@ import time
 import uuid
 from collections.abc import Callable
 from concurrent.futures import Executor
-from dataclasses import asdict, dataclass, field, is_dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from core.errors import CoreError
+from core.io.jsonable import jsonable
 from drivers.errors import DeviceError
 from drivers.triggers.base import Trigger, TriggerEvent, trigger_from_config
 from station.config import StationConfig, check_scanner
@@ -536,8 +537,4 @@ def _describe(exc: BaseException) -> str:
 
 
 def _plain(value: Any) -> Any:
-    from station.output import to_jsonable
-
-    if is_dataclass(value) and not isinstance(value, type):
-        value = asdict(value)
-    return to_jsonable(dict(value) if hasattr(value, "items") else value)
+    return jsonable(dict(value) if hasattr(value, "items") else value)

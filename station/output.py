@@ -3,34 +3,17 @@
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from core.errors import InputError
+from core.io.jsonable import dumps, jsonable
 
-
-def to_jsonable(value: Any) -> Any:
-    """Turn numpy arrays and scalars (and NaN) into plain JSON values."""
-    if isinstance(value, dict):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [to_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return to_jsonable(value.tolist())
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating | float):
-        f = float(value)
-        return f if np.isfinite(f) else None
-    if isinstance(value, np.bool_):
-        return bool(value)
-    return value
+#: The old name, still imported by :mod:`station.history.records`.
+to_jsonable = jsonable
 
 
 @contextlib.contextmanager
@@ -57,7 +40,7 @@ def stdout_reserved() -> Iterator[Any]:
 
 def print_json(stream: Any, obj: Any) -> None:
     """Write one JSON object and a newline."""
-    stream.write(json.dumps(to_jsonable(obj), allow_nan=False))
+    stream.write(dumps(obj))
     stream.write("\n")
     stream.flush()
 

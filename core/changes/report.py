@@ -13,40 +13,18 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Any
-
-import numpy as np
 
 from core.changes.detect import ChangeResult
 from core.changes.labels import label_properties
 from core.changes.render import render_deviation, render_histogram
 from core.io.atomic import atomic_write_bytes
 from core.io.files import write_ply
+from core.io.jsonable import jsonable
 from core.types import Geometry
 
 logger = logging.getLogger(__name__)
 
 OUTPUT_NAMES = ("changes.json", "scan_labels.ply", "deviation.png", "histogram.png")
-
-
-def jsonable(value: Any) -> Any:
-    """Plain JSON values from numpy arrays and scalars; NaN and infinities become null."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist())
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        f = float(value)
-        return f if np.isfinite(f) else None
-    if isinstance(value, Path):
-        return str(value)
-    return value
 
 
 def changes_json(result: ChangeResult) -> str:

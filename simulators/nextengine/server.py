@@ -26,6 +26,7 @@ from typing import Any
 
 import usb.core
 
+from core.io.jsonable import jsonable
 from simulators.nextengine.device import DeviceSideError, VirtualNextEngine
 from simulators.nextengine.usbvirt import DeviceRef, Handle, VirtualBackend, usb_error
 
@@ -160,7 +161,7 @@ class NextEngineServer:
         op = message["op"]
         backend = self.backend
         if op == "enumerate":
-            devices = [{"id": ref.index, "descriptors": _jsonable(self.devices[ref.index].descriptors())}
+            devices = [{"id": ref.index, "descriptors": jsonable(self.devices[ref.index].descriptors())}
                        for ref in backend.enumerate_devices()]
             return {"devices": devices}, b""
         if op == "faults":
@@ -227,10 +228,3 @@ def control(socket_path: str | Path, *, faults: dict[str, Any] | None = None,
             raise ValueError(f"{socket_path}: no state: {answer[0] if answer else 'no answer'}")
         return answer[0]["state"]
 
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return value

@@ -31,7 +31,6 @@ data dir can be reached.
 
 from __future__ import annotations
 
-import json
 import logging
 import re
 import threading
@@ -41,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from core.io.jsonable import dumps
 from station.bounded import RequestError, loads_bounded
 from station.errors import HistoryError, UnknownVersionError
 from station.web import render
@@ -70,9 +70,7 @@ class Response:
 
 
 def json_response(status: int, value: Any, headers: Mapping[str, str] | None = None) -> Response:
-    from station.output import to_jsonable
-
-    body = json.dumps(to_jsonable(value), allow_nan=False).encode()
+    body = dumps(value).encode()
     return Response(status, body, "application/json", dict(headers or {}))
 
 
