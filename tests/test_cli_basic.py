@@ -10,10 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from stanford_poses import relative_pose
 
 from core.changes.mesh_distance import MeshDistance
 from core.io.files import read_cloud, write_mesh, write_ply
 from core.registration.align import MIN_POINTS
+from core.registration.icp import rotation_angle_deg
 from station.cli import main
 
 
@@ -55,8 +57,16 @@ def test_register_real_scans_json(data_dir: Path, capfd: pytest.CaptureFixture[s
     code = main(["register", str(data_dir / "bun090.ply"), str(data_dir / "bun045.ply"), "--json"])
     out, _ = capfd.readouterr()
     assert code == 0
-    assert json.loads(out)["fitness"] > 0.5
     assert len(out.strip().splitlines()) == 1
+    result = json.loads(out)
+    assert result["fitness"] > 0.5
+    # The published bun.conf poses give the true bun090 -> bun045 transform (metres); they
+    # carry ~0.1° / 0.3 mm of residual themselves (measured here: 0.07°, 0.08 mm).
+    estimate, truth = np.asarray(result["transform"]), relative_pose(data_dir, "bun090.ply", "bun045.ply")
+    assert rotation_angle_deg(estimate, truth) < 0.3
+    assert np.linalg.norm(estimate[:3, 3] - truth[:3, 3]) < 0.001  # 1 mm on a 0.24 m scan
+    centre = read_cloud(data_dir / "bun090.ply").points.mean(axis=0)
+    assert np.linalg.norm((estimate - truth)[:3, :3] @ centre + (estimate - truth)[:3, 3]) < 0.001
 
 
 def test_register_writes_the_aligned_source(part: tuple[Path, Path], tmp_path: Path,

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
+from stanford_poses import relative_pose
 
 from core.errors import InputError, RegistrationError
 from core.io.files import read_cloud, read_mesh
@@ -57,19 +58,6 @@ def l_bracket() -> manifold3d.Manifold:
     return (manifold3d.Manifold.cube([40.0, 20.0, 10.0])
             + manifold3d.Manifold.cube([10.0, 20.0, 35.0])
             + manifold3d.Manifold.cylinder(30.0, 4.0, 4.0, 32).translate([30.0, 10.0, 10.0]))
-
-
-def stanford_pose(data_dir: Path, name: str) -> np.ndarray:
-    """Scan -> common frame from bun.conf, with qw negated (see the data README)."""
-    for line in (data_dir / "bun.conf").read_text().splitlines():
-        parts = line.split()
-        if len(parts) == 9 and parts[0] == "bmesh" and parts[1] == name:
-            tx, ty, tz, qx, qy, qz, qw = map(float, parts[2:])
-            pose = np.eye(4)
-            pose[:3, :3] = Rotation.from_quat([qx, qy, qz, -qw]).as_matrix()
-            pose[:3, 3] = [tx, ty, tz]
-            return pose
-    raise AssertionError(f"{name} not in bun.conf")
 
 
 @pytest.fixture(scope="module")
@@ -118,7 +106,7 @@ def test_partial_overlap_real_scans(data_dir: Path) -> None:
     # bun045 -> bun000: two real range scans that overlap only in part.
     source = read_cloud(data_dir / "bun045.ply")
     target = read_cloud(data_dir / "bun000.ply")
-    truth = np.linalg.inv(stanford_pose(data_dir, "bun000.ply")) @ stanford_pose(data_dir, "bun045.ply")
+    truth = relative_pose(data_dir, "bun045.ply", "bun000.ply")
     pose = random_pose(7, 0.1)
     result = register(source.transformed(pose), target, seed=0)
     estimate = result.transform @ pose
@@ -180,7 +168,7 @@ def test_scan_onto_mesh(data_dir: Path, bunny: trimesh.Trimesh) -> None:
     scan = Geometry(path=data_dir / "bun045.ply", cloud=read_cloud(data_dir / "bun045.ply"))
     model = Geometry(path=data_dir / "bun_zipper_res2.ply", mesh=bunny)
     result = register_geometry(scan, model)
-    truth = np.linalg.inv(stanford_pose(data_dir, "bun000.ply")) @ stanford_pose(data_dir, "bun045.ply")
+    truth = relative_pose(data_dir, "bun045.ply", "bun000.ply")
     assert rotation_angle_deg(result.transform, truth) < 0.5
     assert result.fitness > 0.8
 
@@ -350,11 +338,21 @@ def test_polish_needs_pairs(bunny: trimesh.Trimesh) -> None:
 
 
 def test_registration_is_polished_on_real_scans(data_dir: Path) -> None:
+    # The polish runs on real scans and the pose it returns is the published one (bun.conf,
+    # metres) within the poses' own ~0.1° / 0.3 mm residual. Measured at seed 0: 0.07° and
+    # 0.07 mm at the centroid polished, 0.04° and 0.21 mm without: both inside that noise,
+    # so accuracy alone cannot tell them apart; the flag says which one this is.
     source = read_cloud(data_dir / "bun090.ply")
     target = read_cloud(data_dir / "bun045.ply")
     result = register(source, target, seed=0)
     assert result.polished
     assert "polish" in result.timings
+    truth = relative_pose(data_dir, "bun090.ply", "bun045.ply")
+    error = result.transform - truth
+    size = float(np.linalg.norm(np.ptp(target.points, axis=0)))
+    assert rotation_angle_deg(result.transform, truth) < 0.3
+    assert np.linalg.norm(error[:3, :3] @ source.points.mean(axis=0) + error[:3, 3]) < 0.002 * size
+    assert max_displacement(result.transform, truth, source.points) < 0.005 * size
 
 
 # -- bad input -----------------------------------------------------------------------
