@@ -21,7 +21,7 @@ Requests the daemon understands (see :meth:`station.daemon.Daemon.handle`):
 The socket is created with the configured mode (0660) and group, so
 workshop users in that group can trigger scans without root.
 
-Bounds (:mod:`station.bounded`): at most ``workers`` connections are
+Bounds (:mod:`drivers.unixserver`, :mod:`station.bounded`): at most ``workers`` connections are
 served at once (more get ``{"ok": false, "error": "busy: ..."}`` and are
 closed); a request not complete ``timeout_s`` after the connection opened
 is dropped; a request line is at most :data:`MAX_REQUEST_BYTES` and nested
@@ -31,17 +31,16 @@ at most :data:`station.bounded.MAX_JSON_DEPTH` deep, else a one-line error.
 from __future__ import annotations
 
 import contextlib
-import grp
 import json
 import logging
-import os
 import socket
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator
 from pathlib import Path
 from typing import Any
 
-from station.bounded import Deadlines, RequestError, WorkerPool, loads_bounded
+from drivers.unixserver import SocketInUseError, UnixServer
+from station.bounded import RequestError, loads_bounded
 from station.errors import DaemonError
 
 logger = logging.getLogger(__name__)
@@ -52,10 +51,12 @@ MAX_REQUEST_BYTES = 64 * 1024
 #: Defaults of ``[control] timeout_s`` and ``[control] workers``.
 TIMEOUT_S = 10.0
 WORKERS = 16
+#: Connections the kernel queues before the accepting thread takes them.
+BACKLOG = 64
 
 
 class ControlServer:
-    """Serves :data:`Handler` on a Unix socket with a bounded pool of worker threads.
+    """Serves :data:`Handler` on a Unix socket (:class:`drivers.unixserver.UnixServer`).
 
     Parameters
     ----------
@@ -77,81 +78,32 @@ class ControlServer:
         self.group = group
         self.timeout_s = timeout_s
         self.workers = workers
-        self._sock: socket.socket | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        self._pool: WorkerPool | None = None
-        self._deadlines: Deadlines | None = None
+        # Connections waiting for a scan (--wait) are told why it ended after the socket stops.
+        self._server = UnixServer(self.path, self._connection, name="control", backlog=BACKLOG,
+                                  workers=workers, busy=_busy, request_timeout_s=timeout_s,
+                                  mode=mode, group=group, in_use=_answers,
+                                  drop_connections_on_stop=False)
 
     def start(self) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if self.path.exists() or self.path.is_symlink():
-            if _answers(self.path):
-                raise DaemonError(f"{self.path}: another daemon is already listening")
-            self.path.unlink()  # stale socket left by a killed daemon
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
-        # umask so the socket is never briefly wider than its final mode.
-        old_umask = os.umask(0o777 & ~self.mode)
+        """Listen at ``path``; a stale socket of a killed daemon is replaced.
+
+        Raises
+        ------
+        DaemonError
+            Another daemon answers at ``path``.
+        """
         try:
-            sock.bind(str(self.path))
-        finally:
-            os.umask(old_umask)
-        os.chmod(self.path, self.mode)
-        if self.group:
-            try:
-                os.chown(self.path, -1, grp.getgrnam(self.group).gr_gid)
-            except (KeyError, PermissionError) as exc:
-                logger.warning("cannot give %s to group %s: %s", self.path, self.group, exc)
-        sock.listen(64)
-        sock.settimeout(0.2)
-        self._sock = sock
-        self._pool = WorkerPool(self.workers, "control-conn")
-        self._deadlines = Deadlines("control-deadlines")
-        self._thread = threading.Thread(target=self._serve, name="control", daemon=True)
-        self._thread.start()
+            self._server.start()
+        except SocketInUseError:
+            raise DaemonError(f"{self.path}: another daemon is already listening") from None
         logger.info("control socket at %s", self.path)
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        if self._pool is not None:
-            self._pool.close()
-        if self._deadlines is not None:
-            self._deadlines.close()
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-            with contextlib.suppress(FileNotFoundError):
-                self.path.unlink()
-
-    def _serve(self) -> None:
-        assert self._sock is not None
-        while not self._stop.is_set():
-            try:
-                conn, _ = self._sock.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            assert self._pool is not None and self._deadlines is not None
-            conn.settimeout(self.timeout_s)  # also bounds a send to a client that stopped reading
-            self._deadlines.arm(conn, self.timeout_s)
-            if not self._pool.submit(lambda conn=conn: self._connection(conn)):
-                self._busy(conn)
-
-    def _busy(self, conn: socket.socket) -> None:
-        assert self._deadlines is not None
-        self._deadlines.disarm(conn)
-        with conn:
-            conn.setblocking(False)
-            with contextlib.suppress(OSError):
-                conn.send(b'{"ok": false, "error": "busy: too many connections to the control socket"}\n')
+        self._server.stop()
 
     def _connection(self, conn: socket.socket) -> None:
         # One request per connection; closing it tells the client the answer is complete.
-        assert self._deadlines is not None
-        with conn, conn.makefile("rb") as reader:
+        with conn.makefile("rb") as reader:
             lock = threading.Lock()
 
             def send(reply: dict[str, Any]) -> None:
@@ -166,7 +118,7 @@ class ControlServer:
                     return
                 if not line or (not line.endswith(b"\n") and len(line) <= MAX_REQUEST_BYTES):
                     return  # closed, or cut off by its deadline, before the request was whole
-                self._deadlines.disarm(conn)
+                self._server.request_read(conn)
                 conn.settimeout(None)  # answering may take a whole scan (--wait)
                 if len(line) > MAX_REQUEST_BYTES:
                     send({"ok": False, "error": f"bad request: over {MAX_REQUEST_BYTES} bytes"})
@@ -189,7 +141,11 @@ class ControlServer:
                 return
 
 
-def stream(path: str | Path, request: dict[str, Any], *, timeout_s: float | None = 10.0) -> Iterator[dict[str, Any]]:
+def _busy(conn: socket.socket) -> None:
+    conn.send(b'{"ok": false, "error": "busy: too many connections to the control socket"}\n')
+
+
+def stream(path: str | Path, request: dict[str, Any], *, timeout_s: float | None = 10.0) -> Generator[dict[str, Any], None, None]:
     """Send one request and yield each reply line until the daemon closes or the caller stops.
 
     Raises
@@ -204,7 +160,7 @@ def stream(path: str | Path, request: dict[str, Any], *, timeout_s: float | None
         try:
             sock.connect(str(path))
         except (FileNotFoundError, ConnectionRefusedError) as exc:
-            raise DaemonError(f"{path}: no daemon is running ({exc.strerror.lower()})") from None
+            raise DaemonError(f"{path}: no daemon is running ({(exc.strerror or str(exc)).lower()})") from None
         except PermissionError:
             raise DaemonError(f"{path}: permission denied (are you in the station's group?)") from None
         sock.sendall((json.dumps(request) + "\n").encode())

@@ -15,8 +15,8 @@ Two ways to run it:
 Security checks happen here, before the API sees a request
 (:mod:`station.web.security`): Host, token, and for POSTs Origin + CSRF.
 
-Bounds (:mod:`station.bounded`, ``[web] workers`` and ``timeout_s``): a
-fixed pool of worker threads (a connection beyond it gets a 503 from the
+Bounds (:mod:`drivers.unixserver`'s pool and deadlines, :mod:`station.bounded`,
+``[web] workers`` and ``timeout_s``): a fixed number of worker threads (a connection beyond it gets a 503 from the
 accepting thread and is closed); a request (line, headers, body) not
 whole ``timeout_s`` after it began is cut off, as is an idle keep-alive
 connection; bodies over 16 KiB and JSON nested too deep get one-line
@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
-from station.bounded import Deadlines, WorkerPool
+from drivers.unixserver import Deadlines, WorkerPool
 from station.web import security
 from station.web.api import MAX_BODY_BYTES, Response, WebApi, error
 from station.web.backend import Backend, InProcessBackend
