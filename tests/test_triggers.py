@@ -7,6 +7,7 @@ import pty
 import queue
 import time
 import tty
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +75,15 @@ def wait_for(q: queue.Queue, timeout_s: float = 3.0) -> TriggerEvent:
     return q.get(timeout=timeout_s)
 
 
+def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = 3.0) -> None:
+    """Poll ``condition`` every 10 ms until it holds; fail naming ``what`` after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"not within {timeout_s} s: {what}")
+        time.sleep(0.01)
+
+
 def test_pedal_trigger_reads_fifo_and_rediscovers_after_unplug(tmp_path: Path) -> None:
     fifo = tmp_path / "pedal"
     got: queue.Queue[TriggerEvent] = queue.Queue()
@@ -82,19 +92,20 @@ def test_pedal_trigger_reads_fifo_and_rediscovers_after_unplug(tmp_path: Path) -
     try:
         pedal = SimulatedPedal(fifo)
         pedal.plug()
-        time.sleep(0.3)  # let the trigger find the FIFO
+        wait_until(lambda: trigger.connected_path == str(fifo), "the trigger finds the FIFO")
         pedal.press()
         assert wait_for(got).source == "pedal"
         pedal.unplug()
-        time.sleep(0.2)
-        assert trigger.connected_path is None
+        wait_until(lambda: trigger.connected_path is None, "the trigger sees the unplug")
         pedal.plug()
-        time.sleep(0.3)
+        wait_until(lambda: trigger.connected_path == str(fifo), "the trigger finds the FIFO again")
         pedal.press(bounces=2)
         assert wait_for(got).kind == "press"
-        time.sleep(0.2)
-        assert got.empty()
+        # Unplugged, the reader drains the FIFO to its end before it lets go of it: once it
+        # has, every record of the bouncing press has been decoded, and made one event.
         pedal.unplug()
+        wait_until(lambda: trigger.connected_path is None, "the trigger reads to the unplug")
+        assert got.empty()
     finally:
         trigger.stop()
 
@@ -108,14 +119,24 @@ def test_serial_button_on_a_pty(mode: str) -> None:
                                   match="SCAN" if mode == "line" else "", debounce_s=0.0)
     trigger.start(got.put)
     try:
-        time.sleep(0.3)
+        # pyserial empties the input buffer as it opens the port: write once it is open.
+        wait_until(lambda: trigger._serial is not None, "the trigger opens the pty")
         os.write(master, b"NOISE\nSCAN\n" if mode == "line" else b"x")
         event = wait_for(got)
         assert event.source == "box"
         if mode == "line":
             assert event.detail["text"] == "SCAN"
-        time.sleep(0.3)
-        assert got.empty()
+            # Nothing follows the SCAN line that could mark the end, so a stray second
+            # event is given a bounded time to show up.
+            with pytest.raises(queue.Empty):
+                got.get(timeout=0.3)
+        else:
+            # One reader takes the bytes in order: by the time the next byte's event is
+            # here, any second event from the first would have come before it.
+            assert event.detail["text"] == "x"
+            os.write(master, b"y")
+            assert wait_for(got).detail["text"] == "y"
+            assert got.empty()
     finally:
         trigger.stop()
         os.close(master)
@@ -190,7 +211,7 @@ def test_drop_folder_thread_with_watchdog(tmp_path: Path) -> None:
     trigger = DropFolderTrigger("drop", folder=folder, settle_s=0.2)
     trigger.start(got.put)
     try:
-        time.sleep(0.2)
+        wait_until(folder.is_dir, "the trigger creates its folder")
         write_cloud(folder / "a.ply")
         event = wait_for(got)
         assert event.kind == "file" and event.path.name == "a.ply" and event.path.exists()
@@ -205,15 +226,13 @@ def test_a_path_that_is_no_input_device_is_a_problem_not_a_crash(tmp_path: Path)
     trigger = PedalTrigger("pedal", device=str(not_a_device), key="KEY_B", rediscover_s=0.05)
     trigger.start(got.put)
     try:
-        deadline = time.monotonic() + 3.0
-        while trigger.problem is None and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert trigger.problem is not None and "cannot open as an input device" in trigger.problem
+        wait_until(lambda: trigger.problem is not None, "the trigger reports a problem")
+        assert "cannot open as an input device" in str(trigger.problem)
         # Replaced by a working device (a FIFO here), the same trigger picks it up.
         not_a_device.unlink()
         pedal = SimulatedPedal(not_a_device)
         pedal.plug()
-        time.sleep(0.3)
+        wait_until(lambda: trigger.connected_path == str(not_a_device), "the trigger finds the FIFO")
         pedal.press()
         assert wait_for(got).source == "pedal"
         pedal.unplug()
