@@ -180,7 +180,10 @@ def test_ctrl_x_mid_move_is_an_alarm_the_next_open_unlocks() -> None:
 
             mover = threading.Thread(target=move)
             mover.start()
-            time.sleep(0.3)
+            deadline = time.monotonic() + 5.0
+            while sim.firmware.snapshot().angle_deg <= 0.0:  # until the table is turning
+                assert time.monotonic() < deadline, "the move never started"
+                time.sleep(0.01)
             sim.firmware.feed(b"\x18")            # a reset arrives mid-move (as a noisy USB hub can cause)
             mover.join(timeout=10)
             assert failures and "board reset during 'G1X90'" in str(failures[0])
