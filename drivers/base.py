@@ -8,13 +8,12 @@ that table to the driver's ``from_config``.
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 from core.types import PointCloud
-from drivers.errors import DriverConfigError
+from drivers.registry import Registry
 
 #: ``progress(views_done, views_total)``, called from the capturing thread.
 ProgressCallback = Callable[[int, int], None]
@@ -77,6 +76,8 @@ SCANNER_FACTORIES: dict[str, str] = {
     "digitizer": "drivers.digitizer.scanner:DigitizerScanner.from_config",
     "ciclop": "drivers.ciclop.scanner:CiclopScanner.from_config",
 }
+#: The scanner drivers, imported when a config names one.
+SCANNERS = Registry("driver", "driver", SCANNER_FACTORIES)
 
 
 def scanner_from_config(settings: Mapping[str, Any]) -> Scanner:
@@ -88,14 +89,6 @@ def scanner_from_config(settings: Mapping[str, Any]) -> Scanner:
         Unknown driver, or a setting the driver rejects (names the key).
     """
     settings = dict(settings)
-    name = settings.pop("driver", None)
-    if name is None:
-        raise DriverConfigError("driver", f"missing (one of: {', '.join(sorted(SCANNER_FACTORIES))})")
-    target = SCANNER_FACTORIES.get(str(name))
-    if target is None:
-        raise DriverConfigError("driver", f"unknown driver {name!r} (one of: {', '.join(sorted(SCANNER_FACTORIES))})")
-    module_name, _, attr = target.partition(":")
-    obj: Any = importlib.import_module(module_name)
-    for part in attr.split("."):
-        obj = getattr(obj, part)
-    return obj(settings)
+    factory = SCANNERS.load(settings.pop("driver", None))
+    scanner: Scanner = factory(settings)
+    return scanner

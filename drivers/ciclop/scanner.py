@@ -9,33 +9,33 @@ camera's settings (the Ciclop's Logitech C270 at 1280x960 with a manual exposure
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 from drivers.ciclop.board import CiclopBoard
+from drivers.config import Setting
 from drivers.digitizer.camera import Camera, camera_from_url
+from drivers.digitizer.scanner import SETTINGS as DIGITIZER_SETTINGS
 from drivers.digitizer.scanner import DigitizerScanner
 from drivers.digitizer.turntable import TurntableBoard
-from drivers.errors import DriverConfigError
 
-#: Settings ``from_config`` accepts: name -> (type, default). ``None`` default = required.
-SETTINGS: dict[str, tuple[type, Any]] = {
-    "port": (str, None),
-    "camera": (str, None),
-    "calibration": (str, None),
-    "views": (int, 200),
-    "timeout_s": (float, 2.0),
-    "boot_timeout_s": (float, 4.0),
-    "frame_timeout_s": (float, 5.0),
-    "speed_deg_s": (float, 90.0),
-    "acceleration_deg_s2": (float, 0.0),
-    "camera_width": (int, 1280),
-    "camera_height": (int, 960),
-    "exposure": (float, 0.0),
-    "stripe_threshold": (float, 25.0),
-    "min_height_mm": (float, 1.0),
-    "max_radius_mm": (float, 100.0),
-    "max_height_mm": (float, 200.0),
-}
+_DIGITIZER = {s.name: s for s in DIGITIZER_SETTINGS}
+_KEEP = "0: keep the device's own"
+#: The ``[scanner]`` keys ``from_config`` reads: the Digitizer's (without ``line_numbers``,
+#: Horus has none), some defaults the Ciclop's, and its camera's.
+SETTINGS: tuple[Setting, ...] = (
+    *(_DIGITIZER[k] for k in ("port", "camera", "calibration")),
+    replace(_DIGITIZER["views"], default=200),
+    _DIGITIZER["timeout_s"],
+    replace(_DIGITIZER["boot_timeout_s"], default=4.0),
+    *(_DIGITIZER[k] for k in ("frame_timeout_s", "speed_deg_s")),
+    Setting("acceleration_deg_s2", float, 0.0, f"table acceleration written to the board ($120); {_KEEP}",
+            minval=0, note=_KEEP),
+    Setting("camera_width", int, 1280, "camera frame width (pixels)", above=0),
+    Setting("camera_height", int, 960, "camera frame height (pixels)", above=0),
+    Setting("exposure", float, 0.0, f"manual exposure (V4L2 units of 100 us); {_KEEP}", minval=0, note=_KEEP),
+    *(_DIGITIZER[k] for k in ("stripe_threshold", "min_height_mm", "max_radius_mm", "max_height_mm")),
+)
 
 
 class CiclopScanner(DigitizerScanner):
@@ -48,17 +48,6 @@ class CiclopScanner(DigitizerScanner):
 
     driver_name = "ciclop"
     settings_schema = SETTINGS
-
-    @classmethod
-    def read_settings(cls, settings: Mapping[str, Any]) -> dict[str, Any]:
-        values = super().read_settings(settings)
-        for key in ("camera_width", "camera_height"):
-            if not values[key] > 0:
-                raise DriverConfigError(key, f"must be positive, got {values[key]}")
-        for key in ("acceleration_deg_s2", "exposure"):
-            if values[key] < 0:
-                raise DriverConfigError(key, f"must be >= 0 (0: keep the device's own), got {values[key]}")
-        return values
 
     @classmethod
     def board_from_settings(cls, values: Mapping[str, Any]) -> TurntableBoard:

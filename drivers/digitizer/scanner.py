@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Self
 
@@ -25,30 +26,31 @@ from core.capture.calibration import ScannerCalibration
 from core.capture.triangulation import camera_to_turntable, triangulate_view
 from core.types import SENSOR_FIELDS, PointCloud
 from drivers.base import DeviceIdentity, ProgressCallback, Scan
+from drivers.config import Section, Setting
 from drivers.digitizer.board import DigitizerBoard
 from drivers.digitizer.calibration import load_calibration
 from drivers.digitizer.camera import Camera, camera_from_url
 from drivers.digitizer.turntable import TurntableBoard
-from drivers.errors import CaptureError, DeviceError, DeviceTimeoutError, DriverConfigError
+from drivers.errors import CaptureError, DeviceError, DeviceTimeoutError
 
 logger = logging.getLogger(__name__)
 
-#: Settings ``from_config`` accepts: name -> (type, default). ``None`` default = required.
-SETTINGS: dict[str, tuple[type, Any]] = {
-    "port": (str, None),
-    "camera": (str, None),
-    "calibration": (str, None),
-    "views": (int, 90),
-    "timeout_s": (float, 2.0),
-    "boot_timeout_s": (float, 3.0),
-    "frame_timeout_s": (float, 5.0),
-    "speed_deg_s": (float, 90.0),
-    "line_numbers": (bool, True),
-    "stripe_threshold": (float, 25.0),
-    "min_height_mm": (float, 1.0),
-    "max_radius_mm": (float, 100.0),
-    "max_height_mm": (float, 200.0),
-}
+#: The ``[scanner]`` keys ``from_config`` reads (:mod:`drivers.config`).
+SETTINGS: tuple[Setting, ...] = (
+    Setting("port", str, doc="the board's serial device or pyserial URL"),
+    Setting("camera", str, doc="the camera: /dev/videoN or a simulator URL"),
+    Setting("calibration", str, doc="calibration file (station calibrate writes it)"),
+    Setting("views", int, 90, "table angles per full turn", minval=1, maxval=6400),
+    Setting("timeout_s", float, 2.0, "the board's reply timeout", above=0),
+    Setting("boot_timeout_s", float, 3.0, "wait for the board's banner after opening the port", above=0),
+    Setting("frame_timeout_s", float, 5.0, "wait for one camera frame", above=0),
+    Setting("speed_deg_s", float, 90.0, "table speed", above=0),
+    Setting("line_numbers", bool, True, "number and checksum the board's commands"),
+    Setting("stripe_threshold", float, 25.0, "laser-on minus laser-off intensity of a stripe (8-bit)", above=0),
+    Setting("min_height_mm", float, 1.0, "scan volume: lowest point kept above the table"),
+    Setting("max_radius_mm", float, 100.0, "scan volume: farthest point kept from the axis", above=0),
+    Setting("max_height_mm", float, 200.0, "scan volume: highest point kept above the table", above=0),
+)
 
 
 class DigitizerScanner:
@@ -71,7 +73,7 @@ class DigitizerScanner:
 
     #: The ``[scanner] driver`` name, and the table of settings ``from_config`` reads.
     driver_name = "digitizer"
-    settings_schema: Mapping[str, tuple[type, Any]] = SETTINGS
+    settings_schema: tuple[Setting, ...] = SETTINGS
 
     def __init__(self, board: TurntableBoard, camera: Camera, calibration: ScannerCalibration, *,
                  views: int = 90, stripe_threshold: float = 25.0, min_height_mm: float = 1.0,
@@ -108,38 +110,19 @@ class DigitizerScanner:
                    frame_timeout_s=values["frame_timeout_s"])
 
     @classmethod
-    def read_settings(cls, settings: Mapping[str, Any]) -> dict[str, Any]:
+    def read_settings(cls, settings: Mapping[str, Any], optional: Collection[str] = ()) -> dict[str, Any]:
         """Type- and range-check a ``[scanner]`` table against :attr:`settings_schema`, defaults filled in.
+
+        ``optional`` names required keys that may be left out (``None`` then):
+        ``station calibrate`` checks a table whose calibration it is about to write.
 
         Raises
         ------
         DriverConfigError
             An unknown key, a missing required key, or a value of the wrong type or range.
         """
-        name, schema = cls.driver_name, cls.settings_schema
-        values: dict[str, Any] = {}
-        for key, value in settings.items():
-            if key not in schema:
-                raise DriverConfigError(key, f"unknown setting for the {name} driver "
-                                             f"(known: {', '.join(sorted(schema))})")
-            kind = schema[key][0]
-            if kind is float and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-            if not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
-                raise DriverConfigError(key, f"must be {kind.__name__}, got {value!r}")
-            values[key] = value
-        for key, (_, default) in schema.items():
-            if key not in values:
-                if default is None:
-                    raise DriverConfigError(key, f"required by the {name} driver")
-                values[key] = default
-        if not 1 <= values["views"] <= 6400:
-            raise DriverConfigError("views", f"must be 1..6400, got {values['views']}")
-        for key in ("timeout_s", "boot_timeout_s", "frame_timeout_s", "speed_deg_s", "stripe_threshold",
-                    "max_radius_mm", "max_height_mm"):
-            if not values[key] > 0:
-                raise DriverConfigError(key, f"must be positive, got {values[key]}")
-        return values
+        schema = tuple(replace(s, default=None) if s.name in optional else s for s in cls.settings_schema)
+        return Section(settings, owner=f"{cls.driver_name} driver").read(schema)
 
     @classmethod
     def board_from_settings(cls, values: Mapping[str, Any]) -> TurntableBoard:

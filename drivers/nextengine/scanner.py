@@ -24,7 +24,7 @@ import hashlib
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -33,6 +33,7 @@ import usb.util
 
 from core.types import SENSOR_FIELDS, PointCloud
 from drivers.base import DeviceIdentity, ProgressCallback, Scan
+from drivers.config import Section, Setting
 from drivers.errors import (
     CaptureError,
     DeviceDisconnectedError,
@@ -49,8 +50,20 @@ from drivers.nextengine import protocol as p
 logger = logging.getLogger(__name__)
 wire = logging.getLogger("drivers.nextengine.wire")
 
-SETTINGS = ("url", "serial", "views", "mode", "content", "timeout_ms")
 DEFAULT_TIMEOUT_MS = 5000
+#: The ``[scanner]`` keys ``from_config`` reads (:mod:`drivers.config`); the constructor checks its
+#: arguments against the same rows.
+SETTINGS: tuple[Setting, ...] = (
+    Setting("url", str, doc="sim:///path/to/socket or usb:0xVID:0xPID[:SERIAL]"),
+    Setting("serial", str, None, "pick this unit when several are plugged in"),
+    Setting("views", int, 8, "turntable steps per capture", minval=1, maxval=c.MAX_VIEWS),
+    Setting("mode", str, "macro", "one of " + ", ".join(c.MODES), choices=tuple(c.MODES)),
+    Setting("content", str, "points", "one of " + ", ".join(c.CONTENTS), choices=tuple(c.CONTENTS)),
+    Setting("timeout_ms", int, DEFAULT_TIMEOUT_MS, "per USB transfer (a view's frame must arrive within it)",
+            minval=10, maxval=600_000),
+)
+_SETTING = {s.name: s for s in SETTINGS}
+_OWNER = "nextengine driver"
 #: Angles in frames may differ from the commanded ones by encoder resolution.
 ANGLE_TOLERANCE_DEG = 0.02
 
@@ -76,17 +89,14 @@ class NextEngineScanner:
     """
 
     driver_name = "nextengine"
+    settings_schema = SETTINGS
 
     def __init__(self, vendor_id: int = c.SIM_VENDOR_ID, product_id: int = c.SIM_PRODUCT_ID, *,
                  serial: str | None = None, views: int = 8, mode: str = "macro",
                  content: str = "points", timeout_ms: int = DEFAULT_TIMEOUT_MS,
                  backend: Any = None, url: str | None = None) -> None:
-        _check_setting("views", views, lambda v: isinstance(v, int) and 1 <= v <= c.MAX_VIEWS,
-                       f"an integer in 1..{c.MAX_VIEWS}")
-        _check_setting("mode", mode, lambda v: v in c.MODES, f"one of {', '.join(c.MODES)}")
-        _check_setting("content", content, lambda v: v in c.CONTENTS, f"one of {', '.join(c.CONTENTS)}")
-        _check_setting("timeout_ms", timeout_ms, lambda v: isinstance(v, int) and 10 <= v <= 600_000,
-                       "an integer number of milliseconds in 10..600000")
+        for key, value in (("views", views), ("mode", mode), ("content", content), ("timeout_ms", timeout_ms)):
+            _SETTING[key].check(value, _OWNER)
         self.vendor_id, self.product_id = vendor_id, product_id
         self.serial = serial
         self.views, self.mode, self.content, self.timeout_ms = views, mode, content, timeout_ms
@@ -117,14 +127,9 @@ class NextEngineScanner:
         DriverConfigError
             Unknown key, bad value or malformed URL (names the key).
         """
-        unknown = sorted(set(settings) - set(SETTINGS))
-        if unknown:
-            raise DriverConfigError(unknown[0], f"unknown setting (known: {', '.join(SETTINGS)})")
-        url = settings.get("url")
-        if not isinstance(url, str) or not url:
-            raise DriverConfigError("url", "missing: sim:///path/to/socket or usb:0xVID:0xPID")
-        options = {k: settings[k] for k in ("serial", "views", "mode", "content", "timeout_ms")
-                   if k in settings}
+        values = Section(settings, owner=_OWNER).read(SETTINGS)
+        url = values.pop("url")
+        options = {k: v for k, v in values.items() if v is not None}
         if url.startswith("sim://"):
             from drivers.nextengine.backend import SocketBackend
 
@@ -266,9 +271,8 @@ class NextEngineScanner:
         """
         views = self.views if views is None else views
         mode = self.mode if mode is None else mode
-        _check_setting("views", views, lambda v: isinstance(v, int) and 1 <= v <= c.MAX_VIEWS,
-                       f"an integer in 1..{c.MAX_VIEWS}")
-        _check_setting("mode", mode, lambda v: v in c.MODES, f"one of {', '.join(c.MODES)}")
+        _SETTING["views"].check(views, _OWNER)
+        _SETTING["mode"].check(mode, _OWNER)
         with self._lock:
             self._require_open()
             try:
@@ -411,11 +415,6 @@ def _translate(exc: usb.core.USBError, url: str, doing: str,
     if code in (errno.EACCES, errno.EPERM):
         return DeviceError(f"{url}: permission denied while {doing} (udev rules?)")
     return DeviceError(f"{url}: USB error while {doing}: {exc.strerror or exc}")
-
-
-def _check_setting(key: str, value: Any, ok: Callable[[Any], bool], wanted: str) -> None:
-    if not ok(value):
-        raise DriverConfigError(key, f"{value!r} is not {wanted}")
 
 
 def _angle_gap(a_deg: float, b_deg: float) -> float:

@@ -244,30 +244,20 @@ def _lasers(text: str) -> tuple[int, ...]:
 
 def _rig(settings: Mapping[str, Any], path: Path | None) -> _Rig:
     """Check the [scanner] table as the digitizer driver would, except that its calibration may not exist yet."""
-    from drivers.ciclop.scanner import SETTINGS as CICLOP_SETTINGS
-    from drivers.digitizer.scanner import SETTINGS as DIGITIZER_SETTINGS
+    from drivers.ciclop.scanner import CiclopScanner
+    from drivers.digitizer.scanner import DigitizerScanner
+    from drivers.errors import DriverConfigError
 
     where = f"{path}: [scanner]" if path is not None else "[scanner]"
     values = dict(settings)
     driver = values.pop("driver", None)
-    SETTINGS = CICLOP_SETTINGS if driver == "ciclop" else DIGITIZER_SETTINGS
     if driver not in ("digitizer", "ciclop"):
         raise ConfigError(f"{where} driver is {driver!r}: station calibrate is for driver = \"digitizer\"")
-    for key, value in values.items():
-        if key not in SETTINGS:
-            raise ConfigError(f"{where} {key}: unknown setting for the {driver} driver")
-        kind = SETTINGS[key][0]
-        if kind is float and isinstance(value, int) and not isinstance(value, bool):
-            values[key] = value = float(value)
-        if not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
-            raise ConfigError(f"{where} {key}: must be {kind.__name__}, got {value!r}")
-    for key in ("port", "camera"):
-        if key not in values:
-            raise ConfigError(f"{where} {key}: required by the {driver} driver")
-    for key in ("timeout_s", "boot_timeout_s", "frame_timeout_s", "speed_deg_s", "stripe_threshold"):
-        values.setdefault(key, SETTINGS[key][1])
-        if not values[key] > 0:
-            raise ConfigError(f"{where} {key}: must be positive, got {values[key]}")
+    scanner = CiclopScanner if driver == "ciclop" else DigitizerScanner
+    try:
+        values = scanner.read_settings(values, optional=("calibration",))
+    except DriverConfigError as exc:
+        raise ConfigError(f"{where} {exc}") from None
     calibration = values.get("calibration")
     return _Rig(port=values["port"], camera_url=values["camera"],
                 calibration=Path(calibration) if calibration else None, timeout_s=values["timeout_s"],
