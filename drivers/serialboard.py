@@ -12,7 +12,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
-from typing import Any, ClassVar, Protocol, Self
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, Self
 
 import serial
 
@@ -54,7 +54,6 @@ class SerialBoard:
     """
 
     banner: Any
-    steps_per_rev: int
     angle_deg: float
     motor_on: bool
 
@@ -67,6 +66,12 @@ class SerialBoard:
     flush_on_retry: ClassVar[bool] = False
     #: Count (and log) garbled lines while waiting for the banner too.
     count_banner_noise: ClassVar[bool] = True
+
+    if TYPE_CHECKING:
+        # Read here, never set: a dialect keeps it as an attribute (Digitizer) or
+        # derives it from its steps per degree (Horus, a property).
+        @property
+        def steps_per_rev(self) -> int: ...
 
     def __init__(self, port: str | Transport, *, timeout_s: float, boot_timeout_s: float) -> None:
         self.port = port if isinstance(port, str) else repr(port)

@@ -43,6 +43,7 @@ class DigitizerBoard(SerialBoard):
     read_timeout_s = 0.1
     laser_ids = LASERS
     count_banner_noise = False
+    steps_per_rev: int  # read from the board's settings ($0) at open
 
     def __init__(self, port: str | Transport, *, timeout_s: float = 1.0, boot_timeout_s: float = 3.0,
                  line_numbers: bool = True, speed_deg_s: float = 90.0) -> None:

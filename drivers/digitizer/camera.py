@@ -17,7 +17,7 @@ import contextlib
 import logging
 import socket
 import struct
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -29,6 +29,9 @@ from drivers.errors import (
     DeviceTimeoutError,
     ProtocolError,
 )
+
+if TYPE_CHECKING:
+    import cv2  # imported where used: OpenCV is only needed with a real camera
 
 logger = logging.getLogger(__name__)
 
@@ -151,7 +154,7 @@ class UvcCamera:
         self.exposure = exposure
         self.flush_frames = flush_frames
         self.channel = channel
-        self._cap = None
+        self._cap: cv2.VideoCapture | None = None
 
     def open(self) -> None:
         if self._cap is not None:

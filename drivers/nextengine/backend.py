@@ -27,13 +27,13 @@ from typing import Any
 import usb.backend
 import usb.core
 
+from drivers.nextengine.constants import LIBUSB_ERROR_OTHER, LIBUSB_ERRORS
+
 logger = logging.getLogger(__name__)
 
 _PREFIX = struct.Struct("<II")
 #: Slack on top of a transfer's own timeout before the socket gives up.
 SOCKET_MARGIN_S = 5.0
-#: libusb's codes for the errno values that come back.
-_LIBUSB = {errno.EIO: -1, errno.ENODEV: -4, errno.ETIMEDOUT: -7, errno.EOVERFLOW: -8, errno.EPIPE: -9}
 
 
 def send_message(sock: socket.socket, message: dict[str, Any], data: bytes = b"") -> None:
@@ -88,18 +88,19 @@ class SocketBackend(usb.backend.IBackend):
                 reply, payload = recv_message(self._sock)
             except TimeoutError as exc:
                 self._drop()
-                raise usb.core.USBTimeoutError(f"simulator at {self.path} did not answer", -7,
-                                               errno.ETIMEDOUT) from exc
+                raise usb.core.USBTimeoutError(f"simulator at {self.path} did not answer",
+                                               LIBUSB_ERRORS[errno.ETIMEDOUT], errno.ETIMEDOUT) from exc
             except (OSError, ConnectionError, ValueError) as exc:
                 self._drop()
-                raise usb.core.USBError(f"simulator at {self.path} unreachable: {exc}", -4,
-                                        errno.ENODEV) from exc
+                raise usb.core.USBError(f"simulator at {self.path} unreachable: {exc}",
+                                        LIBUSB_ERRORS[errno.ENODEV], errno.ENODEV) from exc
         if "error" in reply:
             code = int(reply["error"])
             text = str(reply.get("message", "transfer failed"))
+            libusb_code = LIBUSB_ERRORS.get(code, LIBUSB_ERROR_OTHER)
             if code == errno.ETIMEDOUT:
-                raise usb.core.USBTimeoutError(text, -7, code)
-            raise usb.core.USBError(text, _LIBUSB.get(code, -99), code)
+                raise usb.core.USBTimeoutError(text, libusb_code, code)
+            raise usb.core.USBError(text, libusb_code, code)
         return reply, payload
 
     def _drop(self) -> None:

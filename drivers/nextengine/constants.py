@@ -7,6 +7,8 @@ golden-byte tests keep both sides honest). See ``PROTOCOL.md``.
 
 from __future__ import annotations
 
+import errno
+
 #: SIMULATED placeholder IDs (pid.codes' open VID with one of its test PIDs):
 #: NOT a NextEngine ID. A real unit's IDs go in the station config's
 #: ``url = "usb:0xVID:0xPID"``.
@@ -94,3 +96,11 @@ STATE_ERROR = 3
 #: Turntable angles travel as hundredths of a degree.
 CENTIDEGREES_PER_DEGREE = 100
 MAX_VIEWS = 360
+
+#: libusb's error codes (``LIBUSB_ERROR_*``) for the errno values a transfer fails
+#: with: pyusb's ``USBError`` carries both, so the socket backend and the simulator's
+#: virtual backend raise what libusb would.
+LIBUSB_ERRORS = {errno.EIO: -1, errno.ENODEV: -4, errno.ETIMEDOUT: -7, errno.EOVERFLOW: -8,
+                 errno.EPIPE: -9}
+#: ``LIBUSB_ERROR_OTHER``: any errno not in :data:`LIBUSB_ERRORS`.
+LIBUSB_ERROR_OTHER = -99

@@ -20,18 +20,15 @@ from typing import Any
 import usb.backend
 import usb.core
 
+from drivers.nextengine.constants import LIBUSB_ERROR_OTHER, LIBUSB_ERRORS
 from simulators.nextengine.device import DeviceSideError, VirtualNextEngine
 
 logger = logging.getLogger(__name__)
 
-#: libusb's error codes for the errno values the simulator raises.
-LIBUSB_CODES = {errno.EIO: -1, errno.ENODEV: -4, errno.ETIMEDOUT: -7, errno.EOVERFLOW: -8,
-                errno.EPIPE: -9}
-
 
 def usb_error(exc: DeviceSideError) -> usb.core.USBError:
     """The pyusb exception libusb would have raised for ``exc``."""
-    code = LIBUSB_CODES.get(exc.code, -99)
+    code = LIBUSB_ERRORS.get(exc.code, LIBUSB_ERROR_OTHER)
     if exc.code == errno.ETIMEDOUT:
         return usb.core.USBTimeoutError(str(exc), code, exc.code)
     return usb.core.USBError(str(exc), code, exc.code)
