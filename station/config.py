@@ -1,18 +1,22 @@
 """The station's TOML configuration.
 
-Every key the station reads, with its type, default and meaning, is listed
-in :data:`KEYS` — the one place defaults live (``station run --help`` and
-the docs are generated from it with :func:`defaults_table`). Values are
-checked where they are read (:func:`load_config`); an unknown key or a
-wrong value raises :class:`station.errors.ConfigError` whose one-line
-message names the file and the key (``station.toml: [control] mode: ...``).
+Each table is read with the one config helper, :mod:`drivers.config`
+(range-checked getters over :class:`~drivers.config.Setting` rows), by the
+module that owns its keys:
 
-Two tables are not checked here:
+* ``[station]``, ``[model]``, ``[control]``: here (:data:`TABLES`, the one
+  place their defaults live);
+* ``[trigger.<name>]``: its ``type`` picks a registered trigger class
+  (:data:`drivers.triggers.base.TRIGGERS`), which checks the other keys;
+* ``[scanner]``: goes whole to :func:`drivers.base.scanner_from_config`,
+  whose driver checks its own keys (:func:`check_scanner`);
+* ``[web]``: kept as a dict here, checked by :func:`station.web.security.web_settings`.
 
-* ``[scanner]`` goes whole to :func:`drivers.base.scanner_from_config`;
-  the driver checks its own keys (its :class:`DriverConfigError` is
-  re-raised as a ``ConfigError`` naming the file by :func:`check_scanner`).
-* ``[web]`` is reserved for the web page and passed through as a dict.
+Every key, with its default and meaning, is listed by :func:`defaults_table`
+(``station run --help``). A refusal is a :class:`station.errors.ConfigError`
+whose one-line message names the file, the table and the key
+(``station.toml: [control] workers: must be 1..256, got 0``):
+:func:`table_errors` maps the helper's ``DriverConfigError`` onto it.
 
 Example::
 
@@ -37,69 +41,77 @@ from __future__ import annotations
 
 import logging
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from drivers.config import Section, Setting
+from drivers.errors import DriverConfigError
+from drivers.triggers.base import TRIGGERS, trigger_class, trigger_settings
 from station.errors import ConfigError
+
+if TYPE_CHECKING:
+    from drivers.base import Scanner
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_CONFIG_PATH = Path("/etc/scan-station/station.toml")
 
-TRIGGER_TYPES = ("pedal", "serial-button", "drop-folder")
-SERIAL_MODES = ("line", "byte", "cts", "dsr", "cd", "ri")
+#: More placements than this per version is a configuration mistake.
+MAX_PLACEMENTS = 6
+
+#: The station's own tables and their keys, the one place their defaults live.
+#: ``[scanner]`` keys belong to each driver (``settings_schema``), ``[trigger.<name>]``
+#: keys to each trigger type (``SETTINGS``), ``[web]`` keys to :mod:`station.web.security`.
+TABLES: dict[str, tuple[Setting, ...]] = {
+    "station": (
+        Setting("data_dir", str, "/var/lib/scan-station", "history database and blob store", path=True),
+        Setting("database_url", str, "", "SQLAlchemy URL; empty means sqlite:///<data_dir>/history.sqlite3; "
+                "a shop's stations share one 'postgresql+psycopg://user@host/db'"),
+        Setting("name", str, "", "this station's name, recorded on every version; empty: the host name"),
+        Setting("scanner_retry_s", float, 5.0, "seconds between attempts to reach a missing scanner", above=0),
+        Setting("busy_policy", str, "queue", "a trigger while scanning: 'queue' (one is kept) or 'refuse'",
+                choices=("queue", "refuse")),
+        Setting("watchdog_s", float, 0.0, "WATCHDOG=1 interval; 0 takes WATCHDOG_USEC from systemd", minval=0),
+        Setting("tolerance", float, 0.0, "change threshold in scan units; 0 lets the core derive it", minval=0),
+        Setting("seed", int, 0, "seed for randomised registration steps"),
+        Setting("serve_web", bool, False, "serve the bench display ([web]) from the daemon process"),
+        Setting("placements", int, 1, "scans per version: after each but the last, lay the part another "
+                "way and trigger again; the version uses them all (sees into crevices and what faced the table)",
+                minval=1, maxval=MAX_PLACEMENTS),
+    ),
+    "model": (
+        Setting("path", str, "", "initial computer model (mesh or STEP); empty: reconstructed from scan 1",
+                path=True),
+    ),
+    "control": (
+        Setting("socket", str, "/run/scan-station/control.sock", "Unix control socket", path=True),
+        Setting("group", str, "", "group owning the socket (empty: the daemon's group)"),
+        Setting("mode", str, "0660", "socket permissions, octal"),
+        Setting("timeout_s", float, 10.0, "a connection that has not sent its request by then is closed",
+                minval=0.05, maxval=3600),
+        Setting("workers", int, 16, "connections served at once; more are answered 'busy'", minval=1, maxval=256),
+    ),
+}
+#: Every key of the station's own tables.
+KEYS: tuple[Setting, ...] = tuple(s for keys in TABLES.values() for s in keys)
+#: The top-level tables a config may have.
+TOP_TABLES = ("station", "scanner", "model", "control", "trigger", "web")
 
 
-@dataclass(frozen=True)
-class Key:
-    """One documented config key: ``table`` is ``"station"``, ``"trigger.pedal"``..."""
+@contextmanager
+def table_errors(where: object, table: str) -> Iterator[None]:
+    """A :class:`DriverConfigError` from reading ``[table]`` becomes a ConfigError naming file and table.
 
-    table: str
-    name: str
-    kind: type | tuple[type, ...]
-    default: Any
-    doc: str
-    path: bool = False  # resolve relative to the config file
-
-
-#: Every key and its default. ``None`` as default means "required" for
-#: trigger keys marked so in their doc, "not set" otherwise.
-KEYS: tuple[Key, ...] = (
-    Key("station", "data_dir", str, "/var/lib/scan-station", "history database and blob store", path=True),
-    Key("station", "database_url", str, "", "SQLAlchemy URL; empty means sqlite:///<data_dir>/history.sqlite3; "
-        "a shop's stations share one 'postgresql+psycopg://user@host/db'"),
-    Key("station", "name", str, "", "this station's name, recorded on every version; empty: the host name"),
-    Key("station", "scanner_retry_s", (int, float), 5.0, "seconds between attempts to reach a missing scanner"),
-    Key("station", "busy_policy", str, "queue", "a trigger while scanning: 'queue' (one is kept) or 'refuse'"),
-    Key("station", "watchdog_s", (int, float), 0.0, "WATCHDOG=1 interval; 0 takes WATCHDOG_USEC from systemd"),
-    Key("station", "tolerance", (int, float), 0.0, "change threshold in scan units; 0 lets the core derive it"),
-    Key("station", "seed", int, 0, "seed for randomised registration steps"),
-    Key("station", "serve_web", bool, False, "serve the bench display ([web]) from the daemon process"),
-    Key("station", "placements", int, 1, "scans per version: after each but the last, lay the part another "
-        "way and trigger again; the version uses them all (sees into crevices and what faced the table)"),
-    Key("model", "path", str, "", "initial computer model (mesh or STEP); empty: reconstructed from scan 1", path=True),
-    Key("control", "socket", str, "/run/scan-station/control.sock", "Unix control socket", path=True),
-    Key("control", "group", str, "", "group owning the socket (empty: the daemon's group)"),
-    Key("control", "mode", str, "0660", "socket permissions, octal"),
-    Key("control", "timeout_s", (int, float), 10.0, "a connection that has not sent its request by then is closed"),
-    Key("control", "workers", int, 16, "connections served at once; more are answered 'busy'"),
-    Key("trigger", "type", str, None, "required: " + " | ".join(TRIGGER_TYPES)),
-    Key("trigger.pedal", "device", str, "", "evdev device: name, 'vendor:product' or /dev/input/... path"),
-    Key("trigger.pedal", "key", str, "", "key that triggers (e.g. KEY_B); empty: any key"),
-    Key("trigger.pedal", "grab", bool, True, "grab the device so presses don't reach the console"),
-    Key("trigger.pedal", "debounce_s", (int, float), 0.05, "presses closer than this are one press"),
-    Key("trigger.pedal", "rediscover_s", (int, float), 2.0, "seconds between searches after an unplug"),
-    Key("trigger.serial-button", "port", str, None, "required: serial device or pyserial URL", path=False),
-    Key("trigger.serial-button", "mode", str, "line", "one of " + ", ".join(SERIAL_MODES)),
-    Key("trigger.serial-button", "baudrate", int, 9600, "line/byte modes"),
-    Key("trigger.serial-button", "match", str, "", "line/byte modes: text that triggers; empty: any"),
-    Key("trigger.serial-button", "debounce_s", (int, float), 0.05, "presses closer than this are one press"),
-    Key("trigger.drop-folder", "path", str, None, "required: folder vendor software exports scans into", path=True),
-    Key("trigger.drop-folder", "settle_s", (int, float), 1.0, "a file is complete once its size is stable this long"),
-    Key("trigger.drop-folder", "suffixes", list, [".ply", ".obj", ".stl", ".xyz", ".pcd"], "file types ingested"),
-)
+    ``station.toml: [scanner] views: must be 1..6400, got 0``: the drivers'
+    :mod:`drivers.config` names the key, this adds where it was written.
+    """
+    try:
+        yield
+    except DriverConfigError as exc:
+        raise ConfigError(f"{where}: [{table}] {exc}") from exc
 
 
 @dataclass(frozen=True)
@@ -152,20 +164,27 @@ class StationConfig:
         return self.name or socket.gethostname()
 
 
-#: More placements than this per version is a configuration mistake.
-MAX_PLACEMENTS = 6
-
-
 def defaults_table() -> str:
     """The documented keys as a Markdown table (for ``--help`` and docs)."""
+    from station.web.security import WEB_SETTINGS
+
     rows = ["| table | key | default | meaning |", "|---|---|---|---|"]
-    for key in KEYS:
-        table = "trigger.<name>" if key.table == "trigger" else key.table
-        if key.table.startswith("trigger."):
-            table = f"trigger.<name> (type = \"{key.table.split('.', 1)[1]}\")"
-        default = "" if key.default is None else repr(key.default)
-        rows.append(f"| [{table}] | {key.name} | {default} | {key.doc} |")
+    sections: list[tuple[str, tuple[Setting, ...]]] = [*TABLES.items(), ("web", WEB_SETTINGS)]
+    rows += _rows(sections[:-1])
+    rows.append("| [trigger.<name>] | type |  | required: " + " | ".join(TRIGGERS.targets) + " |")
+    rows += _rows((f'trigger.<name> (type = "{kind}")', trigger_class(kind).SETTINGS) for kind in TRIGGERS.targets)
+    rows += _rows(sections[-1:])
     return "\n".join(rows)
+
+
+def _rows(sections: Iterable[tuple[str, tuple[Setting, ...]]]) -> list[str]:
+    rows = []
+    for table, keys in sections:
+        for key in keys:
+            default = "" if key.required or key.default is None else repr(key.default)
+            doc = f"required: {key.doc}" if key.required else key.doc
+            rows.append(f"| [{table}] | {key.name} | {default} | {doc} |")
+    return rows
 
 
 def resolve_config_path(path: str | Path | None) -> Path:
@@ -201,64 +220,76 @@ def load_config(path: str | Path | None) -> StationConfig:
 
 def config_from_dict(raw: Mapping[str, Any], path: Path | None = None) -> StationConfig:
     """Check an already-parsed config (``path`` is used in messages and for relative paths)."""
-    reader = _Reader(path)
+    where = str(path) if path else "config"
+    base_dir = path.parent if path else Path.cwd()
     for table in raw:
-        if table not in ("station", "scanner", "model", "control", "trigger", "web"):
-            raise ConfigError(f"{reader.where}: unknown table [{table}]")
-    station = reader.table(raw, "station")
-    model = reader.table(raw, "model")
-    control = reader.table(raw, "control")
-    mode_text = control["mode"]
-    try:
-        mode = int(mode_text, 8)
-    except ValueError:
-        raise ConfigError(f"{reader.where}: [control] mode: {mode_text!r} is not an octal mode") from None
-    if not 0 <= mode <= 0o777:
-        raise ConfigError(f"{reader.where}: [control] mode: {mode_text!r} is out of range")
-    if not 0.05 <= control["timeout_s"] <= 3600:
-        raise ConfigError(f"{reader.where}: [control] timeout_s: must be 0.05 to 3600")
-    if not 1 <= control["workers"] <= 256:
-        raise ConfigError(f"{reader.where}: [control] workers: must be 1 to 256")
-    if station["busy_policy"] not in ("queue", "refuse"):
-        raise ConfigError(f"{reader.where}: [station] busy_policy: must be 'queue' or 'refuse'")
-    for name in ("scanner_retry_s",):
-        if not station[name] > 0:
-            raise ConfigError(f"{reader.where}: [station] {name}: must be positive")
-    for name in ("watchdog_s", "tolerance"):
-        if station[name] < 0:
-            raise ConfigError(f"{reader.where}: [station] {name}: must not be negative")
-    if not 1 <= station["placements"] <= MAX_PLACEMENTS:
-        raise ConfigError(f"{reader.where}: [station] placements: must be 1 to {MAX_PLACEMENTS}")
-    scanner = raw.get("scanner", {})
-    web = raw.get("web", {})
-    for name, value in (("scanner", scanner), ("web", web)):
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"{reader.where}: [{name}] must be a table")
+        if table not in TOP_TABLES:
+            raise ConfigError(f"{where}: unknown table [{table}]")
+    for name in ("station", "model", "control", "scanner", "web"):
+        if not isinstance(raw.get(name, {}), Mapping):
+            raise ConfigError(f"{where}: [{name}] must be a table")
+    station, model, control = (_read_table(raw.get(name, {}), name, where, base_dir)
+                               for name in ("station", "model", "control"))
+    with table_errors(where, "control"):
+        mode = _octal_mode(control["mode"])
     return StationConfig(
         path=path,
         data_dir=Path(station["data_dir"]),
         database_url=station["database_url"],
-        scanner_retry_s=float(station["scanner_retry_s"]),
+        scanner_retry_s=station["scanner_retry_s"],
         busy_policy=station["busy_policy"],
-        watchdog_s=float(station["watchdog_s"]),
-        tolerance=float(station["tolerance"]) or None,
-        seed=int(station["seed"]),
-        serve_web=bool(station["serve_web"]),
-        placements=int(station["placements"]),
+        watchdog_s=station["watchdog_s"],
+        tolerance=station["tolerance"] or None,
+        seed=station["seed"],
+        serve_web=station["serve_web"],
+        placements=station["placements"],
         name=station["name"],
         model_path=Path(model["path"]) if model["path"] else None,
         control_socket=Path(control["socket"]),
         control_group=control["group"],
         control_mode=mode,
-        control_timeout_s=float(control["timeout_s"]),
-        control_workers=int(control["workers"]),
-        scanner=dict(scanner),
-        triggers=reader.triggers(raw.get("trigger", {})),
-        web=dict(web),
+        control_timeout_s=control["timeout_s"],
+        control_workers=control["workers"],
+        scanner=dict(raw.get("scanner", {})),
+        triggers=_read_triggers(raw.get("trigger", {}), where, base_dir),
+        web=dict(raw.get("web", {})),
     )
 
 
-def check_scanner(config: StationConfig) -> Any:
+def _read_table(table: Mapping[str, Any], name: str, where: str, base_dir: Path) -> dict[str, Any]:
+    """One of the station's own tables (:data:`TABLES`), checked and defaulted."""
+    with table_errors(where, name):
+        return Section(table, base_dir=base_dir).read(TABLES[name])
+
+
+def _octal_mode(text: str) -> int:
+    try:
+        mode = int(text, 8)
+    except ValueError:
+        raise DriverConfigError("mode", f"{text!r} is not an octal mode") from None
+    if not 0 <= mode <= 0o777:
+        raise DriverConfigError("mode", f"{text!r} is out of range (0000..0777)")
+    return mode
+
+
+def _read_triggers(raw: Any, where: str, base_dir: Path) -> tuple[TriggerConfig, ...]:
+    """Every ``[trigger.<name>]`` table, each checked by its trigger type (:mod:`drivers.triggers`)."""
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{where}: [trigger] must hold [trigger.<name>] tables")
+    found = []
+    for name, table in raw.items():
+        label = f"trigger.{name}"
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"{where}: [{label}] must be a table")
+        with table_errors(where, label):
+            kind = Section(table).getchoice("type", TRIGGERS.targets, doc=" | ".join(TRIGGERS.targets))
+            rest = {key: value for key, value in table.items() if key != "type"}
+            settings = trigger_settings(kind, rest, base_dir)
+        found.append(TriggerConfig(name=str(name), type=kind, settings=settings))
+    return tuple(found)
+
+
+def check_scanner(config: StationConfig) -> Scanner:
     """Build (not open) the configured scanner; driver errors become ConfigError.
 
     Returns
@@ -267,82 +298,9 @@ def check_scanner(config: StationConfig) -> Any:
         From :func:`drivers.base.scanner_from_config`.
     """
     from drivers.base import scanner_from_config
-    from drivers.errors import DriverConfigError
 
     where = config.path or "config"
     if not config.scanner:
         raise ConfigError(f"{where}: [scanner] is missing (set at least driver = ...)")
-    try:
+    with table_errors(where, "scanner"):
         return scanner_from_config(config.scanner)
-    except DriverConfigError as exc:
-        raise ConfigError(f"{where}: [scanner] {exc}") from exc
-
-
-class _Reader:
-    """Checks tables against :data:`KEYS`, resolving paths against the file."""
-
-    def __init__(self, path: Path | None) -> None:
-        self.path = path
-        self.where = str(path) if path else "config"
-        self.base = path.parent if path else Path.cwd()
-
-    def table(self, raw: Mapping[str, Any], name: str, label: str | None = None,
-              keys: tuple[Key, ...] | None = None) -> dict[str, Any]:
-        label = label or name
-        given = raw.get(name, {}) if label == name else raw
-        if not isinstance(given, Mapping):
-            raise ConfigError(f"{self.where}: [{label}] must be a table")
-        keys = keys if keys is not None else tuple(k for k in KEYS if k.table == name)
-        known = {k.name: k for k in keys}
-        for key in given:
-            if key not in known:
-                raise ConfigError(f"{self.where}: [{label}] {key}: unknown key "
-                                  f"(known: {', '.join(sorted(known))})")
-        out: dict[str, Any] = {}
-        for key in keys:
-            if key.name not in given:
-                if key.default is None:
-                    raise ConfigError(f"{self.where}: [{label}] {key.name}: missing ({key.doc})")
-                out[key.name] = list(key.default) if isinstance(key.default, list) else key.default
-                continue
-            value = given[key.name]
-            # bool is an int in Python; don't let `true` pass as a number.
-            if (isinstance(value, bool) and key.kind is not bool) or not isinstance(value, key.kind):
-                raise ConfigError(f"{self.where}: [{label}] {key.name}: expected {_kind_name(key.kind)}, "
-                                  f"got {value!r}")
-            if key.path and value:
-                value = str((self.base / Path(value).expanduser()).resolve())
-            out[key.name] = value
-        return out
-
-    def triggers(self, raw: Any) -> tuple[TriggerConfig, ...]:
-        if not isinstance(raw, Mapping):
-            raise ConfigError(f"{self.where}: [trigger] must hold [trigger.<name>] tables")
-        found = []
-        for name, table in raw.items():
-            label = f"trigger.{name}"
-            if not isinstance(table, Mapping):
-                raise ConfigError(f"{self.where}: [{label}] must be a table")
-            kind = table.get("type")
-            if kind not in TRIGGER_TYPES:
-                raise ConfigError(f"{self.where}: [{label}] type: {kind!r} is not one of "
-                                  f"{', '.join(TRIGGER_TYPES)}")
-            keys = tuple(k for k in KEYS if k.table in ("trigger", f"trigger.{kind}"))
-            settings = self.table(table, name, label=label, keys=keys)
-            if kind == "serial-button" and settings["mode"] not in SERIAL_MODES:
-                raise ConfigError(f"{self.where}: [{label}] mode: {settings['mode']!r} is not one of "
-                                  f"{', '.join(SERIAL_MODES)}")
-            if settings.get("debounce_s", 0) < 0:
-                raise ConfigError(f"{self.where}: [{label}] debounce_s: must not be negative")
-            if kind == "drop-folder" and not settings["settle_s"] > 0:
-                raise ConfigError(f"{self.where}: [{label}] settle_s: must be positive")
-            settings.pop("type")
-            found.append(TriggerConfig(name=str(name), type=kind, settings=settings))
-        return tuple(found)
-
-
-def _kind_name(kind: type | tuple[type, ...]) -> str:
-    names = {int: "an integer", float: "a number", str: "a string", bool: "true or false", list: "a list"}
-    if isinstance(kind, tuple):
-        return "a number" if float in kind else " or ".join(names.get(k, k.__name__) for k in kind)
-    return names.get(kind, kind.__name__)

@@ -53,13 +53,15 @@ path = "incoming"
     ('[station]\ndata_dirr = "x"\n', "[station] data_dirr: unknown key"),
     ('[bogus]\nx = 1\n', "unknown table [bogus]"),
     ('[control]\nmode = "0999"\n', "[control] mode"),
-    ('[station]\nscanner_retry_s = true\n', "[station] scanner_retry_s: expected a number"),
-    ('[station]\nscanner_retry_s = -1\n', "must be positive"),
-    ('[station]\nplacements = 0\n', "[station] placements: must be 1 to"),
-    ('[trigger.x]\ntype = "laser"\n', "[trigger.x] type"),
-    ('[trigger.x]\ntype = "serial-button"\n', "[trigger.x] port: missing"),
-    ('[trigger.x]\ntype = "pedal"\nport = "/dev/tty"\n', "[trigger.x] port: unknown key"),
-    ('[trigger.x]\ntype = "serial-button"\nport = "p"\nmode = "dtr"\n', "[trigger.x] mode"),
+    ('[station]\nscanner_retry_s = true\n', "[station] scanner_retry_s: must be float or integer, got true"),
+    ('[station]\nscanner_retry_s = -1\n', "[station] scanner_retry_s: must be positive, got -1"),
+    ('[station]\nplacements = 0\n', "[station] placements: must be 1..6, got 0"),
+    ('[control]\nworkers = 0\n', "[control] workers: must be 1..256, got 0"),
+    ('[trigger.x]\ntype = "laser"\n', '[trigger.x] type: must be one of pedal, serial-button, drop-folder, got "laser"'),
+    ('[trigger.x]\nport = "p"\n', "[trigger.x] type: required"),
+    ('[trigger.x]\ntype = "serial-button"\n', "[trigger.x] port: required by the serial-button trigger"),
+    ('[trigger.x]\ntype = "pedal"\nport = "/dev/tty"\n', "[trigger.x] port: unknown setting for the pedal trigger"),
+    ('[trigger.x]\ntype = "serial-button"\nport = "p"\nmode = "dtr"\n', '[trigger.x] mode: must be one of line'),
     ('[station\n', "not valid TOML"),
 ])
 def test_bad_values_name_file_and_key(tmp_path: Path, text: str, fragment: str) -> None:
@@ -83,9 +85,17 @@ def test_web_table_is_passed_through() -> None:
 
 
 def test_defaults_table_lists_every_key() -> None:
+    from drivers.triggers.base import TRIGGERS, trigger_class
+    from station.web.security import WEB_SETTINGS
+
     table = defaults_table()
     for key in KEYS:
         assert f"| {key.name} |" in table
+    for kind in TRIGGERS.names():
+        for key in trigger_class(kind).SETTINGS:
+            assert f'| [trigger.<name> (type = "{kind}")] | {key.name} |' in table
+    for key in WEB_SETTINGS:
+        assert f"| [web] | {key.name} |" in table
 
 
 def test_driver_setting_errors_name_the_file_and_key(tmp_path: Path) -> None:

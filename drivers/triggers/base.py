@@ -1,4 +1,10 @@
-"""Trigger event types and the common reader-thread skeleton."""
+"""Trigger event types, the common reader-thread skeleton, and the registry of trigger types.
+
+A trigger type is a :class:`Trigger` subclass registered in
+:data:`TRIGGER_CLASSES` by the ``type`` its ``[trigger.<name>]`` tables
+give. It owns the other keys of such a table (:attr:`Trigger.SETTINGS`,
+checked by :mod:`drivers.config`) and is built by :meth:`Trigger.from_config`.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +14,10 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, Self
+
+from drivers.config import Section, Setting
+from drivers.registry import Registry
 
 logger = logging.getLogger(__name__)
 
@@ -63,8 +72,15 @@ class Trigger:
     """A reader thread that calls ``emit`` for every trigger.
 
     Subclasses implement :meth:`run` (loop until ``self.stopping`` is set)
-    and may override :meth:`close` to release the device.
+    and may override :meth:`close` to release the device. A registered
+    subclass declares :attr:`TYPE` and :attr:`SETTINGS` and implements
+    :meth:`from_settings`.
     """
+
+    #: The ``type`` of its ``[trigger.<name>]`` tables.
+    TYPE: ClassVar[str] = ""
+    #: The keys of its table besides ``type``.
+    SETTINGS: ClassVar[tuple[Setting, ...]] = ()
 
     def __init__(self, name: str) -> None:
         self.name = name
@@ -93,6 +109,29 @@ class Trigger:
         """What the daemon says while waiting (``"waiting for pedal"``)."""
         return f"waiting for {self.name}"
 
+    @classmethod
+    def read_settings(cls, table: Mapping[str, Any], base_dir: Path | None = None) -> dict[str, Any]:
+        """``table`` (without ``type``) checked against :attr:`SETTINGS`, defaults filled in.
+
+        Relative paths are resolved against ``base_dir`` (the config file's folder).
+
+        Raises
+        ------
+        DriverConfigError
+            An unknown key, a missing required key, a wrong type or range (names the key).
+        """
+        return Section(table, owner=f"{cls.TYPE} trigger", base_dir=base_dir).read(cls.SETTINGS)
+
+    @classmethod
+    def from_config(cls, name: str, table: Mapping[str, Any]) -> Self:
+        """Check ``table`` (:meth:`read_settings`) and build the trigger called ``name``."""
+        return cls.from_settings(name, cls.read_settings(table))
+
+    @classmethod
+    def from_settings(cls, name: str, values: Mapping[str, Any]) -> Self:
+        """Build from checked settings (every key of :attr:`SETTINGS` present)."""
+        raise NotImplementedError(f"{cls.__name__} is not a configurable trigger")
+
     def run(self) -> None:
         raise NotImplementedError
 
@@ -107,22 +146,45 @@ class Trigger:
             logger.exception("trigger %s stopped", self.name)
 
 
+#: trigger type -> "module:class"; each class owns the keys of its table (:attr:`Trigger.SETTINGS`).
+TRIGGER_CLASSES: dict[str, str] = {
+    "pedal": "drivers.triggers.pedal:PedalTrigger",
+    "serial-button": "drivers.triggers.serial_button:SerialButtonTrigger",
+    "drop-folder": "drivers.triggers.dropfolder:DropFolderTrigger",
+}
+#: The trigger types, imported when a config names one (as :data:`drivers.base.SCANNERS`).
+TRIGGERS = Registry("trigger type", "type", TRIGGER_CLASSES)
+
+
+def trigger_class(kind: str) -> type[Trigger]:
+    """The class registered for ``type = kind``.
+
+    Raises
+    ------
+    DriverConfigError
+        ``kind`` is not a registered trigger type (key ``type``).
+    """
+    cls: type[Trigger] = TRIGGERS.load(kind)
+    return cls
+
+
+def trigger_settings(kind: str, table: Mapping[str, Any], base_dir: Path | None = None) -> dict[str, Any]:
+    """A ``[trigger.<name>]`` table (without ``type``) checked by its trigger type, defaults filled in.
+
+    Raises
+    ------
+    DriverConfigError
+        Unknown type, unknown key, wrong type or range (names the key).
+    """
+    return trigger_class(kind).read_settings(table, base_dir)
+
+
 def trigger_from_config(name: str, kind: str, settings: Mapping[str, Any]) -> Trigger:
-    """Build a trigger from a checked ``[trigger.<name>]`` table."""
-    if kind == "pedal":
-        from drivers.triggers.pedal import PedalTrigger
+    """Build a trigger from a ``[trigger.<name>]`` table (without ``type``).
 
-        return PedalTrigger(name, device=settings["device"], key=settings["key"], grab=settings["grab"],
-                            debounce_s=settings["debounce_s"], rediscover_s=settings["rediscover_s"])
-    if kind == "serial-button":
-        from drivers.triggers.serial_button import SerialButtonTrigger
-
-        return SerialButtonTrigger(name, port=settings["port"], mode=settings["mode"],
-                                   baudrate=settings["baudrate"], match=settings["match"],
-                                   debounce_s=settings["debounce_s"])
-    if kind == "drop-folder":
-        from drivers.triggers.dropfolder import DropFolderTrigger
-
-        return DropFolderTrigger(name, folder=Path(settings["path"]), settle_s=settings["settle_s"],
-                                 suffixes=tuple(settings["suffixes"]))
-    raise ValueError(f"unknown trigger type {kind!r}")
+    Raises
+    ------
+    DriverConfigError
+        As :func:`trigger_settings`.
+    """
+    return trigger_class(kind).from_config(name, settings)

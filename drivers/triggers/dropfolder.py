@@ -20,8 +20,11 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any, Self
 
+from drivers.config import Setting
 from drivers.triggers.base import Trigger, TriggerEvent
 
 logger = logging.getLogger(__name__)
@@ -31,6 +34,18 @@ INGESTED, REJECTED = "ingested", "rejected"
 
 class DropFolderTrigger(Trigger):
     """Watch ``folder`` for new scan files."""
+
+    TYPE = "drop-folder"
+    SETTINGS = (
+        Setting("path", str, doc="folder vendor software exports scans into", path=True),
+        Setting("settle_s", float, 1.0, "a file is complete once its size is stable this long", above=0),
+        Setting("suffixes", list, [".ply", ".obj", ".stl", ".xyz", ".pcd"], "file types ingested"),
+    )
+
+    @classmethod
+    def from_settings(cls, name: str, values: Mapping[str, Any]) -> Self:
+        return cls(name, folder=Path(values["path"]), settle_s=values["settle_s"],
+                   suffixes=tuple(values["suffixes"]))
 
     def __init__(self, name: str, *, folder: Path, settle_s: float = 1.0,
                  suffixes: tuple[str, ...] = (".ply", ".obj", ".stl", ".xyz", ".pcd")) -> None:

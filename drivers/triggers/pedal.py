@@ -25,11 +25,13 @@ import re
 import select
 import stat
 import struct
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
+from drivers.config import Setting
+from drivers.errors import DriverConfigError
 from drivers.triggers.base import Debouncer, Trigger, TriggerEvent
 
 logger = logging.getLogger(__name__)
@@ -89,7 +91,13 @@ class PressDetector:
 
 
 def key_code(name: str) -> int | None:
-    """``"KEY_B"`` or ``"48"`` → 48; empty → None (any key)."""
+    """``"KEY_B"`` or ``"48"`` → 48; empty → None (any key).
+
+    Raises
+    ------
+    DriverConfigError
+        Not a key name evdev knows (key ``key``).
+    """
     if not name:
         return None
     if name.isdigit():
@@ -98,12 +106,32 @@ def key_code(name: str) -> int | None:
 
     code = ecodes.ecodes.get(name.upper())
     if code is None:
-        raise ValueError(f"unknown key name {name!r} (use e.g. KEY_B, or a number)")
+        raise DriverConfigError("key", f"unknown key name {name!r} (use e.g. KEY_B, or a number)")
     return int(code)
 
 
 class PedalTrigger(Trigger):
     """A foot pedal read through evdev (or a FIFO of ``input_event`` records)."""
+
+    TYPE = "pedal"
+    SETTINGS = (
+        Setting("device", str, "", "evdev device: name, 'vendor:product' or /dev/input/... path"),
+        Setting("key", str, "", "key that triggers (e.g. KEY_B); empty: any key"),
+        Setting("grab", bool, True, "grab the device so presses don't reach the console"),
+        Setting("debounce_s", float, 0.05, "presses closer than this are one press", minval=0),
+        Setting("rediscover_s", float, 2.0, "seconds between searches after an unplug", above=0),
+    )
+
+    @classmethod
+    def read_settings(cls, table: Mapping[str, Any], base_dir: Path | None = None) -> dict[str, Any]:
+        values = super().read_settings(table, base_dir)
+        key_code(values["key"])  # an unknown key name is a config error at start-up, not in the reader
+        return values
+
+    @classmethod
+    def from_settings(cls, name: str, values: Mapping[str, Any]) -> Self:
+        return cls(name, device=values["device"], key=values["key"], grab=values["grab"],
+                   debounce_s=values["debounce_s"], rediscover_s=values["rediscover_s"])
 
     def __init__(self, name: str, *, device: str, key: str = "", grab: bool = True,
                  debounce_s: float = 0.05, rediscover_s: float = 2.0) -> None:

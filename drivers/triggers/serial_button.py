@@ -20,8 +20,10 @@ import fcntl
 import logging
 import termios
 import time
-from typing import Protocol
+from collections.abc import Mapping
+from typing import Any, Protocol, Self
 
+from drivers.config import Setting
 from drivers.errors import DeviceError, DeviceNotFoundError
 from drivers.triggers.base import Debouncer, Trigger, TriggerEvent
 
@@ -87,20 +89,38 @@ class ModemLineWatcher:
         return pressed and self._debounce.accept(self._clock())
 
 
+#: ``mode``: text sent by the box, or the modem line it closes.
+MODES = ("line", "byte", *MODEM_BITS)
+_MODE = Setting("mode", str, "line", "one of " + ", ".join(MODES), choices=MODES)
+
+
 class SerialButtonTrigger(Trigger):
     """A serial button box in one of the modes above."""
+
+    TYPE = "serial-button"
+    SETTINGS = (
+        Setting("port", str, doc="serial device or pyserial URL"),
+        _MODE,
+        Setting("baudrate", int, 9600, "line/byte modes", minval=1),
+        Setting("match", str, "", "line/byte modes: text that triggers; empty: any"),
+        Setting("debounce_s", float, 0.05, "presses closer than this are one press", minval=0),
+    )
 
     def __init__(self, name: str, *, port: str, mode: str = "line", baudrate: int = 9600,
                  match: str = "", debounce_s: float = 0.05) -> None:
         super().__init__(name)
-        if mode not in ("line", "byte", *MODEM_BITS):
-            raise ValueError(f"unknown serial button mode {mode!r}")
+        mode = _MODE.check(mode, owner=f"{self.TYPE} trigger")
         self.port = port
         self.mode = mode
         self.baudrate = baudrate
         self.match = match
         self.debounce_s = debounce_s
         self._serial = None
+
+    @classmethod
+    def from_settings(cls, name: str, values: Mapping[str, Any]) -> Self:
+        return cls(name, port=values["port"], mode=values["mode"], baudrate=values["baudrate"],
+                   match=values["match"], debounce_s=values["debounce_s"])
 
     def describe(self) -> str:
         return f"waiting for button on {self.port}"

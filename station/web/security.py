@@ -48,21 +48,25 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
+from drivers.config import Section, Setting
+from station.config import table_errors
 from station.errors import ConfigError
 
 logger = logging.getLogger(__name__)
 
-#: ``[web]`` keys: name -> (types, default, doc). Checked by :func:`web_settings`.
-WEB_KEYS: dict[str, tuple[tuple[type, ...], Any, str]] = {
-    "host": ((str,), "127.0.0.1", "address to bind; anything but loopback requires token"),
-    "port": ((int,), 8470, "TCP port (0: any free port)"),
-    "token": ((str,), "", "access token; required when host is not a loopback address "
-                          "(empty: a random one in token_file)"),
-    "token_file": ((str,), "", "where the access token is written, 0640 with the control socket's group "
-                               "(empty: web-token beside the control socket)"),
-    "timeout_s": ((int, float), 30.0, "a connection idle or half-sent this long is closed"),
-    "workers": ((int,), 16, "connections served at once; more wait in the listen queue"),
-}
+#: ``[web]`` keys, read with :mod:`drivers.config` by :func:`web_settings`.
+WEB_SETTINGS: tuple[Setting, ...] = (
+    Setting("host", str, "127.0.0.1", "address to bind; anything but loopback requires token"),
+    Setting("port", int, 8470, "TCP port (0: any free port)", minval=0, maxval=65535),
+    Setting("token", str, "", "access token; required when host is not a loopback address "
+                              "(empty: a random one in token_file)"),
+    Setting("token_file", str, "", "where the access token is written, 0640 with the control socket's group "
+                                   "(empty: web-token beside the control socket)"),
+    Setting("timeout_s", float, 30.0, "a connection idle or half-sent this long is closed",
+            minval=0.1, maxval=3600),
+    Setting("workers", int, 16, "connections served at once; more wait in the listen queue",
+            minval=1, maxval=256),
+)
 TOKEN_COOKIE = "station_token"
 CSRF_HEADER = "X-Station-CSRF"
 #: Shortest token accepted: a guessable token is no protection on a shop network.
@@ -109,34 +113,17 @@ def web_settings(table: Mapping[str, Any], where: str = "config", *, host: str |
         Unknown key, wrong type, port out of range, a short token, or a
         non-loopback host without a token. The message names ``where``.
     """
-    values: dict[str, Any] = {}
-    for key, value in table.items():
-        if key not in WEB_KEYS:
-            raise ConfigError(f"{where}: [web] {key}: unknown key (known: {', '.join(sorted(WEB_KEYS))})")
-        kinds = WEB_KEYS[key][0]
-        if (isinstance(value, bool) and bool not in kinds) or not isinstance(value, kinds):
-            raise ConfigError(f"{where}: [web] {key}: expected {kinds[0].__name__}, got {value!r}")
-        values[key] = value
-    for key, (_, default, _) in WEB_KEYS.items():
-        values.setdefault(key, default)
-    if host is not None:
-        values["host"] = host
-    if port is not None:
-        values["port"] = port
-    if not 0 <= values["port"] <= 65535:
-        raise ConfigError(f"{where}: [web] port: {values['port']} is not a TCP port (0-65535)")
-    token = values["token"]
-    if token and len(token) < MIN_TOKEN_CHARS:
-        raise ConfigError(f"{where}: [web] token: use at least {MIN_TOKEN_CHARS} characters")
-    if not is_loopback(values["host"]) and not token:
-        raise ConfigError(f"{where}: [web] host: binding to {values['host']!r} (not loopback) "
-                          "requires [web] token")
-    if not 0.1 <= float(values["timeout_s"]) <= 3600:
-        raise ConfigError(f"{where}: [web] timeout_s: {values['timeout_s']} is not in 0.1-3600")
-    if not 1 <= values["workers"] <= 256:
-        raise ConfigError(f"{where}: [web] workers: {values['workers']} is not in 1-256")
+    overrides = {key: value for key, value in (("host", host), ("port", port)) if value is not None}
+    with table_errors(where, "web"):
+        section = Section({**table, **overrides})
+        values = section.read(WEB_SETTINGS)
+        token = values["token"]
+        if token and len(token) < MIN_TOKEN_CHARS:  # the token itself is never repeated in a message
+            section.fail("token", f"use at least {MIN_TOKEN_CHARS} characters")
+        if not is_loopback(values["host"]) and not token:
+            section.fail("host", f"binding to {values['host']!r} (not loopback) requires [web] token")
     return WebSettings(host=values["host"], port=values["port"], token=token, token_file=values["token_file"],
-                       timeout_s=float(values["timeout_s"]), workers=values["workers"])
+                       timeout_s=values["timeout_s"], workers=values["workers"])
 
 
 def token_file_path(settings: WebSettings, control_socket: Path) -> Path:
