@@ -159,14 +159,14 @@ class Section:
                  maxval: float | None = None, above: float | None = None, below: float | None = None,
                  note: str = "", doc: str = "") -> Any:
         """A number (an integer is accepted) within the bounds given, as a float."""
-        value = self._typed(key, default, float, doc)
-        if value is None:
+        written = self._typed(key, default, float, doc)
+        if written is None:
             return None
-        value = float(value)
+        value = float(written)
         if key in self.values:
             if math.isnan(value):
                 raise DriverConfigError(key, "must be a number, got nan")
-            self._check_range(key, value, minval, maxval, above, below, note)
+            self._check_range(key, written, minval, maxval, above, below, note)
         return value
 
     def getboolean(self, key: str, default: Any = REQUIRED, *, doc: str = "") -> Any:
