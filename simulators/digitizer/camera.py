@@ -9,9 +9,7 @@ channel, row-major. Parsed and built here on its own, not with the driver's code
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import os
 import socket
 import struct
 import threading
@@ -21,11 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from drivers.digitizer.constants import CAMERA_GRAB, CAMERA_MAGIC
+from drivers.unixserver import UnixServer
 
 logger = logging.getLogger(__name__)
 
 #: Renders the frame the camera sees right now: ``() -> (h, w) uint8``.
 FrameSource = Callable[[], np.ndarray]
+#: Clients served at once (a bench has one camera reader; tests a few).
+CLIENTS = 8
 
 
 class CameraServer:
@@ -46,30 +47,15 @@ class CameraServer:
         self.stop_after_frames = stop_after_frames
         self.frames_served = 0
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        self._sock.bind(str(self.path))
-        self._sock.listen(4)
-        self._sock.settimeout(0.1)
-        self._threads: list[threading.Thread] = []
-        self._accept = threading.Thread(target=self._serve, name="digitizer-camera", daemon=True)
+        self._server = UnixServer(self.path, self._client, name="digitizer-camera", backlog=4,
+                                  workers=CLIENTS)
 
     def start(self) -> CameraServer:
-        self._accept.start()
+        self._server.start()
         return self
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._accept.is_alive():
-            self._accept.join(timeout=2.0)
-        for thread in self._threads:
-            thread.join(timeout=2.0)
-        self._sock.close()
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.path)
+        self._server.stop()
 
     def __enter__(self) -> CameraServer:
         return self.start()
@@ -77,39 +63,24 @@ class CameraServer:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def _serve(self) -> None:
-        while not self._stop.is_set():
+    def _client(self, conn: socket.socket) -> None:
+        # Blocking reads: stop() shuts the connection down, which ends them.
+        buffer = b""
+        while True:
             try:
-                conn, _ = self._sock.accept()
-            except TimeoutError:
-                continue
+                chunk = conn.recv(64)
             except OSError:
                 return
-            thread = threading.Thread(target=self._client, args=(conn,), daemon=True)
-            self._threads.append(thread)
-            thread.start()
-
-    def _client(self, conn: socket.socket) -> None:
-        conn.settimeout(0.1)
-        buffer = b""
-        with conn:
-            while not self._stop.is_set():
-                try:
-                    chunk = conn.recv(64)
-                except TimeoutError:
-                    continue
-                except OSError:
+            if not chunk:
+                return
+            buffer += chunk
+            while b"\n" in buffer:
+                line, buffer = buffer.split(b"\n", 1)
+                if line + b"\n" != CAMERA_GRAB:
+                    logger.warning("simulated camera: unknown request %r", line[:40])
                     return
-                if not chunk:
+                if not self._send_frame(conn):
                     return
-                buffer += chunk
-                while b"\n" in buffer:
-                    line, buffer = buffer.split(b"\n", 1)
-                    if line + b"\n" != CAMERA_GRAB:
-                        logger.warning("simulated camera: unknown request %r", line[:40])
-                        return
-                    if not self._send_frame(conn):
-                        return
 
     def _send_frame(self, conn: socket.socket) -> bool:
         with self._lock:

@@ -13,26 +13,26 @@ operations exist, so a test in another process can steer the bench:
 from __future__ import annotations
 
 import array
-import contextlib
 import errno
 import json
 import logging
-import os
 import socket
 import struct
-import threading
 from pathlib import Path
 from typing import Any
 
 import usb.core
 
 from core.io.jsonable import jsonable
+from drivers.unixserver import UnixServer
 from simulators.nextengine.device import DeviceSideError, VirtualNextEngine
 from simulators.nextengine.usbvirt import DeviceRef, Handle, VirtualBackend, usb_error
 
 logger = logging.getLogger(__name__)
 
 _PREFIX = struct.Struct("<II")
+#: Connections served at once (one per open driver, plus control() calls).
+CLIENTS = 32
 
 
 def _send(sock: socket.socket, message: dict[str, Any], data: bytes = b"") -> None:
@@ -72,44 +72,15 @@ class NextEngineServer:
         self.devices = devices
         self.backend = VirtualBackend(devices)
         self.socket_path = Path(socket_path)
-        self._listener: socket.socket | None = None
-        self._threads: list[threading.Thread] = []
-        self._stopping = threading.Event()
-        self._connections: set[socket.socket] = set()
+        self._server = UnixServer(self.socket_path, self._serve, name="nextengine-sim", backlog=8,
+                                  workers=CLIENTS)
 
     def start(self) -> None:
-        self.socket_path.parent.mkdir(parents=True, exist_ok=True)
-        with contextlib.suppress(FileNotFoundError):
-            self.socket_path.unlink()
-        listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        # Bind under a temporary name and rename, so a waiting client never
-        # connects to a socket that is not listening yet.
-        tmp = self.socket_path.with_name(f".{self.socket_path.name}.{os.getpid()}")
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        listener.bind(str(tmp))
-        listener.listen(8)
-        os.replace(tmp, self.socket_path)
-        self._listener = listener
-        thread = threading.Thread(target=self._accept, name="nextengine-sim-accept", daemon=True)
-        thread.start()
-        self._threads.append(thread)
+        self._server.start()
         logger.info("serving %d simulated scanner(s) at %s", len(self.devices), self.socket_path)
 
     def stop(self) -> None:
-        self._stopping.set()
-        if self._listener is not None:
-            # shutdown() wakes the thread blocked in accept().
-            with contextlib.suppress(OSError):
-                self._listener.shutdown(socket.SHUT_RDWR)
-            self._listener.close()
-        for conn in list(self._connections):
-            with contextlib.suppress(OSError):
-                conn.shutdown(socket.SHUT_RDWR)
-        for thread in self._threads:
-            thread.join(timeout=5.0)
-        with contextlib.suppress(FileNotFoundError):
-            self.socket_path.unlink()
+        self._server.stop()  # also shuts down the connections: each _serve returns
 
     def __enter__(self) -> NextEngineServer:
         self.start()
@@ -118,43 +89,26 @@ class NextEngineServer:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def _accept(self) -> None:
-        assert self._listener is not None
-        while not self._stopping.is_set():
-            try:
-                conn, _ = self._listener.accept()
-            except OSError:
-                return
-            self._connections.add(conn)
-            thread = threading.Thread(target=self._serve, args=(conn,), name="nextengine-sim-conn",
-                                      daemon=True)
-            thread.start()
-            self._threads = [t for t in self._threads if t.is_alive()] + [thread]
-
     def _serve(self, conn: socket.socket) -> None:
         handles: dict[int, Handle] = {}
-        try:
-            while not self._stopping.is_set():
-                try:
-                    request = _recv(conn)
-                except OSError:
-                    return
-                if request is None:
-                    return
-                message, data = request
-                try:
-                    reply, payload = self._dispatch(message, data, handles)
-                except usb.core.USBError as exc:
-                    reply, payload = {"error": exc.errno or errno.EIO, "message": exc.strerror or str(exc)}, b""
-                except (KeyError, ValueError, TypeError, IndexError) as exc:
-                    reply, payload = {"error": errno.EINVAL, "message": f"bad request: {exc}"}, b""
-                try:
-                    _send(conn, reply, payload)
-                except OSError:
-                    return
-        finally:
-            self._connections.discard(conn)
-            conn.close()
+        while True:
+            try:
+                request = _recv(conn)
+            except OSError:
+                return
+            if request is None:
+                return
+            message, data = request
+            try:
+                reply, payload = self._dispatch(message, data, handles)
+            except usb.core.USBError as exc:
+                reply, payload = {"error": exc.errno or errno.EIO, "message": exc.strerror or str(exc)}, b""
+            except (KeyError, ValueError, TypeError, IndexError) as exc:
+                reply, payload = {"error": errno.EINVAL, "message": f"bad request: {exc}"}, b""
+            try:
+                _send(conn, reply, payload)
+            except OSError:
+                return
 
     def _dispatch(self, message: dict[str, Any], data: bytes,
                   handles: dict[int, Handle]) -> tuple[dict[str, Any], bytes]:
