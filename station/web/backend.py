@@ -7,8 +7,10 @@ Two ways to reach the station, one interface (:class:`Backend`):
   the daemon's :class:`station.state.StateBus`, scans go through the
   daemon's control handler.
 * :class:`SocketBackend` — ``station web`` as its own process: it polls the
-  daemon's ``status`` over the control socket and fans each new snapshot
-  out to its page subscribers; scans are the control socket's ``scan``.
+  daemon's ``status`` over the control socket and keeps it in a
+  :class:`~station.state.StateBus` of its own, the same fan-out as the
+  daemon's (so both give the page the same :class:`~station.state.StationState`);
+  scans are the control socket's ``scan``.
 
 Check-out is a history operation in both (as ``station checkout`` does):
 head moves in the database, and it is refused while a scan is running, so
@@ -17,17 +19,16 @@ a scan in flight never has its parent changed under it.
 
 from __future__ import annotations
 
-import copy
 import logging
 import queue
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 from station.errors import DaemonError
-from station.state import BUSY_STATES
+from station.history import History, Part, Version
+from station.state import BUSY_STATES, StateBus, StationState, offline_state
 
 logger = logging.getLogger(__name__)
 
@@ -46,12 +47,12 @@ class ActionRefused(Exception):
 
 
 class Backend(Protocol):
-    def snapshot(self) -> dict[str, Any]: ...
-    def subscribe(self) -> queue.Queue[dict[str, Any]]: ...
-    def unsubscribe(self, q: queue.Queue[dict[str, Any]]) -> None: ...
+    def snapshot(self) -> StationState: ...
+    def subscribe(self) -> queue.Queue[StationState]: ...
+    def unsubscribe(self, q: queue.Queue[StationState]) -> None: ...
     def scan(self) -> dict[str, Any]: ...
-    def checkout(self, history: Any, version_id: int) -> Any: ...
-    def use_part(self, history: Any, name: str) -> Any: ...
+    def checkout(self, history: History, version_id: int) -> Version: ...
+    def use_part(self, history: History, name: str) -> Part: ...
     def close(self) -> None: ...
 
 
@@ -61,15 +62,42 @@ def _scan_reply(reply: dict[str, Any]) -> dict[str, Any]:
     return {"accepted": True, "queued": bool(reply.get("queued")), "ticket": reply.get("ticket")}
 
 
-def _checkout(history: Any, version_id: int, state: dict[str, Any]) -> Any:
-    if state.get("state") in BUSY_STATES:
-        raise ActionRefused(f"a scan is running ({state.get('status')}); check out when it has finished")
+def _checkout(history: History, version_id: int, state: StationState) -> Version:
+    if state["state"] in BUSY_STATES:
+        raise ActionRefused(f"a scan is running ({state['status']}); check out when it has finished")
     version = history.checkout(version_id)
     logger.info("web: head moved to version %d", version.id)
     return version
 
 
-class InProcessBackend:
+class _BusBackend:
+    """What both backends do with their :class:`StateBus`: the page's state, check-out, parts."""
+
+    bus: StateBus
+
+    def snapshot(self) -> StationState:
+        return self.bus.snapshot()
+
+    def subscribe(self) -> queue.Queue[StationState]:
+        return self.bus.subscribe()
+
+    def unsubscribe(self, q: queue.Queue[StationState]) -> None:
+        self.bus.unsubscribe(q)
+
+    def checkout(self, history: History, version_id: int) -> Version:
+        version = _checkout(history, version_id, self.snapshot())
+        # The daemon reads head from the history at each scan; the bus only tells the page.
+        self.bus.update("history:checkout", head=version.id)
+        return version
+
+    def use_part(self, history: History, name: str) -> Part:
+        """This station's next scans belong to part ``name``; the page hears its head."""
+        part = history.use_part(name)
+        self.bus.update("history:part", head=part.head, part=part.name)
+        return part
+
+
+class InProcessBackend(_BusBackend):
     """The daemon's own bus and control handler (same process).
 
     Parameters
@@ -80,18 +108,9 @@ class InProcessBackend:
         control socket's path; ``None`` makes "scan now" unavailable.
     """
 
-    def __init__(self, bus: Any, control: ControlHandler | str | Path | None = None) -> None:
+    def __init__(self, bus: StateBus, control: ControlHandler | str | Path | None = None) -> None:
         self.bus = bus
         self.control = control
-
-    def snapshot(self) -> dict[str, Any]:
-        return self.bus.snapshot()
-
-    def subscribe(self) -> queue.Queue[dict[str, Any]]:
-        return self.bus.subscribe()
-
-    def unsubscribe(self, q: queue.Queue[dict[str, Any]]) -> None:
-        self.bus.unsubscribe(q)
 
     def scan(self) -> dict[str, Any]:
         if self.control is None:
@@ -102,67 +121,23 @@ class InProcessBackend:
             return _scan_reply(replies[0] if replies else {"ok": False, "error": "no answer"})
         return _socket_scan(Path(self.control))
 
-    def checkout(self, history: Any, version_id: int) -> Any:
-        version = _checkout(history, version_id, self.snapshot())
-        # The daemon reads head from the history at each scan; the bus only tells the page.
-        self.bus.update("history:checkout", head=version.id)
-        return version
-
-    def use_part(self, history: Any, name: str) -> Any:
-        """This station's next scans belong to part ``name``; the page hears its head."""
-        part = history.use_part(name)
-        self.bus.update("history:part", head=part.head, part=part.name)
-        return part
-
     def close(self) -> None:
         pass
 
 
-class SocketBackend:
+class SocketBackend(_BusBackend):
     """Polls a daemon over its control socket (for ``station web`` in its own process)."""
 
     def __init__(self, socket_path: str | Path, *, poll_s: float = POLL_S) -> None:
         self.socket_path = Path(socket_path)
         self.poll_s = poll_s
-        self._lock = threading.Lock()
-        self._subscribers: list[queue.Queue[dict[str, Any]]] = []
-        self._state = self._offline("not asked yet")
+        self.bus = StateBus(state=offline_state("not asked yet"))
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._poll, name="web-poll", daemon=True)
         self._thread.start()
 
-    def snapshot(self) -> dict[str, Any]:
-        with self._lock:
-            return copy.deepcopy(self._state)
-
-    def subscribe(self) -> queue.Queue[dict[str, Any]]:
-        q: queue.Queue[dict[str, Any]] = queue.Queue(64)
-        with self._lock:
-            self._subscribers.append(q)
-            q.put_nowait(copy.deepcopy(self._state))
-        return q
-
-    def unsubscribe(self, q: queue.Queue[dict[str, Any]]) -> None:
-        with self._lock:
-            if q in self._subscribers:
-                self._subscribers.remove(q)
-
     def scan(self) -> dict[str, Any]:
         return _socket_scan(self.socket_path)
-
-    def checkout(self, history: Any, version_id: int) -> Any:
-        version = _checkout(history, version_id, self.snapshot())
-        with self._lock:
-            self._state = {**self._state, "head": version.id, "event": "history:checkout"}
-        self._fan_out()
-        return version
-
-    def use_part(self, history: Any, name: str) -> Any:
-        part = history.use_part(name)
-        with self._lock:
-            self._state = {**self._state, "head": part.head, "part": part.name, "event": "history:part"}
-        self._fan_out()
-        return part
 
     def close(self) -> None:
         self._stop.set()
@@ -174,41 +149,19 @@ class SocketBackend:
         while not self._stop.is_set():
             try:
                 reply = request(self.socket_path, {"op": "status"}, timeout_s=2.0)
-                state = reply["state"] if reply.get("ok") else self._offline(str(reply.get("error")))
+                state = (cast(StationState, reply["state"]) if reply.get("ok")
+                         else offline_state(str(reply.get("error"))))
             except (DaemonError, OSError, ValueError, KeyError) as exc:
-                state = self._offline(str(exc))
-            with self._lock:
-                old = self._state
-                changed = (state.get("seq"), state.get("status"), state.get("state")) != (
-                    old.get("seq"), old.get("status"), old.get("state"))
-                if changed:
-                    self._state = state
-            if changed:
-                self._fan_out()
+                state = offline_state(str(exc))
+            old = self.bus.snapshot()  # only this thread replaces it
+            if _version(state) != _version(old):
+                self.bus.replace(state)
             self._stop.wait(self.poll_s)
 
-    def _fan_out(self) -> None:
-        with self._lock:
-            snap = copy.deepcopy(self._state)
-            for q in self._subscribers:
-                while True:
-                    try:
-                        q.put_nowait(snap)
-                        break
-                    except queue.Full:
-                        try:
-                            q.get_nowait()  # each snapshot is complete: the newest supersedes
-                        except queue.Empty:
-                            pass
 
-    @staticmethod
-    def _offline(problem: str) -> dict[str, Any]:
-        now = time.time()
-        return {"seq": -1, "time_s": now, "event": "daemon:unreachable", "state": "offline", "since_s": now,
-                "status": f"daemon not answering: {problem}", "progress": None, "head": None,
-                "last_version": None, "last_error": problem,
-                "scanner": {"connected": False, "identity": None, "problem": "daemon not answering"},
-                "queued": 0, "trigger": None}
+def _version(state: StationState) -> tuple[Any, ...]:
+    # .get: a reply is the daemon's JSON, not checked field by field.
+    return state.get("seq"), state.get("status"), state.get("state")
 
 
 def _socket_scan(path: Path) -> dict[str, Any]:
