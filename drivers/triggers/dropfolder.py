@@ -22,10 +22,13 @@ import threading
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Self
+from typing import TYPE_CHECKING, Any, Self
 
 from drivers.config import Setting
 from drivers.triggers.base import Trigger, TriggerEvent
+
+if TYPE_CHECKING:
+    from watchdog.observers.api import BaseObserver
 
 logger = logging.getLogger(__name__)
 
@@ -55,7 +58,7 @@ class DropFolderTrigger(Trigger):
         self.suffixes = tuple(s.lower() for s in suffixes)
         self._seen: dict[Path, tuple[int, int, float]] = {}  # path -> (size, mtime_ns, stable since)
         self._wake = threading.Event()
-        self._observer = None
+        self._observer: BaseObserver | None = None
 
     def describe(self) -> str:
         return f"waiting for files in {self.folder}"

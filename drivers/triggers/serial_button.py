@@ -20,7 +20,7 @@ import fcntl
 import logging
 import termios
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, Protocol, Self
 
 from drivers.config import Setting
@@ -70,7 +70,7 @@ class ModemLineWatcher:
     """Presses from a modem line going active, debounced on ``clock``."""
 
     def __init__(self, port: ModemLines, line: str, debounce_s: float = 0.05,
-                 clock: type[time.monotonic] | None = None) -> None:
+                 clock: Callable[[], float] | None = None) -> None:
         self.port = port
         self.bit = MODEM_BITS[line]
         self.line = line
@@ -115,7 +115,7 @@ class SerialButtonTrigger(Trigger):
         self.baudrate = baudrate
         self.match = match
         self.debounce_s = debounce_s
-        self._serial = None
+        self._serial: Any = None  # a pyserial port (untyped library) while running
 
     @classmethod
     def from_settings(cls, name: str, values: Mapping[str, Any]) -> Self:
@@ -125,7 +125,7 @@ class SerialButtonTrigger(Trigger):
     def describe(self) -> str:
         return f"waiting for button on {self.port}"
 
-    def _open(self):  # -> serial.Serial
+    def _open(self) -> Any:  # a serial.Serial
         import serial
 
         try:
