@@ -1,0 +1,139 @@
+"""The one accept loop (drivers.unixserver): its limits, its deadlines, its start and stop."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import stat
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from drivers.unixserver import SocketInUseError, UnixServer
+
+WORKERS = 2
+TIMEOUT_S = 0.3
+
+
+def _echo_line(server_box: list[UnixServer], release: threading.Event):
+    def serve(conn: socket.socket) -> None:
+        data = b""
+        while not data.endswith(b"\n"):
+            chunk = conn.recv(64)
+            if not chunk:
+                return
+            data += chunk
+        server_box[0].request_read(conn)
+        release.wait(10)  # hold the worker, as a scan --wait does
+        conn.sendall(b"echo " + data)
+    return serve
+
+
+@pytest.fixture
+def held(tmp_path: Path) -> Iterator[tuple[UnixServer, threading.Event]]:
+    box: list[UnixServer] = []
+    release = threading.Event()
+    server = UnixServer(tmp_path / "s.sock", _echo_line(box, release), name="test-sock", backlog=8,
+                        workers=WORKERS, busy=lambda conn: conn.send(b"busy\n"),
+                        request_timeout_s=TIMEOUT_S, mode=0o600)
+    box.append(server)
+    server.start()
+    yield server, release
+    release.set()
+    server.stop()
+
+
+def _connect(path: Path) -> socket.socket:
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.settimeout(5.0)
+    sock.connect(str(path))
+    return sock
+
+
+def _read_all(sock: socket.socket) -> bytes:
+    data = b""
+    while chunk := sock.recv(4096):
+        data += chunk
+    return data
+
+
+def test_workers_beyond_the_limit_are_told_busy_and_the_held_ones_are_answered(
+        held: tuple[UnixServer, threading.Event]) -> None:
+    server, release = held
+    assert stat.S_IMODE(server.path.stat().st_mode) == 0o600
+    assert [p.name for p in server.path.parent.iterdir()] == ["s.sock"]  # the temporary name is gone
+    clients = [_connect(server.path) for _ in range(WORKERS)]
+    for i, sock in enumerate(clients):
+        sock.sendall(f"hello {i}\n".encode())
+    time.sleep(0.2)
+    extra = _connect(server.path)
+    assert _read_all(extra) == b"busy\n"  # at once, from the accepting thread
+    release.set()
+    assert [_read_all(s) for s in clients] == [f"echo hello {i}\n".encode() for i in range(WORKERS)]
+    for sock in [*clients, extra]:
+        sock.close()
+
+
+def test_an_idle_or_half_sent_request_is_cut_off_at_its_deadline(
+        held: tuple[UnixServer, threading.Event]) -> None:
+    server, release = held
+    release.set()
+    idle, half = _connect(server.path), _connect(server.path)
+    half.sendall(b"no newline yet")
+    started = time.monotonic()
+    with idle, half:
+        assert _read_all(idle) == b"" and _read_all(half) == b""
+    assert time.monotonic() - started < TIMEOUT_S + 1.5
+    # A request sent in time is answered: its deadline was disarmed.
+    with _connect(server.path) as ok:
+        ok.sendall(b"ping\n")
+        assert _read_all(ok) == b"echo ping\n"
+
+
+def test_stop_wakes_the_accept_and_drops_or_keeps_live_connections(tmp_path: Path) -> None:
+    for drop in (True, False):
+        ended = threading.Event()
+
+        def serve(conn: socket.socket, ended: threading.Event = ended) -> None:
+            conn.recv(64)  # blocks until the peer writes or the server shuts it down
+            ended.set()
+
+        server = UnixServer(tmp_path / f"{drop}.sock", serve, name="test-stop", backlog=4, workers=4,
+                            drop_connections_on_stop=drop)
+        server.start()
+        with _connect(server.path):
+            time.sleep(0.1)
+            started = time.monotonic()
+            server.stop()
+            assert time.monotonic() - started < 1.0  # accept() woken, not polled out
+            assert not server.path.exists()
+            assert ended.wait(2.0) is drop
+
+
+def test_a_live_server_is_refused_and_a_stale_socket_replaced(tmp_path: Path) -> None:
+    path = tmp_path / "s.sock"
+    stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    stale.bind(str(path))  # bound, never listening: what a killed server leaves
+    stale.close()
+
+    def answers(p: Path) -> bool:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as probe:
+            return probe.connect_ex(str(p)) == 0
+
+    def one(conn: socket.socket) -> None:
+        with contextlib.suppress(BrokenPipeError):  # the probe hangs up at once
+            conn.sendall(b"1")
+
+    first = UnixServer(path, one, name="t1", backlog=4, workers=1, in_use=answers)
+    first.start()
+    try:
+        with _connect(path) as sock:
+            assert _read_all(sock) == b"1"
+        second = UnixServer(path, lambda conn: None, name="t2", backlog=4, workers=1, in_use=answers)
+        with pytest.raises(SocketInUseError, match="already listening"):
+            second.start()
+    finally:
+        first.stop()
