@@ -127,7 +127,7 @@ def plan(master: int, parts: int) -> list[int]:
 
 def run_case(seed: int, *, points: int, keep: Path | None = None) -> Row:
     from core.io.files import read_mesh, write_mesh, write_ply
-    from core.mesh.repair import mesh_checks
+    from core.mesh.checks import mesh_checks
 
     kind = CASE_TYPES[seed % 5]
     rng = np.random.default_rng([seed, 2])
@@ -170,9 +170,9 @@ def run_case(seed: int, *, points: int, keep: Path | None = None) -> Row:
         # The file as a user's next program reads it (an STL's triangles joined by position).
         written = _joined(read_mesh(out))
         checks = mesh_checks(written)
-        row.closed = bool(checks["watertight"] and checks["winding_consistent"])
-        model_volume = float(mesh_checks(_joined(read_mesh(model)))["volume"])
-        row.reflected_dv_mm3 = float(checks["volume"]) - model_volume
+        row.closed = checks.closed_volume
+        model_volume = mesh_checks(_joined(read_mesh(model))).volume
+        row.reflected_dv_mm3 = checks.volume - model_volume
         if kind != "unchanged":
             pts, _ = sample_surface(new_mesh, DISTANCE_SAMPLES, rng)
             changed = pts[old_surface.distance(pts) >= CHANGED_MM]

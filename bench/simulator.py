@@ -22,7 +22,8 @@ import open3d as o3d
 import trimesh
 
 from bench.results import machine, table, write_section
-from core.mesh.repair import mesh_checks, repair_mesh
+from core.mesh.checks import mesh_checks
+from core.mesh.repair import repair_mesh
 from drivers.nextengine.backend import SocketBackend
 from drivers.nextengine.scanner import NextEngineScanner
 from simulators.clock import FakeClock
@@ -66,8 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     volume_ref = abs(trimesh.Trimesh(shipped.vertices, shipped.faces).volume)
     out = [f"Machine: {machine()}", "", "### Repair of knight.stl", "",
            table(["seconds", "steps", "watertight", "manifold", "volume change %", "max vertex drift mm"],
-                 [[repair_s, "; ".join(result.steps), checks["watertight"], checks["manifold"],
-                   100 * (checks["volume"] - volume_ref) / volume_ref, drift]])]
+                 [[repair_s, "; ".join(result.steps), checks.watertight, checks.manifold,
+                   100 * (checks.volume - volume_ref) / volume_ref, drift]])]
 
     work = Workpiece(mesh=knight)
     top = knight.vertices[np.argmax(knight.vertices[:, 1])]
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
                        ("file_stroke 3 pts r=1.5", lambda: work.file_stroke(top + STROKE_MM, 1.5)),
                        ("add_box 10x4x4", lambda: work.add_box(top, [10, 4, 4]))]:
         carved, seconds = _timed(call)
-        rows.append([name, seconds, carved.volume - work.volume, mesh_checks(carved.mesh)["watertight"]])
+        rows.append([name, seconds, carved.volume - work.volume, mesh_checks(carved.mesh).watertight])
     out += ["", "### Workpiece tools on the knight", "",
             table(["tool", "seconds", "volume change mm³", "watertight"], rows)]
 

@@ -23,7 +23,9 @@ import trimesh
 
 from core.errors import InputError
 from core.io.files import read_mesh, write_mesh
-from core.mesh.repair import from_manifold, mesh_checks, repair_mesh, to_manifold
+from core.mesh.checks import mesh_checks
+from core.mesh.repair import repair_mesh
+from core.mesh.solid import from_manifold, to_manifold
 
 logger = logging.getLogger(__name__)
 
@@ -78,8 +80,7 @@ class Workpiece:
         if repair:
             result = repair_mesh(mesh, path=path)
             return cls(mesh=result.mesh, repair_steps=result.steps)
-        checks = mesh_checks(mesh)
-        if not (checks["watertight"] and checks["manifold"] and checks["volume"] > 0):
+        if not mesh_checks(mesh).closed_volume:
             raise InputError("not a closed, outward facing manifold volume (load with repair=True)", path)
         return cls(mesh=mesh)
 

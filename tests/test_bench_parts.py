@@ -11,7 +11,7 @@ from bench.generate.changes import ADD_TOOLS, REMOVE_TOOLS, make_change
 from bench.generate.parts import PART_KINDS, make_part
 from bench.generate.scans import point_truth, rest_pose, stable_faces
 from bench.generate.surface import Surface
-from core.mesh.repair import mesh_checks
+from core.mesh.checks import mesh_checks
 
 #: Seeds of this test (any would do: the generator must hold for all).
 SEEDS = (3, 41, 977)
@@ -23,7 +23,7 @@ part_of = functools.lru_cache(maxsize=None)(make_part)
 
 def _closed(mesh) -> bool:
     checks = mesh_checks(mesh)
-    return bool(checks["watertight"] and checks["winding_consistent"] and checks["manifold"])
+    return checks.closed_volume
 
 
 @pytest.mark.parametrize("kind", PART_KINDS)
@@ -34,7 +34,7 @@ def test_parts_are_closed_manifolds_of_positive_volume(kind: str) -> None:
         assert len(part.solid.decompose()) == 1
         assert part.volume > 0
         assert _closed(part.mesh), part.name
-        assert mesh_checks(part.mesh)["volume"] == pytest.approx(part.volume, rel=1e-6)
+        assert mesh_checks(part.mesh).volume == pytest.approx(part.volume, rel=1e-6)
         assert 10.0 <= part.size_mm <= 120.0 + 1e-6, part.name
 
 

@@ -148,7 +148,7 @@ def test_laser_shadow_hides_part_of_a_hole() -> None:
     # walls and floor than camera and laser together.
     import manifold3d
 
-    from core.mesh.repair import from_manifold
+    from core.mesh.solid import from_manifold
 
     solid = manifold3d.Manifold.cube([40, 40, 20], center=False).translate([-20, -20, 0])
     slot = manifold3d.Manifold.cube([40, 4, 15], center=False).translate([-20, -2, 5.01])

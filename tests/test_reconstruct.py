@@ -7,8 +7,8 @@ import pytest
 import trimesh
 
 from core.errors import InputError
+from core.mesh.checks import mesh_checks
 from core.mesh.reconstruct import find_open_side, reconstruct_watertight
-from core.mesh.repair import mesh_checks
 from core.points.sampling import sample_mesh
 from core.reflect.delta import ModelField
 from core.types import PointCloud
@@ -32,9 +32,9 @@ def test_a_turntable_scan_becomes_a_closed_volume_flat_underneath(standing_blob)
     scan, _ = simulate_scan(standing_blob, pose=np.eye(4), views=6, seed=1, sensor=sensor)
     mesh = reconstruct_watertight(scan)
     checks = mesh_checks(mesh)
-    assert checks["watertight"] and checks["winding_consistent"] and checks["manifold"], checks
-    assert checks["genus"] == 0
-    assert abs(checks["volume"] - standing_blob.volume) <= 0.05 * standing_blob.volume
+    assert checks.closed_volume, checks
+    assert checks.genus == 0
+    assert abs(checks.volume - standing_blob.volume) <= 0.05 * standing_blob.volume
     # Closed where the table was: nothing below the table, a flat face on it.
     assert mesh.bounds[0, 2] > -0.3
     bottom = mesh.face_normals[:, 2] < -0.99

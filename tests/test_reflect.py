@@ -15,7 +15,7 @@ import trimesh
 
 from core.changes.detect import detect_changes
 from core.errors import InputError, RegistrationError
-from core.mesh.repair import mesh_checks
+from core.mesh.checks import MeshChecks, mesh_checks
 from core.points.sampling import sample_mesh
 from core.reflect.delta import ModelField
 from core.reflect.mesh import RIM_UNSEEN_WARN, apply_regions, reflect_mesh
@@ -67,10 +67,9 @@ def surface_distances(result: trimesh.Trimesh, truth: trimesh.Trimesh, count: in
                            np.abs(ModelField(result).signed_distance(b))])
 
 
-def assert_closed_volume(mesh: trimesh.Trimesh) -> dict:
+def assert_closed_volume(mesh: trimesh.Trimesh) -> MeshChecks:
     checks = mesh_checks(mesh)
-    assert checks["watertight"] and checks["winding_consistent"] and checks["manifold"], checks
-    assert checks["volume"] > 0
+    assert checks.closed_volume, checks
     return checks
 
 
@@ -93,12 +92,12 @@ def test_carve_is_removed_watertight_and_close_to_truth(blob: Workpiece, carved)
     after, _, _, result = carved
     assert result.changed
     # A dimple adds no handle: no tunnel the carve did not make.
-    assert assert_closed_volume(result.mesh)["genus"] == 0
+    assert assert_closed_volume(result.mesh).genus == 0
     applied = [r for r in result.regions if r.action != "skipped"]
     assert [r.kind for r in applied] == ["removed"]
     true_change = after.volume - blob.volume
     assert true_change < 0
-    measured = result.checks["volume"] - blob.volume
+    measured = result.checks.volume - blob.volume
     assert abs(measured - true_change) <= VOLUME_CHANGE_REL * abs(true_change)
     assert abs(sum(r.volume_change for r in applied) - measured) < 1e-6 * blob.volume
     distance = surface_distances(result.mesh, after.mesh)
@@ -129,10 +128,10 @@ def test_added_material_is_united(blob: Workpiece) -> None:
     after = blob.add_sphere(top + np.array([4.0, 0.0, 1.0]), 3.0)
     scan, pose = scan_of(after.mesh, angle_deg=75.0, seed=2)
     result = reflect_mesh(blob.mesh, scan, changes=changes_for(blob.mesh, scan, pose))
-    assert assert_closed_volume(result.mesh)["genus"] == 0
+    assert assert_closed_volume(result.mesh).genus == 0
     assert "added" in [r.kind for r in result.regions if r.action == "united"]
     true_change = after.volume - blob.volume
-    measured = result.checks["volume"] - blob.volume
+    measured = result.checks.volume - blob.volume
     assert abs(measured - true_change) <= VOLUME_CHANGE_REL * true_change
     assert surface_distances(result.mesh, after.mesh).mean() <= MEAN_DISTANCE_MM
 
@@ -191,7 +190,7 @@ def test_a_slot_wall_no_view_saw_is_still_carved() -> None:
     assert actions[0].action == "subtracted"
     # The shadowed strip lies inside the region's footprint: the ring round it was scanned.
     assert actions[0].rim_unseen < 0.1
-    assert assert_closed_volume(mesh)["genus"] == 0  # a slot is no tunnel
+    assert assert_closed_volume(mesh).genus == 0  # a slot is no tunnel
     true_change = after.volume - block.volume  # -96 mm^3
     assert abs(actions[0].volume_change - true_change) <= VOLUME_CHANGE_REL * abs(true_change)
     assert surface_distances(mesh, after.mesh).mean() <= MEAN_DISTANCE_MM
@@ -246,7 +245,7 @@ def test_lines_of_sight_keep_an_unseen_underside_from_bulging(bar_over_a_ledge) 
         mean[name] = surface_distances(result.mesh, after.mesh).mean()
         depth = ModelField(result.mesh).signed_distance(under_end)
         if name == "sight":
-            change = result.checks["volume"] - before.volume
+            change = result.checks.volume - before.volume
             assert abs(change - true_change) <= VOLUME_CHANGE_REL * true_change
             assert (depth < 0.0).all()
         else:
@@ -265,12 +264,12 @@ def test_a_carve_hidden_on_the_table_is_reflected_from_a_second_placement(blob: 
     true_change = after.volume - blob.volume  # about -30 mm^3
 
     alone = reflect_mesh(blob.mesh, upright)
-    alone_change = alone.checks["volume"] - blob.volume
+    alone_change = alone.checks.volume - blob.volume
     assert abs(alone_change) < 0.2 * abs(true_change)
 
     both = reflect_mesh(blob.mesh, [upright, upside_down])
     assert_closed_volume(both.mesh)
-    measured = both.checks["volume"] - blob.volume
+    measured = both.checks.volume - blob.volume
     assert abs(measured - true_change) <= VOLUME_CHANGE_REL * abs(true_change)
     assert surface_distances(both.mesh, after.mesh).mean() <= MEAN_DISTANCE_MM
 

@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 from core.io.files import read_geometry, read_mesh, write_mesh, write_ply
-from core.mesh.repair import mesh_checks
+from core.mesh.checks import mesh_checks
 from simulators.physics import SensorGeometry, simulate_scan
 from simulators.workpiece import Workpiece
 from station.cli import main
@@ -73,11 +73,11 @@ def test_reflect_json_reports_regions_repairs_and_checks(files, capfd) -> None:
     assert checks["watertight"] and checks["genus"] == 0
     # The file is an OBJ (its suffix), a closed volume, in the model's frame.
     updated = read_mesh(out_path)
-    assert mesh_checks(updated)["watertight"]
+    assert mesh_checks(updated).watertight
     model = read_mesh(files["model"])
     assert np.allclose(updated.bounds, model.bounds, atol=0.5)
     true_change = files["true_change"]
-    assert abs(checks["volume"] - mesh_checks(model)["volume"] - true_change) <= 0.1 * abs(true_change)
+    assert abs(checks["volume"] - mesh_checks(model).volume - true_change) <= 0.1 * abs(true_change)
 
 
 def test_two_placements_are_merged_and_listed(files, capfd) -> None:
@@ -88,7 +88,7 @@ def test_two_placements_are_merged_and_listed(files, capfd) -> None:
     assert report["scans"] == [str(files["carved"]), str(files["carved_again"])]
     assert report["scan"] == str(files["carved"])
     model = read_mesh(files["model"])
-    change = report["checks"]["volume"] - mesh_checks(model)["volume"]
+    change = report["checks"]["volume"] - mesh_checks(model).volume
     assert abs(change - files["true_change"]) <= 0.1 * abs(files["true_change"])
 
 

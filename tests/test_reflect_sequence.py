@@ -22,7 +22,7 @@ import trimesh
 
 from bench.reflect import PLACEMENT_SEED_STEP, scan, sequence_steps, surface_distances
 from core.errors import RegistrationError
-from core.mesh.repair import mesh_checks
+from core.mesh.checks import MeshChecks, mesh_checks
 from core.reflect.mesh import reflect_mesh
 from simulators.workpiece import Workpiece
 
@@ -41,7 +41,7 @@ def upright_knight(data_dir) -> Workpiece:
 @dataclass(frozen=True)
 class Step:
     name: str
-    checks: dict
+    checks: MeshChecks
     applied_kinds: frozenset
     true_change_mm3: float
     measured_change_mm3: float
@@ -59,13 +59,13 @@ def sequence(data_dir) -> list[Step]:
         piece, normal = tool(piece)
         clouds = [scan(piece, normal, seed + PLACEMENT_SEED_STEP * k, quick=False)[0] for k in range(2)]
         result = reflect_mesh(model, clouds, seed=seed)
-        checks = dict(mesh_checks(result.mesh))
+        checks = mesh_checks(result.mesh)
         distance, changed = surface_distances(result.mesh, piece.mesh, model)
         steps.append(Step(name, checks,
                           frozenset(r.kind for r in result.regions if r.action != "skipped"),
-                          piece.volume - model_volume, float(checks["volume"]) - model_volume,
+                          piece.volume - model_volume, float(checks.volume) - model_volume,
                           float(distance.mean()), float(distance[changed].mean())))
-        model, model_volume = result.mesh, float(checks["volume"])
+        model, model_volume = result.mesh, float(checks.volume)
     return steps
 
 
@@ -74,8 +74,7 @@ def test_every_step_is_a_closed_volume(sequence: list[Step]) -> None:
     assert len(sequence) == 4
     for step in sequence:
         checks = step.checks
-        assert checks["watertight"] and checks["winding_consistent"] and checks["manifold"], step
-        assert checks["volume"] > 0, step.name
+        assert checks.closed_volume, step
 
 
 @pytest.mark.slow

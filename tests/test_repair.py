@@ -8,19 +8,18 @@ import pytest
 import trimesh
 
 from core.errors import InputError
-from core.mesh.repair import from_manifold, mesh_checks, repair_mesh, to_manifold
+from core.mesh.checks import MeshChecks, mesh_checks
+from core.mesh.repair import repair_mesh
+from core.mesh.solid import from_manifold, to_manifold
 
 
 def _sphere() -> trimesh.Trimesh:
     return trimesh.creation.icosphere(subdivisions=3, radius=10.0)
 
 
-def _assert_solid(mesh: trimesh.Trimesh) -> dict:
+def _assert_solid(mesh: trimesh.Trimesh) -> MeshChecks:
     checks = mesh_checks(mesh)
-    assert checks["watertight"], checks
-    assert checks["winding_consistent"], checks
-    assert checks["manifold"], checks
-    assert checks["volume"] > 0, checks
+    assert checks.closed_volume, checks
     return checks
 
 
@@ -43,8 +42,8 @@ def test_triangle_soup_is_merged() -> None:
     result = repair_mesh(_unmerged(sphere))
     checks = _assert_solid(result.mesh)
     assert len(result.mesh.vertices) == len(sphere.vertices)
-    assert checks["genus"] == 0 and checks["euler_number"] == 2
-    assert checks["volume"] == pytest.approx(sphere.volume, rel=1e-9)
+    assert checks.genus == 0 and checks.euler_number == 2
+    assert checks.volume == pytest.approx(sphere.volume, rel=1e-9)
     assert result.steps == (f"merged {3 * len(sphere.faces) - len(sphere.vertices)} duplicate vertices",)
 
 
@@ -58,7 +57,7 @@ def test_duplicate_faces_are_removed() -> None:
     # leaving 5 one-triangle holes that are closed again.
     assert "removed 35 duplicate faces" in result.steps
     assert "closed 5 holes (max 3 edges)" in result.steps
-    assert mesh_checks(result.mesh)["volume"] == pytest.approx(sphere.volume, rel=1e-9)
+    assert mesh_checks(result.mesh).volume == pytest.approx(sphere.volume, rel=1e-9)
 
 
 def test_flipped_faces_are_rewound_outward() -> None:
@@ -76,7 +75,7 @@ def test_flipped_faces_are_rewound_outward() -> None:
 def test_inside_out_mesh_is_turned_outward() -> None:
     sphere = _sphere()
     result = repair_mesh(trimesh.Trimesh(sphere.vertices, sphere.faces[:, ::-1], process=False))
-    assert mesh_checks(result.mesh)["volume"] == pytest.approx(sphere.volume, rel=1e-9)
+    assert mesh_checks(result.mesh).volume == pytest.approx(sphere.volume, rel=1e-9)
 
 
 def test_small_hole_is_closed_close_to_the_surface() -> None:
@@ -88,7 +87,7 @@ def test_small_hole_is_closed_close_to_the_surface() -> None:
     _assert_solid(result.mesh)
     assert f"closed 1 holes (max {len(hole)} edges)" in result.steps
     # A five-triangle cap out of 1280: the volume barely moves.
-    assert mesh_checks(result.mesh)["volume"] == pytest.approx(sphere.volume, rel=5e-3)
+    assert mesh_checks(result.mesh).volume == pytest.approx(sphere.volume, rel=5e-3)
 
 
 def test_hole_larger_than_limit_is_refused() -> None:
@@ -115,11 +114,11 @@ def test_bow_tie_edge_is_split_into_two_manifold_solids() -> None:
     b = trimesh.creation.box(bounds=[[1, 1, 0], [2, 2, 1]])
     joined = trimesh.Trimesh(np.vstack([a.vertices, b.vertices]),
                              np.vstack([a.faces, b.faces + len(a.vertices)]), process=True)
-    assert not mesh_checks(joined)["watertight"]  # that edge has four faces
+    assert not mesh_checks(joined).watertight  # that edge has four faces
     result = repair_mesh(joined)
     assert "split 1 non-manifold edges" in result.steps
     checks = _assert_solid(result.mesh)
-    assert checks["volume"] == pytest.approx(2.0)
+    assert checks.volume == pytest.approx(2.0)
     # Each cube keeps its own copy of the shared edge; manifold3d accepts the pair.
     assert to_manifold(result.mesh).volume() == pytest.approx(2.0)
 
@@ -131,7 +130,7 @@ def test_bow_tie_vertex_is_split() -> None:
                              np.vstack([a.faces, b.faces + len(a.vertices)]), process=True)
     result = repair_mesh(joined)
     assert "split 1 non-manifold vertices" in result.steps
-    assert _assert_solid(result.mesh)["volume"] == pytest.approx(2.0)
+    assert _assert_solid(result.mesh).volume == pytest.approx(2.0)
 
 
 def test_hollow_shell_keeps_its_cavity_inward() -> None:
@@ -141,7 +140,7 @@ def test_hollow_shell_keeps_its_cavity_inward() -> None:
     mesh = trimesh.Trimesh(np.vstack([outer.vertices, inner.vertices]),
                            np.vstack([outer.faces, inner.faces + len(outer.vertices)]), process=False)
     result = repair_mesh(mesh)
-    assert mesh_checks(result.mesh)["volume"] == pytest.approx(outer.volume - inner.volume, rel=1e-9)
+    assert mesh_checks(result.mesh).volume == pytest.approx(outer.volume - inner.volume, rel=1e-9)
     assert to_manifold(result.mesh).status().name == "NoError"
 
 
@@ -149,9 +148,9 @@ def test_knight_repairs_and_keeps_its_geometry(data_dir) -> None:
     shipped = trimesh.load(data_dir / "knight.stl", process=False)
     result = repair_mesh(shipped)
     checks = _assert_solid(result.mesh)
-    assert checks["genus"] == 0
+    assert checks.genus == 0
     reference_volume = abs(trimesh.Trimesh(shipped.vertices, shipped.faces).volume)
-    assert checks["volume"] == pytest.approx(reference_volume, rel=5e-3)
+    assert checks.volume == pytest.approx(reference_volume, rel=5e-3)
     # Every shipped vertex lies on the repaired surface (no remeshing, no drift).
     size = float(np.linalg.norm(shipped.extents))
     scene = o3d.t.geometry.RaycastingScene()
@@ -162,15 +161,15 @@ def test_knight_repairs_and_keeps_its_geometry(data_dir) -> None:
     cut = to_manifold(result.mesh) - to_manifold(trimesh.creation.icosphere(radius=5.0).apply_translation(
         result.mesh.centroid))
     carved = from_manifold(cut)
-    assert mesh_checks(carved)["watertight"]
-    assert carved.volume < checks["volume"]
+    assert mesh_checks(carved).watertight
+    assert carved.volume < checks.volume
 
 
 def test_stanford_bunny_model_with_open_base_is_closed(data_dir) -> None:
     from core.io.files import read_mesh
 
     bunny = read_mesh(data_dir / "bun_zipper_res2.ply")  # metres, holes at the base
-    assert not mesh_checks(bunny)["watertight"]
+    assert not mesh_checks(bunny).watertight
     result = repair_mesh(bunny)
     _assert_solid(result.mesh)
     assert any(step.startswith("closed") for step in result.steps)
@@ -191,7 +190,7 @@ def test_stanford_bunny_model_with_open_base_is_closed(data_dir) -> None:
 def test_touching_parts_of_a_boolean_survive_stl() -> None:
     import io
 
-    from core.mesh.repair import separate_touching
+    from core.mesh.shells import separate_touching
 
     # Two cubes united along one shared edge: manifold3d keeps the contact as
     # two vertex copies per position, which an STL file welds into one edge.
@@ -199,13 +198,13 @@ def test_touching_parts_of_a_boolean_survive_stl() -> None:
     b = to_manifold(trimesh.creation.box((10, 10, 10)).apply_translation((10, 10, 0)))
     united = from_manifold(a + b)
     welded = trimesh.load(io.BytesIO(united.export(file_type="stl")), file_type="stl")
-    assert len(welded.vertices) == len(united.vertices) - 2 and not mesh_checks(welded)["watertight"]
+    assert len(welded.vertices) == len(united.vertices) - 2 and not mesh_checks(welded).watertight
     moved = separate_touching(united.vertices, united.faces, 1e-3)
     assert np.abs(moved - united.vertices).max() <= 1e-3 + 1e-12
     fixed = trimesh.Trimesh(moved, united.faces, process=False)
     back = trimesh.load(io.BytesIO(fixed.export(file_type="stl")), file_type="stl")
     checks = mesh_checks(back)
-    assert checks["watertight"] and checks["winding_consistent"] and checks["manifold"]
+    assert checks.closed_volume
     assert back.volume == pytest.approx(2000.0, rel=1e-4)
 
 
@@ -214,7 +213,7 @@ def test_a_mesh_manifold3d_refuses_is_an_answer_not_an_exception(broken: str) ->
     """manifold3d 4.0 raises ManifoldError from its constructor where 3.x set status():
     either way the core answers (mesh_checks, manifold_refusal) or raises its own error."""
     from core.errors import NotManifoldError
-    from core.mesh.repair import manifold_refusal
+    from core.mesh.solid import manifold_refusal
 
     box = trimesh.creation.box((10.0, 10.0, 10.0))
     if broken == "open":
@@ -222,8 +221,25 @@ def test_a_mesh_manifold3d_refuses_is_an_answer_not_an_exception(broken: str) ->
     else:  # a face given twice: its edges have three faces each
         mesh = trimesh.Trimesh(box.vertices, np.vstack([box.faces, box.faces[:1]]), process=False)
     assert manifold_refusal(mesh) is not None
-    assert mesh_checks(mesh)["manifold"] is False
+    assert mesh_checks(mesh).manifold is False
     with pytest.raises(NotManifoldError, match="not a manifold solid"):
         to_manifold(mesh)
     assert isinstance(NotManifoldError("x"), InputError)
-    assert manifold_refusal(box) is None and mesh_checks(box)["manifold"] is True
+    assert manifold_refusal(box) is None and mesh_checks(box).manifold is True
+
+
+def test_closed_volume_is_one_rule_for_every_fact() -> None:
+    box = trimesh.creation.box((10.0, 10.0, 10.0))
+    checks = mesh_checks(box)
+    assert checks.closed_volume and checks.problem is None
+    assert list(checks.to_dict()) == ["watertight", "winding_consistent", "manifold", "volume", "genus",
+                                      "euler_number", "faces"]
+    # Faces turned inward: still watertight, consistently wound and manifold, but no volume.
+    inward = mesh_checks(trimesh.Trimesh(box.vertices, box.faces[:, ::-1], process=False))
+    assert inward.watertight and inward.winding_consistent
+    assert inward.volume == pytest.approx(-1000.0) and not inward.closed_volume
+    assert "encloses no volume" in str(inward.problem)
+    # One face missing: open, so no closed volume whatever the volume says.
+    open_box = mesh_checks(trimesh.Trimesh(box.vertices, box.faces[:-1], process=False))
+    assert not open_box.watertight and not open_box.closed_volume and open_box.genus is None
+    assert "watertight=False" in str(open_box.problem)

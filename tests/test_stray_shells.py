@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.mesh.repair import drop_stray_shells, mesh_checks, shell_counts
+from core.mesh.checks import mesh_checks
+from core.mesh.shells import drop_stray_shells, shell_counts
 
 
 def _shell(mesh: trimesh.Trimesh, *, inward: bool = False) -> trimesh.Trimesh:
@@ -49,7 +50,7 @@ def test_bubbles_inside_and_specks_outside_are_dropped(rng: np.random.Generator)
     assert shell_counts(clean) == (1, 0)
     assert clean.volume == pytest.approx(body.volume, rel=1e-9)
     checks = mesh_checks(clean)
-    assert checks["watertight"] and checks["winding_consistent"]
+    assert checks.watertight and checks.winding_consistent
 
 
 def test_a_hollow_part_keeps_its_cavity(rng: np.random.Generator) -> None:

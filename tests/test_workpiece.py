@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from core.errors import InputError
-from core.mesh.repair import mesh_checks
+from core.mesh.checks import mesh_checks
 from simulators.workpiece import Workpiece, WorkpieceFile
 
 # Polygonal tools match the true tool's volume; allow 0.5 % for where they overlap.
@@ -25,7 +25,7 @@ def block() -> Workpiece:
 
 def _closed(w: Workpiece) -> None:
     checks = mesh_checks(w.mesh)
-    assert checks["watertight"] and checks["manifold"] and checks["volume"] > 0
+    assert checks.closed_volume, checks
 
 
 def test_block_volume(block: Workpiece) -> None:

@@ -13,7 +13,7 @@ import manifold3d as mf
 import numpy as np
 import trimesh
 
-from core.mesh.repair import from_manifold, to_manifold
+from core.mesh.solid import from_manifold, to_manifold
 
 #: Largest chord error of a round tool or feature, mm (sets polygon counts).
 CHORD_MM = 0.02

@@ -40,6 +40,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from core.mesh.raycast import raycasting_scene, tensor
 from core.points.noise import distance_spread, level_of_detection, plane_fit_noise
 from core.points.sampling import bounding_diagonal, point_spacing
 
@@ -262,12 +263,8 @@ def _face_samples(mesh: trimesh.Trimesh, spacing: float) -> tuple[np.ndarray, np
 
 def _closest(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Distance ``(n,)``, index ``(n,)`` and closest point ``(n, 3)`` on the closest face of ``mesh``."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-    ans = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, dtype=np.float32)))
+    scene = raycasting_scene(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    ans = scene.compute_closest_points(tensor(points))
     closest = ans["points"].numpy().astype(np.float64)
     face = ans["primitive_ids"].numpy().astype(np.int64)
     return np.linalg.norm(points - closest, axis=1), face, closest

@@ -14,11 +14,17 @@ from __future__ import annotations
 
 import logging
 
+import manifold3d
 import numpy as np
 import trimesh
+from scipy.spatial import Delaunay, QhullError
 
-from core.errors import ReflectionError
+from core.errors import InputError, ReflectionError
 from core.io.files import quiet_open3d, require_points
+from core.mesh.checks import mesh_checks
+from core.mesh.repair import repair_mesh
+from core.mesh.solid import from_manifold, manifold_refusal, to_manifold
+from core.points.normals import estimate_normals
 from core.points.sampling import bounding_diagonal, point_spacing
 from core.types import PointCloud
 
@@ -133,8 +139,6 @@ def _cap_points(points: np.ndarray, axis: np.ndarray, level: float,
     and the inside of its convex hull is filled at the scan's spacing, so
     Poisson has data to close against instead of bulging through the table.
     """
-    from scipy.spatial import Delaunay, QhullError
-
     u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
     u /= np.linalg.norm(u)
     v = np.cross(axis, u)
@@ -191,8 +195,6 @@ def _outward_normals(cloud: PointCloud, seed: int) -> np.ndarray:
         length = np.linalg.norm(normals, axis=1)
         if (length > 0.5).all():
             return normals / length[:, None]
-    from core.points.normals import estimate_normals
-
     return estimate_normals(cloud.points)
 
 
@@ -211,13 +213,8 @@ def _poisson(points: np.ndarray, normals: np.ndarray, depth: int) -> trimesh.Tri
     return trimesh.Trimesh(vertices, faces, process=False)
 
 
-def _largest_solid(mesh: trimesh.Trimesh):  # -> manifold3d.Manifold
+def _largest_solid(mesh: trimesh.Trimesh) -> manifold3d.Manifold:
     """The mesh repaired into a manifold solid, spurious small pieces dropped."""
-    import manifold3d
-
-    from core.errors import InputError
-    from core.mesh.repair import manifold_refusal, repair_mesh, to_manifold
-
     mesh = _writable(mesh)
     if manifold_refusal(mesh) is not None:
         # Poisson output is usually a valid manifold as it is; repair only when not.
@@ -243,19 +240,13 @@ def _writable(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return trimesh.Trimesh(np.array(mesh.vertices), np.array(mesh.faces), process=False)
 
 
-def _to_trimesh(solid) -> trimesh.Trimesh:  # solid: manifold3d.Manifold
-    from core.mesh.repair import from_manifold
-
+def _to_trimesh(solid: manifold3d.Manifold) -> trimesh.Trimesh:
     if solid.is_empty():
         raise ReflectionError("nothing left after closing the unseen side")
     return _writable(from_manifold(solid))
 
 
 def _check(mesh: trimesh.Trimesh) -> None:
-    from core.mesh.repair import mesh_checks
-
     checks = mesh_checks(mesh)
-    if not (checks["watertight"] and checks["winding_consistent"] and checks["manifold"]):
-        raise ReflectionError(f"reconstruction is not a closed manifold volume ({checks})")
-    if not checks["volume"] > 0:
-        raise ReflectionError("reconstruction encloses no volume (normals facing inward?)")
+    if not checks.closed_volume:
+        raise ReflectionError(f"reconstruction {checks.problem}")

@@ -31,7 +31,8 @@ from scipy.spatial import cKDTree
 
 from core.errors import NotManifoldError, ReflectionError
 from core.mesh import provenance as provenance_of
-from core.mesh.repair import drop_stray_shells, separate_touching
+from core.mesh.checks import MeshChecks
+from core.mesh.shells import drop_stray_shells, separate_touching
 from core.points.freespace import LinesOfSight
 from core.points.sampling import point_spacing, sample_mesh
 from core.reflect.delta import MAX_GRID_POINTS, DeltaSpec, ModelField, apply_delta, delta_solid
@@ -137,8 +138,8 @@ class MeshReflection:
     regions : tuple of RegionAction
     repairs : tuple of str
         Repair steps applied to the input model before the booleans.
-    checks : dict
-        :func:`core.mesh.repair.mesh_checks` of ``mesh``.
+    checks : MeshChecks
+        :func:`core.mesh.checks.mesh_checks` of ``mesh``.
     changes : ChangeResult or None
         The change detection the reflection was based on.
     refinements : tuple of RegionAction
@@ -154,7 +155,7 @@ class MeshReflection:
     changed: bool
     regions: tuple[RegionAction, ...]
     repairs: tuple[str, ...]
-    checks: Mapping[str, Any]
+    checks: MeshChecks
     changes: Any = field(default=None, repr=False)
     refinements: tuple[RegionAction, ...] = ()
     provenance: np.ndarray | None = field(default=None, repr=False)
@@ -165,7 +166,7 @@ class MeshReflection:
             "regions": [r.to_dict() for r in self.regions],
             "refinements": [r.to_dict() for r in self.refinements],
             "repairs": list(self.repairs),
-            "checks": dict(self.checks),
+            "checks": self.checks.to_dict(),
         }
         if self.changes is not None and hasattr(self.changes, "transform"):
             out["transform"] = np.asarray(self.changes.transform).tolist()
@@ -212,7 +213,8 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
     ReflectionError
         A region's boolean failed or the result is not a closed volume.
     """
-    from core.mesh.repair import mesh_checks, repair_mesh
+    from core.mesh.checks import mesh_checks
+    from core.mesh.repair import repair_mesh
 
     repaired = repair_mesh(model)
     scans = [scan] if isinstance(scan, PointCloud) else list(scan)
@@ -252,8 +254,8 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
                               repairs=repaired.steps, checks=mesh_checks(model), changes=changes,
                               refinements=tuple(refined), provenance=flags)
     checks = mesh_checks(mesh)
-    if not (checks["watertight"] and checks["winding_consistent"] and checks["manifold"]):
-        raise ReflectionError(f"the updated model is not a closed manifold volume ({checks})")
+    if not checks.closed_volume:
+        raise ReflectionError(f"the updated model {checks.problem}")
     flags = provenance_of.updated(repaired.mesh, measured, mesh, points, registration_error=reg_error)
     return MeshReflection(mesh=mesh, changed=True, regions=tuple(actions),
                           repairs=repaired.steps, checks=checks, changes=changes,
@@ -321,7 +323,7 @@ def apply_regions(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray
         The updated model (the input object when every region was skipped).
     actions : list of RegionAction
     """
-    from core.mesh.repair import from_manifold, to_manifold
+    from core.mesh.solid import from_manifold, to_manifold
 
     points = np.asarray(points, dtype=np.float64)
     labels = np.asarray(labels)
