@@ -19,18 +19,49 @@ Public API::
 
 ``diff_versions(history, v1, v2, out_dir)`` (in :mod:`station.history.diff`)
 compares two versions with the core's change detection.
+
+The names load on first use: ``import station.history.records`` (what
+``station history`` reads, :mod:`station.history.listing`) must not cost
+SQLAlchemy's import and the models' mapping, which ``History`` needs.
 """
 
-from station.history.blobs import BlobStore, sha256_file
-from station.history.records import (
-           Committed,
-           NewVersion,
-           Part,
-           RecoveryReport,
-           Version,
-           VersionFile,
-)
-from station.history.store import History, UnknownPartError
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from station.history.blobs import BlobStore, sha256_file
+    from station.history.records import (
+        Committed,
+        NewVersion,
+        Part,
+        RecoveryReport,
+        UnknownPartError,
+        Version,
+        VersionFile,
+    )
+    from station.history.store import History
+
+#: Each public name and the module that defines it.
+_HOMES = {
+    "BlobStore": "blobs", "sha256_file": "blobs", "History": "store",
+    "Committed": "records", "NewVersion": "records", "Part": "records", "RecoveryReport": "records",
+    "UnknownPartError": "records", "Version": "records", "VersionFile": "records",
+}
 
 __all__ = ["BlobStore", "Committed", "History", "NewVersion", "Part", "RecoveryReport", "UnknownPartError",
            "Version", "VersionFile", "sha256_file"]
+
+
+def __getattr__(name: str) -> Any:
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{home}"), name)
+    globals()[name] = value  # once: later lookups are plain module attributes
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *__all__])

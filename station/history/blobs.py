@@ -10,7 +10,6 @@ a crash between the two leaves an orphan that
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import re
@@ -18,16 +17,20 @@ import shutil
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from core.io.atomic import atomic_path
-
 logger = logging.getLogger(__name__)
 
 _CHUNK_BYTES = 1 << 20
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
+# hashlib and core.io.atomic (tempfile) are imported where blobs are hashed or written:
+# `station history` only names blob paths, and pays for every import it makes.
+
+
 def sha256_file(path: str | Path) -> str:
     """Hex SHA-256 of a file's bytes."""
+    import hashlib
+
     digest = hashlib.sha256()
     with open(path, "rb") as fh:
         while chunk := fh.read(_CHUNK_BYTES):
@@ -45,7 +48,7 @@ class BlobStore:
         """Where the blob with this hash (and suffix) lives."""
         if not _SHA256.fullmatch(sha256):
             raise ValueError(f"not a SHA-256 hex digest: {sha256!r}")
-        return self.root / sha256[:2] / f"{sha256}{suffix}"
+        return self.root.joinpath(sha256[:2], f"{sha256}{suffix}")  # one parse, not two: a listing makes thousands
 
     def put_file(self, source: str | Path) -> tuple[str, int]:
         """Copy a file into the store (durably); returns ``(sha256, size_bytes)``.
@@ -53,6 +56,8 @@ class BlobStore:
         Storing the same content twice is a no-op, so re-running a commit
         after a crash does not duplicate anything.
         """
+        from core.io.atomic import atomic_path
+
         source = Path(source)
         sha = sha256_file(source)
         target = self.path_for(sha, source.suffix.lower())
@@ -63,6 +68,10 @@ class BlobStore:
 
     def put_bytes(self, data: bytes, suffix: str = "") -> tuple[str, int]:
         """Store bytes; returns ``(sha256, size_bytes)``."""
+        import hashlib
+
+        from core.io.atomic import atomic_path
+
         sha = hashlib.sha256(data).hexdigest()
         target = self.path_for(sha, suffix)
         if not (target.exists() and sha256_file(target) == sha):

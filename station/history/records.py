@@ -1,16 +1,38 @@
-"""What the history hands out and takes in: frozen records of versions, files and parts."""
+"""What the history hands out and takes in: frozen records of versions, files and parts.
+
+Light on purpose (no numpy, no SQLAlchemy): ``station history`` builds its
+records from here without loading either (:mod:`station.history.listing`).
+"""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, is_dataclass
-from datetime import datetime
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from station.errors import HistoryError
+
+#: The columns of the ``versions`` table, as :meth:`Version.from_columns` reads them
+#: (``tests/test_history_listing.py`` holds them to :class:`station.history.models.VersionRow`).
+VERSION_COLUMNS = (
+    "id", "part_id", "station", "parent_id", "created", "trigger", "trigger_detail", "device_driver",
+    "device_model", "device_serial", "device_firmware", "device_profile", "device_calibration_hash",
+    "scan_units", "scan_points", "transform", "rmse", "fitness", "ambiguous", "level_of_detection",
+    "regions", "model_format", "summary",
+)
+#: The columns of ``version_files`` a :class:`VersionFile` is made of, after ``version_id``.
+FILE_COLUMNS = ("role", "sha256", "suffix", "size_bytes")
+
+
+class UnknownPartError(HistoryError, LookupError):
+    """No part has that name."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        super().__init__(f"no part {name} (see `station part list`; `station part new {name}`)")
 
 
 @dataclass(frozen=True)
@@ -108,6 +130,23 @@ class Version:
                       for role, f in sorted(self.files.items())},
         }
 
+    @classmethod
+    def from_columns(cls, row: Mapping[str, Any], files: Mapping[str, VersionFile], part: str) -> Version:
+        """A version from its ``versions`` row (:data:`VERSION_COLUMNS` to values), file records
+        by role and its part's name; the one reading of a row, whatever read it."""
+        transform = None if row["transform"] is None else [list(r) for r in row["transform"]]
+        return cls(
+            id=row["id"], parent=row["parent_id"], created=utc(row["created"]), trigger=row["trigger"],
+            trigger_detail=row["trigger_detail"] or {},
+            device={"driver": row["device_driver"], "model": row["device_model"],
+                    "serial": row["device_serial"], "firmware": row["device_firmware"],
+                    "profile": row["device_profile"], "calibration_hash": row["device_calibration_hash"]},
+            units=row["scan_units"], points=row["scan_points"], transform=transform, rmse=row["rmse"],
+            fitness=row["fitness"], ambiguous=row["ambiguous"], level_of_detection=row["level_of_detection"],
+            regions=list(row["regions"] or []), model_format=row["model_format"], summary=row["summary"] or {},
+            files=files, part=part, station=row["station"],
+        )
+
 
 @dataclass
 class NewVersion:
@@ -190,7 +229,12 @@ def finite_float(value: Any) -> float | None:
     if value is None:
         return None
     value = float(value)
-    return value if np.isfinite(value) else None
+    return value if math.isfinite(value) else None
+
+
+def utc(value: datetime) -> datetime:
+    """A database time as an aware UTC time (SQLite gives them back without a zone)."""
+    return value if value.tzinfo else value.replace(tzinfo=UTC)
 
 
 def plain(value: Any) -> Any:

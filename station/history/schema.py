@@ -24,14 +24,13 @@ from sqlalchemy import create_engine, event, inspect, text
 from sqlalchemy.engine import Connection, Engine
 
 from station.errors import HistoryError
+from station.history.revision import BUSY_TIMEOUT_MS as BUSY_TIMEOUT_MS
+from station.history.revision import HEAD_REVISION as HEAD_REVISION
+from station.history.revision import KNOWN_REVISIONS as KNOWN_REVISIONS
 
 logger = logging.getLogger(__name__)
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
-#: The newest revision in ``migrations/versions`` (a test checks they agree).
-HEAD_REVISION = "0002"
-KNOWN_REVISIONS = ("0001", "0002")
-BUSY_TIMEOUT_MS = 10_000
 #: pg_advisory_xact_lock key of schema migrations ("scanstat" in ASCII).
 MIGRATION_LOCK_KEY = 0x7363616E73746174
 

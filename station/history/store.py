@@ -47,15 +47,18 @@ from station.history.blobs import BlobStore
 from station.history.dbblobs import DatabaseBlobs
 from station.history.models import PartRow, RefRow, StationRow, VersionFileRow, VersionRow
 from station.history.records import (
+    VERSION_COLUMNS,
     Committed,
     NewVersion,
     Part,
     RecoveryReport,
+    UnknownPartError,
     Version,
     VersionFile,
     finite_float,
     identity_dict,
     plain,
+    utc,
 )
 from station.history.schema import SchemaTooNewError, make_engine, migrate_engine
 from station.history.schema import safe_url as _safe
@@ -66,11 +69,8 @@ HEAD = "head"
 DEFAULT_PART = "default"
 _PART_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
-__all__ = ["Committed", "History", "NewVersion", "Part", "RecoveryReport", "Version", "VersionFile"]
-
-
-class UnknownPartError(HistoryError, LookupError):
-    """No part has that name."""
+__all__ = ["Committed", "History", "NewVersion", "Part", "RecoveryReport", "UnknownPartError", "Version",
+           "VersionFile"]
 
 
 class History:
@@ -359,13 +359,13 @@ class History:
         name = name or self._current_part_name(session)
         row = session.scalar(select(PartRow).where(PartRow.name == name))
         if row is None:
-            raise UnknownPartError(f"no part {name} (see `station part list`; `station part new {name}`)")
+            raise UnknownPartError(name)
         return row
 
     def _part(self, row: PartRow, head: int | None, count: int) -> Part:
         model = None if row.model_sha256 is None else self._file("model", row.model_sha256,
                                                                  row.model_suffix, 0)
-        return Part(row.id, row.name, _utc(row.created), row.station, head, count, model)
+        return Part(row.id, row.name, utc(row.created), row.station, head, count, model)
 
     def _filtered(self, session: Session, part: str | None, station: str | None) -> Any:
         query = select(VersionRow)
@@ -410,21 +410,6 @@ class History:
         return self._part_names.get(part_id, "?")
 
     def _version(self, row: VersionRow) -> Version:
-        transform = None if row.transform is None else [list(r) for r in row.transform]
-        return Version(
-            id=row.id, parent=row.parent_id, created=_utc(row.created), trigger=row.trigger,
-            trigger_detail=row.trigger_detail or {},
-            device={"driver": row.device_driver, "model": row.device_model, "serial": row.device_serial,
-                    "firmware": row.device_firmware, "profile": row.device_profile,
-                    "calibration_hash": row.device_calibration_hash},
-            units=row.scan_units, points=row.scan_points, transform=transform, rmse=row.rmse,
-            fitness=row.fitness, ambiguous=row.ambiguous, level_of_detection=row.level_of_detection,
-            regions=list(row.regions or []), model_format=row.model_format, summary=row.summary or {},
-            files={f.role: self._file(f.role, f.sha256, f.suffix, f.size_bytes) for f in row.files},
-            part=self._part_name(row.part_id), station=row.station,
-        )
-
-
-def _utc(value: datetime) -> datetime:
-    return value if value.tzinfo else value.replace(tzinfo=UTC)
-
+        files = {f.role: self._file(f.role, f.sha256, f.suffix, f.size_bytes) for f in row.files}
+        return Version.from_columns({name: getattr(row, name) for name in VERSION_COLUMNS}, files,
+                                    self._part_name(row.part_id))
