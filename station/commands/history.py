@@ -1,16 +1,23 @@
-"""``station history [--part NAME | --all] [--station NAME] [--json]``: the versions, from the database."""
+"""``station history [--part NAME | --all] [--station NAME] [--json]``: the versions, from the database.
+
+A new process each run, so what it imports is most of its time: the rows
+are read by :mod:`station.history.listing` through the database's own
+driver (no SQLAlchemy, no numpy), and through :class:`History` only where
+that cannot read them (a database to migrate, another driver).
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Mapping
 from typing import Any
 
 from station.cli import add_config_option
-from station.config import config_from_args
-from station.history import History, Version
-from station.output import print_json
+from station.config import StationConfig, config_from_args
+from station.history.listing import open_listing
+from station.history.records import Version
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -58,16 +65,51 @@ def timings_line(summary: Mapping[str, Any]) -> str:
     return text + (f" ({', '.join(extra)})" if extra else "")
 
 
-def run(args: argparse.Namespace) -> int:
-    config = config_from_args(args)
+def read(args: argparse.Namespace, config: StationConfig) -> tuple[str | None, list[Version], dict[str, int | None]]:
+    """The part listed (None: every part), its versions oldest first, and every part's head.
+
+    Raises
+    ------
+    UnknownPartError
+        ``--part`` names no part: an error, not an empty list.
+    """
+    listing = open_listing(config.db_url, config.data_dir, config.station_name)
+    if listing is not None:
+        with listing:
+            part = None if args.all else (args.part or listing.current_part_name())
+            return part, list(listing.versions(part, station=args.station)), listing.heads()
+    from station.history import History
+
     with History.from_config(config) as history:
         part = None if args.all else (args.part or history.current_part_name())
         if part is not None:
-            history.part(part)  # an unknown part is an error, not an empty list
+            history.part(part)
         versions = history.versions(part, station=args.station)
-        heads = {p.name: p.head for p in history.parts()}
+        return part, versions, {p.name: p.head for p in history.parts()}
+
+
+def print_entries(entries: list[dict[str, Any]]) -> None:
+    """The JSON list as :func:`station.output.print_json` writes it, without loading numpy for it.
+
+    The entries are plain values read back from the database; only a stored
+    NaN or infinity (never written by the station) needs print_json's conversion to null.
+    """
+    try:
+        text = json.dumps(entries, allow_nan=False)
+    except (TypeError, ValueError):
+        from station.output import print_json
+
+        print_json(sys.stdout, entries)
+        return
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    part, versions, heads = read(args, config)
     if args.json:
-        print_json(sys.stdout, [{**v.to_dict(), "head": v.id == heads.get(v.part)} for v in versions])
+        print_entries([{**v.to_dict(), "head": v.id == heads.get(v.part)} for v in versions])
         return 0
     if not versions:
         print(f"no versions yet{'' if part is None else f' of part {part}'}", file=sys.stderr)
