@@ -13,9 +13,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
-import pkgutil
 import sys
 from collections.abc import Sequence
+from types import ModuleType
 
 logger = logging.getLogger(__name__)
 
@@ -48,18 +48,37 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0,
                         help="more log output on stderr (-vv for device traffic)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    import station.commands as commands
-
-    names = sorted(info.name for info in pkgutil.iter_modules(commands.__path__))
     chosen = _chosen_command(argv) if argv is not None else None
-    if chosen in names:
-        names = [chosen]
-    for name in names:
-        module = importlib.import_module(f"station.commands.{name}")
+    module = _command_module(chosen) if chosen else None
+    # Listing the package takes pkgutil and inspect: only without a known command (help, a typo).
+    modules = [module] if module is not None else [
+        importlib.import_module(f"station.commands.{name}") for name in _command_names()]
+    for module in modules:
         register = getattr(module, "register", None)
         if register is not None:
             register(sub)
     return parser
+
+
+def _command_names() -> list[str]:
+    import pkgutil
+
+    import station.commands as commands
+
+    return sorted(info.name for info in pkgutil.iter_modules(commands.__path__))
+
+
+def _command_module(name: str) -> ModuleType | None:
+    """The module of sub-command ``name``, or None if there is none by that name."""
+    if not name.isidentifier() or name.startswith("_"):
+        return None
+    qualified = f"station.commands.{name}"
+    try:
+        return importlib.import_module(qualified)
+    except ModuleNotFoundError as exc:
+        if exc.name != qualified:
+            raise  # the command exists; something it imports is missing
+        return None
 
 
 def add_config_option(parser: argparse.ArgumentParser) -> None:

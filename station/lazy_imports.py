@@ -15,9 +15,8 @@ ships it.
 
 from __future__ import annotations
 
-import importlib.abc
+import importlib
 import importlib.machinery
-import importlib.util
 import logging
 import sys
 import types
@@ -49,16 +48,22 @@ class _DeferredModule(types.ModuleType):
         return forward
 
 
-class _DeferringFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    """Answers the import of ``name`` with a :class:`_DeferredModule`, once."""
+class _DeferringFinder:
+    """Answers the import of ``name`` with a :class:`_DeferredModule`, once.
+
+    A meta path finder and loader by its methods, not by ``importlib.abc``'s
+    base classes: importing those costs every ``station`` command (10-20 ms).
+    """
 
     def __init__(self, name: str) -> None:
         self.name = name
 
-    def find_spec(self, fullname: str, path: Any = None, target: Any = None):
+    def find_spec(self, fullname: str, path: Any = None,
+                  target: Any = None) -> importlib.machinery.ModuleSpec | None:
         if fullname != self.name:
             return None
-        return importlib.machinery.ModuleSpec(fullname, self)
+        loader: Any = self  # a Loader by its methods (see above)
+        return importlib.machinery.ModuleSpec(fullname, loader)
 
     def create_module(self, spec: importlib.machinery.ModuleSpec) -> types.ModuleType:
         return _DeferredModule(spec.name, self._load_real)
@@ -79,8 +84,13 @@ class _DeferringFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
 
 
 def defer_open3d_plotly() -> None:
-    """Make Open3D's plotly helpers load on first call, if Open3D is not imported yet."""
-    if "open3d" in sys.modules or importlib.util.find_spec("open3d") is None:
+    """Make Open3D's plotly helpers load on first call, if Open3D is not imported yet.
+
+    Without Open3D installed the finder is never asked (the module's parent
+    package cannot import), so it is not looked for: that search costs a
+    command that never uses Open3D.
+    """
+    if "open3d" in sys.modules:
         return
     if any(isinstance(f, _DeferringFinder) and f.name == PLOTLY_MODULE for f in sys.meta_path):
         return

@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 PROBE = """
 import json, sys
 from station.lazy_imports import defer_open3d_plotly
@@ -47,3 +49,42 @@ def test_station_register_does_not_import_dash(tmp_path):
                           str(tmp_path / "b.ply"), "--json"], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert np.allclose(np.asarray(json.loads(out.stdout)["transform"])[:3, 3], [0.1, 0.0, 0.0], atol=0.02)
+
+
+#: What ``station history`` must not load: the ORM and migrations, the geometry stack, the web server.
+NOT_FOR_HISTORY = ("sqlalchemy", "alembic", "numpy", "open3d", "trimesh", "scipy", "station.web",
+                   "station.history.store", "station.history.models", "station.pipeline")
+
+HISTORY_PROBE = """
+import json, sys
+from station.cli import main
+code = main(sys.argv[1:])
+print(json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in ("psycopg", "sqlite3")
+                        or any(m == n or m.startswith(n + ".") for n in {not_for}))), file=sys.stderr)
+sys.exit(code)
+"""
+
+
+@pytest.mark.parametrize("engine", ["sqlite", "postgresql"])
+def test_station_history_loads_neither_the_orm_nor_numpy(engine: str, tmp_path, request) -> None:
+    from station.history import History, NewVersion
+
+    url = (f"sqlite:///{tmp_path / 'data' / 'history.sqlite3'}" if engine == "sqlite"
+           else request.getfixturevalue("pg_url"))
+    scan = tmp_path / "scan.ply"
+    scan.write_bytes(b"ply")
+    with History(url, tmp_path / "data", station="bench-1") as history:
+        history.new_part("bracket")
+        first = history.commit(NewVersion(parent=None, trigger="pedal", files={"scan": scan}, part="bracket"))
+    config = tmp_path / "station.toml"
+    database = f'database_url = "{url}"\n' if engine == "postgresql" else ""
+    config.write_text(f'[station]\ndata_dir = "{tmp_path / "data"}"\nname = "bench-1"\n{database}')
+    out = subprocess.run([sys.executable, "-c", HISTORY_PROBE.format(not_for=repr(NOT_FOR_HISTORY)),
+                          "--config", str(config), "history", "--part", "bracket", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert [e["id"] for e in json.loads(out.stdout)] == [first.id]
+    loaded = json.loads(out.stderr.strip().splitlines()[-1])
+    driver = "sqlite3" if engine == "sqlite" else "psycopg"
+    # It read the database through the engine's driver alone.
+    assert {m.split(".")[0] for m in loaded} == {driver}, loaded
