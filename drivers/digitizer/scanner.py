@@ -53,6 +53,11 @@ SETTINGS: tuple[Setting, ...] = (
 )
 
 
+#: One laser's stripe points at one view: points (k, 3), laser, view, angle_deg,
+#: intensity (k,), and the camera centre (3,) in the turntable frame.
+_ViewPart = tuple[np.ndarray, int, int, float, np.ndarray, np.ndarray]
+
+
 class DigitizerScanner:
     """The station's scanner for a laser turntable; the board's dialect is pluggable.
 
@@ -182,7 +187,7 @@ class DigitizerScanner:
             raise ValueError(f"views must be >= 1, got {views}")
         started_s = time.time()
         start_deg = self.board.angle_deg
-        parts: list[tuple[np.ndarray, int, int, float, np.ndarray]] = []
+        parts: list[_ViewPart] = []
         try:
             for laser in self.lasers:
                 self.board.set_laser(laser, False)
@@ -230,12 +235,12 @@ class DigitizerScanner:
                 & (radius < self.max_radius_mm))
 
     @staticmethod
-    def _merge(parts: list[tuple[np.ndarray, int, int, float, np.ndarray, np.ndarray]]) -> PointCloud:
+    def _merge(parts: list[_ViewPart]) -> PointCloud:
         if not parts:
             return PointCloud(points=np.zeros((0, 3)), fields={})
         points = np.vstack([p[0] for p in parts])
         sizes = [len(p[0]) for p in parts]
-        fields = {
+        fields: dict[str, np.ndarray] = {
             "laser": np.repeat(np.array([p[1] for p in parts], dtype=np.int32), sizes),
             "view": np.repeat(np.array([p[2] for p in parts], dtype=np.int32), sizes),
             "angle_deg": np.repeat(np.array([p[3] for p in parts], dtype=np.float64), sizes),
