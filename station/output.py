@@ -7,7 +7,7 @@ import os
 import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TextIO
 
 from core.errors import InputError
 from core.io.jsonable import dumps, jsonable
@@ -17,7 +17,7 @@ to_jsonable = jsonable
 
 
 @contextlib.contextmanager
-def stdout_reserved() -> Iterator[Any]:
+def stdout_reserved() -> Iterator[TextIO]:
     """Point file descriptor 1 at stderr while the body runs.
 
     Libraries that write to stdout from C++ (Open3D) cannot be silenced
@@ -38,7 +38,7 @@ def stdout_reserved() -> Iterator[Any]:
         real.close()
 
 
-def print_json(stream: Any, obj: Any) -> None:
+def print_json(stream: TextIO, obj: object) -> None:
     """Write one JSON object and a newline."""
     stream.write(dumps(obj))
     stream.write("\n")

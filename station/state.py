@@ -76,7 +76,13 @@ class TriggerState(TypedDict):
 
 
 class StateChanges(TypedDict, total=False):
-    """What one :meth:`StateBus.update` may change (the fields of :class:`StationState`)."""
+    """What one :meth:`StateBus.update` may change (the fields of :class:`StationState`).
+
+    The same fields written twice: a TypedDict cannot inherit its keys as
+    optional from a total one. The type checker holds the two together
+    (:func:`initial_state` must fill a whole :class:`StationState`; each
+    ``update(**changes)`` must name fields of this one).
+    """
 
     state: str
     status: str

@@ -43,6 +43,8 @@ from typing import Any
 from core.io.jsonable import dumps
 from station.bounded import RequestError, loads_bounded
 from station.errors import HistoryError, UnknownVersionError
+from station.history import History, Version
+from station.state import StationState
 from station.web import render
 from station.web.backend import ActionRefused, Backend
 
@@ -69,7 +71,7 @@ class Response:
     headers: dict[str, str] = field(default_factory=dict)
 
 
-def json_response(status: int, value: Any, headers: Mapping[str, str] | None = None) -> Response:
+def json_response(status: int, value: object, headers: Mapping[str, str] | None = None) -> Response:
     body = dumps(value).encode()
     return Response(status, body, "application/json", dict(headers or {}))
 
@@ -97,7 +99,7 @@ class WebApi:
         Returns the trigger health list (``[{"name", "type", "ok", "status"}]``).
     """
 
-    def __init__(self, history: Any, backend: Backend, csrf: str,
+    def __init__(self, history: History, backend: Backend, csrf: str,
                  triggers: Callable[[], list[dict[str, Any]]] | None = None) -> None:
         self.history = history
         self.backend = backend
@@ -134,10 +136,9 @@ class WebApi:
         """The live state with the trigger (pedal) health added."""
         return self.decorate(self.backend.snapshot())
 
-    def decorate(self, state: dict[str, Any]) -> dict[str, Any]:
-        if "triggers" not in state:
-            state = {**state, "triggers": self.triggers() if self.triggers else []}
-        return state
+    def decorate(self, state: StationState) -> dict[str, Any]:
+        """The state as the page gets it: the daemon's fields and ``triggers`` (their health)."""
+        return {**state, "triggers": self.triggers() if self.triggers else []}
 
     def _get(self, path: str, query: Mapping[str, list[str]]) -> Response:
         if path == "/api/session":
@@ -194,7 +195,7 @@ class WebApi:
         query = query or {}
         part = _query_text(query, "part") or self.history.current_part_name()
         station = _query_text(query, "station")
-        limit = _query_int(query, "limit", PAGE_VERSIONS, 1, MAX_PAGE_VERSIONS)
+        limit = _query_int(query, "limit", PAGE_VERSIONS, 1, MAX_PAGE_VERSIONS) or PAGE_VERSIONS
         before = _query_int(query, "before", None, 1, None)
         page, total = self.history.page(part, station=station, limit=limit, before=before)
         head = self.history.head_id(part)
@@ -210,7 +211,7 @@ class WebApi:
         return {"parts": [p.to_dict() for p in self.history.parts()], "current": self.history.current_part_name(),
                 "station": self.history.station, "stations": self.history.stations()}
 
-    def detail(self, version: Any) -> dict[str, Any]:
+    def detail(self, version: Version) -> dict[str, Any]:
         head = self.history.head_id(version.part)
         children = self.history.children(version.id)
         out = summary(version, head, children)
@@ -225,14 +226,14 @@ class WebApi:
         })
         return out
 
-    def _version(self, ref: Any) -> Any:
+    def _version(self, ref: object) -> Version:
         if not isinstance(ref, str) or not _ID.match(ref):
             raise ApiError(400, f"bad version id {ref!r}: use a positive whole number")
         return self.history.get(int(ref))
 
     # -- files ------------------------------------------------------------------
 
-    def _download(self, version: Any, what: str, *, attachment: bool = True) -> Response:
+    def _download(self, version: Version, what: str, *, attachment: bool = True) -> Response:
         if what not in DOWNLOADS:
             raise ApiError(404, f"cannot download {what!r} (one of: {', '.join(DOWNLOADS)})")
         if what == "scan":
@@ -254,13 +255,13 @@ class WebApi:
         raise ApiError(404, f"version {version.id}'s model is {stored.upper()}: no {wanted.upper()} "
                             "form of it exists")
 
-    def _labels_file(self, version: Any) -> Path:
+    def _labels_file(self, version: Version) -> Path:
         if "labels" not in version.files:
             raise ApiError(404, f"version {version.id} has no labelled scan (it was not compared "
                                 "with anything)")
         return version.files["labels"].path
 
-    def _picture(self, version: Any, kind: str) -> Response:
+    def _picture(self, version: Version, kind: str) -> Response:
         stored = version.files.get("deviation" if kind == "thumb" else kind)
         if kind != "thumb" and stored is not None:
             return _file_response(version, kind, f"v{version.id}-{kind}", attachment=False)
@@ -310,7 +311,7 @@ class WebApi:
         return data
 
 
-def summary(version: Any, head: int | None, children: list[int]) -> dict[str, Any]:
+def summary(version: Version, head: int | None, children: list[int]) -> dict[str, Any]:
     """The per-version fields the history list and tree need."""
     files = version.files
     model_suffix = files["model"].suffix.lstrip(".") if "model" in files else ""
@@ -372,7 +373,7 @@ def _json_body(body: bytes) -> dict[str, Any]:
     return value
 
 
-def _file_response(version: Any, role: str, stem: str, attachment: bool) -> Response:
+def _file_response(version: Version, role: str, stem: str, attachment: bool) -> Response:
     f = version.files.get(role)
     if f is None:
         raise ApiError(404, f"version {version.id} has no {role} file")
@@ -398,7 +399,8 @@ def _mesh_as(path: Path, file_type: str, units: str) -> bytes:
         from station.web.threemf import mesh_to_3mf
 
         return mesh_to_3mf(mesh.vertices, mesh.faces, units=units)
-    return mesh.export(file_type=file_type)
+    data = mesh.export(file_type=file_type)
+    return data if isinstance(data, bytes) else str(data).encode()  # STL/PLY export bytes
 
 
 def _attachment(filename: str) -> dict[str, str]:

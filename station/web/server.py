@@ -34,18 +34,23 @@ import logging
 import mimetypes
 import queue
 import re
+import socket
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, HTTPServer
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 from urllib.parse import parse_qs, urlsplit
 
+from drivers.triggers.base import Trigger
 from drivers.unixserver import Deadlines, WorkerPool
+from station.config import StationConfig
+from station.history import History
+from station.state import StateBus
 from station.web import security
 from station.web.api import MAX_BODY_BYTES, Response, WebApi, error
-from station.web.backend import Backend, InProcessBackend
+from station.web.backend import Backend, ControlHandler, InProcessBackend
 from station.web.security import WebSettings, web_settings
 
 logger = logging.getLogger(__name__)
@@ -77,7 +82,9 @@ class BoundedHTTPServer(HTTPServer):
         self.deadlines = Deadlines("web-deadlines")
         super().__init__(address, handler)
 
-    def process_request(self, request: Any, client_address: Any) -> None:
+    def process_request(self, request: socket.socket | tuple[bytes, socket.socket],
+                        client_address: Any) -> None:
+        assert isinstance(request, socket.socket)  # a stream server's request is its connection
         request.settimeout(self.timeout_s)  # also bounds a send to a client that stopped reading
         if not self.pool.submit(lambda: self._work(request, client_address)):
             with contextlib.suppress(OSError):
@@ -88,7 +95,7 @@ class BoundedHTTPServer(HTTPServer):
                              b"\r\n\r\n" + body)
             self.shutdown_request(request)
 
-    def _work(self, request: Any, client_address: Any) -> None:
+    def _work(self, request: socket.socket, client_address: Any) -> None:
         try:
             self.finish_request(request, client_address)
         except Exception:
@@ -142,8 +149,9 @@ class WebServerHandle:
         logger.info("web page stopped")
 
 
-def start_web_server(config: Any, history: Any, state_bus: Any = None, control: Any = None, *,
-                     triggers: Sequence[Any] | None = None, backend: Backend | None = None,
+def start_web_server(config: StationConfig, history: History, state_bus: StateBus | None = None,
+                     control: ControlHandler | str | Path | None = None, *,
+                     triggers: Sequence[Trigger] | None = None, backend: Backend | None = None,
                      host: str | None = None, port: int | None = None) -> WebServerHandle:
     """Serve the bench display in a background thread.
 
@@ -171,8 +179,8 @@ def start_web_server(config: Any, history: Any, state_bus: Any = None, control: 
     OSError
         The port cannot be bound.
     """
-    where = str(getattr(config, "path", None) or "config")
-    settings = web_settings(getattr(config, "web", {}) or {}, where, host=host, port=port)
+    where = str(config.path or "config")
+    settings = web_settings(config.web or {}, where, host=host, port=port)
     settings = security.ensure_token(settings, config.control_socket, config.control_group, where=where)
     if backend is None:
         if state_bus is None:
@@ -195,12 +203,12 @@ def start_web_server(config: Any, history: Any, state_bus: Any = None, control: 
     return handle
 
 
-def _trigger_health(triggers: Sequence[Any]) -> Callable[[], list[dict[str, Any]]]:
+def _trigger_health(triggers: Sequence[Trigger]) -> Callable[[], list[dict[str, Any]]]:
     def health() -> list[dict[str, Any]]:
         out = []
         for trig in triggers:
             status = trig.describe()
-            problem = getattr(trig, "problem", None)
+            problem = trig.problem
             ok = problem is None and "missing" not in status
             out.append({"name": trig.name, "type": type(trig).__name__.removesuffix("Trigger").lower(),
                         "ok": ok, "status": status, "problem": problem})
@@ -271,7 +279,7 @@ class _Handler(BaseHTTPRequestHandler):
         if body is None:
             return
         self._request_read()
-        port = int(self.server.server_address[1])
+        port = cast(HTTPServer, self.server).server_port
         if not security.host_allowed(self.settings, self.headers.get("Host"), port):
             self._send(error(421, f"Host {self.headers.get('Host')!r} is not this station's address"))
             return
@@ -328,9 +336,10 @@ class _Handler(BaseHTTPRequestHandler):
         if name is not None:
             file = STATIC_DIR / name
         elif path.startswith("/vendor/three/"):
-            file = _three_file(path.removeprefix("/vendor/three/"))
-            if file is None:
+            three = _three_file(path.removeprefix("/vendor/three/"))
+            if three is None:
                 return error(404, f"{path}: not a file of the three package (is it installed?)")
+            file = three
         else:
             return error(404, f"no such page: {path}")
         try:
@@ -355,7 +364,7 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Connection", "close")
         self.end_headers()
         self.close_connection = True
-        last_health: Any = None
+        last_health: object = None
         idle_s = 0.0
         try:
             self.wfile.write(b"retry: 2000\n\n")
