@@ -88,6 +88,8 @@ class EngineResult:
     engine: str
     fill_s: float
     first: Run | None = None
+    plan: str = ""
+    no_pyc: list[Run] = field(default_factory=list)
     cli: list[Run] = field(default_factory=list)
     peer: list[Run] = field(default_factory=list)
     bare: list[Run] = field(default_factory=list)
@@ -215,6 +217,24 @@ def peer_command(engine: str, url: str, db_path: Path | None, server: object, pa
     return ["psql", "-h", str(server.socket_dir), "-U", server.user, "-d", database, "-At", "-c", sql]
 
 
+def query_plan(url: str, part: str) -> str:
+    """The database's plan for the listing's first page of one part (index or scan)."""
+    from sqlalchemy import create_engine
+
+    from station.history.listing import page_sql
+
+    engine = create_engine(url)
+    try:
+        with engine.connect() as conn:
+            part_id = conn.exec_driver_sql(f"SELECT id FROM parts WHERE name = '{part}'").scalar()
+            sql = page_sql([f"part_id = {int(part_id)}"]).replace("?", "0")
+            if engine.dialect.name == "sqlite":
+                return "; ".join(str(row[-1]) for row in conn.exec_driver_sql(f"EXPLAIN QUERY PLAN {sql}"))
+            return "; ".join(" ".join(str(row[0]).split()) for row in conn.exec_driver_sql(f"EXPLAIN {sql}"))
+    finally:
+        engine.dispose()
+
+
 def time_in_process(config: Path, parts: list[str], runs: int, rng: np.random.Generator) -> list[float]:
     """Wall s of the ORM read of ``history --part P --json`` once started (parts, versions, JSON)."""
     from station.config import load_config
@@ -294,6 +314,8 @@ def measure(engine: str, url: str, scratch: Path, server: object, args: argparse
     history = [*STATION, "--config", str(config), "history", "--json", "--part"]
     db_path = scratch / "data" / "history.sqlite3" if engine == "sqlite" else None
     parts = [str(p) for p in rng.choice(names, size=args.runs + 1, replace=False)]
+    result.plan = query_plan(url, parts[0])
+    print(f"[{engine}] plan of a page of one part: {result.plan}", flush=True)
     result.first = timed([*history, parts[0]], env, history_check(parts[0], args.versions))
     print(f"[{engine}] first run (compiles .pyc): {result.first.wall_s:.3f} s wall, "
           f"{result.first.cpu_s:.3f} s CPU (load {result.first.load:.1f})", flush=True)
@@ -309,6 +331,11 @@ def measure(engine: str, url: str, scratch: Path, server: object, args: argparse
               f"{peer.wall_s:.3f} s wall, {peer.cpu_s:.3f} s CPU; python -c pass {bare.wall_s:.3f} s",
               flush=True)
     result.help = [timed([*STATION, "history", "--help"], env) for _ in range(args.runs)]
+    # The project's modules compiled on every run; the libraries' installed .pyc files still read.
+    cold_env = {**{k: v for k, v in env.items() if k != "PYTHONPYCACHEPREFIX"}, "PYTHONDONTWRITEBYTECODE": "1"}
+    result.no_pyc = [timed([*history, part], cold_env, history_check(part, args.versions)) for part in parts[1:4]]
+    print(f"[{engine}] without .pyc files: {statistics.median(r.wall_s for r in result.no_pyc):.3f} s wall, "
+          f"{statistics.median(r.cpu_s for r in result.no_pyc):.3f} s CPU", flush=True)
     result.inside = time_in_process(config, names, args.runs, rng)
     print(f"[{engine}] history --help CPU {statistics.median(r.cpu_s for r in result.help):.3f} s; "
           f"in-process ORM read+JSON {statistics.median(result.inside):.3f} s", flush=True)
@@ -343,6 +370,10 @@ def engine_table(r: EngineResult, versions: int) -> str:
     if r.first is not None:
         rows.insert(3, ["first run (compiles the `.pyc` files): wall / CPU", r.first.wall_s, r.first.cpu_s,
                         "—"])
+    if r.no_pyc:
+        rows.insert(4, ["every run without `.pyc` files (`PYTHONDONTWRITEBYTECODE=1`): wall / CPU",
+                        statistics.median(x.wall_s for x in r.no_pyc), statistics.median(x.cpu_s for x in r.no_pyc),
+                        "—"])
     if r.page:
         rows += [
             ["bench page first contentful paint (Chromium)", *med_max([f for _, f, _, _ in r.page]),
@@ -367,7 +398,8 @@ def report(results: list[EngineResult], args: argparse.Namespace, seed: int) -> 
                  "a throwaway PostgreSQL on the same machine (Unix socket), every file's bytes in `blob_chunks`")
         sections.append(f"### {r.engine}\n\n{where}; filled in {r.fill_s:.1f} s (bulk insert). "
                         f"{'Target met.' if met(r) else 'A target was MISSED.'}\n\n"
-                        f"{engine_table(r, args.versions)}")
+                        f"{engine_table(r, args.versions)}\n\nPlan of a page of one part's versions: "
+                        f"`{r.plan}`.")
     body = "\n\n".join(sections)
     return f"""## Shop history (`bench/history.py`)
 
