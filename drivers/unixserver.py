@@ -43,6 +43,8 @@ logger = logging.getLogger(__name__)
 
 #: Longest path a Unix socket can be bound to (``sun_path`` less its NUL).
 MAX_SOCKET_PATH_BYTES = 107
+#: Numbers the temporary names of this process's binds.
+_BINDS = itertools.count(1)
 
 
 class SocketInUseError(OSError):
@@ -269,7 +271,7 @@ class UnixServer:
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
         # Bound under a temporary name and renamed: a waiting client never meets a
         # socket that does not listen yet, and a stale one is replaced in one step.
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.{threading.get_ident() % 10000}")
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.{next(_BINDS)}")
         target = tmp if len(os.fsencode(tmp)) <= MAX_SOCKET_PATH_BYTES else self.path
         with contextlib.suppress(FileNotFoundError):
             target.unlink()
