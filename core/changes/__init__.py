@@ -1,6 +1,9 @@
 """What changed between a reference (a scan or a model) and a new scan.
 
-``detect``        :func:`core.changes.detect.detect_changes`, the whole stage.
+``detect``        :func:`core.changes.detect.detect_changes`, the whole stage, in named steps.
+``result``        :class:`~core.changes.result.ChangeResult`, what it found (``changes.json``).
+``normals``       outward normals at the noise's scale, as the comparison needs them.
+``refine``        the pose refined on the stable part of the scan.
 ``mesh_distance`` signed distances from scan points to the model's triangles.
 ``m3c2``          normal-directed comparison with a reference scan (after M3C2).
 ``regions``       changed points grouped into regions and measured.
@@ -10,5 +13,6 @@
 
 May import: :mod:`core.points`, :mod:`core.mesh` (repair, provenance),
 :mod:`core.io`, :mod:`core.types`, :mod:`core.errors`, and
-:mod:`core.registration` only to align a scan that arrives without a pose.
+:mod:`core.registration` only to align a scan that arrives without a pose
+(and to type the registration a result carries).
 """

@@ -1,0 +1,114 @@
+"""One detection of the scan in one pose: distances, thresholds, changed points.
+
+:class:`Comparison` holds the scan and the reference prepared once
+(:func:`core.changes.detect.detect_changes` builds it); its
+:meth:`~Comparison.measure` is called for each pose worth measuring (the
+registration's, an ambiguous alternative, the stable-part refinement) and
+returns a :class:`Pass`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from core.changes.m3c2 import compare_clouds
+from core.changes.mesh_distance import MeshDistance, mesh_distances
+from core.points.noise import distance_spread, level_of_detection, registration_error
+
+#: Points an averaging neighbourhood should hold: the cylinder radius is
+#: the distance that holds this many, so noise averages by sqrt(12).
+NEIGHBOURHOOD_POINTS = 12
+#: Scan points with fewer same-facing neighbours within the averaging
+#: radius than the expected count over this are strays: no data.
+STRAY_FRACTION = 4
+
+
+@dataclass(frozen=True)
+class Scales:
+    """Each input's noise and the averaging radius (data units)."""
+
+    sigma_scan: float
+    sigma_ref: float  # 0 for a model: it is exact
+    radius: float  # holds NEIGHBOURHOOD_POINTS of the sparser input
+    max_depth: float
+
+
+@dataclass(frozen=True)
+class Pass:
+    """One measurement of the scan in one pose (arrays are per scan point)."""
+
+    pose: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    tree: cKDTree
+    distance: np.ndarray
+    ref_normals: np.ndarray
+    lod: np.ndarray
+    reg_error: float
+    changed: np.ndarray
+    thin: np.ndarray  # measured on a thin reference trace: may extend a region, not start one
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """The scan and the reference prepared for measuring the scan in any pose.
+
+    Normals are at the noise's scale (:func:`noise_scale_normals`); against a
+    model ``mesh_query`` measures distances to its surface, against a scan
+    ``ref_tree`` serves the cylinder comparison.
+    """
+
+    scan_points: np.ndarray
+    scan_normals: np.ndarray
+    ref_points: np.ndarray
+    ref_normals: np.ndarray
+    scales: Scales
+    tolerance: float | None
+    mesh_query: MeshDistance | None
+    ref_tree: cKDTree | None
+    mesh: trimesh.Trimesh | None  # the reference surface when it is a model
+
+    def measure(self, pose: np.ndarray) -> Pass:
+        """Distances, thresholds and changed points with the scan in ``pose``."""
+        s = self.scales
+        points = self.scan_points @ pose[:3, :3].T + pose[:3, 3]
+        normals = self.scan_normals @ pose[:3, :3].T
+        tree = cKDTree(points)
+        if self.mesh_query is not None:
+            distance, n_ref, n_scan, ref_nrm, spread_scan = mesh_distances(
+                self.mesh_query, points, normals, tree, s.radius, NEIGHBOURHOOD_POINTS)
+            spread_ref = np.zeros(len(points))
+            thin = np.zeros(len(points), dtype=bool)
+        else:
+            cmp = compare_clouds(points, normals, self.ref_points, self.ref_normals, radius=s.radius,
+                                 max_depth=s.max_depth, expected_count=NEIGHBOURHOOD_POINTS,
+                                 sigma_scan=s.sigma_scan, sigma_reference=s.sigma_ref,
+                                 scan_tree=tree, reference_tree=self.ref_tree)
+            distance, n_ref, n_scan, ref_nrm = (cmp.distance, cmp.n_reference, cmp.n_scan,
+                                                cmp.reference_normals)
+            spread_ref, spread_scan, thin = cmp.spread_reference, cmp.spread_scan, cmp.thin
+        # A point with hardly any neighbours of its own is an outlier or a
+        # stray: its distance cannot be averaged, so it is not measured.
+        distance = np.where(n_scan < NEIGHBOURHOOD_POINTS // STRAY_FRACTION, np.nan, distance)
+        # M3C2 uses each cylinder's own roughness; never less than the
+        # cloud-wide noise, so a lucky quiet neighbourhood is not trusted more.
+        local_ref = np.fmax(np.nan_to_num(spread_ref), s.sigma_ref)
+        local_scan = np.fmax(np.nan_to_num(spread_scan), s.sigma_scan)
+        lod, reg_error = threshold(distance, local_ref, n_ref, local_scan, n_scan, self.tolerance)
+        changed = np.abs(np.nan_to_num(distance)) > lod
+        return Pass(pose, points, normals, tree, distance, ref_nrm, lod, reg_error, changed, thin)
+
+
+def threshold(distance: np.ndarray, sigma_ref: np.ndarray, n_ref: np.ndarray,
+               sigma_scan: np.ndarray, n_scan: np.ndarray,
+               tolerance: float | None) -> tuple[np.ndarray, float]:
+    """Per-point level of detection (or the tolerance) and the registration error."""
+    spread = distance_spread(sigma_ref, n_ref, sigma_scan, n_scan)
+    reg_error = registration_error(distance, spread)
+    if tolerance is not None:
+        return np.full(len(distance), float(tolerance)), reg_error
+    return level_of_detection(spread, reg_error), reg_error
