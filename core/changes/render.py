@@ -11,7 +11,9 @@
 
 Points are splatted into images with a depth buffer in numpy (orthographic
 views, shaded by the normal), so 150k points render in well under a
-second with matplotlib's Agg backend; no display or GPU is needed.
+second. Each picture is its own :class:`matplotlib.figure.Figure` on an Agg
+canvas: no pyplot state, no backend switched for the process, no display or
+GPU needed. matplotlib is imported on first use (it costs start-up time).
 """
 
 from __future__ import annotations
@@ -19,10 +21,17 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from core.changes.regions import Region
 from core.io.atomic import atomic_path
+from core.points.sampling import point_spacing
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 logger = logging.getLogger(__name__)
 
@@ -117,9 +126,10 @@ def splat(points: np.ndarray, normals: np.ndarray | None, rgb: np.ndarray, rotat
 
 def render_deviation(path: str | Path, points: np.ndarray, normals: np.ndarray | None,
                      distance: np.ndarray, region: np.ndarray, *, level_of_detection: float,
-                     regions: Sequence = (), units: str | None = None, title: str = "",
+                     regions: Sequence[Region] = (), units: str | None = None, title: str = "",
                      views: Sequence[tuple[str, float, float]] = VIEWS,
-                     refinement: np.ndarray | None = None, refinements: Sequence = ()) -> Path:
+                     refinement: np.ndarray | None = None,
+                     refinements: Sequence[Region] = ()) -> Path:
     """Write the deviation map PNG.
 
     Parameters
@@ -135,10 +145,7 @@ def render_deviation(path: str | Path, points: np.ndarray, normals: np.ndarray |
     refinements : sequence of Region
         Named in the title ("model refined where first seen").
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib import colormaps
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
     from matplotlib.patches import Patch
@@ -155,28 +162,18 @@ def render_deviation(path: str | Path, points: np.ndarray, normals: np.ndarray |
         rgb[np.asarray(refinement) >= 0] = REFINED_RGB
     centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
     half = 0.55 * float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
-    from core.points.sampling import point_spacing
-
     spacing = point_spacing(points)
     cols = 3
     rows = int(np.ceil(len(views) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(4.0 * cols, 4.0 * rows + 0.9), dpi=100)
+    fig = _figure((4.0 * cols, 4.0 * rows + 0.9))
+    axes = fig.subplots(rows, cols)
     for ax, (name, az, el) in zip(np.ravel(axes), views, strict=False):
         rot = view_rotation(az, el)
         ax.imshow(splat(points, normals, rgb, rot, centre, half, PANEL_PX, spacing=spacing),
                   interpolation="nearest")
         ax.set_title(name, fontsize=10)
         ax.set_axis_off()
-        for reg in regions:
-            c = (np.asarray(reg.centroid) - centre) @ rot.T
-            mask = region == reg.id
-            facing = normals is None or float(np.mean(normals[mask] @ rot[2])) > 0.2
-            if facing:
-                x = (c[0] + half) * PANEL_PX / (2 * half)
-                y = (half - c[1]) * PANEL_PX / (2 * half)
-                ax.annotate(f"{reg.id}", (x, y), xytext=(12, 12), textcoords="offset points",
-                            fontsize=9, weight="bold", arrowprops={"arrowstyle": "-", "lw": 0.8},
-                            bbox={"boxstyle": "round,pad=0.2", "fc": "white", "alpha": 0.85})
+        _label_regions(ax, regions, region, normals, rot, centre, half)
     for ax in np.ravel(axes)[len(views):]:
         ax.set_axis_off()
     summary = "; ".join(f"{r.id}: {r.kind} {r.volume:.3g} {unit}³, depth {r.max_depth:.3g}"
@@ -187,12 +184,12 @@ def render_deviation(path: str | Path, points: np.ndarray, normals: np.ndarray |
             f"{sum(r.volume for r in refinements):.3g} {unit}³ (not a change)")
     fig.suptitle(title + ("\n" + summary if summary else "\nno change above the level of detection"),
                  fontsize=10)
-    legend = [Patch(color=UNCHANGED_RGB, label=f"unchanged (|d| < LoD {level_of_detection:.3g} {unit})"),
-              Patch(color=NO_DATA_RGB, label="no data in reference"),
-              Patch(color=plt.get_cmap("RdBu_r")(0.1), label="removed"),
-              Patch(color=plt.get_cmap("RdBu_r")(0.9), label="added")]
+    legend = [Patch(color=_rgb(UNCHANGED_RGB), label=f"unchanged (|d| < LoD {level_of_detection:.3g} {unit})"),
+              Patch(color=_rgb(NO_DATA_RGB), label="no data in reference"),
+              Patch(color=colormaps["RdBu_r"](0.1), label="removed"),
+              Patch(color=colormaps["RdBu_r"](0.9), label="added")]
     if refinement is not None and (np.asarray(refinement) >= 0).any():
-        legend.append(Patch(color=REFINED_RGB, label="model refined where first seen"))
+        legend.append(Patch(color=_rgb(REFINED_RGB), label="model refined where first seen"))
     fig.legend(handles=legend, loc="lower left", ncol=2, fontsize=9, frameon=False)
     cax = fig.add_axes((0.55, 0.06, 0.4, 0.02))
     bar = fig.colorbar(ScalarMappable(Normalize(-vmax, vmax), "RdBu_r"), cax=cax, orientation="horizontal")
@@ -209,14 +206,10 @@ def render_histogram(path: str | Path, distance: np.ndarray, *, level_of_detecti
     ----------
     distance : (n,) float, NaN for no data (left out and counted in the legend)
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     unit = units or "data units"
     d = distance[np.isfinite(distance)]
-    fig, ax = plt.subplots(figsize=(8.0, 4.5), dpi=100)
+    fig = _figure((8.0, 4.5))
+    ax = fig.subplots()
     lod = level_of_detection
     if len(d):
         lo, hi = float(min(d.min(), -2 * lod)), float(max(d.max(), 2 * lod))
@@ -241,12 +234,37 @@ def render_histogram(path: str | Path, distance: np.ndarray, *, level_of_detecti
     return _save(fig, path)
 
 
-def _save(fig, path: str | Path) -> Path:
-    import matplotlib.pyplot as plt
+def _label_regions(ax: Axes, regions: Sequence[Region], region: np.ndarray, normals: np.ndarray | None,
+                   rot: np.ndarray, centre: np.ndarray, half: float) -> None:
+    """Each region's id at its centroid on a panel, where the region faces the viewer."""
+    for reg in regions:
+        c = (np.asarray(reg.centroid) - centre) @ rot.T
+        mask = region == reg.id
+        facing = normals is None or float(np.mean(normals[mask] @ rot[2])) > 0.2
+        if facing:
+            x = (c[0] + half) * PANEL_PX / (2 * half)
+            y = (half - c[1]) * PANEL_PX / (2 * half)
+            ax.annotate(f"{reg.id}", (x, y), xytext=(12, 12), textcoords="offset points",
+                        fontsize=9, weight="bold", arrowprops={"arrowstyle": "-", "lw": 0.8},
+                        bbox={"boxstyle": "round,pad=0.2", "fc": "white", "alpha": 0.85})
 
-    try:
-        with atomic_path(path) as tmp:
-            fig.savefig(str(tmp), format="png")
-    finally:
-        plt.close(fig)
+
+def _figure(size_in: tuple[float, float]) -> Figure:
+    """A figure of its own on an Agg canvas (``size_in`` inches at 100 dpi), outside pyplot."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size_in, dpi=100)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _rgb(colour: np.ndarray) -> tuple[float, float, float]:
+    """An (3,) RGB array as the tuple matplotlib's artists take."""
+    return (float(colour[0]), float(colour[1]), float(colour[2]))
+
+
+def _save(fig: Figure, path: str | Path) -> Path:
+    with atomic_path(path) as tmp:
+        fig.savefig(str(tmp), format="png")
     return Path(path)
