@@ -19,6 +19,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from core.changes.m3c2 import masked_median
+from core.mesh.raycast import raycasting_scene, tensor
 
 logger = logging.getLogger(__name__)
 
@@ -37,16 +38,12 @@ class MeshDistance:
     """
 
     def __init__(self, mesh: trimesh.Trimesh) -> None:
-        import open3d as o3d
-
         self.mesh = mesh
         self.vertices = np.asarray(mesh.vertices, dtype=np.float64)
         self.faces = np.asarray(mesh.faces, dtype=np.int64)
         self.face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
         self.watertight = bool(mesh.is_watertight)
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
-                                 o3d.core.Tensor(self.faces.astype(np.uint32)))
+        self.scene = raycasting_scene(self.vertices, self.faces)
         # Faces with an edge used once lie on an open border.
         edges = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
         _, inverse, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
@@ -66,9 +63,7 @@ class MeshDistance:
         face : (n,) int64
         beyond_border : (n,) bool
         """
-        import open3d as o3d
-
-        query = o3d.core.Tensor(np.asarray(points, dtype=np.float32))
+        query = tensor(points)
         ans = self.scene.compute_closest_points(query)
         closest = ans["points"].numpy().astype(np.float64)
         face = ans["primitive_ids"].numpy().astype(np.int64)
@@ -105,11 +100,9 @@ class MeshDistance:
             NaN where the ray leaves the mesh without a hit, 0 for points on
             the wrong side (``sign`` +1 expects them inside, -1 outside).
         """
-        import open3d as o3d
-
         direction = np.broadcast_to(float(sign) * np.asarray(axis, dtype=np.float64), (len(points), 3))
         rays = np.hstack([np.asarray(points, dtype=np.float64), direction]).astype(np.float32)
-        hit = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+        hit = self.scene.cast_rays(tensor(rays))["t_hit"].numpy().astype(np.float64)
         signed = self.signed(np.asarray(points, dtype=np.float64))[0]
         excess = np.where(np.isfinite(hit), hit - np.abs(signed), np.nan)
         # A noisy point on the other side of the old surface than its
@@ -119,7 +112,8 @@ class MeshDistance:
 
 
 def mesh_distances(query: MeshDistance, points: np.ndarray, normals: np.ndarray, tree: cKDTree,
-                   radius: float, expected_count: int):
+                   radius: float, expected_count: int,
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Smoothed signed scan-to-mesh distances.
 
     Parameters
@@ -155,8 +149,14 @@ def mesh_distances(query: MeshDistance, points: np.ndarray, normals: np.ndarray,
     return smooth, np.full(len(points), np.inf), count, query.face_normals[face], spread
 
 
-def _neighbourhood_median(points, normals, values, tree, radius, expected_count, chunk=20_000):
-    """Median of ``values`` over each point's same-facing neighbours within ``radius``."""
+def _neighbourhood_median(points: np.ndarray, normals: np.ndarray, values: np.ndarray, tree: cKDTree,
+                          radius: float, expected_count: int, chunk: int = 20_000,
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Median of ``values`` over each point's same-facing neighbours within ``radius``.
+
+    Returns the median, the count of values it took (at least 1) and their
+    robust spread (1.4826 MAD, 0 where none), each (n,).
+    """
     n = len(points)
     out = np.full(n, np.nan)
     count = np.zeros(n, dtype=np.int64)
