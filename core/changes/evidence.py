@@ -1,0 +1,439 @@
+"""Evidence of change between two scans that say where their sensor was.
+
+A range scanner measured a point by looking at it: the segment from the
+sensor to the point crossed nothing solid (:mod:`core.points.freespace`
+uses the same fact for reflection). Two scans of a part therefore testify
+against each other, and a distance alone does not:
+
+* **removed**: the new scan's line of sight to a point passes through
+  surface the reference measured, facing that sensor, with the point
+  behind it: the material that stood between is gone;
+* **added**: a new point stands in front of reference surface on the
+  reference's line of sight to it: the old scanner looked through space
+  where the new surface now stands;
+* neither: no line of sight of one scan meets the other's surface, so
+  neither can vouch for a difference there (the inside of a bore the old
+  scan never looked into, the face that stood on the table): **no data**,
+  whatever a distance along the normal says.
+
+A line of sight that only *skims* a surface (past the rim of a bore seen
+from its floor, past the top edge of a boss) comes within the search
+radius of it without passing through: the surface points near the line
+then lie all on one side of it. A crossing needs surface *around* the
+line: the mean lateral offset of the crossing points from the line must be
+small against the radius (a full disc has mean 0, a half disc 4r/3π ≈
+0.42 r; :data:`BALANCE_FRACTION`).
+
+:func:`sight_evidence` measures both kinds for every point of the new scan;
+:meth:`Evidence.merge` and :meth:`Evidence.keep` are what change detection
+(:mod:`core.changes.detect`) does with them: fill gaps of the distance
+comparison where the lines of sight prove a change, and drop regions that
+no line of sight vouches for.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from core.changes.m3c2 import cylinder_members, masked_median, surface_offsets
+from core.changes.regions import Region
+from core.types import PointCloud
+
+logger = logging.getLogger(__name__)
+
+#: Surface points crossed count only when they face the sensor at least
+#: this well (cosine of 75°): at more grazing angles a surface patch is a
+#: sliver along the line, indistinguishable from passing beside it.
+FACING_COS = float(np.cos(np.radians(75.0)))
+#: A point lies in front of (behind) a surface point when it is this many
+#: single-point noise sigmas (both scans' combined) off its tangent plane.
+FRONT_SIGMAS = 2.0
+#: A crossing's points must be centred on the line to within this fraction
+#: of the radius (see the module docstring: a skimmed edge gives ~0.42).
+BALANCE_FRACTION = 0.25
+#: Lines that must cross for a point to count (one line is one noisy witness).
+MIN_LINES = 3
+#: Candidates judged along one line at most (each rejected one an edge skimmed).
+MAX_TRIES = 3
+#: A cell's mean normal shorter than this (of unit normals) means two sides
+#: of a wall share it: no plane.
+COHERENT = 0.5
+#: Line samples held at once (memory, not results).
+CHUNK_SAMPLES = 2_000_000
+#: A region is kept when at least this share of its points has evidence of
+#: its kind (its rim, shallower than the evidence margin, rides along).
+KEEP_SHARE = 0.2
+#: Points per vectorised query, bounding the (m, k, 3) temporaries.
+CHUNK = 20_000
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """Lines-of-sight evidence per point of the new scan.
+
+    Attributes
+    ----------
+    removed : (n,) bool
+        The new line of sight to the point crossed reference surface in front of it.
+    added : (n,) bool
+        The point stands in front of reference surface on a reference line of sight.
+    depth : (n,) float64
+        Signed offset from the old surface where there is evidence
+        (negative: removed), NaN elsewhere.
+    """
+
+    removed: np.ndarray
+    added: np.ndarray
+    depth: np.ndarray
+
+    @property
+    def any(self) -> np.ndarray:
+        """(n,) bool: evidence of either kind."""
+        return self.removed | self.added
+
+    def merge(self, distance: np.ndarray, changed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fill the distance comparison's gaps where the lines of sight prove a change.
+
+        A point the comparison found no reference surface for (NaN) but
+        whose line of sight proves a change takes the evidence's depth and
+        counts as changed; every other point keeps its distance and label.
+
+        Parameters
+        ----------
+        distance : (n,) float
+            Signed distances, NaN where the reference had no data.
+        changed : (n,) bool
+            Beyond the level of detection.
+
+        Returns
+        -------
+        distance : (n,) float64
+        changed : (n,) bool
+        """
+        distance = np.array(distance, dtype=np.float64)
+        changed = np.array(changed, dtype=bool)
+        gap = np.isnan(distance) & self.any
+        distance[gap] = self.depth[gap]
+        changed[gap] = True
+        return distance, changed
+
+    def keep(self, labels: np.ndarray, regions: Sequence[Region]) -> tuple[np.ndarray, tuple[Region, ...]]:
+        """Only the regions a line of sight vouches for (:data:`KEEP_SHARE` of their points), renumbered.
+
+        Returns
+        -------
+        labels : (n,) int64
+            Region id per point, -1 for none.
+        regions : tuple of Region
+        """
+        labels = np.asarray(labels)
+        out = np.full(len(labels), -1, dtype=np.int64)
+        kept: list[Region] = []
+        for region in regions:
+            members = labels == region.id
+            proof = self.removed if region.kind == "removed" else self.added
+            if members.any() and proof[members].mean() >= KEEP_SHARE:
+                out[members] = len(kept)
+                kept.append(dataclasses.replace(region, id=len(kept)))
+            else:
+                logger.info("evidence: %s region of %d points dropped, no line of sight vouches for it "
+                            "(%.0f %% of its points)", region.kind, int(members.sum()),
+                            100.0 * float(proof[members].mean()) if members.any() else 0.0)
+        return out, tuple(kept)
+
+
+def sensors_of(cloud: PointCloud) -> np.ndarray | None:
+    """``(n, 3)`` finite sensor positions of every point of ``cloud``, or None when it has none."""
+    sensors = cloud.sensor_positions()
+    if sensors is None or sensors.shape != (len(cloud), 3) or not np.isfinite(sensors).all():
+        return None
+    return sensors
+
+
+def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
+                   reference_points: np.ndarray, reference_normals: np.ndarray,
+                   reference_sensors: np.ndarray, *, radius: float, max_depth: float,
+                   sigma_scan: float, sigma_reference: float, expected_count: int = 12,
+                   min_count: int = 3, candidates: np.ndarray | None = None,
+                   tree: cKDTree | None = None,
+                   reference_tree: cKDTree | None = None) -> Evidence:
+    """Removed and added evidence for the new scan's points (see the module docstring).
+
+    Parameters
+    ----------
+    points, normals, sensors : (n, 3) float
+        The new scan in the reference frame: points, outward unit normals,
+        where the sensor saw each point from.
+    reference_points, reference_normals, reference_sensors : (m, 3) float
+        The reference scan likewise.
+    radius : float
+        Lines of sight are followed as cylinders of this radius.
+    max_depth : float
+        How far from a point along its line a crossing is looked for.
+    sigma_scan, sigma_reference : float
+        Each scan's noise normal to the surface.
+    expected_count : int
+        About how many points a disc of ``radius`` holds.
+    min_count : int
+        Surface points a crossing needs.
+    candidates : (n,) bool, optional
+        Only these new points are tested for removal (the rest cannot
+        matter to the caller); all by default. Additions are looked for
+        along every reference line.
+
+    Returns
+    -------
+    Evidence
+    """
+    points = np.asarray(points, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    reference_points = np.asarray(reference_points, dtype=np.float64)
+    reference_normals = np.asarray(reference_normals, dtype=np.float64)
+    n = len(points)
+    tree = tree if tree is not None else cKDTree(points)
+    reference_tree = reference_tree if reference_tree is not None else cKDTree(reference_points)
+    k_query = max(int(3 * expected_count), 24)
+    # A line starts at its point's own surface, not at the noisy point: one
+    # outlying origin would otherwise see its whole neighbourhood in front.
+    origin_new = _denoised(points, normals, tree, radius, sigma_scan, k_query)
+    origin_ref = _denoised(reference_points, reference_normals, reference_tree, radius, sigma_reference,
+                           k_query)
+    margin = FRONT_SIGMAS * float(np.hypot(sigma_scan, sigma_reference))
+    walk = _Walk(radius=radius, max_depth=max_depth, margin=margin, min_count=min_count, k_query=k_query)
+
+    removed = np.zeros(n, dtype=bool)
+    depth = np.full(n, np.nan)
+    new_dirs = _directions(origin_new, np.asarray(sensors, dtype=np.float64))
+    ref_dirs = _directions(origin_ref, np.asarray(reference_sensors, dtype=np.float64))
+    # A line that grazes its own surface is a poor witness: its point's place
+    # along it is uncertain by the range noise, and near an edge its own
+    # surface blurs into the next. Both ends of the evidence must be seen
+    # as well as a crossed surface must (FACING_COS).
+    new_ok = np.einsum("ij,ij->i", normals, new_dirs) > FACING_COS
+    ref_ok = np.einsum("ij,ij->i", reference_normals, ref_dirs) > FACING_COS
+    test = np.flatnonzero(new_ok if candidates is None else new_ok & candidates)
+    # Removed: the new line of sight meets old surface in front of the new point.
+    ref_cells = _Cells.of(reference_points, reference_normals, radius)
+    hit, hit_depth, _ = walk.crossings(origin_new[test], new_dirs[test], ref_cells, reference_points,
+                                       reference_normals, reference_tree)
+    # One line is one noisy witness: a point counts as removed when the
+    # lines of at least MIN_LINES points around it (itself included) cross.
+    crossed = test[hit]
+    if len(crossed):
+        support = cKDTree(origin_new[crossed]).query_ball_point(origin_new[crossed], r=radius,
+                                                                 return_length=True)
+        keep = support >= MIN_LINES
+        removed[crossed[keep]] = True
+        depth[crossed[keep]] = -hit_depth[hit][keep]
+
+    # Added: an old line of sight meets new surface in front of the old point;
+    # the new points crossed are the addition.
+    witnesses = np.flatnonzero(ref_ok)
+    new_cells = _Cells.of(points, normals, radius)
+    _, _, pairs = walk.crossings(origin_ref[witnesses], ref_dirs[witnesses], new_cells, points,
+                                          normals, tree)
+    added = np.zeros(n, dtype=bool)
+    if len(pairs):
+        members, origin = pairs[:, 1], witnesses[pairs[:, 0]]
+        # How far each crossed point stands out of the old surface at the
+        # line's origin (on a slope its own tangent plane would say more).
+        height = np.einsum("ij,ij->i", points[members] - origin_ref[origin], reference_normals[origin])
+        stands = height > margin
+        members, origin, height = members[stands], origin[stands], height[stands]
+        total = np.bincount(members, weights=height, minlength=n)
+        # Each origin crosses once: the count is of distinct lines.
+        count = np.bincount(members, minlength=n)
+        added = count >= MIN_LINES
+        fresh = added & ~removed
+        depth[fresh] = total[fresh] / count[fresh]
+    # A point with evidence both ways (two layers, registration slack) keeps neither.
+    both = removed & added
+    removed[both] = added[both] = False
+    depth[both] = np.nan
+    logger.debug("evidence: %d removed, %d added of %d points (margin %.3g, radius %.3g)",
+                 int(removed.sum()), int(added.sum()), n, margin, radius)
+    return Evidence(removed=removed, added=added, depth=depth)
+
+
+def _denoised(points: np.ndarray, normals: np.ndarray, tree: cKDTree, radius: float, sigma: float,
+              k_query: int) -> np.ndarray:
+    """Each point moved onto its own surface along its normal (:func:`core.changes.m3c2.surface_offsets`)."""
+    offset, _, _ = surface_offsets(points, normals, radius=radius, sigma=sigma, k_query=k_query, tree=tree)
+    return points + offset[:, None] * normals
+
+
+@dataclass(frozen=True)
+class _Cells:
+    """A surface summarised per cubic cell: the mean of its points and their mean normal.
+
+    Lines of sight are sampled through these cells first; only where a
+    sample falls in a cell whose plane faces the sensor in front of the
+    line's origin is the exact cylinder test run (:meth:`_Walk.crossings`).
+    """
+
+    cell: float
+    corner: np.ndarray      # (3,) the grid's lower corner
+    dims: np.ndarray        # (3,) int64 cells per axis
+    keys: np.ndarray        # (c,) int64 sorted flat indices of occupied cells
+    mean: np.ndarray        # (c, 3)
+    normal: np.ndarray      # (c, 3) unit, zero where the normals cancel (two sides of a wall)
+
+    @classmethod
+    def of(cls, points: np.ndarray, normals: np.ndarray, cell: float) -> _Cells:
+        corner = points.min(axis=0) - cell
+        ijk = np.floor((points - corner) / cell).astype(np.int64)
+        dims = ijk.max(axis=0) + 2
+        keys, inverse, count = np.unique(np.ravel_multi_index(ijk.T, dims), return_inverse=True,
+                                         return_counts=True)
+        inverse = inverse.reshape(-1)
+        mean = np.column_stack([np.bincount(inverse, weights=points[:, j]) for j in range(3)]) / count[:, None]
+        total = np.column_stack([np.bincount(inverse, weights=normals[:, j]) for j in range(3)])
+        length = np.linalg.norm(total, axis=1, keepdims=True)
+        # Normals that mostly cancel (a wall's two faces in one cell) give no plane.
+        coherent = length[:, 0] > COHERENT * count
+        normal = np.where(coherent[:, None], total / np.maximum(length, 1e-300), 0.0)
+        return cls(cell=float(cell), corner=corner, dims=dims, keys=keys, mean=mean, normal=normal)
+
+    def lookup(self, x: np.ndarray) -> np.ndarray:
+        """Index into ``keys`` of the cell holding each of ``x`` (..., 3), -1 where empty."""
+        ijk = np.floor((x - self.corner) / self.cell).astype(np.int64)
+        inside = ((ijk >= 0) & (ijk < self.dims)).all(axis=-1)
+        flat = np.where(inside, np.ravel_multi_index(tuple(np.moveaxis(np.clip(ijk, 0, self.dims - 1), -1, 0)),
+                                                     self.dims), -1)
+        pos = np.clip(np.searchsorted(self.keys, flat), 0, len(self.keys) - 1)
+        return np.where(inside & (self.keys[pos] == flat), pos, -1)
+
+
+def _directions(points: np.ndarray, sensors: np.ndarray) -> np.ndarray:
+    """Unit vectors from each point toward its sensor, (n, 3); zero where they coincide."""
+    offset = np.asarray(sensors, dtype=np.float64) - points
+    length = np.linalg.norm(offset, axis=1, keepdims=True)
+    return np.where(length > 0, offset / np.where(length > 0, length, 1.0), 0.0)
+
+
+@dataclass(frozen=True)
+class _Walk:
+    """Lines of sight followed for surface crossed in front of their origins."""
+
+    radius: float
+    max_depth: float
+    margin: float
+    min_count: int
+    k_query: int
+
+    def crossings(self, origins: np.ndarray, directions: np.ndarray, cells: _Cells, surface: np.ndarray,
+                  surface_normals: np.ndarray, surface_tree: cKDTree,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The first crossing of ``surface`` along each line from ``origins`` toward the sensor.
+
+        Each line is sampled every half cell up to ``max_depth``; a sample
+        in a cell whose plane faces the line and lies in front of the origin
+        by more than the margin is a candidate, judged by the exact cylinder
+        test (:meth:`_crossing`); a rejected candidate (an edge skimmed)
+        lets the next one along the line be tried.
+
+        Returns
+        -------
+        hit : (o,) bool
+        depth : (o,) float64
+            How far the origin lies behind the crossed surface (median over
+            its points, positive), NaN without a crossing.
+        pairs : (p, 2) int64
+            ``(origin, surface point)`` for every surface point of every crossing.
+        """
+        o = len(origins)
+        hit = np.zeros(o, dtype=bool)
+        depth = np.full(o, np.nan)
+        pairs: list[np.ndarray] = []
+        if o == 0 or len(surface) == 0:
+            return hit, depth, np.zeros((0, 2), dtype=np.int64)
+        t_samples = np.arange(0.5 * cells.cell, self.max_depth, 0.5 * cells.cell)
+        first = np.full(o, -1, dtype=np.int64)
+        candidate_at = np.zeros((o, len(t_samples)), dtype=bool)
+        lines = max(1, CHUNK_SAMPLES // max(len(t_samples), 1))
+        for start in range(0, o, lines):
+            sl = slice(start, start + lines)
+            x = origins[sl, None, :] + t_samples[None, :, None] * directions[sl, None, :]
+            at = cells.lookup(x)
+            normal = cells.normal[np.maximum(at, 0)]
+            ahead = np.einsum("lsj,lsj->ls", cells.mean[np.maximum(at, 0)] - origins[sl, None, :], normal)
+            facing = np.einsum("lsj,lj->ls", normal, directions[sl]) > FACING_COS
+            candidate_at[sl] = (at >= 0) & facing & (ahead > self.margin)
+        for _ in range(MAX_TRIES):
+            # The next candidate of each undecided line, past the last one tried.
+            past = np.arange(len(t_samples))[None, :] > first[:, None]
+            remaining = candidate_at & past & ~hit[:, None]
+            has = remaining.any(axis=1)
+            if not has.any():
+                break
+            idx = np.flatnonzero(has)
+            first[idx] = np.argmax(remaining[idx], axis=1)
+            ok, med, members = self._crossing(idx, t_samples[first[idx]], origins, directions, surface,
+                                              surface_normals, surface_tree)
+            hit[idx[ok]] = True
+            depth[idx[ok]] = med[ok]
+            pairs += [np.column_stack([np.full(len(m), c, dtype=np.int64), m])
+                      for c, m, good in zip(idx, members, ok, strict=True) if good]
+            # A rejected candidate's neighbours along the line are the same patch: skip past it.
+            first[idx[~ok]] += int(np.ceil(self._half() / (0.5 * cells.cell)))
+        return hit, depth, np.concatenate(pairs) if pairs else np.zeros((0, 2), dtype=np.int64)
+
+    def _half(self) -> float:
+        """Half-length of the window a candidate is judged on: a surface met at the most
+        grazing angle still counted spans ``r * tan(75°)`` along the line either side."""
+        return self.radius * float(np.sqrt(1.0 - FACING_COS**2) / FACING_COS) + self.margin
+
+    def _crossing(self, idx: np.ndarray, centre_t: np.ndarray, origins: np.ndarray, directions: np.ndarray,
+                  surface: np.ndarray, surface_normals: np.ndarray, surface_tree: cKDTree,
+                  ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        """Judge candidate crossings on a window of each line centred on them.
+
+        A crossing holds at least ``min_count`` surface points in the
+        line's cylinder that face the sensor with the origin behind their
+        tangent plane by more than the margin, more of them than lie level
+        with the origin, centred on the line (:data:`BALANCE_FRACTION`).
+
+        Returns
+        -------
+        ok : (c,) bool
+        depth : (c,) float64
+            Median distance of the origin behind those points' planes (NaN where not ok).
+        members : list of (k_i,) int64
+            The surface points of each candidate's crossing.
+        """
+        half = self._half()
+        k_long = min(int(self.k_query * np.ceil(half / self.radius)), len(surface))
+        ok = np.zeros(len(idx), dtype=bool)
+        depth = np.full(len(idx), np.nan)
+        members: list[np.ndarray] = []
+        for start in range(0, len(idx), CHUNK):
+            part = idx[start:start + CHUNK]
+            nbr, t, inside = cylinder_members(part, centre_t[start:start + CHUNK], half, origins, directions,
+                                              surface, surface_tree, self.radius, k_long)
+            normal = surface_normals[nbr]
+            facing = np.einsum("mkj,mj->mk", normal, directions[part]) > FACING_COS
+            offset = surface[nbr] - origins[part][:, None, :]
+            # How far the origin lies behind each surface point's tangent plane.
+            behind = np.einsum("mkj,mkj->mk", offset, normal)
+            front = inside & facing & (t > 0) & (behind > self.margin)
+            # Surface level with the origin is evidence of sameness (a line
+            # grazing its own surface has its noise all along it).
+            level = inside & (np.abs(behind) <= self.margin)
+            count = front.sum(axis=1)
+            # Mean lateral offset of the front points from the line: near
+            # zero when the line passes through them, not beside them.
+            lateral = offset - t[:, :, None] * directions[part][:, None, :]
+            mean_lateral = np.einsum("mk,mkj->mj", front.astype(np.float64), lateral) \
+                / np.maximum(count, 1)[:, None]
+            balanced = np.linalg.norm(mean_lateral, axis=1) <= BALANCE_FRACTION * self.radius
+            good = (count >= self.min_count) & (count > level.sum(axis=1)) & balanced
+            ok[start:start + len(part)] = good
+            depth[start:start + len(part)] = np.where(good, masked_median(behind, front), np.nan)
+            members += [nbr[i][front[i]] if good[i] else nbr[i][:0] for i in range(len(part))]
+        return ok, depth, members

@@ -1,0 +1,125 @@
+"""Lines-of-sight evidence between two scans (core.changes.evidence): removed, added, no data, edges skimmed."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.changes.evidence import sight_evidence
+
+SIGMA_MM = 0.05
+SPACING_MM = 0.4
+RADIUS_MM = 0.9
+#: Two sensors above the plane, on either side (a turntable's views).
+SENSORS = ((150.0, 0.0, 150.0), (-150.0, 0.0, 150.0))
+
+
+def scan_of(height, *, extent_mm: float = 12.0, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A height field ``z = height(x, y)`` sampled on a jittered grid, seen from every sensor.
+
+    Returns points, outward normals (from the height field's gradient) and
+    each point's sensor position, every point once per sensor.
+    """
+    rng = np.random.default_rng(seed)
+    axis = np.arange(-extent_mm / 2, extent_mm / 2, SPACING_MM)
+    xs, ys = np.meshgrid(axis, axis)
+    xs = xs.ravel() + rng.uniform(-0.1, 0.1, xs.size)
+    ys = ys.ravel() + rng.uniform(-0.1, 0.1, ys.size)
+    zs = height(xs, ys)
+    eps = 1e-3
+    gx = (height(xs + eps, ys) - height(xs - eps, ys)) / (2 * eps)
+    gy = (height(xs, ys + eps) - height(xs, ys - eps)) / (2 * eps)
+    normals = np.column_stack([-gx, -gy, np.ones_like(xs)])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    points = np.column_stack([xs, ys, zs]) + rng.normal(0.0, SIGMA_MM, (xs.size, 1)) * normals
+    sensors = np.repeat(np.array(SENSORS), len(points), axis=0)
+    return np.vstack([points] * len(SENSORS)), np.vstack([normals] * len(SENSORS)), sensors
+
+
+def flat(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.zeros_like(x)
+
+
+def pit(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """A smooth pit 1.5 mm deep, radius 3 mm, at the origin."""
+    return -1.5 * np.clip(1.0 - (x**2 + y**2) / 9.0, 0.0, None) ** 2
+
+
+def bump(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return -pit(x, y)
+
+
+def evidence(old, new):
+    points, normals, sensors = new
+    ref_points, ref_normals, ref_sensors = old
+    return sight_evidence(points, normals, sensors, ref_points, ref_normals, ref_sensors,
+                          radius=RADIUS_MM, max_depth=6.0, sigma_scan=SIGMA_MM,
+                          sigma_reference=SIGMA_MM)
+
+
+def test_unchanged_surface_has_no_evidence_of_change() -> None:
+    ev = evidence(scan_of(flat, seed=1), scan_of(flat, seed=2))
+    assert not ev.removed.any()
+    assert not ev.added.any()
+
+
+def test_a_pit_is_removed_where_the_new_lines_pass_the_old_surface() -> None:
+    new = scan_of(pit, seed=4)
+    ev = evidence(scan_of(flat, seed=3), new)
+    depth = -pit(new[0][:, 0], new[0][:, 1])
+    deep = depth > 0.5
+    # Most of the pit deeper than 0.5 mm is proven removed, nothing outside it, nothing added.
+    assert ev.removed[deep].mean() > 0.8, ev.removed[deep].mean()
+    assert not ev.removed[depth < 0.05].any()
+    assert not ev.added.any()
+    # The depth is measured from the old surface, negative for removed material, within 0.3 mm.
+    found = ev.removed & deep
+    assert np.all(ev.depth[found] < 0)
+    assert np.median(np.abs(-ev.depth[found] - depth[found])) < 0.3
+
+
+def test_a_bump_is_added_where_the_old_lines_passed() -> None:
+    new = scan_of(bump, seed=6)
+    ev = evidence(scan_of(flat, seed=5), new)
+    height = bump(new[0][:, 0], new[0][:, 1])
+    assert ev.added[height > 0.5].mean() > 0.8, ev.added[height > 0.5].mean()
+    assert not ev.added[height < 0.05].any()
+    assert not ev.removed.any()
+    assert np.all(ev.depth[ev.added] > 0)
+
+
+def test_surface_the_reference_never_looked_at_is_no_data() -> None:
+    # The reference saw only the half x < -1: no line of it passes over the
+    # pit, and the new lines to the pit meet no old surface: no evidence.
+    old = scan_of(flat, seed=7)
+    seen = old[0][:, 0] < -4.0
+    old = tuple(a[seen] for a in old)
+    new = scan_of(pit, seed=8)
+    ev = evidence(old, new)
+    inside = -pit(new[0][:, 0], new[0][:, 1]) > 0.5
+    assert not ev.removed[inside].any()
+    assert not ev.added.any()
+
+
+def test_a_line_skimming_an_edge_is_not_a_crossing() -> None:
+    # A step 2 mm high along x = 0: the lines from the low side's points
+    # to the sensor at (-150, 0, 150) pass just beside the step's top edge.
+    def step(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.where(x > 0.0, 2.0, 0.0)
+
+    def visible(scan: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+        # A low point is hidden from the +x sensor where its line rises less
+        # than the step's 2 mm by x = 0 (the scanner never sees it).
+        points, _, sensors = scan
+        rise = (0.0 - points[:, 0]) * (sensors[:, 2] - points[:, 2]) / (sensors[:, 0] - points[:, 0])
+        hidden = (points[:, 0] < 0) & (sensors[:, 0] > 0) & (points[:, 2] + rise < 2.0)
+        return tuple(a[~hidden] for a in scan)
+
+    old = visible(scan_of(step, seed=9))
+    new = visible(scan_of(step, seed=10))
+    # The step's vertical face is missing from both (a height field); the
+    # lines that just clear its top edge pass within the radius of it.
+    skimming = (new[0][:, 0] < 0) & (new[2][:, 0] > 0)
+    assert skimming.sum() > 50
+    ev = evidence(old, new)
+    assert not ev.removed.any()
+    assert not ev.added.any()
