@@ -453,12 +453,11 @@ def _check_written_model(path: Path) -> None:
     import trimesh
 
     from core.io.files import read_mesh
-    from core.mesh.repair import mesh_checks
+    from core.mesh.checks import mesh_checks
 
     raw = read_mesh(path)
     # Vertices shared by position, as a slicer joins the triangles of an STL.
     checks = mesh_checks(trimesh.Trimesh(raw.vertices, raw.faces, process=True))
-    if not (checks["watertight"] and checks["winding_consistent"]):
+    if not checks.closed_volume:
         raise StationError(f"{path.name}: the updated model is not a closed volume when read back "
-                           f"(watertight={checks['watertight']}, "
-                           f"winding consistent={checks['winding_consistent']}); version not committed")
+                           f"({checks.problem}); version not committed")
