@@ -22,13 +22,45 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                           "(usb:VID:PID[:serial] for the NextEngine-style scanner, a serial port for the Digitizer-style board)")
 
 
+@pytest.hookimpl(tryfirst=True)  # before the tmp_path plugin reads the option
+def pytest_configure(config: pytest.Config) -> None:
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker and config.option.basetemp:
+        # pytest-xdist gives each worker ``<basetemp>/popen-gwN``; ``gwN`` keeps Unix socket
+        # paths under tmp_path (a simulator's, the control socket) within sun_path's 108 bytes.
+        config.option.basetemp = str(Path(config.option.basetemp).with_name(worker))
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the groups
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    _group_for_workers(items)
     if config.getoption("--hw-url"):
         return
     skip = pytest.mark.skip(reason="needs real hardware: pass --hw-url")
     for item in items:
         if "hardware" in item.keywords:
             item.add_marker(skip)
+
+
+def _group_for_workers(items: list[pytest.Item]) -> None:
+    """Under ``pytest -n`` (pytest-xdist, ``--dist loadgroup``): what must share one worker.
+
+    A module's tests stay together, so its module-scoped fixtures (a scanned
+    sequence, a sampled part) are built once, not once per worker; every test
+    of the bare-clone demo is one group, so the demo runs once. Without xdist
+    the marks do nothing.
+    """
+    groups: dict[pytest.Item, str] = {}
+    for item in items:
+        fixtures = getattr(item, "fixturenames", ())
+        group = "bare-clone-demo" if "bare_clone_demo" in fixtures else item.nodeid.split("::", 1)[0]
+        item.add_marker(pytest.mark.xdist_group(group))
+        groups[item] = group
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        # The longest groups first (the demo, modules with end-to-end tests), so that no
+        # worker is left running one of them alone at the end. Every worker sorts alike.
+        heavy = {g for item, g in groups.items() if g == "bare-clone-demo" or item.get_closest_marker("slow")}
+        items.sort(key=lambda item: groups[item] not in heavy)
 
 
 @pytest.fixture(scope="session")
