@@ -227,16 +227,19 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, format: str, *args: Any) -> None:
         logger.debug("%s %s", self.address_string(), format % args)
 
+    @property
+    def _bounded(self) -> BoundedHTTPServer:
+        # Only BoundedHTTPServer serves this handler (start_web_server); the stdlib types it BaseServer.
+        return cast(BoundedHTTPServer, self.server)
+
     def setup(self) -> None:
         super().setup()
-        self.timeout_s = float(getattr(self.server, "timeout_s", 30.0))
+        self.timeout_s = self._bounded.timeout_s
 
     def handle_one_request(self) -> None:
         # The request (line, headers, body) must be whole within timeout_s of its first byte's
         # turn: idle keep-alive and half-sent requests alike are cut off.
-        deadlines: Deadlines | None = getattr(self.server, "deadlines", None)
-        if deadlines is not None:
-            deadlines.arm(self.connection, self.timeout_s)
+        self._bounded.deadlines.arm(self.connection, self.timeout_s)
         try:
             super().handle_one_request()
         except (TimeoutError, ConnectionError, OSError):
@@ -267,9 +270,7 @@ class _Handler(BaseHTTPRequestHandler):
             self._send(error(500, f"internal error ({type(exc).__name__}; see the station's log)"))
 
     def _request_read(self) -> None:
-        deadlines: Deadlines | None = getattr(self.server, "deadlines", None)
-        if deadlines is not None:
-            deadlines.disarm(self.connection)
+        self._bounded.deadlines.disarm(self.connection)
 
     def _route(self, method: str) -> None:
         url = urlsplit(self.path)
