@@ -97,12 +97,14 @@ class Evidence:
         """(n,) bool: evidence of either kind."""
         return self.removed | self.added
 
-    def merge(self, distance: np.ndarray, changed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def merge(self, distance: np.ndarray, changed: np.ndarray, reference_normals: np.ndarray,
+              normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Fill the distance comparison's gaps where the lines of sight prove a change.
 
         A point the comparison found no reference surface for (NaN) but
         whose line of sight proves a change takes the evidence's depth and
-        counts as changed; every other point keeps its distance and label.
+        counts as changed (the old surface's orientation there taken as the
+        point's own); every other point keeps its distance and label.
 
         Parameters
         ----------
@@ -110,18 +112,24 @@ class Evidence:
             Signed distances, NaN where the reference had no data.
         changed : (n,) bool
             Beyond the level of detection.
+        reference_normals, normals : (n, 3) float
+            The old surface's normal at each point's match (NaN where none)
+            and the point's own.
 
         Returns
         -------
         distance : (n,) float64
         changed : (n,) bool
+        reference_normals : (n, 3) float64
         """
         distance = np.array(distance, dtype=np.float64)
         changed = np.array(changed, dtype=bool)
+        reference_normals = np.array(reference_normals, dtype=np.float64)
         gap = np.isnan(distance) & self.any
         distance[gap] = self.depth[gap]
         changed[gap] = True
-        return distance, changed
+        reference_normals[gap] = np.asarray(normals, dtype=np.float64)[gap]
+        return distance, changed, reference_normals
 
     def keep(self, labels: np.ndarray, regions: Sequence[Region]) -> tuple[np.ndarray, tuple[Region, ...]]:
         """Only the regions a line of sight vouches for (:data:`KEEP_SHARE` of their points), renumbered.
@@ -154,6 +162,42 @@ def sensors_of(cloud: PointCloud) -> np.ndarray | None:
     if sensors is None or sensors.shape != (len(cloud), 3) or not np.isfinite(sensors).all():
         return None
     return sensors
+
+
+def between_scans(reference: PointCloud, scan: PointCloud, pose: np.ndarray, points: np.ndarray,
+                  normals: np.ndarray, reference_normals: np.ndarray, distance: np.ndarray,
+                  changed: np.ndarray, *, radius: float, max_depth: float, sigma_scan: float,
+                  sigma_reference: float, tree: cKDTree | None = None,
+                  reference_tree: cKDTree | None = None) -> Evidence | None:
+    """:func:`sight_evidence` for a scan compared with a reference scan, or None without sensor positions.
+
+    Parameters
+    ----------
+    reference, scan : PointCloud
+        As given to change detection; their ``sensor_x/y/z`` fields say
+        where each point was seen from (None is returned when either lacks
+        them: scans exported by other software keep the distance comparison
+        alone).
+    pose : (4, 4) float
+        SCAN to REFERENCE.
+    points, normals : (n, 3) float
+        The scan in the reference frame (``scan`` moved by ``pose``), outward unit normals.
+    reference_normals : (m, 3) float
+        The reference's outward unit normals, one per point of ``reference``.
+    distance, changed : (n,)
+        The distance comparison's result: only points it found changed or
+        had no data for are tested for removal.
+    """
+    reference_sensors, scan_sensors = sensors_of(reference), sensors_of(scan)
+    if reference_sensors is None or scan_sensors is None or len(points) != len(scan):
+        return None
+    pose = np.asarray(pose, dtype=np.float64)
+    sensors = scan_sensors @ pose[:3, :3].T + pose[:3, 3]
+    return sight_evidence(points, normals, sensors, np.asarray(reference.points, dtype=np.float64),
+                          reference_normals, reference_sensors, radius=radius, max_depth=max_depth,
+                          sigma_scan=sigma_scan, sigma_reference=sigma_reference,
+                          candidates=np.asarray(changed, dtype=bool) | np.isnan(distance), tree=tree,
+                          reference_tree=reference_tree)
 
 
 def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,

@@ -52,6 +52,10 @@ MAX_BAND_QUERY_FACTOR = 4.0
 #: surface at all, this many are measured after all (a grazing view samples
 #: a surface sparsely; the points are flagged ``thin``).
 THIN_MIN_COUNT = 1
+#: A patch is a clear plane when its spread across is this many times its
+#: thickness (standard deviations): a disc of radius r has r/2 across, so
+#: 0.1 mm noise on a 1 mm disc gives 5 and 0.5 mm noise on 1.3 mm about 1.3.
+PLANE_CLARITY = 2.0
 #: Points per vectorised query, bounding the (m, k, 3) temporaries.
 CHUNK = 20_000
 
@@ -147,11 +151,8 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
     # The scan's own surface: the median of its neighbours' axial offsets in
     # a window that spans the noise band, then again in a window centred on
     # that median, so that an outlying point does not drag its own window.
-    own_half = max(radius, own_band)
-    scan_offset = np.zeros(n)
-    for _ in range(2 if own_band > radius else 1):
-        scan_offset, n_scan, spread_scan = _scan_side(np.arange(n), scan_offset, own_half, scan_points,
-                                                      scan_normals, scan_tree, radius, cos_min, k_query)
+    scan_offset, n_scan, spread_scan = surface_offsets(scan_points, scan_normals, radius=radius,
+                                                       sigma=sigma_scan, k_query=k_query, tree=scan_tree)
 
     search = _ReferenceSearch(scan_points, scan_normals, reference_points, reference_normals,
                               reference_tree, scan_tree, scan_offset, radius=radius, step=step,
@@ -172,6 +173,50 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
     return CylinderComparison(distance=distance, n_reference=n_reference, n_scan=n_scan,
                               reference_normals=ref_normal, spread_reference=spread_ref,
                               spread_scan=spread_scan, thin=thin)
+
+
+def surface_offsets(points: np.ndarray, normals: np.ndarray, *, radius: float, sigma: float,
+                    k_query: int, tree: cKDTree | None = None,
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each point's own surface lies along its normal: a cloud's points with the noise averaged out.
+
+    The median of the axial offsets of the point's same-facing neighbours
+    in its cylinder, in a window that spans the noise band, then again in a
+    window centred on that median, so that an outlying point does not drag
+    its own window. ``points + offset * normals`` are the denoised points.
+
+    Parameters
+    ----------
+    points, normals : (n, 3) float
+        Unit normals, oriented.
+    radius : float
+        Cylinder radius.
+    sigma : float
+        The cloud's noise normal to the surface.
+    k_query : int
+        Neighbours fetched per cylinder.
+
+    Returns
+    -------
+    offset : (n,) float64
+    count : (n,) int64
+        Neighbours the median used (at least 1: the point itself).
+    spread : (n,) float64
+        Their robust axial spread (1.4826 MAD).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    tree = tree if tree is not None else cKDTree(points)
+    cos_min = float(np.cos(np.radians(COMPATIBLE_ANGLE_DEG)))
+    own_band = NOISE_BAND_SIGMAS * float(np.sqrt(2.0)) * float(sigma)
+    own_half = max(radius, own_band)
+    n = len(points)
+    offset = np.zeros(n)
+    count, spread = np.ones(n, dtype=np.int64), np.zeros(n)
+    for _ in range(2 if own_band > radius else 1):
+        offset, count, spread = _scan_side(np.arange(n), offset, own_half, points, normals, tree, radius,
+                                           cos_min, min(k_query, n))
+    return offset, count, spread
 
 
 #: Per scan point: distance, reference count, reference normal (n, 3), spread.
@@ -305,10 +350,10 @@ class _ReferenceSearch:
     def _shared(self) -> tuple:
         """The arguments of :func:`_measure` after the per-point ones."""
         return (self.scan_points, self.scan_normals, self.reference_points, self.reference_normals,
-                self.reference_tree, self.radius, self.cos_min, self.k_query)
+                self.reference_tree, self.radius, self.cos_min, self.k_query, self.band)
 
 
-def _cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length: float,
+def cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length: float,
                       points: np.ndarray, normals: np.ndarray, other: np.ndarray,
                       tree: cKDTree, radius: float, k_query: int):
     """Neighbours of the segments' centres and whether each lies in the cylinder.
@@ -334,7 +379,7 @@ def _cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length
 
 
 def _measure_chunk(idx, centre_t, half_length, scan_points, scan_normals, reference_points,
-                   reference_normals, reference_tree, radius, cos_min, k_query):
+                   reference_normals, reference_tree, radius, cos_min, k_query, band):
     """Compatible reference points in one cylinder segment per point.
 
     Returns ``(t, n_compatible, n_facing_away, mean_normal)``: the median
@@ -342,17 +387,74 @@ def _measure_chunk(idx, centre_t, half_length, scan_points, scan_normals, refere
     count of in-cylinder points facing away, and the compatible points'
     mean unit normal (m, 3), and their robust axial spread.
     """
-    nbr, t, inside = _cylinder_members(idx, centre_t, half_length, scan_points, scan_normals,
+    nbr, t, inside = cylinder_members(idx, centre_t, half_length, scan_points, scan_normals,
                                        reference_points, reference_tree, radius, k_query)
     ref_n = reference_normals[nbr]
     cos = np.einsum("mkj,mj->mk", ref_n, scan_normals[idx])
     compatible = inside & (cos > cos_min)
+    compatible &= ~_not_crossed(reference_points[nbr], t, compatible, scan_points[idx], scan_normals[idx],
+                                cos_min, band)[:, None]
     n_ok = compatible.sum(axis=1)
     n_away = (inside & ~compatible).sum(axis=1)
     mean_n = np.einsum("mk,mkj->mj", compatible.astype(np.float64), ref_n)
     mean_n /= np.maximum(np.linalg.norm(mean_n, axis=1, keepdims=True), 1e-300)
     median = _masked_median(t, compatible)
     return median, n_ok, n_away, mean_n, _masked_spread(t, compatible, median)
+
+
+def _not_crossed(members: np.ndarray, t: np.ndarray, mask: np.ndarray, start: np.ndarray, axis: np.ndarray,
+                 cos_min: float, band: float) -> np.ndarray:
+    """True where the masked points lie on a clear plane that the cylinder's axis does not pierce among them.
+
+    Near a sharp edge the cylinder reaches the adjacent face, and normals
+    estimated over a neighbourhood that spans the edge lean toward it far
+    enough to pass the compatibility test (both clouds' normals: the scan
+    point's own leans too): the median offset of those points is a place
+    along that face, not a distance to this point's surface (the wall of a
+    bore or a channel just below its rim came out "added" by half the
+    wall's width). Their *positions* do not lean: fitted with a plane they
+    give the adjacent face's true orientation, and the axis either runs
+    along that plane or meets it away from where its points lie along the
+    axis. A surface the axis truly meets is met where its points are, to
+    within their noise (half the ``band``) and the median's own scatter.
+    A plane is judged only when clear, its thickness well under its
+    extent (:data:`PLANE_CLARITY`); a noisy or two-faced patch is left to
+    the normals as before.
+
+    Parameters
+    ----------
+    members : (m, k, 3) float
+        Cylinder neighbours' positions.
+    t : (m, k) float
+        Their axial coordinates.
+    mask : (m, k) bool
+        The compatible ones.
+    start, axis : (m, 3) float
+        The cylinders' scan points and unit axes.
+    band : float
+        The noise band of a distance (both clouds).
+
+    Returns
+    -------
+    (m,) bool
+    """
+    weight = mask.astype(np.float64)
+    count = weight.sum(axis=1)
+    mean = np.einsum("mk,mkj->mj", weight, members) / np.maximum(count, 1.0)[:, None]
+    centred = (members - mean[:, None, :]) * weight[..., None]
+    values, vectors = np.linalg.eigh(np.einsum("mki,mkj->mij", centred, centred))
+    plane = vectors[:, :, 0]
+    clear = (count >= 3) & (values[:, 1] > PLANE_CLARITY**2 * np.maximum(values[:, 0], 1e-300))
+    facing = np.einsum("mj,mj->m", plane, axis)
+    runs_along = np.abs(facing) <= cos_min
+    # Where the axis meets the fitted plane, against where its points lie along it.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_cross = np.einsum("mj,mj->m", mean - start, plane) / facing
+    median = _masked_median(t, mask)
+    spread = np.nan_to_num(_masked_spread(t, mask, median))
+    tolerance = 0.5 * band + 2.0 * spread / np.sqrt(np.maximum(count, 1.0))
+    elsewhere = ~(np.abs(t_cross - median) <= tolerance)
+    return clear & (runs_along | elsewhere)
 
 
 def _scan_crossing_chunk(idx, centre_t, step, scan_points, scan_normals, scan_tree, radius, k_query,
@@ -362,7 +464,7 @@ def _scan_crossing_chunk(idx, centre_t, step, scan_points, scan_normals, scan_tr
     Own points within ``own_band`` of the point along the axis are its
     surface's scatter, not another surface.
     """
-    _, t, inside = _cylinder_members(idx, centre_t, step / 2.0, scan_points, scan_normals,
+    _, t, inside = cylinder_members(idx, centre_t, step / 2.0, scan_points, scan_normals,
                                      scan_points, scan_tree, radius, k_query)
     return (inside & (np.abs(t) > own_band)).sum(axis=1) >= block_count
 
@@ -370,7 +472,7 @@ def _scan_crossing_chunk(idx, centre_t, step, scan_points, scan_normals, scan_tr
 def _scan_side_chunk(idx, centre_t, half_length, scan_points, scan_normals, scan_tree, radius, cos_min,
                      k_query):
     """Median axial offset of each scan point's own compatible neighbours in its cylinder."""
-    nbr, t, inside = _cylinder_members(idx, centre_t, half_length, scan_points, scan_normals,
+    nbr, t, inside = cylinder_members(idx, centre_t, half_length, scan_points, scan_normals,
                                        scan_points, scan_tree, radius, k_query)
     cos = np.einsum("mkj,mj->mk", scan_normals[nbr], scan_normals[idx])
     use = inside & (cos > cos_min)
