@@ -93,8 +93,10 @@ class EngineResult:
     cli: list[Run] = field(default_factory=list)
     peer: list[Run] = field(default_factory=list)
     bare: list[Run] = field(default_factory=list)
+    driver: list[Run] = field(default_factory=list)
     help: list[Run] = field(default_factory=list)
     inside: list[float] = field(default_factory=list)
+    listing: list[float] = field(default_factory=list)
     page: list[tuple[str, float, float, int]] = field(default_factory=list)
 
 
@@ -208,6 +210,10 @@ def history_check(part: str, per_part: int) -> Callable[[str], None]:
     return check
 
 
+def driver_module(engine: str) -> str:
+    return "sqlite3" if engine == "sqlite" else "psycopg"
+
+
 def peer_command(engine: str, url: str, db_path: Path | None, server: object, part: str) -> list[str]:
     """The engine's own client querying the rows the listing prints."""
     sql = PEER_SQL.format(part=part)
@@ -248,6 +254,26 @@ def time_in_process(config: Path, parts: list[str], runs: int, rng: np.random.Ge
                                for v in history.versions(str(part))])
             out.append(time.perf_counter() - started)
             assert text.startswith("[{")
+    return out
+
+
+def time_listing(config: Path, parts: list[str], runs: int, rng: np.random.Generator) -> list[float]:
+    """Wall s of what ``history --part P --json`` now does once started: the listing read and its JSON."""
+    from station.config import load_config
+    from station.history.listing import open_listing
+
+    config_read = load_config(config)
+    out = []
+    for part in rng.choice(parts, size=runs, replace=False):
+        started = time.perf_counter()
+        listing = open_listing(config_read.db_url, config_read.data_dir, config_read.station_name)
+        assert listing is not None, "the listing fell back to History"
+        with listing:
+            heads = listing.heads()
+            text = json.dumps([{**v.to_dict(), "head": v.id == heads.get(v.part)}
+                               for v in listing.versions(str(part))], allow_nan=False)
+        out.append(time.perf_counter() - started)
+        assert text.startswith("[{")
     return out
 
 
@@ -323,6 +349,7 @@ def measure(engine: str, url: str, scratch: Path, server: object, args: argparse
         run = timed([*history, part], env, history_check(part, args.versions))
         peer = timed(peer_command(engine, url, db_path, server, part), env)
         bare = timed([sys.executable, "-c", "pass"], env)
+        result.driver.append(timed([sys.executable, "-c", f"import {driver_module(engine)}"], env))
         result.cli.append(run)
         result.peer.append(peer)
         result.bare.append(bare)
@@ -337,6 +364,7 @@ def measure(engine: str, url: str, scratch: Path, server: object, args: argparse
     print(f"[{engine}] without .pyc files: {statistics.median(r.wall_s for r in result.no_pyc):.3f} s wall, "
           f"{statistics.median(r.cpu_s for r in result.no_pyc):.3f} s CPU", flush=True)
     result.inside = time_in_process(config, names, args.runs, rng)
+    result.listing = time_listing(config, names, args.runs, rng)
     print(f"[{engine}] history --help CPU {statistics.median(r.cpu_s for r in result.help):.3f} s; "
           f"in-process ORM read+JSON {statistics.median(result.inside):.3f} s", flush=True)
     if engine == "postgresql" and not args.no_page:
@@ -348,7 +376,7 @@ def measure(engine: str, url: str, scratch: Path, server: object, args: argparse
 
 
 def med_max(values: Sequence[float]) -> list[float]:
-    return [statistics.median(values), max(values)]
+    return [min(values), statistics.median(values), max(values)]
 
 
 def engine_table(r: EngineResult, versions: int) -> str:
@@ -363,15 +391,19 @@ def engine_table(r: EngineResult, versions: int) -> str:
         ["... its CPU time", *med_max([x.cpu_s for x in r.peer]), "—"],
         ["floor: `python -c pass`: wall", *med_max([x.wall_s for x in r.bare]), "—"],
         ["... its CPU time", *med_max([x.cpu_s for x in r.bare]), "—"],
+        [f"floor: `python -c 'import {driver_module(r.engine)}'` (the driver alone): CPU",
+         *med_max([x.cpu_s for x in r.driver]), "—"],
         ["`station history --help` (start-up, no database): CPU", *med_max([x.cpu_s for x in r.help]), "—"],
         [f"the ORM read (`History.versions`, {versions} versions, JSON) in-process: wall", *med_max(r.inside),
          "—"],
+        [f"the listing's read (`station.history.listing`, {versions} versions, JSON) in-process: wall",
+         *med_max(r.listing), "—"],
     ]
     if r.first is not None:
-        rows.insert(3, ["first run (compiles the `.pyc` files): wall / CPU", r.first.wall_s, r.first.cpu_s,
+        rows.insert(3, ["first run (compiles the `.pyc` files): wall / CPU", "", r.first.wall_s, r.first.cpu_s,
                         "—"])
     if r.no_pyc:
-        rows.insert(4, ["every run without `.pyc` files (`PYTHONDONTWRITEBYTECODE=1`): wall / CPU",
+        rows.insert(4, ["every run without `.pyc` files (`PYTHONDONTWRITEBYTECODE=1`): median wall / CPU", "",
                         statistics.median(x.wall_s for x in r.no_pyc), statistics.median(x.cpu_s for x in r.no_pyc),
                         "—"])
     if r.page:
@@ -381,7 +413,7 @@ def engine_table(r: EngineResult, versions: int) -> str:
             ["bench page: first history page (50 versions) in the tree", *med_max([x for _, _, x, _ in r.page]),
              "—"],
         ]
-    return table(["what", "median s", "max s", "target"], rows)
+    return table(["what", "min s", "median s", "max s", "target"], rows)
 
 
 def met(r: EngineResult) -> bool:
