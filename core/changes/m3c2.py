@@ -31,7 +31,9 @@ level of detection through ``n_reference``).
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -235,8 +237,9 @@ class _ReferenceSearch:
     points, :meth:`measure_thin` measures where :meth:`run` met too few.
     """
 
-    def __init__(self, scan_points, scan_normals, reference_points, reference_normals, reference_tree,
-                 scan_tree, scan_offset, *, radius: float, step: float, first_half: float, band: float,
+    def __init__(self, scan_points: np.ndarray, scan_normals: np.ndarray, reference_points: np.ndarray,
+                 reference_normals: np.ndarray, reference_tree: cKDTree, scan_tree: cKDTree,
+                 scan_offset: np.ndarray, *, radius: float, step: float, first_half: float, band: float,
                  own_band: float, max_depth: float, min_count: int, block_count: int,
                  k_query: int, cos_min: float) -> None:
         self.scan_points, self.scan_normals = scan_points, scan_normals
@@ -355,7 +358,8 @@ class _ReferenceSearch:
 
 def cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length: float,
                       points: np.ndarray, normals: np.ndarray, other: np.ndarray,
-                      tree: cKDTree, radius: float, k_query: int):
+                      tree: cKDTree, radius: float, k_query: int,
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Neighbours of the segments' centres and whether each lies in the cylinder.
 
     Returns ``(nbr, t, inside)``: ``(m, k)`` neighbour indices (``len(other)``
@@ -378,8 +382,10 @@ def cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length:
     return safe, t, inside
 
 
-def _measure_chunk(idx, centre_t, half_length, scan_points, scan_normals, reference_points,
-                   reference_normals, reference_tree, radius, cos_min, k_query, band):
+def _measure_chunk(idx: np.ndarray, centre_t: np.ndarray | float, half_length: float,
+                   scan_points: np.ndarray, scan_normals: np.ndarray, reference_points: np.ndarray,
+                   reference_normals: np.ndarray, reference_tree: cKDTree, radius: float, cos_min: float,
+                   k_query: int, band: float) -> tuple[np.ndarray, ...]:
     """Compatible reference points in one cylinder segment per point.
 
     Returns ``(t, n_compatible, n_facing_away, mean_normal)``: the median
@@ -457,8 +463,9 @@ def _not_crossed(members: np.ndarray, t: np.ndarray, mask: np.ndarray, start: np
     return clear & (runs_along | elsewhere)
 
 
-def _scan_crossing_chunk(idx, centre_t, step, scan_points, scan_normals, scan_tree, radius, k_query,
-                         block_count, own_band) -> np.ndarray:
+def _scan_crossing_chunk(idx: np.ndarray, centre_t: np.ndarray | float, step: float,
+                         scan_points: np.ndarray, scan_normals: np.ndarray, scan_tree: cKDTree,
+                         radius: float, k_query: int, block_count: int, own_band: float) -> np.ndarray:
     """True where the scan's own surface crosses the segment (the line leaves free space).
 
     Own points within ``own_band`` of the point along the axis are its
@@ -469,8 +476,9 @@ def _scan_crossing_chunk(idx, centre_t, step, scan_points, scan_normals, scan_tr
     return (inside & (np.abs(t) > own_band)).sum(axis=1) >= block_count
 
 
-def _scan_side_chunk(idx, centre_t, half_length, scan_points, scan_normals, scan_tree, radius, cos_min,
-                     k_query):
+def _scan_side_chunk(idx: np.ndarray, centre_t: np.ndarray | float, half_length: float,
+                     scan_points: np.ndarray, scan_normals: np.ndarray, scan_tree: cKDTree, radius: float,
+                     cos_min: float, k_query: int) -> tuple[np.ndarray, ...]:
     """Median axial offset of each scan point's own compatible neighbours in its cylinder."""
     nbr, t, inside = cylinder_members(idx, centre_t, half_length, scan_points, scan_normals,
                                        scan_points, scan_tree, radius, k_query)
@@ -481,13 +489,14 @@ def _scan_side_chunk(idx, centre_t, half_length, scan_points, scan_normals, scan
     return median, np.maximum(use.sum(axis=1), 1), np.nan_to_num(_masked_spread(t, use, median))
 
 
-def _chunked(func, per_point_args: int = 1):
+def _chunked(func: Callable[..., tuple[np.ndarray, ...]],
+             per_point_args: int = 1) -> Callable[..., tuple[np.ndarray, ...]]:
     """Run ``func(idx, *args)`` over slices of ``idx`` to bound the (m, k, 3) temporaries.
 
     The first ``per_point_args`` arguments after ``idx`` are sliced with it
     when they are arrays (a per-point ``centre_t``); the rest are shared.
     """
-    def run(idx, *args):
+    def run(idx: np.ndarray, *args: Any) -> tuple[np.ndarray, ...]:
         parts = []
         for start in range(0, max(len(idx), 1), CHUNK):
             sl = slice(start, start + CHUNK)
