@@ -18,15 +18,20 @@
 * Scanner missing or failing its handshake at start-up: the daemon still
   starts (READY=1), reports why, serves status and history, and retries
   every ``scanner_retry_s`` — only while idle, never mid-scan.
-* SIGTERM/SIGINT: capture is abandoned at the next view (the progress
-  callback raises), the driver is closed (motor and lasers off); geometry
-  stages are interrupted at once; a commit in progress finishes first, so
-  nothing is half-written.
+* SIGTERM/SIGINT only set the stop flag (``Daemon._stop``, a
+  :class:`threading.Event`); nothing is raised from the signal handler.
+  The cycle looks at the flag at its boundaries: capture is abandoned at the
+  next view (the progress callback) and the driver closed (motor and lasers
+  off); a geometry stage runs to its end and the pipeline stops at the next
+  stage boundary (:func:`station.pipeline.check_cancelled`); the flag is
+  checked once more before the commit, and a commit in progress finishes
+  first, so nothing is half-written. Either way the waiting client is told
+  ``abandoned: the station is stopping``.
 * A scan cycle that fails for any reason (our errors, a library's, a
   MemoryError, even a stray BaseException) ends as a failed cycle: a
   ``scan:failed`` event, the status line, the waiting client told why, the
-  traceback in the journal. Only SIGTERM/SIGINT (:class:`ScanAbandoned`),
-  SystemExit and KeyboardInterrupt end the daemon, and they too tell the
+  traceback in the journal. Only SIGTERM/SIGINT (seen as :class:`ScanAbandoned`
+  at a boundary), SystemExit and KeyboardInterrupt end the daemon, and they too tell the
   waiting client first.
 * WATCHDOG=1 is sent by a helper thread only while the main loop shows
   progress (:mod:`station.progress`): idle, a fresh heartbeat of the loop;
@@ -49,21 +54,33 @@ from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Unpack
 
 from core.errors import CoreError
 from core.io.jsonable import jsonable
+from drivers.base import Scanner
 from drivers.errors import DeviceError
 from drivers.triggers.base import Trigger, TriggerEvent, trigger_from_config
 from station.config import StationConfig, check_scanner
 from station.control import ControlServer
 from station.errors import StationError
-from station.history import Committed, History, NewVersion
+from station.history import Committed, History, NewVersion, Version
 from station.notify import Notifier
-from station.pipeline import CapturedScan, Pipeline, PipelineSteps, render_worker, scan_from_file
+from station.pipeline import (
+    CapturedScan,
+    Pipeline,
+    PipelineSteps,
+    ScanAbandoned,
+    check_cancelled,
+    render_worker,
+    scan_from_file,
+)
 from station.progress import ProgressMonitor
-from station.state import StateBus
+from station.state import StateBus, StateChanges, TriggerState
 from station.timings import StageClock, cycle_summary, reset_peak_memory
+
+if TYPE_CHECKING:  # imported when [station] serve_web starts it
+    from station.web.server import WebServerHandle
 
 logger = logging.getLogger(__name__)
 
@@ -75,14 +92,6 @@ BUSY_STALL_S = 600.0
 STOPPING = (SystemExit, KeyboardInterrupt)
 #: Our own error trees: the message is enough, no traceback in the journal.
 EXPECTED = (CoreError, StationError, OSError)
-
-
-class ScanAbandoned(BaseException):
-    """Raised inside a scan cycle when the station is stopping.
-
-    A BaseException, like KeyboardInterrupt, so a driver's or the core's
-    ``except Exception`` cannot swallow it.
-    """
 
 
 @dataclass
@@ -124,10 +133,10 @@ class Daemon:
         ``history.commit_version(new_version)``: head moves by compare-and-set.
     """
 
-    def __init__(self, config: StationConfig, *, scanner_factory: Callable[[], Any] | None = None,
+    def __init__(self, config: StationConfig, *, scanner_factory: Callable[[], Scanner] | None = None,
                  notifier: Notifier | None = None, bus: StateBus | None = None,
                  steps: PipelineSteps | None = None,
-                 commit: Callable[[History, NewVersion], Any] | None = None) -> None:
+                 commit: Callable[[History, NewVersion], Committed | Version] | None = None) -> None:
         self.config = config
         self.bus = bus or StateBus()
         self._steps = steps
@@ -139,18 +148,17 @@ class Daemon:
         self._stage = "idle"
         self.notifier = notifier or Notifier()
         self._scanner_factory = scanner_factory or (lambda: check_scanner(config))
-        self.scanner: Any = None
+        self.scanner: Scanner | None = None
         self.history: History | None = None
         self.triggers: list[Trigger] = []
         self.control: ControlServer | None = None
-        self.web: Any = None  # the bench display, when [station] serve_web
+        self.web: WebServerHandle | None = None  # the bench display, when [station] serve_web
         self._jobs: queue.Queue[Ticket] = queue.Queue()
         self._lock = threading.Lock()
         self._outstanding = 0
         self._tickets = 0
         self._stop = threading.Event()
         self._next_scanner_try_s = 0.0
-        self._interruptible = False  # geometry stages may be interrupted by a signal at once
         # Placements captured for the next version ([station] placements > 1).
         self._placements: list[CapturedScan] = []
 
@@ -186,7 +194,7 @@ class Daemon:
         self.control.start()
         for trig in config.triggers:
             trigger = trigger_from_config(trig.name, trig.type, trig.settings)
-            trigger.start(self.accept)
+            trigger.start(self._triggered)
             self.triggers.append(trigger)
         self._connect_scanner()
         if config.serve_web:
@@ -198,6 +206,7 @@ class Daemon:
     def _start_web(self) -> None:
         from station.web.server import start_web_server
 
+        assert self.history is not None  # opened by start() first
         try:
             self.web = start_web_server(self.config, self.history, self.bus, self.handle,
                                         triggers=self.triggers)
@@ -235,12 +244,10 @@ class Daemon:
         logger.info("station stopped")
 
     def _install_signals(self) -> None:
-        def on_signal(signum: int, _frame: Any) -> None:
+        def on_signal(signum: int, _frame: object) -> None:
+            # Only the flag: the cycle sees it at its next boundary (see the module docstring).
             logger.warning("%s: stopping", signal.Signals(signum).name)
             self._stop.set()
-            if self._interruptible:
-                self._interruptible = False
-                raise ScanAbandoned("station stopping")
 
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, on_signal)
@@ -301,7 +308,6 @@ class Daemon:
                               last_error=None, trigger=None, placements=None, branch=branch,
                               part=committed.version.part if committed is not None else None)
         finally:
-            self._interruptible = False
             self._stage = "idle"
             self.progress.stage("idle")
             shutil.rmtree(work, ignore_errors=True)
@@ -313,7 +319,7 @@ class Daemon:
     def _cycle(self, ticket: Ticket, work: Path) -> int | None:
         """Capture and process one trigger: the new version's id, or None for a kept placement."""
         event = ticket.event
-        trigger = {"source": event.source, "detail": _plain(event.detail)}
+        trigger: TriggerState = {"source": event.source, "detail": _plain(event.detail)}
         if event.kind == "file":
             assert event.path is not None
             self._enter("reading")
@@ -330,17 +336,12 @@ class Daemon:
         scans, self._placements = [*self._placements, scan], []
 
         def stage(name: str) -> None:
-            if self._stop.is_set():
-                raise ScanAbandoned("station stopping")
             self._enter(name)
             self._publish("state:changed", state=name, status=name)
 
-        self._interruptible = True
         self._enter("registering")  # reading the reference and writing the scan count as registering
-        new = self.pipeline.process(scans, work, stage)
-        self._interruptible = False  # from here on a signal waits for the commit to finish
-        if self._stop.is_set():
-            raise ScanAbandoned("station stopping")
+        new = self.pipeline.process(scans, work, stage, cancel=self._stop)
+        check_cancelled(self._stop)  # the last boundary: from here the commit finishes
         self._enter("committing")
         self._publish("state:changed", state="committing", status="committing")
         done = self._commit(self.history, new)
@@ -363,7 +364,7 @@ class Daemon:
         self.progress.stage(stage)
         self.clock.enter(stage)
 
-    def _capture(self, event: TriggerEvent, trigger: dict[str, Any]) -> CapturedScan:
+    def _capture(self, event: TriggerEvent, trigger: TriggerState) -> CapturedScan:
         if self.scanner is None:
             raise DeviceError(f"scanner missing: {self.bus.snapshot()['scanner']['problem']}")
         self._enter("capturing")
@@ -372,8 +373,7 @@ class Daemon:
 
         def progress(done: int, total: int) -> None:
             self.progress.advance()
-            if self._stop.is_set():
-                raise ScanAbandoned("station stopping")
+            check_cancelled(self._stop)  # between views: the driver stops capturing
             self._publish("scan:progress", status=f"scanning {done}/{total}",
                           progress={"done": int(done), "total": int(total)})
 
@@ -455,6 +455,10 @@ class Daemon:
         self.bus.update("trigger:queued" if busy else "trigger:received", queued=int(busy))
         return ticket
 
+    def _triggered(self, event: TriggerEvent) -> None:
+        """A trigger's callback: :meth:`accept`, whose answer only a client waits for."""
+        self.accept(event)
+
     def _refuse(self, event: TriggerEvent, reason: str) -> str:
         logger.warning("trigger from %s refused: %s", event.source, reason)
         self.bus.update("trigger:refused", last_error=f"trigger from {event.source} refused: {reason}")
@@ -488,7 +492,7 @@ class Daemon:
 
     # -- helpers ------------------------------------------------------------------
 
-    def _publish(self, event: str, **changes: Any) -> None:
+    def _publish(self, event: str, **changes: Unpack[StateChanges]) -> None:
         changes.setdefault("timings", self.clock.live())
         snap = self.bus.update(event, **changes)
         self.notifier.status(snap["status"])
@@ -536,5 +540,7 @@ def _describe(exc: BaseException) -> str:
     return f"{name}: {text}"
 
 
-def _plain(value: Any) -> Any:
-    return jsonable(dict(value) if hasattr(value, "items") else value)
+def _plain(value: object) -> dict[str, Any]:
+    """A trigger's detail or a scanner's identity (a mapping or a dataclass) as a JSON object."""
+    plain = jsonable(value)
+    return plain if isinstance(plain, dict) else {}

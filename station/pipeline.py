@@ -7,6 +7,12 @@ commits it. Nothing here touches the history's blobs, so abandoning a cycle
 at any point (SIGTERM, a failed registration) leaves no trace but the
 scratch dir, which the daemon removes.
 
+Cancellation is a flag (``cancel``, a :class:`threading.Event`), checked at
+each stage boundary: before registering, detecting, reflecting and
+rendering, and each time the wait for the renderer wakes. Once it is set the
+next boundary raises :class:`ScanAbandoned`, so a stop never lands inside a
+stage's code; a stage already running (seconds on a bench scan) finishes first.
+
 What each version is compared with:
 
 Each cycle belongs to the station's current part (``station part use``),
@@ -26,21 +32,31 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import BrokenExecutor, Executor, Future, wait
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from core.io.files import read_geometry, write_mesh, write_ply
+from core.registration.result import Registration
 from core.types import Geometry, PointCloud
+from drivers.base import DeviceIdentity
 from station.errors import StationError
-from station.history import History, NewVersion, Part
+from station.history import History, NewVersion, Part, Version
 from station.history.store import DEFAULT_PART
+
+if TYPE_CHECKING:  # the stages' result types; their modules are imported when a stage first runs
+    import trimesh
+
+    from core.cad.reflect import CadReflection
+    from core.changes.detect import ChangeResult
+    from core.reflect.mesh import MeshReflection, RegionAction
 
 logger = logging.getLogger(__name__)
 
@@ -49,6 +65,60 @@ StageCallback = Callable[[str], None]
 MODEL_SUFFIX = ".stl"
 #: While the renderer draws, the stage is re-entered this often (progress for the watchdog).
 RENDER_POLL_S = 1.0
+
+
+class ScanAbandoned(BaseException):
+    """The cycle was cancelled (the station is stopping); raised only at a stage boundary.
+
+    A BaseException, like KeyboardInterrupt: raised from a capture's progress
+    callback too, it must pass through a driver's ``except Exception``.
+    """
+
+
+def check_cancelled(cancel: threading.Event | None) -> None:
+    """Raise :class:`ScanAbandoned` at this boundary if ``cancel`` is set."""
+    if cancel is not None and cancel.is_set():
+        raise ScanAbandoned("station stopping")
+
+
+def _at_boundaries(stage: StageCallback, cancel: threading.Event | None) -> StageCallback:
+    """``stage`` that first checks ``cancel``: every stage start is a boundary."""
+    def boundary(name: str) -> None:
+        check_cancelled(cancel)
+        stage(name)
+
+    return boundary
+
+
+class RegisterStep(Protocol):
+    """:func:`core.registration.align.register_geometry`."""
+
+    def __call__(self, source: Geometry, target: Geometry, *, seed: int = 0) -> Registration: ...
+
+
+class DetectStep(Protocol):
+    """:func:`core.changes.detect.detect_changes`."""
+
+    def __call__(self, reference: Geometry, scan: PointCloud, *, tolerance: float | None = None,
+                 seed: int = 0, registration: Registration | None = None,
+                 transform: np.ndarray | None = None,
+                 provenance: np.ndarray | None = None) -> ChangeResult: ...
+
+
+class ReflectMeshStep(Protocol):
+    """:func:`core.reflect.mesh.reflect_mesh`."""
+
+    def __call__(self, model: trimesh.Trimesh, scan: PointCloud, *, changes: ChangeResult | None = None,
+                 seed: int = 0, tolerance: float | None = None,
+                 provenance: np.ndarray | None = None) -> MeshReflection: ...
+
+
+class ReflectStepStep(Protocol):
+    """:func:`core.cad.reflect.reflect_step`."""
+
+    def __call__(self, model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance: float | None = None,
+                 transform: np.ndarray | None = None,
+                 changes: ChangeResult | None = None) -> CadReflection: ...
 
 
 @dataclass(frozen=True)
@@ -62,10 +132,10 @@ class PipelineSteps:
     and :func:`core.cad.reflect.reflect_step`.
     """
 
-    register: Callable[..., Any] | None = None
-    detect: Callable[..., Any] | None = None
-    reflect_mesh: Callable[..., Any] | None = None
-    reflect_step: Callable[..., Any] | None = None
+    register: RegisterStep | None = None
+    detect: DetectStep | None = None
+    reflect_mesh: ReflectMeshStep | None = None
+    reflect_step: ReflectStepStep | None = None
 
     def resolved(self) -> PipelineSteps:
         """These steps with the core's filled in (the STEP one stays lazy: OCP is slow to import)."""
@@ -84,7 +154,8 @@ class CapturedScan:
     """A scan ready for the pipeline, from the scanner or a dropped file."""
 
     cloud: PointCloud
-    identity: Any
+    #: A scanner's identity, or the fields of one for a dropped file (no device).
+    identity: DeviceIdentity | dict[str, str]
     units: str
     trigger: str
     trigger_detail: dict[str, Any] = field(default_factory=dict)
@@ -143,8 +214,11 @@ class Pipeline:
         self.renderer = renderer
 
     def process(self, scan: CapturedScan | Sequence[CapturedScan], work_dir: Path,
-                stage: StageCallback) -> NewVersion:
+                stage: StageCallback, cancel: threading.Event | None = None) -> NewVersion:
         """Register, detect, reflect; write every file of the version into ``work_dir``.
+
+        ``stage(name)`` is called as each stage starts; ``cancel`` is checked
+        just before (:class:`ScanAbandoned` once it is set), never inside a stage.
 
         Several scans are several placements of the part (``[station]
         placements``): each is aligned to the reference on its own and the
@@ -155,6 +229,7 @@ class Pipeline:
         scans = [scan] if isinstance(scan, CapturedScan) else list(scan)
         if not scans:
             raise ValueError("process needs at least one scan")
+        stage = _at_boundaries(stage, cancel)
         scan = scans[0]
         work_dir.mkdir(parents=True, exist_ok=True)
         part = self.history.part()  # the station's current part, fixed for the whole cycle
@@ -171,8 +246,8 @@ class Pipeline:
             return self._first_from_scan(scans, work_dir, files, stage, part.name)
         # What of the head's model was measured (None: all of it, e.g. a CAD model).
         provenance = _head_provenance(head, reference)
-        known = {} if provenance is None else {"provenance": provenance}
         steps = self.steps.resolved()
+        assert steps.register is not None and steps.detect is not None
         stage("registering")
         first_pose = np.eye(4)
         if len(scans) == 1:
@@ -186,12 +261,12 @@ class Pipeline:
         stage("detecting")
         if len(scans) == 1:
             changes = steps.detect(reference, cloud, tolerance=self.tolerance, seed=self.seed,
-                                   registration=registration, **known)
+                                   registration=registration, provenance=provenance)
         else:
             # The merged points are in the reference's frame already.
             changes = steps.detect(reference, cloud, tolerance=self.tolerance, seed=self.seed,
-                                   transform=np.eye(4), **known)
-        if getattr(changes, "units", None) is None and scan.units:
+                                   transform=np.eye(4), provenance=provenance)
+        if changes.units is None and scan.units:
             # Model files rarely say their units; the scanner does.
             changes = dataclasses.replace(changes, units=scan.units)
         title = (f"new scan vs version {head.id}'s model" if head is not None
@@ -200,7 +275,7 @@ class Pipeline:
         try:
             stage("reflecting")
             reflection_dict, actions, refined, model_format = self._reflect(
-                steps, reference, cloud, changes, work_dir, files, known)
+                steps, reference, cloud, changes, work_dir, files, provenance)
             stage("rendering")
             files.update(self._finish_outputs(outputs, changes, work_dir, reference, title, stage))
         except BaseException:
@@ -218,13 +293,13 @@ class Pipeline:
             parent=None if head is None else head.id, trigger=scan.trigger, files=files,
             identity=scan.identity, trigger_detail=scan.trigger_detail, units=scan.units,
             points=len(cloud), transform=np.asarray(changes.transform) @ first_pose, rmse=changes.rmse,
-            fitness=changes.fitness, ambiguous=bool(getattr(registration, "ambiguous", False)),
+            fitness=changes.fitness, ambiguous=bool(registration.ambiguous),
             level_of_detection=changes.level_of_detection, regions=regions,
             model_format=model_format, summary=summary, part=part.name)
 
-    def _reflect(self, steps: PipelineSteps, reference: Geometry, cloud: PointCloud, changes: Any,
-                 work_dir: Path, files: dict[str, Path],
-                 known: dict[str, Any]) -> tuple[dict[str, Any], Any, Any, str]:
+    def _reflect(self, steps: PipelineSteps, reference: Geometry, cloud: PointCloud, changes: ChangeResult,
+                 work_dir: Path, files: dict[str, Path], provenance: np.ndarray | None,
+                 ) -> tuple[dict[str, Any], Sequence[RegionAction], Sequence[RegionAction], str]:
         """The change carried into the model, written as ``files["model"]``.
 
         Returns (report, region actions, refinement actions, format); the
@@ -234,25 +309,27 @@ class Pipeline:
             # A STEP model stays a STEP model: the change becomes face offsets.
             reflect_step = steps.reflect_step
             if reflect_step is None:
-                from core.cad.reflect import reflect_step
+                from core.cad.reflect import reflect_step as core_reflect_step
+
+                reflect_step = core_reflect_step
             cad = reflect_step(reference, cloud, changes=changes, seed=self.seed, tolerance=self.tolerance)
             files["model"] = cad.write(work_dir / "model.step")
             return dict(cad.report), (), (), "step"
-        assert steps.reflect_mesh is not None
+        assert steps.reflect_mesh is not None and reference.mesh is not None
         reflection = steps.reflect_mesh(reference.mesh, cloud, changes=changes, seed=self.seed,
-                                        tolerance=self.tolerance, **known)
+                                        tolerance=self.tolerance, provenance=provenance)
         files["model"] = write_mesh(work_dir / f"model{MODEL_SUFFIX}", reflection.mesh)
         if reflection.changed:
             _check_written_model(files["model"])
-        flags = getattr(reflection, "provenance", None)
+        flags = reflection.provenance
         if flags is not None:
             from core.mesh.provenance import PROVENANCE_FILE, save
 
             files["provenance"] = save(work_dir / PROVENANCE_FILE, flags)
-        return (reflection.to_dict(), reflection.regions, getattr(reflection, "refinements", ()),
+        return (reflection.to_dict(), reflection.regions, reflection.refinements,
                 MODEL_SUFFIX.lstrip("."))
 
-    def _start_outputs(self, changes: Any, work_dir: Path, reference: Geometry,
+    def _start_outputs(self, changes: ChangeResult, work_dir: Path, reference: Geometry,
                        title: str) -> Future[dict[str, Path]] | None:
         """Hand the change outputs to the renderer, if there is one (they need only ``changes``)."""
         if self.renderer is None:
@@ -263,7 +340,7 @@ class Pipeline:
             logger.warning("change outputs drawn inline: the render worker is gone (%s)", exc)
             return None
 
-    def _finish_outputs(self, outputs: Future[dict[str, Path]] | None, changes: Any, work_dir: Path,
+    def _finish_outputs(self, outputs: Future[dict[str, Path]] | None, changes: ChangeResult, work_dir: Path,
                         reference: Geometry, title: str, stage: StageCallback) -> dict[str, Path]:
         """The change outputs' files, waiting for the renderer (re-entering the stage shows progress)."""
         if outputs is not None:
@@ -283,7 +360,7 @@ class Pipeline:
             return part.model.path
         return self.initial_model if part.name == DEFAULT_PART else None
 
-    def _reference(self, head: Any, starting_model: Path | None) -> Geometry | None:
+    def _reference(self, head: Version | None, starting_model: Path | None) -> Geometry | None:
         if head is not None:
             path = head.file("model")
             return read_geometry(path)
@@ -334,7 +411,7 @@ class Pipeline:
                           summary={"compared_with": "nothing: model reconstructed from this scan"}, part=part)
 
 
-def _head_provenance(head: Any, reference: Geometry) -> np.ndarray | None:
+def _head_provenance(head: Version | None, reference: Geometry) -> np.ndarray | None:
     """The head model's per-face provenance (:mod:`core.mesh.provenance`), None without one."""
     if head is None or reference.mesh is None or "provenance" not in head.files:
         return None
@@ -395,7 +472,7 @@ def _warm_renderer() -> None:
     import core.changes.report  # noqa: F401
 
 
-def _change_outputs(changes: Any, work_dir: Path, reference: Geometry | None, title: str) -> dict[str, Path]:
+def _change_outputs(changes: ChangeResult, work_dir: Path, reference: Geometry | None, title: str) -> dict[str, Path]:
     """changes.json, scan_labels.ply, deviation.png, histogram.png, by version file role."""
     from core.changes.report import write_change_outputs
 
@@ -408,7 +485,8 @@ _ROLE_BY_STEM = {"changes": "changes", "scan_labels": "labels", "deviation": "de
                  "histogram": "histogram"}
 
 
-def _with_model_change(regions: list[dict[str, Any]], actions: Any, *, cad: bool = False) -> list[dict[str, Any]]:
+def _with_model_change(regions: list[dict[str, Any]], actions: Sequence[RegionAction], *,
+                       cad: bool = False) -> list[dict[str, Any]]:
     """Each region (changes.json fields) plus what the model boolean did with it.
 
     ``model_volume_change`` is the model's volume after minus before that
