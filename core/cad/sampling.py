@@ -11,15 +11,13 @@ accepted points are uniform in space, not in (u, v).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from core.cad.faces import face_area_mm2, face_list
 from core.errors import InputError
-from core.points.sampling import check_sample_memory
-from core.types import PointCloud
+from core.points.sampling import SurfaceSample, check_sample_memory
 
 logger = logging.getLogger(__name__)
 
@@ -29,29 +27,8 @@ BATCH = 512
 MAX_ROUNDS = 400
 
 
-@dataclass(frozen=True)
-class BrepSample:
-    """Points drawn from a B-rep's faces.
-
-    Attributes
-    ----------
-    points : (n, 3) float64, mm
-    normals : (n, 3) float64
-        Unit normals pointing out of the material.
-    face_index : (n,) int64
-        Face id (:func:`core.cad.faces.face_list`) of each point.
-    """
-
-    points: np.ndarray
-    normals: np.ndarray
-    face_index: np.ndarray
-
-    def as_cloud(self) -> PointCloud:
-        return PointCloud(points=self.points, normals=self.normals, fields={"face_id": self.face_index})
-
-
 def sample_brep(shape: Any, *, density: float | None = None, count: int | None = None,
-                seed: int = 0) -> BrepSample:
+                seed: int = 0) -> SurfaceSample:
     """Area-weighted uniform random points on the trimmed faces of a B-rep.
 
     Parameters
@@ -66,7 +43,7 @@ def sample_brep(shape: Any, *, density: float | None = None, count: int | None =
 
     Returns
     -------
-    BrepSample
+    SurfaceSample
     """
     if (density is None) == (count is None):
         raise ValueError("give exactly one of density and count")
@@ -95,7 +72,7 @@ def sample_brep(shape: Any, *, density: float | None = None, count: int | None =
         points.append(p)
         normals.append(n)
         owners.append(np.full(len(p), face_id, dtype=np.int64))
-    return BrepSample(points=np.vstack(points), normals=np.vstack(normals), face_index=np.concatenate(owners))
+    return SurfaceSample(points=np.vstack(points), normals=np.vstack(normals), face_index=np.concatenate(owners))
 
 
 def sample_face(face: Any, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -22,16 +22,19 @@ SAMPLE_BYTES_PER_POINT = 256
 
 
 @dataclass(frozen=True)
-class MeshSample:
-    """Points drawn from a mesh surface.
+class SurfaceSample:
+    """Points drawn from a model's surface: a mesh's triangles or a B-rep's faces.
 
     Attributes
     ----------
     points : (n, 3) float64
+        In the model's units (mm for a B-rep).
     normals : (n, 3) float64
-        The normal of the face each point lies on.
+        Unit normals pointing out of the material: the normal of the
+        triangle, or of the B-rep face's surface at the point.
     face_index : (n,) int64
-        The face each point lies on.
+        The face each point lies on: a triangle index, or a B-rep face id
+        (:func:`core.cad.faces.face_list`).
     """
 
     points: np.ndarray
@@ -43,7 +46,7 @@ class MeshSample:
 
 
 def sample_mesh(mesh: trimesh.Trimesh, *, density: float | None = None, count: int | None = None,
-                seed: int = 0) -> MeshSample:
+                seed: int = 0) -> SurfaceSample:
     """Area-weighted uniform random points on a mesh's surface.
 
     Parameters
@@ -58,7 +61,7 @@ def sample_mesh(mesh: trimesh.Trimesh, *, density: float | None = None, count: i
 
     Returns
     -------
-    MeshSample
+    SurfaceSample
     """
     if (density is None) == (count is None):
         raise ValueError("give exactly one of density and count")
@@ -115,7 +118,7 @@ def available_memory_bytes() -> int | None:
         return None
 
 
-def _draw(mesh: trimesh.Trimesh, areas: np.ndarray, total: float, count: int, seed: int) -> MeshSample:
+def _draw(mesh: trimesh.Trimesh, areas: np.ndarray, total: float, count: int, seed: int) -> SurfaceSample:
     rng = np.random.default_rng(seed)
     cumulative = np.cumsum(areas)
     face = np.searchsorted(cumulative, rng.random(count) * total, side="right")
@@ -127,7 +130,7 @@ def _draw(mesh: trimesh.Trimesh, areas: np.ndarray, total: float, count: int, se
     u[outside], v[outside] = 1.0 - u[outside], 1.0 - v[outside]
     points = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
     normals = np.asarray(mesh.face_normals, dtype=np.float64)[face]
-    return MeshSample(points=points, normals=normals, face_index=face.astype(np.int64))
+    return SurfaceSample(points=points, normals=normals, face_index=face.astype(np.int64))
 
 
 def point_spacing(points: np.ndarray, *, sample: int = 2000, seed: int = 0) -> float:

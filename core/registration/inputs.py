@@ -15,7 +15,7 @@ import numpy as np
 
 from core.errors import InputError
 from core.points.kdtree import KDTree
-from core.points.sampling import bounding_diagonal, surface_stats
+from core.points.sampling import bounding_diagonal, sample_mesh, surface_stats
 from core.types import Geometry, PointCloud
 
 # -- tolerances, all relative to the data's scale, in one place ---------------
@@ -168,12 +168,11 @@ def model_size(geometry: Geometry) -> float:
 def sample_model(geometry: Geometry, density: float, seed: int) -> PointCloud:
     """A mesh or B-rep model sampled at ``density`` points per unit area, with face normals."""
     if geometry.kind == "brep":
-        from core.cad.sampling import sample_brep  # type: ignore[import-not-found]
+        # OCP is heavy and optional: imported only for a STEP model.
+        from core.cad.sampling import sample_brep
 
         sample = sample_brep(geometry.brep, density=density, count=None, seed=seed)
     elif geometry.mesh is not None:
-        from core.points.sampling import sample_mesh
-
         sample = sample_mesh(geometry.mesh, density=density, seed=seed)
     else:
         raise InputError("holds neither a point cloud nor a model", geometry.path)
