@@ -24,6 +24,7 @@ from core.cad.faces import (
     signed_surface_distance,
 )
 from core.cad.step import LINEAR_DEFLECTION_REL, bounding_diagonal_mm
+from core.mesh.raycast import raycasting_scene, tensor
 from core.types import Geometry
 
 logger = logging.getLogger(__name__)
@@ -70,11 +71,11 @@ def assign_to_faces(model: Geometry, infos: list[FaceInfo], points: np.ndarray,
     max_distance : float
         Points farther than this from every face stay unassigned.
     """
-    import open3d as o3d
-
     points = np.asarray(points, dtype=np.float64)
     n = len(points)
     mesh = model.mesh
+    if mesh is None:
+        raise ValueError("assign_to_faces needs the B-rep's triangulation (model.mesh)")
     owners = np.asarray(model.meta["triangle_face"])
     vertices = np.asarray(mesh.vertices, dtype=np.float32)
     triangles = np.asarray(mesh.faces, dtype=np.uint32)
@@ -95,9 +96,8 @@ def assign_to_faces(model: Geometry, infos: list[FaceInfo], points: np.ndarray,
         near = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
         if len(near) == 0:
             continue
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(np.ascontiguousarray(tri)))
-        hit = scene.compute_closest_points(o3d.core.Tensor(query_all[near]))
+        scene = raycasting_scene(vertices, tri)
+        hit = scene.compute_closest_points(tensor(query_all[near]))
         foot = hit["points"].numpy().astype(np.float64)
         dist = np.linalg.norm(points[near] - foot, axis=1)
         dist[dist > max_distance] = np.inf

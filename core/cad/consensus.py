@@ -73,6 +73,14 @@ def surface_gradient(info: FaceInfo, points: np.ndarray) -> np.ndarray:
     return info.sign * (math.cos(alpha) * radial - math.sin(alpha) * axis)
 
 
+def _analytic_distance(info: FaceInfo, points: np.ndarray) -> np.ndarray:
+    """:func:`signed_surface_distance` of a face the fit keeps (only analytic faces' points are)."""
+    distance = signed_surface_distance(info, points)
+    if distance is None:
+        raise ValueError(f"face {info.face_id} ({info.kind}) has no analytic distance")
+    return distance
+
+
 def find_consensus(points: np.ndarray, face_id: np.ndarray, infos: list[FaceInfo], *,
                    sigma: float, seed: int = 0, candidates: list[int] | None = None) -> Consensus:
     """Fit the pose correction and the set of moved faces (see the module docstring).
@@ -88,6 +96,12 @@ def find_consensus(points: np.ndarray, face_id: np.ndarray, infos: list[FaceInfo
         Scan noise standard deviation (mm).
     candidates : list of int, optional
         Faces that may have moved (default: every face with enough points).
+
+    Notes
+    -----
+    Longer than the house's ~80 lines on purpose: the residuals and the
+    Gauss-Newton fit are closures over the one point subset and its face
+    groups, which every hypothesis of the greedy search reuses.
     """
     rng = np.random.default_rng(seed)
     usable = np.flatnonzero(np.isin(face_id, [i.face_id for i in infos if i.kind in ANALYTIC]))
@@ -115,13 +129,13 @@ def find_consensus(points: np.ndarray, face_id: np.ndarray, infos: list[FaceInfo
         r = np.zeros(len(cur))
         grad = np.zeros_like(cur)
         for f, g in groups.items():
-            r[g] = signed_surface_distance(by_id[f], cur[g]) - offsets.get(f, 0.0)
+            r[g] = _analytic_distance(by_id[f], cur[g]) - offsets.get(f, 0.0)
             grad[g] = surface_gradient(by_id[f], cur[g])
         return r, grad
 
     def fit(moved: tuple[int, ...]) -> tuple[float, np.ndarray, dict[int, float]]:
         transform = np.eye(4)
-        offsets = {f: float(np.median(signed_surface_distance(by_id[f], pts[groups[f]]))) for f in moved}
+        offsets = {f: float(np.median(_analytic_distance(by_id[f], pts[groups[f]]))) for f in moved}
         jac = np.zeros((len(pts), 6 + len(moved)))
         for j, f in enumerate(moved):
             jac[owner == f, 6 + j] = -1.0

@@ -17,7 +17,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from core.cad.canonical import canonical_shape
 from core.cad.faces import FaceInfo, describe_faces, face_list, surface_deviation_mm
+from core.cad.step import bounding_diagonal_mm
 from core.errors import ReflectionError
 
 logger = logging.getLogger(__name__)
@@ -68,8 +70,6 @@ def offset_faces(shape: Any, offsets_mm: Mapping[int, float]) -> OffsetResult:
         return OffsetResult(shape=shape, matches={i: i for i in range(len(faces))},
                             deviation_mm=dict.fromkeys(range(len(faces)), 0.0))
     if any("stored_as" in info.params for info in before):
-        from core.cad.canonical import canonical_shape
-
         shape, _ = canonical_shape(shape, size_mm=_size_mm(shape))
         faces = face_list(shape)
     maker = BRepOffset_MakeOffset()
@@ -164,6 +164,4 @@ def _as_solid(shape: Any) -> Any:
 
 
 def _size_mm(shape: Any) -> float:
-    from core.cad.step import bounding_diagonal_mm
-
     return bounding_diagonal_mm(shape)

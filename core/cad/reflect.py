@@ -26,10 +26,12 @@ import numpy as np
 from core.cad.assign import FaceAssignment, assign_to_faces
 from core.cad.consensus import Consensus, find_consensus
 from core.cad.faces import FaceInfo, describe_faces
+from core.cad.figures import write_face_histogram
 from core.cad.offset import offset_faces
 from core.cad.peak import WINDOW_SIGMAS, Peak, robust_peak
-from core.cad.step import bounding_diagonal_mm
+from core.cad.step import bounding_diagonal_mm, write_step
 from core.cad.step_attributes import StepAttributes
+from core.changes.detect import ChangeResult, detect_changes
 from core.errors import InputError, ReflectionError
 from core.types import Geometry, PointCloud
 
@@ -82,9 +84,6 @@ class CadReflection:
 
     def write(self, output_step_path: str | Path) -> Path:
         """Write the STEP and, beside it, one histogram PNG per affected face."""
-        from core.cad.figures import write_face_histogram
-        from core.cad.step import write_step
-
         out = write_step(output_step_path, self.shape, self.attributes)
         paths: list[Path] = []
         faces = {f["face_id"]: f for f in self.report["faces"]}
@@ -103,7 +102,8 @@ class CadReflection:
 
 
 def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance: float | None = None,
-                 transform: np.ndarray | None = None, changes: Any = None) -> CadReflection:
+                 transform: np.ndarray | None = None,
+                 changes: ChangeResult | None = None) -> CadReflection:
     """Carry the change a scan shows into the B-rep ``model`` as face offsets.
 
     Parameters
@@ -134,8 +134,6 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
     """
     if model.kind != "brep":
         raise InputError(f"is a {model.kind}, not a STEP model; CAD reflection needs a B-rep", model.path)
-    from core.changes.detect import detect_changes
-
     if changes is None:
         changes = detect_changes(model, scan, tolerance=tolerance, seed=seed, transform=transform)
     shape = model.brep
@@ -145,27 +143,8 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
     changes, assignment, consensus, correction = (settled.changes, settled.assignment, settled.consensus,
                                                   settled.consensus.transform)
     lod, bandwidth, sigma, redetected = settled.lod, settled.bandwidth, settled.sigma, settled.redetected
-    changed = np.asarray(changes.region) >= 0
-
-    entries: list[dict[str, Any]] = []
-    distances: dict[int, np.ndarray] = {}
-    peaks: dict[int, Peak] = {}
-    offsets: dict[int, float] = {}
-    on_face = [(assignment.face_id == info.face_id) & assignment.on_face for info in infos]
-    density = np.array([sel.sum() / max(info.area_mm2, 1e-12) for sel, info in zip(on_face, infos, strict=True)])
-    seen = np.array([sel.sum() >= MIN_FACE_POINTS for sel in on_face])
-    typical_density = float(np.median(density[seen])) if seen.any() else 0.0
-    for info, sel, face_density in zip(infos, on_face, density, strict=True):
-        entry, peak = _judge_face(info, assignment.distance[sel], int((sel & changed).sum()), lod, bandwidth,
-                                  coverage=face_density / typical_density if typical_density > 0 else 0.0)
-        entries.append(entry)
-        if peak is not None:
-            peaks[info.face_id] = peak
-        if entry["status"] in ("offset", "partly changed", "not offsettable"):
-            distances[info.face_id] = assignment.distance[sel]
-        if entry["status"] == "offset":
-            offsets[info.face_id] = peak.value  # type: ignore[union-attr]
-
+    faces = _judge_faces(infos, assignment, np.asarray(changes.region) >= 0, lod, bandwidth)
+    entries, distances, peaks, offsets = faces.entries, faces.distances, faces.peaks, faces.offsets
     new_shape, failures = _apply(shape, offsets, entries)
     leftovers = unexplained_regions(changes, assignment, {f: peaks[f] for f in offsets if f not in failures})
     report = {
@@ -194,7 +173,7 @@ def reflect_step(model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance:
 class _Settled:
     """The alignment the faces are judged under (see :func:`_settle_pose`)."""
 
-    changes: Any
+    changes: ChangeResult
     assignment: FaceAssignment
     consensus: Consensus
     redetected: bool
@@ -203,8 +182,8 @@ class _Settled:
     sigma: float
 
 
-def _settle_pose(model: Geometry, scan: PointCloud, changes: Any, infos: list[FaceInfo], size_mm: float, *,
-                 tolerance: float | None, seed: int) -> _Settled:
+def _settle_pose(model: Geometry, scan: PointCloud, changes: ChangeResult, infos: list[FaceInfo],
+                 size_mm: float, *, tolerance: float | None, seed: int) -> _Settled:
     """Assign points to faces under the pose that explains the scan with the fewest moved faces.
 
     When the consensus moves the pose by more than half the level of
@@ -215,8 +194,6 @@ def _settle_pose(model: Geometry, scan: PointCloud, changes: Any, infos: list[Fa
     Lengths in mm: ``lod`` the level of detection, ``sigma`` the scan noise
     with the registration error, ``bandwidth`` the kernel width for peaks.
     """
-    from core.changes.detect import detect_changes
-
     max_distance = MAX_DISTANCE_FRACTION * size_mm
     redetected = False
     moved_first: list[int] | None = None
@@ -246,6 +223,40 @@ def _settle_pose(model: Geometry, scan: PointCloud, changes: Any, infos: list[Fa
             assignment = assign_to_faces(model, infos, points, normals, max_distance=max_distance)
         return _Settled(changes=changes, assignment=assignment, consensus=consensus, redetected=redetected,
                         lod=lod, bandwidth=bandwidth, sigma=sigma)
+
+
+@dataclass(frozen=True)
+class _Faces:
+    """Every face judged (see :func:`_judge_faces`); dicts are keyed by face id."""
+
+    entries: list[dict[str, Any]]  # the report's entry per face, in face order
+    distances: dict[int, np.ndarray]  # the points' signed distances, for affected faces' histograms
+    peaks: dict[int, Peak]
+    offsets: dict[int, float]  # faces to offset, by their peak's value (mm)
+
+
+def _judge_faces(infos: list[FaceInfo], assignment: FaceAssignment, changed: np.ndarray, lod: float,
+                 bandwidth: float) -> _Faces:
+    """Each face's entry and peak; which faces to offset, by how much (``changed``: (n,) bool)."""
+    entries: list[dict[str, Any]] = []
+    distances: dict[int, np.ndarray] = {}
+    peaks: dict[int, Peak] = {}
+    offsets: dict[int, float] = {}
+    on_face = [(assignment.face_id == info.face_id) & assignment.on_face for info in infos]
+    density = np.array([sel.sum() / max(info.area_mm2, 1e-12) for sel, info in zip(on_face, infos, strict=True)])
+    seen = np.array([sel.sum() >= MIN_FACE_POINTS for sel in on_face])
+    typical_density = float(np.median(density[seen])) if seen.any() else 0.0
+    for info, sel, face_density in zip(infos, on_face, density, strict=True):
+        entry, peak = _judge_face(info, assignment.distance[sel], int((sel & changed).sum()), lod, bandwidth,
+                                  coverage=face_density / typical_density if typical_density > 0 else 0.0)
+        entries.append(entry)
+        if peak is not None:
+            peaks[info.face_id] = peak
+        if entry["status"] in ("offset", "partly changed", "not offsettable"):
+            distances[info.face_id] = assignment.distance[sel]
+        if entry["status"] == "offset" and peak is not None:  # an offset is always a peak's
+            offsets[info.face_id] = peak.value
+    return _Faces(entries=entries, distances=distances, peaks=peaks, offsets=offsets)
 
 
 def _judge_face(info: FaceInfo, distance: np.ndarray, n_changed: int, lod: float,
@@ -298,9 +309,7 @@ def _apply(shape: Any, offsets: dict[int, float], entries: list[dict[str, Any]])
             result = offset_faces(shape, kept)
     if result is None:
         return shape, failures
-    from core.cad.faces import describe_faces as describe
-
-    after = describe(result.shape)
+    after = describe_faces(result.shape)
     for face_id, entry in by_id.items():
         match = result.matches.get(face_id)
         entry["deviation_mm"] = result.deviation_mm.get(face_id)
@@ -310,7 +319,8 @@ def _apply(shape: Any, offsets: dict[int, float], entries: list[dict[str, Any]])
     return result.shape, failures
 
 
-def unexplained_regions(changes: Any, assignment: Any, accepted: dict[int, Peak]) -> list[dict[str, Any]]:
+def unexplained_regions(changes: ChangeResult, assignment: FaceAssignment,
+                        accepted: dict[int, Peak]) -> list[dict[str, Any]]:
     """Changed regions the accepted face offsets do not account for.
 
     A point is explained when it lies on a face that was offset, within the
@@ -330,7 +340,7 @@ def unexplained_regions(changes: Any, assignment: Any, accepted: dict[int, Peak]
         if share >= MIN_EXPLAINED:
             continue
         faces, counts = np.unique(assignment.face_id[members], return_counts=True)
-        item = region.to_dict() if hasattr(region, "to_dict") else {"id": region.id, "kind": region.kind}
+        item = region.to_dict()
         item.update({"explained_fraction": share, "reason": _reason(region.kind, faces),
                      "faces": {str(int(f)): int(c) for f, c in zip(faces, counts, strict=True) if f >= 0}})
         out.append(item)

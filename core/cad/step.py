@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from core.cad.faces import face_list
 from core.cad.step_attributes import (
     StepAttributes,
     caf_reader,
@@ -29,7 +30,7 @@ from core.cad.step_attributes import (
     new_document,
     read_attributes,
 )
-from core.errors import InputError
+from core.errors import CoreError, InputError
 from core.io.atomic import atomic_path
 from core.types import Geometry
 
@@ -78,10 +79,12 @@ def read_step_geometry(path: str | Path) -> Geometry:
     solid, n_solids = _as_solid(shape, path)
     geometry = brep_geometry(solid, path=path, file_units=file_units, solids=n_solids,
                              step_attributes=attributes)
-    if len(geometry.mesh.faces) == 0:
+    mesh = geometry.mesh
+    assert mesh is not None  # brep_geometry always triangulates
+    if len(mesh.faces) == 0:
         raise InputError("STEP solid has no surface that can be triangulated", path)
     logger.debug("read %s: %d solids, %d faces, %d triangles", path, n_solids, geometry.meta["faces"],
-                 len(geometry.mesh.faces))
+                 len(mesh.faces))
     return geometry
 
 
@@ -91,8 +94,6 @@ def brep_geometry(shape: Any, *, path: Path | None = None, **meta: Any) -> Geome
     ``meta`` gets ``units`` ("mm"), ``faces`` and ``triangle_face`` ((m,) int64)
     plus whatever is passed in.
     """
-    from core.cad.faces import face_list
-
     mesh, triangle_face = triangulate(shape)
     meta = {"units": "mm", "file_units": "mm", "solids": 1, **meta,
             "faces": len(face_list(shape)), "triangle_face": triangle_face}
@@ -119,8 +120,6 @@ def write_step(path: str | Path, shape: Any, attributes: StepAttributes | None =
     from OCP.IFSelect import IFSelect_RetDone
     from OCP.Interface import Interface_Static
     from OCP.STEPControl import STEPControl_AsIs
-
-    from core.errors import CoreError
 
     path = Path(path)
     attributes = attributes or StepAttributes()
@@ -191,8 +190,6 @@ def triangulate(shape: Any, *, linear_deflection: float | None = None,
     from OCP.BRepMesh import BRepMesh_IncrementalMesh
     from OCP.TopAbs import TopAbs_REVERSED
     from OCP.TopLoc import TopLoc_Location
-
-    from core.cad.faces import face_list
 
     if linear_deflection is None:
         linear_deflection = max(bounding_diagonal_mm(shape) * LINEAR_DEFLECTION_REL, 1e-6)
