@@ -11,6 +11,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     import trimesh  # imported where used: it costs 0.4 s to import
+    from OCP.TopoDS import TopoDS_Shape  # OpenCascade: only a B-rep model needs it
 
 #: Per-point fields holding where the sensor looked from (its camera centre,
 #: in the cloud's frame): a line of sight from there to the point crossed
@@ -83,7 +84,7 @@ class Geometry:
     path: Path | None
     cloud: PointCloud | None = None
     mesh: trimesh.Trimesh | None = None
-    brep: Any = None
+    brep: TopoDS_Shape | None = None
     meta: Mapping[str, Any] = field(default_factory=dict)
 
     @property
@@ -92,8 +93,3 @@ class Geometry:
         if self.brep is not None:
             return "brep"
         return "mesh" if self.mesh is not None else "cloud"
-
-    @property
-    def is_model(self) -> bool:
-        """True for a computer model (mesh or B-rep), False for a scan."""
-        return self.kind != "cloud"

@@ -11,7 +11,12 @@ the numerical code reads the same either way.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    import open3d as o3d  # imported where used: see the module docstring
 
 
 class KDTree:
@@ -32,7 +37,7 @@ class KDTree:
         import open3d as o3d
 
         self.data = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-        self._search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(self.data))
+        self._search = o3d.core.nns.NearestNeighborSearch(_tensor(self.data))
         if len(self.data) and not self._search.knn_index():
             raise RuntimeError(f"could not build a kd-tree over {len(self.data)} points")
 
@@ -58,15 +63,13 @@ class KDTree:
         indices : (m,) int64 for ``k == 1``, else (m, k)
             Indices into :attr:`data`; ``len(self)`` where missing.
         """
-        import open3d as o3d
-
         query = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         n, m = len(self.data), len(query)
         k_found = min(int(k), n)
         distances = np.full((m, int(k)), np.inf)
         indices = np.full((m, int(k)), n, dtype=np.int64)
         if m and k_found:
-            found, squared = self._search.knn_search(o3d.core.Tensor(query), k_found)
+            found, squared = self._search.knn_search(_tensor(query), k_found)
             distances[:, :k_found] = np.sqrt(squared.numpy())
             indices[:, :k_found] = found.numpy()
             far = distances > distance_upper_bound
@@ -74,3 +77,14 @@ class KDTree:
         if k == 1:
             return distances[:, 0], indices[:, 0]
         return distances, indices
+
+
+def _tensor(points: np.ndarray) -> o3d.core.Tensor:
+    """``(n, 3)`` float64 points copied into an Open3D CPU tensor.
+
+    Open3D's stubs list ``dtype`` and ``device`` without the defaults they
+    have at run time (the array's dtype, the CPU): both are passed.
+    """
+    import open3d as o3d
+
+    return o3d.core.Tensor(points, o3d.core.float64, o3d.core.Device("CPU:0"))
