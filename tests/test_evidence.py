@@ -123,3 +123,29 @@ def test_a_line_skimming_an_edge_is_not_a_crossing() -> None:
     ev = evidence(old, new)
     assert not ev.removed.any()
     assert not ev.added.any()
+
+
+def test_merge_fills_only_gaps_with_proof_and_keep_drops_unvouched_regions() -> None:
+    from core.changes.regions import Region
+
+    new = scan_of(bump, seed=12)
+    ev = evidence(scan_of(flat, seed=11), new)
+    n = len(new[0])
+    distance = np.where(ev.added, np.nan, 0.0)
+    distance[0] = np.nan  # a gap without proof stays a gap
+    merged, changed, ref_normals = ev.merge(distance, np.zeros(n, bool), np.tile([0.0, 0.0, 1.0], (n, 1)),
+                                            new[1])
+    assert np.array_equal(changed, ev.added)
+    assert np.allclose(merged[ev.added], ev.depth[ev.added])
+    assert np.isnan(merged[0]) == (not ev.added[0])
+    assert np.allclose(ref_normals[ev.added], [0.0, 0.0, 1.0], atol=0.05)  # the old plane's normal
+
+    def region(i: int, kind: str) -> Region:
+        return Region(id=i, kind=kind, points=0, area=0.0, volume=0.0, max_depth=0.0,
+                      centroid=(0.0, 0.0, 0.0), bbox={}, mean_distance=0.0)
+
+    labels = np.where(ev.added, 0, 1)  # region 0 on the bump (vouched), region 1 elsewhere (not)
+    kept_labels, kept = ev.keep(labels, (region(0, "added"), region(1, "added")))
+    assert [r.id for r in kept] == [0]
+    assert np.array_equal(kept_labels == 0, ev.added)
+    assert (kept_labels[~ev.added] == -1).all()

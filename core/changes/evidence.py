@@ -86,11 +86,15 @@ class Evidence:
     depth : (n,) float64
         Signed offset from the old surface where there is evidence
         (negative: removed), NaN elsewhere.
+    normal : (n, 3) float64
+        The old surface's mean unit normal where the evidence was found
+        (the crossed surface; the surface the old lines started from), NaN elsewhere.
     """
 
     removed: np.ndarray
     added: np.ndarray
     depth: np.ndarray
+    normal: np.ndarray
 
     @property
     def any(self) -> np.ndarray:
@@ -103,8 +107,10 @@ class Evidence:
 
         A point the comparison found no reference surface for (NaN) but
         whose line of sight proves a change takes the evidence's depth and
-        counts as changed (the old surface's orientation there taken as the
-        point's own); every other point keeps its distance and label.
+        counts as changed, with the old surface's orientation the evidence
+        found (a glued block's side stands at right angles to the old
+        surface: its footprint there is nil); every other point keeps its
+        distance, label and match.
 
         Parameters
         ----------
@@ -128,7 +134,7 @@ class Evidence:
         gap = np.isnan(distance) & self.any
         distance[gap] = self.depth[gap]
         changed[gap] = True
-        reference_normals[gap] = np.asarray(normals, dtype=np.float64)[gap]
+        reference_normals[gap] = self.normal[gap]
         return distance, changed, reference_normals
 
     def keep(self, labels: np.ndarray, regions: Sequence[Region]) -> tuple[np.ndarray, tuple[Region, ...]]:
@@ -253,6 +259,7 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
 
     removed = np.zeros(n, dtype=bool)
     depth = np.full(n, np.nan)
+    normal = np.full((n, 3), np.nan)
     new_dirs = _directions(origin_new, np.asarray(sensors, dtype=np.float64))
     ref_dirs = _directions(origin_ref, np.asarray(reference_sensors, dtype=np.float64))
     # A line that grazes its own surface is a poor witness: its point's place
@@ -264,7 +271,7 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
     test = np.flatnonzero(new_ok if candidates is None else new_ok & candidates)
     # Removed: the new line of sight meets old surface in front of the new point.
     ref_cells = _Cells.of(reference_points, reference_normals, radius)
-    hit, hit_depth, _ = walk.crossings(origin_new[test], new_dirs[test], ref_cells, reference_points,
+    hit, hit_depth, crossing = walk.crossings(origin_new[test], new_dirs[test], ref_cells, reference_points,
                                        reference_normals, reference_tree)
     # One line is one noisy witness: a point counts as removed when the
     # lines of at least MIN_LINES points around it (itself included) cross.
@@ -275,13 +282,16 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         keep = support >= MIN_LINES
         removed[crossed[keep]] = True
         depth[crossed[keep]] = -hit_depth[hit][keep]
+        normal[test[crossing[:, 0]]] = 0.0
+        np.add.at(normal, test[crossing[:, 0]], reference_normals[crossing[:, 1]])
+        normal[~removed] = np.nan
 
     # Added: an old line of sight meets new surface in front of the old point;
     # the new points crossed are the addition.
     witnesses = np.flatnonzero(ref_ok)
     new_cells = _Cells.of(points, normals, radius)
-    _, _, pairs = walk.crossings(origin_ref[witnesses], ref_dirs[witnesses], new_cells, points,
-                                          normals, tree)
+    _, _, pairs = walk.crossings(origin_ref[witnesses], ref_dirs[witnesses], new_cells, points, normals,
+                                 tree)
     added = np.zeros(n, dtype=bool)
     if len(pairs):
         members, origin = pairs[:, 1], witnesses[pairs[:, 0]]
@@ -296,13 +306,19 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         added = count >= MIN_LINES
         fresh = added & ~removed
         depth[fresh] = total[fresh] / count[fresh]
+        normal[fresh] = 0.0
+        at = fresh[members]
+        np.add.at(normal, members[at], reference_normals[origin[at]])
     # A point with evidence both ways (two layers, registration slack) keeps neither.
     both = removed & added
     removed[both] = added[both] = False
     depth[both] = np.nan
+    normal[both] = np.nan
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     logger.debug("evidence: %d removed, %d added of %d points (margin %.3g, radius %.3g)",
                  int(removed.sum()), int(added.sum()), n, margin, radius)
-    return Evidence(removed=removed, added=added, depth=depth)
+    return Evidence(removed=removed, added=added, depth=depth, normal=normal)
 
 
 def _denoised(points: np.ndarray, normals: np.ndarray, tree: cKDTree, radius: float, sigma: float,
