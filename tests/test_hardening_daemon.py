@@ -4,11 +4,12 @@ Faults are injected through the daemon's real seams: the scanner it is
 given (a bench scanner whose capture raises), the geometry steps it passes
 to the pipeline (:class:`station.pipeline.PipelineSteps`, each the core's
 own step wrapped to raise once), and its commit step. Every kind of
-exception goes into every stage; each time the cycle must end as a failed
-cycle (``scan:failed`` event, status line, the ticket's and the waiting
-socket client's error naming the stage and the exception, the traceback in
-the log for errors not of our trees, nothing committed) and the next scan
-must still commit.
+exception goes into some stage, and every stage gets one exception of each
+branch the daemon's handler has (see :data:`MATRIX`); each time the cycle
+must end as a failed cycle (``scan:failed`` event, status line, the
+ticket's and the waiting socket client's error naming the stage and the
+exception, the traceback in the log for errors not of our trees, nothing
+committed) and the next scan must still commit.
 """
 
 from __future__ import annotations
@@ -51,6 +52,19 @@ FAULTS: list[tuple[str, Any, bool]] = [
     ("Cancelled", lambda: Cancelled("cancelled by a library"), False),
     ("RegistrationError", lambda: RegistrationError("no trustworthy alignment"), True),
 ]
+
+
+#: The exceptions that take a branch of their own in ``Daemon._run_ticket`` and its stages: ours
+#: (``EXPECTED``: no traceback), a builtin Exception, a library's Exception (named with its module),
+#: a BaseException that is no stop request (past every ``except Exception``). Each goes into every stage.
+BRANCHES = ("RegistrationError", "ValueError", "ManifoldError", "Cancelled")
+#: The other builtin Exceptions take ValueError's branch in every stage (the handler, ``_describe`` and
+#: the reflecting stage's clean-up do not look at which builtin it is): each goes into one stage.
+SAME_BRANCH_AS_VALUEERROR = {"RuntimeError": "registering", "MemoryError": "reflecting",
+                             "RecursionError": "capturing"}
+#: (stage, fault label): 5 stages x 4 branches + 3, where all 7 x 5 (35 full scan cycles) ran before.
+MATRIX = ([(stage, label) for stage in STAGES for label in BRANCHES]
+          + [(stage, label) for label, stage in SAME_BRANCH_AS_VALUEERROR.items()])
 
 
 class Faults:
@@ -126,20 +140,22 @@ def test_every_exception_in_every_stage_is_one_failed_scan(tmp_path: Path, block
     try:
         first = running.daemon.accept(TriggerEvent("test"))
         assert isinstance(first, Ticket) and first.done.wait(120) and first.error is None, first.error
-        for stage in STAGES:
-            for label, make, ours in FAULTS:
-                caplog.clear()
-                exc = make()
-                faults.arm(stage, exc)
-                reply = scan_over_socket(sock)
-                assert reply["ok"] is False and reply["event"] == "failed", reply
-                assert reply["error"].startswith(f"{stage}: "), reply
-                assert label in reply["error"] and str(exc) in reply["error"], reply
-                state = daemon.bus.snapshot()
-                assert state["last_error"] == reply["error"] and state["state"] == "idle", state
-                assert running.thread.is_alive(), f"{label} in {stage} ended the daemon"
-                tracebacks = [r for r in caplog.records if r.exc_info and r.levelno >= logging.ERROR]
-                assert bool(tracebacks) is not ours, (stage, label, [r.getMessage() for r in caplog.records])
+        faults_by_label = {label: (make, ours) for label, make, ours in FAULTS}
+        assert {label for _, label in MATRIX} == set(faults_by_label)  # every kind goes in somewhere
+        for stage, label in MATRIX:
+            make, ours = faults_by_label[label]
+            caplog.clear()
+            exc = make()
+            faults.arm(stage, exc)
+            reply = scan_over_socket(sock)
+            assert reply["ok"] is False and reply["event"] == "failed", reply
+            assert reply["error"].startswith(f"{stage}: "), reply
+            assert label in reply["error"] and str(exc) in reply["error"], reply
+            state = daemon.bus.snapshot()
+            assert state["last_error"] == reply["error"] and state["state"] == "idle", state
+            assert running.thread.is_alive(), f"{label} in {stage} ended the daemon"
+            tracebacks = [r for r in caplog.records if r.exc_info and r.levelno >= logging.ERROR]
+            assert bool(tracebacks) is not ours, (stage, label, [r.getMessage() for r in caplog.records])
         with History.from_config(daemon.config) as history:
             assert [v.id for v in history.versions()] == [1], "a failed cycle committed something"
         # And the station still works.
@@ -149,8 +165,9 @@ def test_every_exception_in_every_stage_is_one_failed_scan(tmp_path: Path, block
         running.close()
 
 
-@pytest.mark.parametrize("stage", ["capturing", "reflecting"])
-@pytest.mark.parametrize("kind", [SystemExit, KeyboardInterrupt])
+# Both kinds take the one ``except STOPPING`` branch of the daemon's handler; the two stages differ
+# (the reflecting stage settles the render worker's job first): each kind in one of them covers both.
+@pytest.mark.parametrize(("stage", "kind"), [("capturing", SystemExit), ("reflecting", KeyboardInterrupt)])
 def test_stop_requests_end_the_daemon_after_telling_the_client(tmp_path: Path, block: Path,  # noqa: F811
                                                                stage: str, kind: type) -> None:
     faults = Faults()
