@@ -34,7 +34,7 @@ def _check(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([*STATION, "check-hardware", *args], capture_output=True, text=True, timeout=180)
 
 
-def test_ciclop_simulator_passes(tmp_path: Path) -> None:
+def test_ciclop_simulator_passes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     config = tmp_path / "station.toml"
     with simulator(["ciclop", "--workpiece", str(_part(tmp_path)), "--write-config", str(config),
                     "--reset-delay-s", "0.05", "--width", "120", "--height", "96"]) as lines:
@@ -49,9 +49,10 @@ def test_ciclop_simulator_passes(tmp_path: Path) -> None:
                                                           "link", "camera"]
         assert all(set(c) == {"name", "ok", "detail"} and c["ok"] for c in report["checks"])
         assert "120x96 frame" in report["checks"][-1]["detail"]
-        table = _check("--driver", "ciclop", "--port", port, "--camera", camera)
-        assert table.returncode == 0, table.stderr
-        rows = table.stdout.splitlines()
+        # The table, from the command in this process (the JSON run above was a process of its own).
+        capsys.readouterr()
+        assert main(["check-hardware", "--driver", "ciclop", "--port", port, "--camera", camera]) == 0
+        rows = capsys.readouterr().out.splitlines()
         assert rows[0] == f"check-hardware: ciclop at {port}"
         assert rows[-1] == "all 8 checks passed (Horus 0.2)"
         assert all(row.startswith("  ok  ") for row in rows[1:-1])

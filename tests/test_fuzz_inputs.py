@@ -246,7 +246,11 @@ def _station(argv: list[str], **kwargs: object) -> subprocess.CompletedProcess[s
                           env=env, timeout=300, check=False, **kwargs)  # type: ignore[call-overload]
 
 
-@pytest.mark.parametrize("name", ["truncated.stl", "ply_negative_count.ply", "huge_coords.xyz", "zero_area.stl"])
+# What a real process adds to the in-process runs above is the exit status, stderr and no
+# traceback from the interpreter's own exit: the same for every reader. One refusal while
+# reading (a binary STL cut short) and one after (text coordinates past any physical size)
+# cover that; each reader's own message is checked in-process for every command.
+@pytest.mark.parametrize("name", ["truncated.stl", "huge_coords.xyz"])
 def test_a_bad_file_in_a_real_process(corpus: dict[str, Path], good: dict[str, Path], tmp_path: Path,
                                       name: str) -> None:
     done = _station(["diff", str(good["model"]), str(corpus[name]), "--out", str(tmp_path / "d")])
