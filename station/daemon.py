@@ -23,7 +23,7 @@
   The cycle looks at the flag at its boundaries: capture is abandoned at the
   next view (the progress callback) and the driver closed (motor and lasers
   off); a geometry stage runs to its end and the pipeline stops at the next
-  stage boundary (:func:`station.pipeline.check_cancelled`); the flag is
+  stage boundary (:func:`station.steps.check_cancelled`); the flag is
   checked once more before the commit, and a commit in progress finishes
   first, so nothing is half-written. Either way the waiting client is told
   ``abandoned: the station is stopping``.
@@ -66,17 +66,10 @@ from station.control import ControlServer
 from station.errors import StationError
 from station.history import Committed, History, NewVersion, Version
 from station.notify import Notifier
-from station.pipeline import (
-    CapturedScan,
-    Pipeline,
-    PipelineSteps,
-    ScanAbandoned,
-    check_cancelled,
-    render_worker,
-    scan_from_file,
-)
+from station.pipeline import CapturedScan, Pipeline, PipelineSteps, render_worker, scan_from_file
 from station.progress import ProgressMonitor
 from station.state import StateBus, StateChanges, TriggerState
+from station.steps import ScanAbandoned, check_cancelled
 from station.timings import StageClock, cycle_summary, reset_peak_memory
 
 if TYPE_CHECKING:  # imported when [station] serve_web starts it

@@ -8,10 +8,11 @@ at any point (SIGTERM, a failed registration) leaves no trace but the
 scratch dir, which the daemon removes.
 
 Cancellation is a flag (``cancel``, a :class:`threading.Event`), checked at
-each stage boundary: before registering, detecting, reflecting and
-rendering, and each time the wait for the renderer wakes. Once it is set the
-next boundary raises :class:`ScanAbandoned`, so a stop never lands inside a
-stage's code; a stage already running (seconds on a bench scan) finishes first.
+each stage boundary (:mod:`station.steps`): before registering, detecting,
+reflecting and rendering, and each time the wait for the renderer wakes. Once
+it is set the next boundary raises :class:`station.steps.ScanAbandoned`, so a
+stop never lands inside a stage's code; a stage already running (seconds on a
+bench scan) finishes first.
 
 What each version is compared with:
 
@@ -34,119 +35,32 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from concurrent.futures import BrokenExecutor, Executor, Future, wait
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from core.io.files import read_geometry, write_mesh, write_ply
-from core.registration.result import Registration
 from core.types import Geometry, PointCloud
 from drivers.base import DeviceIdentity
 from station.errors import StationError
 from station.history import History, NewVersion, Part, Version
 from station.history.store import DEFAULT_PART
+from station.steps import PipelineSteps, StageCallback, at_boundaries
 
 if TYPE_CHECKING:  # the stages' result types; their modules are imported when a stage first runs
-    import trimesh
-
-    from core.cad.reflect import CadReflection
     from core.changes.detect import ChangeResult
-    from core.reflect.mesh import MeshReflection, RegionAction
+    from core.reflect.mesh import RegionAction
 
 logger = logging.getLogger(__name__)
 
-#: ``stage(name)``: called as each step starts ("registering", "detecting", "reflecting", "rendering").
-StageCallback = Callable[[str], None]
 MODEL_SUFFIX = ".stl"
 #: While the renderer draws, the stage is re-entered this often (progress for the watchdog).
 RENDER_POLL_S = 1.0
-
-
-class ScanAbandoned(BaseException):
-    """The cycle was cancelled (the station is stopping); raised only at a stage boundary.
-
-    A BaseException, like KeyboardInterrupt: raised from a capture's progress
-    callback too, it must pass through a driver's ``except Exception``.
-    """
-
-
-def check_cancelled(cancel: threading.Event | None) -> None:
-    """Raise :class:`ScanAbandoned` at this boundary if ``cancel`` is set."""
-    if cancel is not None and cancel.is_set():
-        raise ScanAbandoned("station stopping")
-
-
-def _at_boundaries(stage: StageCallback, cancel: threading.Event | None) -> StageCallback:
-    """``stage`` that first checks ``cancel``: every stage start is a boundary."""
-    def boundary(name: str) -> None:
-        check_cancelled(cancel)
-        stage(name)
-
-    return boundary
-
-
-class RegisterStep(Protocol):
-    """:func:`core.registration.align.register_geometry`."""
-
-    def __call__(self, source: Geometry, target: Geometry, *, seed: int = 0) -> Registration: ...
-
-
-class DetectStep(Protocol):
-    """:func:`core.changes.detect.detect_changes`."""
-
-    def __call__(self, reference: Geometry, scan: PointCloud, *, tolerance: float | None = None,
-                 seed: int = 0, registration: Registration | None = None,
-                 transform: np.ndarray | None = None,
-                 provenance: np.ndarray | None = None) -> ChangeResult: ...
-
-
-class ReflectMeshStep(Protocol):
-    """:func:`core.reflect.mesh.reflect_mesh`."""
-
-    def __call__(self, model: trimesh.Trimesh, scan: PointCloud, *, changes: ChangeResult | None = None,
-                 seed: int = 0, tolerance: float | None = None,
-                 provenance: np.ndarray | None = None) -> MeshReflection: ...
-
-
-class ReflectStepStep(Protocol):
-    """:func:`core.cad.reflect.reflect_step`."""
-
-    def __call__(self, model: Geometry, scan: PointCloud, *, seed: int = 0, tolerance: float | None = None,
-                 transform: np.ndarray | None = None,
-                 changes: ChangeResult | None = None) -> CadReflection: ...
-
-
-@dataclass(frozen=True)
-class PipelineSteps:
-    """The geometry steps a cycle runs; None takes the core's own (imported when first used).
-
-    A seam like a driver's transport: the daemon passes these through, so a
-    caller (a test, a bench) can wrap a real step, e.g. to make it raise.
-    Signatures are those of :func:`core.registration.align.register_geometry`,
-    :func:`core.changes.detect.detect_changes`, :func:`core.reflect.mesh.reflect_mesh`
-    and :func:`core.cad.reflect.reflect_step`.
-    """
-
-    register: RegisterStep | None = None
-    detect: DetectStep | None = None
-    reflect_mesh: ReflectMeshStep | None = None
-    reflect_step: ReflectStepStep | None = None
-
-    def resolved(self) -> PipelineSteps:
-        """These steps with the core's filled in (the STEP one stays lazy: OCP is slow to import)."""
-        register, detect, reflect_mesh = self.register, self.detect, self.reflect_mesh
-        if register is None:
-            from core.registration.align import register_geometry as register
-        if detect is None:
-            from core.changes.detect import detect_changes as detect
-        if reflect_mesh is None:
-            from core.reflect.mesh import reflect_mesh
-        return PipelineSteps(register, detect, reflect_mesh, self.reflect_step)
 
 
 @dataclass(frozen=True)
@@ -229,7 +143,7 @@ class Pipeline:
         scans = [scan] if isinstance(scan, CapturedScan) else list(scan)
         if not scans:
             raise ValueError("process needs at least one scan")
-        stage = _at_boundaries(stage, cancel)
+        stage = at_boundaries(stage, cancel)
         scan = scans[0]
         work_dir.mkdir(parents=True, exist_ok=True)
         part = self.history.part()  # the station's current part, fixed for the whole cycle
