@@ -343,7 +343,7 @@ def measure(engine: str, url: str, scratch: Path, server: object, args: argparse
     result.plan = query_plan(url, parts[0])
     print(f"[{engine}] plan of a page of one part: {result.plan}", flush=True)
     result.first = timed([*history, parts[0]], env, history_check(parts[0], args.versions))
-    print(f"[{engine}] first run (compiles .pyc): {result.first.wall_s:.3f} s wall, "
+    print(f"[{engine}] first run into an empty .pyc cache: {result.first.wall_s:.3f} s wall, "
           f"{result.first.cpu_s:.3f} s CPU (load {result.first.load:.1f})", flush=True)
     for part in parts[1:]:
         run = timed([*history, part], env, history_check(part, args.versions))
@@ -400,10 +400,10 @@ def engine_table(r: EngineResult, versions: int) -> str:
          *med_max(r.listing), "—"],
     ]
     if r.first is not None:
-        rows.insert(3, ["first run (compiles the `.pyc` files): wall / CPU", "", r.first.wall_s, r.first.cpu_s,
-                        "—"])
+        rows.insert(3, ["first run into an empty `.pyc` cache (compiles the standard library and libraries too): wall / CPU", "",
+                        r.first.wall_s, r.first.cpu_s, "—"])
     if r.no_pyc:
-        rows.insert(4, ["every run without `.pyc` files (`PYTHONDONTWRITEBYTECODE=1`): median wall / CPU", "",
+        rows.insert(4, ["every run compiling the project's modules (`PYTHONDONTWRITEBYTECODE=1`): median wall / CPU", "",
                         statistics.median(x.wall_s for x in r.no_pyc), statistics.median(x.cpu_s for x in r.no_pyc),
                         "—"])
     if r.page:
