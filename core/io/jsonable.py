@@ -11,11 +11,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 from collections.abc import Mapping
 from pathlib import PurePath
 from typing import Any
-
-import numpy as np
 
 
 def jsonable(value: Any) -> Any:
@@ -35,17 +34,26 @@ def jsonable(value: Any) -> Any:
         return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple | set | frozenset):
         return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist())
-    if isinstance(value, bool | np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, float):  # numpy's float64 is one too: made a plain float
         f = float(value)
         return f if math.isfinite(f) else None
     if isinstance(value, PurePath):
         return str(value)
+    # numpy is looked up, not imported: a process that never loaded it (the
+    # CLI's history listing) holds no numpy value, and importing it costs ~0.1 s.
+    np = sys.modules.get("numpy")
+    if np is not None:
+        if isinstance(value, np.ndarray):
+            return jsonable(value.tolist())
+        if isinstance(value, np.bool_):
+            return bool(value)
+        if isinstance(value, np.integer):
+            return int(value)
+        if isinstance(value, np.floating):
+            f = float(value)
+            return f if math.isfinite(f) else None
     return value
 
 
