@@ -9,7 +9,10 @@ sensor positions, so the M3C2 comparison alone is measured.
 
 The part is a procedural block with at least one bore, counterbore or boss
 (:mod:`bench.generate.parts`), its seed drawn from ``SEED`` (fixed, drawn
-at random once) or ``SCAN_STATION_TEST_SEED`` to draw another.
+at random once) or ``SCAN_STATION_TEST_SEED`` to draw another; the
+unchanged pair is also run on ``DIAGNOSED_SEED``, the channel block whose
+rims showed the cause (without the edge test: a 10 mm³ region unchanged,
+an 85 mm³ false "added" region beside a drilled hole).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from core.changes.detect import detect_changes
 from core.types import SENSOR_FIELDS, Geometry, PointCloud
 
 SEED = int(os.environ.get("SCAN_STATION_TEST_SEED", "48213977"))
+DIAGNOSED_SEED = 73391261
 POINTS = 30_000
 PROFILE = "nextengine-macro"  # 0.1 mm noise
 SIGMA_MM = 0.1
@@ -48,21 +52,26 @@ def without_sensors(cloud: PointCloud) -> PointCloud:
     return PointCloud(points=cloud.points, normals=cloud.normals, fields=fields, source=cloud.source)
 
 
-@pytest.fixture(scope="module")
-def case():
-    part = bored_part(SEED)
-    rng = np.random.default_rng([SEED, 1])
+def make_case(seed: int):
+    part = bored_part(seed)
+    rng = np.random.default_rng([seed, 1])
     old_pose, new_pose = rest_pose(part.mesh, rng), rest_pose(part.mesh, rng)
     old = scan(part.mesh, old_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
     again = scan(part.mesh, new_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
     return part, rng, old_pose, new_pose, without_sensors(old), without_sensors(again)
 
 
-def test_unchanged_bored_part_scan_to_scan_gives_no_region(case) -> None:
-    part, _, old_pose, new_pose, old, again = case
+@pytest.fixture(scope="module")
+def case():
+    return make_case(SEED)
+
+
+@pytest.mark.parametrize("seed", [SEED, DIAGNOSED_SEED])
+def test_unchanged_bored_part_scan_to_scan_gives_no_region(case, seed: int) -> None:
+    part, _, old_pose, new_pose, old, again = case if seed == SEED else make_case(seed)
     result = detect_changes(Geometry(path=None, cloud=old), again, transform=old_pose @ np.linalg.inv(new_pose))
     volumes = [round(r.volume) for r in result.regions]
-    assert not result.regions, f"seed {SEED} ({part.name}): regions of {volumes} mm³"
+    assert not result.regions, f"seed {seed} ({part.name}): regions of {volumes} mm³"
 
 
 def test_removed_carve_on_the_bored_part_is_still_found(case) -> None:
