@@ -51,7 +51,12 @@ def test_history_of_the_clone(bare_clone_demo: dict[str, Any]) -> None:
     listing = subprocess.run([sys.executable, "-m", "station.cli", "--config", str(bare_clone_demo["config"]),
                               "history", "--json"], cwd=bare_clone_demo["clone"], env=bare_clone_demo["env"],
                              capture_output=True, text=True, timeout=300, check=True)
-    assert [v["parent"] for v in json.loads(listing.stdout)] == [None, 1]
+    versions = json.loads(listing.stdout)
+    assert [v["parent"] for v in versions] == [None, 1]
+    assert versions[0]["trigger"] == "pedal"  # the demo presses the simulated pedal
+    # Step 2 glues on a handle: material added, none removed.
+    kinds = {r["kind"] for r in versions[1]["regions"]}
+    assert "added" in kinds and "removed" not in kinds, versions[1]["regions"]
 
 
 def test_nothing_the_two_commands_run_refers_outside_the_repository() -> None:

@@ -1,4 +1,4 @@
-"""``station demo``: a two-step session end to end (baseline scan, glued-on handle)."""
+"""``station demo``: a two-step session end to end (baseline scan, glued-on handle), two placements."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -23,24 +24,15 @@ def test_refuses_a_folder_it_did_not_make(tmp_path: Path, capsys: pytest.Capture
 
 
 @pytest.mark.slow
-def test_two_step_session(tmp_path: Path, data_dir: Path) -> None:
-    demo_dir = tmp_path / "demo"
-    result = subprocess.run([sys.executable, "-m", "station.cli", "demo", "--data-dir", str(demo_dir),
-                             "--steps", "2", "--views", "4", "--seed", "3",
-                             "--workpiece", str(data_dir / "knight.stl")],
-                            cwd=ROOT, capture_output=True, text=True, timeout=900)
-    assert result.returncode == 0, result.stderr[-3000:]
-    out = result.stdout
+def test_two_step_session(bare_clone_demo: dict[str, Any]) -> None:
+    # The two-step session is the bare clone's (``--steps 2 --views 4``, conftest's DEMO_ARGS):
+    # the same ``station demo`` on the same knight, run once for both files. Its history
+    # (pedal trigger, a handle added and nothing removed) is checked in test_bare_clone.py.
+    assert bare_clone_demo["returncode"] == 0, bare_clone_demo["stderr"][-3000:]
+    out = bare_clone_demo["stdout"]
     assert "step 1: scan the untouched part" in out and "step 2: glue on a handle" in out
-    assert "[########################] 4/4 views" in result.stderr  # the progress bar
-    config = demo_dir / "station.toml"
-    listing = subprocess.run([sys.executable, "-m", "station.cli", "--config", str(config), "history", "--json"],
-                             cwd=ROOT, capture_output=True, text=True, timeout=300, check=True)
-    versions = json.loads(listing.stdout)
-    assert [v["parent"] for v in versions] == [None, 1]
-    assert versions[0]["trigger"] == "pedal"
-    added = [r for r in versions[1]["regions"] if r["kind"] == "added"]
-    assert added and not [r for r in versions[1]["regions"] if r["kind"] == "removed"]
+    assert "[########################] 4/4 views" in bare_clone_demo["stderr"]  # the progress bar
+    demo_dir = bare_clone_demo["demo_dir"]
     for v in (1, 2):
         assert (demo_dir / "versions" / f"v{v}" / "model.stl").stat().st_size > 0
         assert (demo_dir / "versions" / f"v{v}" / "deviation.png").stat().st_size > 0
