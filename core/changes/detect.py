@@ -11,7 +11,10 @@ The paper's step 4, made trustworthy:
    distance, smoothed over each point's neighbourhood; against a scan the
    normal-directed cylinder comparison of :mod:`core.changes.m3c2`.
 3. **Coverage is not change**: a scan point where the reference has no data
-   gets NaN, never a label.
+   gets NaN, never a label. Between two scans that say where their sensor
+   was, **evidence, not coverage** (:mod:`core.changes.evidence`): a gap
+   whose lines of sight prove material removed or added is filled, and a
+   region no line of sight vouches for is dropped (no data).
 4. The threshold is the level of detection (:mod:`core.points.noise`) from each
    input's measured noise and the registration error, unless a tolerance
    is given; changed points are grouped into regions (:mod:`core.changes.regions`).
@@ -26,8 +29,8 @@ The paper's step 4, made trustworthy:
 :func:`detect_changes` reads as those steps: :func:`_check_inputs`,
 :func:`_initial_pose`, :func:`_scales`, :func:`_comparison` (whose
 :meth:`Comparison.measure` is one detection in one pose),
-:func:`_least_changed_pose`, :func:`_refined`, :func:`_group` and
-:func:`_result`, each handing the next a frozen dataclass.
+:func:`_least_changed_pose`, :func:`_refined`, :func:`_sight_evidence`,
+:func:`_group` and :func:`_result`, each handing the next a frozen dataclass.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from core.changes.evidence import Evidence, between_scans
 from core.changes.measure import NEIGHBOURHOOD_POINTS, Comparison, Pass, Scales
 from core.changes.mesh_distance import MeshDistance
 from core.changes.normals import noise_scale_normals, outward_normals
@@ -125,7 +129,13 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     comparison = _comparison(inputs, _scales(inputs, seed), tolerance, seed)
     current = _least_changed_pose(comparison, comparison.measure(pose), reg_result)
     current = _refined(comparison, current, seed)
+    evidence = _sight_evidence(reference, scan, comparison, current)
+    if evidence is not None:
+        current = _with_evidence(current, evidence)
     grouping = _group(comparison, current, provenance)
+    if evidence is not None:
+        labels, regions = evidence.keep(grouping.labels, grouping.regions)
+        grouping = dataclasses.replace(grouping, labels=labels, regions=regions)
     return _result(reference, comparison, current, grouping, reg_result, started)
 
 
@@ -259,6 +269,25 @@ def _refined(comparison: Comparison, current: Pass, seed: int) -> Pass:
     if moved >= REFINE_SKIP_FRACTION * lod_median:
         return comparison.measure(step @ current.pose)
     return current
+
+
+def _sight_evidence(reference: Geometry, scan: PointCloud, comparison: Comparison,
+                    current: Pass) -> Evidence | None:
+    """Lines-of-sight evidence when both are scans with sensor positions (:mod:`core.changes.evidence`)."""
+    if reference.cloud is None or comparison.mesh_query is not None:
+        return None
+    s = comparison.scales
+    return between_scans(reference.cloud, scan, current.pose, current.points, current.normals,
+                         comparison.ref_normals, current.distance, current.changed, radius=s.radius,
+                         max_depth=s.max_depth, sigma_scan=s.sigma_scan, sigma_reference=s.sigma_ref,
+                         tree=current.tree, reference_tree=comparison.ref_tree)
+
+
+def _with_evidence(current: Pass, evidence: Evidence) -> Pass:
+    """``current`` with the gaps the lines of sight prove changed filled in."""
+    distance, changed, ref_normals = evidence.merge(current.distance, current.changed, current.ref_normals,
+                                                    current.normals)
+    return dataclasses.replace(current, distance=distance, changed=changed, ref_normals=ref_normals)
 
 
 @dataclass(frozen=True)
