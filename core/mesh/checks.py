@@ -54,13 +54,18 @@ class MeshChecks:
 
     @property
     def problem(self) -> str | None:
-        """What keeps it from being a closed volume, in words (None when it is one)."""
+        """What keeps it from being a closed volume, for a message (None when it is one).
+
+        ``"watertight=False, winding consistent=False, manifold=True"`` when
+        open or not manifold, ``"encloses no volume (signed volume -1000:
+        faces turned inward?)"`` when only the volume fails.
+        """
         if self.closed_volume:
             return None
         if not (self.watertight and self.winding_consistent and self.manifold):
-            return (f"not a closed manifold volume (watertight={self.watertight}, winding "
-                    f"consistent={self.winding_consistent}, manifold={self.manifold})")
-        return f"encloses no volume (signed volume {self.volume:.6g}: normals facing inward?)"
+            return (f"watertight={self.watertight}, winding consistent={self.winding_consistent}, "
+                    f"manifold={self.manifold}")
+        return f"encloses no volume (signed volume {self.volume:.6g}: faces turned inward?)"
 
     def to_dict(self) -> dict[str, bool | int | float | None]:
         """The facts as JSON values, in attribute order (a report's ``checks``)."""

@@ -249,4 +249,4 @@ def _to_trimesh(solid: manifold3d.Manifold) -> trimesh.Trimesh:
 def _check(mesh: trimesh.Trimesh) -> None:
     checks = mesh_checks(mesh)
     if not checks.closed_volume:
-        raise ReflectionError(f"reconstruction {checks.problem}")
+        raise ReflectionError(f"reconstruction is not a closed volume ({checks.problem})")
