@@ -255,7 +255,7 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
                               refinements=tuple(refined), provenance=flags)
     checks = mesh_checks(mesh)
     if not checks.closed_volume:
-        raise ReflectionError(f"the updated model {checks.problem}")
+        raise ReflectionError(f"the updated model is not a closed volume ({checks.problem})")
     flags = provenance_of.updated(repaired.mesh, measured, mesh, points, registration_error=reg_error)
     return MeshReflection(mesh=mesh, changed=True, regions=tuple(actions),
                           repairs=repaired.steps, checks=checks, changes=changes,
