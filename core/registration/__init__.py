@@ -4,6 +4,7 @@
 ``inputs``     usable points and the scales every distance derives from.
 ``checks``     acceptance checks on the clouds (surfaces, not scatter).
 ``candidates`` initial poses: PCA frames with flips, FPFH + RANSAC.
+``search``     candidates refined level by level and scored; distinct poses kept.
 ``icp``        robust point-to-plane ICP, coarse to fine, and the pose scores.
 ``polish``     the last step: full-resolution ICP on the mutual overlap.
 ``result``     :class:`~core.registration.result.Registration`, the pose and its trust.

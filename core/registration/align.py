@@ -12,15 +12,15 @@ metres, the knight in millimetres):
    paper's sign flips plus axis permutations) and a seeded FPFH + RANSAC
    pose (:mod:`core.registration.candidates`).
 3. Each candidate gets a short robust ICP on the coarse grid and a cheap
-   score; only the best few *distinct* poses go on.
+   score; only the best few *distinct* poses go on (:mod:`core.registration.search`).
 4. Those are refined coarse to fine with Tukey point-to-plane ICP whose
    correspondence distance shrinks stage by stage, so carved regions and
    areas only one cloud saw fall out as outliers (:mod:`core.registration.icp`).
 5. The best fine score wins; a different pose (rotation more than
-   ``DISTINCT_DEG`` away) scoring within ``AMBIGUOUS_RATIO`` of it marks
+   :data:`~core.registration.search.DISTINCT_DEG` away) scoring within ``AMBIGUOUS_RATIO`` of it marks
    the result ambiguous (a symmetric part: ask the user).
-6. The inlier distance widens to ``NOISE_SIGMAS`` robust sigmas of the
-   winner's residuals (at most ``MAX_WIDEN`` times) when the scan is
+6. The inlier distance widens to :data:`~core.registration.search.NOISE_SIGMAS` robust
+   sigmas of the winner's residuals (at most ``MAX_WIDEN`` times) when the scan is
    noisier than its plane-fit estimate said: noise as wide as the point
    spacing hides from neighbour fits, and would otherwise be cut off by
    the window and look like a misfit.
@@ -49,7 +49,7 @@ from core.errors import InputError, RegistrationError
 from core.points.kdtree import KDTree
 from core.points.normals import estimate_normals
 from core.points.sampling import density_for_spacing
-from core.registration.candidates import Candidate, fpfh_candidate, pca_candidates
+from core.registration.candidates import Candidate
 from core.registration.checks import check_not_scatter
 from core.registration.icp import (
     IcpStage,
@@ -57,8 +57,6 @@ from core.registration.icp import (
     PoseScore,
     grid,
     open3d_errors_only,
-    residual_sigma,
-    robust_icp,
     rotation_angle_deg,
     score_pose,
 )
@@ -73,7 +71,8 @@ from core.registration.inputs import (
     usable_points,
 )
 from core.registration.polish import SiteNormals, polish
-from core.registration.result import Registration
+from core.registration.result import Alternative, Ambiguity, Registration
+from core.registration.search import coarse_search, distinct, refine, widen_for_noise
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -95,24 +94,11 @@ POLISH_POINTS = {"source": 50000, "target": 400000}
 #: favourite gets the whole fine sample). A runner-up's pose only has to be
 #: good enough for the ambiguity test, which scores it on the whole sample.
 RUNNER_UP_POINTS = 5000
-#: How many distinct coarse poses are refined.
-KEEP_CANDIDATES = 3
-#: Poses whose rotations differ by less than this are the same pose.
-DISTINCT_DEG = 5.0
 #: A runner-up scoring at least this fraction of the best is a near tie.
 AMBIGUOUS_RATIO = 0.9
 #: Below this fraction of source points within the inlier distance the
 #: alignment is refused.
 MIN_FITNESS = 0.3
-#: The final inlier distance is at least this many robust sigmas of the
-#: residuals at the best pose. Plane fits over a few neighbours cannot see
-#: noise as wide as the point spacing (the neighbours are picked inside it),
-#: so a noisy scan measures quieter than it is; without this its own noise,
-#: cut off by too narrow a window, would look like surfaces that cross.
-NOISE_SIGMAS = 4.0
-#: ...but it grows to at most this many times the grid-derived distance,
-#: and the residuals are measured within that widest window.
-MAX_WIDEN = 3.0
 #: Above this fraction of the inlier distance, the inliers' point-to-plane
 #: RMS residual says the surfaces only cross, not coincide (a different
 #: object: residuals spread evenly over the window give ~0.45).
@@ -197,7 +183,7 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     if init is None:
         # FPFH needs normals on the source too; ICP only on the target.
         coarse_src, coarse_tgt = level("coarse", scales.coarse, source_normals=True)
-        shortlist = _coarse_search(coarse_src, coarse_tgt, scales, seed, clock)
+        shortlist = coarse_search(coarse_src, coarse_tgt, scales, seed, clock.lap)
     else:
         shortlist = [Candidate("init", init)]
 
@@ -205,7 +191,7 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     clock.lap("middle grid")
     middle_stages = [IcpStage(2.0 * scales.coarse, scales.coarse, 8),
                      IcpStage(scales.coarse, 0.5 * scales.coarse, 8)]
-    refined = _refine(shortlist, middle_src, middle_tgt, middle_stages, 2.0 * scales.middle)
+    refined = refine(shortlist, middle_src, middle_tgt, middle_stages, 2.0 * scales.middle)
     best_middle = refined[0][1].score
     # Only poses still in the running get the (dearer) fine stage.
     finalists = [c for c, s in refined if s.score >= AMBIGUOUS_RATIO * best_middle * 0.9]
@@ -215,9 +201,9 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     clock.lap("fine grid")
     fine_stages = [IcpStage(3.0 * scales.middle, scales.middle, 10),
                    IcpStage(2.0 * scales.inlier, scales.inlier, 15)]
-    final = _distinct(_refine(finalists, fine_src, fine_tgt, fine_stages, scales.inlier,
-                              runner_up_points=RUNNER_UP_POINTS))
-    final, inlier = _widen_for_noise(final, fine_src, fine_tgt, scales.inlier)
+    final = distinct(refine(finalists, fine_src, fine_tgt, fine_stages, scales.inlier,
+                            runner_up_points=RUNNER_UP_POINTS))
+    final, inlier = widen_for_noise(final, fine_src, fine_tgt, scales.inlier)
     clock.lap("fine icp")
     best_score = final[0][1]
     if best_score.fitness < MIN_FITNESS:
@@ -274,70 +260,6 @@ def register_geometry(source: Geometry, target: Geometry, *, seed: int = 0) -> R
 
 # -- steps ----------------------------------------------------------------------
 
-def _refine(candidates: list[Candidate], src: Level, tgt: Level, stages: list[IcpStage],
-            tau: float, *, runner_up_points: int | None = None) -> list[tuple[Candidate, PoseScore]]:
-    """ICP every candidate through ``stages`` at one level; scored, best first.
-
-    With ``runner_up_points`` every candidate but the first (the favourite)
-    moves on at most that many of the source sample's points; all are
-    scored on the whole sample, so the scores still compare like with like.
-    """
-    inits = np.stack([c.transform for c in candidates])
-    if runner_up_points is None or len(candidates) == 1 or len(src.sample) <= runner_up_points:
-        poses = robust_icp(src.sample, tgt.points, tgt.normals, inits, stages, target_tree=tgt.tree)
-    else:
-        stride = int(np.ceil(len(src.sample) / runner_up_points))
-        few = src.sample[::stride]  # the sample is random already: every stride-th point is too
-        poses = np.concatenate([
-            robust_icp(src.sample, tgt.points, tgt.normals, inits[:1], stages, target_tree=tgt.tree),
-            robust_icp(few, tgt.points, tgt.normals, inits[1:], stages, target_tree=tgt.tree)])
-    scored = [(Candidate(c.name, pose), score_pose(src.sample, tgt.tree, tgt.normals, pose, tau))
-              for c, pose in zip(candidates, poses, strict=True)]
-    scored.sort(key=lambda cs: -cs[1].score)
-    return scored
-
-
-def _coarse_search(src: Level, tgt: Level, scales: Scales, seed: int,
-                   clock: _Clock) -> list[Candidate]:
-    """Every candidate, briefly refined and scored on the coarse grid; best distinct few."""
-    clock.lap("coarse grid")
-    candidates = pca_candidates(src.points, tgt.points)
-    feature = fpfh_candidate(src.pcd, tgt.pcd, scales.coarse, seed=seed)
-    if feature is not None:
-        candidates.append(feature)
-    clock.lap("fpfh ransac")
-    # Centroids of partial views can be a tenth of the object apart, so the
-    # first stage reaches far; the second settles on the surface.
-    reach = [IcpStage(0.15 * scales.size, 4.0 * scales.coarse, 6)]
-    settle = [IcpStage(3.0 * scales.coarse, 1.5 * scales.coarse, 8)]
-    scored = _refine(candidates, src, tgt, reach, 2.0 * scales.coarse)
-    # Hopeless poses stop here: only the better third settles on the surface.
-    survivors = [c for c, _ in scored[:max(2 * KEEP_CANDIDATES, len(scored) // 3)]]
-    scored = _refine(survivors, src, tgt, settle, 2.0 * scales.coarse)
-    shortlist = _distinct(scored)[:KEEP_CANDIDATES]
-    clock.lap("coarse icp")
-    logger.debug("coarse shortlist: %s", [(c.name, round(s.score, 3)) for c, s in shortlist])
-    return [c for c, _ in shortlist]
-
-
-def _widen_for_noise(final: list[tuple[Candidate, PoseScore]], src: Level, tgt: Level,
-                     inlier: float) -> tuple[list[tuple[Candidate, PoseScore]], float]:
-    """Widen the inlier distance to ``NOISE_SIGMAS`` residual sigmas when the scan is that noisy.
-
-    The finalists get one more ICP stage at the wider distance and are
-    re-scored with it; the acceptance checks then judge them against it.
-    A different object gains nothing: its residuals spread over whatever
-    window they are given, so it still fails the residual check.
-    """
-    sigma = residual_sigma(src.sample, tgt.tree, tgt.normals, final[0][0].transform, MAX_WIDEN * inlier)
-    wide = min(NOISE_SIGMAS * sigma, MAX_WIDEN * inlier)
-    if not wide > inlier:
-        return final, inlier
-    logger.debug("residual sigma %.3g: inlier distance widened from %.3g to %.3g", sigma, inlier, wide)
-    stages = [IcpStage(wide, wide, 10)]
-    return _distinct(_refine([c for c, _ in final], src, tgt, stages, wide)), wide
-
-
 def _polish_best(final: list[tuple[Candidate, PoseScore]], src_points: np.ndarray,
                  tgt_points: np.ndarray, tgt_tree: KDTree, fine_src: Level, fine_tgt: Level,
                  scales: Scales, inlier: float,
@@ -374,29 +296,20 @@ def _subset(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndar
     return points[np.sort(rng.choice(len(points), limit, replace=False))]
 
 
-def _distinct(scored: list[tuple[Candidate, PoseScore]]) -> list[tuple[Candidate, PoseScore]]:
-    """Drop poses within ``DISTINCT_DEG`` of a better one (input sorted best first)."""
-    kept: list[tuple[Candidate, PoseScore]] = []
-    for cand, score in scored:
-        if all(rotation_angle_deg(cand.transform, k.transform) > DISTINCT_DEG for k, _ in kept):
-            kept.append((cand, score))
-    return kept
-
-
 def _result(final: list[tuple[Candidate, PoseScore]], scales: Scales, inlier: float,
             polished: bool, clock: _Clock) -> Registration:
     best, best_score = final[0]
     alternatives = tuple(
-        {"candidate": c.name, "transform": c.transform, "score": s.score, "fitness": s.fitness,
-         "rmse": s.rmse, "rotation_deg": rotation_angle_deg(best.transform, c.transform)}
+        Alternative(candidate=c.name, transform=c.transform, score=s.score, fitness=s.fitness,
+                    rmse=s.rmse, rotation_deg=rotation_angle_deg(best.transform, c.transform))
         for c, s in final)
     ambiguity = None
     if len(final) > 1 and best_score.score > 0:
         runner, runner_score = final[1]
         ratio = runner_score.score / best_score.score
         if ratio >= AMBIGUOUS_RATIO:
-            ambiguity = {"candidate": runner.name, "score_ratio": float(ratio),
-                         "rotation_deg": rotation_angle_deg(best.transform, runner.transform)}
+            ambiguity = Ambiguity(candidate=runner.name, score_ratio=float(ratio),
+                                  rotation_deg=rotation_angle_deg(best.transform, runner.transform))
             logger.warning("ambiguous alignment: %s scores %.0f%% of the best, %.0f° away",
                            runner.name, 100 * ratio, ambiguity["rotation_deg"])
     return Registration(transform=best.transform, rmse=best_score.rmse, fitness=best_score.fitness,

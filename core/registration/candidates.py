@@ -14,8 +14,12 @@ from __future__ import annotations
 import itertools
 import logging
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import open3d as o3d  # imported where used: ~0.6 s in a fresh process
 
 logger = logging.getLogger(__name__)
 
@@ -88,8 +92,8 @@ def pca_candidates(source: np.ndarray, target: np.ndarray) -> list[Candidate]:
     return out
 
 
-def fpfh_candidate(source, target, voxel: float, *, seed: int = 0,
-                   max_iterations: int = 100_000) -> Candidate | None:
+def fpfh_candidate(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, voxel: float, *,
+                   seed: int = 0, max_iterations: int = 100_000) -> Candidate | None:
     """Open3D's FPFH feature matching with RANSAC, seeded for repeatability.
 
     Parameters
@@ -112,8 +116,9 @@ def fpfh_candidate(source, target, voxel: float, *, seed: int = 0,
     # Radii as in Open3D's global registration tutorial: normals from
     # ~2 voxels, features from ~5 voxels of neighbourhood.
     param = o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100)
-    fs = reg.compute_fpfh_feature(source, param)
-    ft = reg.compute_fpfh_feature(target, param)
+    # Open3D's stubs drop the default of ``indices`` (None: every point).
+    fs = reg.compute_fpfh_feature(source, param)  # type: ignore[call-arg]
+    ft = reg.compute_fpfh_feature(target, param)  # type: ignore[call-arg]
     distance = 1.5 * voxel
     o3d.utility.random.seed(int(seed))
     result = reg.registration_ransac_based_on_feature_matching(

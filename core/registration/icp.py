@@ -12,11 +12,14 @@ import contextlib
 import logging
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from core.points.kdtree import KDTree
+
+if TYPE_CHECKING:
+    import open3d as o3d  # imported where used: ~0.6 s in a fresh process
 
 logger = logging.getLogger(__name__)
 
@@ -57,7 +60,7 @@ def open3d_errors_only() -> Iterator[None]:
         o3d.utility.set_verbosity_level(previous)
 
 
-def to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
+def to_o3d(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
     """An ``open3d.geometry.PointCloud`` from ``(n, 3)`` points and normals."""
     import open3d as o3d
 
@@ -68,7 +71,8 @@ def to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
 
 
 def downsample(points: np.ndarray, normals: np.ndarray | None, voxel: float,
-               *, normal_k: int = 20, estimate: bool = True, gridded: bool = False):
+               *, normal_k: int = 20, estimate: bool = True,
+               gridded: bool = False) -> o3d.geometry.PointCloud:
     """Voxel-grid downsample and make sure every point has a normal.
 
     Parameters
@@ -131,7 +135,7 @@ class Level:
     points: np.ndarray
     normals: np.ndarray
     tree: KDTree
-    pcd: Any  # the same points as an open3d PointCloud, for FPFH
+    pcd: o3d.geometry.PointCloud  # the same points, for FPFH
     #: At most ``limit`` of ``points``: what a source sends through ICP.
     sample: np.ndarray
 

@@ -3,9 +3,28 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
+
+
+class Alternative(TypedDict):
+    """One refined pose (:attr:`Registration.alternatives`); rotation relative to the winner."""
+
+    candidate: str
+    transform: np.ndarray  # (4, 4) float64
+    score: float
+    fitness: float
+    rmse: float
+    rotation_deg: float
+
+
+class Ambiguity(TypedDict):
+    """The runner-up of an ambiguous registration (:attr:`Registration.ambiguity`)."""
+
+    candidate: str
+    score_ratio: float
+    rotation_deg: float
 
 
 @dataclass(frozen=True)
@@ -25,11 +44,10 @@ class Registration:
         Which initial alignment won (``"pca+x-y-z"``, ``"fpfh-ransac"``, ``"init"``).
     ambiguous : bool
         True when a different pose scored nearly as well.
-    ambiguity : dict or None
-        ``{"rotation_deg", "score_ratio", "candidate"}`` of the runner-up when ambiguous.
-    alternatives : tuple of dict
-        Refined poses, best first: ``{"candidate", "transform", "score", "fitness", "rmse",
-        "rotation_deg"}`` (rotation relative to the winner).
+    ambiguity : Ambiguity or None
+        The runner-up when ambiguous.
+    alternatives : tuple of Alternative
+        Refined poses, best first.
     inlier_distance : float
         Distance (data units) within which a point counts as matched.
     voxel_size : float
@@ -47,8 +65,8 @@ class Registration:
     fitness: float
     candidate: str
     ambiguous: bool
-    ambiguity: dict[str, Any] | None
-    alternatives: tuple[dict[str, Any], ...] = field(default=())
+    ambiguity: Ambiguity | None
+    alternatives: tuple[Alternative, ...] = field(default=())
     inlier_distance: float = 0.0
     voxel_size: float = 0.0
     polished: bool = False
