@@ -30,6 +30,7 @@ import open3d as o3d
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from core.mesh.raycast import tensor
 from core.types import SENSOR_FIELDS, PointCloud
 from simulators.noise import NOISE_PROFILES, NoiseModel, noise_model
 
@@ -222,14 +223,13 @@ class TurntableBench:
             logger.warning("workpiece reaches %.3f mm below the table; that part is hidden",
                            -vertices[:, 2].min())
         scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
-                            o3d.core.Tensor(np.asarray(self.mesh.faces, dtype=np.uint32)))
+        scene.add_triangles(tensor(vertices), tensor(np.asarray(self.mesh.faces), integer=True))
         # The table: a large square at z = 0 that blocks rays and returns nothing.
         size = 20.0 * (float(np.abs(vertices).max()) + self.sensor.distance_mm)
         table_v = np.array([[-size, -size, 0], [size, -size, 0], [size, size, 0], [-size, size, 0]],
                            dtype=np.float32)
         table_f = np.array([[0, 1, 2], [0, 2, 3]], dtype=np.uint32)
-        self._table_id = int(scene.add_triangles(o3d.core.Tensor(table_v), o3d.core.Tensor(table_f)))
+        self._table_id = int(scene.add_triangles(tensor(table_v), tensor(table_f, integer=True)))
         self._scene = scene
 
     def capture_view(self, angle_deg: float) -> RangeView:
@@ -240,7 +240,7 @@ class TurntableBench:
         h, w = sensor.height_px, sensor.width_px
         flat_dirs = dirs.reshape(-1, 3)
         rays = np.hstack([np.broadcast_to(camera, flat_dirs.shape), flat_dirs]).astype(np.float32)
-        hit = self._scene.cast_rays(o3d.core.Tensor(rays))
+        hit = self._scene.cast_rays(tensor(rays))
         t_hit = hit["t_hit"].numpy().astype(np.float64)
         gid = hit["geometry_ids"].numpy()
         face_normals = hit["primitive_normals"].numpy().astype(np.float64)
@@ -255,7 +255,7 @@ class TurntableBench:
         incidence = np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
         rng = np.random.default_rng([self.seed, self._placements, round(angle_deg * 1000) % 360000])
         measured = self.noise.apply(t_hit[index], incidence, rng)
-        range_image = np.full(h * w, np.nan)
+        range_image: np.ndarray = np.full(h * w, np.nan)   # flat, then (h, w)
         range_image[index] = measured
         # Noise can push a point under the table mask: the scanner masks those too.
         points_all = camera + flat_dirs * range_image[:, None]
@@ -294,7 +294,7 @@ class TurntableBench:
         offset = points - laser
         distance = np.linalg.norm(offset, axis=1)
         rays = np.hstack([np.broadcast_to(laser, points.shape), offset / distance[:, None]])
-        t_hit = self._scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+        t_hit = self._scene.cast_rays(tensor(rays))["t_hit"].numpy()
         # Float32 ray casting: allow a relative slack far above its rounding.
         return t_hit >= distance * (1 - 1e-4)
 

@@ -232,17 +232,18 @@ class HorusFirmware:
     def tick(self) -> None:
         """Let the clock's time act: a move reaches its end (or the stall fault hangs the board)."""
         with self._lock:
-            if not self.busy or self.move is None or self.move.started_s is None:
+            move = self.move
+            if not self.busy or move is None or move.started_s is None:
                 return
             now = self.clock.monotonic()
             if self._stall_s is not None and now >= self._stall_s:
-                self.steps = self.move.steps_at(now)
+                self.steps = move.steps_at(now)
                 self.move, self._blocked, self.hung = None, None, True
                 logger.info("simulated Horus board: hung mid-move (fault knob)")
                 return
-            if now < self.move.started_s + self.move.duration_s:
+            if now < move.started_s + move.duration_s:
                 return
-            self.steps, self.move = self.move.target_steps, None
+            self.steps, self.move = move.target_steps, None
             self.clock.sleep(self.settings["idle_lock_ms"] / 1000.0)   # st_go_idle holds the axis
             done, self._blocked = self._blocked, None
             if done is not None:

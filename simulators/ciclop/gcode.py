@@ -233,7 +233,8 @@ def store_setting(s: dict[str, float], parameter: int, value: float) -> int:
     return OK
 
 
-def _base2(n: int) -> str:
+def _base2(n: float) -> str:
+    # Settings are held as floats; a mask prints its low byte.
     return format(int(n) % 256, "08b")
 
 

@@ -31,6 +31,7 @@ from core.capture.calibration import (
     TurntableAxis,
 )
 from core.capture.triangulation import rotation_about
+from core.mesh.raycast import tensor
 
 #: An albedo function: hit points ``(m, 3)`` in the object's (turntable) frame -> ``(m,)`` in [0, 1].
 Albedo = Callable[[np.ndarray], np.ndarray]
@@ -197,14 +198,16 @@ class Scene:
 
     def _add(self, obj: SceneObject) -> None:
         tmesh = o3d.t.geometry.TriangleMesh()
-        tmesh.vertex.positions = o3d.core.Tensor(np.asarray(obj.mesh.vertices, dtype=np.float32))
-        tmesh.triangle.indices = o3d.core.Tensor(np.asarray(obj.mesh.faces, dtype=np.int32))
+        tmesh.vertex.positions = tensor(np.asarray(obj.mesh.vertices))
+        # Open3D's tensor meshes hold indices as int32 (the flat add_triangles takes uint32).
+        tmesh.triangle.indices = o3d.core.Tensor(np.asarray(obj.mesh.faces, dtype=np.int32),
+                                                 o3d.core.int32, o3d.core.Device("CPU:0"))
         self._ids.append(int(self._raycast.add_triangles(tmesh)))
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> dict[str, np.ndarray]:
         """First hits of ``(m, 3)`` rays: ``t`` (inf on a miss), ``normal``, ``object`` index (-1 on a miss)."""
         rays = np.hstack([origins, directions]).astype(np.float32)
-        ans = self._raycast.cast_rays(o3d.core.Tensor(rays))
+        ans = self._raycast.cast_rays(tensor(rays))
         t = ans["t_hit"].numpy().astype(np.float64)
         geom = ans["geometry_ids"].numpy().astype(np.int64)
         index = np.full(len(t), -1, dtype=np.int64)
