@@ -79,14 +79,36 @@ def noise_scale_normals(points: np.ndarray, normals: np.ndarray, sigma: float, *
         part = seeds[start:start + 4000]
         dist, nbr = tree.query(points[part], k=min(NORMAL_MAX_POINTS, n), distance_upper_bound=ball,
                                workers=-1)
-        weight = np.isfinite(dist).astype(np.float64)
-        x = points[np.where(np.isfinite(dist), nbr, 0)]
-        mean = np.einsum("mk,mkj->mj", weight, x) / weight.sum(axis=1, keepdims=True)
-        centred = (x - mean[:, None, :]) * weight[..., None]
-        cov = np.einsum("mki,mkj->mij", centred, centred)
-        fitted[start:start + len(part)] = np.linalg.eigh(cov)[1][:, :, 0]
+        fitted[start:start + len(part)] = _plane_normals(points, dist, nbr)
     _, nearest = cKDTree(points[seeds]).query(points, workers=-1)
     out = fitted[nearest]
     out[np.einsum("ij,ij->i", out, normals) < 0] *= -1
     return out
 
+
+
+def _plane_normals(points: np.ndarray, dist: np.ndarray, nbr: np.ndarray) -> np.ndarray:
+    """Least-squares plane normal through each row's found neighbours.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    dist, nbr : (m, k)
+        A kd-tree's answer, nearest first, ``inf`` where missing.
+
+    Returns
+    -------
+    normals : (m, 3) float64
+        Unit, either side.
+    """
+    valid = np.isfinite(dist)
+    # Missing neighbours sort last; at the noise's scale most of the k
+    # columns are missing, and products over them would only add zeros.
+    width = max(int(valid.sum(axis=1).max(initial=0)), 1)
+    valid, nbr = valid[:, :width], nbr[:, :width]
+    weight = valid.astype(np.float64)
+    x = points[np.where(valid, nbr, 0)]
+    mean = (weight[:, None, :] @ x)[:, 0] / weight.sum(axis=1, keepdims=True)
+    centred = (x - mean[:, None, :]) * weight[..., None]
+    cov = np.ascontiguousarray(centred.transpose(0, 2, 1)) @ centred
+    return np.linalg.eigh(cov)[1][:, :, 0]
