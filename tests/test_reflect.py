@@ -17,9 +17,10 @@ from core.changes.detect import detect_changes
 from core.errors import InputError, RegistrationError
 from core.mesh.checks import MeshChecks, mesh_checks
 from core.points.sampling import sample_mesh
-from core.reflect.delta import ModelField
-from core.reflect.mesh import RIM_UNSEEN_WARN, apply_regions, reflect_mesh
+from core.reflect.field import ModelField
+from core.reflect.mesh import reflect_mesh
 from core.reflect.patch import SurfacePatch, footprint_weight
+from core.reflect.regions import RIM_UNSEEN_WARN, apply_regions
 from core.types import Geometry, PointCloud
 from simulators.physics import SensorGeometry, simulate_scan
 from simulators.workpiece import Workpiece

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from core.changes.detect import detect_changes
 from core.errors import RegistrationError
 from core.types import Geometry, PointCloud
 
@@ -53,8 +54,6 @@ def merge_placements(reference: Geometry, scans: Sequence[PointCloud], *, seed: 
     RegistrationError
         A scan does not match the reference (names the scan's file when known).
     """
-    from core.changes.detect import detect_changes
-
     if not scans:
         raise ValueError("merge_placements needs at least one scan")
     transforms: list[np.ndarray] = []
@@ -85,8 +84,8 @@ def merge_clouds(clouds: Sequence[PointCloud]) -> PointCloud:
     if not clouds:
         raise ValueError("merge_clouds needs at least one cloud")
     points = np.vstack([c.points for c in clouds])
-    normals = (np.vstack([c.normals for c in clouds])
-               if all(c.normals is not None for c in clouds) else None)
+    given = [c.normals for c in clouds if c.normals is not None]
+    normals = np.vstack(given) if len(given) == len(clouds) else None
     shared = set.intersection(*(set(c.fields) for c in clouds)) - {"view"}
     fields = {name: np.concatenate([np.asarray(c.fields[name]) for c in clouds]) for name in sorted(shared)}
     views: list[np.ndarray] = []
