@@ -14,14 +14,23 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import sys
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from core.errors import InputError
 from station.cli import add_config_option
 from station.output import print_json
+
+if TYPE_CHECKING:
+    from drivers.ciclop.board import CiclopBoard
+    from drivers.digitizer.board import DigitizerBoard
+    from drivers.digitizer.camera import Camera
+
+    #: The serial boards this command checks (the same calls, two protocols).
+    Board = CiclopBoard | DigitizerBoard
 
 DRIVERS = ("ciclop", "digitizer", "nextengine")
 #: Table steps of one revolution.
@@ -159,7 +168,7 @@ def _step(report: Report, name: str, where: str, action: Callable[[], str], *, f
     return True
 
 
-def _make_board(target: Target, timeout_s: float) -> Any:
+def _make_board(target: Target, timeout_s: float) -> Board:
     s = target.settings
     boot_s = float(s.get("boot_timeout_s", 4.0))
     speed = float(s.get("speed_deg_s", 90.0))
@@ -174,7 +183,7 @@ def _make_board(target: Target, timeout_s: float) -> Any:
                           line_numbers=bool(s.get("line_numbers", True)))
 
 
-def _reported_deg(board: Any) -> float:
+def _reported_deg(board: Board) -> float:
     status = board.status()
     return float(getattr(status, "machine_deg", getattr(status, "angle_deg", float("nan"))))
 
@@ -185,24 +194,27 @@ def _check_board(target: Target, report: Report, timeout_s: float) -> None:
 
     def connect() -> str:
         board.open()
-        report.firmware = f"{board.banner.name} {board.banner.version_text}"
+        banner = board.banner
+        if banner is None:  # open() sets it or raises
+            return _fail(f"no firmware banner after opening {port}")
+        report.firmware = f"{banner.name} {banner.version_text}"
         return f"{report.firmware} on {port}, {board.steps_per_rev} steps per revolution"
 
     _step(report, "connect", port, connect, fatal=True)
     try:
         _step(report, "turn", port, lambda: _turn(board), fatal=True)
         for laser in (1, 2):
-            _step(report, f"laser {laser}", port, lambda laser=laser: _laser(board, laser), fatal=True)
+            _step(report, f"laser {laser}", port, functools.partial(_laser, board, laser), fatal=True)
         sensors = (0, 1) if target.driver == "ciclop" else (1, 2)
         for sensor in sensors:
-            _step(report, f"light sensor {sensor}", port, lambda sensor=sensor: f"reads {board.read_light(sensor)}",
+            _step(report, f"light sensor {sensor}", port, functools.partial(_light, board, sensor),
                   fatal=True)
         _step(report, "link", port, lambda: _link(board))
     finally:
         board.close()
 
 
-def _turn(board: Any) -> str:
+def _turn(board: Board) -> str:
     step_deg = 360.0 / board.steps_per_rev
     worst = 0.0
     for k in range(1, TURN_STEPS + 1):
@@ -226,7 +238,7 @@ def _fail(detail: str) -> str:
     raise ProtocolError(detail)
 
 
-def _laser(board: Any, laser: int) -> str:
+def _laser(board: Board, laser: int) -> str:
     board.set_laser(laser, True)
     lasers = getattr(board.status(), "lasers", None)   # the DGZ board reports its lasers; Horus does not
     board.set_laser(laser, False)
@@ -238,7 +250,11 @@ def _laser(board: Any, laser: int) -> str:
     return "switched on and off" + (" (the board confirms both)" if lasers is not None else "")
 
 
-def _link(board: Any) -> str:
+def _light(board: Board, sensor: int) -> str:
+    return f"reads {board.read_light(sensor)}"
+
+
+def _link(board: Board) -> str:
     if board.noise_lines:
         return _fail(f"{board.noise_lines} garbled line(s) from the board (wrong baud rate, a bad cable or hub?)")
     return "no garbled lines"
@@ -256,7 +272,7 @@ def _grab(target: Target) -> str:
 
 
 @contextlib.contextmanager
-def _opened(device: Any) -> Iterator[Any]:
+def _opened(device: Camera) -> Iterator[Camera]:
     device.open()
     try:
         yield device
