@@ -30,12 +30,20 @@ import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from core.errors import InputError
 from core.io.atomic import atomic_path
+
+if TYPE_CHECKING:
+    from collections.abc import Iterator
+
+    import trimesh
+
+    from simulators.workpiece import Workpiece
+    from station.history import Version
 
 logger = logging.getLogger(__name__)
 
@@ -71,10 +79,10 @@ class Step:
     title: str
     kind: str  # "none", "removed", "added"
     depth_mm: float
-    apply: Callable[[Any], Any]
+    apply: Callable[[Workpiece], Workpiece]
 
 
-def surface_spot(mesh: Any, aim: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def surface_spot(mesh: trimesh.Trimesh, aim: np.ndarray | list[float]) -> tuple[np.ndarray, np.ndarray]:
     """The surface point nearest ``aim`` and its outward normal."""
     import trimesh
 
@@ -82,33 +90,33 @@ def surface_spot(mesh: Any, aim: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return point[0], mesh.face_normals[face[0]]
 
 
-def session(mesh: Any, steps: int) -> list[Step]:
+def session(mesh: trimesh.Trimesh, steps: int) -> list[Step]:
     """A baseline scan, carving steps, and a glued-on handle last (as in the paper)."""
     lo, hi = mesh.bounds
     mid = (lo + hi) / 2
     size = float(np.linalg.norm(hi - lo))
     r = size / 70  # tool sizes follow the part's size (the knight: about 1 mm)
 
-    def gouge(w: Any) -> Any:
+    def gouge(w: Workpiece) -> Workpiece:
         p, n = surface_spot(w.mesh, [hi[0], mid[1] - 8 * r, mid[2]])
         return w.carve_sphere(p + n * 5 * r, radius_mm=8 * r)
 
-    def drill(w: Any) -> Any:
+    def drill(w: Workpiece) -> Workpiece:
         p, n = surface_spot(w.mesh, [lo[0], mid[1] + 6 * r, mid[2]])
         return w.drill(p, -n, radius_mm=2.5 * r, depth_mm=6 * r)
 
-    def saw(w: Any) -> Any:
+    def saw(w: Workpiece) -> Workpiece:
         p, n = surface_spot(w.mesh, [mid[0], mid[1] - 14 * r, hi[2]])
         return w.saw_cut(p, n, width_mm=2.5 * r, depth_mm=4 * r, length_mm=14 * r)
 
-    def file(w: Any) -> Any:
+    def file(w: Workpiece) -> Workpiece:
         p, n = surface_spot(w.mesh, [mid[0], mid[1] + 2 * r, lo[2]])
         path = np.array([p + n * 2 * r - [0, 5 * r, 0], p + n * 2 * r + [0, 5 * r, 0]])
         return w.file_stroke(path, radius_mm=4.5 * r)
 
-    def handle(w: Any) -> Any:
+    def handle(w: Workpiece) -> Workpiece:
         p, n = surface_spot(w.mesh, [hi[0], mid[1] + 10 * r, mid[2]])
-        return w.add_box(p + n * 3 * r, [8 * r, 8 * r, 8 * r])
+        return w.add_box(p + n * 3 * r, np.full(3, 8 * r))
 
     carving = [Step("ball-burr gouge in the flank", "removed", 3 * r, gouge),
                Step("saw a slot into the side", "removed", 4 * r, saw),
@@ -161,7 +169,7 @@ def _fresh_dir(path: Path) -> Path:
 
 
 @contextlib.contextmanager
-def _simulator(data_dir: Path, workpiece: Path, seed: int, views: int):
+def _simulator(data_dir: Path, workpiece: Path, seed: int, views: int) -> Iterator[dict[str, Any]]:
     config = data_dir / "simulator.toml"
     log = data_dir / "simulator.log"
     args = [sys.executable, "-m", "station.cli", "simulate", "nextengine", "--workpiece", str(workpiece),
@@ -218,13 +226,13 @@ rediscover_s = 0.2
     return path
 
 
-def _toml_value(value: Any) -> str:
+def _toml_value(value: object) -> str:
     import json
 
     return json.dumps(value)
 
 
-def _session(config_path: Path, data_dir: Path, work: Any, steps: list[Step], workpiece_path: Path,
+def _session(config_path: Path, data_dir: Path, work: Workpiece, steps: list[Step], workpiece_path: Path,
              placements: int = 1) -> list[dict]:
     from simulators.pedal import SimulatedPedal
     from station.config import load_config
@@ -239,6 +247,9 @@ def _session(config_path: Path, data_dir: Path, work: Any, steps: list[Step], wo
     loop = threading.Thread(target=daemon.loop, name="station-loop", daemon=True)
     loop.start()
     try:
+        history = daemon.history
+        if history is None:  # start() opens it or raises; never None past it
+            raise RuntimeError("demo: the daemon started without opening its history")
         _wait(events, lambda s: s["scanner"]["connected"] and "waiting for pedal" in s["status"], 60.0,
               "the daemon never saw both the scanner and the pedal")
         for number, step in enumerate(steps, start=1):
@@ -263,7 +274,7 @@ def _session(config_path: Path, data_dir: Path, work: Any, steps: list[Step], wo
                 say(f"  scan failed: {final['last_error']}")
                 results.append({"step": number, "title": step.title, "version": None})
                 continue
-            version = daemon.history.get(final["last_version"])
+            version = history.get(final["last_version"])
             _print_table(number, step, version, true_volume)
             results.append({"step": number, "title": step.title, "version": version.id})
     finally:
@@ -274,7 +285,7 @@ def _session(config_path: Path, data_dir: Path, work: Any, steps: list[Step], wo
     return results
 
 
-def _lay_another_way(work: Any, placement: int) -> Any:
+def _lay_another_way(work: Workpiece, placement: int) -> Workpiece:
     """The same part turned a quarter turn per placement: the simulator puts it back in a new pose."""
     import trimesh
 
@@ -324,7 +335,7 @@ def _follow_scan(events: queue.Queue, number: int, total: int) -> dict:
     raise InputError(f"demo: scan {number} did not finish within {STEP_TIMEOUT_S:.0f} s")
 
 
-def _print_table(number: int, step: Step, version: Any, true_volume: float) -> None:
+def _print_table(number: int, step: Step, version: Version, true_volume: float) -> None:
     units = version.units
     truth = "no change" if step.kind == "none" else \
         f"{step.kind} {true_volume:8.1f} {units}³, depth {step.depth_mm:.1f} {units}"
