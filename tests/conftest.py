@@ -31,9 +31,9 @@ def pytest_configure(config: pytest.Config) -> None:
         config.option.basetemp = str(Path(config.option.basetemp).with_name(worker))
 
 
-@pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the groups
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    _group_for_workers(items)
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        _heavy_modules_first(items)
     if config.getoption("--hw-url"):
         return
     skip = pytest.mark.skip(reason="needs real hardware: pass --hw-url")
@@ -42,25 +42,17 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(skip)
 
 
-def _group_for_workers(items: list[pytest.Item]) -> None:
-    """Under ``pytest -n`` (pytest-xdist, ``--dist loadgroup``): what must share one worker.
-
-    A module's tests stay together, so its module-scoped fixtures (a scanned
-    sequence, a sampled part) are built once, not once per worker; every test
-    of the bare-clone demo is one group, so the demo runs once. Without xdist
-    the marks do nothing.
+def _heavy_modules_first(items: list[pytest.Item]) -> None:
+    """Under ``pytest -n`` (pytest-xdist, ``--dist loadscope --no-loadscope-reorder``, a module per
+    worker): the modules of the bare-clone demo first, then those with end-to-end tests, so that no
+    worker is left running a long one alone at the end. Every worker sorts alike (same collection).
     """
-    groups: dict[pytest.Item, str] = {}
-    for item in items:
-        fixtures = getattr(item, "fixturenames", ())
-        group = "bare-clone-demo" if "bare_clone_demo" in fixtures else item.nodeid.split("::", 1)[0]
-        item.add_marker(pytest.mark.xdist_group(group))
-        groups[item] = group
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        # The longest groups first (the demo, modules with end-to-end tests), so that no
-        # worker is left running one of them alone at the end. Every worker sorts alike.
-        heavy = {g for item, g in groups.items() if g == "bare-clone-demo" or item.get_closest_marker("slow")}
-        items.sort(key=lambda item: groups[item] not in heavy)
+    def module(item: pytest.Item) -> str:
+        return item.nodeid.split("::", 1)[0]
+
+    demo = {module(i) for i in items if "bare_clone_demo" in getattr(i, "fixturenames", ())}
+    slow = {module(i) for i in items if i.get_closest_marker("slow")}
+    items.sort(key=lambda item: (module(item) not in demo, module(item) not in slow))
 
 
 @pytest.fixture(scope="session")
