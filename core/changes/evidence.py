@@ -294,6 +294,8 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
                                  tree)
     added = np.zeros(n, dtype=bool)
     if len(pairs):
+        pairs = np.concatenate([pairs, _inside_addition(pairs, origin_ref[witnesses], ref_dirs[witnesses], points,
+                                                        tree, radius=radius, margin=margin, k_query=k_query)])
         members, origin = pairs[:, 1], witnesses[pairs[:, 0]]
         # How far each crossed point stands out of the old surface at the
         # line's origin (on a slope its own tangent plane would say more).
@@ -319,6 +321,45 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
     logger.debug("evidence: %d removed, %d added of %d points (margin %.3g, radius %.3g)",
                  int(removed.sum()), int(added.sum()), n, margin, radius)
     return Evidence(removed=removed, added=added, depth=depth, normal=normal)
+
+
+def _inside_addition(pairs: np.ndarray, origins: np.ndarray, directions: np.ndarray, points: np.ndarray,
+                     tree: cKDTree, *, radius: float, margin: float, k_query: int) -> np.ndarray:
+    """The new points along each crossing old line short of its crossing: the addition's far side.
+
+    An old line that crossed new surface facing its sensor passed, before
+    that, through all of the addition standing on its origin (a handle's
+    underside and its flanks face away from that sensor, so the crossing
+    test alone never marks them). Every new point within ``radius`` of the
+    line between the origin (plus ``margin``) and the crossing's nearest
+    point stood in space the old scanner looked through.
+
+    Returns
+    -------
+    (p, 2) int64
+        More ``(origin, new point)`` pairs, origins indexing ``origins``.
+    """
+    line = pairs[:, 0]
+    t = np.einsum("ij,ij->i", points[pairs[:, 1]] - origins[line], directions[line])
+    order = np.lexsort((t, line))
+    first = order[np.r_[True, line[order][1:] != line[order][:-1]]]
+    hit, near = line[first], t[first]
+    keep = near > 2.0 * margin
+    hit, near = hit[keep], near[keep]
+    if len(hit) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    half = 0.5 * (near - margin)
+    out: list[np.ndarray] = []
+    # Lines in groups of similar length, so each query fetches enough neighbours.
+    for start in range(0, len(hit), CHUNK):
+        idx, h = hit[start:start + CHUNK], half[start:start + CHUNK]
+        k = min(int(k_query * np.ceil(float(h.max()) / radius + 1.0)), len(points))
+        nbr, t_m, inside = cylinder_members(idx, margin + h, float(h.max()), origins, directions, points,
+                                            tree, radius, k)
+        inside &= (t_m > margin) & (t_m < (margin + 2.0 * h)[:, None])
+        rows, cols = np.nonzero(inside)
+        out.append(np.column_stack([idx[rows], nbr[rows, cols]]))
+    return np.concatenate(out) if out else np.zeros((0, 2), dtype=np.int64)
 
 
 def _denoised(points: np.ndarray, normals: np.ndarray, tree: cKDTree, radius: float, sigma: float,
