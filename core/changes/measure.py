@@ -10,13 +10,14 @@ returns a :class:`Pass`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
 from core.changes.m3c2 import compare_clouds
-from core.changes.mesh_distance import MeshDistance, mesh_distances
+from core.changes.mesh_distance import MeshDistance, ScanNeighbours, mesh_distances, scan_neighbours
 from core.points.noise import distance_spread, level_of_detection, registration_error
 
 #: Points an averaging neighbourhood should hold: the cylinder radius is
@@ -72,6 +73,12 @@ class Comparison:
     ref_tree: cKDTree | None
     mesh: trimesh.Trimesh | None  # the reference surface when it is a model
 
+    @cached_property
+    def scan_neighbours(self) -> ScanNeighbours:
+        """The scan's averaging neighbourhoods, found once for every pose (rigid motion keeps them)."""
+        return scan_neighbours(self.scan_points, self.scan_normals, cKDTree(self.scan_points),
+                               self.scales.radius, NEIGHBOURHOOD_POINTS)
+
     def measure(self, pose: np.ndarray) -> Pass:
         """Distances, thresholds and changed points with the scan in ``pose``."""
         s = self.scales
@@ -80,7 +87,8 @@ class Comparison:
         tree = cKDTree(points)
         if self.mesh_query is not None:
             distance, n_ref, n_scan, ref_nrm, spread_scan = mesh_distances(
-                self.mesh_query, points, normals, tree, s.radius, NEIGHBOURHOOD_POINTS)
+                self.mesh_query, points, normals, tree, s.radius, NEIGHBOURHOOD_POINTS,
+                self.scan_neighbours)
             spread_ref = np.zeros(len(points))
             thin = np.zeros(len(points), dtype=bool)
         else:

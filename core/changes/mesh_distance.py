@@ -13,6 +13,7 @@ scan-to-scan comparison.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 import trimesh
@@ -111,8 +112,53 @@ class MeshDistance:
         return np.where(signed * float(sign) < 0, excess, 0.0)
 
 
+@dataclass(frozen=True)
+class ScanNeighbours:
+    """Each scan point's same-facing neighbours within the averaging radius.
+
+    Distances and angles within the scan do not change when it moves
+    rigidly, so these are found once and serve every pose it is measured
+    in. Held in row chunks: ``rows`` a slice of the scan, ``index`` (m, w)
+    neighbour indices (any where ``use`` is false), ``use`` (m, w) bool.
+    """
+
+    chunks: tuple[tuple[slice, np.ndarray, np.ndarray], ...]
+
+
+def scan_neighbours(points: np.ndarray, normals: np.ndarray, tree: cKDTree, radius: float,
+                    expected_count: int, chunk: int = 20_000) -> ScanNeighbours:
+    """The neighbours :func:`mesh_distances` takes its medians over.
+
+    Parameters
+    ----------
+    points, normals : (n, 3) float
+        The scan in any frame, outward unit normals.
+    tree : cKDTree
+        Over ``points``.
+    radius : float
+        Neighbourhood radius of the median.
+    expected_count : int
+        About how many points lie within ``radius``.
+    """
+    n = len(points)
+    cos_min = float(np.cos(np.radians(SMOOTH_ANGLE_DEG)))
+    k = int(min(max(4 * expected_count, 16), n))
+    chunks = []
+    for start in range(0, n, chunk):
+        rows = slice(start, min(n, start + chunk))
+        dist, nbr = tree.query(points[rows], k=k, distance_upper_bound=radius, workers=-1)
+        valid = np.isfinite(dist)
+        # Missing neighbours sort last: columns no row fills are dropped.
+        width = max(int(valid.sum(axis=1).max(initial=0)), 1)
+        valid, nbr = valid[:, :width], nbr[:, :width]
+        safe = np.where(valid, nbr, 0).astype(np.int32 if n < 2**31 else np.int64)
+        same_side = np.einsum("mkj,mj->mk", normals[safe], normals[rows]) > cos_min
+        chunks.append((rows, safe, valid & same_side))
+    return ScanNeighbours(tuple(chunks))
+
+
 def mesh_distances(query: MeshDistance, points: np.ndarray, normals: np.ndarray, tree: cKDTree,
-                   radius: float, expected_count: int,
+                   radius: float, expected_count: int, neighbours: ScanNeighbours | None = None,
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Smoothed signed scan-to-mesh distances.
 
@@ -127,6 +173,9 @@ def mesh_distances(query: MeshDistance, points: np.ndarray, normals: np.ndarray,
         Neighbourhood radius of the median.
     expected_count : int
         About how many points lie within ``radius``.
+    neighbours : ScanNeighbours, optional
+        :func:`scan_neighbours` of this scan with this radius, in any pose;
+        found from ``tree`` when not given.
 
     Returns
     -------
@@ -144,37 +193,31 @@ def mesh_distances(query: MeshDistance, points: np.ndarray, normals: np.ndarray,
     """
     raw, face, beyond = query.signed(points)
     raw = np.where(beyond, np.nan, raw)
-    smooth, count, spread = _neighbourhood_median(points, normals, raw, tree, radius, expected_count)
+    if neighbours is None:
+        neighbours = scan_neighbours(points, normals, tree, radius, expected_count)
+    smooth, count, spread = _neighbourhood_median(raw, neighbours)
     smooth[beyond] = np.nan
     return smooth, np.full(len(points), np.inf), count, query.face_normals[face], spread
 
 
-def _neighbourhood_median(points: np.ndarray, normals: np.ndarray, values: np.ndarray, tree: cKDTree,
-                          radius: float, expected_count: int, chunk: int = 20_000,
+def _neighbourhood_median(values: np.ndarray, neighbours: ScanNeighbours,
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Median of ``values`` over each point's same-facing neighbours within ``radius``.
+    """Median of ``values`` over each point's same-facing neighbours.
 
     Returns the median, the count of values it took (at least 1) and their
     robust spread (1.4826 MAD, 0 where none), each (n,).
     """
-    n = len(points)
+    n = len(values)
     out = np.full(n, np.nan)
     count = np.zeros(n, dtype=np.int64)
     spread = np.zeros(n)
-    cos_min = float(np.cos(np.radians(SMOOTH_ANGLE_DEG)))
-    k = int(min(max(4 * expected_count, 16), n))
-    for start in range(0, n, chunk):
-        sl = slice(start, min(n, start + chunk))
-        dist, nbr = tree.query(points[sl], k=k, distance_upper_bound=radius, workers=-1)
-        valid = np.isfinite(dist)
-        safe = np.where(valid, nbr, 0)
-        same_side = np.einsum("mkj,mj->mk", normals[safe], normals[sl]) > cos_min
+    for rows, safe, same in neighbours.chunks:
         vals = values[safe]
-        use = valid & same_side & ~np.isnan(vals)
-        rows = use.any(axis=1)
+        use = same & ~np.isnan(vals)
+        filled = use.any(axis=1)
         block = masked_median(vals, use)
-        mad = 1.4826 * masked_median(np.abs(vals - block[:, None]), use & rows[:, None])
-        out[sl] = block
-        spread[sl] = np.nan_to_num(mad)
-        count[sl] = use.sum(axis=1)
+        mad = 1.4826 * masked_median(np.abs(vals - block[:, None]), use & filled[:, None])
+        out[rows] = block
+        spread[rows] = np.nan_to_num(mad)
+        count[rows] = use.sum(axis=1)
     return out, np.maximum(count, 1), spread
