@@ -88,7 +88,7 @@ def _reflect(model_path: Path, scan_paths: list[Path], output: Path, seed: int,
 def _reflect_step(geometry: Any, scan: Any, output: Path, seed: int,
                   tolerance: float | None) -> dict[str, Any]:
     try:
-        from core.cad.reflect import reflect_step  # type: ignore[import-not-found]
+        from core.cad.reflect import reflect_step
     except ModuleNotFoundError as exc:
         if exc.name not in ("core.cad.reflect", "core.cad"):
             raise

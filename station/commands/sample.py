@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     geometry = read_geometry(args.model)
     with naming(args.model):
         if geometry.kind == "brep":
-            from core.cad.sampling import sample_brep  # type: ignore[import-not-found]
+            from core.cad.sampling import sample_brep
 
             sample = sample_brep(geometry.brep, density=args.density, count=args.count, seed=args.seed)
         elif geometry.mesh is not None:

@@ -34,10 +34,10 @@ import re
 import socket
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
-from sqlalchemy import and_, func, inspect, select, update
+from sqlalchemy import CursorResult, and_, func, inspect, select, update
 from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -352,7 +352,9 @@ class History:
             models = session.execute(select(PartRow.name, PartRow.model_sha256, PartRow.model_suffix)
                                      .where(PartRow.model_sha256.is_not(None))).all()
         out = [(vid, self._file(role, sha, suffix, size)) for vid, role, sha, suffix, size in rows]
-        out += [(0, self._file(f"{name} model", sha, suffix, 0)) for name, sha, suffix in models]
+        # sha is never None here (the query's filter); the test restates that for the checker.
+        out += [(0, self._file(f"{name} model", sha, suffix, 0)) for name, sha, suffix in models
+                if sha is not None]
         return out
 
     def _part_row(self, session: Session, name: str | None) -> PartRow:
@@ -379,8 +381,10 @@ class History:
     def _move_head(session: Session, part_id: int, new_id: int, *, expected: int | None) -> bool:
         """Compare-and-set: head becomes ``new_id`` only if it still is ``expected``."""
         current = RefRow.version_id.is_(None) if expected is None else RefRow.version_id == expected
-        result = session.execute(update(RefRow).where(and_(RefRow.part_id == part_id, RefRow.name == HEAD,
-                                                           current)).values(version_id=new_id))
+        # An UPDATE's result is a CursorResult (rowcount); Session.execute is typed as plain Result.
+        result = cast(CursorResult[Any], session.execute(
+            update(RefRow).where(and_(RefRow.part_id == part_id, RefRow.name == HEAD, current))
+            .values(version_id=new_id)))
         return result.rowcount == 1
 
     def _new_row(self, new: NewVersion, part_id: int, stored: dict[str, tuple[str, str, int]]) -> VersionRow:

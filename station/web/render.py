@@ -20,8 +20,12 @@ import logging
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from PIL import Image, ImageFont
 
 logger = logging.getLogger(__name__)
 
@@ -323,7 +327,7 @@ def _largest_region_centroid(regions: list[dict]) -> np.ndarray | None:
     return np.asarray(best["centroid"], dtype=np.float64)
 
 
-def _font(size: int):  # -> ImageFont
+def _font(size: int) -> ImageFont.FreeTypeFont | ImageFont.ImageFont:
     from PIL import ImageFont
 
     try:
@@ -332,7 +336,7 @@ def _font(size: int):  # -> ImageFont
         return ImageFont.load_default()
 
 
-def _png(image) -> bytes:
+def _png(image: Image.Image) -> bytes:
     buffer = io.BytesIO()
     image.save(buffer, format="PNG", optimize=False)
     return buffer.getvalue()
