@@ -53,6 +53,8 @@ from drivers.triggers.base import TRIGGERS, trigger_class, trigger_settings
 from station.errors import ConfigError
 
 if TYPE_CHECKING:
+    import argparse
+
     from drivers.base import Scanner
 
 logger = logging.getLogger(__name__)
@@ -192,7 +194,7 @@ def resolve_config_path(path: str | Path | None) -> Path:
     return Path(path) if path else DEFAULT_CONFIG_PATH
 
 
-def config_from_args(args: Any) -> StationConfig:
+def config_from_args(args: argparse.Namespace) -> StationConfig:
     """The config named by a parsed command line's ``--config`` (or the default path)."""
     return load_config(getattr(args, "config", None))
 
@@ -272,7 +274,7 @@ def _octal_mode(text: str) -> int:
     return mode
 
 
-def _read_triggers(raw: Any, where: str, base_dir: Path) -> tuple[TriggerConfig, ...]:
+def _read_triggers(raw: object, where: str, base_dir: Path) -> tuple[TriggerConfig, ...]:
     """Every ``[trigger.<name>]`` table, each checked by its trigger type (:mod:`drivers.triggers`)."""
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{where}: [trigger] must hold [trigger.<name>] tables")

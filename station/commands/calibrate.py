@@ -19,10 +19,10 @@ import os
 import re
 import sys
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
@@ -30,6 +30,12 @@ from core.errors import InputError
 from station.cli import add_config_option
 from station.errors import ConfigError
 from station.output import print_json, stdout_reserved
+
+if TYPE_CHECKING:
+    from core.capture.calibration import ChessboardPlate, ScannerCalibration
+    from drivers.ciclop.board import CiclopBoard
+    from drivers.digitizer.board import DigitizerBoard
+    from drivers.digitizer.calibrate import CalibrationReport
 
 logger = logging.getLogger(__name__)
 
@@ -113,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     if rig.driver == "ciclop":
         from drivers.ciclop.board import CiclopBoard
 
-        board: Any = CiclopBoard(rig.port, timeout_s=rig.timeout_s, boot_timeout_s=rig.boot_timeout_s,
+        board: CiclopBoard | DigitizerBoard = CiclopBoard(rig.port, timeout_s=rig.timeout_s, boot_timeout_s=rig.boot_timeout_s,
                                  speed_deg_s=rig.speed_deg_s, acceleration_deg_s2=rig.acceleration_deg_s2 or None)
     else:
         board = DigitizerBoard(rig.port, timeout_s=rig.timeout_s, boot_timeout_s=rig.boot_timeout_s,
@@ -152,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _plate(args: argparse.Namespace) -> Any:
+def _plate(args: argparse.Namespace) -> ChessboardPlate:
     from core.capture.calibration import ChessboardPlate
 
     text = args.plate_squares.lower().replace(" ", "")
@@ -197,7 +203,7 @@ def _plate(args: argparse.Namespace) -> Any:
                    plate_min_mm=plate_min, plate_max_mm=plate_max)
 
 
-def _plate_text(plate: Any) -> str:
+def _plate_text(plate: ChessboardPlate) -> str:
     return f"{plate.inner_cols + 1}x{plate.inner_rows + 1}-square, {plate.square_mm:g} mm"
 
 
@@ -293,7 +299,7 @@ def _check_writable(output: Path) -> None:
     os.unlink(name)
 
 
-def _previous(output: Path, load: Any) -> Any:
+def _previous(output: Path, load: Callable[[Path], ScannerCalibration]) -> ScannerCalibration | None:
     """The calibration now in ``output``, if there is a readable one (to show what changed)."""
     if not output.is_file():
         return None
@@ -304,7 +310,8 @@ def _previous(output: Path, load: Any) -> Any:
         return None
 
 
-def _summary(report: Any, output: Path, fitted_intrinsics: bool, angles: int, previous: Any) -> dict[str, Any]:
+def _summary(report: CalibrationReport, output: Path, fitted_intrinsics: bool, angles: int,
+             previous: ScannerCalibration | None) -> dict[str, Any]:
     cal = report.calibration
     axis = cal.axis
     # Distance from the camera centre (the camera frame's origin) to the axis line.
@@ -333,7 +340,7 @@ def _summary(report: Any, output: Path, fitted_intrinsics: bool, angles: int, pr
     return summary
 
 
-def _print_summary(out: Any, s: dict[str, Any]) -> None:
+def _print_summary(out: TextIO, s: dict[str, Any]) -> None:
     axis = s["axis"]
     lines = [f"calibrated from {s['views']} chessboard views at {s['angles']} table angles"
              + (" (camera intrinsics fitted from these views: a few percent only)" if s["intrinsics"] == "fitted"
