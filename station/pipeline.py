@@ -32,13 +32,10 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import threading
-import time
 from collections.abc import Sequence
-from concurrent.futures import BrokenExecutor, Executor, Future, wait
+from concurrent.futures import BrokenExecutor, Executor, Future
 from concurrent.futures import TimeoutError as FutureTimeout
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -46,54 +43,26 @@ import numpy as np
 
 from core.io.files import read_geometry, write_mesh, write_ply
 from core.types import Geometry, PointCloud
-from drivers.base import DeviceIdentity
+from station.change_outputs import change_outputs, settle
+from station.change_outputs import render_worker as render_worker  # where the daemon imports it
 from station.errors import StationError
 from station.history import History, NewVersion, Part, Version
 from station.history.store import DEFAULT_PART
+from station.scans import CapturedScan as CapturedScan  # where callers import them
+from station.scans import scan_from_file as scan_from_file
 from station.steps import PipelineSteps, StageCallback, at_boundaries
+from station.version_regions import volumes, with_model_change
 
 if TYPE_CHECKING:  # the stages' result types; their modules are imported when a stage first runs
     from core.changes.detect import ChangeResult
     from core.reflect.mesh import RegionAction
+    from core.registration.result import Registration
 
 logger = logging.getLogger(__name__)
 
 MODEL_SUFFIX = ".stl"
 #: While the renderer draws, the stage is re-entered this often (progress for the watchdog).
 RENDER_POLL_S = 1.0
-
-
-@dataclass(frozen=True)
-class CapturedScan:
-    """A scan ready for the pipeline, from the scanner or a dropped file."""
-
-    cloud: PointCloud
-    #: A scanner's identity, or the fields of one for a dropped file (no device).
-    identity: DeviceIdentity | dict[str, str]
-    units: str
-    trigger: str
-    trigger_detail: dict[str, Any] = field(default_factory=dict)
-    meta: dict[str, Any] = field(default_factory=dict)
-
-
-def scan_from_file(path: Path, trigger: str, detail: dict[str, Any] | None = None) -> CapturedScan:
-    """A dropped scan file as a :class:`CapturedScan`.
-
-    Vendor software exports either clouds or meshes; a scan mesh's vertices
-    are the measured points, so those (with vertex normals) are the cloud.
-    """
-    geometry = read_geometry(path)
-    if geometry.cloud is not None:
-        cloud = geometry.cloud
-    else:
-        assert geometry.mesh is not None
-        mesh = geometry.mesh
-        cloud = PointCloud(points=np.asarray(mesh.vertices, dtype=np.float64),
-                           normals=np.asarray(mesh.vertex_normals, dtype=np.float64), source=path)
-    identity = {"driver": "drop-folder", "model": "", "serial": "", "firmware": "",
-                "profile": path.suffix.lower().lstrip(".")}
-    return CapturedScan(cloud=cloud, identity=identity, units=str(geometry.meta.get("units", "mm")),
-                        trigger=trigger, trigger_detail={**(detail or {}), "file": str(path)})
 
 
 class Pipeline:
@@ -148,12 +117,7 @@ class Pipeline:
         work_dir.mkdir(parents=True, exist_ok=True)
         part = self.history.part()  # the station's current part, fixed for the whole cycle
         head = None if part.head is None else self.history.get(part.head)
-        files: dict[str, Path] = {}
-        for i, each in enumerate(scans):
-            role = "scan" if i == 0 else f"scan_{i + 1}"
-            files[role] = work_dir / f"{role}.ply"
-            write_ply(files[role], each.cloud.points, each.cloud.normals, _point_fields(each.cloud))
-        cloud = scan.cloud
+        files = _write_scans(scans, work_dir)
         starting_model = self._starting_model(part)
         reference = self._reference(head, starting_model)
         if reference is None:
@@ -161,28 +125,10 @@ class Pipeline:
         # What of the head's model was measured (None: all of it, e.g. a CAD model).
         provenance = _head_provenance(head, reference)
         steps = self.steps.resolved()
-        assert steps.register is not None and steps.detect is not None
         stage("registering")
-        first_pose = np.eye(4)
-        if len(scans) == 1:
-            registration = steps.register(Geometry(path=None, cloud=cloud), reference, seed=self.seed)
-        else:
-            from core.reflect.placements import merge_placements
-
-            merged = merge_placements(reference, [s.cloud for s in scans], seed=self.seed,
-                                      tolerance=self.tolerance)
-            registration, first_pose, cloud = merged.registrations[0], merged.transforms[0], merged.cloud
+        registration, first_pose, cloud = self._register(steps, scans, reference)
         stage("detecting")
-        if len(scans) == 1:
-            changes = steps.detect(reference, cloud, tolerance=self.tolerance, seed=self.seed,
-                                   registration=registration, provenance=provenance)
-        else:
-            # The merged points are in the reference's frame already.
-            changes = steps.detect(reference, cloud, tolerance=self.tolerance, seed=self.seed,
-                                   transform=np.eye(4), provenance=provenance)
-        if changes.units is None and scan.units:
-            # Model files rarely say their units; the scanner does.
-            changes = dataclasses.replace(changes, units=scan.units)
+        changes = self._detect(steps, scans, reference, cloud, registration, provenance)
         title = (f"new scan vs version {head.id}'s model" if head is not None
                  else f"first scan vs the initial model {starting_model.name if starting_model else ''}")
         outputs = self._start_outputs(changes, work_dir, reference, title)
@@ -193,15 +139,15 @@ class Pipeline:
             stage("rendering")
             files.update(self._finish_outputs(outputs, changes, work_dir, reference, title, stage))
         except BaseException:
-            _settle(outputs)  # the worker must not write into a work dir the daemon is removing
+            settle(outputs)  # the worker must not write into a work dir the daemon is removing
             raise
         changes_dict = changes.to_dict()
-        regions = _with_model_change(changes_dict["regions"], actions, cad=model_format == "step")
+        regions = with_model_change(changes_dict["regions"], actions, cad=model_format == "step")
         # Differences from surface the model had only inferred: carried in, never a region.
-        refinements = _with_model_change(changes_dict.get("refinements", []), refined,
-                                         cad=model_format == "step")
+        refinements = with_model_change(changes_dict.get("refinements", []), refined,
+                                        cad=model_format == "step")
         summary = {"reflection": reflection_dict, "compared_with": "head" if head else "initial model",
-                   "registration": registration.to_dict(), **_volumes(regions),
+                   "registration": registration.to_dict(), **volumes(regions),
                    "refinements": refinements}
         return NewVersion(
             parent=None if head is None else head.id, trigger=scan.trigger, files=files,
@@ -210,6 +156,44 @@ class Pipeline:
             fitness=changes.fitness, ambiguous=bool(registration.ambiguous),
             level_of_detection=changes.level_of_detection, regions=regions,
             model_format=model_format, summary=summary, part=part.name)
+
+    def _register(self, steps: PipelineSteps, scans: list[CapturedScan], reference: Geometry,
+                  ) -> tuple[Registration, np.ndarray, PointCloud]:
+        """The scans aligned to ``reference``: (registration, first scan's pose, the cloud to compare).
+
+        One scan keeps its own frame (the pose is the identity); several are
+        merged into the reference's frame, the pose being the first one's.
+        """
+        assert steps.register is not None
+        cloud = scans[0].cloud
+        first_pose = np.eye(4)
+        if len(scans) == 1:
+            registration = steps.register(Geometry(path=None, cloud=cloud), reference, seed=self.seed)
+        else:
+            from core.reflect.placements import merge_placements
+
+            merged = merge_placements(reference, [s.cloud for s in scans], seed=self.seed,
+                                      tolerance=self.tolerance)
+            registration, first_pose, cloud = merged.registrations[0], merged.transforms[0], merged.cloud
+        return registration, first_pose, cloud
+
+    def _detect(self, steps: PipelineSteps, scans: list[CapturedScan], reference: Geometry,
+                cloud: PointCloud, registration: Registration, provenance: np.ndarray | None,
+                ) -> ChangeResult:
+        """The change between ``reference`` and the (registered or merged) ``cloud``."""
+        assert steps.detect is not None
+        scan = scans[0]
+        if len(scans) == 1:
+            changes = steps.detect(reference, cloud, tolerance=self.tolerance, seed=self.seed,
+                                   registration=registration, provenance=provenance)
+        else:
+            # The merged points are in the reference's frame already.
+            changes = steps.detect(reference, cloud, tolerance=self.tolerance, seed=self.seed,
+                                   transform=np.eye(4), provenance=provenance)
+        if changes.units is None and scan.units:
+            # Model files rarely say their units; the scanner does.
+            changes = dataclasses.replace(changes, units=scan.units)
+        return changes
 
     def _reflect(self, steps: PipelineSteps, reference: Geometry, cloud: PointCloud, changes: ChangeResult,
                  work_dir: Path, files: dict[str, Path], provenance: np.ndarray | None,
@@ -249,7 +233,7 @@ class Pipeline:
         if self.renderer is None:
             return None
         try:
-            return self.renderer.submit(_change_outputs, changes, work_dir, None, title)
+            return self.renderer.submit(change_outputs, changes, work_dir, None, title)
         except (BrokenExecutor, RuntimeError) as exc:  # a dead or shut-down worker: draw them inline
             logger.warning("change outputs drawn inline: the render worker is gone (%s)", exc)
             return None
@@ -266,7 +250,7 @@ class Pipeline:
                 except BrokenExecutor as exc:
                     logger.warning("change outputs drawn inline: the render worker died (%s)", exc)
                     break
-        return _change_outputs(changes, work_dir, reference, title)
+        return change_outputs(changes, work_dir, reference, title)
 
     def _starting_model(self, part: Part) -> Path | None:
         """A part's own model (``station part new --model``); part ``default`` falls back to [model] path."""
@@ -334,105 +318,19 @@ def _head_provenance(head: Version | None, reference: Geometry) -> np.ndarray | 
     return load(head.file("provenance"), reference.mesh)
 
 
+def _write_scans(scans: list[CapturedScan], work_dir: Path) -> dict[str, Path]:
+    """Each scan as a PLY in ``work_dir``, by version file role (``scan``, ``scan_2``, ...)."""
+    files: dict[str, Path] = {}
+    for i, each in enumerate(scans):
+        role = "scan" if i == 0 else f"scan_{i + 1}"
+        files[role] = work_dir / f"{role}.ply"
+        write_ply(files[role], each.cloud.points, each.cloud.normals, _point_fields(each.cloud))
+    return files
+
+
 def _point_fields(cloud: PointCloud) -> dict[str, np.ndarray]:
     return {name: np.asarray(values) for name, values in cloud.fields.items()
             if np.asarray(values).ndim == 1 and len(values) == len(cloud)}
-
-
-def _settle(outputs: Future[dict[str, Path]] | None) -> None:
-    """Cancel the outputs, or wait until the worker is done with them (their result is not wanted)."""
-    if outputs is not None and not outputs.cancel():
-        wait([outputs])
-
-
-def render_worker() -> Executor:
-    """One worker process for the change outputs, its imports (matplotlib) made at once.
-
-    A process, not a thread: drawing is Python holding the GIL, which would
-    slow the reflection it runs beside. Spawned, not forked, so it does not
-    inherit the daemon's threads and locks.
-    """
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_end_with_parent, initargs=(os.getpid(),))
-    executor.submit(_warm_renderer)
-    return executor
-
-
-def _end_with_parent(parent_pid: int) -> None:
-    """In the worker: exit once the daemon is gone (a SIGKILLed daemon cannot stop its pool).
-
-    Polled from a thread rather than PR_SET_PDEATHSIG, which fires when the
-    *thread* that started the worker ends, not the daemon.
-    """
-    import threading
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(1.0)
-        os._exit(0)
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
-def _warm_renderer() -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot
-
-    import core.changes.report  # noqa: F401
-
-
-def _change_outputs(changes: ChangeResult, work_dir: Path, reference: Geometry | None, title: str) -> dict[str, Path]:
-    """changes.json, scan_labels.ply, deviation.png, histogram.png, by version file role."""
-    from core.changes.report import write_change_outputs
-
-    written = write_change_outputs(changes, work_dir / "changes", reference=reference, title=title)
-    return {_ROLE_BY_STEM.get(Path(p).stem, Path(p).stem): Path(p) for p in written.values()}
-
-
-#: File stems of :func:`core.changes.report.write_change_outputs` → version file roles.
-_ROLE_BY_STEM = {"changes": "changes", "scan_labels": "labels", "deviation": "deviation",
-                 "histogram": "histogram"}
-
-
-def _with_model_change(regions: list[dict[str, Any]], actions: Sequence[RegionAction], *,
-                       cad: bool = False) -> list[dict[str, Any]]:
-    """Each region (changes.json fields) plus what the model boolean did with it.
-
-    ``model_volume_change`` is the model's volume after minus before that
-    region's boolean (negative for removed material): the volume the new
-    version's model really lost or gained, beside change detection's own
-    estimate in ``volume``. A STEP model is changed by face offsets, not per
-    region: its regions say ``"action": "face offsets"`` (details in the
-    version's ``summary.reflection``).
-    """
-    by_id = {int(a.id): a for a in actions}
-    out = []
-    for region in regions:
-        action = by_id.get(int(region["id"]))
-        if cad:
-            out.append({**region, "model_volume_change": None, "action": "face offsets", "action_reason": ""})
-            continue
-        out.append({**region,
-                    "model_volume_change": None if action is None else float(action.volume_change),
-                    "action": "skipped" if action is None else action.action,
-                    "action_reason": "" if action is None else action.reason})
-    return out
-
-
-def _volumes(regions: list[dict[str, Any]]) -> dict[str, float]:
-    """Model volume removed and added (from the booleans; detection's estimate where none ran)."""
-    def amount(region: dict[str, Any]) -> float:
-        change = region.get("model_volume_change")
-        return abs(float(change)) if change else float(region.get("volume") or 0.0)
-
-    removed = sum(amount(r) for r in regions if r.get("kind") == "removed")
-    added = sum(amount(r) for r in regions if r.get("kind") == "added")
-    return {"removed_volume": removed, "added_volume": added}
 
 
 def _check_written_model(path: Path) -> None:
