@@ -36,17 +36,25 @@ import re
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from core.io.jsonable import dumps
 from station.bounded import RequestError, loads_bounded
 from station.errors import HistoryError, UnknownVersionError
 from station.history import History, Version
 from station.state import StationState
 from station.web import render
 from station.web.backend import ActionRefused, Backend
+from station.web.responses import (
+    ApiError,
+    Response,
+    attachment_headers,
+    error,
+    file_response,
+    immutable,
+    json_response,
+    mesh_as,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -59,31 +67,6 @@ DOWNLOADS = ("model", "model.stl", "model.3mf", "model.step", "scan")
 #: Versions per page of ``/api/versions`` (the page asks for older ones on demand).
 PAGE_VERSIONS = 50
 MAX_PAGE_VERSIONS = 500
-
-
-@dataclass
-class Response:
-    """What the server sends: status, body, headers."""
-
-    status: int
-    body: bytes = b""
-    content_type: str = "application/json"
-    headers: dict[str, str] = field(default_factory=dict)
-
-
-def json_response(status: int, value: object, headers: Mapping[str, str] | None = None) -> Response:
-    body = dumps(value).encode()
-    return Response(status, body, "application/json", dict(headers or {}))
-
-
-def error(status: int, message: str) -> Response:
-    return json_response(status, {"error": message, "status": status})
-
-
-class ApiError(Exception):
-    def __init__(self, status: int, message: str) -> None:
-        super().__init__(message)
-        self.status = status
 
 
 class WebApi:
@@ -162,7 +145,7 @@ class WebApi:
             labels = self._labels_file(version)
             data = self._cached(version.files["labels"].sha256, "cloud",
                                 lambda: render.cloud_payload(render.read_labels(labels)))
-            return Response(200, data, "application/octet-stream", _immutable())
+            return Response(200, data, "application/octet-stream", immutable())
         if rest == "model.stl":
             return self._download(version, "model.stl", attachment=False)
         if rest.startswith("download/"):
@@ -237,21 +220,21 @@ class WebApi:
         if what not in DOWNLOADS:
             raise ApiError(404, f"cannot download {what!r} (one of: {', '.join(DOWNLOADS)})")
         if what == "scan":
-            return _file_response(version, "scan", f"v{version.id}-scan", attachment)
+            return file_response(version, "scan", f"v{version.id}-scan", attachment)
         model = version.files.get("model")
         if model is None:
             raise ApiError(404, f"version {version.id} has no model")
         stored = model.suffix.lstrip(".") or version.model_format or "stl"
         wanted = stored if what == "model" else what.removeprefix("model.")
         if wanted == stored:
-            return _file_response(version, "model", f"v{version.id}-model", attachment)
+            return file_response(version, "model", f"v{version.id}-model", attachment)
         if wanted == "3mf" and stored == "stl":
-            data = self._cached(model.sha256, "3mf", lambda: _mesh_as(model.path, "3mf", version.units))
-            return Response(200, data, "model/3mf", _attachment(f"v{version.id}-model.3mf") | _immutable())
+            data = self._cached(model.sha256, "3mf", lambda: mesh_as(model.path, "3mf", version.units))
+            return Response(200, data, "model/3mf", attachment_headers(f"v{version.id}-model.3mf") | immutable())
         if wanted == "stl" and stored in ("step", "stp", "3mf"):
-            data = self._cached(model.sha256, "stl", lambda: _mesh_as(model.path, "stl", version.units))
-            return Response(200, data, "model/stl", (_attachment(f"v{version.id}-model.stl") if attachment
-                                                     else {}) | _immutable())
+            data = self._cached(model.sha256, "stl", lambda: mesh_as(model.path, "stl", version.units))
+            return Response(200, data, "model/stl", (attachment_headers(f"v{version.id}-model.stl") if attachment
+                                                     else {}) | immutable())
         raise ApiError(404, f"version {version.id}'s model is {stored.upper()}: no {wanted.upper()} "
                             "form of it exists")
 
@@ -264,7 +247,7 @@ class WebApi:
     def _picture(self, version: Version, kind: str) -> Response:
         stored = version.files.get("deviation" if kind == "thumb" else kind)
         if kind != "thumb" and stored is not None:
-            return _file_response(version, kind, f"v{version.id}-{kind}", attachment=False)
+            return file_response(version, kind, f"v{version.id}-{kind}", attachment=False)
         if "labels" in version.files:
             labels = version.files["labels"]
             regions = list(version.regions)
@@ -291,7 +274,7 @@ class WebApi:
             png = self._cached(model.sha256, f"model-{kind}", draw_model)
         else:
             raise ApiError(404, f"version {version.id} has no {kind} picture (no change was measured)")
-        return Response(200, png, "image/png", _immutable())
+        return Response(200, png, "image/png", immutable())
 
     def _cached(self, sha256: str, kind: str, make: Callable[[], bytes]) -> bytes:
         key = (sha256, kind)
@@ -371,42 +354,3 @@ def _json_body(body: bytes) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise ApiError(400, "request body must be a JSON object")
     return value
-
-
-def _file_response(version: Version, role: str, stem: str, attachment: bool) -> Response:
-    f = version.files.get(role)
-    if f is None:
-        raise ApiError(404, f"version {version.id} has no {role} file")
-    try:
-        data = f.path.read_bytes()
-    except FileNotFoundError:
-        raise ApiError(410, f"version {version.id}'s {role} blob is missing from the store "
-                            "(run the daemon's recovery check)") from None
-    suffix = f.suffix or ""
-    types = {".stl": "model/stl", ".3mf": "model/3mf", ".step": "model/step", ".stp": "model/step",
-             ".ply": "application/octet-stream", ".png": "image/png", ".json": "application/json"}
-    headers = _immutable() | ({"X-Content-SHA256": f.sha256})
-    if attachment:
-        headers |= _attachment(f"{stem}{suffix}")
-    return Response(200, data, types.get(suffix, "application/octet-stream"), headers)
-
-
-def _mesh_as(path: Path, file_type: str, units: str) -> bytes:
-    from core.io.files import read_mesh
-
-    mesh = read_mesh(path)
-    if file_type == "3mf":
-        from station.web.threemf import mesh_to_3mf
-
-        return mesh_to_3mf(mesh.vertices, mesh.faces, units=units)
-    data = mesh.export(file_type=file_type)
-    return data if isinstance(data, bytes) else str(data).encode()  # STL/PLY export bytes
-
-
-def _attachment(filename: str) -> dict[str, str]:
-    return {"Content-Disposition": f'attachment; filename="{filename}"'}
-
-
-def _immutable() -> dict[str, str]:
-    # Blobs are content-addressed and a version never changes: cache freely.
-    return {"Cache-Control": "private, max-age=86400"}
