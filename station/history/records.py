@@ -7,13 +7,18 @@ records from here without loading either (:mod:`station.history.listing`).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field, is_dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from station.errors import HistoryError
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from drivers.base import DeviceIdentity
 
 #: The columns of the ``versions`` table, as :meth:`Version.from_columns` reads them
 #: (``tests/test_history_listing.py`` holds them to :class:`station.history.models.VersionRow`).
@@ -164,11 +169,11 @@ class NewVersion:
     parent: int | None
     trigger: str
     files: Mapping[str, Path]
-    identity: Any = None
+    identity: DeviceIdentity | Mapping[str, str] | None = None
     trigger_detail: Mapping[str, Any] = field(default_factory=dict)
     units: str = "mm"
     points: int = 0
-    transform: Any = None
+    transform: np.ndarray | Sequence[Sequence[float]] | None = None   # (4, 4)
     rmse: float | None = None
     fitness: float | None = None
     ambiguous: bool = False
@@ -217,15 +222,14 @@ class RecoveryReport:
         return self.integrity == "ok" and not self.missing and not self.corrupt
 
 
-def identity_dict(identity: Any) -> dict[str, str]:
+def identity_dict(identity: DeviceIdentity | Mapping[str, str] | None) -> dict[str, str]:
     if identity is None:
         return {}
-    if is_dataclass(identity) and not isinstance(identity, type):
-        identity = asdict(identity)
-    return {str(k): str(v) for k, v in dict(identity).items()}
+    fields = identity if isinstance(identity, Mapping) else asdict(identity)
+    return {str(k): str(v) for k, v in fields.items()}
 
 
-def finite_float(value: Any) -> float | None:
+def finite_float(value: float | None) -> float | None:
     if value is None:
         return None
     value = float(value)
