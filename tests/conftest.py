@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
+import json
 import os
 import subprocess
 from pathlib import Path
@@ -86,13 +88,34 @@ def bare_clone_demo(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     its own code (``PYTHONPATH``), so every file the demo reads must be in
     the clone. Run under umask 022.
 
+    Under pytest-xdist the first worker to ask runs it; the other waits on a
+    lock in the run's temporary folder and reads what the first saved.
+
     Returns
     -------
     dict
         ``clone``, ``demo_dir``, ``config``, ``versions`` (the version folders),
-        ``stdout``, ``stderr``, ``returncode``.
+        ``stdout``, ``stderr``, ``returncode``, ``env``.
     """
-    parent = tmp_path_factory.mktemp("bare")
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return _bare_clone_demo(tmp_path_factory.mktemp("bare"))
+    run_dir = tmp_path_factory.getbasetemp().parent  # this run's, above every worker's own
+    with (run_dir / "bare-clone.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        saved = run_dir / "bare-clone.json"
+        if saved.is_file():
+            result = json.loads(saved.read_text())
+            return {**result, **{k: Path(result[k]) for k in ("clone", "demo_dir", "config")},
+                    "versions": [Path(p) for p in result["versions"]]}
+        parent = run_dir / "bare"
+        parent.mkdir()
+        demo = _bare_clone_demo(parent)
+        saved.write_text(json.dumps(demo, default=str))
+        return demo
+
+
+def _bare_clone_demo(parent: Path) -> dict[str, Any]:
+    """Clone HEAD into ``parent``, borrow the installs and run the demo there (see the fixture)."""
     clone = parent / "scan-station"
     subprocess.run(["git", "clone", "--quiet", str(ROOT), str(clone)], check=True, timeout=300,
                    capture_output=True)
