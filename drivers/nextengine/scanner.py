@@ -11,7 +11,8 @@ The USB backend is injectable (``backend=``, handed to
 for a simulator in another process, any pyusb backend in tests. The code
 above the backend is the same for all of them.
 
-Every pyusb error is translated at this boundary (see :func:`_translate`).
+Every pyusb error is translated at this boundary (see
+:func:`drivers.nextengine.usb_errors.translate`).
 A capture that fails for any reason raises, closes the device and returns
 nothing: the next :meth:`open` starts clean (abort, clear halt).
 """
@@ -20,7 +21,6 @@ from __future__ import annotations
 
 import array
 import errno
-import hashlib
 import logging
 import threading
 import time
@@ -31,21 +31,26 @@ import numpy as np
 import usb.core
 import usb.util
 
-from core.types import SENSOR_FIELDS, PointCloud
 from drivers.base import DeviceIdentity, ProgressCallback, Scan
 from drivers.config import Section, Setting
 from drivers.errors import (
     CaptureError,
-    DeviceDisconnectedError,
     DeviceError,
     DeviceNotFoundError,
-    DeviceTimeoutError,
     DriverConfigError,
     FirmwareError,
     ProtocolError,
 )
 from drivers.nextengine import constants as c
 from drivers.nextengine import protocol as p
+from drivers.nextengine.usb_errors import translate
+from drivers.nextengine.views import (
+    ANGLE_TOLERANCE_DEG,
+    angle_gap,
+    calibration_hash,
+    merge_views,
+    rot_z,
+)
 
 logger = logging.getLogger(__name__)
 wire = logging.getLogger("drivers.nextengine.wire")
@@ -64,8 +69,6 @@ SETTINGS: tuple[Setting, ...] = (
 )
 _SETTING = {s.name: s for s in SETTINGS}
 _OWNER = "nextengine driver"
-#: Angles in frames may differ from the commanded ones by encoder resolution.
-ANGLE_TOLERANCE_DEG = 0.02
 
 
 class NextEngineScanner:
@@ -167,7 +170,7 @@ class NextEngineScanner:
         except usb.core.NoBackendError as exc:
             raise DeviceNotFoundError(f"{self.url}: no USB backend available (is libusb installed?)") from exc
         except usb.core.USBError as exc:
-            raise _translate(exc, self.url, "enumerating") from exc
+            raise translate(exc, self.url, "enumerating") from exc
         if self.serial is not None:
             devices = [d for d in devices if self._serial_of(d) == self.serial]
         if not devices:
@@ -190,7 +193,7 @@ class NextEngineScanner:
             self.turntable_deg = p.decode_turntable(self._in(c.REQ_GET_TURNTABLE, c.TURNTABLE_LENGTH)).position_deg
         except usb.core.USBError as exc:
             self._dispose()
-            raise _translate(exc, self.url, "opening", self.timeout_ms) from exc
+            raise translate(exc, self.url, "opening", self.timeout_ms) from exc
         except DeviceError:
             self._dispose()
             raise
@@ -254,7 +257,7 @@ class NextEngineScanner:
             state = p.decode_turntable(self._in(c.REQ_GET_TURNTABLE, c.TURNTABLE_LENGTH))
         except usb.core.USBError as exc:
             self._dispose()
-            raise _translate(exc, self.url, "turning the table", self.timeout_ms) from exc
+            raise translate(exc, self.url, "turning the table", self.timeout_ms) from exc
         self.turntable_deg = state.position_deg
         return state.position_deg
 
@@ -279,7 +282,7 @@ class NextEngineScanner:
                 return self._capture(views, mode, progress)
             except usb.core.USBError as exc:
                 self.close()
-                raise _translate(exc, self.url, "capturing", self.timeout_ms) from exc
+                raise translate(exc, self.url, "capturing", self.timeout_ms) from exc
             except DeviceError as exc:
                 logger.warning("%s: capture abandoned: %s", self.url, exc)
                 self.close()
@@ -309,7 +312,7 @@ class NextEngineScanner:
             if frame.view != k:
                 raise ProtocolError(f"{self.url}: frame for view {frame.view}, expected view {k}")
             expected = (begin.start_angle_deg + 360.0 * k / views) % 360.0
-            if _angle_gap(frame.angle_deg, expected) > ANGLE_TOLERANCE_DEG:
+            if angle_gap(frame.angle_deg, expected) > ANGLE_TOLERANCE_DEG:
                 raise ProtocolError(f"{self.url}: view {k} taken at {frame.angle_deg:.2f}°, "
                                     f"expected {expected:.2f}°")
             if content == c.CONTENT_POINT_BLOCK:
@@ -318,7 +321,7 @@ class NextEngineScanner:
                 points, _ = p.decode_range_image(frame, calibration)
                 normals = None
             # The host assembles views: scanner (room) frame -> turntable frame by the angle.
-            rot = _rot_z(-frame.angle_deg)
+            rot = rot_z(-frame.angle_deg)
             clouds.append((points @ rot.T, None if normals is None else normals @ rot.T))
             sensors.append(np.broadcast_to(rot @ camera_mm, points.shape))
             angles.append(frame.angle_deg)
@@ -333,20 +336,12 @@ class NextEngineScanner:
             raise CaptureError(f"{self.url}: capture ended with status {end.status}, {end.views} views, "
                                f"{end.total_points} points; received {views} views, {total} points")
         finished_s = time.time()
-        points = np.concatenate([pts for pts, _ in clouds]) if clouds else np.zeros((0, 3))
-        normals = None if content != c.CONTENT_POINT_BLOCK else np.concatenate([n for _, n in clouds])
-        view_index = np.concatenate([np.full(len(pts), k, dtype=np.int32) for k, (pts, _) in enumerate(clouds)])
+        cloud = merge_views(clouds, sensors, normals=content == c.CONTENT_POINT_BLOCK)
         assert self._identity is not None
         identity = DeviceIdentity(driver=self.driver_name, model=self._identity.model,
                                   serial=self._identity.serial, firmware=self._identity.firmware,
-                                  profile=mode, calibration_hash=_calibration_hash(calibration))
-        # Where each view looked from: the lines of sight are evidence of free
-        # space where the points are silent (core.points.freespace).
-        sensor = np.concatenate(sensors) if sensors else np.zeros((0, 3))
-        fields: dict[str, np.ndarray] = {"view": view_index}
-        fields.update({name: sensor[:, i].copy() for i, name in enumerate(SENSOR_FIELDS)})
-        cloud = PointCloud(points=points, normals=normals, fields=fields)
-        logger.info("%s: captured %d views, %d points in %.2f s", self.url, views, len(points),
+                                  profile=mode, calibration_hash=calibration_hash(calibration))
+        logger.info("%s: captured %d views, %d points in %.2f s", self.url, views, len(cloud.points),
                     finished_s - started_s)
         return Scan(cloud=cloud, identity=identity, mode=mode, views=views, started_s=started_s,
                     finished_s=finished_s, units="mm",
@@ -383,7 +378,7 @@ class NextEngineScanner:
             raise self._refused(exc, request) from exc
 
     def _refused(self, exc: usb.core.USBError, request: int) -> Exception:
-        """A stalled control request is a refusal; other failures pass on to _translate."""
+        """A stalled control request is a refusal; other failures pass on to translate."""
         if exc.errno == errno.EPIPE and not isinstance(exc, usb.core.USBTimeoutError):
             return ProtocolError(f"{self.url}: device refused request {request:#04x}")
         return exc
@@ -399,34 +394,3 @@ class NextEngineScanner:
             return None
 
 
-def _translate(exc: usb.core.USBError, url: str, doing: str,
-               timeout_ms: int | None = None) -> DeviceError:
-    """One pyusb error -> the driver's error tree, with the device named."""
-    code = exc.errno
-    if isinstance(exc, usb.core.USBTimeoutError) or code == errno.ETIMEDOUT:
-        within = f" within {timeout_ms} ms" if timeout_ms is not None else ""
-        return DeviceTimeoutError(f"{url}: no answer{within} while {doing}")
-    if code in (errno.ENODEV, errno.ENXIO, errno.ESHUTDOWN):
-        return DeviceDisconnectedError(f"{url}: device went away while {doing} (unplugged?)")
-    if code == errno.EPIPE:
-        return CaptureError(f"{url}: device stalled the endpoint while {doing}")
-    if code == errno.EOVERFLOW:
-        return ProtocolError(f"{url}: device sent more than a frame's worth while {doing}")
-    if code in (errno.EACCES, errno.EPERM):
-        return DeviceError(f"{url}: permission denied while {doing} (udev rules?)")
-    return DeviceError(f"{url}: USB error while {doing}: {exc.strerror or exc}")
-
-
-def _angle_gap(a_deg: float, b_deg: float) -> float:
-    d = abs(a_deg - b_deg) % 360.0
-    return min(d, 360.0 - d)
-
-
-def _rot_z(angle_deg: float) -> np.ndarray:
-    a = np.radians(angle_deg)
-    return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-
-
-def _calibration_hash(calibration: p.Calibration) -> str:
-    text = repr(sorted(calibration.__dict__.items())).encode()
-    return hashlib.sha256(text).hexdigest()[:16]
