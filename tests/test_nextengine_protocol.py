@@ -18,6 +18,7 @@ from drivers.nextengine import constants as c
 from drivers.nextengine import protocol as p
 from simulators.clock import FakeClock
 from simulators.nextengine import device as sim
+from simulators.nextengine import frames
 
 # CAPTURE_BEGIN: 8 views, macro, point blocks, capture id 0x01020304, start at 36.00°.
 BEGIN_FRAME = bytes.fromhex(
@@ -132,13 +133,13 @@ def test_bad_replies_are_rejected() -> None:
 # -- the simulated firmware, held to the same bytes -------------------------------------
 
 def test_simulator_packs_the_same_frames() -> None:
-    begin = sim._frame(c.FRAME_CAPTURE_BEGIN, 0, c.NO_VIEW, 3600, 0, 0,
+    begin = frames.pack_frame(c.FRAME_CAPTURE_BEGIN, 0, c.NO_VIEW, 3600, 0, 0,
                        bytes.fromhex("080000020403020110 0e0000".replace(" ", "")))
     assert begin == BEGIN_FRAME
-    block = sim._point_block(np.array([[-2.0, -1.0, 0.5]]), np.array([[0.0, 0.0, 1.0]]),
+    block = frames.pack_point_block(np.array([[-2.0, -1.0, 0.5]]), np.array([[0.0, 0.0, 1.0]]),
                              np.array([[3, 4]]), angle_deg=90.0)
     # The turntable-frame point (-2, -1, 0.5) seen at 90° is (1, -2, 0.5) in the scanner frame.
-    assert sim._frame(c.FRAME_POINT_BLOCK, 1, 0, 9000, 480, 360, block) == POINT_FRAME
+    assert frames.pack_frame(c.FRAME_POINT_BLOCK, 1, 0, 9000, 480, 360, block) == POINT_FRAME
 
 
 def test_simulator_answers_and_parses_literal_requests() -> None:

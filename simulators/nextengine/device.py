@@ -5,7 +5,7 @@ produces bulk frames from a :class:`~simulators.physics.TurntableBench`,
 parsing the host's bytes and packing its own (it shares only the numbers in
 :mod:`drivers.nextengine.constants` with the driver, never its codec).
 
-Fault knobs (:class:`FaultKnobs`, settable at run time, also over the
+Fault knobs (:class:`~simulators.nextengine.faults.FaultKnobs`, settable at run time, also over the
 simulator's socket). The ``*_at_view`` knobs fire once, at the frame of that
 view index in the next capture, then clear themselves:
 
@@ -19,12 +19,10 @@ view index in the next capture, then clear themselves:
 
 from __future__ import annotations
 
-import dataclasses
 import errno
 import logging
 import struct
 import threading
-import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -33,6 +31,8 @@ import numpy as np
 
 from drivers.nextengine import constants as c
 from simulators.clock import Clock, SystemClock
+from simulators.nextengine.faults import DeviceSideError, FaultKnobs
+from simulators.nextengine.frames import pack_frame, pack_point_block
 from simulators.noise import NoiseModel
 from simulators.physics import SensorGeometry, TurntableBench, random_rest_pose
 from simulators.workpiece import Workpiece, WorkpieceFile
@@ -48,45 +48,6 @@ MODE_SENSORS = {
     "wide": SensorGeometry(distance_mm=400.0, aim_height_mm=50.0, laser_baseline_mm=100.0),
 }
 MODE_PROFILES = {"macro": "nextengine-macro", "wide": "nextengine-wide"}
-
-
-class DeviceSideError(Exception):
-    """A USB-level failure as the bus would report it (an ``errno`` code)."""
-
-    def __init__(self, code: int, message: str) -> None:
-        self.code = code
-        super().__init__(message)
-
-
-@dataclass
-class FaultKnobs:
-    """Faults to inject (see the module docstring). ``None`` / ``False`` is off."""
-
-    stall_at_view: int | None = None
-    silent_at_view: int | None = None
-    drop_at_view: int | None = None
-    corrupt_crc_at_view: int | None = None
-    short_frame_at_view: int | None = None
-    unplugged: bool = False
-
-    @classmethod
-    def names(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in dataclasses.fields(cls))
-
-    def update(self, **values: Any) -> None:
-        """Set knobs by name; unknown names or bad values raise ValueError."""
-        for name, value in values.items():
-            if name not in self.names():
-                raise ValueError(f"unknown fault knob {name!r} (known: {', '.join(self.names())})")
-            if name == "unplugged":
-                if not isinstance(value, bool):
-                    raise ValueError("unplugged must be true or false")
-            elif value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
-                raise ValueError(f"{name} must be a view index >= 0 or null")
-            setattr(self, name, value)
-
-    def as_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -374,8 +335,8 @@ class VirtualNextEngine:
                         capture_id: int) -> Iterator[bytes]:
         start = self._position_cdeg
         sequence = 0
-        yield _frame(c.FRAME_CAPTURE_BEGIN, sequence, c.NO_VIEW, start, 0, 0,
-                     struct.pack("<HBBIHxx", views, c.MODES[self._mode], content, capture_id, start))
+        yield pack_frame(c.FRAME_CAPTURE_BEGIN, sequence, c.NO_VIEW, start, 0, 0,
+                         struct.pack("<HBBIHxx", views, c.MODES[self._mode], content, capture_id, start))
         total_points = 0
         sensor = bench.sensor
         for k in range(views):
@@ -388,11 +349,11 @@ class VirtualNextEngine:
                 payload = np.round(counts).astype("<u4").tobytes()
                 total_points += int(np.count_nonzero(counts))
             else:
-                payload = _point_block(view.points, view.normals, view.pixels, target / 100.0)
+                payload = pack_point_block(view.points, view.normals, view.pixels, target / 100.0)
                 total_points += len(view.points)
             sequence += 1
-            frame = _frame(c.FRAME_POINT_BLOCK if content == c.CONTENT_POINT_BLOCK else c.FRAME_RANGE_IMAGE,
-                           sequence, k, target, sensor.width_px, sensor.height_px, payload)
+            frame = pack_frame(c.FRAME_POINT_BLOCK if content == c.CONTENT_POINT_BLOCK else c.FRAME_RANGE_IMAGE,
+                               sequence, k, target, sensor.width_px, sensor.height_px, payload)
             frame = self._apply_faults(k, frame)
             self._views_done = k + 1
             yield frame
@@ -401,8 +362,8 @@ class VirtualNextEngine:
         self.captures += 1
         # The capture is over once its last frame is handed out.
         self._frames = None
-        yield _frame(c.FRAME_CAPTURE_END, sequence, c.NO_VIEW, self._position_cdeg, 0, 0,
-                     struct.pack("<HBxII", views, 0, capture_id, total_points))
+        yield pack_frame(c.FRAME_CAPTURE_END, sequence, c.NO_VIEW, self._position_cdeg, 0, 0,
+                         struct.pack("<HBxII", views, 0, capture_id, total_points))
 
     def _apply_faults(self, view: int, frame: bytes) -> bytes:
         with self._fault_lock:
@@ -447,24 +408,3 @@ class VirtualNextEngine:
                 "generation": self._generation, "mode": self._mode,
                 "pose": self.pose.tolist(), "turntable_deg": self._position_cdeg / 100.0,
                 "serial": self.serial, "faults": self.faults.as_dict()}
-
-
-def _frame(frame_type: int, sequence: int, view: int, angle_cdeg: int, width: int, height: int,
-           payload: bytes) -> bytes:
-    """Pack a frame: 20 header bytes, CRC-32 over them and the payload, then the payload."""
-    head = struct.pack("<4sBBHHHHHI", c.FRAME_MAGIC, c.FRAME_VERSION, frame_type, sequence & 0xFFFF,
-                       view, angle_cdeg, width, height, len(payload))
-    crc = zlib.crc32(head + payload) & 0xFFFFFFFF
-    return head + struct.pack("<I", crc) + payload
-
-
-def _point_block(points: np.ndarray, normals: np.ndarray, pixels: np.ndarray, angle_deg: float) -> bytes:
-    """Turntable-frame points to the scanner (room) frame, packed 22 bytes each."""
-    a = np.radians(angle_deg)
-    rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-    record = np.zeros(len(points), dtype=[("xyz", "<f4", 3), ("normal", "<i2", 3),
-                                          ("row", "<u2"), ("col", "<u2")])
-    record["xyz"] = points @ rot.T
-    record["normal"] = np.round(np.clip(normals @ rot.T, -1, 1) * c.NORMAL_SCALE)
-    record["row"], record["col"] = pixels[:, 0], pixels[:, 1]
-    return record.tobytes()
