@@ -108,7 +108,7 @@ def _plane_normals(points: np.ndarray, dist: np.ndarray, nbr: np.ndarray) -> np.
     valid, nbr = valid[:, :width], nbr[:, :width]
     weight = valid.astype(np.float64)
     x = points[np.where(valid, nbr, 0)]
-    mean = (weight[:, None, :] @ x)[:, 0] / weight.sum(axis=1, keepdims=True)
+    mean = np.einsum("mk,mkj->mj", weight, x) / weight.sum(axis=1, keepdims=True)
     centred = (x - mean[:, None, :]) * weight[..., None]
-    cov = np.ascontiguousarray(centred.transpose(0, 2, 1)) @ centred
+    cov = np.einsum("mki,mkj->mij", centred, centred)
     return np.linalg.eigh(cov)[1][:, :, 0]
