@@ -14,7 +14,7 @@ in alarm (``ALARM: Abort during cycle``, ``$X`` unlocks), keeping the
 position it had reached; only a power-up (the port opening) zeroes it.
 
 Time passes on an injected clock: :meth:`HorusFirmware.tick` advances a move.
-Fault knobs (:class:`HorusFaults`) follow OctoPrint's virtual printer.
+Fault knobs (:class:`~simulators.ciclop.faults.HorusFaults`) follow OctoPrint's virtual printer.
 """
 
 from __future__ import annotations
@@ -23,90 +23,22 @@ import logging
 import math
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
 from simulators.ciclop import gcode
+from simulators.ciclop.faults import BANNER as BANNER  # where the CLI imports it
+from simulators.ciclop.faults import HorusFaults
+from simulators.ciclop.planner import Move
 from simulators.clock import Clock, SystemClock
 from simulators.digitizer.firmware import BoardState
 
 logger = logging.getLogger(__name__)
 wire = logging.getLogger(__name__ + ".wire")
 
-BANNER = "Horus 0.2 ['$' for help]"
 RX_BUFFER_BYTES = 127       # the ring buffer holds 128 with one slot kept free
 LINE_BUFFER_CHARS = 79
 LASER_TIMEOUT_S = 255.0
-
-
-@dataclass
-class HorusFaults:
-    """Named faults. Command lines count from 1 after each power-up.
-
-    Attributes
-    ----------
-    no_banner : bool
-        Never print the banner (other firmware, or a dead board).
-    banner : str
-        The banner text (``"Horus 0.1 ['$' for help]"``: the old firmware).
-    stall_at_move : int or None
-        The board hangs half way through this move: the table stops, nothing is answered again.
-    stop_answering_after : int or None
-        After this many command lines, read but never answer.
-    drop_after : int or None
-        After this many command lines, close the port (the USB cable is pulled).
-    garbage_at : int or None
-        Before answering this command line, send a burst of line noise.
-    """
-
-    no_banner: bool = False
-    banner: str = BANNER
-    stall_at_move: int | None = None
-    stop_answering_after: int | None = None
-    drop_after: int | None = None
-    garbage_at: int | None = None
-
-
-@dataclass
-class _Move:
-    """One planner block from rest to rest, in steps (X only: the table)."""
-
-    start_steps: int
-    target_steps: int
-    steps_per_deg: float
-    speed_deg_s: float
-    accel_deg_s2: float
-    started_s: float | None = None    # None while queued or held
-    held: bool = False
-
-    @property
-    def distance_deg(self) -> float:
-        return abs(self.target_steps - self.start_steps) / self.steps_per_deg
-
-    @property
-    def duration_s(self) -> float:
-        d, v, a = self.distance_deg, self.speed_deg_s, self.accel_deg_s2
-        return d / v + v / a if d >= v * v / a else 2.0 * math.sqrt(d / a)
-
-    def steps_at(self, now_s: float) -> int:
-        """Steps the stepper has made by ``now_s`` along the trapezoid (or triangle)."""
-        if self.started_s is None:
-            return self.start_steps
-        t = min(max(now_s - self.started_s, 0.0), self.duration_s)
-        d, a = self.distance_deg, self.accel_deg_s2
-        v = min(self.speed_deg_s, math.sqrt(a * d))
-        ramp_s = v / a
-        total = self.duration_s
-        if t <= ramp_s:
-            done = 0.5 * a * t * t
-        elif t <= total - ramp_s:
-            done = 0.5 * v * ramp_s + v * (t - ramp_s)
-        else:
-            left = total - t
-            done = d - 0.5 * a * left * left
-        sign = 1 if self.target_steps >= self.start_steps else -1
-        return self.start_steps + sign * int(done * self.steps_per_deg)
 
 
 class HorusFirmware:
@@ -142,7 +74,7 @@ class HorusFirmware:
         self._soft_state()
 
     def _soft_state(self) -> None:
-        self.move: _Move | None = None
+        self.move: Move | None = None
         self._blocked: Callable[[], None] | None = None
         self._rx = bytearray()
         self._line, self._comment = "", False
@@ -356,7 +288,7 @@ class HorusFirmware:
             return   # a block of no steps is dropped
         max_rate = self.settings["max_rate0"] * 60.0
         feed = max_rate if seek else max(self.feed_rate_deg_min, 1.0)   # MINIMUM_FEED_RATE 1 deg/min
-        self.move = _Move(self.steps, target, spd, min(feed, max_rate) / 60.0, self.settings["acceleration0"],
+        self.move = Move(self.steps, target, spd, min(feed, max_rate) / 60.0, self.settings["acceleration0"],
                           started_s=self.clock.monotonic() if self.auto_start else None)
         self.moves_started += 1
         stall = self.faults.stall_at_move
@@ -368,7 +300,7 @@ class HorusFirmware:
         if self.move is not None and self.move.started_s is not None:
             now = self.clock.monotonic()
             here = self.move.steps_at(now)
-            self.move = _Move(here, self.move.target_steps, self.move.steps_per_deg, self.move.speed_deg_s,
+            self.move = Move(here, self.move.target_steps, self.move.steps_per_deg, self.move.speed_deg_s,
                               self.move.accel_deg_s2, started_s=None, held=True)
             self.steps = here
 
