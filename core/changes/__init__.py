@@ -5,8 +5,14 @@
 ``normals``       outward normals at the noise's scale, as the comparison needs them.
 ``refine``        the pose refined on the stable part of the scan.
 ``mesh_distance`` signed distances from scan points to the model's triangles.
+``measure``       one pass of the comparison at a pose (model or scan reference).
 ``m3c2``          normal-directed comparison with a reference scan (after M3C2).
+``cylinders``     its kernel: members of a normal's cylinder, robust medians, edge test.
+``evidence``      lines of sight between two scans: removed, added, or no data.
+``sightlines``    its kernel: the cells a line from a point to its sensor passes.
 ``regions``       changed points grouped into regions and measured.
+``grid``          a region's volume on a grid of feet and heights.
+``bridge``        regions joined across small gaps.
 ``labels``        the per-point properties of ``scan_labels.ply``.
 ``report``        a change detection's output directory.
 ``render``        the deviation map and histogram, rendered headless.

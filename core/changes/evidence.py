@@ -41,36 +41,22 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core.changes.m3c2 import cylinder_members, masked_median, surface_offsets
+from core.changes.cylinders import cylinder_members
+from core.changes.m3c2 import surface_offsets
 from core.changes.regions import Region
+from core.changes.sightlines import CHUNK, FACING_COS, Cells, Walk, sight_directions
 from core.types import PointCloud
 
 logger = logging.getLogger(__name__)
 
-#: Surface points crossed count only when they face the sensor at least
-#: this well (cosine of 75°): at more grazing angles a surface patch is a
-#: sliver along the line, indistinguishable from passing beside it.
-FACING_COS = float(np.cos(np.radians(75.0)))
 #: A point lies in front of (behind) a surface point when it is this many
 #: single-point noise sigmas (both scans' combined) off its tangent plane.
 FRONT_SIGMAS = 2.0
-#: A crossing's points must be centred on the line to within this fraction
-#: of the radius (see the module docstring: a skimmed edge gives ~0.42).
-BALANCE_FRACTION = 0.25
 #: Lines that must cross for a point to count (one line is one noisy witness).
 MIN_LINES = 3
-#: Candidates judged along one line at most (each rejected one an edge skimmed).
-MAX_TRIES = 3
-#: A cell's mean normal shorter than this (of unit normals) means two sides
-#: of a wall share it: no plane.
-COHERENT = 0.5
-#: Line samples held at once (memory, not results).
-CHUNK_SAMPLES = 2_000_000
 #: A region is kept when at least this share of its points has evidence of
 #: its kind (its rim, shallower than the evidence margin, rides along).
 KEEP_SHARE = 0.2
-#: Points per vectorised query, bounding the (m, k, 3) temporaries.
-CHUNK = 20_000
 
 
 @dataclass(frozen=True)
@@ -255,13 +241,13 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
     origin_ref = _denoised(reference_points, reference_normals, reference_tree, radius, sigma_reference,
                            k_query)
     margin = FRONT_SIGMAS * float(np.hypot(sigma_scan, sigma_reference))
-    walk = _Walk(radius=radius, max_depth=max_depth, margin=margin, min_count=min_count, k_query=k_query)
+    walk = Walk(radius=radius, max_depth=max_depth, margin=margin, min_count=min_count, k_query=k_query)
 
     removed = np.zeros(n, dtype=bool)
     depth = np.full(n, np.nan)
     normal = np.full((n, 3), np.nan)
-    new_dirs = _directions(origin_new, np.asarray(sensors, dtype=np.float64))
-    ref_dirs = _directions(origin_ref, np.asarray(reference_sensors, dtype=np.float64))
+    new_dirs = sight_directions(origin_new, np.asarray(sensors, dtype=np.float64))
+    ref_dirs = sight_directions(origin_ref, np.asarray(reference_sensors, dtype=np.float64))
     # A line that grazes its own surface is a poor witness: its point's place
     # along it is uncertain by the range noise, and near an edge its own
     # surface blurs into the next. Both ends of the evidence must be seen
@@ -270,7 +256,7 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
     ref_ok = np.einsum("ij,ij->i", reference_normals, ref_dirs) > FACING_COS
     test = np.flatnonzero(new_ok if candidates is None else new_ok & candidates)
     # Removed: the new line of sight meets old surface in front of the new point.
-    ref_cells = _Cells.of(reference_points, reference_normals, radius)
+    ref_cells = Cells.of(reference_points, reference_normals, radius)
     hit, hit_depth, crossing = walk.crossings(origin_new[test], new_dirs[test], ref_cells, reference_points,
                                        reference_normals, reference_tree)
     # One line is one noisy witness: a point counts as removed when the
@@ -289,7 +275,7 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
     # Added: an old line of sight meets new surface in front of the old point;
     # the new points crossed are the addition.
     witnesses = np.flatnonzero(ref_ok)
-    new_cells = _Cells.of(points, normals, radius)
+    new_cells = Cells.of(points, normals, radius)
     _, _, pairs = walk.crossings(origin_ref[witnesses], ref_dirs[witnesses], new_cells, points, normals,
                                  tree)
     added = np.zeros(n, dtype=bool)
@@ -367,174 +353,3 @@ def _denoised(points: np.ndarray, normals: np.ndarray, tree: cKDTree, radius: fl
     """Each point moved onto its own surface along its normal (:func:`core.changes.m3c2.surface_offsets`)."""
     offset, _, _ = surface_offsets(points, normals, radius=radius, sigma=sigma, k_query=k_query, tree=tree)
     return points + offset[:, None] * normals
-
-
-@dataclass(frozen=True)
-class _Cells:
-    """A surface summarised per cubic cell: the mean of its points and their mean normal.
-
-    Lines of sight are sampled through these cells first; only where a
-    sample falls in a cell whose plane faces the sensor in front of the
-    line's origin is the exact cylinder test run (:meth:`_Walk.crossings`).
-    """
-
-    cell: float
-    corner: np.ndarray      # (3,) the grid's lower corner
-    dims: np.ndarray        # (3,) int64 cells per axis
-    keys: np.ndarray        # (c,) int64 sorted flat indices of occupied cells
-    mean: np.ndarray        # (c, 3)
-    normal: np.ndarray      # (c, 3) unit, zero where the normals cancel (two sides of a wall)
-
-    @classmethod
-    def of(cls, points: np.ndarray, normals: np.ndarray, cell: float) -> _Cells:
-        corner = points.min(axis=0) - cell
-        ijk = np.floor((points - corner) / cell).astype(np.int64)
-        dims = ijk.max(axis=0) + 2
-        keys, inverse, count = np.unique(np.ravel_multi_index(ijk.T, dims), return_inverse=True,
-                                         return_counts=True)
-        inverse = inverse.reshape(-1)
-        mean = np.column_stack([np.bincount(inverse, weights=points[:, j]) for j in range(3)]) / count[:, None]
-        total = np.column_stack([np.bincount(inverse, weights=normals[:, j]) for j in range(3)])
-        length = np.linalg.norm(total, axis=1, keepdims=True)
-        # Normals that mostly cancel (a wall's two faces in one cell) give no plane.
-        coherent = length[:, 0] > COHERENT * count
-        normal = np.where(coherent[:, None], total / np.maximum(length, 1e-300), 0.0)
-        return cls(cell=float(cell), corner=corner, dims=dims, keys=keys, mean=mean, normal=normal)
-
-    def lookup(self, x: np.ndarray) -> np.ndarray:
-        """Index into ``keys`` of the cell holding each of ``x`` (..., 3), -1 where empty."""
-        ijk = np.floor((x - self.corner) / self.cell).astype(np.int64)
-        inside = ((ijk >= 0) & (ijk < self.dims)).all(axis=-1)
-        flat = np.where(inside, np.ravel_multi_index(tuple(np.moveaxis(np.clip(ijk, 0, self.dims - 1), -1, 0)),
-                                                     self.dims), -1)
-        pos = np.clip(np.searchsorted(self.keys, flat), 0, len(self.keys) - 1)
-        return np.where(inside & (self.keys[pos] == flat), pos, -1)
-
-
-def _directions(points: np.ndarray, sensors: np.ndarray) -> np.ndarray:
-    """Unit vectors from each point toward its sensor, (n, 3); zero where they coincide."""
-    offset = np.asarray(sensors, dtype=np.float64) - points
-    length = np.linalg.norm(offset, axis=1, keepdims=True)
-    return np.where(length > 0, offset / np.where(length > 0, length, 1.0), 0.0)
-
-
-@dataclass(frozen=True)
-class _Walk:
-    """Lines of sight followed for surface crossed in front of their origins."""
-
-    radius: float
-    max_depth: float
-    margin: float
-    min_count: int
-    k_query: int
-
-    def crossings(self, origins: np.ndarray, directions: np.ndarray, cells: _Cells, surface: np.ndarray,
-                  surface_normals: np.ndarray, surface_tree: cKDTree,
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The first crossing of ``surface`` along each line from ``origins`` toward the sensor.
-
-        Each line is sampled every half cell up to ``max_depth``; a sample
-        in a cell whose plane faces the line and lies in front of the origin
-        by more than the margin is a candidate, judged by the exact cylinder
-        test (:meth:`_crossing`); a rejected candidate (an edge skimmed)
-        lets the next one along the line be tried.
-
-        Returns
-        -------
-        hit : (o,) bool
-        depth : (o,) float64
-            How far the origin lies behind the crossed surface (median over
-            its points, positive), NaN without a crossing.
-        pairs : (p, 2) int64
-            ``(origin, surface point)`` for every surface point of every crossing.
-        """
-        o = len(origins)
-        hit = np.zeros(o, dtype=bool)
-        depth = np.full(o, np.nan)
-        pairs: list[np.ndarray] = []
-        if o == 0 or len(surface) == 0:
-            return hit, depth, np.zeros((0, 2), dtype=np.int64)
-        t_samples = np.arange(0.5 * cells.cell, self.max_depth, 0.5 * cells.cell)
-        first = np.full(o, -1, dtype=np.int64)
-        candidate_at = np.zeros((o, len(t_samples)), dtype=bool)
-        lines = max(1, CHUNK_SAMPLES // max(len(t_samples), 1))
-        for start in range(0, o, lines):
-            sl = slice(start, start + lines)
-            x = origins[sl, None, :] + t_samples[None, :, None] * directions[sl, None, :]
-            at = cells.lookup(x)
-            normal = cells.normal[np.maximum(at, 0)]
-            ahead = np.einsum("lsj,lsj->ls", cells.mean[np.maximum(at, 0)] - origins[sl, None, :], normal)
-            facing = np.einsum("lsj,lj->ls", normal, directions[sl]) > FACING_COS
-            candidate_at[sl] = (at >= 0) & facing & (ahead > self.margin)
-        for _ in range(MAX_TRIES):
-            # The next candidate of each undecided line, past the last one tried.
-            past = np.arange(len(t_samples))[None, :] > first[:, None]
-            remaining = candidate_at & past & ~hit[:, None]
-            has = remaining.any(axis=1)
-            if not has.any():
-                break
-            idx = np.flatnonzero(has)
-            first[idx] = np.argmax(remaining[idx], axis=1)
-            ok, med, members = self._crossing(idx, t_samples[first[idx]], origins, directions, surface,
-                                              surface_normals, surface_tree)
-            hit[idx[ok]] = True
-            depth[idx[ok]] = med[ok]
-            pairs += [np.column_stack([np.full(len(m), c, dtype=np.int64), m])
-                      for c, m, good in zip(idx, members, ok, strict=True) if good]
-            # A rejected candidate's neighbours along the line are the same patch: skip past it.
-            first[idx[~ok]] += int(np.ceil(self._half() / (0.5 * cells.cell)))
-        return hit, depth, np.concatenate(pairs) if pairs else np.zeros((0, 2), dtype=np.int64)
-
-    def _half(self) -> float:
-        """Half-length of the window a candidate is judged on: a surface met at the most
-        grazing angle still counted spans ``r * tan(75°)`` along the line either side."""
-        return self.radius * float(np.sqrt(1.0 - FACING_COS**2) / FACING_COS) + self.margin
-
-    def _crossing(self, idx: np.ndarray, centre_t: np.ndarray, origins: np.ndarray, directions: np.ndarray,
-                  surface: np.ndarray, surface_normals: np.ndarray, surface_tree: cKDTree,
-                  ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-        """Judge candidate crossings on a window of each line centred on them.
-
-        A crossing holds at least ``min_count`` surface points in the
-        line's cylinder that face the sensor with the origin behind their
-        tangent plane by more than the margin, more of them than lie level
-        with the origin, centred on the line (:data:`BALANCE_FRACTION`).
-
-        Returns
-        -------
-        ok : (c,) bool
-        depth : (c,) float64
-            Median distance of the origin behind those points' planes (NaN where not ok).
-        members : list of (k_i,) int64
-            The surface points of each candidate's crossing.
-        """
-        half = self._half()
-        k_long = min(int(self.k_query * np.ceil(half / self.radius)), len(surface))
-        ok = np.zeros(len(idx), dtype=bool)
-        depth = np.full(len(idx), np.nan)
-        members: list[np.ndarray] = []
-        for start in range(0, len(idx), CHUNK):
-            part = idx[start:start + CHUNK]
-            nbr, t, inside = cylinder_members(part, centre_t[start:start + CHUNK], half, origins, directions,
-                                              surface, surface_tree, self.radius, k_long)
-            normal = surface_normals[nbr]
-            facing = np.einsum("mkj,mj->mk", normal, directions[part]) > FACING_COS
-            offset = surface[nbr] - origins[part][:, None, :]
-            # How far the origin lies behind each surface point's tangent plane.
-            behind = np.einsum("mkj,mkj->mk", offset, normal)
-            front = inside & facing & (t > 0) & (behind > self.margin)
-            # Surface level with the origin is evidence of sameness (a line
-            # grazing its own surface has its noise all along it).
-            level = inside & (np.abs(behind) <= self.margin)
-            count = front.sum(axis=1)
-            # Mean lateral offset of the front points from the line: near
-            # zero when the line passes through them, not beside them.
-            lateral = offset - t[:, :, None] * directions[part][:, None, :]
-            mean_lateral = np.einsum("mk,mkj->mj", front.astype(np.float64), lateral) \
-                / np.maximum(count, 1)[:, None]
-            balanced = np.linalg.norm(mean_lateral, axis=1) <= BALANCE_FRACTION * self.radius
-            good = (count >= self.min_count) & (count > level.sum(axis=1)) & balanced
-            ok[start:start + len(part)] = good
-            depth[start:start + len(part)] = np.where(good, masked_median(behind, front), np.nan)
-            members += [nbr[i][front[i]] if good[i] else nbr[i][:0] for i in range(len(part))]
-        return ok, depth, members
