@@ -10,6 +10,7 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from pg import pg_url, postgres_server  # noqa: F401  (a real PostgreSQL for the shop tests)
 
@@ -24,8 +25,25 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                           "(usb:VID:PID[:serial] for the NextEngine-style scanner, a serial port for the Digitizer-style board)")
 
 
+#: The run's fresh random seed for tests that draw their cases (set once by the
+#: controlling process, so every pytest-xdist worker collects the same test ids;
+#: export it to replay a run).
+RUN_SEED_VARIABLE = "SCAN_STATION_RUN_SEED"
+
+
+def run_seed() -> int:
+    """This run's random seed: fresh each run, the same in every worker, printed in the header."""
+    return int(os.environ[RUN_SEED_VARIABLE])
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    return f"random cases drawn with {RUN_SEED_VARIABLE}={os.environ.get(RUN_SEED_VARIABLE)}"
+
+
 @pytest.hookimpl(tryfirst=True)  # before the tmp_path plugin reads the option
 def pytest_configure(config: pytest.Config) -> None:
+    # Workers inherit the controller's environment, so the seed is drawn once per run.
+    os.environ.setdefault(RUN_SEED_VARIABLE, str(np.random.SeedSequence().entropy % 2**32))
     worker = os.environ.get("PYTEST_XDIST_WORKER")
     if worker and config.option.basetemp:
         # pytest-xdist gives each worker ``<basetemp>/popen-gwN``; ``gwN`` keeps Unix socket

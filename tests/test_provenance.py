@@ -19,6 +19,7 @@ import manifold3d as mf
 import numpy as np
 import pytest
 import trimesh
+from conftest import run_seed
 from scipy.spatial.transform import Rotation
 
 from core.io.files import read_mesh
@@ -30,7 +31,7 @@ from station.pipeline import CapturedScan, Pipeline
 
 #: Detected volume within this share of the truth (the issue's daemon-loop bar).
 VOLUME_TOLERANCE = 0.20
-SEED = int(np.random.SeedSequence().entropy % 2**32)
+SEED = run_seed()  # fresh each run, the same in every xdist worker (collection must agree)
 
 
 def bored_block(rng: np.random.Generator) -> Workpiece:
