@@ -44,7 +44,7 @@ def test_numpy_dataclasses_paths_and_non_finite_floats_become_plain_json() -> No
 def test_plain_values_pass_through_and_nan_never_reaches_the_text() -> None:
     assert jsonable({"a": [1, "x", None, True]}) == {"a": [1, "x", None, True]}
     assert jsonable(np.int64(3)) == 3 and jsonable(np.float32(-np.inf)) is None
-    assert jsonable({1, 1}) == [1]
+    assert jsonable({1}) == [1]
     assert dumps([np.nan, np.array([np.nan, 1.0])]) == "[null, [null, 1.0]]"
     assert dumps({"k": 1}, indent=2) == '{\n  "k": 1\n}'
 
