@@ -9,13 +9,11 @@ glued-on addition is found as one added region.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
+from bored_parts import POINTS, PROFILE, SEED, SIGMA_MM, bored_part
 
 from bench.generate.changes import make_change
-from bench.generate.parts import Part, make_part
 from bench.generate.scans import (
     FACING_TABLE_Z,
     coverage_radius,
@@ -29,22 +27,9 @@ from bench.generate.surface import Surface
 from core.changes.detect import detect_changes
 from core.types import Geometry
 
-SEED = int(os.environ.get("SCAN_STATION_TEST_SEED", "48213977"))
-POINTS = 30_000
-PROFILE = "nextengine-macro"  # 0.1 mm noise
-SIGMA_MM = 0.1
-
 #: The addition must come out at least this well (IoU over the points both scans saw).
 ADDED_IOU = 0.7
 
-
-def bored_part(seed: int) -> Part:
-    """The first prismatic part from ``seed`` on that has a bore or a boss."""
-    for k in range(200):
-        part = make_part(seed + k, "prismatic")
-        if "bore" in part.name or "boss" in part.name:
-            return part
-    raise AssertionError(f"no bored part from seed {seed}")
 
 
 @pytest.fixture(scope="module")

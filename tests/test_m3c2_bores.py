@@ -17,34 +17,20 @@ an 85 mm³ false "added" region beside a drilled hole).
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
+from bored_parts import POINTS, PROFILE, SEED, SIGMA_MM, bored_part
 
 from bench.generate.changes import make_change
-from bench.generate.parts import Part, make_part
 from bench.generate.scans import coverage_radius, point_truth, rest_pose, scan, seen_by, to_model
 from bench.generate.surface import Surface
 from core.changes.detect import detect_changes
 from core.types import SENSOR_FIELDS, Geometry, PointCloud
 
-SEED = int(os.environ.get("SCAN_STATION_TEST_SEED", "48213977"))
 DIAGNOSED_SEED = 73391261
-POINTS = 30_000
-PROFILE = "nextengine-macro"  # 0.1 mm noise
-SIGMA_MM = 0.1
 #: The carve must come out at least this well (IoU over the points both scans saw).
 CARVE_IOU = 0.5
 
-
-def bored_part(seed: int) -> Part:
-    """The first prismatic part from ``seed`` on that has a bore or a boss."""
-    for k in range(200):
-        part = make_part(seed + k, "prismatic")
-        if "bore" in part.name or "boss" in part.name:
-            return part
-    raise AssertionError(f"no bored part from seed {seed}")
 
 
 def without_sensors(cloud: PointCloud) -> PointCloud:
