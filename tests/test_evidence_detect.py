@@ -71,5 +71,7 @@ def test_addition_found_by_lines_of_sight(case) -> None:
     detected = (result.region >= 0) & seen
     iou = float((detected & changed).sum() / (detected | changed).sum())
     kinds = [r.kind for r in result.regions]
-    assert iou >= ADDED_IOU and kinds == ["added"], \
+    # Found as added and nothing else; a handle may come out as one region or as
+    # its two feet (CI seed 48213977: IoU 0.959 in two regions), so the count is not held.
+    assert iou >= ADDED_IOU and kinds and set(kinds) == {"added"}, \
         f"seed {SEED} ({part.name}, {change.description}): IoU {iou:.3f}, regions {kinds}"
