@@ -140,12 +140,11 @@ def start_simulator(folder: Path, workpiece: Path, seed: int, views: int) -> tup
 def run_session(folder: Path, seed: int, cycles: int, views: int,
                 profile: cProfile.Profile | None) -> list[Cycle]:
     from drivers.triggers.base import TriggerEvent
-    from simulators.workpiece import Workpiece
-    from station.commands.demo import DEFAULT_WORKPIECE
+    from station.commands.demo import demo_workpiece
     from station.config import load_config
     from station.daemon import Daemon
 
-    work = Workpiece.from_file(DEFAULT_WORKPIECE)
+    work = demo_workpiece()
     workpiece = work.save(folder / "workpiece.stl")
     model = work.save(folder / "model.stl")
     steps = plan(work.mesh, cycles)

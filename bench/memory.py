@@ -74,8 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args(argv)
-    from simulators.workpiece import Workpiece
-    from station.commands.demo import DEFAULT_WORKPIECE, session
+    from station.commands.demo import demo_workpiece, session
 
     seed = args.seed if args.seed is not None else secrets.randbelow(2**31)
     load = " ".join(f"{x:.1f}" for x in os.getloadavg())
@@ -83,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     rows, failed = [], False
     with tempfile.TemporaryDirectory(prefix="bench-memory-") as tmp:
         folder = Path(tmp)
-        work = Workpiece.from_file(DEFAULT_WORKPIECE)
+        work = demo_workpiece()
         model = work.save(folder / "model.stl")
         gouge = session(work.mesh, 3)[1]
         carved = gouge.apply(work)

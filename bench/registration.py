@@ -32,6 +32,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from bench import registration_open3d
+from bench.datadir import DATA
 from bench.results import machine, table, write_section
 from core.io.files import quiet_open3d, read_cloud, write_ply
 from core.points.sampling import bounding_diagonal
@@ -42,7 +43,6 @@ from core.types import PointCloud
 logger = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data"
 #: What ``station register`` imports before it can work: its CLI module and the
 #: geometry stack (numpy, plyfile through core.io.files, Open3D without its plotly
 #: helpers, as the CLI loads it: :mod:`station.lazy_imports`).

@@ -21,6 +21,7 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
+from bench.datadir import DATA
 from bench.results import machine, table, write_section
 from core.mesh.checks import mesh_checks
 from core.mesh.repair import repair_mesh
@@ -34,7 +35,6 @@ from simulators.noise import NOISE_PROFILES
 from simulators.physics import SensorGeometry, TurntableBench, random_rest_pose, simulate_scan
 from simulators.workpiece import Workpiece
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 #: A bent file stroke, relative to its start (mm).
 STROKE_MM = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [5.0, 0.0, 5.0]])
 

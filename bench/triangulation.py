@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.datadir import DATA
 from bench.results import machine, table, write_section
 from core.capture.triangulation import triangulate_view
 from simulators.digitizer.bench import DigitizerSimulator, load_workpiece
@@ -26,7 +27,6 @@ from simulators.digitizer.scene import BenchOptics
 
 logger = logging.getLogger(__name__)
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 RESOLUTIONS = ((320, 240), (640, 480), (1280, 960))
 
 

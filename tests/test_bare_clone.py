@@ -21,9 +21,9 @@ OUTSIDE = re.compile(r"\.\./shared|/work/shared|shared/data|shared/STYLE")
 
 def test_demo_exits_0_on_a_bare_clone(bare_clone_demo: dict[str, Any]) -> None:
     assert bare_clone_demo["returncode"] == 0, bare_clone_demo["stderr"][-3000:]
-    clone = bare_clone_demo["clone"]
-    # Its own code and its own knight: the workpiece comes from inside the clone.
-    assert f"loading and repairing {clone / 'simulators' / 'data' / 'knight.stl'}" in bare_clone_demo["stderr"]
+    # Its own code and its own knight: the workpiece is generated inside the clone, no data file read.
+    assert "making the chess knight (simulators.figures)" in bare_clone_demo["stderr"]
+    assert "loading and repairing" not in bare_clone_demo["stderr"]
     assert "step 2: glue on a handle" in bare_clone_demo["stdout"]
     assert [p.name for p in bare_clone_demo["versions"]] == ["v1", "v2"]
     for folder in bare_clone_demo["versions"]:

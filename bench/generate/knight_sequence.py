@@ -9,19 +9,18 @@ from the earlier ``bench/reflect.py``; it re-exports these names.
 from __future__ import annotations
 
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 import trimesh
 
+from bench.datadir import KNIGHT
 from core.points.sampling import sample_mesh
 from core.reflect.delta import ModelField
 from core.types import PointCloud
 from simulators.physics import SensorGeometry, random_rest_pose, simulate_scan
 from simulators.workpiece import Workpiece
 
-KNIGHT = Path(__file__).resolve().parents[2] / "simulators" / "data" / "knight.stl"
 DISTANCE_SAMPLES = 50_000
 #: Samples farther than this from the starting model are on changed surface.
 CHANGED_MM = 0.05

@@ -12,7 +12,7 @@ gives the same part, vertex for vertex. Sizes run from about 20 to 120 mm.
   radial surface, so it is a closed manifold by construction), or two such
   lumps pressed together;
 - *figure*: a stacked lathe profile (pawn, vase, rook-like), or the knight
-  (``simulators/data/knight.stl``) at a random scale.
+  (the Staunton STL of the data folder, :mod:`bench.datadir`) at a random scale.
 """
 
 from __future__ import annotations
@@ -21,17 +21,16 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import manifold3d as mf
 import numpy as np
 import trimesh
 
+from bench.datadir import KNIGHT
 from bench.generate import solids as s
 from bench.generate.solids import GenerationError
 
 PART_KINDS = ("prismatic", "turned", "organic", "figure")
-KNIGHT = Path(__file__).resolve().parents[2] / "simulators" / "data" / "knight.stl"
 #: Features a prismatic part may get, drawn with replacement.
 BLOCK_FEATURES = ("through bore", "blind bore", "counterbore", "pocket", "slot", "boss", "rib",
                   "cross bore")

@@ -2,8 +2,9 @@
 
 What it does, in order:
 
-1. repairs the knight (``simulators/data/knight.stl``, shipped with its MIT
-   licence, or ``--workpiece``) and saves it as the workpiece and the initial model;
+1. makes the chess knight (:func:`simulators.figures.chess_knight`, generated,
+   so a bare clone needs no data file) or repairs ``--workpiece``, and saves it
+   as the workpiece and the initial model;
 2. starts ``station simulate nextengine`` over that workpiece file;
 3. runs the daemon in this process, with a simulated foot pedal (real
    ``input_event`` records through a FIFO) as its trigger;
@@ -47,8 +48,6 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_WORKPIECE = ROOT / "simulators" / "data" / "knight.stl"
 MARKER = ".station-demo"
 SIM_START_TIMEOUT_S = 180.0
 #: How long the daemon waits for the simulated scanner's answer: it ray-casts
@@ -65,7 +64,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data-dir", default="station-demo", help="where the demo's history goes (default ./station-demo)")
     p.add_argument("--steps", type=int, default=4, help="scans in the session, at least 2 (default 4)")
     p.add_argument("--seed", type=int, default=0, help="poses and noise of the simulated scans")
-    p.add_argument("--workpiece", default=str(DEFAULT_WORKPIECE), help="the part to carve (mm)")
+    p.add_argument("--workpiece", default=None,
+                   help="the part to carve, a mesh file in mm (default: the generated chess knight)")
     p.add_argument("--views", type=int, default=6, help="turntable views per scan (default 6)")
     p.add_argument("--placements", type=int, default=1,
                    help="scans per version, the part laid another way between them (default 1)")
@@ -127,6 +127,18 @@ def session(mesh: trimesh.Trimesh, steps: int) -> list[Step]:
             Step("glue on a handle", "added", 7 * r, handle)]
 
 
+def demo_workpiece(path: str | Path | None = None) -> Workpiece:
+    """The part the demo carves: the mesh file at ``path``, repaired, or the generated knight."""
+    from simulators.figures import chess_knight
+    from simulators.workpiece import Workpiece
+
+    if path is None:
+        say("station demo: making the chess knight (simulators.figures)")
+        return Workpiece.from_mesh(chess_knight())
+    say(f"station demo: loading and repairing {path}")
+    return Workpiece.from_file(path)
+
+
 def run(args: argparse.Namespace) -> int:
     if args.steps < 2:
         raise InputError(f"--steps must be at least 2, got {args.steps}")
@@ -136,11 +148,9 @@ def run(args: argparse.Namespace) -> int:
 
     if not 1 <= args.placements <= MAX_PLACEMENTS:
         raise InputError(f"--placements must be 1 to {MAX_PLACEMENTS}, got {args.placements}")
-    from simulators.workpiece import Workpiece
 
     data_dir = _fresh_dir(Path(args.data_dir))
-    say(f"station demo: loading and repairing {args.workpiece}")
-    work = Workpiece.from_file(args.workpiece)
+    work = demo_workpiece(args.workpiece)
     for step in work.repair_steps:
         say(f"  repair: {step}")
     workpiece_path = work.save(data_dir / "workpiece.stl")
