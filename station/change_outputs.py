@@ -24,7 +24,7 @@ def settle(outputs: Future[dict[str, Path]] | None) -> None:
 
 
 def render_worker() -> Executor:
-    """One worker process for the change outputs, its imports (matplotlib) made at once.
+    """One worker process for the change outputs, its imports (the renderer, Pillow) made at once.
 
     A process, not a thread: drawing is Python holding the GIL, which would
     slow the reflection it runs beside. Spawned, not forked, so it does not
@@ -56,12 +56,12 @@ def _end_with_parent(parent_pid: int) -> None:
 
 
 def _warm_renderer() -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot
-
     import core.changes.report  # noqa: F401
+    from core.changes.canvas import font
+    from core.changes.render import SMALL_PX, TEXT_PX
+
+    for size in (TEXT_PX, SMALL_PX, TEXT_PX - 1):
+        font(size), font(size, bold=True)
 
 
 def change_outputs(changes: ChangeResult, work_dir: Path, reference: Geometry | None, title: str) -> dict[str, Path]:

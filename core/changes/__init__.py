@@ -16,6 +16,7 @@
 ``labels``        the per-point properties of ``scan_labels.ply``.
 ``report``        a change detection's output directory.
 ``render``        the deviation map and histogram, rendered headless.
+``canvas``        its drawing: text, boxes, the colour map, one PNG encode (Pillow).
 
 May import: :mod:`core.points`, :mod:`core.mesh` (repair, provenance),
 :mod:`core.io`, :mod:`core.types`, :mod:`core.errors`, and

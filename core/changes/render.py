@@ -10,10 +10,9 @@
   threshold leaves out shaded).
 
 Points are splatted into images with a depth buffer in numpy (orthographic
-views, shaded by the normal), so 150k points render in well under a
-second. Each picture is its own :class:`matplotlib.figure.Figure` on an Agg
-canvas: no pyplot state, no backend switched for the process, no display or
-GPU needed. matplotlib is imported on first use (it costs start-up time).
+views, shaded by the normal), the panels, text, colour key and scale drawn
+on one image (:mod:`core.changes.canvas`) and encoded once: 150k points
+render in a few tenths of a second. No display, GPU or matplotlib needed.
 """
 
 from __future__ import annotations
@@ -21,17 +20,12 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from core.changes.canvas import Canvas, diverging, hex_rgb, nice_ticks, tick_text, to_rgb8
 from core.changes.regions import Region
-from core.io.atomic import atomic_path
 from core.points.sampling import point_spacing
-
-if TYPE_CHECKING:
-    from matplotlib.axes import Axes
-    from matplotlib.figure import Figure
 
 logger = logging.getLogger(__name__)
 
@@ -60,14 +54,12 @@ def view_rotation(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
 
 def point_colours(distance: np.ndarray, region: np.ndarray, vmax: float) -> np.ndarray:
     """(n, 3) RGB: diverging blue-red for region points, neutral, grey for no data."""
-    from matplotlib import colormaps
-
     rgb = np.tile(UNCHANGED_RGB, (len(distance), 1))
     rgb[np.isnan(distance)] = NO_DATA_RGB
     changed = region >= 0
     if changed.any():
         scaled = 0.5 + 0.5 * np.clip(distance[changed] / vmax, -1.0, 1.0)
-        rgb[changed] = colormaps["RdBu_r"](scaled)[:, :3]
+        rgb[changed] = diverging(scaled)
     return rgb
 
 
@@ -97,30 +89,30 @@ def splat(points: np.ndarray, normals: np.ndarray | None, rgb: np.ndarray, rotat
     """
     cam = (points - centre) @ rotation.T
     scale = pixels / (2.0 * half_extent)
-    col = np.floor((cam[:, 0] + half_extent) * scale).astype(np.int64)
-    row = np.floor((half_extent - cam[:, 1]) * scale).astype(np.int64)
+    size = int(np.clip(np.ceil(1.5 * spacing * scale), 1, 6))
+    col = np.clip(np.floor((cam[:, 0] + half_extent) * scale), 0, pixels - 1).astype(np.int64)
+    row = np.clip(np.floor((half_extent - cam[:, 1]) * scale), 0, pixels - 1).astype(np.int64)
     shade = np.ones(len(points))
     if normals is not None:
         facing = normals @ rotation[2]
         # Gentle shading: enough to read the shape, not so much that a lit
         # neutral surface could be taken for the grey of "no data".
         shade = 0.78 + 0.22 * np.clip(np.abs(facing), 0.0, 1.0)
-    colour = rgb * shade[:, None]
-    # Nearest to the viewer wins: sorted by depth once (not once per square
-    # offset), the last write to a pixel is the nearest point's.
-    order = np.argsort(cam[:, 2], kind="stable")
-    row, col, z, colour = row[order], col[order], cam[order, 2], colour[order]
+    # Nearest to the viewer wins. Points sorted by depth, each with its
+    # square of offsets, on an image padded by the square (no bounds
+    # checks): each pixel keeps the entry latest in depth order.
+    order = np.argsort(cam[:, 2])
+    wide = pixels + size
+    dr, dc = np.divmod(np.arange(size * size), size)
+    pixel = ((row[order] * wide + col[order])[:, None] + (dr * wide + dc)[None, :]).reshape(-1)
+    entry = np.repeat(np.arange(len(order)), size * size)
+    winner = np.full(wide * wide, -1, dtype=np.int64)
+    np.maximum.at(winner, pixel, entry)
+    winner = winner.reshape(wide, wide)[:pixels, :pixels]
+    drawn = winner >= 0
     image = np.tile(BACKGROUND_RGB, (pixels, pixels, 1))
-    depth = np.full((pixels, pixels), -np.inf)
-    size = int(np.clip(np.ceil(1.5 * spacing * scale), 1, 6))
-    for dr in range(size):
-        for dc in range(size):
-            r, c = row + dr, col + dc
-            ok = (r >= 0) & (r < pixels) & (c >= 0) & (c < pixels)
-            r, c, z_ok, rgb_ok = r[ok], c[ok], z[ok], colour[ok]
-            closer = z_ok > depth[r, c]
-            depth[r[closer], c[closer]] = z_ok[closer]
-            image[r[closer], c[closer]] = rgb_ok[closer]
+    chosen = order[winner[drawn]]
+    image[drawn] = rgb[chosen] * shade[chosen, None]
     return image
 
 
@@ -145,11 +137,6 @@ def render_deviation(path: str | Path, points: np.ndarray, normals: np.ndarray |
     refinements : sequence of Region
         Named in the title ("model refined where first seen").
     """
-    from matplotlib import colormaps
-    from matplotlib.cm import ScalarMappable
-    from matplotlib.colors import Normalize
-    from matplotlib.patches import Patch
-
     unit = units or "data units"
     changed = region >= 0
     # The 99th percentile, so a few far points at a region's rim do not
@@ -158,113 +145,172 @@ def render_deviation(path: str | Path, points: np.ndarray, normals: np.ndarray |
         else 4.0 * level_of_detection
     vmax = max(vmax, 2.0 * level_of_detection, 1e-300)
     rgb = point_colours(distance, region, vmax)
+    refined = refinement is not None and bool((np.asarray(refinement) >= 0).any())
     if refinement is not None:
         rgb[np.asarray(refinement) >= 0] = REFINED_RGB
     centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
     half = 0.55 * float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
     spacing = point_spacing(points)
-    cols = 3
-    rows = int(np.ceil(len(views) / cols))
-    fig = _figure((4.0 * cols, 4.0 * rows + 0.9))
-    axes = fig.subplots(rows, cols)
-    for ax, (name, az, el) in zip(np.ravel(axes), views, strict=False):
+    rows = int(np.ceil(len(views) / COLUMNS))
+    width = COLUMNS * PANEL_PX + (COLUMNS + 1) * GAP_PX
+    top = TITLE_PX
+    canvas = Canvas(width, top + rows * (PANEL_TITLE_PX + PANEL_PX + GAP_PX) + KEY_PX)
+    for i, (name, az, el) in enumerate(views):
+        left = GAP_PX + (i % COLUMNS) * (PANEL_PX + GAP_PX)
+        y = top + (i // COLUMNS) * (PANEL_TITLE_PX + PANEL_PX + GAP_PX)
+        canvas.text((left + PANEL_PX / 2, y + PANEL_TITLE_PX / 2), name, TEXT_PX, anchor="mm")
         rot = view_rotation(az, el)
-        ax.imshow(splat(points, normals, rgb, rot, centre, half, PANEL_PX, spacing=spacing),
-                  interpolation="nearest")
-        ax.set_title(name, fontsize=10)
-        ax.set_axis_off()
-        _label_regions(ax, regions, region, normals, rot, centre, half)
-    for ax in np.ravel(axes)[len(views):]:
-        ax.set_axis_off()
+        canvas.paste(splat(points, normals, rgb, rot, centre, half, PANEL_PX, spacing=spacing),
+                     left, y + PANEL_TITLE_PX)
+        _label_regions(canvas, (left, y + PANEL_TITLE_PX), regions, region, normals, rot, centre, half)
     summary = "; ".join(f"{r.id}: {r.kind} {r.volume:.3g} {unit}³, depth {r.max_depth:.3g}"
                         for r in list(regions)[:4])
     if refinements:
         summary += ("; " if summary else "") + (
             f"model refined where first seen: {len(refinements)} place(s), "
             f"{sum(r.volume for r in refinements):.3g} {unit}³ (not a change)")
-    fig.suptitle(title + ("\n" + summary if summary else "\nno change above the level of detection"),
-                 fontsize=10)
-    legend = [Patch(color=_rgb(UNCHANGED_RGB), label=f"unchanged (|d| < LoD {level_of_detection:.3g} {unit})"),
-              Patch(color=_rgb(NO_DATA_RGB), label="no data in reference"),
-              Patch(color=colormaps["RdBu_r"](0.1), label="removed"),
-              Patch(color=colormaps["RdBu_r"](0.9), label="added")]
-    if refinement is not None and (np.asarray(refinement) >= 0).any():
-        legend.append(Patch(color=_rgb(REFINED_RGB), label="model refined where first seen"))
-    fig.legend(handles=legend, loc="lower left", ncol=2, fontsize=9, frameon=False)
-    cax = fig.add_axes((0.55, 0.06, 0.4, 0.02))
-    bar = fig.colorbar(ScalarMappable(Normalize(-vmax, vmax), "RdBu_r"), cax=cax, orientation="horizontal")
-    bar.set_label(f"signed distance ({unit}): removed < 0 < added", fontsize=9)
-    fig.subplots_adjust(left=0.01, right=0.99, top=0.88, bottom=0.12, wspace=0.02, hspace=0.08)
-    return _save(fig, path)
+    for j, line in enumerate([title, summary or "no change above the level of detection"]):
+        canvas.text((width / 2, 14 + j * (TEXT_PX + 6)), line, TEXT_PX, anchor="mt")
+    key_top = canvas.size[1] - KEY_PX + 8
+    _legend(canvas, (GAP_PX, key_top), level_of_detection, unit, refined)
+    _colour_bar(canvas, (int(0.55 * width), key_top + 10, int(0.95 * width)), vmax, unit)
+    return canvas.save_png(path)
 
 
 def render_histogram(path: str | Path, distance: np.ndarray, *, level_of_detection: float,
                      units: str | None = None, title: str = "") -> Path:
-    """Write the histogram of signed distances with ±LoD marked.
+    """Write the histogram of signed distances with ±LoD marked (counts on a log scale).
 
     Parameters
     ----------
-    distance : (n,) float, NaN for no data (left out and counted in the legend)
+    distance : (n,) float, NaN for no data (left out and counted in the title)
     """
     unit = units or "data units"
     d = distance[np.isfinite(distance)]
-    fig = _figure((8.0, 4.5))
-    ax = fig.subplots()
     lod = level_of_detection
-    if len(d):
-        lo, hi = float(min(d.min(), -2 * lod)), float(max(d.max(), 2 * lod))
-        bins = np.linspace(lo, hi, 121)
-        counts, edges = np.histogram(d, bins=bins)
-        centres = 0.5 * (edges[:-1] + edges[1:])
-        colour = np.where(centres < -lod, "#2166ac", np.where(centres > lod, "#b2182b", "#bdb7a8"))
-        full = counts > 0
-        ax.bar(centres[full], counts[full], width=np.diff(edges)[full], color=colour[full], log=True,
-               align="center")
-    ax.axvspan(-lod, lod, color="#bdb7a8", alpha=0.25,
-               label=f"within LoD ±{lod:.3g} {unit}: not a change")
-    for x in (-lod, lod):
-        ax.axvline(x, color="k", lw=1.0, ls="--")
-    ax.set_xlabel(f"signed distance scan − reference ({unit}); negative: material removed")
-    ax.set_ylabel("points (log scale)")
+    canvas = Canvas(*HISTOGRAM_PX)
     no_data = int(np.count_nonzero(~np.isfinite(distance)))
-    ax.set_title((title + "\n" if title else "")
-                 + f"{len(d)} points compared, {no_data} without reference data", fontsize=10)
-    ax.legend(loc="upper right", fontsize=9)
-    fig.tight_layout()
-    return _save(fig, path)
+    heading = [title] if title else []
+    heading.append(f"{len(d)} points compared, {no_data} without reference data")
+    for j, line in enumerate(heading):
+        canvas.text((HISTOGRAM_PX[0] / 2, 10 + j * (TEXT_PX + 6)), line, TEXT_PX, anchor="mt")
+    plot = _Axes(left=78, top=18 + len(heading) * (TEXT_PX + 6), right=HISTOGRAM_PX[0] - 16,
+                 bottom=HISTOGRAM_PX[1] - 62)
+    lo, hi = (float(min(d.min(), -2 * lod)), float(max(d.max(), 2 * lod))) if len(d) \
+        else (-2.0 * lod, 2.0 * lod)
+    counts, edges = np.histogram(d, bins=np.linspace(lo, hi, 121)) if len(d) \
+        else (np.zeros(120, dtype=np.int64), np.linspace(lo, hi, 121))
+    pad = 0.05 * (hi - lo)
+    plot.x_range = (lo - pad, hi + pad)
+    plot.y_log_range = (np.log10(0.7), np.log10(max(float(counts.max(initial=1)), 1.0) * 1.6))
+    band_left, band_right = plot.x(-lod), plot.x(lod)
+    canvas.rectangle((band_left, plot.top, band_right, plot.bottom), fill=BAND_RGB)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    for count, a, b, c in zip(counts, edges[:-1], edges[1:], centres, strict=True):
+        if count > 0:
+            colour = REMOVED_HEX if c < -lod else ADDED_HEX if c > lod else WITHIN_HEX
+            canvas.rectangle((plot.x(a), plot.y(float(count)), max(plot.x(b) - 1, plot.x(a)), plot.bottom),
+                             fill=hex_rgb(colour))
+    for x in (-lod, lod):
+        canvas.dashed_vertical(plot.x(x), plot.top, plot.bottom)
+    plot.frame(canvas, x_label=f"signed distance scan − reference ({unit}); negative: material removed",
+               y_label="points (log scale)")
+    label = f"within LoD ±{lod:.3g} {unit}: not a change"
+    w, h = canvas.text_size(label, SMALL_PX)
+    x0, y0 = plot.right - w - 44, plot.top + 8
+    canvas.rectangle((x0 - 6, y0 - 5, plot.right - 6, y0 + h + 9), fill=(255, 255, 255), outline=(204, 204, 204))
+    canvas.rectangle((x0, y0, x0 + 24, y0 + h + 2), fill=BAND_RGB)
+    canvas.text((x0 + 30, y0 + h / 2 + 1), label, SMALL_PX, anchor="lm")
+    return canvas.save_png(path)
 
 
-def _label_regions(ax: Axes, regions: Sequence[Region], region: np.ndarray, normals: np.ndarray | None,
-                   rot: np.ndarray, centre: np.ndarray, half: float) -> None:
+#: Layout of the pictures, pixels.
+COLUMNS = 3
+GAP_PX = 10
+TITLE_PX = 56
+PANEL_TITLE_PX = 22
+KEY_PX = 78
+TEXT_PX = 14
+SMALL_PX = 12
+HISTOGRAM_PX = (800, 450)
+REMOVED_HEX, ADDED_HEX, WITHIN_HEX = "#2166ac", "#b2182b", "#bdb7a8"
+#: The LoD band of the histogram: #bdb7a8 at a quarter over white.
+BAND_RGB = (239, 237, 233)
+
+
+def _label_regions(canvas: Canvas, corner: tuple[int, int], regions: Sequence[Region], region: np.ndarray,
+                   normals: np.ndarray | None, rot: np.ndarray, centre: np.ndarray, half: float) -> None:
     """Each region's id at its centroid on a panel, where the region faces the viewer."""
     for reg in regions:
         c = (np.asarray(reg.centroid) - centre) @ rot.T
         mask = region == reg.id
         facing = normals is None or float(np.mean(normals[mask] @ rot[2])) > 0.2
         if facing:
-            x = (c[0] + half) * PANEL_PX / (2 * half)
-            y = (half - c[1]) * PANEL_PX / (2 * half)
-            ax.annotate(f"{reg.id}", (x, y), xytext=(12, 12), textcoords="offset points",
-                        fontsize=9, weight="bold", arrowprops={"arrowstyle": "-", "lw": 0.8},
-                        bbox={"boxstyle": "round,pad=0.2", "fc": "white", "alpha": 0.85})
+            x = corner[0] + (c[0] + half) * PANEL_PX / (2 * half)
+            y = corner[1] + (half - c[1]) * PANEL_PX / (2 * half)
+            canvas.line([(x, y), (x + 16, y - 16)], width=1)
+            canvas.label_box((x + 16, y - 14), f"{reg.id}", SMALL_PX)
 
 
-def _figure(size_in: tuple[float, float]) -> Figure:
-    """A figure of its own on an Agg canvas (``size_in`` inches at 100 dpi), outside pyplot."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+def _legend(canvas: Canvas, corner: tuple[int, int], lod: float, unit: str, refined: bool) -> None:
+    """The colour key: swatches and what they mean, two columns."""
+    entries = [(to_rgb8(UNCHANGED_RGB), f"unchanged (|d| < LoD {lod:.3g} {unit})"),
+               (to_rgb8(NO_DATA_RGB), "no data in reference"),
+               (to_rgb8(diverging(np.array([0.1]))[0]), "removed"),
+               (to_rgb8(diverging(np.array([0.9]))[0]), "added")]
+    if refined:
+        entries.append((to_rgb8(REFINED_RGB), "model refined where first seen"))
+    column = max(canvas.text_size(text, SMALL_PX)[0] for _, text in entries[::2]) + 48
+    for i, (rgb, text) in enumerate(entries):
+        x = corner[0] + (i % 2) * column
+        y = corner[1] + (i // 2) * (SMALL_PX + 10)
+        canvas.rectangle((x, y, x + 24, y + SMALL_PX), fill=rgb)
+        canvas.text((x + 30, y + SMALL_PX / 2), text, SMALL_PX, anchor="lm")
 
-    fig = Figure(figsize=size_in, dpi=100)
-    FigureCanvasAgg(fig)
-    return fig
+
+def _colour_bar(canvas: Canvas, where: tuple[int, int, int], vmax: float, unit: str) -> None:
+    """The diverging scale from −vmax to +vmax with round ticks and its label."""
+    left, top, right = where
+    height = 16
+    strip = diverging(np.linspace(0.0, 1.0, right - left))
+    canvas.paste(np.broadcast_to(strip[None, :, :], (height, right - left, 3)), left, top)
+    canvas.rectangle((left, top, right, top + height), outline=(0, 0, 0))
+    for value in nice_ticks(-vmax, vmax, 7):
+        x = left + (value + vmax) / (2 * vmax) * (right - left)
+        canvas.line([(x, top + height), (x, top + height + 4)])
+        canvas.text((x, top + height + 6), tick_text(float(value)), SMALL_PX, anchor="mt")
+    canvas.text(((left + right) / 2, top + height + 26), f"signed distance ({unit}): removed < 0 < added",
+                SMALL_PX, anchor="mt")
 
 
-def _rgb(colour: np.ndarray) -> tuple[float, float, float]:
-    """An (3,) RGB array as the tuple matplotlib's artists take."""
-    return (float(colour[0]), float(colour[1]), float(colour[2]))
+class _Axes:
+    """A plot box (pixels) with a linear x and a log10 y."""
 
+    def __init__(self, *, left: int, top: int, right: int, bottom: int) -> None:
+        self.left, self.top, self.right, self.bottom = left, top, right, bottom
+        self.x_range = (0.0, 1.0)
+        self.y_log_range = (0.0, 1.0)
 
-def _save(fig: Figure, path: str | Path) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(str(tmp), format="png")
-    return Path(path)
+    def x(self, value: float) -> float:
+        lo, hi = self.x_range
+        return self.left + (value - lo) / (hi - lo) * (self.right - self.left)
+
+    def y(self, count: float) -> float:
+        lo, hi = self.y_log_range
+        return self.bottom - (np.log10(count) - lo) / (hi - lo) * (self.bottom - self.top)
+
+    def frame(self, canvas: Canvas, *, x_label: str, y_label: str) -> None:
+        """Box, ticks at round x values and powers of ten, both axis labels."""
+        canvas.rectangle((self.left, self.top, self.right, self.bottom), outline=(0, 0, 0))
+        for value in nice_ticks(*self.x_range, 9):
+            x = self.x(float(value))
+            canvas.line([(x, self.bottom), (x, self.bottom + 4)])
+            canvas.text((x, self.bottom + 6), tick_text(float(value)), SMALL_PX, anchor="mt")
+        lo, hi = self.y_log_range
+        for power in range(int(np.ceil(lo)), int(np.floor(hi)) + 1):
+            y = self.y(10.0 ** power)
+            canvas.line([(self.left - 4, y), (self.left, y)])
+            canvas.text((self.left - 6, y), f"{10 ** power:,}" if power < 6 else f"1e{power}", SMALL_PX,
+                        anchor="rm")
+        canvas.text(((self.left + self.right) / 2, self.bottom + 28), x_label, TEXT_PX - 1, anchor="mt")
+        canvas.vertical_text((16, (self.top + self.bottom) / 2), y_label, TEXT_PX - 1)
