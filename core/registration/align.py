@@ -40,17 +40,20 @@ metres, the knight in millimetres):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 
 import numpy as np
 
 from core.errors import InputError, RegistrationError
+from core.points.freespace import LinesOfSight
 from core.points.kdtree import KDTree
 from core.points.normals import estimate_normals
 from core.points.sampling import density_for_spacing
 from core.registration.candidates import Candidate
 from core.registration.checks import check_not_scatter
+from core.registration.evidence import Weighed, lines_of, weigh
 from core.registration.icp import (
     IcpStage,
     Level,
@@ -70,9 +73,16 @@ from core.registration.inputs import (
     sample_model,
     usable_points,
 )
+from core.registration.pairs import normals_oriented
 from core.registration.polish import SiteNormals, polish
 from core.registration.result import Alternative, Ambiguity, Registration
-from core.registration.search import coarse_search, distinct, refine, widen_for_noise
+from core.registration.search import (
+    KEEP_CANDIDATES,
+    coarse_search,
+    distinct,
+    refine,
+    widen_for_noise,
+)
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -96,6 +106,15 @@ POLISH_POINTS = {"source": 50000, "target": 400000}
 RUNNER_UP_POINTS = 5000
 #: A runner-up scoring at least this fraction of the best is a near tie.
 AMBIGUOUS_RATIO = 0.9
+#: With lines of sight on both sides (:mod:`core.registration.evidence`), poses
+#: scoring at least this fraction of the best stay in the running to be judged by
+#: them: a part turned over between two scans shares only its sides with itself,
+#: and the right pose then fits half as much as the flip that lays one scan's
+#: bottom onto the other's top (measured: 0.59 of it on a chamfered block).
+EVIDENCE_RATIO = 0.5
+#: ...and this many distinct coarse poses go on to be refined (the right one was
+#: sixth of the 24 PCA frames on that block).
+EVIDENCE_KEEP = 8
 #: Below this fraction of source points within the inlier distance the
 #: alignment is refused.
 MIN_FITNESS = 0.3
@@ -160,6 +179,9 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
             raise InputError(f"init must be a finite (4, 4) transform, got shape {init.shape}")
     # Before any search: a cloud that is mostly scatter is refused whatever the pose.
     check_not_scatter(src_points, tgt_points, (source.source, target.source), seed=seed)
+    # Where each scanner looked from: evidence against near-symmetric poses.
+    src_lines, tgt_lines = lines_of(source, exclude_source), lines_of(target)
+    sight = src_lines is not None and tgt_lines is not None and init is None
     clock.lap("scatter check")
     # One tree over the raw target serves the scale estimate and the polish.
     tgt_tree = KDTree(tgt_points)
@@ -172,18 +194,25 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     # are made from those centroids.
     src_grid = grid(src_points, src_normals, scales.fine)
     tgt_grid = grid(tgt_points, tgt_normals, scales.fine)
+    # Outward normals on both sides (a station scan, a sampled model): pairs
+    # must face the same way (core.registration.pairs). Normals of arbitrary
+    # sign, or none, leave pairing by distance alone.
+    oriented = normals_oriented(*src_grid, seed=seed) and normals_oriented(*tgt_grid, seed=seed)
     clock.lap("binning")
 
     def level(name: str, voxel: float, *, source_normals: bool = False) -> tuple[Level, Level]:
         limit, gridded = ICP_POINTS[name], name == "fine"
-        return (Level.of(*src_grid, voxel, limit=limit, seed=seed, need_normals=source_normals,
-                         gridded=gridded),
-                Level.of(*tgt_grid, voxel, limit=limit, seed=seed, gridded=gridded))
+        src = Level.of(*src_grid, voxel, limit=limit, seed=seed, need_normals=source_normals,
+                       gridded=gridded)
+        if not oriented:
+            src = dataclasses.replace(src, sample_normals=None)
+        return src, Level.of(*tgt_grid, voxel, limit=limit, seed=seed, gridded=gridded)
 
     if init is None:
         # FPFH needs normals on the source too; ICP only on the target.
         coarse_src, coarse_tgt = level("coarse", scales.coarse, source_normals=True)
-        shortlist = coarse_search(coarse_src, coarse_tgt, scales, seed, clock.lap)
+        shortlist = coarse_search(coarse_src, coarse_tgt, scales, seed, clock.lap,
+                                  keep=EVIDENCE_KEEP if sight else KEEP_CANDIDATES)
     else:
         shortlist = [Candidate("init", init)]
 
@@ -192,10 +221,13 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     middle_stages = [IcpStage(2.0 * scales.coarse, scales.coarse, 8),
                      IcpStage(scales.coarse, 0.5 * scales.coarse, 8)]
     refined = refine(shortlist, middle_src, middle_tgt, middle_stages, 2.0 * scales.middle)
+    clock.lap("middle icp")
+    # Poses the lines of sight contradict go no further (reported, not refined).
+    refined, ruled_out, weighed = _judged(refined, middle_src, middle_tgt, src_lines, tgt_lines, seed)
+    clock.lap("lines of sight")
     best_middle = refined[0][1].score
     # Only poses still in the running get the (dearer) fine stage.
     finalists = [c for c, s in refined if s.score >= AMBIGUOUS_RATIO * best_middle * 0.9]
-    clock.lap("middle icp")
 
     fine_src, fine_tgt = level("fine", scales.fine)
     clock.lap("fine grid")
@@ -214,10 +246,30 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
         raise RegistrationError(
             f"no trustworthy alignment: residual {best_score.rmse:.3g} is over "
             f"{MAX_RMSE_FRACTION:.0%} of the inlier distance {inlier:.3g}; is it the same object?")
-    final, polished = _polish_best(final, src_points, tgt_points, tgt_tree, fine_src, fine_tgt, scales,
-                                   inlier, seed)
+    final, polished = _polish_best(final, src_points, src_normals if oriented else None, tgt_points,
+                                   tgt_tree, fine_src, fine_tgt, scales, inlier, seed)
     clock.lap("polish")
-    return _result(final, scales, inlier, polished, clock)
+    return _result(final, ruled_out, weighed, oriented, scales, inlier, polished, clock)
+
+
+def _judged(refined: list[tuple[Candidate, PoseScore]], src: Level, tgt: Level,
+            src_lines: LinesOfSight | None, tgt_lines: LinesOfSight | None, seed: int,
+            ) -> tuple[list[tuple[Candidate, PoseScore]], list[tuple[Candidate, PoseScore]], Weighed]:
+    """The middle-grid poses the lines of sight allow, those they rule out, and what they said.
+
+    Only distinct poses scoring at least ``EVIDENCE_RATIO`` of the best are
+    judged; without sensor positions on both clouds, or with one such pose,
+    nothing is.
+    """
+    best = refined[0][1].score
+    poses = distinct(refined)  # a duplicate of a ruled-out pose must not slip through
+    plausible = [(c, s) for c, s in poses if s.score >= EVIDENCE_RATIO * best]
+    if src_lines is None or tgt_lines is None or len(plausible) < 2:
+        return refined, [], Weighed({}, [], {})
+    weighed = weigh([(c.name, c.transform, s.score) for c, s in plausible], src.points, tgt.points,
+                    src_lines, tgt_lines, seed=seed)
+    return ([(c, s) for c, s in poses if c.name not in weighed.ruled_out],
+            [(c, s) for c, s in poses if c.name in weighed.ruled_out], weighed)
 
 
 class _Clock:
@@ -261,6 +313,7 @@ def register_geometry(source: Geometry, target: Geometry, *, seed: int = 0) -> R
 # -- steps ----------------------------------------------------------------------
 
 def _polish_best(final: list[tuple[Candidate, PoseScore]], src_points: np.ndarray,
+                 src_normals: np.ndarray | None,
                  tgt_points: np.ndarray, tgt_tree: KDTree, fine_src: Level, fine_tgt: Level,
                  scales: Scales, inlier: float,
                  seed: int) -> tuple[list[tuple[Candidate, PoseScore]], bool]:
@@ -272,16 +325,19 @@ def _polish_best(final: list[tuple[Candidate, PoseScore]], src_points: np.ndarra
     ambiguity test compares like with like).
     """
     rng = np.random.default_rng(seed)
-    source = _subset(src_points, POLISH_POINTS["source"], rng)
-    target = _subset(tgt_points, POLISH_POINTS["target"], rng)
+    keep = _subset(len(src_points), POLISH_POINTS["source"], rng)
+    source = src_points[keep]
+    target = tgt_points[_subset(len(tgt_points), POLISH_POINTS["target"], rng)]
     best, best_score = final[0]
     outcome = polish(source, target, SiteNormals(target, fine_tgt.tree, fine_tgt.normals),
                      best.transform, max_distance=inlier, side_limit=scales.fine,
-                     target_tree=tgt_tree if target is tgt_points else None)
+                     target_tree=tgt_tree if len(target) == len(tgt_points) else None,
+                     source_normals=None if src_normals is None else src_normals[keep])
     if not outcome.accepted:
         return final, False
     pose = outcome.transform
-    rescored = score_pose(fine_src.sample, fine_tgt.tree, fine_tgt.normals, pose, inlier)
+    rescored = score_pose(fine_src.sample, fine_tgt.tree, fine_tgt.normals, pose, inlier,
+                          source_normals=fine_src.sample_normals, matcher=fine_tgt.matcher)
     logger.debug("polished: fine score %.4f -> %.4f", best_score.score, rescored.score)
     # Overlap and residual are reported for the pose returned; the score the
     # ambiguity test compares stays the fine stage's, like the runner-ups'.
@@ -289,20 +345,26 @@ def _polish_best(final: list[tuple[Candidate, PoseScore]], src_points: np.ndarra
     return [(Candidate(best.name, pose), score), *final[1:]], True
 
 
-def _subset(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
-    """At most ``limit`` of ``(n, 3)`` points, a random subset in their original order."""
-    if len(points) <= limit:
-        return points
-    return points[np.sort(rng.choice(len(points), limit, replace=False))]
+def _subset(count: int, limit: int, rng: np.random.Generator) -> slice | np.ndarray:
+    """Which of ``count`` points to keep: at most ``limit``, a random subset in their original order."""
+    if count <= limit:
+        return slice(None)
+    return np.sort(rng.choice(count, limit, replace=False))
 
 
-def _result(final: list[tuple[Candidate, PoseScore]], scales: Scales, inlier: float,
-            polished: bool, clock: _Clock) -> Registration:
+def _result(final: list[tuple[Candidate, PoseScore]], ruled_out: list[tuple[Candidate, PoseScore]],
+            weighed: Weighed, normals_used: bool, scales: Scales, inlier: float, polished: bool,
+            clock: _Clock) -> Registration:
     best, best_score = final[0]
-    alternatives = tuple(
-        Alternative(candidate=c.name, transform=c.transform, score=s.score, fitness=s.fitness,
-                    rmse=s.rmse, rotation_deg=rotation_angle_deg(best.transform, c.transform))
-        for c, s in final)
+
+    def alternative(c: Candidate, s: PoseScore) -> Alternative:
+        found = weighed.evidence.get(c.name)
+        return Alternative(candidate=c.name, transform=c.transform, score=s.score, fitness=s.fitness,
+                           rmse=s.rmse, rotation_deg=rotation_angle_deg(best.transform, c.transform),
+                           seen_through=None if found is None else found.seen_through,
+                           contradicted=c.name in weighed.ruled_out)
+
+    alternatives = tuple(alternative(c, s) for c, s in [*final, *ruled_out])
     ambiguity = None
     if len(final) > 1 and best_score.score > 0:
         runner, runner_score = final[1]
@@ -312,7 +374,25 @@ def _result(final: list[tuple[Candidate, PoseScore]], scales: Scales, inlier: fl
                                   rotation_deg=rotation_angle_deg(best.transform, runner.transform))
             logger.warning("ambiguous alignment: %s scores %.0f%% of the best, %.0f° away",
                            runner.name, 100 * ratio, ambiguity["rotation_deg"])
+    decided_by, reason = _reason(best, best_score, ruled_out, weighed, normals_used)
     return Registration(transform=best.transform, rmse=best_score.rmse, fitness=best_score.fitness,
                         candidate=best.name, ambiguous=ambiguity is not None, ambiguity=ambiguity,
                         alternatives=alternatives, inlier_distance=inlier,
-                        voxel_size=scales.fine, polished=polished, seconds=clock.total, timings=dict(clock.laps))
+                        voxel_size=scales.fine, polished=polished, seconds=clock.total,
+                        timings=dict(clock.laps), normals_used=normals_used, decided_by=decided_by,
+                        reason=reason)
+
+
+def _reason(best: Candidate, best_score: PoseScore, ruled_out: list[tuple[Candidate, PoseScore]],
+            weighed: Weighed, normals_used: bool) -> tuple[str, str]:
+    """Why ``best`` won: ``("score" | "lines of sight", the same in words)``."""
+    facing = "pairs facing the same way" if normals_used else "pairs by distance (normals not oriented)"
+    mine = weighed.scores.get(best.name)
+    beaten = [c for c, _ in ruled_out if mine is not None and weighed.scores[c.name] > mine]
+    if mine is None or not beaten:
+        return "score", f"{best.name} fits best ({facing}: score {best_score.score:.3f})"
+    others = "; ".join(f"{c.name} fits better (score {weighed.scores[c.name]:.3f} on the middle grid) "
+                       f"but puts {weighed.evidence[c.name].seen_through:.1%} of the points where the "
+                       f"other scan saw through" for c in beaten)
+    return "lines of sight", (f"{others}; {best.name} (score {mine:.3f}, {facing}) "
+                              f"{weighed.evidence[best.name].seen_through:.1%}")

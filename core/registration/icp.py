@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from core.points.kdtree import KDTree
+from core.registration.pairs import Matcher
 
 if TYPE_CHECKING:
     import open3d as o3d  # imported where used: ~0.6 s in a fresh process
@@ -130,6 +131,10 @@ class Level:
         The same points, for Open3D's feature matching.
     sample : (k, 3) float64
         At most ``limit`` of ``points``, a seeded random subset.
+    sample_normals : (k, 3) float64 or None
+        Their normals (None when the level has none).
+    matcher : Matcher
+        Pairs query points with ``points`` by position and normal (:mod:`core.registration.pairs`).
     """
 
     points: np.ndarray
@@ -138,25 +143,31 @@ class Level:
     pcd: o3d.geometry.PointCloud  # the same points, for FPFH
     #: At most ``limit`` of ``points``: what a source sends through ICP.
     sample: np.ndarray
+    sample_normals: np.ndarray | None
+    matcher: Matcher
 
     @classmethod
     def of(cls, points: np.ndarray, normals: np.ndarray | None, voxel: float, *,
            limit: int, seed: int, need_normals: bool = True, gridded: bool = False) -> Level:
         pcd = downsample(points, normals, voxel, estimate=need_normals, gridded=gridded)
         pts = np.asarray(pcd.points, dtype=np.float64)
-        sample = pts
+        nrm = np.asarray(pcd.normals, dtype=np.float64).reshape(-1, 3)
+        pick = np.arange(len(pts))
         if len(pts) > limit:
             # A random subset of the moving cloud constrains a rigid pose as well
             # as all of it (the target keeps every point for correspondences).
             rng = np.random.default_rng(seed)
-            sample = pts[np.sort(rng.choice(len(pts), limit, replace=False))]
-        return cls(points=pts, normals=np.asarray(pcd.normals, dtype=np.float64).reshape(-1, 3),
-                   tree=KDTree(pts), pcd=pcd, sample=sample)
+            pick = np.sort(rng.choice(len(pts), limit, replace=False))
+        tree = KDTree(pts)
+        return cls(points=pts, normals=nrm, tree=tree, pcd=pcd, sample=pts[pick],
+                   sample_normals=nrm[pick] if len(nrm) == len(pts) else None,
+                   matcher=Matcher(pts, nrm, tree))
 
 
 def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_normals: np.ndarray,
                inits: np.ndarray, stages: Sequence[IcpStage], *,
-               target_tree: KDTree | None = None) -> np.ndarray:
+               target_tree: KDTree | None = None, source_normals: np.ndarray | None = None,
+               matcher: Matcher | None = None) -> np.ndarray:
     """Point-to-plane ICP with a Tukey kernel, for many starting poses at once.
 
     All poses are stepped together, so one kd-tree query per iteration
@@ -167,7 +178,8 @@ def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_norm
     ----------
     source_points : (n, 3) float
     target_points, target_normals : (m, 3) float
-        Target surface samples and their unit normals (sign irrelevant).
+        Target surface samples and their unit normals (sign irrelevant
+        unless ``source_normals`` are given).
     inits : (k, 4, 4) or (4, 4) float
         Starting poses of the source in the target's frame.
     stages : sequence of IcpStage
@@ -175,6 +187,13 @@ def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_norm
         weighted by Tukey's biweight of width ``kernel_scale``.
     target_tree : KDTree, optional
         A tree over ``target_points`` to reuse.
+    source_normals : (n, 3) float, optional
+        Outward unit normals of the source points, with the target's normals
+        outward too: each point is paired with its nearest target point that
+        faces the same way (:class:`core.registration.pairs.Matcher`), never
+        with the other face of a thin wall.
+    matcher : Matcher, optional
+        Over the target points and normals, to reuse.
 
     Returns
     -------
@@ -186,6 +205,9 @@ def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_norm
     tgt = np.asarray(target_points, dtype=np.float64)
     nrm = np.asarray(target_normals, dtype=np.float64)
     tree = target_tree if target_tree is not None else KDTree(tgt)
+    src_nrm = None if source_normals is None else np.asarray(source_normals, dtype=np.float64)
+    if src_nrm is not None and matcher is None:
+        matcher = Matcher(tgt, nrm, tree)
     k, n = len(poses), len(src)
     active = np.ones(k, dtype=bool)
     for stage in stages:
@@ -196,8 +218,12 @@ def robust_icp(source_points: np.ndarray, target_points: np.ndarray, target_norm
                 break
             rot, trans = poses[idx_active, :3, :3], poses[idx_active, :3, 3]
             moved = np.matmul(src, rot.transpose(0, 2, 1)) + trans[:, None, :]  # (k, n, 3)
-            dist, nearest = tree.query(moved.reshape(-1, 3), k=1,
-                                       distance_upper_bound=float(stage.max_distance))
+            if src_nrm is None or matcher is None:
+                dist, nearest = tree.query(moved.reshape(-1, 3), k=1,
+                                           distance_upper_bound=float(stage.max_distance))
+            else:
+                turned = np.matmul(src_nrm, rot.transpose(0, 2, 1)).reshape(-1, 3)
+                dist, nearest = matcher.nearest(moved.reshape(-1, 3), turned, float(stage.max_distance))
             valid = np.isfinite(dist).reshape(len(idx_active), n)
             nearest = np.where(np.isfinite(dist), nearest, 0).reshape(len(idx_active), n)
             q, qn = tgt[nearest], nrm[nearest]
@@ -266,10 +292,17 @@ class PoseScore:
 
 
 def score_pose(source_points: np.ndarray, target_tree: KDTree, target_normals: np.ndarray,
-               transform: np.ndarray, tau: float) -> PoseScore:
-    """Score ``transform`` on ``(n, 3)`` source points against a target kd-tree and its normals."""
+               transform: np.ndarray, tau: float, *, source_normals: np.ndarray | None = None,
+               matcher: Matcher | None = None) -> PoseScore:
+    """Score ``transform`` on ``(n, 3)`` source points against a target kd-tree and its normals.
+
+    With ``source_normals`` (outward, as the target's) and a ``matcher`` over
+    the target, a source point counts only when paired with a target point
+    facing its way: a pose that lays a face onto the other face of a wall,
+    or a part upside down onto itself, scores the pairs it really has.
+    """
     moved = source_points @ transform[:3, :3].T + transform[:3, 3]
-    dist, nearest = target_tree.query(moved, k=1, distance_upper_bound=tau)
+    dist, nearest = _pairs(moved, target_tree, transform, tau, source_normals, matcher)
     inlier = np.isfinite(dist)
     if not inlier.any():
         return PoseScore(0.0, 0.0, float("inf"))
@@ -281,7 +314,8 @@ def score_pose(source_points: np.ndarray, target_tree: KDTree, target_normals: n
 
 
 def residual_sigma(source_points: np.ndarray, target_tree: KDTree, target_normals: np.ndarray,
-                   transform: np.ndarray, window: float) -> float:
+                   transform: np.ndarray, window: float, *, source_normals: np.ndarray | None = None,
+                   matcher: Matcher | None = None) -> float:
     """Robust standard deviation of the point-to-plane residuals at a pose.
 
     Parameters
@@ -292,6 +326,7 @@ def residual_sigma(source_points: np.ndarray, target_tree: KDTree, target_normal
     transform : (4, 4) float
     window : float
         Only source points with a target point this close count (data units).
+    source_normals, matcher : as for :func:`score_pose`.
 
     Returns
     -------
@@ -301,13 +336,21 @@ def residual_sigma(source_points: np.ndarray, target_tree: KDTree, target_normal
         ``inf`` when no point is within ``window``.
     """
     moved = source_points @ transform[:3, :3].T + transform[:3, 3]
-    dist, nearest = target_tree.query(moved, k=1, distance_upper_bound=window)
+    dist, nearest = _pairs(moved, target_tree, transform, window, source_normals, matcher)
     inlier = np.isfinite(dist)
     if not inlier.any():
         return float("inf")
     idx = nearest[inlier]
     residual = ((moved[inlier] - target_tree.data[idx]) * target_normals[idx]).sum(axis=1)
     return float(1.4826 * np.median(np.abs(residual)))
+
+
+def _pairs(moved: np.ndarray, tree: KDTree, transform: np.ndarray, reach: float,
+           source_normals: np.ndarray | None, matcher: Matcher | None) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest (compatible, when normals are given) target point of each moved source point."""
+    if source_normals is None or matcher is None:
+        return tree.query(moved, k=1, distance_upper_bound=reach)
+    return matcher.nearest(moved, source_normals @ transform[:3, :3].T, reach)
 
 
 def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:

@@ -21,7 +21,14 @@ simulated parts. Correspondences are kept only on the *mutual* overlap:
 - it lies at most ``side_limit`` (a fine voxel) *sideways* of the source
   point: farther means the source point hangs over the target's border or
   a hole in it, where the nearest point is an edge point and its plane
-  says nothing about this one.
+  says nothing about this one;
+- with outward normals on both sides, the two face the same way
+  (:data:`core.registration.pairs.COMPATIBLE_COSINE`): near a wall thinner
+  than ``max_distance`` the nearest point may be on its other face. Such a
+  pair is dropped, not searched again as in the coarse-to-fine ICP
+  (:class:`core.registration.pairs.Matcher`): the polish starts within a
+  fine voxel of the pose, where the right face is the nearest one wherever
+  the target saw it.
 
 Residuals are weighted with Tukey's biweight at 4.685 robust sigmas (the
 usual 95 %-efficiency tuning), the sigma re-measured every iteration, so
@@ -43,6 +50,7 @@ import numpy as np
 
 from core.points.kdtree import KDTree
 from core.registration.icp import se3_exp, tukey
+from core.registration.pairs import COMPATIBLE_COSINE
 
 logger = logging.getLogger(__name__)
 
@@ -131,7 +139,7 @@ class SiteNormals:
 
 
 def _pairs(source: np.ndarray, pose: np.ndarray, tree: KDTree, normals: np.ndarray | SiteNormals,
-           max_distance: float, side_limit: float) -> _Pairs:
+           max_distance: float, side_limit: float, source_normals: np.ndarray | None = None) -> _Pairs:
     moved = source @ pose[:3, :3].T + pose[:3, 3]
     dist, nearest = tree.query(moved, k=1, distance_upper_bound=max_distance)
     found = np.flatnonzero(np.isfinite(dist))
@@ -141,8 +149,11 @@ def _pairs(source: np.ndarray, pose: np.ndarray, tree: KDTree, normals: np.ndarr
     nrm = normals[nearest]
     residual = np.einsum("ij,ij->i", offset, nrm)
     sideways = offset - residual[:, None] * nrm
-    over = np.einsum("ij,ij->i", sideways, sideways) <= side_limit**2
-    return _Pairs(found[over], target[over], nrm[over], residual[over])
+    keep = np.einsum("ij,ij->i", sideways, sideways) <= side_limit**2
+    if source_normals is not None:
+        facing = np.einsum("ij,ij->i", source_normals[found] @ pose[:3, :3].T, nrm)
+        keep &= facing >= COMPATIBLE_COSINE
+    return _Pairs(found[keep], target[keep], nrm[keep], residual[keep])
 
 
 def _robust_sigma(residual: np.ndarray) -> float:
@@ -215,7 +226,7 @@ def _gauss_newton(source: np.ndarray, pairs: _Pairs, pose: np.ndarray, max_dista
 
 def polish(source_points: np.ndarray, target_points: np.ndarray,
            target_normals: np.ndarray | SiteNormals, pose: np.ndarray, *, max_distance: float, side_limit: float,
-           target_tree: KDTree | None = None) -> Polish:
+           target_tree: KDTree | None = None, source_normals: np.ndarray | None = None) -> Polish:
     """Refine ``pose`` with robust point-to-plane ICP on full-resolution points.
 
     Parameters
@@ -235,6 +246,9 @@ def polish(source_points: np.ndarray, target_points: np.ndarray,
         projection onto its plane; also the farthest any source point may move.
     target_tree : KDTree, optional
         Over ``target_points``.
+    source_normals : (n, 3) float, optional
+        Outward unit normals of the source points, the target's outward too:
+        pairs whose normals disagree are dropped (see the module docstring).
 
     Returns
     -------
@@ -246,10 +260,11 @@ def polish(source_points: np.ndarray, target_points: np.ndarray,
     tree = target_tree if target_tree is not None else KDTree(tgt)
     nrm = target_normals if isinstance(target_normals, SiteNormals) else np.asarray(
         target_normals, dtype=np.float64)
+    src_nrm = None if source_normals is None else np.asarray(source_normals, dtype=np.float64)
     lo, hi = src.min(axis=0), src.max(axis=0)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
-    first = _pairs(src, start, tree, nrm, max_distance, side_limit)
+    first = _pairs(src, start, tree, nrm, max_distance, side_limit, src_nrm)
     width = min(TUKEY_SIGMAS * _robust_sigma(first.residual), max_distance)
     if len(first.residual) < MIN_PAIRS or not width > 0:
         return Polish(start, False, 0.0, 0.0, len(first.residual), 0)
@@ -262,14 +277,14 @@ def polish(source_points: np.ndarray, target_points: np.ndarray,
         previous = current
         current = _gauss_newton(src, pairs, current, max_distance, STEPS_PER_SEARCH)
         if _max_displacement(corners, previous, current) < CONVERGED_FRACTION * side_limit:
-            pairs = _pairs(src, current, tree, nrm, max_distance, side_limit)
+            pairs = _pairs(src, current, tree, nrm, max_distance, side_limit, src_nrm)
             break
         increment = _increment(previous, current)
         tail = _geometric_tail(last, increment, lever)
         last = increment
         if tail is not None:
             current = se3_exp(tail[None])[0] @ current
-        pairs = _pairs(src, current, tree, nrm, max_distance, side_limit)
+        pairs = _pairs(src, current, tree, nrm, max_distance, side_limit, src_nrm)
         if len(pairs.residual) < MIN_PAIRS:
             break
 

@@ -9,7 +9,14 @@ import numpy as np
 
 
 class Alternative(TypedDict):
-    """One refined pose (:attr:`Registration.alternatives`); rotation relative to the winner."""
+    """One refined pose (:attr:`Registration.alternatives`); rotation relative to the winner.
+
+    ``seen_through`` is the share of points the pose puts into space the other
+    cloud's lines of sight crossed (the larger of the two directions,
+    :class:`core.registration.evidence.PoseEvidence`); None when it was not
+    measured (a cloud without sensor positions, or a single pose).
+    ``contradicted`` is True when that share ruled the pose out.
+    """
 
     candidate: str
     transform: np.ndarray  # (4, 4) float64
@@ -17,6 +24,8 @@ class Alternative(TypedDict):
     fitness: float
     rmse: float
     rotation_deg: float
+    seen_through: float | None
+    contradicted: bool
 
 
 class Ambiguity(TypedDict):
@@ -58,6 +67,15 @@ class Registration:
         Wall time of :func:`register`.
     timings : dict of str to float
         Seconds spent in each step (grids, feature matching, ICP levels).
+    normals_used : bool
+        True when both clouds' normals faced outward and every pair (ICP,
+        polish, scores) had to face the same way (:mod:`core.registration.pairs`).
+    decided_by : str
+        Why this pose won: ``"score"`` (the best fit, nothing against it) or
+        ``"lines of sight"`` (a better-fitting pose put points where the other
+        scan saw through empty space, :mod:`core.registration.evidence`).
+    reason : str
+        The same in words, with the numbers.
     """
 
     transform: np.ndarray
@@ -72,6 +90,9 @@ class Registration:
     polished: bool = False
     seconds: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
+    normals_used: bool = False
+    decided_by: str = "score"
+    reason: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready fields."""
@@ -87,6 +108,9 @@ class Registration:
             "voxel_size": float(self.voxel_size),
             "polished": bool(self.polished),
             "timings": {k: float(v) for k, v in self.timings.items()},
+            "normals_used": bool(self.normals_used),
+            "decided_by": self.decided_by,
+            "reason": self.reason,
             "alternatives": [
                 {**alt, "transform": np.asarray(alt["transform"]).tolist()} for alt in self.alternatives],
         }

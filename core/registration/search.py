@@ -56,15 +56,21 @@ def refine(candidates: list[Candidate], src: Level, tgt: Level, stages: list[Icp
     scored on the whole sample, so the scores still compare like with like.
     """
     inits = np.stack([c.transform for c in candidates])
+    normals = src.sample_normals  # None: normals unoriented, pairs by distance alone
+
+    def icp(points: np.ndarray, point_normals: np.ndarray | None, starts: np.ndarray) -> np.ndarray:
+        return robust_icp(points, tgt.points, tgt.normals, starts, stages, target_tree=tgt.tree,
+                          source_normals=point_normals, matcher=tgt.matcher)
+
     if runner_up_points is None or len(candidates) == 1 or len(src.sample) <= runner_up_points:
-        poses = robust_icp(src.sample, tgt.points, tgt.normals, inits, stages, target_tree=tgt.tree)
+        poses = icp(src.sample, normals, inits)
     else:
         stride = int(np.ceil(len(src.sample) / runner_up_points))
-        few = src.sample[::stride]  # the sample is random already: every stride-th point is too
-        poses = np.concatenate([
-            robust_icp(src.sample, tgt.points, tgt.normals, inits[:1], stages, target_tree=tgt.tree),
-            robust_icp(few, tgt.points, tgt.normals, inits[1:], stages, target_tree=tgt.tree)])
-    scored = [(Candidate(c.name, pose), score_pose(src.sample, tgt.tree, tgt.normals, pose, tau))
+        # The sample is random already: every stride-th point is too.
+        few = src.sample[::stride], None if normals is None else normals[::stride]
+        poses = np.concatenate([icp(src.sample, normals, inits[:1]), icp(*few, inits[1:])])
+    scored = [(Candidate(c.name, pose), score_pose(src.sample, tgt.tree, tgt.normals, pose, tau,
+                                                   source_normals=normals, matcher=tgt.matcher))
               for c, pose in zip(candidates, poses, strict=True)]
     scored.sort(key=lambda cs: -cs[1].score)
     return scored
@@ -72,8 +78,8 @@ def refine(candidates: list[Candidate], src: Level, tgt: Level, stages: list[Icp
 
 
 def coarse_search(src: Level, tgt: Level, scales: Scales, seed: int,
-                  lap: Callable[[str], None]) -> list[Candidate]:
-    """Every candidate, briefly refined and scored on the coarse grid; best distinct few.
+                  lap: Callable[[str], None], *, keep: int = KEEP_CANDIDATES) -> list[Candidate]:
+    """Every candidate, briefly refined and scored on the coarse grid; the best ``keep`` distinct ones.
 
     ``lap`` is called with each step's name as it ends (the registration's clock).
     """
@@ -89,9 +95,9 @@ def coarse_search(src: Level, tgt: Level, scales: Scales, seed: int,
     settle = [IcpStage(3.0 * scales.coarse, 1.5 * scales.coarse, 8)]
     scored = refine(candidates, src, tgt, reach, 2.0 * scales.coarse)
     # Hopeless poses stop here: only the better third settles on the surface.
-    survivors = [c for c, _ in scored[:max(2 * KEEP_CANDIDATES, len(scored) // 3)]]
+    survivors = [c for c, _ in scored[:max(2 * keep, len(scored) // 3)]]
     scored = refine(survivors, src, tgt, settle, 2.0 * scales.coarse)
-    shortlist = distinct(scored)[:KEEP_CANDIDATES]
+    shortlist = distinct(scored)[:keep]
     lap("coarse icp")
     logger.debug("coarse shortlist: %s", [(c.name, round(s.score, 3)) for c, s in shortlist])
     return [c for c, _ in shortlist]
@@ -107,7 +113,8 @@ def widen_for_noise(final: list[tuple[Candidate, PoseScore]], src: Level, tgt: L
     A different object gains nothing: its residuals spread over whatever
     window they are given, so it still fails the residual check.
     """
-    sigma = residual_sigma(src.sample, tgt.tree, tgt.normals, final[0][0].transform, MAX_WIDEN * inlier)
+    sigma = residual_sigma(src.sample, tgt.tree, tgt.normals, final[0][0].transform, MAX_WIDEN * inlier,
+                           source_normals=src.sample_normals, matcher=tgt.matcher)
     wide = min(NOISE_SIGMAS * sigma, MAX_WIDEN * inlier)
     if not wide > inlier:
         return final, inlier

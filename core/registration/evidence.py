@@ -1,0 +1,229 @@
+"""Evidence that tells near-symmetric poses apart: lines of sight and facing normals.
+
+A chamfered block scanned once standing on its bottom and once on its top
+fits itself best upside down: the flat bottom of one scan lies neatly on
+the flat top of the other, while the right pose overlaps only on the
+sides. Distances alone cannot see what is wrong with that. The scanner
+can: a range scanner's line of sight from the sensor to a point crossed
+nothing solid (:mod:`core.points.freespace`), so every point the other scan
+puts into space this scan *looked through* contradicts the pose. Upside
+down, the first scan's flat bottom fills the pockets and bores the second
+scan looked into, and the second's boss stands where the first looked
+past the top face. In the right pose only a real change (material added
+or removed between the scans) lies there.
+
+Station scans carry each point's sensor position
+(:data:`core.types.SENSOR_FIELDS`); files from other software usually do
+not, and then this evidence is absent and only the normals speak
+(:mod:`core.registration.pairs`).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.points.freespace import LinesOfSight
+from core.types import PointCloud
+
+logger = logging.getLogger(__name__)
+
+#: Free space is marked on a grid of this many cells across the cloud's
+#: bounding diagonal: fine enough for a pocket or a bore of a few per cent
+#: of the part, coarse enough to stay within a second or two.
+GRID_DIVISIONS = 100
+#: Lines of sight are used from this many cells short of their point: the
+#: point's own noise and its surface's blur are not free space.
+MARGIN_CELLS = 2.0
+#: Each line of sight is followed this many cells back from its point (from
+#: :data:`MARGIN_CELLS` on): a wrong pose puts points into the pockets, bores
+#: and the space just in front of the other scan's surfaces, a few
+#: millimetres deep, not metres out towards the sensor; the cost of a line is
+#: its length in cells.
+REACH_CELLS = 12.0
+#: Lines of sight used at most (a random subset). Every cell a line crosses
+#: needs lines from two views, so thinning the lines thins the free space
+#: found: a fifth of a 45k-point scan's lines found a quarter of it.
+MAX_LINES = 30000
+#: Points of each cloud tested against the other's free space at most (a random subset).
+MAX_TESTED = 20000
+#: A pose is contradicted when its seen-through share (:attr:`PoseEvidence.seen_through`)
+#: is over this many times the least contradicted pose's plus :data:`CONTRADICTION_FLOOR`.
+#: Measured on unchanged prismatic pairs (bench/generate/parts.py, 45k points, 0.1 mm):
+#: 0.1-0.7 % in the right pose (cells at edges the grid cannot resolve), 2.4-23 %
+#: turned over or round by 180°.
+CONTRADICTION_FACTOR = 2.0
+CONTRADICTION_FLOOR = 0.01
+
+
+@dataclass(frozen=True)
+class SeenThrough:
+    """Space one cloud's lines of sight crossed, on a grid in that cloud's frame.
+
+    Attributes
+    ----------
+    lower : (3,) float64
+        Centre of the first cell.
+    cell : float
+        Cell edge (data units).
+    free : (g_x, g_y, g_z) bool
+        Cells crossed by lines from at least two views
+        (:data:`core.points.freespace.MIN_VIEWS`).
+    """
+
+    lower: np.ndarray
+    cell: float
+    free: np.ndarray
+
+    def share_inside(self, points: np.ndarray) -> float:
+        """Share of ``(n, 3)`` points (this cloud's frame) that lie in crossed cells."""
+        if len(points) == 0:
+            return 0.0
+        index = np.rint((points - self.lower) / self.cell).astype(np.int64)
+        inside = np.all((index >= 0) & (index < np.array(self.free.shape)), axis=1)
+        hit = np.zeros(len(points), dtype=bool)
+        i = index[inside]
+        hit[inside] = self.free[i[:, 0], i[:, 1], i[:, 2]]
+        return float(hit.mean())
+
+
+def lines_of(cloud: PointCloud, exclude: np.ndarray | None = None) -> LinesOfSight | None:
+    """A cloud's lines of sight (its ``view`` field numbering the views), masked points left out.
+
+    None when the cloud does not say where its sensor was.
+    """
+    sensors = cloud.sensor_positions()
+    if sensors is None:
+        return None
+    views = cloud.fields.get("view")
+    keep = np.ones(len(cloud), dtype=bool) if exclude is None else ~np.asarray(exclude, dtype=bool)
+    lines = LinesOfSight.of(np.asarray(cloud.points, dtype=np.float64)[keep], sensors[keep],
+                            None if views is None else np.asarray(views)[keep])
+    return lines if lines is not None and len(lines.points) else None
+
+
+def seen_through(lines: LinesOfSight, *, seed: int = 0) -> SeenThrough | None:
+    """Where a scan's lines of sight crossed, on a grid over its points (None for a degenerate box).
+
+    ``seed`` picks the subset of lines used (:data:`MAX_LINES`).
+    """
+    if len(lines.points) > MAX_LINES:
+        pick = np.random.default_rng(seed).choice(len(lines.points), MAX_LINES, replace=False)
+        lines = LinesOfSight(points=lines.points[pick], sensors=lines.sensors[pick],
+                             views=lines.views[pick])
+    lo, hi = lines.points.min(axis=0), lines.points.max(axis=0)
+    cell = float(np.linalg.norm(hi - lo)) / GRID_DIVISIONS
+    if not cell > 0:
+        return None
+    margin = MARGIN_CELLS * cell
+    # Each line ends REACH_CELLS back from its point: still free space, just less of it.
+    offset = lines.sensors - lines.points
+    length = np.linalg.norm(offset, axis=1, keepdims=True)
+    shorter = np.minimum(length, REACH_CELLS * cell) / np.maximum(length, 1e-300)
+    lines = LinesOfSight(points=lines.points, sensors=lines.points + offset * shorter, views=lines.views)
+    # The grid reaches a margin past the points: the other cloud's points in
+    # a wrong pose stick out of this one's box.
+    axes = [np.arange(a - margin, b + margin + cell, cell) for a, b in zip(lo, hi, strict=True)]
+    free = lines.crossed(axes, margin=margin)
+    return SeenThrough(lower=np.array([a[0] for a in axes]), cell=cell, free=free)
+
+
+@dataclass(frozen=True)
+class PoseEvidence:
+    """What the lines of sight say about one pose (source -> target).
+
+    Attributes
+    ----------
+    source_seen_through : float
+        Share of source points the pose puts into space the target's lines of sight crossed.
+    target_seen_through : float
+        Share of target points in space the source's lines of sight crossed.
+    """
+
+    source_seen_through: float
+    target_seen_through: float
+
+    @property
+    def seen_through(self) -> float:
+        """The smaller of the two shares: both clouds must object.
+
+        A real change speaks on one side only (material added between the
+        scans stands in space the reference saw through; material removed
+        leaves the reference's surface where the new scan looks through),
+        the same in every pose. A wrong pose puts each cloud's features into
+        the other's empty space, on both sides.
+        """
+        return min(self.source_seen_through, self.target_seen_through)
+
+
+def contradicted(evidence: list[PoseEvidence]) -> list[bool]:
+    """Which poses the lines of sight rule out, relative to the least contradicted one."""
+    if not evidence:
+        return []
+    lowest = min(e.seen_through for e in evidence)
+    limit = CONTRADICTION_FACTOR * lowest + CONTRADICTION_FLOOR
+    return [e.seen_through > limit for e in evidence]
+
+
+def pose_evidence(transform: np.ndarray, source: np.ndarray, target: np.ndarray,
+                  source_free: SeenThrough, target_free: SeenThrough) -> PoseEvidence:
+    """Both clouds' contradictions of ``transform`` (see :class:`PoseEvidence`).
+
+    Parameters
+    ----------
+    transform : (4, 4) float
+    source, target : (n, 3), (m, 3) float
+        Points of each cloud (subsets will do) in their own frames.
+    source_free, target_free : SeenThrough
+    """
+    rot, shift = transform[:3, :3], transform[:3, 3]
+    return PoseEvidence(source_seen_through=target_free.share_inside(source @ rot.T + shift),
+                        target_seen_through=source_free.share_inside((target - shift) @ rot))
+
+
+@dataclass(frozen=True)
+class Weighed:
+    """Refined poses after the lines of sight had their say (:func:`weigh`).
+
+    Attributes
+    ----------
+    evidence : dict of str to PoseEvidence
+        By candidate name.
+    ruled_out : list of str
+        Candidates the evidence contradicted.
+    scores : dict of str to float
+        The scores the poses had when they were weighed.
+    """
+
+    evidence: dict[str, PoseEvidence]
+    ruled_out: list[str]
+    scores: dict[str, float]
+
+
+def weigh(poses: list[tuple[str, np.ndarray, float]], source: np.ndarray, target: np.ndarray,
+          source_lines: LinesOfSight, target_lines: LinesOfSight, *, seed: int = 0) -> Weighed:
+    """Each named pose's :class:`PoseEvidence`, and which of them it rules out.
+
+    Parameters
+    ----------
+    poses : list of (name, (4, 4) transform, score)
+    source, target : (n, 3), (m, 3) float
+        Points of each cloud (random subsets of at most :data:`MAX_TESTED` are used).
+    source_lines, target_lines : LinesOfSight
+    """
+    source_free = seen_through(source_lines, seed=seed)
+    target_free = seen_through(target_lines, seed=seed)
+    scores = {name: score for name, _, score in poses}
+    if source_free is None or target_free is None:
+        return Weighed({}, [], scores)
+    rng = np.random.default_rng(seed)
+    source, target = (p if len(p) <= MAX_TESTED else p[rng.choice(len(p), MAX_TESTED, replace=False)]
+                      for p in (source, target))
+    found = {name: pose_evidence(pose, source, target, source_free, target_free) for name, pose, _ in poses}
+    out = contradicted(list(found.values()))
+    ruled_out = [name for name, bad in zip(found, out, strict=True) if bad]
+    logger.debug("lines of sight: %s; ruled out %s",
+                 {n: round(e.seen_through, 4) for n, e in found.items()}, ruled_out)
+    return Weighed(found, ruled_out, scores)
