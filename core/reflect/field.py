@@ -42,6 +42,8 @@ FILL_OPEN_RUN = 6
 #: ...and at least this many must meet the region itself (4 of 16: a
 #: quarter turn), so the gap borders the change and not only scanned surface.
 FILL_REGION_DIRECTIONS = 4
+#: Walk samples (feet x directions x steps) held at once: memory, not results.
+WALK_SAMPLES = 1_000_000
 #: Lines of sight are not used within this many cells of a scan point.
 SIGHT_GUARD_CELLS = 1.0
 #: Field value (in cells, on the empty side) given to a grid point a line
@@ -222,13 +224,26 @@ def unseen_inside(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, feet:
     keys = np.round(feet[near] / (0.5 * spec.cell)).astype(np.int64)
     _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
     origin, normal = feet[near[first]], foot_normals[near[first]]
+    hit = max(spec.full_radius, 0.5 * spec.cell)
+    steps = np.arange(hit, spec.fill_radius + hit, hit)
+    # Feet in chunks, so the walk's samples held at once stay bounded
+    # (a dense scan has many feet and short steps): each foot is judged alone.
+    per_chunk = max(1, WALK_SAMPLES // (FILL_DIRECTIONS * len(steps)))
+    enclosed = np.concatenate([
+        _enclosed(spec, patch, model, tree, origin[i:i + per_chunk], normal[i:i + per_chunk], steps, hit)
+        for i in range(0, len(origin), per_chunk)])
+    unseen[near] = enclosed[inverse.reshape(-1)]
+    return unseen
+
+
+def _enclosed(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, tree: cKDTree, origin: np.ndarray,
+              normal: np.ndarray, steps: np.ndarray, hit: float) -> np.ndarray:
+    """``(f,)`` bool: the walks from these feet (``(f, 3)`` and their normals) find the gap enclosed."""
     # A tangent basis per foot.
     helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
     u = np.cross(normal, helper)
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     v = np.cross(normal, u)
-    hit = max(spec.full_radius, 0.5 * spec.cell)
-    steps = np.arange(hit, spec.fill_radius + hit, hit)
     angles = 2.0 * np.pi * np.arange(FILL_DIRECTIONS) / FILL_DIRECTIONS
     direction = (np.cos(angles)[None, :, None] * u[:, None, :]
                  + np.sin(angles)[None, :, None] * v[:, None, :])  # (f, d, 3)
@@ -245,10 +260,7 @@ def unseen_inside(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, feet:
     else:
         scanned, _ = patch.tree.query(on_surface, k=1, distance_upper_bound=spec.empty_radius)
         bounded = region | np.isfinite(scanned).reshape(shape).any(axis=2)
-    enclosed = (_longest_open_run(bounded) <= FILL_OPEN_RUN) & (
-        region.sum(axis=1) >= FILL_REGION_DIRECTIONS)
-    unseen[near] = enclosed[inverse.reshape(-1)]
-    return unseen
+    return (_longest_open_run(bounded) <= FILL_OPEN_RUN) & (region.sum(axis=1) >= FILL_REGION_DIRECTIONS)
 
 
 def _longest_open_run(covered: np.ndarray) -> np.ndarray:
