@@ -29,6 +29,8 @@ COHERENT = 0.5
 CHUNK_SAMPLES = 2_000_000
 #: Points per vectorised query, bounding the (m, k, 3) temporaries.
 CHUNK = 20_000
+#: Cells.lookup reads a dense table of the grid up to this many cells (8 bytes each).
+MAX_TABLE_CELLS = 16_000_000
 
 
 
@@ -70,8 +72,27 @@ class Cells:
         inside = ((ijk >= 0) & (ijk < self.dims)).all(axis=-1)
         flat = np.where(inside, np.ravel_multi_index(tuple(np.moveaxis(np.clip(ijk, 0, self.dims - 1), -1, 0)),
                                                      self.dims), -1)
+        table = self._table()
+        if table is not None:
+            return np.where(inside, table[np.maximum(flat, 0)], -1)
         pos = np.clip(np.searchsorted(self.keys, flat), 0, len(self.keys) - 1)
         return np.where(inside & (self.keys[pos] == flat), pos, -1)
+
+    def _table(self) -> np.ndarray | None:
+        """Every cell's index into ``keys`` (-1 empty) as one array, when the grid is small enough.
+
+        A direct read instead of a binary search per sample; made once per
+        Cells (a frozen dataclass: kept in its ``__dict__``).
+        """
+        cells = int(np.prod(self.dims))
+        if cells > MAX_TABLE_CELLS:
+            return None
+        table = self.__dict__.get("_lookup_table")
+        if table is None:
+            table = np.full(cells, -1, dtype=np.int64)
+            table[self.keys] = np.arange(len(self.keys))
+            object.__setattr__(self, "_lookup_table", table)
+        return table
 
 
 def sight_directions(points: np.ndarray, sensors: np.ndarray) -> np.ndarray:
@@ -125,10 +146,15 @@ class Walk:
             sl = slice(start, start + lines)
             x = origins[sl, None, :] + t_samples[None, :, None] * directions[sl, None, :]
             at = cells.lookup(x)
-            normal = cells.normal[np.maximum(at, 0)]
-            ahead = np.einsum("lsj,lsj->ls", cells.mean[np.maximum(at, 0)] - origins[sl, None, :], normal)
-            facing = np.einsum("lsj,lj->ls", normal, directions[sl]) > FACING_COS
-            candidate_at[sl] = (at >= 0) & facing & (ahead > self.margin)
+            # Most samples fall in empty space: the planes are read only where a cell is.
+            line, sample = np.nonzero(at >= 0)
+            line += start
+            occupied = at[line - start, sample]
+            normal = cells.normal[occupied]
+            ahead = np.einsum("ij,ij->i", cells.mean[occupied] - origins[line], normal)
+            facing = np.einsum("ij,ij->i", normal, directions[line]) > FACING_COS
+            keep = facing & (ahead > self.margin)
+            candidate_at[line[keep], sample[keep]] = True
         for _ in range(MAX_TRIES):
             # The next candidate of each undecided line, past the last one tried.
             past = np.arange(len(t_samples))[None, :] > first[:, None]
