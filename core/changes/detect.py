@@ -17,7 +17,10 @@ The paper's step 4, made trustworthy:
    region no line of sight vouches for is dropped (no data).
 4. The threshold is the level of detection (:mod:`core.points.noise`) from each
    input's measured noise and the registration error, unless a tolerance
-   is given; changed points are grouped into regions (:mod:`core.changes.regions`).
+   is given; each change's outline is then decided at a finer scale
+   (:mod:`core.changes.rim`), and changed points are grouped into regions
+   (:mod:`core.changes.regions`): large enough to be more than noise, or
+   small but standing several levels of detection off the old surface.
 5. **A guess proved wrong is not a change**: against a model that says
    how well each of its faces was measured (:mod:`core.mesh.provenance`), a
    region whose points mostly differ from the old surface by no more than
@@ -29,7 +32,7 @@ The paper's step 4, made trustworthy:
 :func:`detect_changes` reads as those steps: :func:`_check_inputs`,
 :func:`_initial_pose`, :func:`_scales`, :func:`_comparison` (whose
 :meth:`Comparison.measure` is one detection in one pose),
-:func:`_least_changed_pose`, :func:`_refined`, :func:`_sight_evidence`,
+:func:`_least_changed_pose`, :func:`_refined`, :func:`_sharpened`, :func:`_sight_evidence`,
 :func:`_group` and :func:`_result`, each handing the next a frozen dataclass.
 """
 
@@ -51,6 +54,7 @@ from core.changes.normals import noise_scale_normals, outward_normals
 from core.changes.refine import largest_motion, refine_on_stable, stable_points
 from core.changes.regions import Region, area_per_point, group_regions
 from core.changes.result import ChangeResult, NoiseFigures
+from core.changes.rim import plane_distances, sharpen_outline
 from core.errors import InputError
 from core.mesh.provenance import uncertainty_at
 from core.points.noise import (
@@ -72,6 +76,17 @@ MAX_DEPTH_FRACTION = 0.2
 #: A region's footprint must cover this many independent neighbourhoods
 #: (discs of the cylinder radius): smaller clusters are what noise makes.
 MIN_REGION_DISCS = 4.0
+#: ... unless its points stand this many levels of detection off the old
+#: surface: the averaged distance's noise is about half the LoD, so noise
+#: does not reach six of its standard deviations; a carve does.
+STRONG_LODS = 3.0
+#: A point whose new normal is turned further than this (cosine) from the
+#: old surface's faces back at it: an overhang's underside. Sideways (a
+#: boss's or a handle's upright wall) is neither way: its sign is noise.
+UNDERSIDE_COS = 0.5
+#: A region made of strong points needs only this many discs (one full
+#: averaging neighbourhood and its rim).
+MIN_STRONG_DISCS = 1.5
 #: Components of one sign this many averaging radii apart are one region
 #: when no measured unchanged surface lies between them (a slot's walls and
 #: floor, parted by what no view saw).
@@ -129,6 +144,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     comparison = _comparison(inputs, _scales(inputs, seed), tolerance, seed)
     current = _least_changed_pose(comparison, comparison.measure(pose), reg_result)
     current = _refined(comparison, current, seed)
+    current = _sharpened(comparison, current)
     evidence = _sight_evidence(reference, scan, comparison, current)
     if evidence is not None:
         current = _with_evidence(current, evidence)
@@ -271,6 +287,25 @@ def _refined(comparison: Comparison, current: Pass, seed: int) -> Pass:
     return current
 
 
+def _sharpened(comparison: Comparison, current: Pass) -> Pass:
+    """``current`` with each change's outline decided at a finer scale (:mod:`core.changes.rim`)."""
+    s = comparison.scales
+    points, normals = current.points, current.normals
+    mesh_query, ref_tree = comparison.mesh_query, comparison.ref_tree
+
+    def raw(indices: np.ndarray) -> np.ndarray:
+        if mesh_query is not None:
+            distance, _, beyond = mesh_query.signed(points[indices])
+            return np.where(beyond, np.nan, distance)
+        assert ref_tree is not None
+        return plane_distances(points[indices], normals[indices], comparison.ref_points,
+                               comparison.ref_normals, ref_tree, s.max_depth)
+
+    changed = sharpen_outline(current.tree, normals, raw, current.distance, current.changed,
+                              current.lod, s.radius, NEIGHBOURHOOD_POINTS)
+    return dataclasses.replace(current, changed=changed)
+
+
 def _sight_evidence(reference: Geometry, scan: PointCloud, comparison: Comparison,
                     current: Pass) -> Evidence | None:
     """Lines-of-sight evidence when both are scans with sensor positions (:mod:`core.changes.evidence`)."""
@@ -319,7 +354,10 @@ def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None)
                                     cell=2.0 * point_spacing(points),
                                     bridge_radius=BRIDGE_RADII * radius,
                                     column=mesh_query.column if mesh_query is not None else None,
-                                    seeds=~current.thin)
+                                    seeds=~current.thin,
+                                    strong=np.abs(np.nan_to_num(distance)) > STRONG_LODS * current.lod,
+                                    min_strong_area=MIN_STRONG_DISCS * np.pi * radius**2,
+                                    facing_back=cos_signed < -UNDERSIDE_COS)
     mesh = comparison.mesh
     if provenance is None or mesh is None:
         return _Grouping(labels, regions, None, ())

@@ -33,6 +33,9 @@ ASIDE_COS = float(np.cos(np.radians(45.0)))
 #: this share of the cells around it are the region's (the rest measured
 #: unchanged surface).
 HOLE_BORDER_SHARE = 0.5
+#: A cell of a seen underside that holds no point of it borrows the nearest
+#: underside cell's height this many cells away at most (the sampling's gaps).
+UNDERSIDE_REACH_CELLS = 2.0
 
 
 @dataclass(frozen=True)
@@ -59,7 +62,8 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
                  cell: float, *, column: ColumnDepth | None = None,
                  sign: float = 1.0, gap: float = 0.0,
                  quiet: np.ndarray | None = None,
-                 rim_normals: np.ndarray | None = None) -> GridMeasure | None:
+                 rim_normals: np.ndarray | None = None,
+                 facing_back: np.ndarray | None = None) -> GridMeasure | None:
     """Area and volume of one region from a height grid over its footprint.
 
     Each point drops onto the old surface along its normal (``p - depth n``),
@@ -103,6 +107,12 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
         sets the axis: deep in a slot cut into a ridge every point's
         closest old face is a flank, and only the rim says which way the
         slot opens.
+    facing_back : (m,) bool, optional
+        Points whose new surface faces back towards the old one: the
+        underside of an overhang (a glued handle's arch, a blob's lower
+        flank). A cell whose column holds such a point below its top holds
+        air from the old surface up to it, so the cell counts the top's
+        height less the underside's, not the whole column.
 
     Returns
     -------
@@ -116,7 +126,8 @@ def grid_measure(points: np.ndarray, normals: np.ndarray, depth: np.ndarray,
     if axis is None:
         return None
     feet, heights = _feet_and_heights(points[ok], normals[ok], depth[ok], axis, column, sign)
-    grid = _grid(feet, heights, axis, cell)
+    back = None if facing_back is None else np.asarray(facing_back, dtype=bool)[ok]
+    grid = _grid(feet, heights, axis, cell, back)
     seen_cells = _seen_cells(grid, points[ok] @ axis, quiet, axis, cell)
     footprint = _footprint(grid, seen_cells, gap, cell)
     height = _filled_heights(grid, footprint)
@@ -160,6 +171,16 @@ def _feet_and_heights(points: np.ndarray, normals: np.ndarray, depth: np.ndarray
     return feet, np.abs(depth) + np.where(bad, 0.0, np.maximum(excess, 0.0))
 
 
+def _borrowed(heights: np.ndarray) -> np.ndarray:
+    """``heights`` (-inf: no point) with empty cells given the nearest filled
+    cell's height up to :data:`UNDERSIDE_REACH_CELLS` away."""
+    missing = ~np.isfinite(heights)
+    if not missing.any() or missing.all():
+        return heights
+    gap, (ni, nj) = ndimage.distance_transform_edt(missing, return_indices=True)
+    return np.where(missing & (gap <= UNDERSIDE_REACH_CELLS), heights[ni, nj], heights)
+
+
 @dataclass(frozen=True)
 class _Grid:
     """Cells in the footprint's plane (basis ``u``, ``v``; cell ``origin`` at index 0)."""
@@ -175,8 +196,13 @@ class _Grid:
         return (int(self.height.shape[0]), int(self.height.shape[1]))
 
 
-def _grid(feet: np.ndarray, heights: np.ndarray, axis: np.ndarray, cell: float) -> _Grid:
-    """The feet binned on a grid across ``axis``, each cell the largest height over it."""
+def _grid(feet: np.ndarray, heights: np.ndarray, axis: np.ndarray, cell: float,
+          facing_back: np.ndarray | None = None) -> _Grid:
+    """The feet binned on a grid across ``axis``, each cell the material's height over it.
+
+    That is the largest height binned into the cell, less the highest
+    underside (``facing_back``) seen below the top in that cell.
+    """
     u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
     u /= np.linalg.norm(u)
     v = np.cross(axis, u)
@@ -186,6 +212,19 @@ def _grid(feet: np.ndarray, heights: np.ndarray, axis: np.ndarray, cell: float) 
     shape = tuple(ij.max(axis=0) + 1)
     height = np.zeros(shape)
     np.maximum.at(height, (ij[:, 0], ij[:, 1]), heights)
+    if facing_back is not None and facing_back.any() and (~facing_back).any():
+        front = ~facing_back
+        top = np.full(shape, -np.inf)
+        np.maximum.at(top, (ij[front, 0], ij[front, 1]), heights[front])
+        under = np.full(shape, -np.inf)
+        np.maximum.at(under, (ij[facing_back, 0], ij[facing_back, 1]), heights[facing_back])
+        # The sampling leaves some cells of a seen top or underside without
+        # a point of it: those take the nearest such cell's height.
+        top, under = _borrowed(top), _borrowed(under)
+        # Only an underside below a seen top is air under material; a cell
+        # whose top no view saw keeps its largest height.
+        hollow = np.isfinite(top) & np.isfinite(under) & (under < top)
+        height = np.where(hollow, top - np.maximum(under, 0.0), height)
     occupied = np.zeros(shape, dtype=bool)
     occupied[ij[:, 0], ij[:, 1]] = True
     return _Grid(u=u, v=v, origin=origin, height=height, occupied=occupied)

@@ -96,7 +96,9 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
                   min_area: float, min_points: int = 1, reference_normals: np.ndarray | None = None,
                   cell: float = 0.0, bridge_radius: float = 0.0,
                   column: ColumnDepth | None = None,
-                  seeds: np.ndarray | None = None) -> tuple[np.ndarray, tuple[Region, ...]]:
+                  seeds: np.ndarray | None = None, strong: np.ndarray | None = None,
+                  min_strong_area: float | None = None,
+                  facing_back: np.ndarray | None = None) -> tuple[np.ndarray, tuple[Region, ...]]:
     """Connected components of changed points of one sign, small ones dropped.
 
     Parameters
@@ -144,6 +146,19 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         others join the component they touch but do not count towards
         ``min_area`` and ``min_points``: measurements too weak to stand on
         their own (a thin reference trace) extend a change, never make one.
+    strong : (n,) bool, optional
+        Points displaced far beyond their level of detection. With
+        ``min_strong_area``, a component smaller than ``min_area`` is still a
+        region when its strong points' footprint reaches ``min_strong_area``:
+        the area minimum is there against noise, whose clusters barely clear
+        the threshold, and would otherwise hide a small deep carve that a
+        sparse scan sees with a few dozen points.
+    min_strong_area : float, optional
+        See ``strong``.
+    facing_back : (n,) bool, optional
+        Points whose new surface clearly faces back towards the old one (the
+        underside of an overhang); the height grid counts the air under them
+        as no material (see :func:`grid_measure`).
 
     Returns
     -------
@@ -157,6 +172,11 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
     grouping = _Grouping(
         points=points, distance=distance, footprint=footprint, depth=depth,
         weight=np.ones(len(points)) if seeds is None else np.asarray(seeds, dtype=np.float64),
+        strong=(np.zeros(len(points), dtype=bool) if strong is None or min_strong_area is None
+                else np.asarray(strong, dtype=bool)),
+        min_strong_area=min_area if min_strong_area is None else float(min_strong_area),
+        facing_back=(np.zeros(len(points), dtype=bool) if facing_back is None
+                     else np.asarray(facing_back, dtype=bool)),
         quiet=quiet, quiet_idx=quiet_idx,
         quiet_tree=cKDTree(points[quiet_idx]) if len(quiet_idx) else None,
         link_radius=link_radius, min_area=min_area, min_points=min_points,
@@ -188,6 +208,9 @@ class _Grouping:
     footprint: np.ndarray
     depth: np.ndarray
     weight: np.ndarray  # 1 where a point may start a region, 0 where it only extends one
+    strong: np.ndarray  # (n,) bool: far beyond the level of detection
+    min_strong_area: float
+    facing_back: np.ndarray  # (n,) bool: an overhang's underside
     quiet: np.ndarray  # (n,) bool: unchanged, with data
     quiet_idx: np.ndarray
     quiet_tree: cKDTree | None
@@ -204,9 +227,13 @@ class _Grouping:
         count, comp = self._components(idx)
         own = np.maximum(self.footprint[idx], 0.0) * self.weight[idx]
         area = np.bincount(comp, weights=own, minlength=count)
+        strong = np.bincount(comp, weights=own * self.strong[idx], minlength=count)
         sizes = np.bincount(comp, weights=self.weight[idx], minlength=count)
-        found = (self._measured(kind, idx[comp == c])
-                 for c in np.flatnonzero((area >= self.min_area) & (sizes >= self.min_points)))
+        # A component whose deep points alone make a region is held to the
+        # smaller minimum; any other to the area minimum.
+        minimum = np.where(strong >= self.min_strong_area, self.min_strong_area, self.min_area)
+        passing = ((area >= self.min_area) | (strong >= self.min_strong_area)) & (sizes >= self.min_points)
+        found = (self._measured(kind, idx[comp == c], float(minimum[c])) for c in np.flatnonzero(passing))
         return [c for c in found if c is not None]
 
     def _components(self, idx: np.ndarray) -> tuple[int, np.ndarray]:
@@ -226,7 +253,7 @@ class _Grouping:
                                             self.link_radius, self.quiet_tree, big)
         return int(count), comp
 
-    def _measured(self, kind: str, members: np.ndarray) -> _Candidate | None:
+    def _measured(self, kind: str, members: np.ndarray, min_area: float) -> _Candidate | None:
         """Area and volume by the height grid where it applies, else by per-point footprints."""
         fp, depth = self.footprint[members], self.depth[members]
         if self.reference_normals is not None and self.cell > 0:
@@ -235,14 +262,15 @@ class _Grouping:
                                 column=self.column, sign=1.0 if kind == "removed" else -1.0,
                                 gap=self.bridge_radius,
                                 quiet=_quiet_near(self.points, self.quiet, members, self.link_radius),
-                                rim_normals=self.reference_normals[rim])
+                                rim_normals=self.reference_normals[rim],
+                                facing_back=self.facing_back[members])
             if grid is not None:
                 # The height grid sees the footprint's true extent: per-point
                 # discs overstate it for a strip of overlapping views along an
                 # edge, where stray far matches cluster. Only what was seen
                 # counts here: filling the unseen in would let scattered
                 # noise clusters grow past the minimum.
-                if grid.seen_area < self.min_area:
+                if grid.seen_area < min_area:
                     return None
                 return _Candidate(grid.volume, kind, members, grid.area)
         return _Candidate(abs(float(np.sum(fp * np.abs(depth)))), kind, members,
@@ -282,3 +310,4 @@ def _quiet_near(points: np.ndarray, quiet: np.ndarray, members: np.ndarray,
     lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
     inside = quiet & (points >= lo).all(axis=1) & (points <= hi).all(axis=1)
     return points[inside]
+

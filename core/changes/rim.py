@@ -1,0 +1,144 @@
+"""A change's outline decided at a finer scale than its inside.
+
+The distances that find a change are medians over an averaging disc
+(:data:`core.changes.measure.NEIGHBOURHOOD_POINTS` points), which is what
+makes them trustworthy against noise, and also what blurs the outline by
+about the disc's radius: just inside a carve's rim the disc reaches
+unchanged surface and the median falls below the level of detection, just
+outside it the disc reaches into the carve. On a change a few discs across
+(a small ball carve on a sparse scan, a narrow slot) that band is a large
+share of the change.
+
+:func:`sharpen_outline` re-decides only the points of that band (within one
+averaging radius of a point of the other state) by the median of their
+:data:`OUTLINE_POINTS` nearest raw distances, held to the level of
+detection scaled to that smaller sample. Points farther from the outline
+keep their decision, so no change is made or lost here, only its edge moved.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from core.changes.m3c2 import masked_median
+
+#: Raw distances in the outline's median: the point and its nearest
+#: neighbours. Small enough to follow an outline a point spacing wide,
+#: large enough that one noisy point does not decide.
+OUTLINE_POINTS = 5
+#: Neighbours whose normals differ by more than this (cosine) are another surface.
+SAME_FACING_COS = 0.5
+
+
+def plane_distances(points: np.ndarray, normals: np.ndarray, ref_points: np.ndarray,
+                    ref_normals: np.ndarray, ref_tree: cKDTree, max_distance: float) -> np.ndarray:
+    """Each point's raw signed distance to the reference cloud's surface.
+
+    Parameters
+    ----------
+    points, normals : (n, 3) float
+        Scan in the reference frame, unit normals.
+    ref_points, ref_normals : (m, 3) float
+        Reference cloud, outward unit normals.
+    ref_tree : cKDTree
+        Over ``ref_points``.
+    max_distance : float
+        Farther than this from any reference point: no data.
+
+    Returns
+    -------
+    distance : (n,) float64
+        Along the nearest same-facing reference point's normal, negative
+        inside; NaN where there is none within ``max_distance``.
+    """
+    k = min(4, len(ref_points))
+    dist, idx = ref_tree.query(points, k=k, distance_upper_bound=max_distance, workers=-1)
+    dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
+    found = np.isfinite(dist)
+    safe = np.where(found, idx, 0)
+    facing = np.einsum("nkj,nj->nk", ref_normals[safe], normals) > SAME_FACING_COS
+    usable = found & facing
+    first = np.argmax(usable, axis=1)
+    rows = np.arange(len(points))
+    nearest = safe[rows, first]
+    along = np.einsum("ij,ij->i", points - ref_points[nearest], ref_normals[nearest])
+    return np.where(usable[rows, first], along, np.nan)
+
+
+def sharpen_outline(tree: cKDTree, normals: np.ndarray, raw: Callable[[np.ndarray], np.ndarray],
+                    distance: np.ndarray,
+                    changed: np.ndarray, lod: np.ndarray, radius: float,
+                    averaged_points: int) -> np.ndarray:
+    """``changed`` with the points along each change's outline decided at a finer scale.
+
+    Parameters
+    ----------
+    tree : cKDTree
+        Over the scan points (reference frame).
+    normals : (n, 3) float
+        Scan unit normals.
+    raw : callable
+        ``raw(indices)`` -> (k,) float: those points' own signed distances
+        to the old surface (NaN: none); asked only for the band's points
+        and their neighbours.
+    distance : (n,) float
+        The averaged distances that made ``changed`` (NaN: no data).
+    changed : (n,) bool
+    lod : (n,) float
+        Level of detection of the averaged distances; their median over the
+        cloud is the outline's.
+    radius : float
+        The averaging radius: the band re-decided is this wide each side.
+    averaged_points : int
+        How many points the averaged distances hold: the outline's
+        threshold is ``lod`` times the square root of its ratio to
+        :data:`OUTLINE_POINTS`, the same confidence for the smaller sample.
+
+    Returns
+    -------
+    changed : (n,) bool
+    """
+    n = len(distance)
+    has_data = ~np.isnan(distance)
+    changed = np.asarray(changed, dtype=bool)
+    if not changed.any() or n <= OUTLINE_POINTS:
+        return changed
+    band = _band(tree, changed, has_data, radius)
+    if not band.any():
+        return changed
+    idx = np.flatnonzero(band)
+    points = tree.data
+    _, near = tree.query(points[idx], k=OUTLINE_POINTS, workers=-1)
+    asked, inverse = np.unique(near, return_inverse=True)
+    vals = np.asarray(raw(asked), dtype=np.float64)[inverse.reshape(near.shape)]
+    use = ~np.isnan(vals) & (np.einsum("nkj,nj->nk", normals[near], normals[idx]) > SAME_FACING_COS)
+    fine = masked_median(vals, use)
+    # The cloud's typical level of detection, not the point's own: across an
+    # outline the averaged disc's spread measures the change, not the noise.
+    finite = np.isfinite(lod)
+    typical = float(np.median(lod[finite])) if finite.any() else np.inf
+    threshold = typical * np.sqrt(averaged_points / OUTLINE_POINTS)
+    # The finer median decides whether the point changed, the averaged
+    # distance keeps deciding which way: a point never changes sign here.
+    same_sign = np.sign(fine) == np.sign(distance[idx])
+    decided = (np.abs(np.nan_to_num(fine)) > threshold) & same_sign & (use.sum(axis=1) >= 3)
+    out = changed.copy()
+    out[idx] = decided
+    return out
+
+
+def _band(tree: cKDTree, changed: np.ndarray, has_data: np.ndarray, radius: float) -> np.ndarray:
+    """Points with data within ``radius`` of a point of the other state."""
+    points = tree.data
+    quiet = has_data & ~changed
+    if not quiet.any():
+        return np.zeros(len(changed), dtype=bool)
+    changed_tree = cKDTree(points[changed])
+    quiet_tree = cKDTree(points[quiet])
+    near_changed = np.isfinite(changed_tree.query(points, k=1, distance_upper_bound=radius,
+                                                  workers=-1)[0])
+    near_quiet = np.isfinite(quiet_tree.query(points, k=1, distance_upper_bound=radius, workers=-1)[0])
+    return has_data & ((quiet & near_changed) | (changed & near_quiet))
