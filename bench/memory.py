@@ -5,7 +5,8 @@ ball-burr gouge, sampled with 1,000,000 points over its surface (area
 weighted), moved off the model by a random rigid pose and given 0.05 mm of
 Gaussian noise along the normals (the NextEngine macro profile's order).
 Each command then runs as its own process, as a user runs it, and its
-peak resident memory is read from the kernel (``wait4``'s ``ru_maxrss``):
+peak resident memory is read from the kernel (``wait4``'s ``ru_maxrss``,
+taken by a small launcher process so the bench's own size does not count):
 
 * ``station diff model.stl scan.ply`` (model to scan);
 * ``station reflect model.stl scan.ply -o updated.stl``;
@@ -19,15 +20,16 @@ The seed is drawn fresh and printed.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import secrets
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from bench.results import machine, table, write_section
 
@@ -36,7 +38,7 @@ NOISE_MM = 0.05
 TIMEOUT_S = 3600.0
 
 
-def make_scan(mesh, count: int, seed: int, path: Path) -> None:
+def make_scan(mesh: trimesh.Trimesh, count: int, seed: int, path: Path) -> None:
     """``count`` noisy points of ``mesh`` in a random pose, with normals, as PLY."""
     from scipy.spatial.transform import Rotation
 
@@ -52,18 +54,34 @@ def make_scan(mesh, count: int, seed: int, path: Path) -> None:
     write_ply(path, points @ rotation.T + shift, normals @ rotation.T)
 
 
+#: Run by :func:`run_measured` as the measured command's parent: it forks
+#: the command and reports the command's own usage. (A child's ``ru_maxrss``
+#: starts from what its parent held when it forked, so a bench that has
+#: made 1M-point scans cannot wait for the command itself: small commands
+#: would all show the bench's own size.)
+LAUNCHER = """
+import json, os, sys, time
+start = time.monotonic()
+pid = os.fork()
+if pid == 0:
+    os.execv(sys.argv[2], sys.argv[2:])
+_, status, usage = os.wait4(pid, 0)
+with open(sys.argv[1], "w") as out:
+    json.dump({"wall_s": time.monotonic() - start, "cpu_s": usage.ru_utime + usage.ru_stime,
+               "peak_kib": usage.ru_maxrss, "code": os.waitstatus_to_exitcode(status)}, out)
+"""
+
+
 def run_measured(args: list[str]) -> tuple[float, float, float, int, str]:
-    """Wall seconds, CPU seconds, peak RSS (MiB) of the child, its exit code and stderr's tail."""
-    err = tempfile.TemporaryFile()
-    start = time.monotonic()
-    proc = subprocess.Popen([sys.executable, "-m", "station.cli", *args], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=err)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall_s = time.monotonic() - start
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    err.seek(0)
-    tail = err.read().decode(errors="replace")[-600:]
-    return wall_s, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024.0, proc.returncode, tail
+    """``python ARGS`` from the repository: wall seconds, CPU seconds, peak RSS (MiB), exit code, stderr's tail."""
+    with tempfile.TemporaryDirectory(prefix="bench-run-") as tmp, tempfile.TemporaryFile() as err:
+        report = Path(tmp) / "usage.json"
+        subprocess.run([sys.executable, "-c", LAUNCHER, str(report), sys.executable, *args], cwd=ROOT,
+                       stdout=subprocess.DEVNULL, stderr=err, check=False)
+        err.seek(0)
+        tail = err.read().decode(errors="replace")[-600:]
+        usage = json.loads(report.read_text())
+    return usage["wall_s"], usage["cpu_s"], usage["peak_kib"] / 1024.0, int(usage["code"]), tail
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             runs.append(("station diff scan→scan", ["diff", str(before), str(scan), "--out",
                                                     str(folder / "d2")]))
         for name, cmd in runs:
-            wall_s, cpu_s, peak_mb, code, tail = run_measured(cmd)
+            wall_s, cpu_s, peak_mb, code, tail = run_measured(["-m", "station.cli", *cmd])
             print(f"{name}: {wall_s:.1f} s ({cpu_s:.1f} CPU s), peak {peak_mb:.0f} MiB, exit {code}",
                   file=sys.stderr)
             if code != 0:
