@@ -6,6 +6,8 @@
 ``candidates`` initial poses: PCA frames with flips, FPFH + RANSAC.
 ``search``     candidates refined level by level and scored; distinct poses kept.
 ``icp``        robust point-to-plane ICP, coarse to fine, and the pose scores.
+``pairs``      correspondences whose outward normals agree (never the other face of a wall).
+``evidence``   lines of sight that rule out near-symmetric poses (a block kept upside down).
 ``polish``     the last step: full-resolution ICP on the mutual overlap.
 ``result``     :class:`~core.registration.result.Registration`, the pose and its trust.
 

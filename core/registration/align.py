@@ -16,6 +16,16 @@ metres, the knight in millimetres):
 4. Those are refined coarse to fine with Tukey point-to-plane ICP whose
    correspondence distance shrinks stage by stage, so carved regions and
    areas only one cloud saw fall out as outliers (:mod:`core.registration.icp`).
+   When both clouds' normals face outward (a station scan, a sampled
+   model), every pair in every stage and every score must face the same
+   way (:mod:`core.registration.pairs`): a face is never pulled onto the
+   other face of a thin wall.
+4b. When both clouds carry sensor positions, the distinct middle-grid poses
+   scoring at least ``EVIDENCE_RATIO`` of the best (up to ``EVIDENCE_KEEP``
+   came from the coarse search) are judged by the lines of sight
+   (:mod:`core.registration.evidence`): a pose that puts points where the
+   other scan looked through empty space (a block kept upside down) is
+   ruled out, however well it fits, and reported as such.
 5. The best fine score wins; a different pose (rotation more than
    :data:`~core.registration.search.DISTINCT_DEG` away) scoring within ``AMBIGUOUS_RATIO`` of it marks
    the result ambiguous (a symmetric part: ask the user).
@@ -104,20 +114,25 @@ POLISH_POINTS = {"source": 50000, "target": 400000}
 #: favourite gets the whole fine sample). A runner-up's pose only has to be
 #: good enough for the ambiguity test, which scores it on the whole sample.
 RUNNER_UP_POINTS = 5000
+#: ...and the middle ICP, when the lines of sight are to judge up to
+#: ``EVIDENCE_KEEP`` poses (the favourite keeps its whole sample).
+MIDDLE_RUNNER_UP_POINTS = 1000
+#: Below this fraction of source points within the inlier distance the
+#: alignment is refused.
+MIN_FITNESS = 0.3
 #: A runner-up scoring at least this fraction of the best is a near tie.
 AMBIGUOUS_RATIO = 0.9
 #: With lines of sight on both sides (:mod:`core.registration.evidence`), poses
 #: scoring at least this fraction of the best stay in the running to be judged by
 #: them: a part turned over between two scans shares only its sides with itself,
-#: and the right pose then fits half as much as the flip that lays one scan's
-#: bottom onto the other's top (measured: 0.59 of it on a chamfered block).
-EVIDENCE_RATIO = 0.5
+#: and the right pose then fits a fraction of what the flip that lays one scan's
+#: bottom onto the other's top fits (measured: 0.59 on an 83x66x11 block, 0.38 on
+#: an 88x36x6 plate). Below MIN_FITNESS of it, the right pose would hardly pass
+#: the overlap check anyway.
+EVIDENCE_RATIO = MIN_FITNESS
 #: ...and this many distinct coarse poses go on to be refined (the right one was
 #: sixth of the 24 PCA frames on that block).
 EVIDENCE_KEEP = 8
-#: Below this fraction of source points within the inlier distance the
-#: alignment is refused.
-MIN_FITNESS = 0.3
 #: Above this fraction of the inlier distance, the inliers' point-to-plane
 #: RMS residual says the surfaces only cross, not coincide (a different
 #: object: residuals spread evenly over the window give ~0.45).
@@ -220,7 +235,8 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     clock.lap("middle grid")
     middle_stages = [IcpStage(2.0 * scales.coarse, scales.coarse, 8),
                      IcpStage(scales.coarse, 0.5 * scales.coarse, 8)]
-    refined = refine(shortlist, middle_src, middle_tgt, middle_stages, 2.0 * scales.middle)
+    refined = refine(shortlist, middle_src, middle_tgt, middle_stages, 2.0 * scales.middle,
+                     runner_up_points=MIDDLE_RUNNER_UP_POINTS if sight else None)
     clock.lap("middle icp")
     # Poses the lines of sight contradict go no further (reported, not refined).
     refined, ruled_out, weighed = _judged(refined, middle_src, middle_tgt, src_lines, tgt_lines, seed)

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.points.freespace import LinesOfSight
+from core.points.kdtree import KDTree
 from core.types import PointCloud
 
 logger = logging.getLogger(__name__)
@@ -71,14 +72,22 @@ class SeenThrough:
     free : (g_x, g_y, g_z) bool
         Cells crossed by lines from at least two views
         (:data:`core.points.freespace.MIN_VIEWS`).
+    surface : KDTree
+        Over the cloud's points.
     """
 
     lower: np.ndarray
     cell: float
     free: np.ndarray
+    surface: KDTree
 
     def share_inside(self, points: np.ndarray) -> float:
-        """Share of ``(n, 3)`` points (this cloud's frame) that lie in crossed cells."""
+        """Share of ``(n, 3)`` points (this cloud's frame) in crossed cells and off its surface.
+
+        A line of sight that grazes a face passes within a cell of the face's
+        other points, so points on the surface itself never count: only those
+        more than :data:`MARGIN_CELLS` from every point of this cloud.
+        """
         if len(points) == 0:
             return 0.0
         index = np.rint((points - self.lower) / self.cell).astype(np.int64)
@@ -86,6 +95,9 @@ class SeenThrough:
         hit = np.zeros(len(points), dtype=bool)
         i = index[inside]
         hit[inside] = self.free[i[:, 0], i[:, 1], i[:, 2]]
+        if hit.any():
+            gap, _ = self.surface.query(points[hit], k=1, distance_upper_bound=MARGIN_CELLS * self.cell)
+            hit[np.flatnonzero(hit)[np.isfinite(gap)]] = False
         return float(hit.mean())
 
 
@@ -127,7 +139,8 @@ def seen_through(lines: LinesOfSight, *, seed: int = 0) -> SeenThrough | None:
     # a wrong pose stick out of this one's box.
     axes = [np.arange(a - margin, b + margin + cell, cell) for a, b in zip(lo, hi, strict=True)]
     free = lines.crossed(axes, margin=margin)
-    return SeenThrough(lower=np.array([a[0] for a in axes]), cell=cell, free=free)
+    return SeenThrough(lower=np.array([a[0] for a in axes]), cell=cell, free=free,
+                       surface=KDTree(lines.points))
 
 
 @dataclass(frozen=True)
@@ -147,15 +160,17 @@ class PoseEvidence:
 
     @property
     def seen_through(self) -> float:
-        """The smaller of the two shares: both clouds must object.
+        """The larger of the two shares: a pose is as wrong as its worse side says.
 
-        A real change speaks on one side only (material added between the
-        scans stands in space the reference saw through; material removed
-        leaves the reference's surface where the new scan looks through),
-        the same in every pose. A wrong pose puts each cloud's features into
-        the other's empty space, on both sides.
+        A wrong pose may show on one side only: a plate turned over lays its
+        flat bottom into the pockets the other scan looked into, while that
+        scan's points stay behind the flat face. A real change also speaks
+        on one side (material added between the scans stands where the
+        reference saw through), in the right pose as in the wrong ones;
+        :func:`contradicted` compares the poses with each other, so a change
+        smaller than the wrong poses' contradictions rules nothing out.
         """
-        return min(self.source_seen_through, self.target_seen_through)
+        return max(self.source_seen_through, self.target_seen_through)
 
 
 def contradicted(evidence: list[PoseEvidence]) -> list[bool]:
