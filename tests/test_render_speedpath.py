@@ -104,6 +104,8 @@ print("matplotlib" in sys.modules)
     red = int(((r > b + 80) & (r > g + 80)).sum())
     # The removed cap is blue on the panels that face it; red only in the key and the scale.
     assert blue > 2000 and red < 0.5 * blue
+    green = int(((g > r + 60) & (g > b + 60)).sum())
+    assert green > 200  # the refined bottom, seen from the side panels, and its swatch
     histogram = Image.open(tmp_path / "histogram.png")
     assert histogram.size == (800, 450)
     pixels = np.asarray(histogram.convert("RGB")).astype(int)
@@ -122,7 +124,12 @@ def draw(folder: str) -> None:
                  centroid=(float(centroid[0]), float(centroid[1]), float(centroid[2])),
                  bbox={"min": points[cap].min(0).tolist(), "max": points[cap].max(0).tolist()},
                  mean_distance=-1.0)
+    refinement = np.where(points[:, 2] < -19.0, 0, -1)  # the bottom: a refinement, drawn green
+    refined = Region(id=0, kind="removed", points=int((refinement >= 0).sum()), area=10.0, volume=1.0,
+                     max_depth=0.1, centroid=(0.0, 0.0, -20.0), bbox={"min": [0, 0, 0], "max": [0, 0, 0]},
+                     mean_distance=-0.1)
     render_deviation(Path(folder) / "deviation.png", points, normals, distance, region,
-                     level_of_detection=0.1, regions=[reg], units="mm", title="sphere")
+                     level_of_detection=0.1, regions=[reg], units="mm", title="sphere",
+                     refinement=refinement, refinements=[refined])
     render_histogram(Path(folder) / "histogram.png", distance, level_of_detection=0.1, units="mm",
                      title="sphere")

@@ -11,8 +11,9 @@
 
 Points are splatted into images with a depth buffer in numpy (orthographic
 views, shaded by the normal), the panels, text, colour key and scale drawn
-on one image (:mod:`core.changes.canvas`) and encoded once: 150k points
-render in a few tenths of a second. No display, GPU or matplotlib needed.
+on one image (:mod:`core.changes.canvas`) and encoded once: 136k points
+render in 1.4 s on the shared 2-core machine, where the matplotlib figures
+this replaced took 5-6 s. No display, GPU or matplotlib needed.
 """
 
 from __future__ import annotations
