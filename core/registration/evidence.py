@@ -38,6 +38,13 @@ GRID_DIVISIONS = 100
 #: Lines of sight are used from this many cells short of their point: the
 #: point's own noise and its surface's blur are not free space.
 MARGIN_CELLS = 2.0
+#: A point within this many cells of the cloud's own points is on its surface,
+#: not in the space its lines of sight crossed: a line that grazes a face passes
+#: within a cell of the face's other points (an L bracket's base seen at 30°
+#: marked 12 % of the right pose's points). One cell, not the margin: a
+#: counterbore's step a millimetre high is what tells a channel from itself
+#: turned by half a turn.
+SURFACE_CELLS = 1.0
 #: Each line of sight is followed this many cells back from its point (from
 #: :data:`MARGIN_CELLS` on): a wrong pose puts points into the pockets, bores
 #: and the space just in front of the other scan's surfaces, a few
@@ -84,9 +91,7 @@ class SeenThrough:
     def share_inside(self, points: np.ndarray) -> float:
         """Share of ``(n, 3)`` points (this cloud's frame) in crossed cells and off its surface.
 
-        A line of sight that grazes a face passes within a cell of the face's
-        other points, so points on the surface itself never count: only those
-        more than :data:`MARGIN_CELLS` from every point of this cloud.
+        Points on the surface itself never count (:data:`SURFACE_CELLS`).
         """
         if len(points) == 0:
             return 0.0
@@ -96,7 +101,7 @@ class SeenThrough:
         i = index[inside]
         hit[inside] = self.free[i[:, 0], i[:, 1], i[:, 2]]
         if hit.any():
-            gap, _ = self.surface.query(points[hit], k=1, distance_upper_bound=MARGIN_CELLS * self.cell)
+            gap, _ = self.surface.query(points[hit], k=1, distance_upper_bound=SURFACE_CELLS * self.cell)
             hit[np.flatnonzero(hit)[np.isfinite(gap)]] = False
         return float(hit.mean())
 
