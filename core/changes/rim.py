@@ -4,16 +4,16 @@ The distances that find a change are medians over an averaging disc
 (:data:`core.changes.measure.NEIGHBOURHOOD_POINTS` points), which is what
 makes them trustworthy against noise, and also what blurs the outline by
 about the disc's radius: just inside a carve's rim the disc reaches
-unchanged surface and the median falls below the level of detection, just
-outside it the disc reaches into the carve. On a change a few discs across
-(a small ball carve on a sparse scan, a narrow slot) that band is a large
-share of the change.
+unchanged surface and the median falls below the level of detection. On a
+change a few discs across (a small ball carve on a sparse scan) that band
+is a large share of the change and of its volume.
 
-:func:`sharpen_outline` re-decides only the points of that band (within one
-averaging radius of a point of the other state) by the median of their
-:data:`OUTLINE_POINTS` nearest raw distances, held to the level of
-detection scaled to that smaller sample. Points farther from the outline
-keep their decision, so no change is made or lost here, only its edge moved.
+:func:`sharpen_outline` looks again at the unchanged points within one
+averaging radius of a changed point, by the median of their
+:data:`OUTLINE_POINTS` nearest raw distances held to the level of
+detection scaled to that smaller sample, and adds those it finds changed
+with the same sign. It never takes a point out of a change (see there) and
+never starts one: points farther from a change keep their decision.
 """
 
 from __future__ import annotations
@@ -125,20 +125,21 @@ def sharpen_outline(tree: cKDTree, normals: np.ndarray, raw: Callable[[np.ndarra
     # distance keeps deciding which way: a point never changes sign here.
     same_sign = np.sign(fine) == np.sign(distance[idx])
     decided = (np.abs(np.nan_to_num(fine)) > threshold) & same_sign & (use.sum(axis=1) >= 3)
+    # Only ever grow a change: deep in a narrow slot the old surface nearest
+    # a point is a flank, not the mouth above it, and the point's own raw
+    # distance understates what the averaged comparison found.
     out = changed.copy()
-    out[idx] = decided
+    out[idx] |= decided
     return out
 
 
 def _band(tree: cKDTree, changed: np.ndarray, has_data: np.ndarray, radius: float) -> np.ndarray:
-    """Points with data within ``radius`` of a point of the other state."""
+    """Unchanged points with data within ``radius`` of a changed point."""
     points = tree.data
     quiet = has_data & ~changed
     if not quiet.any():
         return np.zeros(len(changed), dtype=bool)
     changed_tree = cKDTree(points[changed])
-    quiet_tree = cKDTree(points[quiet])
     near_changed = np.isfinite(changed_tree.query(points, k=1, distance_upper_bound=radius,
                                                   workers=-1)[0])
-    near_quiet = np.isfinite(quiet_tree.query(points, k=1, distance_upper_bound=radius, workers=-1)[0])
-    return has_data & ((quiet & near_changed) | (changed & near_quiet))
+    return quiet & near_changed
