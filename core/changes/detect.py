@@ -201,6 +201,8 @@ def _check_inputs(reference: Geometry, scan: PointCloud, seed: int) -> _Inputs:
     return _Inputs(scan_points=np.asarray(scan.points, dtype=np.float64), scan_normals=scan_normals,
                    ref_points=ref_points, ref_normals=ref_normals, mesh=mesh,
                    reference_cloud=PointCloud(points=ref_points, normals=ref_normals,
+                                              fields=reference.cloud.fields if mesh is None and
+                                              reference.cloud is not None else {},
                                               source=reference.path))
 
 
@@ -214,7 +216,10 @@ def _initial_pose(inputs: _Inputs, scan: PointCloud, seed: int, registration: Re
         return pose, registration
     if registration is not None:
         return np.asarray(registration.transform, dtype=np.float64), registration
-    moving = PointCloud(points=scan.points, normals=inputs.scan_normals, source=scan.source)
+    # The fields go along: sensor positions let registration tell a
+    # near-symmetric part's flip by its lines of sight.
+    moving = PointCloud(points=scan.points, normals=inputs.scan_normals, fields=scan.fields,
+                        source=scan.source)
     reg_result = register(moving, inputs.reference_cloud, seed=seed)
     return np.asarray(reg_result.transform, dtype=np.float64), reg_result
 
