@@ -27,7 +27,6 @@ import argparse
 import os
 import secrets
 import statistics
-import subprocess
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from bench import memory
+from bench.generate import runner
 from bench.results import machine, table, write_section
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -187,8 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         ratios.append(f"- {kind} to scan: `station diff` {ours.wall_s:.2f} s against the target "
                       f"{TARGET_S[kind]:g} s (**{verdict}**); {ours.wall_s / theirs.wall_s:.2f}x the peer's "
                       f"{theirs.wall_s:.2f} s in the same run.")
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                            text=True).stdout.strip() or "unknown"
+    commit = runner.commit()
     markdown = "\n".join([
         "## `station diff` speed (`bench/diff_speed.py`)",
         "",

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from bench.generate import runner
 from bench.results import machine, table, write_section
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,8 +124,7 @@ def main(argv: list[str] | None = None) -> int:
                 failed = True
                 print(tail, file=sys.stderr)
             rows.append([name, wall_s, cpu_s, peak_mb / 1024.0, code])
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                            text=True).stdout.strip() or "unknown"
+    commit = runner.commit()
     markdown = "\n".join([
         "## One-million-point scan (`bench/memory.py`)",
         "",

@@ -175,8 +175,13 @@ def random_rest_pose(mesh: trimesh.Trimesh, rng: np.random.Generator) -> np.ndar
         Model frame -> turntable frame; the lowest point lands on the table
         and the bounding box is centred on the axis.
     """
-    rotation = Rotation.random(random_state=rng).as_matrix()
-    rotated = np.asarray(mesh.vertices) @ rotation.T
+    return resting_pose(mesh, Rotation.random(random_state=rng).as_matrix())
+
+
+def resting_pose(mesh: trimesh.Trimesh, rotation: np.ndarray) -> np.ndarray:
+    """Model frame -> turntable frame (4, 4): ``rotation`` (3, 3), then the
+    lowest point on the table (z = 0) and the bounding box centred on the axis."""
+    rotated = np.asarray(mesh.vertices) @ np.asarray(rotation).T
     lo, hi = rotated.min(axis=0), rotated.max(axis=0)
     pose = np.eye(4)
     pose[:3, :3] = rotation

@@ -23,6 +23,7 @@ from bench.generate.scans import scan
 from core.registration.align import register
 from core.registration.icp import rotation_angle_deg
 from core.types import PointCloud
+from simulators.physics import resting_pose
 
 #: Scan size and noise (the change benchmark's quick scans, a little smaller).
 POINTS = 30_000
@@ -43,12 +44,7 @@ def _rz(angle_rad: float) -> np.ndarray:
 
 def _rest(mesh: trimesh.Trimesh, rotation: np.ndarray) -> np.ndarray:
     """Model -> turntable: ``rotation``, then the lowest point on z = 0, centred on the axis."""
-    vertices = np.asarray(mesh.vertices) @ rotation.T
-    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
-    pose = np.eye(4)
-    pose[:3, :3] = rotation
-    pose[:3, 3] = [-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]]
-    return pose
+    return resting_pose(mesh, rotation)
 
 
 def _errors(found: np.ndarray, truth: np.ndarray, points: np.ndarray) -> tuple[float, float]:

@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 
 from bench.generate.surface import Surface
 from core.types import PointCloud
-from simulators.physics import SensorGeometry, simulate_scan
+from simulators.physics import SensorGeometry, resting_pose, simulate_scan
 
 #: A change's spot counts as facing the table when its normal's z is below this in the pose.
 FACING_TABLE_Z = -0.2
@@ -109,12 +109,7 @@ def rest_pose(mesh: trimesh.Trimesh, rng: np.random.Generator, *,
             break
     if chosen is None:
         chosen = _down(faces[int(order[0])].normal, spin)
-    vertices = np.asarray(mesh.vertices) @ chosen.T
-    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
-    pose = np.eye(4)
-    pose[:3, :3] = chosen
-    pose[:3, 3] = [-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]]
-    return pose
+    return resting_pose(mesh, chosen)
 
 
 def _down(normal: np.ndarray, spin: float) -> np.ndarray:
