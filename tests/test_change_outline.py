@@ -93,3 +93,26 @@ def test_arch_counts_material_not_the_air_under_it():
     assert with_under.volume == pytest.approx(100.0, rel=0.08)
     assert without.volume == pytest.approx(400.0, rel=0.08)
 
+
+
+def test_region_round_a_curved_surface_is_measured_patch_by_patch():
+    """Material 1 mm deep removed over half a cylinder's round (r 10 mm,
+    10 mm long): no one plane lies under it, so the height grid is taken
+    patch by patch of like normals; the volume is the shell's."""
+    from core.changes.regions import area_per_point, group_regions
+
+    g = np.random.default_rng([SEED, 10])
+    n, radius_mm, depth_mm, length_mm = 6000, 10.0, 1.0, 10.0
+    angle = g.uniform(0.0, np.pi, n)
+    z = g.uniform(0.0, length_mm, n)
+    radial = np.column_stack([np.cos(angle), np.sin(angle), np.zeros(n)])
+    points = radial * (radius_mm - depth_mm) + np.column_stack([np.zeros((n, 2)), z])
+    distance = np.full(n, -depth_mm)
+    footprint = area_per_point(points)
+    _, regions = group_regions(points, distance, np.ones(n, bool), footprint, distance,
+                               link_radius=0.6, min_area=2.0, min_points=12,
+                               reference_normals=radial, cell=0.3)
+    shell = 0.5 * np.pi * (radius_mm**2 - (radius_mm - depth_mm) ** 2) * length_mm
+    assert grid_measure(points, radial, distance, 0.3) is None  # one plane refuses it
+    assert len(regions) == 1 and regions[0].kind == "removed"
+    assert regions[0].volume == pytest.approx(shell, rel=0.12), (regions[0].volume, shell)

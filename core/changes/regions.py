@@ -20,9 +20,15 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from core.changes.bridge import bridge_components
-from core.changes.grid import ColumnDepth, grid_measure
+from core.changes.grid import ColumnDepth, GridMeasure, grid_measure
 
 __all__ = ["ColumnDepth", "Region", "area_per_point", "group_regions"]
+
+#: A region over a curved old surface is cut into at most this many patches
+#: of like normals, each measured on its own height grid.
+MAX_PATCHES = 6
+#: Fewer points than this make no patch worth a grid.
+MIN_PATCH_POINTS = 12
 
 
 @dataclass(frozen=True)
@@ -254,27 +260,58 @@ class _Grouping:
         return int(count), comp
 
     def _measured(self, kind: str, members: np.ndarray, min_area: float) -> _Candidate | None:
-        """Area and volume by the height grid where it applies, else by per-point footprints."""
+        """Area and volume by the height grid where it applies, else by per-point footprints.
+
+        Over an old surface too curved for one grid (a file stroke round a
+        figure's neck) the region is cut into patches of like normals, each
+        measured on its own grid, before falling back to footprints.
+        """
         fp, depth = self.footprint[members], self.depth[members]
         if self.reference_normals is not None and self.cell > 0:
-            rim = _rim(self.points, members, self.quiet_idx, self.quiet_tree, self.link_radius)
-            grid = grid_measure(self.points[members], self.reference_normals[members], depth, self.cell,
-                                column=self.column, sign=1.0 if kind == "removed" else -1.0,
-                                gap=self.bridge_radius,
-                                quiet=_quiet_near(self.points, self.quiet, members, self.link_radius),
-                                rim_normals=self.reference_normals[rim],
-                                facing_back=self.facing_back[members])
-            if grid is not None:
+            grids = self._patch_grids(kind, members)
+            if grids is not None:
                 # The height grid sees the footprint's true extent: per-point
                 # discs overstate it for a strip of overlapping views along an
                 # edge, where stray far matches cluster. Only what was seen
                 # counts here: filling the unseen in would let scattered
                 # noise clusters grow past the minimum.
-                if grid.seen_area < min_area:
+                if sum(g.seen_area for g in grids) < min_area:
                     return None
-                return _Candidate(grid.volume, kind, members, grid.area)
+                return _Candidate(sum(g.volume for g in grids), kind, members,
+                                  sum(g.area for g in grids))
         return _Candidate(abs(float(np.sum(fp * np.abs(depth)))), kind, members,
                           float(np.maximum(fp, 0.0).sum()))
+
+    def _patch_grids(self, kind: str, members: np.ndarray) -> list[GridMeasure] | None:
+        """One grid for the region, else the fewest patches (up to :data:`MAX_PATCHES`) that each take one."""
+        assert self.reference_normals is not None
+        whole = self._grid(kind, members)
+        if whole is not None:
+            return [whole]
+        normals = self.reference_normals[members]
+        finite = np.isfinite(normals).all(axis=1)
+        for count in range(2, MAX_PATCHES + 1):
+            if finite.sum() < count * MIN_PATCH_POINTS:
+                return None
+            label = _normal_clusters(normals[finite], count)
+            parts = [members[finite][label == j] for j in range(count)]
+            grids = [self._grid(kind, part) for part in parts]
+            if all(g is not None for g in grids):
+                return [g for g in grids if g is not None]
+        return None
+
+    def _grid(self, kind: str, members: np.ndarray) -> GridMeasure | None:
+        """The height grid of these points (None: too curved under them for one plane)."""
+        assert self.reference_normals is not None
+        if len(members) < MIN_PATCH_POINTS:
+            return None
+        rim = _rim(self.points, members, self.quiet_idx, self.quiet_tree, self.link_radius)
+        return grid_measure(self.points[members], self.reference_normals[members], self.depth[members],
+                            self.cell, column=self.column, sign=1.0 if kind == "removed" else -1.0,
+                            gap=self.bridge_radius,
+                            quiet=_quiet_near(self.points, self.quiet, members, self.link_radius),
+                            rim_normals=self.reference_normals[rim],
+                            facing_back=self.facing_back[members])
 
     def labelled(self, candidates: list[_Candidate]) -> tuple[np.ndarray, tuple[Region, ...]]:
         """Region ids per point and the regions, in the order given."""
@@ -311,3 +348,24 @@ def _quiet_near(points: np.ndarray, quiet: np.ndarray, members: np.ndarray,
     inside = quiet & (points >= lo).all(axis=1) & (points <= hi).all(axis=1)
     return points[inside]
 
+
+def _normal_clusters(normals: np.ndarray, count: int, iterations: int = 12) -> np.ndarray:
+    """Spherical k-means of unit normals into ``count`` clusters (labels (m,) int64).
+
+    Seeded deterministically: the normal nearest the mean, then each next
+    seed the normal farthest from those chosen.
+    """
+    unit = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    seeds = [int(np.argmax(unit @ unit.mean(axis=0)))]
+    for _ in range(count - 1):
+        closeness = np.max(unit @ unit[seeds].T, axis=1)
+        seeds.append(int(np.argmin(closeness)))
+    centres = unit[seeds]
+    label = np.zeros(len(unit), dtype=np.int64)
+    for _ in range(iterations):
+        label = np.argmax(unit @ centres.T, axis=1)
+        sums = np.zeros_like(centres)
+        np.add.at(sums, label, unit)
+        lengths = np.linalg.norm(sums, axis=1, keepdims=True)
+        centres = np.where(lengths > 0, sums / np.maximum(lengths, 1e-12), centres)
+    return label
