@@ -10,7 +10,9 @@
 ``cylinders``     its kernel: members of a normal's cylinder, robust medians, edge test.
 ``evidence``      lines of sight between two scans: removed, added, or no data.
 ``sightlines``    its kernel: the cells a line from a point to its sensor passes.
+``rim``           a change's outline grown at a finer scale than its inside.
 ``regions``       changed points grouped into regions and measured.
+``refinements``   regions within the model's uncertainty: refinements, not changes.
 ``grid``          a region's volume on a grid of feet and heights.
 ``bridge``        regions joined across small gaps.
 ``labels``        the per-point properties of ``scan_labels.ply``.

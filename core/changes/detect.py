@@ -17,7 +17,7 @@ The paper's step 4, made trustworthy:
    region no line of sight vouches for is dropped (no data).
 4. The threshold is the level of detection (:mod:`core.points.noise`) from each
    input's measured noise and the registration error, unless a tolerance
-   is given; each change's outline is then decided at a finer scale
+   is given; each change's outline is then grown at a finer scale
    (:mod:`core.changes.rim`), and changed points are grouped into regions
    (:mod:`core.changes.regions`): large enough to be more than noise, or
    small but standing several levels of detection off the old surface.
@@ -52,6 +52,7 @@ from core.changes.measure import NEIGHBOURHOOD_POINTS, Comparison, Pass, Scales
 from core.changes.mesh_distance import MeshDistance
 from core.changes.normals import noise_scale_normals, outward_normals
 from core.changes.refine import largest_motion, refine_on_stable, stable_points
+from core.changes.refinements import split_refinements
 from core.changes.regions import Region, area_per_point, group_regions
 from core.changes.result import ChangeResult, NoiseFigures
 from core.changes.rim import plane_distances, sharpen_outline
@@ -399,40 +400,3 @@ def _result(reference: Geometry, comparison: Comparison, current: Pass, grouping
                         distance=distance, region=grouping.labels, regions=grouping.regions,
                         registration=reg_result, seconds=seconds, reference_kind=reference.kind,
                         refinement=grouping.refinement, refinements=grouping.refinements)
-
-
-def split_refinements(labels: np.ndarray, regions: tuple[Region, ...], within: np.ndarray,
-                      ) -> tuple[np.ndarray, tuple[Region, ...], np.ndarray, tuple[Region, ...]]:
-    """Regions whose points mostly stay within the old surface's uncertainty become refinements.
-
-    Parameters
-    ----------
-    labels : (n,) int
-        Region id per scan point, -1 for none.
-    regions : tuple of Region
-    within : (n,) bool
-        Each scan point's distance is within the uncertainty of its closest
-        model face plus its level of detection (always for inferred faces).
-
-    Returns
-    -------
-    labels : (n,) int64
-        The remaining regions, renumbered from 0.
-    regions : tuple of Region
-    refinement : (n,) int64
-        Refinement id per point, -1 for none.
-    refinements : tuple of Region
-    """
-    labels = np.asarray(labels)
-    new_labels = np.full(len(labels), -1, dtype=np.int64)
-    refinement = np.full(len(labels), -1, dtype=np.int64)
-    kept: list[Region] = []
-    refined: list[Region] = []
-    for region in regions:
-        mask = labels == region.id
-        # The majority decides: a carve's rim on measured surface does not
-        # make a refinement a change, nor the reverse.
-        to, out = (refinement, refined) if within[mask].mean() > 0.5 else (new_labels, kept)
-        to[mask] = len(out)
-        out.append(dataclasses.replace(region, id=len(out)))
-    return new_labels, tuple(kept), refinement, tuple(refined)
