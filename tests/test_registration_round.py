@@ -1,0 +1,54 @@
+"""A turned part with one feature off its axis, scanned twice turned about
+that axis: registration must find the turn (issue 15).
+
+Its principal axes across the round are undetermined, so the PCA frames
+alone land the feature anywhere round the axis, and a robust ICP from there
+treats the feature as a change and keeps the wrong turn. Fresh shafts from
+the run's seed (:func:`conftest.run_seed`), scanned by the simulator's ray
+caster (:func:`bench.generate.scans.scan`, 0.1 mm noise).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from conftest import run_seed
+
+from bench.generate import solids as s
+from bench.generate.scans import scan
+from core.registration.align import register
+from core.registration.icp import rotation_angle_deg
+from simulators.physics import resting_pose
+
+POINTS = 30_000
+PROFILE = "nextengine-macro"
+ROTATION_TOLERANCE_DEG = 1.0
+
+
+def shaft_with_boss(rng: np.random.Generator) -> trimesh.Trimesh:
+    """A shaft standing on its end with a boss on its side and a bore in its top."""
+    r, h = float(rng.uniform(8.0, 14.0)), float(rng.uniform(40.0, 70.0))
+    body = s.cylinder_z(r, h, z0=0.0, x=0.0, y=0.0)
+    boss_r = float(rng.uniform(0.2, 0.35) * r)
+    body += s.cylinder_along(np.array([0.0, 0.0, float(rng.uniform(0.3, 0.7) * h)]),
+                             np.array([1.0, 0.0, 0.0]), boss_r, r + float(rng.uniform(3.0, 6.0)))
+    body -= s.cylinder_z(float(rng.uniform(0.2, 0.4) * r), 0.3 * h, z0=0.75 * h, x=0.0, y=0.0)
+    return s.mesh_of(s.checked(body, "shaft"))
+
+
+def _rz(angle_rad: float) -> np.ndarray:
+    c, si = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_shaft_turned_about_its_axis_is_registered() -> None:
+    rng = np.random.default_rng([run_seed(), 161])
+    mesh = shaft_with_boss(rng)
+    target_pose = resting_pose(mesh, _rz(rng.uniform(0, 2 * np.pi)))
+    source_pose = resting_pose(mesh, _rz(rng.uniform(0, 2 * np.pi)))
+    target = scan(mesh, target_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
+    source = scan(mesh, source_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
+    truth = target_pose @ np.linalg.inv(source_pose)
+    result = register(source, target, seed=run_seed() % 1000)
+    error_deg = rotation_angle_deg(result.transform, truth)
+    assert error_deg < ROTATION_TOLERANCE_DEG, (error_deg, result.reason)
