@@ -33,8 +33,8 @@ ASIDE_COS = float(np.cos(np.radians(45.0)))
 #: this share of the cells around it are the region's (the rest measured
 #: unchanged surface).
 HOLE_BORDER_SHARE = 0.5
-#: A cell of a seen underside that holds no point of it borrows the nearest
-#: underside cell's height this many cells away at most (the sampling's gaps).
+#: A cell of a seen top or underside that holds no point of it borrows the
+#: nearest such cell's height this many cells away at most (the sampling's gaps).
 UNDERSIDE_REACH_CELLS = 2.0
 
 

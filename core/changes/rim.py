@@ -1,4 +1,4 @@
-"""A change's outline decided at a finer scale than its inside.
+"""A change's outline grown at a finer scale than its inside.
 
 The distances that find a change are medians over an averaging disc
 (:data:`core.changes.measure.NEIGHBOURHOOD_POINTS` points), which is what
@@ -72,7 +72,7 @@ def sharpen_outline(tree: cKDTree, normals: np.ndarray, raw: Callable[[np.ndarra
                     distance: np.ndarray,
                     changed: np.ndarray, lod: np.ndarray, radius: float,
                     averaged_points: int) -> np.ndarray:
-    """``changed`` with the points along each change's outline decided at a finer scale.
+    """``changed`` grown by the unchanged points along each change's outline that a finer scale finds changed.
 
     Parameters
     ----------
@@ -91,7 +91,7 @@ def sharpen_outline(tree: cKDTree, normals: np.ndarray, raw: Callable[[np.ndarra
         Level of detection of the averaged distances; their median over the
         cloud is the outline's.
     radius : float
-        The averaging radius: the band re-decided is this wide each side.
+        The averaging radius: unchanged points this close to a changed one are looked at again.
     averaged_points : int
         How many points the averaged distances hold: the outline's
         threshold is ``lod`` times the square root of its ratio to
