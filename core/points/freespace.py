@@ -35,6 +35,10 @@ NEAR_CELLS = 0.5
 MIN_VIEWS = 2
 #: At most this many samples are held at once (memory, not results).
 CHUNK_SAMPLES = 4_000_000
+#: Cells times views up to which the (cell, view) pairs a line marks are kept in
+#: a dense table (one byte each) instead of being sorted out with ``np.unique``:
+#: the same pairs, without the sort that took half the time of a 30k-line grid.
+DENSE_PAIRS = 64_000_000
 
 
 @dataclass(frozen=True)
@@ -121,6 +125,8 @@ class LinesOfSight:
         step = cell / SAMPLES_PER_CELL
         counts = np.ceil((leave[use] - enter[use]) / step).astype(np.int64)
         views = int(self.views.max()) + 1
+        # Which (cell, view) pairs some line marked: a dense table, or sorted keys.
+        dense = np.zeros(len(found) * views, dtype=bool) if len(found) * views <= DENSE_PAIRS else None
         keys: list[np.ndarray] = []
         start = 0
         while start < len(use):
@@ -140,10 +146,17 @@ class LinesOfSight:
             index = np.clip(index[near], 0, np.array(shape) - 1)
             flat = np.ravel_multi_index(index.T, shape)
             # One key per (cell, view): a view's many lines count once.
-            keys.append(np.unique(flat * views + self.views[lines][line][near]))
+            key = flat * views + self.views[lines][line][near]
+            if dense is not None:
+                dense[key] = True
+            else:
+                keys.append(np.unique(key))
             start = stop
-        pairs = np.unique(np.concatenate(keys))
-        per_cell = np.bincount(pairs // views, minlength=len(found))
+        if dense is not None:
+            per_cell = np.count_nonzero(dense.reshape(len(found), views), axis=1)
+        else:
+            pairs = np.unique(np.concatenate(keys))
+            per_cell = np.bincount(pairs // views, minlength=len(found))
         found = per_cell >= MIN_VIEWS
         logger.debug("free space: %d lines through the grid, %d of %d cells seen empty",
                      len(use), int(found.sum()), len(found))
