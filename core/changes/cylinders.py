@@ -40,11 +40,24 @@ def cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length:
     ball = float(np.hypot(radius, half_length))
     dist, nbr = tree.query(centres, k=k_query, distance_upper_bound=ball, workers=-1)
     valid = np.isfinite(dist)
-    safe = np.where(valid, nbr, 0)
-    v = other[safe] - p[:, None, :]                       # (m, k, 3)
-    t = np.einsum("mkj,mj->mk", v, nrm)
-    lateral2 = np.einsum("mkj,mkj->mk", v, v) - t * t
-    inside = valid & (lateral2 <= radius * radius) & (np.abs(t - centre_t[:, None]) <= half_length)
+    # Missing neighbours sort last and lie in no cylinder: the columns no row
+    # fills and the rows with none (segments in empty space, most of a walk)
+    # are left out of the arithmetic.
+    found = valid.sum(axis=1)
+    width = int(found.max(initial=0))
+    rows = np.flatnonzero(found > 0)
+    safe = np.zeros((len(idx), width), dtype=np.int64)
+    t = np.zeros((len(idx), width))
+    inside = np.zeros((len(idx), width), dtype=bool)
+    if len(rows) == 0 or width == 0:
+        return safe, t, inside
+    valid = valid[rows, :width]
+    safe_rows = np.where(valid, nbr[rows, :width], 0)
+    v = other[safe_rows] - p[rows, None, :]                       # (m, k, 3)
+    t_rows = np.einsum("mkj,mj->mk", v, nrm[rows])
+    lateral2 = np.einsum("mkj,mkj->mk", v, v) - t_rows * t_rows
+    safe[rows], t[rows] = safe_rows, t_rows
+    inside[rows] = valid & (lateral2 <= radius * radius) & (np.abs(t_rows - centre_t[rows, None]) <= half_length)
     return safe, t, inside
 
 
@@ -61,17 +74,27 @@ def _measure_chunk(idx: np.ndarray, centre_t: np.ndarray | float, half_length: f
     """
     nbr, t, inside = cylinder_members(idx, centre_t, half_length, scan_points, scan_normals,
                                        reference_points, reference_tree, radius, k_query)
+    m = len(idx)
+    median, spread = np.full(m, np.nan), np.full(m, np.nan)
+    n_ok, n_away = np.zeros(m, dtype=np.int64), np.zeros(m, dtype=np.int64)
+    mean_n = np.zeros((m, 3))
+    # An empty cylinder has no median, no count and a zero mean normal.
+    rows = np.flatnonzero(inside.any(axis=1))
+    if len(rows) == 0:
+        return median, n_ok, n_away, mean_n, spread
+    nbr, t, inside, at = nbr[rows], t[rows], inside[rows], idx[rows]
     ref_n = reference_normals[nbr]
-    cos = np.einsum("mkj,mj->mk", ref_n, scan_normals[idx])
+    cos = np.einsum("mkj,mj->mk", ref_n, scan_normals[at])
     compatible = inside & (cos > cos_min)
-    compatible &= ~_not_crossed(reference_points[nbr], t, compatible, scan_points[idx], scan_normals[idx],
+    compatible &= ~_not_crossed(reference_points[nbr], t, compatible, scan_points[at], scan_normals[at],
                                 cos_min, band)[:, None]
-    n_ok = compatible.sum(axis=1)
-    n_away = (inside & ~compatible).sum(axis=1)
-    mean_n = np.einsum("mk,mkj->mj", compatible.astype(np.float64), ref_n)
-    mean_n /= np.maximum(np.linalg.norm(mean_n, axis=1, keepdims=True), 1e-300)
-    median = _masked_median(t, compatible)
-    return median, n_ok, n_away, mean_n, _masked_spread(t, compatible, median)
+    n_ok[rows] = compatible.sum(axis=1)
+    n_away[rows] = (inside & ~compatible).sum(axis=1)
+    normal = np.einsum("mk,mkj->mj", compatible.astype(np.float64), ref_n)
+    mean_n[rows] = normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    median[rows] = _masked_median(t, compatible)
+    spread[rows] = _masked_spread(t, compatible, median[rows])
+    return median, n_ok, n_away, mean_n, spread
 
 
 def _not_crossed(members: np.ndarray, t: np.ndarray, mask: np.ndarray, start: np.ndarray, axis: np.ndarray,
