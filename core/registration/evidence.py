@@ -106,18 +106,25 @@ class SeenThrough:
         return float(hit.mean())
 
 
-def lines_of(cloud: PointCloud, exclude: np.ndarray | None = None) -> LinesOfSight | None:
+def lines_of(cloud: PointCloud, exclude: np.ndarray | None = None, *,
+             seed: int = 0) -> LinesOfSight | None:
     """A cloud's lines of sight (its ``view`` field numbering the views), masked points left out.
 
+    At most :data:`MAX_LINES` of them, a random subset picked with ``seed``
+    before the lines are built (the whole scan's were built, then thinned).
     None when the cloud does not say where its sensor was.
     """
     sensors = cloud.sensor_positions()
     if sensors is None:
         return None
-    views = cloud.fields.get("view")
+    points = np.asarray(cloud.points, dtype=np.float64)
     keep = np.ones(len(cloud), dtype=bool) if exclude is None else ~np.asarray(exclude, dtype=bool)
-    lines = LinesOfSight.of(np.asarray(cloud.points, dtype=np.float64)[keep], sensors[keep],
-                            None if views is None else np.asarray(views)[keep])
+    keep &= np.isfinite(points).all(axis=1) & np.isfinite(sensors).all(axis=1)
+    pick = np.flatnonzero(keep)
+    if len(pick) > MAX_LINES:
+        pick = np.sort(np.random.default_rng(seed).choice(pick, MAX_LINES, replace=False))
+    views = cloud.fields.get("view")
+    lines = LinesOfSight.of(points[pick], sensors[pick], None if views is None else np.asarray(views)[pick])
     return lines if lines is not None and len(lines.points) else None
 
 
