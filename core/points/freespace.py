@@ -139,12 +139,13 @@ class LinesOfSight:
             t = enter[lines][line] + step * (np.arange(len(line)) - first)
             at = self.points[lines][line] + t[:, None] * direction[lines][line]
             grid_at = (at - lower - 0.5 * cell) / cell
-            index = np.rint(grid_at).astype(np.int64)
+            rounded = np.rint(grid_at)
+            grid_at -= rounded  # now each sample's offset from its nearest grid point
             # Only samples near a grid point mark it: a line passing a grid
             # point at most half a cell away (the sample step is half a cell).
-            near = np.einsum("ij,ij->i", grid_at - index, grid_at - index) <= NEAR_CELLS**2
-            index = np.clip(index[near], 0, np.array(shape) - 1)
-            flat = np.ravel_multi_index(index.T, shape)
+            near = np.einsum("ij,ij->i", grid_at, grid_at) <= NEAR_CELLS**2
+            index = np.clip(rounded[near].astype(np.int64), 0, np.array(shape) - 1)
+            flat = (index[:, 0] * shape[1] + index[:, 1]) * shape[2] + index[:, 2]
             # One key per (cell, view): a view's many lines count once.
             key = flat * views + self.views[lines][line][near]
             if dense is not None:
