@@ -269,6 +269,9 @@ class ProcessTimes:
 def process_seconds(case: Case, runs: int, seed: int) -> ProcessTimes:
     """Whole processes on the case's pair written to PLY: ours, Open3D's, and the start-up alone.
 
+    The files keep the scans' per-point fields (views, sensor positions), which
+    Open3D's reader ignores.
+
     Run ``r`` moves the source by the same random pose as trial ``r`` of
     :func:`run_case` with this ``seed``, so the in-process trials and the
     processes see the same inputs.
@@ -277,7 +280,9 @@ def process_seconds(case: Case, runs: int, seed: int) -> ProcessTimes:
     rng = np.random.default_rng(seed)
     with tempfile.TemporaryDirectory() as tmp:
         src, tgt = Path(tmp) / "source.ply", Path(tmp) / "target.ply"
-        write_ply(tgt, case.target.points, case.target.normals)
+        # With the scans' fields (view, sensor position): station scans carry them, and with them
+        # station register judges near-symmetric poses by lines of sight, as in-process.
+        write_ply(tgt, case.target.points, case.target.normals, dict(case.target.fields))
         station = str(Path(sys.executable).with_name("station"))
         commands = {"station": [station, "register", str(src), str(tgt), "--json"],
                     "open3d": [sys.executable, "-m", "bench.registration_open3d", str(src), str(tgt)],
@@ -285,7 +290,7 @@ def process_seconds(case: Case, runs: int, seed: int) -> ProcessTimes:
         times: dict[str, list[float]] = {name: [] for name in commands}
         for _ in range(runs):  # interleaved, so a busy spell on the machine hits all alike
             moved = case.source.transformed(random_pose(rng, size))
-            write_ply(src, moved.points, moved.normals)
+            write_ply(src, moved.points, moved.normals, dict(moved.fields))
             for name, command in commands.items():
                 started = time.perf_counter()
                 subprocess.run(command, check=True, stdout=subprocess.DEVNULL, cwd=ROOT)
