@@ -21,6 +21,33 @@ PLANE_CLARITY = 2.0
 CHUNK = 20_000
 
 
+class Reach:
+    """Which places have any of a cloud's points within ``reach``: cells of that size, grown by one.
+
+    A point within ``reach`` of ``x`` lies in ``x``'s cell or a neighbour of
+    it, so where no grown cell holds ``x`` a neighbour query would find
+    nothing: a walk's segments in empty space need no query.
+    """
+
+    def __init__(self, points: np.ndarray, reach: float) -> None:
+        # A hair wider, so rounding in the cell arithmetic cannot drop a point at exactly ``reach``.
+        self.cell = float(reach) * (1.0 + 1e-9)
+        self.corner = points.min(axis=0) - 2.0 * self.cell
+        ijk = np.floor((points - self.corner) / self.cell).astype(np.int64)
+        self.dims = ijk.max(axis=0, initial=0) + 3
+        ijk = np.column_stack(np.unravel_index(np.unique(np.ravel_multi_index(ijk.T, self.dims)), self.dims))
+        offsets = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), axis=-1).reshape(-1, 3)
+        grown = (ijk[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
+        self.keys = np.unique(np.ravel_multi_index(grown.T, self.dims))
+
+    def near(self, x: np.ndarray) -> np.ndarray:
+        """(m,) bool: False where no point of the cloud lies within ``reach`` of ``x`` (m, 3)."""
+        ijk = np.floor((x - self.corner) / self.cell).astype(np.int64)
+        inside = ((ijk >= 0) & (ijk < self.dims)).all(axis=1)
+        flat = np.ravel_multi_index(np.clip(ijk, 0, self.dims - 1).T, self.dims)
+        pos = np.clip(np.searchsorted(self.keys, flat), 0, max(len(self.keys) - 1, 0))
+        return inside & (self.keys[pos] == flat) if len(self.keys) else np.zeros(len(x), dtype=bool)
+
 
 def cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length: float,
                       points: np.ndarray, normals: np.ndarray, other: np.ndarray,

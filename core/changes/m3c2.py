@@ -36,9 +36,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from core.changes.cylinders import Reach, measure_cylinders, scan_crossings, scan_sides
+
 # Re-exported: mesh distances and the noise figures take their median from here.
 from core.changes.cylinders import masked_median as masked_median
-from core.changes.cylinders import measure_cylinders, scan_crossings, scan_sides
 
 logger = logging.getLogger(__name__)
 
@@ -279,7 +280,10 @@ class _ReferenceSearch:
         hit_t = np.full(len(self.scan_points), np.nan)
         open_dirs = {+1.0: points[~ok], -1.0: points[~ok]}
         steps = int(np.ceil(max(self.max_depth - self.first_half, 0.0) / step)) + 1
-        shared = self._shared()
+        # A segment's queries reach this far from its centre: where neither
+        # cloud has a point that near, the segment is empty space.
+        ball = float(np.hypot(self.radius, step / 2.0))
+        near_reference, near_scan = Reach(self.reference_points, ball), Reach(self.scan_points, ball)
         for k in range(1, steps + 1):
             for sign in (+1.0, -1.0):
                 idx = open_dirs[sign]
@@ -296,10 +300,8 @@ class _ReferenceSearch:
                 if len(idx) == 0:
                     open_dirs[sign] = waiting
                     continue
-                t_seg, n_ok, n_away, _, _ = measure_cylinders(idx, centre_t, step / 2.0, *shared)
-                (blocked_scan,) = scan_crossings(idx, centre_t, step, self.scan_points, self.scan_normals,
-                                                 self.scan_tree, self.radius, self.k_query,
-                                                 self.block_count, self.own_band)
+                t_seg, n_ok, n_away, blocked_scan = self._segment(
+                    idx, centre_t, near_reference.near(centres[in_box]), near_scan.near(centres[in_box]))
                 # Where the scan's own surface crosses the segment too, the
                 # reference points there are that surface's old state (the
                 # far face of a wall across a slot), not this point's.
@@ -316,6 +318,26 @@ class _ReferenceSearch:
         if len(hit):
             self._settle(found, hit, hit_t[hit], max(step, self.band), min_count)
         return found, thin_t
+
+    def _segment(self, idx: np.ndarray, centre_t: float, near_reference: np.ndarray, near_scan: np.ndarray,
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One segment of each line of ``idx``: the reference's median offset, compatible and
+        facing-away counts there, and whether the scan's own surface crosses it.
+
+        Queried only where each cloud has points within reach of the segment
+        (``near_reference``, ``near_scan``): elsewhere it is empty.
+        """
+        m = len(idx)
+        t_seg, n_ok, n_away = np.full(m, np.nan), np.zeros(m, dtype=np.int64), np.zeros(m, dtype=np.int64)
+        blocked_scan = np.zeros(m, dtype=bool)
+        if near_reference.any():
+            t_seg[near_reference], n_ok[near_reference], n_away[near_reference], _, _ = measure_cylinders(
+                idx[near_reference], centre_t, self.step / 2.0, *self._shared())
+        if near_scan.any():
+            (blocked_scan[near_scan],) = scan_crossings(
+                idx[near_scan], centre_t, self.step, self.scan_points, self.scan_normals, self.scan_tree,
+                self.radius, self.k_query, self.block_count, self.own_band)
+        return t_seg, n_ok, n_away, blocked_scan
 
     def measure_thin(self, points: np.ndarray, thin_t: np.ndarray, min_count: int) -> _Found:
         """Measure, with ``min_count`` points enough, where :meth:`run` met the reference too thinly.
