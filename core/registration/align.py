@@ -93,6 +93,7 @@ from core.registration.search import (
     refine,
     widen_for_noise,
 )
+from core.registration.spin import settled, turned_best
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -262,9 +263,18 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
         raise RegistrationError(
             f"no trustworthy alignment: residual {best_score.rmse:.3g} is over "
             f"{MAX_RMSE_FRACTION:.0%} of the inlier distance {inlier:.3g}; is it the same object?")
+    # ICP leaves a turned part's angle about its axis to chance: its features decide it.
+    final, _ = turned_best(final, (src_points, src_normals), (tgt_points, tgt_normals),
+                           lambda pose: refine([Candidate("turned", pose)], fine_src, fine_tgt,
+                                               [IcpStage(2.0 * inlier, inlier, 15)], inlier)[0],
+                           inlier=inlier, oriented=oriented, seed=seed)
+    clock.lap("spin")
     final, polished = _polish_best(final, src_points, src_normals if oriented else None, tgt_points,
                                    tgt_tree, fine_src, fine_tgt, scales, inlier, seed)
     clock.lap("polish")
+    final = settled(final, (src_points, src_normals), (tgt_points, tgt_normals), inlier=inlier,
+                    oriented=oriented, seed=seed)
+    clock.lap("spin")
     return _result(final, ruled_out, weighed, oriented, scales, inlier, polished, clock)
 
 

@@ -1,0 +1,351 @@
+"""Where a turned part is turned to about its axis, decided by its features.
+
+A turned part's surface is nearly one of revolution. Point-to-plane pairs
+on it exert no torque about its axis, so ICP lets the pose drift about that
+axis to wherever noise and partial overlap put it: tens of degrees, on a
+shaft with a flat and two cross holes, even from the true pose. Only the
+features that break the symmetry (flats, cross holes, bolt holes, keyways,
+a glued handle) say how the part is turned, and they are a percent or two
+of its points. So, after ICP:
+
+1. **The axis** is the rotation whose velocity field is most nearly tangent
+   to the target's surface: each point ``p`` with normal ``n`` asks
+   ``n · (a × p + ā) = 0``, a linear least-squares problem in ``(a, ā)``
+   (Pottmann and Randrup, "Rotational and helical surface approximation for
+   reverse engineering", 1998). The surface is one of revolution when most
+   points satisfy it within :data:`SURFACE_DEG` and the fit is clearly
+   better about that axis than about any other (:data:`AXIS_GAP`); a sphere
+   or a plane, unchanged by several rotations, does not qualify.
+2. **Features** are the points, of both clouds, that do not.
+3. **Every turn** about the axis is scored by the source's features lying on
+   the target's features and facing the same way, every :data:`STEP_DEG`,
+   then finer about the best.
+4. The pose turns only when the best turn's score beats the current pose's
+   clearly, both measured above the median turn's (noise makes features
+   that meet at any turn; :data:`TURN_GAIN`, :data:`MIN_GAIN_POINTS`): a
+   part with true symmetry (three bolt holes at 120°) keeps the pose ICP found.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from core.registration.candidates import Candidate
+from core.registration.icp import PoseScore
+from core.registration.search import DISTINCT_DEG
+
+logger = logging.getLogger(__name__)
+
+#: A point lies on the surface of revolution when its normal is within this
+#: angle of perpendicular to the rotation's velocity there.
+SURFACE_DEG = 15.0
+#: Share of the target's points that must lie on it.
+REVOLUTION_SHARE = 0.7
+#: The best axis's residual against the next: a sphere or a plane has more
+#: than one rotation that leaves it in place, and no single axis to turn about.
+AXIS_GAP = 0.1
+#: Features needed on each side for a turn to be judged at all.
+MIN_FEATURES = 20
+#: Points the fits and the scores use at most (subsampled at random).
+MAX_POINTS = 50_000
+MAX_FEATURES = 4_000
+#: The coarse turn step and the fine one about the best.
+STEP_DEG = 2.0
+FINE_STEP_DEG = 0.25
+#: A turn wins when its feature score, above the median turn's, is this
+#: many times the current pose's...
+TURN_GAIN = 1.5
+#: ...and at least this many source features more lie on target features.
+MIN_GAIN_POINTS = 10.0
+#: Feature pairs must face the same way this well (cosine).
+FACING_COS = 0.7
+#: A turned and refitted pose must fit what it overlaps about as closely as
+#: the pose ICP found (residual at most this many times)...
+KEEP_RMSE = 1.3
+#: ...and overlap at least this share of what that pose did.
+KEEP_FITNESS = 0.5
+#: Poses that differ by a turn about an axis within this of the part's are
+#: the same pose turned.
+SAME_AXIS_DEG = 5.0
+
+
+@dataclass(frozen=True)
+class Axis:
+    """A surface's axis of revolution.
+
+    Attributes
+    ----------
+    direction : (3,) float64
+        Unit direction.
+    point : (3,) float64
+        A point on it.
+    share : float
+        Share of the points whose normals are consistent with it.
+    gap : float
+        Its least-squares residual against the next best rotation's.
+    """
+
+    direction: np.ndarray
+    point: np.ndarray
+    share: float
+    gap: float
+
+    def off_surface(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """``(n,) bool``: points whose normal is not perpendicular to the turn's velocity (features)."""
+        velocity = np.cross(self.direction, points - self.point)
+        speed = np.linalg.norm(velocity, axis=1)
+        sine = np.abs(np.einsum("ij,ij->i", normals, velocity)) / np.maximum(speed, 1e-12)
+        # Points on the axis itself have no velocity: no say either way.
+        return (sine > np.sin(np.radians(SURFACE_DEG))) & (speed > 1e-9 * max(1.0, float(speed.max())))
+
+    def turn(self, angle_deg: float) -> np.ndarray:
+        """``(4, 4)``: the rotation by ``angle_deg`` about this axis."""
+        k = self.direction
+        theta = np.radians(angle_deg)
+        cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        rotation = np.eye(3) + np.sin(theta) * cross + (1.0 - np.cos(theta)) * cross @ cross
+        out = np.eye(4)
+        out[:3, :3] = rotation
+        out[:3, 3] = self.point - rotation @ self.point
+        return out
+
+
+@dataclass(frozen=True)
+class Spin:
+    """What the search found.
+
+    Attributes
+    ----------
+    transform : (4, 4) float64
+        The pose, turned or as given.
+    turned_deg : float
+        The turn applied (0 when the pose stayed).
+    axis : Axis or None
+        None when the target is not a surface of revolution.
+    score_before, score_after : float
+        Source features on target features (weighted count) before and after.
+    """
+
+    transform: np.ndarray
+    turned_deg: float
+    axis: Axis | None
+    score_before: float
+    score_after: float
+
+
+def axis_of_revolution(points: np.ndarray, normals: np.ndarray) -> Axis | None:
+    """The axis about which ``points`` (``(n, 3)``, unit ``normals``) form a surface of revolution, or None.
+
+    Normals may point either way: the fit and the test use them squared.
+    """
+    centre = points.mean(axis=0)
+    local = points - centre
+    rows = np.hstack([np.cross(local, normals), normals])
+    moments = rows.T @ rows / len(points)
+    a_a, a_b, b_b = moments[:3, :3], moments[:3, 3:], moments[3:, 3:]
+    # ā minimises the residual for each a in closed form; what is left is a
+    # 3 x 3 eigenproblem in a (|a| = 1). pinv: a plane's normals span one direction.
+    b_inv = np.linalg.pinv(b_b)
+    reduced = a_a - a_b @ b_inv @ a_b.T
+    values, vectors = np.linalg.eigh(0.5 * (reduced + reduced.T))
+    if not np.isfinite(values).all() or values[1] <= 0:
+        return None
+    direction = vectors[:, 0] / np.linalg.norm(vectors[:, 0])
+    a_bar = -b_inv @ a_b.T @ direction
+    # The velocity a × p + ā vanishes on the axis: a × c = -ā, so c = a × ā (|a| = 1).
+    point = centre + np.cross(direction, a_bar)
+    gap = float(max(values[0], 0.0) / values[1])
+    axis = Axis(direction=direction, point=point, share=0.0, gap=gap)
+    share = float(1.0 - axis.off_surface(points, normals).mean())
+    return Axis(direction=direction, point=point, share=share, gap=gap)
+
+
+def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, target_points: np.ndarray,
+                    target_normals: np.ndarray, transform: np.ndarray, *, distance: float,
+                    oriented: bool = True, seed: int = 0, window_deg: float | None = None) -> Spin:
+    """Turn ``transform`` (SOURCE to TARGET) about the target's axis to where the features agree.
+
+    Parameters
+    ----------
+    source_points, source_normals : (n, 3) float
+        The source, in its own frame; outward unit normals.
+    target_points, target_normals : (m, 3) float
+        The target likewise.
+    transform : (4, 4) float
+        The pose ICP found.
+    distance : float
+        Feature points pair within this distance (the inlier distance).
+    oriented : bool
+        Both clouds' normals point outwards; False: pairs may face either way.
+    seed : int
+        Seeds the subsampling.
+    window_deg : float, optional
+        Search only turns within this of the pose (default: all round).
+
+    Returns
+    -------
+    Spin
+    """
+    transform = np.asarray(transform, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    tgt = _subset(len(target_points), MAX_POINTS, rng)
+    tgt_points, tgt_normals = target_points[tgt], target_normals[tgt]
+    axis = axis_of_revolution(tgt_points, tgt_normals)
+    unchanged = Spin(transform, 0.0, axis, 0.0, 0.0)
+    if axis is None or axis.share < REVOLUTION_SHARE or axis.gap > AXIS_GAP:
+        return unchanged
+    src = _subset(len(source_points), MAX_POINTS, rng)
+    moved = source_points[src] @ transform[:3, :3].T + transform[:3, 3]
+    moved_normals = source_normals[src] @ transform[:3, :3].T
+    src_feature = axis.off_surface(moved, moved_normals)
+    tgt_feature = axis.off_surface(tgt_points, tgt_normals)
+    if src_feature.sum() < MIN_FEATURES or tgt_feature.sum() < MIN_FEATURES:
+        return unchanged
+    pick = _subset(int(src_feature.sum()), MAX_FEATURES, rng)
+    features = _Features(moved[src_feature][pick], moved_normals[src_feature][pick],
+                         tgt_points[tgt_feature], tgt_normals[tgt_feature], distance, oriented)
+    coarse = np.arange(0.0, 360.0, STEP_DEG)
+    if window_deg is not None:
+        coarse = coarse[(coarse <= window_deg) | (coarse >= 360.0 - window_deg)]
+    scores = np.array([features.score(axis.turn(t)) for t in coarse])
+    best = float(coarse[int(np.argmax(scores))])
+    fine = best + np.arange(-STEP_DEG, STEP_DEG + 1e-9, FINE_STEP_DEG)
+    fine_scores = np.array([features.score(axis.turn(t)) for t in fine])
+    angle = float(fine[int(np.argmax(fine_scores))])
+    before, after = float(scores[0]), float(fine_scores.max())
+    angle = (angle + 180.0) % 360.0 - 180.0
+    # Noise makes features too, and they meet target features at every turn
+    # alike: only what stands above the typical turn's score is a match.
+    background = float(np.median(scores)) if window_deg is None else 0.0
+    # About a refitted pose (a window) any clear gain is the turn ICP let drift.
+    gain = TURN_GAIN if window_deg is None else 1.0
+    if after - background < gain * max(before - background, 0.0) or after - before < MIN_GAIN_POINTS:
+        logger.debug("spin: axis kept (features %.1f at the pose, %.1f at %.1f°)", before, after, angle)
+        return Spin(transform, 0.0, axis, before, before)
+    logger.debug("spin: a turn of %.2f° about the part's axis puts features on features (%.1f -> %.1f)",
+                 angle, before, after)
+    return Spin(axis.turn(angle) @ transform, angle, axis, before, after)
+
+
+def turned_best(final: list[tuple[Candidate, PoseScore]], source: tuple[np.ndarray, np.ndarray | None],
+                target: tuple[np.ndarray, np.ndarray | None],
+                refit: Callable[[np.ndarray], tuple[Candidate, PoseScore]], *, inlier: float,
+                oriented: bool, seed: int) -> tuple[list[tuple[Candidate, PoseScore]], Spin | None]:
+    """The registration's winner turned about the part's axis where its features say (:func:`spin_about_axis`).
+
+    ``source`` and ``target`` are the raw ``(points, normals)``; without
+    normals on either there is no surface to fit an axis to and nothing
+    changes. ``refit`` runs ICP from a pose and scores it as the winner was
+    scored: the axis is known to a fraction of a degree and of a millimetre,
+    so a large turn about it leaves the rest of the pose to be fitted again;
+    then the turn is searched once more about the refitted pose, which ICP
+    may have let drift back a little. The turned pose is kept only when
+    what it overlaps fits about as closely (:data:`KEEP_RMSE`,
+    :data:`KEEP_FITNESS`); the other poses that are it turned about the
+    axis are dropped, the features having decided between them.
+
+    Returns
+    -------
+    final : list of (Candidate, PoseScore)
+        ``final`` with its first pose turned, or as given.
+    spin : Spin or None
+        What the search found; None without normals.
+    """
+    (src_points, src_normals), (tgt_points, tgt_normals) = source, target
+    if src_normals is None or tgt_normals is None:
+        return final, None
+    best, best_score = final[0]
+    spin = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, best.transform,
+                           distance=inlier, oriented=oriented, seed=seed)
+    if spin.turned_deg == 0.0:
+        return final, spin
+    candidate, score = refit(spin.transform)
+    again = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, candidate.transform,
+                            distance=inlier, oriented=oriented, seed=seed, window_deg=2.0 * STEP_DEG)
+    if again.turned_deg != 0.0:
+        candidate, score = refit(again.transform)
+    # Turned, the scan may lay less of itself on the target (surface the
+    # target never saw comes into view: the share is no guide), but what
+    # it lays there must fit as closely.
+    if score.rmse > KEEP_RMSE * best_score.rmse or score.fitness < KEEP_FITNESS * best_score.fitness:
+        logger.info("spin: the turn by %.1f° fits the surface worse (rmse %.4g against %.4g, overlap "
+                    "%.0f%% against %.0f%%); kept", spin.turned_deg, score.rmse, best_score.rmse,
+                    100 * score.fitness, 100 * best_score.fitness)
+        return final, Spin(best.transform, 0.0, spin.axis, spin.score_before, spin.score_before)
+    assert spin.axis is not None
+    logger.info("spin: turned %.2f° about the part's axis (features on features %.1f -> %.1f; rmse %.4g "
+                "against %.4g)", spin.turned_deg + again.turned_deg, spin.score_before,
+                again.score_after if again.turned_deg else spin.score_after, score.rmse, best_score.rmse)
+    # The other poses that differ from it by a turn about the axis are ICP's
+    # drift, which the features have just decided against; others stay.
+    others = [(c, s) for c, s in final[1:] if not _turn_about(spin.axis, c.transform, candidate.transform)]
+    return [(Candidate(best.name, candidate.transform), score), *others], spin
+
+
+def settled(final: list[tuple[Candidate, PoseScore]], source: tuple[np.ndarray, np.ndarray | None],
+            target: tuple[np.ndarray, np.ndarray | None], *, inlier: float, oriented: bool,
+            seed: int) -> list[tuple[Candidate, PoseScore]]:
+    """The winner's turn about the axis searched once more near it, after the full-resolution polish.
+
+    The polish is ICP too and lets a turned part drift a few degrees about
+    its axis; a turn that small moves the surface by hundredths of a
+    millimetre through any error of the axis, so it is applied without a
+    refit (the scores stay the polish's).
+    """
+    (src_points, src_normals), (tgt_points, tgt_normals) = source, target
+    if src_normals is None or tgt_normals is None:
+        return final
+    best, best_score = final[0]
+    spin = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, best.transform,
+                           distance=inlier, oriented=oriented, seed=seed, window_deg=2.0 * STEP_DEG)
+    if spin.turned_deg == 0.0:
+        return final
+    logger.info("spin: the polished pose turned back %.2f° about the part's axis", spin.turned_deg)
+    return [(Candidate(best.name, spin.transform), best_score), *final[1:]]
+
+
+def _turn_about(axis: Axis, pose: np.ndarray, other: np.ndarray) -> bool:
+    """Whether ``pose`` is ``other`` turned about ``axis`` (the rotation between them is about it)."""
+    vector = Rotation.from_matrix(pose[:3, :3] @ other[:3, :3].T).as_rotvec()
+    length = float(np.linalg.norm(vector))
+    if length < np.radians(DISTINCT_DEG):
+        return True
+    return abs(float(vector @ axis.direction)) / length > float(np.cos(np.radians(SAME_AXIS_DEG)))
+
+
+class _Features:
+    """Source feature points (already posed) against the target's, scored per turn."""
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray, target_points: np.ndarray,
+                 target_normals: np.ndarray, distance: float, oriented: bool) -> None:
+        self.points, self.normals = points, normals
+        self.oriented = oriented
+        self.target_normals = target_normals
+        self.tree = cKDTree(target_points)
+        self.distance = float(distance)
+
+    def score(self, turn: np.ndarray) -> float:
+        """Source features within ``distance`` of a target feature facing the same way, Gaussian-weighted."""
+        points = self.points @ turn[:3, :3].T + turn[:3, 3]
+        normals = self.normals @ turn[:3, :3].T
+        found, index = self.tree.query(points, distance_upper_bound=2.0 * self.distance)
+        near = np.isfinite(found)
+        if not near.any():
+            return 0.0
+        cosine = np.einsum("ij,ij->i", normals[near], self.target_normals[index[near]])
+        facing = (cosine if self.oriented else np.abs(cosine)) > FACING_COS
+        weight = np.exp(-0.5 * (found[near] / self.distance) ** 2)
+        return float(weight[facing].sum())
+
+
+def _subset(count: int, limit: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of at most ``limit`` of ``count`` items, in order."""
+    if count <= limit:
+        return np.arange(count)
+    return np.sort(rng.choice(count, limit, replace=False))
