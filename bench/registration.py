@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -39,6 +40,9 @@ from core.points.sampling import bounding_diagonal
 from core.registration.align import register
 from core.registration.icp import rotation_angle_deg
 from core.types import PointCloud
+
+if TYPE_CHECKING:
+    import open3d as o3d  # imported where used
 
 logger = logging.getLogger(__name__)
 
@@ -170,7 +174,7 @@ def ours(source: PointCloud, target: PointCloud, seed: int) -> tuple[np.ndarray,
     return result.transform, result.timings
 
 
-def _o3d(points: np.ndarray):
+def _o3d(points: np.ndarray) -> o3d.geometry.PointCloud:
     import open3d as o3d
 
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
