@@ -55,10 +55,11 @@ def cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length:
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Neighbours of the segments' centres and whether each lies in the cylinder.
 
-    Returns ``(nbr, t, inside)``: ``(m, k)`` neighbour indices (``len(other)``
-    for none), their axial coordinates relative to ``points[idx]`` and a
-    mask of those inside ``radius`` of the axis within ``half_length`` of
-    ``centre_t``.
+    Returns ``(nbr, t, inside)``: ``(m, k)`` neighbour indices (0 for none),
+    their axial coordinates relative to ``points[idx]`` and a mask of those
+    inside ``radius`` of the axis within ``half_length`` of ``centre_t``.
+    ``k`` is at most ``k_query``: only as many columns as the fullest row
+    found.
     """
     p = points[idx]
     nrm = normals[idx]
@@ -72,19 +73,25 @@ def cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length:
     # are left out of the arithmetic.
     found = valid.sum(axis=1)
     width = int(found.max(initial=0))
+    m = len(idx)
+    if width == 0:
+        return np.zeros((m, 0), dtype=np.int64), np.zeros((m, 0)), np.zeros((m, 0), dtype=bool)
     rows = np.flatnonzero(found > 0)
-    safe = np.zeros((len(idx), width), dtype=np.int64)
-    t = np.zeros((len(idx), width))
-    inside = np.zeros((len(idx), width), dtype=bool)
-    if len(rows) == 0 or width == 0:
-        return safe, t, inside
-    valid = valid[rows, :width]
-    safe_rows = np.where(valid, nbr[rows, :width], 0)
-    v = other[safe_rows] - p[rows, None, :]                       # (m, k, 3)
-    t_rows = np.einsum("mkj,mj->mk", v, nrm[rows])
+    every = len(rows) == m
+    valid = valid[:, :width] if every else valid[rows, :width]
+    safe_rows = np.where(valid, nbr[:, :width] if every else nbr[rows, :width], 0)
+    p_rows, nrm_rows, c_rows = (p, nrm, centre_t) if every else (p[rows], nrm[rows], centre_t[rows])
+    # np.take, not other[safe_rows]: the same rows, gathered several times faster.
+    v = np.take(other, safe_rows, axis=0) - p_rows[:, None, :]      # (m, k, 3)
+    t_rows = np.einsum("mkj,mj->mk", v, nrm_rows)
     lateral2 = np.einsum("mkj,mkj->mk", v, v) - t_rows * t_rows
-    safe[rows], t[rows] = safe_rows, t_rows
-    inside[rows] = valid & (lateral2 <= radius * radius) & (np.abs(t_rows - centre_t[rows, None]) <= half_length)
+    inside_rows = valid & (lateral2 <= radius * radius) & (np.abs(t_rows - c_rows[:, None]) <= half_length)
+    if every:
+        return safe_rows, t_rows, inside_rows
+    safe = np.zeros((m, width), dtype=np.int64)
+    t = np.zeros((m, width))
+    inside = np.zeros((m, width), dtype=bool)
+    safe[rows], t[rows], inside[rows] = safe_rows, t_rows, inside_rows
     return safe, t, inside
 
 
@@ -109,12 +116,15 @@ def _measure_chunk(idx: np.ndarray, centre_t: np.ndarray | float, half_length: f
     rows = np.flatnonzero(inside.any(axis=1))
     if len(rows) == 0:
         return median, n_ok, n_away, mean_n, spread
-    nbr, t, inside, at = nbr[rows], t[rows], inside[rows], idx[rows]
-    ref_n = reference_normals[nbr]
+    at = idx[rows]
+    width = int(inside.sum(axis=1).max(initial=0))
+    order = np.argsort(~inside[rows], axis=1, kind="stable")[:, :width]
+    nbr, t, inside = (np.take_along_axis(a[rows], order, axis=1) for a in (nbr, t, inside))
+    ref_n = np.take(reference_normals, nbr, axis=0)
     cos = np.einsum("mkj,mj->mk", ref_n, scan_normals[at])
     compatible = inside & (cos > cos_min)
-    compatible &= ~_not_crossed(reference_points[nbr], t, compatible, scan_points[at], scan_normals[at],
-                                cos_min, band)[:, None]
+    members = np.take(reference_points, nbr, axis=0)
+    compatible &= ~_not_crossed(members, t, compatible, scan_points[at], scan_normals[at], cos_min, band)[:, None]
     n_ok[rows] = compatible.sum(axis=1)
     n_away[rows] = (inside & ~compatible).sum(axis=1)
     normal = np.einsum("mk,mkj->mj", compatible.astype(np.float64), ref_n)
@@ -198,7 +208,7 @@ def _scan_side_chunk(idx: np.ndarray, centre_t: np.ndarray | float, half_length:
     """Median axial offset of each scan point's own compatible neighbours in its cylinder."""
     nbr, t, inside = cylinder_members(idx, centre_t, half_length, scan_points, scan_normals,
                                        scan_points, scan_tree, radius, k_query)
-    cos = np.einsum("mkj,mj->mk", scan_normals[nbr], scan_normals[idx])
+    cos = np.einsum("mkj,mj->mk", np.take(scan_normals, nbr, axis=0), scan_normals[idx])
     use = inside & (cos > cos_min)
     # Every point is its own neighbour, so the median always exists.
     median = np.nan_to_num(_masked_median(t, use))

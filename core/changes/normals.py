@@ -107,7 +107,7 @@ def _plane_normals(points: np.ndarray, dist: np.ndarray, nbr: np.ndarray) -> np.
     width = max(int(valid.sum(axis=1).max(initial=0)), 1)
     valid, nbr = valid[:, :width], nbr[:, :width]
     weight = valid.astype(np.float64)
-    x = points[np.where(valid, nbr, 0)]
+    x = np.take(points, np.where(valid, nbr, 0), axis=0)  # points[...], gathered faster
     mean = np.einsum("mk,mkj->mj", weight, x) / weight.sum(axis=1, keepdims=True)
     centred = (x - mean[:, None, :]) * weight[..., None]
     cov = np.einsum("mki,mkj->mij", centred, centred)

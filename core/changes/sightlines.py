@@ -206,9 +206,9 @@ class Walk:
             part = idx[start:start + CHUNK]
             nbr, t, inside = cylinder_members(part, centre_t[start:start + CHUNK], half, origins, directions,
                                               surface, surface_tree, self.radius, k_long)
-            normal = surface_normals[nbr]
+            normal = np.take(surface_normals, nbr, axis=0)
             facing = np.einsum("mkj,mj->mk", normal, directions[part]) > FACING_COS
-            offset = surface[nbr] - origins[part][:, None, :]
+            offset = np.take(surface, nbr, axis=0) - origins[part][:, None, :]
             # How far the origin lies behind each surface point's tangent plane.
             behind = np.einsum("mkj,mkj->mk", offset, normal)
             front = inside & facing & (t > 0) & (behind > self.margin)
