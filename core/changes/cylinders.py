@@ -170,13 +170,19 @@ def _not_crossed(members: np.ndarray, t: np.ndarray, mask: np.ndarray, start: np
     -------
     (m,) bool
     """
+    out = np.zeros(len(mask), dtype=bool)
+    # Fewer than three points make no plane: only the other rows are fitted.
+    rows = np.flatnonzero(mask.sum(axis=1) >= 3)
+    if len(rows) == 0:
+        return out
+    members, t, mask, start, axis = members[rows], t[rows], mask[rows], start[rows], axis[rows]
     weight = mask.astype(np.float64)
     count = weight.sum(axis=1)
     mean = np.einsum("mk,mkj->mj", weight, members) / np.maximum(count, 1.0)[:, None]
     centred = (members - mean[:, None, :]) * weight[..., None]
     values, vectors = np.linalg.eigh(np.einsum("mki,mkj->mij", centred, centred))
     plane = vectors[:, :, 0]
-    clear = (count >= 3) & (values[:, 1] > PLANE_CLARITY**2 * np.maximum(values[:, 0], 1e-300))
+    clear = values[:, 1] > PLANE_CLARITY**2 * np.maximum(values[:, 0], 1e-300)
     facing = np.einsum("mj,mj->m", plane, axis)
     runs_along = np.abs(facing) <= cos_min
     # Where the axis meets the fitted plane, against where its points lie along it.
@@ -186,7 +192,8 @@ def _not_crossed(members: np.ndarray, t: np.ndarray, mask: np.ndarray, start: np
     spread = np.nan_to_num(_masked_spread(t, mask, median))
     tolerance = 0.5 * band + 2.0 * spread / np.sqrt(np.maximum(count, 1.0))
     elsewhere = ~(np.abs(t_cross - median) <= tolerance)
-    return clear & (runs_along | elsewhere)
+    out[rows] = clear & (runs_along | elsewhere)
+    return out
 
 
 def _scan_crossing_chunk(idx: np.ndarray, centre_t: np.ndarray | float, step: float,

@@ -78,6 +78,26 @@ class Cells:
         pos = np.clip(np.searchsorted(self.keys, flat), 0, len(self.keys) - 1)
         return np.where(inside & (self.keys[pos] == flat), pos, -1)
 
+    def along(self, origins: np.ndarray, directions: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """:meth:`lookup` of the samples ``origins + t * directions``, (o, s) for (o, 3) lines and (s,) ``t``.
+
+        The same cells as ``lookup`` of those points, computed one axis at a
+        time on contiguous (o, s) arrays: several times faster than the
+        (o, s, 3) samples.
+        """
+        table = self._table()
+        if table is None:
+            return self.lookup(origins[:, None, :] + t[None, :, None] * directions[:, None, :])
+        inside = np.ones((len(origins), len(t)), dtype=bool)
+        flat = np.zeros((len(origins), len(t)), dtype=np.int64)
+        for j in range(3):
+            q = ((origins[:, j, None] + t[None, :] * directions[:, j, None]) - self.corner[j]) / self.cell
+            # Truncation is the floor where q >= 0, and q < 0 is outside anyway.
+            ij = q.astype(np.int64)
+            inside &= (q >= 0) & (ij < self.dims[j])
+            flat = flat * int(self.dims[j]) + ij
+        return np.where(inside, table[np.where(inside, flat, 0)], -1)
+
     def _table(self) -> np.ndarray | None:
         """Every cell's index into ``keys`` (-1 empty) as one array, when the grid is small enough.
 
@@ -144,8 +164,7 @@ class Walk:
         lines = max(1, CHUNK_SAMPLES // max(len(t_samples), 1))
         for start in range(0, o, lines):
             sl = slice(start, start + lines)
-            x = origins[sl, None, :] + t_samples[None, :, None] * directions[sl, None, :]
-            at = cells.lookup(x)
+            at = cells.along(origins[sl], directions[sl], t_samples)
             # Most samples fall in empty space: the planes are read only where a cell is.
             line, sample = np.nonzero(at >= 0)
             line += start
