@@ -19,6 +19,8 @@ from scipy.spatial import cKDTree
 PLANE_CLARITY = 2.0
 #: Points per vectorised query, bounding the (m, k, 3) temporaries.
 CHUNK = 20_000
+#: Reach reads a dense table of its grid up to this many cells (1 byte each).
+MAX_REACH_CELLS = 32_000_000
 
 
 class Reach:
@@ -39,14 +41,22 @@ class Reach:
         offsets = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), axis=-1).reshape(-1, 3)
         grown = (ijk[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
         self.keys = np.unique(np.ravel_multi_index(grown.T, self.dims))
+        # A direct read of a dense grid where it is small enough, else a binary search of the keys.
+        self.table: np.ndarray | None = None
+        if int(np.prod(self.dims)) <= MAX_REACH_CELLS:
+            self.table = np.zeros(int(np.prod(self.dims)), dtype=bool)
+            self.table[self.keys] = True
 
     def near(self, x: np.ndarray) -> np.ndarray:
         """(m,) bool: False where no point of the cloud lies within ``reach`` of ``x`` (m, 3)."""
-        ijk = np.floor((x - self.corner) / self.cell).astype(np.int64)
-        inside = ((ijk >= 0) & (ijk < self.dims)).all(axis=1)
-        flat = np.ravel_multi_index(np.clip(ijk, 0, self.dims - 1).T, self.dims)
-        pos = np.clip(np.searchsorted(self.keys, flat), 0, max(len(self.keys) - 1, 0))
-        return inside & (self.keys[pos] == flat) if len(self.keys) else np.zeros(len(x), dtype=bool)
+        q = (x - self.corner) / self.cell
+        ijk = q.astype(np.int64)  # the floor where q >= 0; q < 0 is outside
+        inside = (q >= 0).all(axis=1) & (ijk < self.dims).all(axis=1)
+        flat = np.where(inside, (ijk[:, 0] * self.dims[1] + ijk[:, 1]) * self.dims[2] + ijk[:, 2], 0)
+        if self.table is not None:
+            return inside & self.table[flat]
+        pos = np.clip(np.searchsorted(self.keys, flat), 0, len(self.keys) - 1)
+        return inside & (self.keys[pos] == flat)
 
 
 def cylinder_members(idx: np.ndarray, centre_t: np.ndarray | float, half_length: float,
