@@ -74,6 +74,8 @@ class Scan:
     model_change_mm3: float | None = None
     refinements: int | None = None
     first_seen_pct: float = float("nan")
+    rotation_error_deg: float = float("nan")
+    translation_error_mm: float = float("nan")
     seconds: float = 0.0
     error: str = ""
 
@@ -213,7 +215,8 @@ def run(seed: int, steps: int, views: int, keep: Path | None) -> tuple[Part, lis
                           f"{record.regions} (at the change {record.at_change}), found "
                           f"{record.found_volume_mm3:.0f} of {record.true_volume_mm3:.0f} mm³, refinements "
                           f"{'n/a' if record.refinements is None else record.refinements}, first seen "
-                          f"{record.first_seen_pct:.1f} %, {seconds:.0f} s {record.error}", flush=True)
+                          f"{record.first_seen_pct:.1f} %, registration off {record.rotation_error_deg:.2f}° "
+                          f"{record.translation_error_mm:.2f} mm, {seconds:.0f} s {record.error}", flush=True)
     finally:
         if keep is None:
             shutil.rmtree(work, ignore_errors=True)
@@ -239,6 +242,23 @@ def _score(record: Scan, version, change, current: Part, pose: np.ndarray, v1_fr
     from core.io.files import read_cloud
 
     record.version = version.id
+    if version.transform is not None and v1_frame is not pose:
+        # True scan -> version-1 frame: back from this scan's table to the model, then to version 1's table.
+        truth = v1_frame @ np.linalg.inv(pose)
+        error = np.asarray(version.transform, float).reshape(4, 4) @ np.linalg.inv(truth)
+        cos = np.clip((np.trace(error[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        record.rotation_error_deg = float(np.degrees(np.arccos(cos)))
+        # Translation error measured at the part's centre, where it is not inflated by the rotation's lever.
+        centre = v1_frame[:3, :3] @ current.mesh.bounds.mean(axis=0) + v1_frame[:3, 3]
+        record.translation_error_mm = float(np.linalg.norm(error[:3, :3] @ centre + error[:3, 3] - centre))
+        if record.rotation_error_deg > 1.0:
+            from scipy.spatial.transform import Rotation
+
+            # About which axis: the part's own long axis (a turned part's) or across it?
+            about = Rotation.from_matrix(error[:3, :3]).as_rotvec()
+            long_axis = v1_frame[:3, :3] @ current.mesh.principal_inertia_vectors[0]
+            tilt = np.degrees(np.arccos(min(1.0, abs(float(about @ long_axis)) / np.linalg.norm(about))))
+            print(f"  registration off about an axis {tilt:.1f}° from the part's least-inertia axis", flush=True)
     regions = list(version.regions)
     record.regions = len(regions)
     try:
@@ -298,7 +318,8 @@ def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured
     rows = [[r.step, r.kind, r.what, r.version, r.regions, r.at_change, r.true_volume_mm3, r.found_volume_mm3,
              "-" if r.model_change_mm3 is None else r.model_change_mm3,
              f"{100 * r.volume_error:.1f} %" if np.isfinite(r.volume_error) else "-",
-             "n/a" if r.refinements is None else r.refinements, r.first_seen_pct, r.seconds,
+             "n/a" if r.refinements is None else r.refinements, r.first_seen_pct,
+             r.rotation_error_deg, r.translation_error_mm, r.seconds,
              {None: "-", True: "pass", False: "FAIL"}[r.passed], r.error] for r in results]
     return "\n".join([
         "## Daemon loop without a model (`bench/loop.py`)",
@@ -312,12 +333,15 @@ def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured
         "pose, then the untouched part is put back another way and scanned again. *at change* = regions "
         f"whose centroid lies within {NEAR_MM:.0f} mm + half the change's size of its true surface; "
         "*found* = their volume of the change's kind (detection), *model ΔV* = what the model's booleans "
-        "did with them; *first seen* = share of the part's surface this scan saw for the first time.",
+        "did with them; *first seen* = share of the part's surface this scan saw for the first time; "
+        "*registration off* = the version's stored scan-to-model transform against the true one "
+        "(rotation, and displacement at the part's centre).",
         "",
         table(["target", "measured", ""], targets),
         "",
         table(["step", "scan", "what", "version", "regions", "at change", "true ΔV mm³", "found mm³",
-               "model ΔV mm³", "vol err", "refinements", "first seen %", "pedal to version s", "target",
+               "model ΔV mm³", "vol err", "refinements", "first seen %", "registration off °",
+               "registration off mm", "pedal to version s", "target",
                "error"], rows),
     ])
 

@@ -126,7 +126,7 @@ class Pipeline:
         provenance = _head_provenance(head, reference)
         steps = self.steps.resolved()
         stage("registering")
-        registration, first_pose, cloud = self._register(steps, scans, reference)
+        registration, first_pose, cloud = self._register(steps, scans, reference, provenance)
         stage("detecting")
         changes = self._detect(steps, scans, reference, cloud, registration, provenance)
         title = (f"new scan vs version {head.id}'s model" if head is not None
@@ -157,8 +157,19 @@ class Pipeline:
             level_of_detection=changes.level_of_detection, regions=regions,
             model_format=model_format, summary=summary, part=part.name)
 
+    @staticmethod
+    def _measured(reference: Geometry, provenance: np.ndarray | None) -> Geometry:
+        """What of ``reference`` a scan is registered on: a mesh's measured faces, when it knows them."""
+        if reference.kind != "mesh" or reference.mesh is None:
+            return reference
+        from core.mesh.provenance import measured_surface
+
+        measured = measured_surface(reference.mesh, provenance)
+        return reference if measured is None else Geometry(path=reference.path, mesh=measured,
+                                                           meta=reference.meta)
+
     def _register(self, steps: PipelineSteps, scans: list[CapturedScan], reference: Geometry,
-                  ) -> tuple[Registration, np.ndarray, PointCloud]:
+                  provenance: np.ndarray | None = None) -> tuple[Registration, np.ndarray, PointCloud]:
         """The scans aligned to ``reference``: (registration, first scan's pose, the cloud to compare).
 
         One scan keeps its own frame (the pose is the identity); several are
@@ -168,7 +179,8 @@ class Pipeline:
         cloud = scans[0].cloud
         first_pose = np.eye(4)
         if len(scans) == 1:
-            registration = steps.register(Geometry(path=None, cloud=cloud), reference, seed=self.seed)
+            registration = steps.register(Geometry(path=None, cloud=cloud),
+                                          self._measured(reference, provenance), seed=self.seed)
         else:
             from core.reflect.placements import merge_placements
 

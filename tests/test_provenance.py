@@ -95,6 +95,26 @@ def test_faces_a_scan_lies_on_are_measured_and_the_rest_inferred() -> None:
     assert np.isinf(carried[split_bottom]).mean() > 0.99
 
 
+def test_measured_surface_keeps_the_measured_faces_alone() -> None:
+    rng = np.random.default_rng(SEED)
+    part = bored_block(rng)
+    pose = face_down(part.mesh, np.array([0.0, 0.0, -1.0]), rng.uniform(0, 360))
+    scan = captured(part, pose, SEED).cloud.transformed(np.linalg.inv(pose))
+    dense = part.mesh.subdivide_to_size(1.0)
+    values = provenance.measured_faces(dense, scan.points)
+    measured = provenance.measured_surface(dense, values)
+    assert measured is not None
+    # Its area is exactly the measured faces' (same coordinates: a pose on it is a pose on the model).
+    assert np.isclose(measured.area, dense.area_faces[np.isfinite(values)].sum())
+    assert measured.bounds[0, 2] > dense.bounds[0, 2] - 1e-9
+    # Measured everywhere (a CAD model), or too little measured to hold a pose: the whole model.
+    assert provenance.measured_surface(dense, np.zeros(len(dense.faces))) is None
+    assert provenance.measured_surface(dense, None) is None
+    few = np.full(len(dense.faces), np.inf)
+    few[: len(few) // 10] = 0.05
+    assert provenance.measured_surface(dense, few) is None
+
+
 @pytest.mark.parametrize("seed", [SEED])
 def test_reconstructed_model_refined_where_first_seen_and_the_carve_a_change(tmp_path: Path,
                                                                                  seed: int) -> None:

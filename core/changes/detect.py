@@ -143,7 +143,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     inputs = _check_inputs(reference, scan, seed)
     pose, reg_result = _initial_pose(inputs, scan, seed, registration, transform)
     comparison = _comparison(inputs, _scales(inputs, seed), tolerance, seed)
-    current = _least_changed_pose(comparison, comparison.measure(pose), reg_result)
+    current = _least_changed_pose(comparison, comparison.measure(pose), reg_result, provenance)
     current = _refined(comparison, current, seed)
     current = _sharpened(comparison, current)
     evidence = _sight_evidence(reference, scan, comparison, current)
@@ -262,19 +262,37 @@ def _comparison(inputs: _Inputs, scales: Scales, tolerance: float | None, seed: 
         mesh=mesh)
 
 
-def _least_changed_pose(comparison: Comparison, current: Pass,
-                        reg_result: Registration | None) -> Pass:
+def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Registration | None,
+                        provenance: np.ndarray | None = None) -> Pass:
     """Near-symmetric parts: the registration core reports poses that fit
     almost equally well. The right one explains more of the object as
-    unchanged, so the pose with the fewest changed points wins."""
+    unchanged, so the pose with the fewest changed points wins.
+
+    Against a model that knows where it was only inferred, only changes
+    of its measured surface count: a wrong pose that lays the scan's
+    newly seen surface onto measured surface and its measured surface
+    into the guessed underside would otherwise win by hiding differences
+    in the guess."""
     if reg_result is None or not reg_result.ambiguous:
         return current
+    mesh = comparison.mesh
+    measured = provenance is not None and mesh is not None and not np.isfinite(provenance).all()
+
+    def contradicted(candidate: Pass) -> int:
+        if not measured:
+            return int(candidate.changed.sum())
+        assert mesh is not None and provenance is not None
+        at = np.flatnonzero(candidate.changed)
+        return int(np.isfinite(uncertainty_at(mesh, provenance, candidate.points[at])).sum())
+
+    count = contradicted(current)
     for alt in reg_result.alternatives[1:AMBIGUOUS_POSES]:
         other = comparison.measure(np.asarray(alt["transform"], dtype=np.float64))
-        logger.info("ambiguous pose %s: %d changed points against %d", alt.get("candidate"),
-                    int(other.changed.sum()), int(current.changed.sum()))
-        if other.changed.sum() < current.changed.sum():
-            current = other
+        other_count = contradicted(other)
+        logger.info("ambiguous pose %s: %d changed points%s against %d", alt.get("candidate"),
+                    other_count, " on measured surface" if measured else "", count)
+        if other_count < count:
+            current, count = other, other_count
     return current
 
 

@@ -46,7 +46,8 @@ from core.points.sampling import bounding_diagonal, point_spacing
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PROVENANCE_FILE", "load", "measured_faces", "save", "transfer", "uncertainty_at", "updated"]
+__all__ = ["PROVENANCE_FILE", "load", "measured_faces", "measured_surface", "save", "transfer",
+           "uncertainty_at", "updated"]
 
 #: The version file that holds the values (one float32 per face of the model file, inf = inferred).
 PROVENANCE_FILE = "provenance.npy"
@@ -57,6 +58,9 @@ MEASURED_SPACINGS = 2.0
 NEIGHBOURHOOD_POINTS = 12
 #: A point vouches for faces within this angle of its own closest face.
 SAME_FACE_COS = float(np.cos(np.radians(30.0)))
+#: A model is registered on its measured faces alone when they cover at
+#: least this share of its area (less: too little to hold a pose by).
+MIN_MEASURED_SHARE = 0.3
 #: At most this many samples of a mesh's faces (memory, not results).
 MAX_FACE_SAMPLES = 2_000_000
 #: A new face lies on the old surface when its centre is this close to it,
@@ -174,6 +178,37 @@ def uncertainty_at(mesh: trimesh.Trimesh, uncertainty: np.ndarray, points: np.nd
         return np.zeros(0)
     _, face, _ = _closest(mesh, np.asarray(points, dtype=np.float64))
     return uncertainty[face]
+
+
+def measured_surface(mesh: trimesh.Trimesh, uncertainty: np.ndarray | None) -> trimesh.Trimesh | None:
+    """The model's measured faces alone (finite uncertainty), or None when it is measured everywhere or too little.
+
+    A new scan is registered on these: inferred surface (the underside
+    Poisson closed, a guessed wall) is where the new scan will disagree
+    with the model without anything having moved, and pairs there pull
+    the pose towards the guess. A turned part's reconstruction is the
+    plainest case: its guessed underside breaks the part's round, so a
+    scan turned about the axis fits the guess better than the truth.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    uncertainty : (f,) float or None
+        Per face, inf where inferred (:func:`measured_faces`).
+    """
+    if uncertainty is None:
+        return None
+    uncertainty = np.asarray(uncertainty, dtype=np.float64)
+    if uncertainty.shape != (len(mesh.faces),):
+        return None
+    measured = np.isfinite(uncertainty)
+    if measured.all():
+        return None
+    area = mesh.area_faces
+    if float(area[measured].sum()) < MIN_MEASURED_SHARE * float(area.sum()):
+        return None
+    parts = mesh.submesh([np.flatnonzero(measured)], append=True)
+    return parts if isinstance(parts, trimesh.Trimesh) else None
 
 
 def save(path: str | Path, uncertainty: np.ndarray) -> Path:

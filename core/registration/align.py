@@ -274,7 +274,7 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     clock.lap("polish")
     final = settled(final, (src_points, src_normals), (tgt_points, tgt_normals), inlier=inlier,
                     oriented=oriented, seed=seed)
-    clock.lap("spin")
+    clock.lap("spin after polish")
     return _result(final, ruled_out, weighed, oriented, scales, inlier, polished, clock)
 
 

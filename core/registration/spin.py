@@ -33,9 +33,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
+from core.points.kdtree import KDTree
 from core.registration.candidates import Candidate
 from core.registration.icp import PoseScore
 from core.registration.search import DISTINCT_DEG
@@ -54,7 +53,7 @@ AXIS_GAP = 0.1
 MIN_FEATURES = 20
 #: Points the fits and the scores use at most (subsampled at random).
 MAX_POINTS = 50_000
-MAX_FEATURES = 4_000
+MAX_FEATURES = 2_000
 #: The coarse turn step and the fine one about the best.
 STEP_DEG = 2.0
 FINE_STEP_DEG = 0.25
@@ -213,16 +212,16 @@ def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, targe
     coarse = np.arange(0.0, 360.0, STEP_DEG)
     if window_deg is not None:
         coarse = coarse[(coarse <= window_deg) | (coarse >= 360.0 - window_deg)]
-    scores = np.array([features.score(axis.turn(t)) for t in coarse])
+    scores = features.scores([axis.turn(t) for t in coarse])
+    background = float(np.median(scores)) if window_deg is None else 0.0
     best = float(coarse[int(np.argmax(scores))])
     fine = best + np.arange(-STEP_DEG, STEP_DEG + 1e-9, FINE_STEP_DEG)
-    fine_scores = np.array([features.score(axis.turn(t)) for t in fine])
+    fine_scores = features.scores([axis.turn(t) for t in fine])
     angle = float(fine[int(np.argmax(fine_scores))])
     before, after = float(scores[0]), float(fine_scores.max())
     angle = (angle + 180.0) % 360.0 - 180.0
     # Noise makes features too, and they meet target features at every turn
     # alike: only what stands above the typical turn's score is a match.
-    background = float(np.median(scores)) if window_deg is None else 0.0
     # About a refitted pose (a window) any clear gain is the turn ICP let drift.
     gain = TURN_GAIN if window_deg is None else 1.0
     if after - background < gain * max(before - background, 0.0) or after - before < MIN_GAIN_POINTS:
@@ -312,11 +311,15 @@ def settled(final: list[tuple[Candidate, PoseScore]], source: tuple[np.ndarray, 
 
 def _turn_about(axis: Axis, pose: np.ndarray, other: np.ndarray) -> bool:
     """Whether ``pose`` is ``other`` turned about ``axis`` (the rotation between them is about it)."""
-    vector = Rotation.from_matrix(pose[:3, :3] @ other[:3, :3].T).as_rotvec()
-    length = float(np.linalg.norm(vector))
-    if length < np.radians(DISTINCT_DEG):
+    relative = pose[:3, :3] @ other[:3, :3].T
+    cosine = np.clip((np.trace(relative) - 1.0) / 2.0, -1.0, 1.0)
+    if np.degrees(np.arccos(cosine)) < DISTINCT_DEG:
         return True
-    return abs(float(vector @ axis.direction)) / length > float(np.cos(np.radians(SAME_AXIS_DEG)))
+    # A rotation's axis is its eigenvector of eigenvalue 1 (at any angle, 180° included).
+    values, vectors = np.linalg.eig(relative)
+    direction = np.real(vectors[:, int(np.argmin(np.abs(values - 1.0)))])
+    direction /= np.linalg.norm(direction)
+    return abs(float(direction @ axis.direction)) > float(np.cos(np.radians(SAME_AXIS_DEG)))
 
 
 class _Features:
@@ -327,21 +330,25 @@ class _Features:
         self.points, self.normals = points, normals
         self.oriented = oriented
         self.target_normals = target_normals
-        self.tree = cKDTree(target_points)
+        self.tree = KDTree(target_points)
         self.distance = float(distance)
 
-    def score(self, turn: np.ndarray) -> float:
-        """Source features within ``distance`` of a target feature facing the same way, Gaussian-weighted."""
-        points = self.points @ turn[:3, :3].T + turn[:3, 3]
-        normals = self.normals @ turn[:3, :3].T
-        found, index = self.tree.query(points, distance_upper_bound=2.0 * self.distance)
+    def scores(self, turns: list[np.ndarray]) -> np.ndarray:
+        """``(t,)``: per turn, the source features within ``distance`` of a target feature facing the same way, Gaussian-weighted.
+
+        All turns go to the tree in one query (it runs on every core).
+        """
+        rotations = np.stack([t[:3, :3] for t in turns])
+        shifts = np.stack([t[:3, 3] for t in turns])
+        points = np.einsum("tij,nj->tni", rotations, self.points) + shifts[:, None, :]
+        normals = np.einsum("tij,nj->tni", rotations, self.normals)
+        found, index = self.tree.query(points.reshape(-1, 3), distance_upper_bound=2.0 * self.distance)
         near = np.isfinite(found)
-        if not near.any():
-            return 0.0
-        cosine = np.einsum("ij,ij->i", normals[near], self.target_normals[index[near]])
-        facing = (cosine if self.oriented else np.abs(cosine)) > FACING_COS
-        weight = np.exp(-0.5 * (found[near] / self.distance) ** 2)
-        return float(weight[facing].sum())
+        cosine = np.zeros(len(found))
+        cosine[near] = np.einsum("ij,ij->i", normals.reshape(-1, 3)[near], self.target_normals[index[near]])
+        facing = near & ((cosine if self.oriented else np.abs(cosine)) > FACING_COS)
+        weight = np.where(facing, np.exp(-0.5 * (np.where(near, found, 0.0) / self.distance) ** 2), 0.0)
+        return weight.reshape(len(turns), -1).sum(axis=1)
 
 
 def _subset(count: int, limit: int, rng: np.random.Generator) -> np.ndarray:
