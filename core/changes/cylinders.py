@@ -2,7 +2,10 @@
 
 The measuring kernel of :mod:`core.changes.m3c2` (chunked over the scan so memory stays
 bounded): members of a cylinder, the median and spread of their offsets, and the test
-that refuses points of an adjacent face a cylinder reaches across a sharp edge.
+that refuses points of an adjacent face a cylinder reaches across a sharp edge; and
+:class:`Reach`, which tells the walk's segments in empty space from those worth a query.
+Empty neighbour slots, empty cylinders and planes of fewer than three points are left
+out of the arithmetic: the figures are the same, bit for bit.
 """
 
 from __future__ import annotations
