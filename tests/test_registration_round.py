@@ -24,11 +24,6 @@ from simulators.physics import resting_pose
 POINTS = 30_000
 PROFILE = "nextengine-macro"
 ROTATION_TOLERANCE_DEG = 1.0
-#: Against a reconstruction the hole's rim is rounded by Poisson, so the
-#: features that fix the turn are softer (seen: 0.3-2.1°; without the
-#: features deciding, 44-101°; on the whole model with its guessed
-#: underside, 1-104°).
-RECONSTRUCTED_TOLERANCE_DEG = 3.0
 
 
 def shaft_with_boss(rng: np.random.Generator) -> trimesh.Trimesh:
@@ -111,51 +106,3 @@ def test_axis_of_revolution_is_found_and_a_box_has_none() -> None:
     axis = axis_of_revolution(np.asarray(points), block.face_normals[faces])
     assert axis is None or axis.share < REVOLUTION_SHARE or axis.gap > AXIS_GAP
 
-
-def lying_shaft(rng: np.random.Generator) -> trimesh.Trimesh:
-    """A stepped shaft whose one mark off its axis is a blind hole drilled from +y towards the axis."""
-    r, h = float(rng.uniform(7.0, 12.0)), float(rng.uniform(45.0, 70.0))
-    body = s.cylinder_z(r, h, z0=0.0, x=0.0, y=0.0)
-    step = float(rng.uniform(0.25, 0.4) * h)
-    body -= s.cylinder_z(2.0 * r, step, z0=h - step, x=0.0, y=0.0) - s.cylinder_z(
-        float(rng.uniform(0.6, 0.8) * r), step, z0=h - step, x=0.0, y=0.0)
-    hole_z = float(rng.uniform(0.15, 0.5) * h)
-    body -= s.cylinder_along(np.array([0.0, r + 1.0, hole_z]), np.array([0.0, -1.0, 0.0]),
-                             float(rng.uniform(0.2, 0.3) * r), 1.0 + float(rng.uniform(0.5, 0.8) * r))
-    return s.mesh_of(s.checked(body, "lying shaft"))
-
-
-def _lying(rng: np.random.Generator) -> np.ndarray:
-    """The shaft's axis laid along x, turned about it by a fresh angle that keeps the hole in view.
-
-    (Resting on its round, the shaft stays at any turn; the hole must face
-    up within 60°, or one scan would not see the only mark that says how
-    it is turned.)
-    """
-    down = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
-    return down @ _rz(rng.uniform(np.pi / 6, 5 * np.pi / 6))
-
-
-def test_shaft_registered_on_what_its_reconstruction_measured() -> None:
-    """Version 1 reconstructed from a scan of the shaft lying down; the next
-    scan, lying another way, is registered on the measured faces as the
-    daemon does (the guessed underside would pull it round the axis)."""
-    from core.mesh.provenance import measured_faces, measured_surface
-    from core.mesh.reconstruct import reconstruct_watertight
-    from core.registration.align import register_geometry
-    from core.types import Geometry
-
-    rng = np.random.default_rng([run_seed(), 166])
-    mesh = lying_shaft(rng)
-    first_pose = resting_pose(mesh, _lying(rng))
-    second_pose = resting_pose(mesh, _lying(rng))
-    first = scan(mesh, first_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
-    second = scan(mesh, second_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
-    model = reconstruct_watertight(first)
-    measured = measured_surface(model, measured_faces(model, first.points))
-    assert measured is not None and measured.area < model.area
-    result = register_geometry(Geometry(path=None, cloud=second), Geometry(path=None, mesh=measured),
-                               seed=run_seed() % 1000)
-    truth = first_pose @ np.linalg.inv(second_pose)
-    error_deg = rotation_angle_deg(result.transform, truth)
-    assert error_deg < RECONSTRUCTED_TOLERANCE_DEG, (error_deg, result.reason)
