@@ -32,6 +32,7 @@ from core.errors import ReflectionError
 from core.mesh import provenance as provenance_of
 from core.mesh.checks import MeshChecks, mesh_checks
 from core.mesh.repair import repair_mesh
+from core.mesh.stored import as_stored
 from core.reflect.placements import merge_placements
 from core.reflect.regions import RegionAction, apply_regions
 from core.types import Geometry, PointCloud
@@ -157,6 +158,8 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
         return MeshReflection(mesh=model, changed=False, regions=tuple(actions),
                               repairs=repaired.steps, checks=mesh_checks(model), changes=changes,
                               refinements=tuple(refined), provenance=flags)
+    # Checked (and its provenance kept) as its file will hold it: STL and 3MF are single precision.
+    mesh = as_stored(mesh)
     checks = mesh_checks(mesh)
     if not checks.closed_volume:
         raise ReflectionError(f"the updated model is not a closed volume ({checks.problem})")
