@@ -68,13 +68,19 @@ def captured(part: Workpiece, pose: np.ndarray, seed: int) -> CapturedScan:
     return CapturedScan(cloud=cloud, identity={"driver": "simulator"}, units="mm", trigger="test")
 
 
-def test_faces_a_scan_lies_on_are_measured_and_the_rest_inferred() -> None:
+def _block_scanned_face_down() -> tuple[Workpiece, trimesh.Trimesh, np.ndarray]:
+    """A bored block scanned standing on its base; its model subdivided, and the provenance of that."""
     rng = np.random.default_rng(SEED)
     part = bored_block(rng)
     pose = face_down(part.mesh, np.array([0.0, 0.0, -1.0]), rng.uniform(0, 360))
     scan = captured(part, pose, SEED).cloud.transformed(np.linalg.inv(pose))
     dense = part.mesh.subdivide_to_size(1.0)
     values = provenance.measured_faces(dense, scan.points)
+    return part, dense, values
+
+
+def test_faces_a_scan_lies_on_are_measured_and_the_rest_inferred() -> None:
+    part, dense, values = _block_scanned_face_down()
     centres, normals = dense.triangles_center, dense.face_normals
     bottom = (normals[:, 2] < -0.99) & (centres[:, 2] < part.mesh.bounds[0, 2] + 1e-6)
     # The block's top face (below the boss's top): in view, but for what the
@@ -96,12 +102,7 @@ def test_faces_a_scan_lies_on_are_measured_and_the_rest_inferred() -> None:
 
 
 def test_measured_surface_keeps_the_measured_faces_alone() -> None:
-    rng = np.random.default_rng(SEED)
-    part = bored_block(rng)
-    pose = face_down(part.mesh, np.array([0.0, 0.0, -1.0]), rng.uniform(0, 360))
-    scan = captured(part, pose, SEED).cloud.transformed(np.linalg.inv(pose))
-    dense = part.mesh.subdivide_to_size(1.0)
-    values = provenance.measured_faces(dense, scan.points)
+    _, dense, values = _block_scanned_face_down()
     measured = provenance.measured_surface(dense, values)
     assert measured is not None
     # Its area is exactly the measured faces' (same coordinates: a pose on it is a pose on the model).

@@ -42,9 +42,8 @@ def _rz(angle_rad: float) -> np.ndarray:
     return np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def test_shaft_turned_about_its_axis_is_registered() -> None:
-    rng = np.random.default_rng([run_seed(), 161])
-    mesh = shaft_with_boss(rng)
+def _assert_turn_found(mesh: trimesh.Trimesh, rng: np.random.Generator) -> None:
+    """Scan ``mesh`` standing, turned about the vertical by two fresh angles; registration finds the turn."""
     target_pose = resting_pose(mesh, _rz(rng.uniform(0, 2 * np.pi)))
     source_pose = resting_pose(mesh, _rz(rng.uniform(0, 2 * np.pi)))
     target = scan(mesh, target_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
@@ -53,6 +52,12 @@ def test_shaft_turned_about_its_axis_is_registered() -> None:
     result = register(source, target, seed=run_seed() % 1000)
     error_deg = rotation_angle_deg(result.transform, truth)
     assert error_deg < ROTATION_TOLERANCE_DEG, (error_deg, result.reason)
+
+
+def test_shaft_turned_about_its_axis_is_registered() -> None:
+    rng = np.random.default_rng([run_seed(), 161])
+    mesh = shaft_with_boss(rng)
+    _assert_turn_found(mesh, rng)
 
 
 def shaft_with_flat(rng: np.random.Generator) -> trimesh.Trimesh:
@@ -76,14 +81,7 @@ def shaft_with_flat(rng: np.random.Generator) -> trimesh.Trimesh:
 def test_shaft_with_a_flat_turned_about_its_axis_is_registered() -> None:
     rng = np.random.default_rng([run_seed(), 162])
     mesh = shaft_with_flat(rng)
-    target_pose = resting_pose(mesh, _rz(rng.uniform(0, 2 * np.pi)))
-    source_pose = resting_pose(mesh, _rz(rng.uniform(0, 2 * np.pi)))
-    target = scan(mesh, target_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
-    source = scan(mesh, source_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
-    truth = target_pose @ np.linalg.inv(source_pose)
-    result = register(source, target, seed=run_seed() % 1000)
-    error_deg = rotation_angle_deg(result.transform, truth)
-    assert error_deg < ROTATION_TOLERANCE_DEG, (error_deg, result.reason)
+    _assert_turn_found(mesh, rng)
 
 
 def test_axis_of_revolution_is_found_and_a_box_has_none() -> None:
