@@ -9,6 +9,7 @@
 ``pairs``      correspondences whose outward normals agree (never the other face of a wall).
 ``evidence``   lines of sight that rule out near-symmetric poses (a block kept upside down).
 ``polish``     the last step: full-resolution ICP on the mutual overlap.
+``spin``       a turned part's angle about its axis, decided by its features.
 ``result``     :class:`~core.registration.result.Registration`, the pose and its trust.
 
 May import: :mod:`core.points`, :mod:`core.types`, :mod:`core.errors`. Nothing
