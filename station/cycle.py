@@ -150,8 +150,9 @@ class ScanCycle:
         if event.kind == "file":
             assert event.path is not None
             self._enter("reading")
+            # A new scan: the last one's branch notice has been read.
             self._publish("state:changed", state="capturing", status=f"reading {event.path.name}",
-                          trigger=trigger, progress=None)
+                          trigger=trigger, progress=None, branch=None)
             scan = scan_from_file(event.path, event.source, dict(event.detail))
         else:
             scan = self._capture(event, trigger)
@@ -196,7 +197,7 @@ class ScanCycle:
             raise DeviceError(f"scanner missing: {self.bus.snapshot()['scanner']['problem']}")
         self._enter("capturing")
         self._publish("state:changed", state="capturing", status="scanning", trigger=trigger,
-                      progress=None)
+                      progress=None, branch=None)
 
         def progress(done: int, total: int) -> None:
             self.progress.advance()

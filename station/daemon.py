@@ -285,8 +285,10 @@ class Daemon(ScanCycle):
 
     def _refresh_idle_status(self) -> None:
         # Triggers come and go (a pedal unplugged): keep "waiting for ..." true while idle.
+        # A lost race's branch notice stays the status until the next scan: the user
+        # must read that head moved under the scan, not a generic "waiting" a beat later.
         snap = self.bus.snapshot()
-        if snap["state"] == "idle" and self.scanner is not None:
+        if snap["state"] == "idle" and self.scanner is not None and not snap.get("branch"):
             status = self._idle_status()
             if status != snap["status"]:
                 self._publish("state:changed", status=status)

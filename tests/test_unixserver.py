@@ -60,6 +60,19 @@ def _read_all(sock: socket.socket) -> bytes:
     return data
 
 
+def _read_until_cut(sock: socket.socket) -> bytes:
+    """What arrives before the server ends the connection, by a close or a reset.
+
+    A connection cut off while bytes the client sent were still unread on
+    the server's side ends in a reset, not an end of file (the kernel's
+    choice, by how far the server's thread got before the deadline).
+    """
+    try:
+        return _read_all(sock)
+    except ConnectionResetError:
+        return b""
+
+
 def test_workers_beyond_the_limit_are_told_busy_and_the_held_ones_are_answered(
         held: tuple[UnixServer, threading.Event]) -> None:
     server, release = held
@@ -85,7 +98,7 @@ def test_an_idle_or_half_sent_request_is_cut_off_at_its_deadline(
     half.sendall(b"no newline yet")
     started = time.monotonic()
     with idle, half:
-        assert _read_all(idle) == b"" and _read_all(half) == b""
+        assert _read_until_cut(idle) == b"" and _read_until_cut(half) == b""
     assert time.monotonic() - started < TIMEOUT_S + 1.5
     # A request sent in time is answered: its deadline was disarmed.
     with _connect(server.path) as ok:
