@@ -182,7 +182,7 @@ def surface_stats(points: np.ndarray, *, k: int = 16, sample: int = 1000,
     k = max(2, min(k, len(points)))
     tree = tree if tree is not None else KDTree(points)
     rng = np.random.default_rng(seed)
-    query = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
+    query = points[random_subset(len(points), sample, rng, ordered=False)]
     dist, idx = tree.query(query, k=k)
     spacing = float(np.median(dist[:, 1]))
     if k < 4:
@@ -192,6 +192,34 @@ def surface_stats(points: np.ndarray, *, k: int = 16, sample: int = 1000,
     # Smallest eigenvalue of the patch covariance = mean squared distance to the plane.
     smallest = np.linalg.eigvalsh(np.einsum("ski,skj->sij", centred, centred) / k)[:, 0]
     return spacing, float(np.median(np.sqrt(np.maximum(smallest, 0.0))))
+
+
+def random_subset(count: int, limit: int, rng: np.random.Generator, *,
+                  ordered: bool = True) -> np.ndarray:
+    """Indices of at most ``limit`` of ``count`` items, drawn at random without replacement.
+
+    Parameters
+    ----------
+    count : int
+        Items to choose from.
+    limit : int
+        Most indices returned.
+    rng : numpy.random.Generator
+        Drawn from only when ``count > limit`` (one ``rng.choice`` call), so
+        a small cloud leaves the generator's state as it was.
+    ordered : bool
+        Return the indices sorted (the items keep their original order);
+        False: in the order drawn.
+
+    Returns
+    -------
+    (min(count, limit),) int64
+        ``arange(count)`` when ``count <= limit``.
+    """
+    if count <= limit:
+        return np.arange(count)
+    pick = rng.choice(count, limit, replace=False)
+    return np.sort(pick) if ordered else pick
 
 
 def bounding_diagonal(points: np.ndarray) -> float:

@@ -60,7 +60,7 @@ from core.errors import InputError, RegistrationError
 from core.points.freespace import LinesOfSight
 from core.points.kdtree import KDTree
 from core.points.normals import estimate_normals
-from core.points.sampling import density_for_spacing
+from core.points.sampling import density_for_spacing, random_subset
 from core.registration.candidates import Candidate
 from core.registration.checks import check_not_scatter
 from core.registration.evidence import Weighed, lines_of, weigh
@@ -351,9 +351,9 @@ def _polish_best(final: list[tuple[Candidate, PoseScore]], src_points: np.ndarra
     ambiguity test compares like with like).
     """
     rng = np.random.default_rng(seed)
-    keep = _subset(len(src_points), POLISH_POINTS["source"], rng)
+    keep = random_subset(len(src_points), POLISH_POINTS["source"], rng)
     source = src_points[keep]
-    target = tgt_points[_subset(len(tgt_points), POLISH_POINTS["target"], rng)]
+    target = tgt_points[random_subset(len(tgt_points), POLISH_POINTS["target"], rng)]
     best, best_score = final[0]
     outcome = polish(source, target, SiteNormals(target, fine_tgt.tree, fine_tgt.normals),
                      best.transform, max_distance=inlier, side_limit=scales.fine,
@@ -369,13 +369,6 @@ def _polish_best(final: list[tuple[Candidate, PoseScore]], src_points: np.ndarra
     # ambiguity test compares stays the fine stage's, like the runner-ups'.
     score = PoseScore(best_score.score, rescored.fitness, rescored.rmse)
     return [(Candidate(best.name, pose), score), *final[1:]], True
-
-
-def _subset(count: int, limit: int, rng: np.random.Generator) -> slice | np.ndarray:
-    """Which of ``count`` points to keep: at most ``limit``, a random subset in their original order."""
-    if count <= limit:
-        return slice(None)
-    return np.sort(rng.choice(count, limit, replace=False))
 
 
 def _result(final: list[tuple[Candidate, PoseScore]], ruled_out: list[tuple[Candidate, PoseScore]],

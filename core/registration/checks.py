@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import RegistrationError
+from core.points.sampling import random_subset
 
 logger = logging.getLogger(__name__)
 
@@ -87,11 +88,13 @@ def scatter_share(points: np.ndarray, rng: np.random.Generator) -> float:
     points = points[np.isfinite(points).all(axis=1)]
     if len(points) < 50:
         return 0.0
-    sample = _subset(points, DIMENSION_POINTS, rng)
+    # In the order drawn: the query subset below indexes this one.
+    sample = points[random_subset(len(points), DIMENSION_POINTS, rng, ordered=False)]
     radius = DIMENSION_RADIUS_REL * float(np.linalg.norm(sample.max(axis=0) - sample.min(axis=0)))
     if not radius > 0:
         return 0.0
-    inner, outer = _neighbour_counts(sample, _subset(sample, QUERY_POINTS, rng), radius)
+    query = sample[random_subset(len(sample), QUERY_POINTS, rng, ordered=False)]
+    inner, outer = _neighbour_counts(sample, query, radius)
     counted = inner >= 4
     if not counted.any():
         return 0.0
@@ -143,9 +146,3 @@ def _neighbour_counts(points: np.ndarray, query: np.ndarray,
         _, _, counts = search.hybrid_search(tensor(query[few]), 2.0 * radius, cap)
         outer[few] = counts.numpy().astype(np.int64).reshape(-1)
     return inner, outer
-
-
-def _subset(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
-    if len(points) <= limit:
-        return points
-    return points[rng.choice(len(points), limit, replace=False)]

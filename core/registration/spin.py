@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.points.kdtree import KDTree
+from core.points.sampling import random_subset
 from core.registration.candidates import Candidate
 from core.registration.icp import PoseScore
 from core.registration.search import DISTINCT_DEG
@@ -193,20 +194,20 @@ def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, targe
     """
     transform = np.asarray(transform, dtype=np.float64)
     rng = np.random.default_rng(seed)
-    tgt = _subset(len(target_points), MAX_POINTS, rng)
+    tgt = random_subset(len(target_points), MAX_POINTS, rng)
     tgt_points, tgt_normals = target_points[tgt], target_normals[tgt]
     axis = axis_of_revolution(tgt_points, tgt_normals)
     unchanged = Spin(transform, 0.0, axis, 0.0, 0.0)
     if axis is None or axis.share < REVOLUTION_SHARE or axis.gap > AXIS_GAP:
         return unchanged
-    src = _subset(len(source_points), MAX_POINTS, rng)
+    src = random_subset(len(source_points), MAX_POINTS, rng)
     moved = source_points[src] @ transform[:3, :3].T + transform[:3, 3]
     moved_normals = source_normals[src] @ transform[:3, :3].T
     src_feature = axis.off_surface(moved, moved_normals)
     tgt_feature = axis.off_surface(tgt_points, tgt_normals)
     if src_feature.sum() < MIN_FEATURES or tgt_feature.sum() < MIN_FEATURES:
         return unchanged
-    pick = _subset(int(src_feature.sum()), MAX_FEATURES, rng)
+    pick = random_subset(int(src_feature.sum()), MAX_FEATURES, rng)
     features = _Features(moved[src_feature][pick], moved_normals[src_feature][pick],
                          tgt_points[tgt_feature], tgt_normals[tgt_feature], distance, oriented)
     coarse = np.arange(0.0, 360.0, STEP_DEG)
@@ -349,10 +350,3 @@ class _Features:
         facing = near & ((cosine if self.oriented else np.abs(cosine)) > FACING_COS)
         weight = np.where(facing, np.exp(-0.5 * (np.where(near, found, 0.0) / self.distance) ** 2), 0.0)
         return weight.reshape(len(turns), -1).sum(axis=1)
-
-
-def _subset(count: int, limit: int, rng: np.random.Generator) -> np.ndarray:
-    """Indices of at most ``limit`` of ``count`` items, in order."""
-    if count <= limit:
-        return np.arange(count)
-    return np.sort(rng.choice(count, limit, replace=False))
