@@ -93,7 +93,7 @@ from core.registration.search import (
     refine,
     widen_for_noise,
 )
-from core.registration.spin import settled, turned_best
+from core.registration.spin import part_axis, settled, turned_best
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -264,15 +264,17 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
             f"no trustworthy alignment: residual {best_score.rmse:.3g} is over "
             f"{MAX_RMSE_FRACTION:.0%} of the inlier distance {inlier:.3g}; is it the same object?")
     # ICP leaves a turned part's angle about its axis to chance: its features decide it.
-    final, _ = turned_best(final, (src_points, src_normals), (tgt_points, tgt_normals),
-                           lambda pose: refine([Candidate("turned", pose)], fine_src, fine_tgt,
-                                               [IcpStage(2.0 * inlier, inlier, 15)], inlier)[0],
-                           inlier=inlier, oriented=oriented, seed=seed)
+    # The axis is fitted once, for the turn now and the one after the polish.
+    axis = part_axis(tgt_points, tgt_normals, seed=seed)
+    final = turned_best(final, axis, (src_points, src_normals), (tgt_points, tgt_normals),
+                        lambda pose: refine([Candidate("turned", pose)], fine_src, fine_tgt,
+                                            [IcpStage(2.0 * inlier, inlier, 15)], inlier)[0],
+                        inlier=inlier, oriented=oriented, seed=seed)
     clock.lap("spin")
     final, polished = _polish_best(final, src_points, src_normals if oriented else None, tgt_points,
                                    tgt_tree, fine_src, fine_tgt, scales, inlier, seed)
     clock.lap("polish")
-    final = settled(final, (src_points, src_normals), (tgt_points, tgt_normals), inlier=inlier,
+    final = settled(final, axis, (src_points, src_normals), (tgt_points, tgt_normals), inlier=inlier,
                     oriented=oriented, seed=seed)
     clock.lap("spin after polish")
     return _result(final, ruled_out, weighed, oriented, scales, inlier, polished, clock)

@@ -15,7 +15,9 @@ of its points. So, after ICP:
    reverse engineering", 1998). The surface is one of revolution when most
    points satisfy it within :data:`SURFACE_DEG` and the fit is clearly
    better about that axis than about any other (:data:`AXIS_GAP`); a sphere
-   or a plane, unchanged by several rotations, does not qualify.
+   or a plane, unchanged by several rotations, does not qualify. It is
+   fitted once per registration (:func:`part_axis`) and serves every turn
+   searched after.
 2. **Features** are the points, of both clouds, that do not.
 3. **Every turn** about the axis is scored by the source's features lying on
    the target's features and facing the same way, every :data:`STEP_DEG`,
@@ -126,15 +128,15 @@ class Spin:
         The pose, turned or as given.
     turned_deg : float
         The turn applied (0 when the pose stayed).
-    axis : Axis or None
-        None when the target is not a surface of revolution.
+    axis : Axis
+        The target's axis of revolution the turn is about.
     score_before, score_after : float
         Source features on target features (weighted count) before and after.
     """
 
     transform: np.ndarray
     turned_deg: float
-    axis: Axis | None
+    axis: Axis
     score_before: float
     score_after: float
 
@@ -166,9 +168,40 @@ def axis_of_revolution(points: np.ndarray, normals: np.ndarray) -> Axis | None:
     return Axis(direction=direction, point=point, share=share, gap=gap)
 
 
+def part_axis(target_points: np.ndarray, target_normals: np.ndarray | None, *,
+              seed: int = 0) -> Axis | None:
+    """The target's axis of revolution, or None when it is not a surface of revolution.
+
+    Fitted (:func:`axis_of_revolution`) once per registration, on the subset
+    of at most :data:`MAX_POINTS` target points that :func:`spin_about_axis`
+    draws with the same ``seed``. It qualifies when :data:`REVOLUTION_SHARE`
+    of those points lie on it and its :data:`AXIS_GAP` is met.
+
+    Parameters
+    ----------
+    target_points : (m, 3) float
+    target_normals : (m, 3) float or None
+        Unit normals, either sign; None (no surface to fit): no axis.
+    seed : int
+        Seeds the subsampling.
+
+    Returns
+    -------
+    Axis or None
+    """
+    if target_normals is None:
+        return None
+    tgt = random_subset(len(target_points), MAX_POINTS, np.random.default_rng(seed))
+    axis = axis_of_revolution(target_points[tgt], target_normals[tgt])
+    if axis is None or axis.share < REVOLUTION_SHARE or axis.gap > AXIS_GAP:
+        return None
+    return axis
+
+
 def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, target_points: np.ndarray,
-                    target_normals: np.ndarray, transform: np.ndarray, *, distance: float,
-                    oriented: bool = True, seed: int = 0, window_deg: float | None = None) -> Spin:
+                    target_normals: np.ndarray, transform: np.ndarray, *, axis: Axis,
+                    distance: float, oriented: bool = True, seed: int = 0,
+                    window_deg: float | None = None) -> Spin:
     """Turn ``transform`` (SOURCE to TARGET) about the target's axis to where the features agree.
 
     Parameters
@@ -179,12 +212,14 @@ def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, targe
         The target likewise.
     transform : (4, 4) float
         The pose ICP found.
+    axis : Axis
+        The target's axis of revolution (:func:`part_axis`).
     distance : float
         Feature points pair within this distance (the inlier distance).
     oriented : bool
         Both clouds' normals point outwards; False: pairs may face either way.
     seed : int
-        Seeds the subsampling.
+        Seeds the subsampling (the same draws as :func:`part_axis`'s, then the source's).
     window_deg : float, optional
         Search only turns within this of the pose (default: all round).
 
@@ -196,10 +231,7 @@ def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, targe
     rng = np.random.default_rng(seed)
     tgt = random_subset(len(target_points), MAX_POINTS, rng)
     tgt_points, tgt_normals = target_points[tgt], target_normals[tgt]
-    axis = axis_of_revolution(tgt_points, tgt_normals)
     unchanged = Spin(transform, 0.0, axis, 0.0, 0.0)
-    if axis is None or axis.share < REVOLUTION_SHARE or axis.gap > AXIS_GAP:
-        return unchanged
     src = random_subset(len(source_points), MAX_POINTS, rng)
     moved = source_points[src] @ transform[:3, :3].T + transform[:3, 3]
     moved_normals = source_normals[src] @ transform[:3, :3].T
@@ -233,15 +265,16 @@ def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, targe
     return Spin(axis.turn(angle) @ transform, angle, axis, before, after)
 
 
-def turned_best(final: list[tuple[Candidate, PoseScore]], source: tuple[np.ndarray, np.ndarray | None],
-                target: tuple[np.ndarray, np.ndarray | None],
+def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
+                source: tuple[np.ndarray, np.ndarray | None], target: tuple[np.ndarray, np.ndarray | None],
                 refit: Callable[[np.ndarray], tuple[Candidate, PoseScore]], *, inlier: float,
-                oriented: bool, seed: int) -> tuple[list[tuple[Candidate, PoseScore]], Spin | None]:
+                oriented: bool, seed: int) -> list[tuple[Candidate, PoseScore]]:
     """The registration's winner turned about the part's axis where its features say (:func:`spin_about_axis`).
 
-    ``source`` and ``target`` are the raw ``(points, normals)``; without
-    normals on either there is no surface to fit an axis to and nothing
-    changes. ``refit`` runs ICP from a pose and scores it as the winner was
+    ``axis`` is the target's (:func:`part_axis`); None (not a surface of
+    revolution) changes nothing. ``source`` and ``target`` are the raw
+    ``(points, normals)``; without normals on either nothing changes
+    either. ``refit`` runs ICP from a pose and scores it as the winner was
     scored: the axis is known to a fraction of a degree and of a millimetre,
     so a large turn about it leaves the rest of the pose to be fitted again;
     then the turn is searched once more about the refitted pose, which ICP
@@ -252,22 +285,21 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], source: tuple[np.ndarr
 
     Returns
     -------
-    final : list of (Candidate, PoseScore)
+    list of (Candidate, PoseScore)
         ``final`` with its first pose turned, or as given.
-    spin : Spin or None
-        What the search found; None without normals.
     """
     (src_points, src_normals), (tgt_points, tgt_normals) = source, target
-    if src_normals is None or tgt_normals is None:
-        return final, None
+    if axis is None or src_normals is None or tgt_normals is None:
+        return final
     best, best_score = final[0]
-    spin = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, best.transform,
+    spin = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, best.transform, axis=axis,
                            distance=inlier, oriented=oriented, seed=seed)
     if spin.turned_deg == 0.0:
-        return final, spin
+        return final
     candidate, score = refit(spin.transform)
     again = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, candidate.transform,
-                            distance=inlier, oriented=oriented, seed=seed, window_deg=2.0 * STEP_DEG)
+                            axis=axis, distance=inlier, oriented=oriented, seed=seed,
+                            window_deg=2.0 * STEP_DEG)
     if again.turned_deg != 0.0:
         candidate, score = refit(again.transform)
     # Turned, the scan may lay less of itself on the target (surface the
@@ -277,32 +309,32 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], source: tuple[np.ndarr
         logger.info("spin: the turn by %.1f° fits the surface worse (rmse %.4g against %.4g, overlap "
                     "%.0f%% against %.0f%%); kept", spin.turned_deg, score.rmse, best_score.rmse,
                     100 * score.fitness, 100 * best_score.fitness)
-        return final, Spin(best.transform, 0.0, spin.axis, spin.score_before, spin.score_before)
-    assert spin.axis is not None
+        return final
     logger.info("spin: turned %.2f° about the part's axis (features on features %.1f -> %.1f; rmse %.4g "
                 "against %.4g)", spin.turned_deg + again.turned_deg, spin.score_before,
                 again.score_after if again.turned_deg else spin.score_after, score.rmse, best_score.rmse)
     # The other poses that differ from it by a turn about the axis are ICP's
     # drift, which the features have just decided against; others stay.
-    others = [(c, s) for c, s in final[1:] if not _turn_about(spin.axis, c.transform, candidate.transform)]
-    return [(Candidate(best.name, candidate.transform), score), *others], spin
+    others = [(c, s) for c, s in final[1:] if not _turn_about(axis, c.transform, candidate.transform)]
+    return [(Candidate(best.name, candidate.transform), score), *others]
 
 
-def settled(final: list[tuple[Candidate, PoseScore]], source: tuple[np.ndarray, np.ndarray | None],
-            target: tuple[np.ndarray, np.ndarray | None], *, inlier: float, oriented: bool,
-            seed: int) -> list[tuple[Candidate, PoseScore]]:
+def settled(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
+            source: tuple[np.ndarray, np.ndarray | None], target: tuple[np.ndarray, np.ndarray | None],
+            *, inlier: float, oriented: bool, seed: int) -> list[tuple[Candidate, PoseScore]]:
     """The winner's turn about the axis searched once more near it, after the full-resolution polish.
 
     The polish is ICP too and lets a turned part drift a few degrees about
     its axis; a turn that small moves the surface by hundredths of a
     millimetre through any error of the axis, so it is applied without a
-    refit (the scores stay the polish's).
+    refit (the scores stay the polish's). ``axis`` is the one
+    :func:`turned_best` turned about (:func:`part_axis`); None changes nothing.
     """
     (src_points, src_normals), (tgt_points, tgt_normals) = source, target
-    if src_normals is None or tgt_normals is None:
+    if axis is None or src_normals is None or tgt_normals is None:
         return final
     best, best_score = final[0]
-    spin = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, best.transform,
+    spin = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, best.transform, axis=axis,
                            distance=inlier, oriented=oriented, seed=seed, window_deg=2.0 * STEP_DEG)
     if spin.turned_deg == 0.0:
         return final
