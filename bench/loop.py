@@ -22,8 +22,12 @@ untouched (a new rest pose), scan again. Per scan: the regions the version
 lists, which of them lie at the true change (region centroid within
 3 mm + half the change's size of its changed surface), their volume
 against the boolean's, the refinements in ``changes.json`` (n/a if the
-field is absent) and how much of the part's surface this scan saw for the
-first time.
+field is absent), how much of the part's surface this scan saw for the
+first time, and how far the stored registration is off the true pose: its
+rotation, its displacement at the part's centre, and the angle between the
+error rotation's axis and the part's least-inertia (long) axis (near 0: the
+registration turned the part about its own axis, as ICP lets a turned part
+drift; NaN where there is no error rotation to have an axis).
 """
 
 from __future__ import annotations
@@ -76,6 +80,7 @@ class Scan:
     first_seen_pct: float = float("nan")
     rotation_error_deg: float = float("nan")
     translation_error_mm: float = float("nan")
+    error_axis_to_long_axis_deg: float = float("nan")
     seconds: float = 0.0
     error: str = ""
 
@@ -216,7 +221,9 @@ def run(seed: int, steps: int, views: int, keep: Path | None) -> tuple[Part, lis
                           f"{record.found_volume_mm3:.0f} of {record.true_volume_mm3:.0f} mm³, refinements "
                           f"{'n/a' if record.refinements is None else record.refinements}, first seen "
                           f"{record.first_seen_pct:.1f} %, registration off {record.rotation_error_deg:.2f}° "
-                          f"{record.translation_error_mm:.2f} mm, {seconds:.0f} s {record.error}", flush=True)
+                          f"(about an axis {record.error_axis_to_long_axis_deg:.1f}° from the part's "
+                          f"least-inertia axis) {record.translation_error_mm:.2f} mm, {seconds:.0f} s "
+                          f"{record.error}", flush=True)
     finally:
         if keep is None:
             shutil.rmtree(work, ignore_errors=True)
@@ -240,25 +247,20 @@ def _save(part: Part, turn: np.ndarray, path: Path) -> None:
 def _score(record: Scan, version, change, current: Part, pose: np.ndarray, v1_frame: np.ndarray,
            seen_model: list[np.ndarray], rng: np.random.Generator) -> None:
     from core.io.files import read_cloud
+    from core.registration.icp import rotation_angle_deg
 
     record.version = version.id
     if version.transform is not None and v1_frame is not pose:
         # True scan -> version-1 frame: back from this scan's table to the model, then to version 1's table.
         truth = v1_frame @ np.linalg.inv(pose)
-        error = np.asarray(version.transform, float).reshape(4, 4) @ np.linalg.inv(truth)
-        cos = np.clip((np.trace(error[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-        record.rotation_error_deg = float(np.degrees(np.arccos(cos)))
+        found = np.asarray(version.transform, float).reshape(4, 4)
+        record.rotation_error_deg = rotation_angle_deg(truth, found)
+        error = found @ np.linalg.inv(truth)
         # Translation error measured at the part's centre, where it is not inflated by the rotation's lever.
         centre = v1_frame[:3, :3] @ current.mesh.bounds.mean(axis=0) + v1_frame[:3, 3]
         record.translation_error_mm = float(np.linalg.norm(error[:3, :3] @ centre + error[:3, 3] - centre))
-        if record.rotation_error_deg > 1.0:
-            from scipy.spatial.transform import Rotation
-
-            # About which axis: the part's own long axis (a turned part's) or across it?
-            about = Rotation.from_matrix(error[:3, :3]).as_rotvec()
-            long_axis = v1_frame[:3, :3] @ current.mesh.principal_inertia_vectors[0]
-            tilt = np.degrees(np.arccos(min(1.0, abs(float(about @ long_axis)) / np.linalg.norm(about))))
-            print(f"  registration off about an axis {tilt:.1f}° from the part's least-inertia axis", flush=True)
+        long_axis = v1_frame[:3, :3] @ current.mesh.principal_inertia_vectors[0]
+        record.error_axis_to_long_axis_deg = _axis_angle_deg(error, long_axis)
     regions = list(version.regions)
     record.regions = len(regions)
     try:
@@ -294,6 +296,22 @@ def _score(record: Scan, version, change, current: Part, pose: np.ndarray, v1_fr
                     record.model_change_mm3 = (record.model_change_mm3 or 0.0) + float(r["model_volume_change"])
 
 
+def _axis_angle_deg(error: np.ndarray, direction: np.ndarray) -> float:
+    """Angle between the axis of ``error``'s rotation (``(4, 4)``) and the line along ``(3,)`` ``direction``.
+
+    In degrees, 0 to 90 (axes have no sign); NaN when ``error`` does not rotate.
+    About which axis is a registration off: the part's own long axis (a turned
+    part's drift) or across it?
+    """
+    from scipy.spatial.transform import Rotation
+
+    about = Rotation.from_matrix(error[:3, :3]).as_rotvec()
+    length = float(np.linalg.norm(about)) * float(np.linalg.norm(direction))
+    if not length > 1e-12:
+        return float("nan")
+    return float(np.degrees(np.arccos(min(1.0, abs(float(about @ direction)) / length))))
+
+
 def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured: str,
              views: int = 8) -> str:
     from bench.generate.tables import share, verdict
@@ -319,7 +337,7 @@ def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured
              "-" if r.model_change_mm3 is None else r.model_change_mm3,
              f"{100 * r.volume_error:.1f} %" if np.isfinite(r.volume_error) else "-",
              "n/a" if r.refinements is None else r.refinements, r.first_seen_pct,
-             r.rotation_error_deg, r.translation_error_mm, r.seconds,
+             r.rotation_error_deg, r.translation_error_mm, r.error_axis_to_long_axis_deg, r.seconds,
              {None: "-", True: "pass", False: "FAIL"}[r.passed], r.error] for r in results]
     return "\n".join([
         "## Daemon loop without a model (`bench/loop.py`)",
@@ -335,13 +353,15 @@ def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured
         "*found* = their volume of the change's kind (detection), *model ΔV* = what the model's booleans "
         "did with them; *first seen* = share of the part's surface this scan saw for the first time; "
         "*registration off* = the version's stored scan-to-model transform against the true one "
-        "(rotation, and displacement at the part's centre).",
+        "(rotation, and displacement at the part's centre); *error axis to long axis* = the angle "
+        "between that error rotation's axis and the part's least-inertia axis, in degrees (near 0: turned "
+        "about its own axis; nan for version 1 and where the scan failed).",
         "",
         table(["target", "measured", ""], targets),
         "",
         table(["step", "scan", "what", "version", "regions", "at change", "true ΔV mm³", "found mm³",
                "model ΔV mm³", "vol err", "refinements", "first seen %", "registration off °",
-               "registration off mm", "pedal to version s", "target",
+               "registration off mm", "error axis to long axis °", "pedal to version s", "target",
                "error"], rows),
     ])
 
