@@ -29,6 +29,9 @@ from core.types import Geometry
 
 #: The addition must come out at least this well (IoU over the points both scans saw).
 ADDED_IOU = 0.7
+#: An addition under the old part is drawn at least this big (a blob r 1.9 mm,
+#: 1.6 mm high covers about the regions' minimum area: too close to call).
+MIN_TABLE_MM3 = 40.0
 
 
 
@@ -75,3 +78,54 @@ def test_addition_found_by_lines_of_sight(case) -> None:
     # its two feet (CI seed 48213977: IoU 0.959 in two regions), so the count is not held.
     assert iou >= ADDED_IOU and kinds and set(kinds) == {"added"}, \
         f"seed {SEED} ({part.name}, {change.description}): IoU {iou:.3f}, regions {kinds}"
+
+
+def test_addition_on_the_face_that_stood_on_the_table(case) -> None:
+    """Glued on where the old part met the table: no old line of sight, but that space was the table's."""
+    part, rng, old_pose, old = case
+    for k in range(40):
+        change = make_change(part, SEED + 100 + k, kind="added", depth_mm=(1.5, 3.0))
+        # On the table: facing down, and where the old part met it (z = 0);
+        # big enough to clear the regions' minimum area at any spot.
+        spot_z = (old_pose[:3, :3] @ change.where + old_pose[:3, 3])[2]
+        if (old_pose[:3, :3] @ change.normal)[2] < -0.9 and spot_z < 0.5 and change.volume_mm3 >= MIN_TABLE_MM3:
+            break
+    else:
+        pytest.skip(f"seed {SEED} ({part.name}): no addition drawn on the face that stood on the table")
+    new_pose = rest_pose(change.mesh, rng, show=change.normal)
+    new = scan(change.mesh, new_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
+    pose = old_pose @ np.linalg.inv(new_pose)
+    result = detect_changes(Geometry(path=None, cloud=old), new, transform=pose)
+    truth = point_truth(to_model(new.points, new_pose), Surface(part.mesh), Surface(change.mesh),
+                        (SIGMA_MM, 3 * SIGMA_MM))
+    # In the old scan's frame the table top is z = 0; what stands 0.5 mm below it is the addition.
+    height = (new.points @ pose[:3, :3].T + pose[:3, 3])[:, 2]
+    below = truth.changed & ~truth.ambiguous & (height < -0.5)
+    assert below.sum() >= 30, f"seed {SEED}: {change.description} shows {below.sum()} points below the table"
+    added_ids = [r.id for r in result.regions if r.kind == "added"]
+    found = np.isin(result.region, added_ids)
+    assert found[below].mean() >= ADDED_IOU, \
+        f"seed {SEED} ({part.name}, {change.description}): {found[below].mean():.2f} of it found"
+    # The old bottom round the addition, first seen now, may ride along at its rim,
+    # matched to old surface beyond the part's material (seed 4242: 45 of 212
+    # points, all within 0.2 mm of the table; 5150: 110 of 362).
+    false = found & ~truth.changed & ~truth.ambiguous
+    assert false.sum() <= found.sum() / 3, f"seed {SEED}: {false.sum()} of {found.sum()} found points unchanged"
+    assert not any(r.kind == "removed" for r in result.regions), [r.kind for r in result.regions]
+    volume = sum(r.volume for r in result.regions if r.kind == "added")
+    # Not much more than the boolean's volume (what stands below the table is part of it;
+    # the rim riding along adds a little: seed 4242, 83 of 68 mm³).
+    assert 0.0 < volume <= 1.5 * change.volume_mm3, (volume, change.volume_mm3)
+
+
+def test_table_height_only_for_a_cloud_resting_on_the_turntable(case) -> None:
+    from core.changes.evidence import table_height
+
+    _, _, _, old = case
+    points, sensors = np.asarray(old.points), old.sensor_positions()
+    assert table_height(points, sensors, SIGMA_MM) == 0.0
+    lifted = points + np.array([0.0, 0.0, 2.0 * np.ptp(points[:, 2])])
+    assert table_height(lifted, sensors, SIGMA_MM) is None
+    sunk = points - np.array([0.0, 0.0, 2.0])
+    assert table_height(sunk, sensors, SIGMA_MM) is None
+    assert table_height(points, sensors * (1.0, 1.0, -1.0), SIGMA_MM) is None

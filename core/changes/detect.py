@@ -149,7 +149,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     evidence = _sight_evidence(reference, scan, comparison, current)
     if evidence is not None:
         current = _with_evidence(current, evidence)
-    grouping = _group(comparison, current, provenance)
+    grouping = _group(comparison, current, provenance, evidence)
     if evidence is not None:
         labels, regions = evidence.keep(grouping.labels, grouping.regions)
         grouping = dataclasses.replace(grouping, labels=labels, regions=regions)
@@ -339,6 +339,7 @@ def _sight_evidence(reference: Geometry, scan: PointCloud, comparison: Compariso
     return between_scans(reference.cloud, scan, current.pose, current.points, current.normals,
                          comparison.ref_normals, current.distance, current.changed, radius=s.radius,
                          max_depth=s.max_depth, sigma_scan=s.sigma_scan, sigma_reference=s.sigma_ref,
+                         level=float(np.nanmedian(current.lod)) if np.isfinite(current.lod).any() else 0.0,
                          tree=current.tree, reference_tree=comparison.ref_tree)
 
 
@@ -359,7 +360,8 @@ class _Grouping:
     refinements: tuple[Region, ...]
 
 
-def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None) -> _Grouping:
+def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None,
+           evidence: Evidence | None = None) -> _Grouping:
     """Changed points grouped into regions; those within a model's uncertainty become refinements."""
     radius = comparison.scales.radius
     mesh_query = comparison.mesh_query
@@ -370,7 +372,12 @@ def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None)
     # below, subtract what their top side added.
     cos_signed = np.nan_to_num(np.einsum("ij,ij->i", current.normals, current.ref_normals), nan=1.0)
     depth = np.nan_to_num(distance) * (1.0 if mesh_query is not None else np.abs(cos_signed))
-    footprint = area_per_point(points, tree=current.tree) * cos_signed
+    area = area_per_point(points, tree=current.tree)
+    footprint = area * cos_signed
+    # An addition's own surface where the lines of sight prove it: a handle's
+    # rod stands across the old surface, its footprint a thin strip. (A
+    # removal's floor faces as the old surface did: its footprint is its area.)
+    proven = None if evidence is None else np.where(evidence.added & (np.nan_to_num(distance) > 0), area, 0.0)
     labels, regions = group_regions(points, distance, current.changed, footprint, depth,
                                     link_radius=radius, min_area=MIN_REGION_DISCS * np.pi * radius**2,
                                     min_points=NEIGHBOURHOOD_POINTS,
@@ -381,7 +388,7 @@ def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None)
                                     seeds=~current.thin,
                                     strong=np.abs(np.nan_to_num(distance)) > STRONG_LODS * current.lod,
                                     min_strong_area=MIN_STRONG_DISCS * np.pi * radius**2,
-                                    facing_back=cos_signed < -UNDERSIDE_COS)
+                                    facing_back=cos_signed < -UNDERSIDE_COS, proven_area=proven)
     mesh = comparison.mesh
     if provenance is None or mesh is None:
         return _Grouping(labels, regions, None, ())

@@ -11,6 +11,10 @@ against each other, and a distance alone does not:
 * **added**: a new point stands in front of reference surface on the
   reference's line of sight to it: the old scanner looked through space
   where the new surface now stands;
+* **added** too: a new point stands below the table the reference scan's
+  part rested on (a scan is reported in the turntable frame, the table
+  top the plane z = 0): that space was the table's, never the part's, so
+  whatever stands there now was glued on the face that stood on it;
 * neither: no line of sight of one scan meets the other's surface, so
   neither can vouch for a difference there (the inside of a bore the old
   scan never looked into, the face that stood on the table): **no data**,
@@ -57,6 +61,17 @@ MIN_LINES = 3
 #: A region is kept when at least this share of its points has evidence of
 #: its kind (its rim, shallower than the evidence margin, rides along).
 KEEP_SHARE = 0.2
+#: A reference rests on the table when its lowest points (this quantile,
+#: against a stray point) lie no lower than its noise allows and no higher
+#: than this share of its height: a scanner sees a box down to a thin slab
+#: over the table, a ball from above only down to about a third of its
+#: height; a cloud far above or through z = 0 is in some other frame.
+TABLE_QUANTILE = 0.001
+TABLE_GAP_FRACTION = 0.5
+#: A reference saw the face its part stood on (placements merged) when this
+#: share of its points lies there facing the table; a single placement's
+#: bottom rim, its normals bent by the edge, gives a few tenths of a percent.
+SAW_BOTTOM_SHARE = 0.01
 
 
 @dataclass(frozen=True)
@@ -75,12 +90,17 @@ class Evidence:
     normal : (n, 3) float64
         The old surface's mean unit normal where the evidence was found
         (the crossed surface; the surface the old lines started from), NaN elsewhere.
+    on_table : (n,) bool
+        The point lies on the face the reference's part stood on (at the
+        table, facing it): the reference scanner never saw that face, so
+        any distance there was measured to some other surface.
     """
 
     removed: np.ndarray
     added: np.ndarray
     depth: np.ndarray
     normal: np.ndarray
+    on_table: np.ndarray | None = None
 
     @property
     def any(self) -> np.ndarray:
@@ -91,8 +111,9 @@ class Evidence:
               normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Fill the distance comparison's gaps where the lines of sight prove a change.
 
-        A point the comparison found no reference surface for (NaN) but
-        whose line of sight proves a change takes the evidence's depth and
+        A point the comparison found no reference surface for (NaN), or
+        matched to old surface facing against the surface the evidence
+        found, but whose line of sight proves a change takes the evidence's depth and
         counts as changed, with the old surface's orientation the evidence
         found (a glued block's side stands at right angles to the old
         surface: its footprint there is nil); every other point keeps its
@@ -117,10 +138,22 @@ class Evidence:
         distance = np.array(distance, dtype=np.float64)
         changed = np.array(changed, dtype=bool)
         reference_normals = np.array(reference_normals, dtype=np.float64)
-        gap = np.isnan(distance) & self.any
+        # A match whose old surface faces against the one the evidence found
+        # is the far side of a thin wall (a bracket's top, 3 mm over the
+        # blob glued under it): the lines of sight found the near one.
+        with np.errstate(invalid="ignore"):
+            against = np.einsum("ij,ij->i", np.nan_to_num(reference_normals), np.nan_to_num(self.normal)) < 0
+        gap = (np.isnan(distance) | against) & self.any
         distance[gap] = self.depth[gap]
         changed[gap] = True
         reference_normals[gap] = self.normal[gap]
+        if self.on_table is not None:
+            # Matched through the part's material (a cross bore's ceiling
+            # above the old bottom): no data, whatever the distance says.
+            unseen = self.on_table & ~self.any
+            distance[unseen] = np.nan
+            changed[unseen] = False
+            reference_normals[unseen] = np.nan
         return distance, changed, reference_normals
 
     def keep(self, labels: np.ndarray, regions: Sequence[Region]) -> tuple[np.ndarray, tuple[Region, ...]]:
@@ -159,7 +192,7 @@ def sensors_of(cloud: PointCloud) -> np.ndarray | None:
 def between_scans(reference: PointCloud, scan: PointCloud, pose: np.ndarray, points: np.ndarray,
                   normals: np.ndarray, reference_normals: np.ndarray, distance: np.ndarray,
                   changed: np.ndarray, *, radius: float, max_depth: float, sigma_scan: float,
-                  sigma_reference: float, tree: cKDTree | None = None,
+                  sigma_reference: float, level: float = 0.0, tree: cKDTree | None = None,
                   reference_tree: cKDTree | None = None) -> Evidence | None:
     """:func:`sight_evidence` for a scan compared with a reference scan, or None without sensor positions.
 
@@ -179,17 +212,48 @@ def between_scans(reference: PointCloud, scan: PointCloud, pose: np.ndarray, poi
     distance, changed : (n,)
         The distance comparison's result: only points it found changed or
         had no data for are tested for removal.
+    level : float
+        The comparison's level of detection (registration error included):
+        a point stands below the reference's table only by more than it.
     """
     reference_sensors, scan_sensors = sensors_of(reference), sensors_of(scan)
     if reference_sensors is None or scan_sensors is None or len(points) != len(scan):
         return None
     pose = np.asarray(pose, dtype=np.float64)
     sensors = scan_sensors @ pose[:3, :3].T + pose[:3, 3]
-    return sight_evidence(points, normals, sensors, np.asarray(reference.points, dtype=np.float64),
+    reference_points = np.asarray(reference.points, dtype=np.float64)
+    return sight_evidence(points, normals, sensors, reference_points,
                           reference_normals, reference_sensors, radius=radius, max_depth=max_depth,
                           sigma_scan=sigma_scan, sigma_reference=sigma_reference,
                           candidates=np.asarray(changed, dtype=bool) | np.isnan(distance), tree=tree,
-                          reference_tree=reference_tree)
+                          reference_tree=reference_tree,
+                          table=table_height(reference_points, reference_sensors, sigma_reference),
+                          table_margin=float(level))
+
+
+def table_height(points: np.ndarray, sensors: np.ndarray, sigma: float) -> float | None:
+    """The height of the table a station scan's part rested on: 0.0, or None when the cloud is not so placed.
+
+    Scans are reported in the turntable frame (:class:`drivers.base.Scan`),
+    the table top the plane z = 0 with the sensor above it. A cloud whose
+    lowest points lie well below that plane or far above it, or whose
+    sensor looked from below, was moved into another frame: it says
+    nothing about a table.
+
+    Parameters
+    ----------
+    points, sensors : (m, 3) float
+    sigma : float
+        The cloud's noise normal to its surface.
+    """
+    if len(points) == 0:
+        return None
+    lowest = float(np.quantile(points[:, 2], TABLE_QUANTILE))
+    if lowest < -FRONT_SIGMAS * sigma or lowest > TABLE_GAP_FRACTION * float(points[:, 2].max()):
+        return None
+    if float(np.median(sensors[:, 2])) <= 0.0:
+        return None
+    return 0.0
 
 
 def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
@@ -198,7 +262,8 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
                    sigma_scan: float, sigma_reference: float, expected_count: int = 12,
                    min_count: int = 3, candidates: np.ndarray | None = None,
                    tree: cKDTree | None = None,
-                   reference_tree: cKDTree | None = None) -> Evidence:
+                   reference_tree: cKDTree | None = None, table: float | None = None,
+                   table_margin: float = 0.0) -> Evidence:
     """Removed and added evidence for the new scan's points (see the module docstring).
 
     Parameters
@@ -222,6 +287,12 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         Only these new points are tested for removal (the rest cannot
         matter to the caller); all by default. Additions are looked for
         along every reference line.
+    table : float, optional
+        Height (z) of the table top the reference's part rested on, in the
+        reference frame (:func:`table_height`); None when unknown.
+    table_margin : float
+        How far below the table, beyond the evidence margin, a new point
+        must stand to count as added there (the registration's slack).
 
     Returns
     -------
@@ -297,6 +368,17 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         normal[fresh] = 0.0
         at = fresh[members]
         np.add.at(normal, members[at], reference_normals[origin[at]])
+    on_table = None
+    if table is not None:
+        band = margin + table_margin
+        # Unless the reference saw that face after all (placements merged).
+        saw_bottom = (np.abs(reference_points[:, 2] - table) <= band) & (reference_normals[:, 2] < -FACING_COS)
+        if saw_bottom.mean() < SAW_BOTTOM_SHARE:
+            on_table = (np.abs(origin_new[:, 2] - table) <= band) & (normals[:, 2] < -FACING_COS)
+        beneath = _below_table(origin_new, table, band, radius) & ~removed & ~added
+        added |= beneath
+        depth[beneath] = table - origin_new[beneath, 2]
+        normal[beneath] = (0.0, 0.0, -1.0)
     # A point with evidence both ways (two layers, registration slack) keeps neither.
     both = removed & added
     removed[both] = added[both] = False
@@ -306,7 +388,23 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     logger.debug("evidence: %d removed, %d added of %d points (margin %.3g, radius %.3g)",
                  int(removed.sum()), int(added.sum()), n, margin, radius)
-    return Evidence(removed=removed, added=added, depth=depth, normal=normal)
+    return Evidence(removed=removed, added=added, depth=depth, normal=normal, on_table=on_table)
+
+
+def _below_table(origins: np.ndarray, table: float, margin: float, radius: float) -> np.ndarray:
+    """(n,) bool: new points below the reference's table by more than ``margin``, with company.
+
+    A lone point there is one noisy witness, as a lone crossing line is:
+    it counts when at least :data:`MIN_LINES` such points (itself
+    included) lie within ``radius``.
+    """
+    below = origins[:, 2] < table - margin
+    idx = np.flatnonzero(below)
+    if len(idx) == 0:
+        return below
+    support = cKDTree(origins[idx]).query_ball_point(origins[idx], r=radius, return_length=True)
+    below[idx[support < MIN_LINES]] = False
+    return below
 
 
 def _inside_addition(pairs: np.ndarray, origins: np.ndarray, directions: np.ndarray, points: np.ndarray,

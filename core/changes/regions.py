@@ -104,7 +104,8 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
                   column: ColumnDepth | None = None,
                   seeds: np.ndarray | None = None, strong: np.ndarray | None = None,
                   min_strong_area: float | None = None,
-                  facing_back: np.ndarray | None = None) -> tuple[np.ndarray, tuple[Region, ...]]:
+                  facing_back: np.ndarray | None = None,
+                  proven_area: np.ndarray | None = None) -> tuple[np.ndarray, tuple[Region, ...]]:
     """Connected components of changed points of one sign, small ones dropped.
 
     Parameters
@@ -165,6 +166,12 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         Points whose new surface clearly faces back towards the old one (the
         underside of an overhang); the height grid counts the air under them
         as no material (see :func:`grid_measure`).
+    proven_area : (n,) float, optional
+        The new surface's own area at points whose addition the lines of
+        sight prove (:mod:`core.changes.evidence`), zero elsewhere. Such a
+        point is no noise, and where its area exceeds its footprint (a
+        glued handle's rod stands across the old surface, projecting onto
+        it as a thin strip) that area counts towards the minimums.
 
     Returns
     -------
@@ -183,6 +190,8 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         min_strong_area=min_area if min_strong_area is None else float(min_strong_area),
         facing_back=(np.zeros(len(points), dtype=bool) if facing_back is None
                      else np.asarray(facing_back, dtype=bool)),
+        proven=(np.zeros(len(points)) if proven_area is None
+                else np.asarray(proven_area, dtype=np.float64)),
         quiet=quiet, quiet_idx=quiet_idx,
         quiet_tree=cKDTree(points[quiet_idx]) if len(quiet_idx) else None,
         link_radius=link_radius, min_area=min_area, min_points=min_points,
@@ -217,6 +226,7 @@ class _Grouping:
     strong: np.ndarray  # (n,) bool: far beyond the level of detection
     min_strong_area: float
     facing_back: np.ndarray  # (n,) bool: an overhang's underside
+    proven: np.ndarray  # (n,) float: own surface area where lines of sight prove the change, else 0
     quiet: np.ndarray  # (n,) bool: unchanged, with data
     quiet_idx: np.ndarray
     quiet_tree: cKDTree | None
@@ -231,7 +241,7 @@ class _Grouping:
     def candidates(self, kind: str, idx: np.ndarray) -> list[_Candidate]:
         """The measured components of the changed points ``idx`` (all of ``kind``) that pass the minimums."""
         count, comp = self._components(idx)
-        own = np.maximum(self.footprint[idx], 0.0) * self.weight[idx]
+        own = self._own(idx)
         area = np.bincount(comp, weights=own, minlength=count)
         strong = np.bincount(comp, weights=own * self.strong[idx], minlength=count)
         sizes = np.bincount(comp, weights=self.weight[idx], minlength=count)
@@ -251,13 +261,16 @@ class _Grouping:
             # Every join takes in a component that is a change on its own:
             # joining fragments below the minimum to each other would let
             # noise pass it, so no join can make a region of its own.
-            own = np.bincount(comp, weights=np.maximum(self.footprint[idx], 0.0) * self.weight[idx],
-                              minlength=count)
+            own = np.bincount(comp, weights=self._own(idx), minlength=count)
             big = (own >= self.min_area) & (np.bincount(comp, weights=self.weight[idx], minlength=count)
                                             >= self.min_points)
             count, comp = bridge_components(self.points, idx, comp, self.bridge_radius,
                                             self.link_radius, self.quiet_tree, big)
         return int(count), comp
+
+    def _own(self, idx: np.ndarray) -> np.ndarray:
+        """(m,) area each of the points ``idx`` adds to its component's minimums."""
+        return np.maximum(np.maximum(self.footprint[idx], 0.0) * self.weight[idx], self.proven[idx])
 
     def _measured(self, kind: str, members: np.ndarray, min_area: float) -> _Candidate | None:
         """Area and volume by the height grid where it applies, else by per-point footprints.
@@ -275,7 +288,7 @@ class _Grouping:
                 # edge, where stray far matches cluster. Only what was seen
                 # counts here: filling the unseen in would let scattered
                 # noise clusters grow past the minimum.
-                if sum(g.seen_area for g in grids) < min_area:
+                if sum(g.seen_area for g in grids) < min_area and self.proven[members].sum() < min_area:
                     return None
                 return _Candidate(sum(g.volume for g in grids), kind, members,
                                   sum(g.area for g in grids))
