@@ -178,14 +178,21 @@ class Pipeline:
         assert steps.register is not None
         cloud = scans[0].cloud
         first_pose = np.eye(4)
+        # A reconstruction's guessed underside must not pull a scan round (a
+        # turned part's round fits the guess turned the wrong way): scans are
+        # registered on what was measured.
+        register_on = self._measured(reference, provenance)
         if len(scans) == 1:
-            registration = steps.register(Geometry(path=None, cloud=cloud),
-                                          self._measured(reference, provenance), seed=self.seed)
+            registration = steps.register(Geometry(path=None, cloud=cloud), register_on, seed=self.seed)
         else:
             from core.reflect.placements import merge_placements
 
+            # Without provenance each placement's detection registers as it always has.
+            initial = None if register_on is reference else [
+                steps.register(Geometry(path=None, cloud=s.cloud), register_on, seed=self.seed) for s in scans]
             merged = merge_placements(reference, [s.cloud for s in scans], seed=self.seed,
-                                      tolerance=self.tolerance)
+                                      tolerance=self.tolerance, initial=initial,
+                                      provenance=provenance)
             registration, first_pose, cloud = merged.registrations[0], merged.transforms[0], merged.cloud
         return registration, first_pose, cloud
 

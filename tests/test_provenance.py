@@ -158,3 +158,21 @@ def test_reconstructed_model_refined_where_first_seen_and_the_carve_a_change(tmp
         # The untouched part in a third pose: nothing changed.
         new, _ = cycle(carved, x_down, 3)
         assert new.regions == [], f"seed {seed}: {new.regions}"
+
+
+@pytest.mark.parametrize("seed", [SEED])
+def test_two_placements_of_the_untouched_part_against_a_reconstruction(tmp_path: Path, seed: int) -> None:
+    """[station] placements = 2 with no model: both scans register on the measured faces; nothing changed."""
+    rng = np.random.default_rng(seed)
+    part = bored_block(rng)
+    z_down, z_up, x_down = (np.array(v, dtype=float) for v in ([0, 0, -1], [0, 0, 1], [-1, 0, 0]))
+    with History(f"sqlite:///{tmp_path / 'h.sqlite3'}", tmp_path / "data") as history:
+        pipeline = Pipeline(history, seed=0)
+        first = captured(part, face_down(part.mesh, z_down, rng.uniform(0, 360)), seed + 1)
+        history.commit(pipeline.process(first, tmp_path / "w1", lambda _: None))
+        scans = [captured(part, face_down(part.mesh, down, rng.uniform(0, 360)), seed + k)
+                 for k, down in ((2, z_up), (3, x_down))]
+        new = pipeline.process(scans, tmp_path / "w2", lambda _: None)
+        assert new.regions == [], f"seed {seed}: {new.regions}"
+        version = history.commit(new)
+        assert "scan_2" in version.files

@@ -46,8 +46,23 @@ class MergedScan:
 
 
 def merge_placements(reference: Geometry, scans: Sequence[PointCloud], *, seed: int = 0,
-                     tolerance: float | None = None) -> MergedScan:
+                     tolerance: float | None = None, initial: Sequence[Any] | None = None,
+                     provenance: np.ndarray | None = None) -> MergedScan:
     """Align each scan to ``reference`` and merge them.
+
+    Parameters
+    ----------
+    reference : Geometry
+    scans : sequence of PointCloud
+    seed, tolerance
+        As for :func:`core.changes.detect.detect_changes`.
+    initial : sequence of Registration, optional
+        Each scan's initial alignment, made by the caller (on a
+        reconstruction's measured faces only, say); by default each
+        placement's change detection registers its scan on ``reference``.
+    provenance : (f,) float, optional
+        The reference mesh's per-face uncertainty (NaN: measured), for the
+        choice between near-symmetric poses.
 
     Raises
     ------
@@ -56,12 +71,16 @@ def merge_placements(reference: Geometry, scans: Sequence[PointCloud], *, seed: 
     """
     if not scans:
         raise ValueError("merge_placements needs at least one scan")
+    if initial is not None and len(initial) != len(scans):
+        raise ValueError(f"{len(initial)} registrations for {len(scans)} scans")
     transforms: list[np.ndarray] = []
     registrations: list[Any] = []
     moved: list[PointCloud] = []
     for i, scan in enumerate(scans):
         try:
-            changes = detect_changes(reference, scan, tolerance=tolerance, seed=seed)
+            changes = detect_changes(reference, scan, tolerance=tolerance, seed=seed,
+                                     registration=None if initial is None else initial[i],
+                                     provenance=provenance)
         except RegistrationError as exc:
             where = scan.source if scan.source is not None else f"scan {i + 1}"
             raise RegistrationError(f"{where}: {exc}") from exc
