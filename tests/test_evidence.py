@@ -149,3 +149,37 @@ def test_merge_fills_only_gaps_with_proof_and_keep_drops_unvouched_regions() -> 
     assert [r.id for r in kept] == [0]
     assert np.array_equal(kept_labels == 0, ev.added)
     assert (kept_labels[~ev.added] == -1).all()
+
+
+def _bottom(height, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A face ``z = height(x, y)`` seen from below (normals and sensors flipped): the face that stood on the table."""
+    points, normals, sensors = scan_of(height, seed=seed)
+    flip = np.array([1.0, 1.0, -1.0])
+    return points * flip, normals * flip, sensors * flip
+
+
+def test_the_table_vouches_for_what_stands_below_it_and_hides_the_face_on_it() -> None:
+    top = scan_of(lambda x, y: np.full_like(x, 4.0), seed=5)
+    old = top
+    # The new scan sees the top again and, from a new pose, the bottom: flat
+    # at the table (z = 0) with a bump 1.5 mm deep glued under it.
+    bottom = _bottom(bump, seed=6)
+    new = tuple(np.vstack([a, b]) for a, b in zip(top, bottom, strict=True))
+    points, normals, sensors = new
+    ev = sight_evidence(points, normals, sensors, *old, radius=RADIUS_MM, max_depth=6.0,
+                        sigma_scan=SIGMA_MM, sigma_reference=SIGMA_MM, table=0.0)
+    under = points[:, 2] < -0.5
+    assert ev.added[under].mean() > 0.9, ev.added[under].mean()
+    # Nothing above the evidence margin below the table (2 sigma of both scans: 0.14 mm).
+    assert not ev.added[points[:, 2] > -0.1].any()
+    assert np.median(np.abs(ev.depth[under & ev.added] + points[under & ev.added, 2])) < 0.3
+    # The flat bottom round it lies on the table, facing it: no data for any distance.
+    assert ev.on_table is not None
+    flat_bottom = (np.abs(points[:, 2]) < 0.2) & (normals[:, 2] < -0.9)
+    assert ev.on_table[flat_bottom].mean() > 0.9
+    assert not ev.on_table[points[:, 2] > 3.0].any()
+    # A reference that saw the bottom itself (placements merged) keeps its distances there.
+    merged = tuple(np.vstack([a, b]) for a, b in zip(top, _bottom(flat, seed=7), strict=True))
+    seen = sight_evidence(points, normals, sensors, *merged, radius=RADIUS_MM, max_depth=6.0,
+                          sigma_scan=SIGMA_MM, sigma_reference=SIGMA_MM, table=0.0)
+    assert seen.on_table is None
