@@ -21,6 +21,7 @@ from core.errors import InputError, RegistrationError
 from core.io.files import read_cloud, read_mesh
 from core.points.sampling import point_spacing, sample_mesh
 from core.registration.align import MIN_POINTS, estimate_normals, register, register_geometry
+from core.registration.checks import scatter_share
 from core.registration.icp import rotation_angle_deg
 from core.registration.polish import polish
 from core.types import Geometry, PointCloud
@@ -443,6 +444,31 @@ def test_a_cloud_that_is_mostly_noise_is_refused(bracket: trimesh.Trimesh, noise
     match = r"noise\.ply: .*target mostly noise" if noise_is == "target" else "no trustworthy alignment"
     with pytest.raises(RegistrationError, match=match):
         register(source, target)
+
+
+@pytest.mark.parametrize("wall_mm", [2.0, 2.8])
+def test_a_thin_walled_tube_is_a_surface_not_scatter(wall_mm: float) -> None:
+    # Both faces of a wall one to two test radii thick (the radius is 1/30 of
+    # the diagonal: 1.9 mm here) fall in the wider ball, one in the narrower:
+    # counted alone, that is volume. Found on a channel block's model.
+    import manifold3d as mf
+
+    outer = mf.Manifold.cube([36.0, 36.0, 28.0], True)
+    inner = mf.Manifold.cube([36.0 - 2 * wall_mm, 36.0 - 2 * wall_mm, 40.0], True)
+    solid = (outer - inner).to_mesh()
+    tube = trimesh.Trimesh(solid.vert_properties[:, :3], solid.tri_verts)
+    part = cloud_of(tube, 20000, 11)
+    assert scatter_share(part.points, np.random.default_rng(0)) < 0.1
+    pose = random_pose(12, float(np.linalg.norm(tube.extents)))
+    target = cloud_of(tube, 20000, 13)
+    result = register(part.transformed(pose), target)
+    # The tube is symmetric (quarter turns, flips): any pose that lays it on itself is right.
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(target.points)
+    gap, _ = tree.query(part.transformed(result.transform @ pose).points)
+    ideal, _ = tree.query(part.points)  # two samplings of one surface, in the true pose
+    assert np.median(gap) < 1.1 * np.median(ideal), (np.median(gap), np.median(ideal))
 
 
 def test_a_scan_with_some_scattered_outliers_is_still_aligned(bracket: trimesh.Trimesh) -> None:

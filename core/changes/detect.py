@@ -41,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -199,11 +200,14 @@ def _check_inputs(reference: Geometry, scan: PointCloud, seed: int) -> _Inputs:
         # and in the pose refinement; distances use the surface itself.
         sample = sample_mesh(mesh, count=int(min(max(len(scan), 20_000), 200_000)), seed=seed)
         ref_points, ref_normals = sample.points, sample.normals
+    if mesh is not None:
+        # face_id marks a sample of a surface (registration does not ask whether it is scatter).
+        fields: Mapping[str, np.ndarray] = {"face_id": sample.face_index}
+    else:
+        fields = reference.cloud.fields if reference.cloud is not None else {}
     return _Inputs(scan_points=np.asarray(scan.points, dtype=np.float64), scan_normals=scan_normals,
                    ref_points=ref_points, ref_normals=ref_normals, mesh=mesh,
-                   reference_cloud=PointCloud(points=ref_points, normals=ref_normals,
-                                              fields=reference.cloud.fields if mesh is None and
-                                              reference.cloud is not None else {},
+                   reference_cloud=PointCloud(points=ref_points, normals=ref_normals, fields=fields,
                                               source=reference.path))
 
 

@@ -194,7 +194,8 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
         if init.shape != (4, 4) or not np.isfinite(init).all():
             raise InputError(f"init must be a finite (4, 4) transform, got shape {init.shape}")
     # Before any search: a cloud that is mostly scatter is refused whatever the pose.
-    check_not_scatter(src_points, tgt_points, (source.source, target.source), seed=seed)
+    check_not_scatter(src_points, tgt_points, (source.source, target.source), seed=seed,
+                      surfaces=("face_id" in source.fields, "face_id" in target.fields))
     # Where each scanner looked from: evidence against near-symmetric poses.
     src_lines, tgt_lines = lines_of(source, exclude_source), lines_of(target)
     sight = src_lines is not None and tgt_lines is not None and init is None

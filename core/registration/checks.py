@@ -39,10 +39,19 @@ DIMENSION_POINTS = 20000
 #: Most neighbours counted at twice the radius (a surface saturates below this
 #: only where it is dense, which lowers its measured dimension, never raises it).
 MAX_NEIGHBOURS = 400
+#: A point whose count says volume is still on a surface when its neighbours
+#: within the radius lie in a plane: the smallest principal variance under
+#: this share of the largest (a disc of radius r has r²/4; noise of sigma
+#: adds sigma², so this holds to a noise of about r/6; scatter in a ball has
+#: all three alike). Two faces of a wall between one and two radii thick
+#: count like volume (the wider ball holds both, the narrower one face): a
+#: 36 mm square tube with 2 mm walls measured 73 % "scatter" by count alone.
+PLANAR_RATIO = 0.1
 
 
 def check_not_scatter(src_points: np.ndarray, tgt_points: np.ndarray,
-                      sources: tuple[Path | None, Path | None], *, seed: int = 0) -> None:
+                      sources: tuple[Path | None, Path | None], *, seed: int = 0,
+                      surfaces: tuple[bool, bool] = (False, False)) -> None:
     """Refuse a pair when either cloud is mostly scatter (see :func:`scatter_share`).
 
     Parameters
@@ -51,6 +60,11 @@ def check_not_scatter(src_points: np.ndarray, tgt_points: np.ndarray,
         The raw clouds.
     sources : the files the clouds came from, named in the error.
     seed : for the random subsets measured.
+    surfaces : (source, target)
+        Which cloud was sampled from a mesh: a surface by construction, not
+        checked. (A small block's boss and rib put two or three faces in
+        most balls of the test's radius: a sparse sample of it measured a
+        local dimension of 2.66 at 62 % of its points.)
 
     Raises
     ------
@@ -58,7 +72,10 @@ def check_not_scatter(src_points: np.ndarray, tgt_points: np.ndarray,
         More than :data:`MAX_SCATTER_SHARE` of a cloud's points lie in scatter.
     """
     rng = np.random.default_rng(seed)
-    for role, path, points in (("target", sources[1], tgt_points), ("source", sources[0], src_points)):
+    for role, path, points, surface in (("target", sources[1], tgt_points, surfaces[1]),
+                                        ("source", sources[0], src_points, surfaces[0])):
+        if surface:
+            continue
         share = scatter_share(points, rng)
         logger.debug("%s: %.1f%% of the points in scatter", role, 100 * share)
         if share > MAX_SCATTER_SHARE:
@@ -82,7 +99,9 @@ def scatter_share(points: np.ndarray, rng: np.random.Generator) -> float:
     float
         Of up to :data:`QUERY_POINTS` points with at least 4 neighbours within
         the radius, the share whose local dimension ``log2(N(2r) / N(r))``
-        exceeds :data:`SCATTER_DIMENSION`; 0 for a cloud too small to tell.
+        exceeds :data:`SCATTER_DIMENSION` and whose neighbours within the
+        radius do not lie in a plane (:data:`PLANAR_RATIO`); 0 for a cloud
+        too small to tell.
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     points = points[np.isfinite(points).all(axis=1)]
@@ -99,7 +118,34 @@ def scatter_share(points: np.ndarray, rng: np.random.Generator) -> float:
     if not counted.any():
         return 0.0
     dimension = np.log2(outer[counted] / inner[counted])
-    return float((dimension > SCATTER_DIMENSION).mean())
+    suspect = np.flatnonzero(counted)[dimension > SCATTER_DIMENSION]
+    if suspect.size:
+        suspect = suspect[~_planar(sample, query[suspect], radius)]
+    return float(len(suspect) / counted.sum())
+
+
+def _planar(points: np.ndarray, query: np.ndarray, radius: float) -> np.ndarray:
+    """``(q,) bool``: the query points whose neighbours within ``radius`` lie in a plane (:data:`PLANAR_RATIO`)."""
+    import open3d as o3d
+
+    def tensor(a: np.ndarray) -> o3d.core.Tensor:
+        return o3d.core.Tensor(np.ascontiguousarray(a, dtype=np.float64), o3d.core.float64,
+                               o3d.core.Device("CPU:0"))
+
+    search = o3d.core.nns.NearestNeighborSearch(tensor(points))
+    if not search.hybrid_index(radius):
+        raise RuntimeError(f"could not build a kd-tree over {len(points)} points")
+    k = min(len(points), int(np.floor(MAX_NEIGHBOURS / 2.0**SCATTER_DIMENSION)) + 1)
+    index, _, counts = search.hybrid_search(tensor(query), radius, k)
+    index, counts = index.numpy().astype(np.int64), counts.numpy().astype(np.int64).reshape(-1)
+    valid = np.arange(index.shape[1])[None, :] < counts[:, None]
+    near = points[np.where(valid, index, 0)]
+    weight = valid[:, :, None].astype(np.float64)
+    centre = (near * weight).sum(axis=1) / np.maximum(counts, 1)[:, None]
+    offset = (near - centre[:, None, :]) * weight
+    covariance = np.einsum("qki,qkj->qij", offset, offset) / np.maximum(counts, 1)[:, None, None]
+    variances = np.linalg.eigvalsh(covariance)  # ascending
+    return (counts >= 4) & (variances[:, 0] < PLANAR_RATIO * np.maximum(variances[:, 2], 1e-300))
 
 
 def _neighbour_counts(points: np.ndarray, query: np.ndarray,
