@@ -214,9 +214,11 @@ class TurntableBench:
         self._placements = 0
         self._scene: o3d.t.geometry.RaycastingScene | None = None
         self._table_id = -1
-        self.place(np.eye(4))
+        # A placeholder until the caller places it: the model frame rarely
+        # rests on the table, and saying so here would only mislead.
+        self.place(np.eye(4), warn=False)
 
-    def place(self, pose: np.ndarray) -> None:
+    def place(self, pose: np.ndarray, *, warn: bool = True) -> None:
         """Put the workpiece on the table with ``pose`` (4, 4) model -> turntable."""
         pose = np.asarray(pose, dtype=np.float64)
         if pose.shape != (4, 4):
@@ -224,7 +226,7 @@ class TurntableBench:
         self.pose = pose
         self._placements += 1
         vertices = np.asarray(self.mesh.vertices) @ pose[:3, :3].T + pose[:3, 3]
-        if vertices[:, 2].min() < -1e-6 * float(np.linalg.norm(self.mesh.extents)):
+        if warn and vertices[:, 2].min() < -1e-6 * float(np.linalg.norm(self.mesh.extents)):
             logger.warning("workpiece reaches %.3f mm below the table; that part is hidden",
                            -vertices[:, 2].min())
         scene = o3d.t.geometry.RaycastingScene()
