@@ -238,6 +238,15 @@ def _read_trimesh(path: Path) -> Geometry:
         loaded = trimesh.load(str(path), force="mesh", process=False)
     if not isinstance(loaded, trimesh.Trimesh):
         raise InputError("holds no triangle mesh", path)
+    if path.suffix.lower() == ".stl":
+        # STL stores every triangle's corners again: joined, the triangles
+        # share edges and the mesh is closed (unjoined, a watertight model
+        # read as open, and distances to it lost their inside and outside:
+        # 722 of a glued handle's 996 points came out as no data). Faces keep
+        # their order and number, so per-face provenance still lines up.
+        # (A file of absurd coordinates is refused by the checks after this.)
+        with np.errstate(invalid="ignore", over="ignore"):
+            loaded.merge_vertices()
     return Geometry(path=path, mesh=loaded)
 
 
