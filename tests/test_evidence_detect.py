@@ -119,13 +119,13 @@ def test_addition_on_the_face_that_stood_on_the_table(case) -> None:
 
 
 def test_table_height_only_for_a_cloud_resting_on_the_turntable(case) -> None:
-    from core.changes.evidence import table_height
+    from core.changes.table import table_height
 
     _, _, _, old = case
     points, sensors = np.asarray(old.points), old.sensor_positions()
-    assert table_height(points, sensors, SIGMA_MM) == 0.0
+    assert table_height(points, sensors, 2 * SIGMA_MM) == 0.0
     lifted = points + np.array([0.0, 0.0, 2.0 * np.ptp(points[:, 2])])
-    assert table_height(lifted, sensors, SIGMA_MM) is None
+    assert table_height(lifted, sensors, 2 * SIGMA_MM) is None
     sunk = points - np.array([0.0, 0.0, 2.0])
-    assert table_height(sunk, sensors, SIGMA_MM) is None
-    assert table_height(points, sensors * (1.0, 1.0, -1.0), SIGMA_MM) is None
+    assert table_height(sunk, sensors, 2 * SIGMA_MM) is None
+    assert table_height(points, sensors * (1.0, 1.0, -1.0), 2 * SIGMA_MM) is None

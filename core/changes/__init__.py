@@ -10,6 +10,7 @@
 ``cylinders``     its kernel: members of a normal's cylinder, robust medians, edge test.
 ``evidence``      lines of sight between two scans: removed, added, or no data.
 ``sightlines``    its kernel: the cells a line from a point to its sensor passes.
+``table``         the table a scan's part stood on: what stands below it, the face on it.
 ``rim``           a change's outline grown at a finer scale than its inside.
 ``regions``       changed points grouped into regions and measured.
 ``refinements``   regions within the model's uncertainty: refinements, not changes.

@@ -49,6 +49,7 @@ from core.changes.cylinders import cylinder_members
 from core.changes.m3c2 import surface_offsets
 from core.changes.regions import Region
 from core.changes.sightlines import CHUNK, FACING_COS, Cells, Walk, sight_directions
+from core.changes.table import table_height, table_witness
 from core.types import PointCloud
 
 logger = logging.getLogger(__name__)
@@ -61,17 +62,6 @@ MIN_LINES = 3
 #: A region is kept when at least this share of its points has evidence of
 #: its kind (its rim, shallower than the evidence margin, rides along).
 KEEP_SHARE = 0.2
-#: A reference rests on the table when its lowest points (this quantile,
-#: against a stray point) lie no lower than its noise allows and no higher
-#: than this share of its height: a scanner sees a box down to a thin slab
-#: over the table, a ball from above only down to about a third of its
-#: height; a cloud far above or through z = 0 is in some other frame.
-TABLE_QUANTILE = 0.001
-TABLE_GAP_FRACTION = 0.5
-#: A reference saw the face its part stood on (placements merged) when this
-#: share of its points lies there facing the table; a single placement's
-#: bottom rim, its normals bent by the edge, gives a few tenths of a percent.
-SAW_BOTTOM_SHARE = 0.01
 
 
 @dataclass(frozen=True)
@@ -227,33 +217,9 @@ def between_scans(reference: PointCloud, scan: PointCloud, pose: np.ndarray, poi
                           sigma_scan=sigma_scan, sigma_reference=sigma_reference,
                           candidates=np.asarray(changed, dtype=bool) | np.isnan(distance), tree=tree,
                           reference_tree=reference_tree,
-                          table=table_height(reference_points, reference_sensors, sigma_reference),
+                          table=table_height(reference_points, reference_sensors,
+                                             FRONT_SIGMAS * sigma_reference),
                           table_margin=float(level))
-
-
-def table_height(points: np.ndarray, sensors: np.ndarray, sigma: float) -> float | None:
-    """The height of the table a station scan's part rested on: 0.0, or None when the cloud is not so placed.
-
-    Scans are reported in the turntable frame (:class:`drivers.base.Scan`),
-    the table top the plane z = 0 with the sensor above it. A cloud whose
-    lowest points lie well below that plane or far above it, or whose
-    sensor looked from below, was moved into another frame: it says
-    nothing about a table.
-
-    Parameters
-    ----------
-    points, sensors : (m, 3) float
-    sigma : float
-        The cloud's noise normal to its surface.
-    """
-    if len(points) == 0:
-        return None
-    lowest = float(np.quantile(points[:, 2], TABLE_QUANTILE))
-    if lowest < -FRONT_SIGMAS * sigma or lowest > TABLE_GAP_FRACTION * float(points[:, 2].max()):
-        return None
-    if float(np.median(sensors[:, 2])) <= 0.0:
-        return None
-    return 0.0
 
 
 def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
@@ -370,12 +336,10 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         np.add.at(normal, members[at], reference_normals[origin[at]])
     on_table = None
     if table is not None:
-        band = margin + table_margin
-        # Unless the reference saw that face after all (placements merged).
-        saw_bottom = (np.abs(reference_points[:, 2] - table) <= band) & (reference_normals[:, 2] < -FACING_COS)
-        if saw_bottom.mean() < SAW_BOTTOM_SHARE:
-            on_table = (np.abs(origin_new[:, 2] - table) <= band) & (normals[:, 2] < -FACING_COS)
-        beneath = _below_table(origin_new, table, band, radius) & ~removed & ~added
+        beneath, on_table = table_witness(origin_new, normals, reference_points, reference_normals,
+                                          table=table, margin=margin + table_margin, radius=radius,
+                                          company=MIN_LINES)
+        beneath &= ~removed & ~added
         added |= beneath
         depth[beneath] = table - origin_new[beneath, 2]
         normal[beneath] = (0.0, 0.0, -1.0)
@@ -389,22 +353,6 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
     logger.debug("evidence: %d removed, %d added of %d points (margin %.3g, radius %.3g)",
                  int(removed.sum()), int(added.sum()), n, margin, radius)
     return Evidence(removed=removed, added=added, depth=depth, normal=normal, on_table=on_table)
-
-
-def _below_table(origins: np.ndarray, table: float, margin: float, radius: float) -> np.ndarray:
-    """(n,) bool: new points below the reference's table by more than ``margin``, with company.
-
-    A lone point there is one noisy witness, as a lone crossing line is:
-    it counts when at least :data:`MIN_LINES` such points (itself
-    included) lie within ``radius``.
-    """
-    below = origins[:, 2] < table - margin
-    idx = np.flatnonzero(below)
-    if len(idx) == 0:
-        return below
-    support = cKDTree(origins[idx]).query_ball_point(origins[idx], r=radius, return_length=True)
-    below[idx[support < MIN_LINES]] = False
-    return below
 
 
 def _inside_addition(pairs: np.ndarray, origins: np.ndarray, directions: np.ndarray, points: np.ndarray,
