@@ -115,6 +115,32 @@ class Cells:
         return table
 
 
+def _plane_crossing(cells: Cells, origins: np.ndarray, directions: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Where each line meets the plane of the cell its sample at ``t`` fell in, (c,) along the line.
+
+    A candidate is the first sample of a line inside an occupied cell, up to
+    a cell short of where the line crosses that cell's surface. The
+    crossing is judged on the surface points nearest the window's centre:
+    centred on the sample, a dense surface's nearest points all lay on the
+    near side of the crossing, and a line through the middle of a pocket's
+    old opening looked like one skimming its edge (814108984: 97 of 100
+    such lines unbalanced). Kept within a cell of the sample.
+    """
+    at = cells.lookup(origins + t[:, None] * directions)
+    found = at >= 0
+    centre = np.array(t, dtype=np.float64)
+    if found.any():
+        k = at[found]
+        normal, mean = cells.normal[k], cells.mean[k]
+        along = np.einsum("ij,ij->i", directions[found], normal)
+        start = origins[found] + t[found, None] * directions[found]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            shift = np.einsum("ij,ij->i", mean - start, normal) / along
+        shift = np.where(np.isfinite(shift), np.clip(shift, -cells.cell, cells.cell), 0.0)
+        centre[found] = t[found] + shift
+    return centre
+
+
 def sight_directions(points: np.ndarray, sensors: np.ndarray) -> np.ndarray:
     """Unit vectors from each point toward its sensor, (n, 3); zero where they coincide."""
     offset = np.asarray(sensors, dtype=np.float64) - points
@@ -183,7 +209,8 @@ class Walk:
                 break
             idx = np.flatnonzero(has)
             first[idx] = np.argmax(remaining[idx], axis=1)
-            ok, med, members = self._crossing(idx, t_samples[first[idx]], origins, directions, surface,
+            centre = _plane_crossing(cells, origins[idx], directions[idx], t_samples[first[idx]])
+            ok, med, members = self._crossing(idx, centre, origins, directions, surface,
                                               surface_normals, surface_tree)
             hit[idx[ok]] = True
             depth[idx[ok]] = med[ok]
