@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -113,30 +114,25 @@ def scatter_share(points: np.ndarray, rng: np.random.Generator) -> float:
     if not radius > 0:
         return 0.0
     query = sample[random_subset(len(sample), QUERY_POINTS, rng, ordered=False)]
-    inner, outer = _neighbour_counts(sample, query, radius)
+    search = _search(sample, 2.0 * radius)
+    inner, outer = _neighbour_counts(search, len(sample), query, radius)
     counted = inner >= 4
     if not counted.any():
         return 0.0
     dimension = np.log2(outer[counted] / inner[counted])
     suspect = np.flatnonzero(counted)[dimension > SCATTER_DIMENSION]
     if suspect.size:
-        suspect = suspect[~_planar(sample, query[suspect], radius)]
+        suspect = suspect[~_planar(search, sample, query[suspect], radius)]
     return float(len(suspect) / counted.sum())
 
 
-def _planar(points: np.ndarray, query: np.ndarray, radius: float) -> np.ndarray:
-    """``(q,) bool``: the query points whose neighbours within ``radius`` lie in a plane (:data:`PLANAR_RATIO`)."""
-    import open3d as o3d
+def _planar(search: Any, points: np.ndarray, query: np.ndarray, radius: float) -> np.ndarray:
+    """``(q,) bool``: the query points whose neighbours within ``radius`` lie in a plane (:data:`PLANAR_RATIO`).
 
-    def tensor(a: np.ndarray) -> o3d.core.Tensor:
-        return o3d.core.Tensor(np.ascontiguousarray(a, dtype=np.float64), o3d.core.float64,
-                               o3d.core.Device("CPU:0"))
-
-    search = o3d.core.nns.NearestNeighborSearch(tensor(points))
-    if not search.hybrid_index(radius):
-        raise RuntimeError(f"could not build a kd-tree over {len(points)} points")
+    ``search`` is :func:`_search` over ``points``.
+    """
     k = min(len(points), int(np.floor(MAX_NEIGHBOURS / 2.0**SCATTER_DIMENSION)) + 1)
-    index, _, counts = search.hybrid_search(tensor(query), radius, k)
+    index, _, counts = search.hybrid_search(_tensor(query), radius, k)
     index, counts = index.numpy().astype(np.int64), counts.numpy().astype(np.int64).reshape(-1)
     valid = np.arange(index.shape[1])[None, :] < counts[:, None]
     near = points[np.where(valid, index, 0)]
@@ -148,13 +144,14 @@ def _planar(points: np.ndarray, query: np.ndarray, radius: float) -> np.ndarray:
     return (counts >= 4) & (variances[:, 0] < PLANAR_RATIO * np.maximum(variances[:, 2], 1e-300))
 
 
-def _neighbour_counts(points: np.ndarray, query: np.ndarray,
+def _neighbour_counts(search: Any, count: int, query: np.ndarray,
                       radius: float) -> tuple[np.ndarray, np.ndarray]:
     """Points within ``radius`` and within ``2 * radius`` of each query point, at most MAX_NEIGHBOURS.
 
     Parameters
     ----------
-    points : (n, 3) float
+    search : the :func:`_search` over the cloud's points, built for ``2 * radius``
+    count : how many points it holds
     query : (q, 3) float
 
     Returns
@@ -173,22 +170,34 @@ def _neighbour_counts(points: np.ndarray, query: np.ndarray,
     400 neighbours of every point, in a sixth of the time. Open3D's hybrid
     search (k nearest within a radius) bounds each search by its radius.
     """
-    import open3d as o3d
-
-    def tensor(a: np.ndarray) -> o3d.core.Tensor:
-        return o3d.core.Tensor(np.ascontiguousarray(a, dtype=np.float64), o3d.core.float64,
-                               o3d.core.Device("CPU:0"))
-
-    cap = min(len(points), MAX_NEIGHBOURS)
+    cap = min(count, MAX_NEIGHBOURS)
     enough = min(cap, int(np.floor(MAX_NEIGHBOURS / 2.0**SCATTER_DIMENSION)) + 1)
-    search = o3d.core.nns.NearestNeighborSearch(tensor(points))
-    if not search.hybrid_index(2.0 * radius):
-        raise RuntimeError(f"could not build a kd-tree over {len(points)} points")
-    _, _, counts = search.hybrid_search(tensor(query), radius, enough)
+    _, _, counts = search.hybrid_search(_tensor(query), radius, enough)
     inner = counts.numpy().astype(np.int64).reshape(-1)
     outer = np.full(len(query), cap, dtype=np.int64)
     few = np.flatnonzero(inner < enough)
     if few.size:
-        _, _, counts = search.hybrid_search(tensor(query[few]), 2.0 * radius, cap)
+        _, _, counts = search.hybrid_search(_tensor(query[few]), 2.0 * radius, cap)
         outer[few] = counts.numpy().astype(np.int64).reshape(-1)
     return inner, outer
+
+
+def _tensor(a: np.ndarray) -> Any:
+    """``a`` as a float64 Open3D tensor on the CPU."""
+    import open3d as o3d
+
+    return o3d.core.Tensor(np.ascontiguousarray(a, dtype=np.float64), o3d.core.float64, o3d.core.Device("CPU:0"))
+
+
+def _search(points: np.ndarray, radius: float) -> Any:
+    """An Open3D hybrid kd-tree search over ``(n, 3)`` points, for radii up to ``radius``.
+
+    Built once per cloud: the neighbour counts at both radii and the
+    planarity of the suspects all query it.
+    """
+    import open3d as o3d
+
+    search = o3d.core.nns.NearestNeighborSearch(_tensor(points))
+    if not search.hybrid_index(radius):
+        raise RuntimeError(f"could not build a kd-tree over {len(points)} points")
+    return search
