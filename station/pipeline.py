@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from core.errors import InputError, RegistrationError
 from core.io.files import read_geometry, write_mesh, write_ply
 from core.types import Geometry, PointCloud
 from station.change_outputs import change_outputs, settle
@@ -129,6 +130,8 @@ class Pipeline:
         registration, first_pose, cloud = self._register(steps, scans, reference, provenance)
         stage("detecting")
         changes = self._detect(steps, scans, reference, cloud, registration, provenance)
+        # Detection may have taken another of the registration's poses (and says why).
+        registration = changes.registration or registration
         title = (f"new scan vs version {head.id}'s model" if head is not None
                  else f"first scan vs the initial model {starting_model.name if starting_model else ''}")
         outputs = self._start_outputs(changes, work_dir, reference, title)
@@ -183,18 +186,48 @@ class Pipeline:
         # registered on what was measured.
         register_on = self._measured(reference, provenance)
         if len(scans) == 1:
-            registration = steps.register(Geometry(path=None, cloud=cloud), register_on, seed=self.seed)
+            registration = self._registered(steps, cloud, reference, register_on)
         else:
             from core.reflect.placements import merge_placements
 
             # Without provenance each placement's detection registers as it always has.
             initial = None if register_on is reference else [
-                steps.register(Geometry(path=None, cloud=s.cloud), register_on, seed=self.seed) for s in scans]
+                self._registered(steps, s.cloud, reference, register_on) for s in scans]
             merged = merge_placements(reference, [s.cloud for s in scans], seed=self.seed,
                                       tolerance=self.tolerance, initial=initial,
                                       provenance=provenance)
             registration, first_pose, cloud = merged.registrations[0], merged.transforms[0], merged.cloud
         return registration, first_pose, cloud
+
+    def _registered(self, steps: PipelineSteps, cloud: PointCloud, reference: Geometry,
+                    register_on: Geometry) -> Registration:
+        """One scan registered on ``register_on``; on a reconstruction's measured faces, with a rival."""
+        assert steps.register is not None
+        registration = steps.register(Geometry(path=None, cloud=cloud), register_on, seed=self.seed)
+        if register_on is reference:
+            return registration
+        return self._with_whole_model(steps, cloud, reference, registration)
+
+    def _with_whole_model(self, steps: PipelineSteps, cloud: PointCloud, reference: Geometry,
+                          registration: Registration) -> Registration:
+        """The registration on the measured faces, with the whole model's pose as a rival.
+
+        Either can be wrong: on the measured faces alone a part turned over
+        lays its newly seen face onto the old measured top (its old top is
+        on the table now, so the overlap is larger the wrong way); on the
+        whole model a turned part's round fits the guessed underside turned
+        about its axis. Detection keeps whichever contradicts less of what
+        was measured (:func:`core.changes.detect.detect_changes`).
+        """
+        from core.registration.result import with_rival
+
+        assert steps.register is not None
+        try:
+            whole = steps.register(Geometry(path=None, cloud=cloud), reference, seed=self.seed)
+        except (InputError, RegistrationError) as exc:
+            logger.info("no rival pose on the whole model: %s", exc)
+            return registration
+        return with_rival(registration, whole, "whole model")
 
     def _detect(self, steps: PipelineSteps, scans: list[CapturedScan], reference: Geometry,
                 cloud: PointCloud, registration: Registration, provenance: np.ndarray | None,

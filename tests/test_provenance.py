@@ -160,13 +160,7 @@ def test_reconstructed_model_refined_where_first_seen_and_the_carve_a_change(tmp
         assert new.regions == [], f"seed {seed}: {new.regions}"
 
 
-#: Fixed, not fresh: with run seed 2994062997 the merged placements' model
-#: "cannot be repaired: surface is not orientable" (an open defect, reported
-#: in issue 15's closing note); 1475385198 passed in CI.
-PLACEMENTS_SEED = 1475385198
-
-
-@pytest.mark.parametrize("seed", [PLACEMENTS_SEED])
+@pytest.mark.parametrize("seed", [SEED])
 def test_two_placements_of_the_untouched_part_against_a_reconstruction(tmp_path: Path, seed: int) -> None:
     """[station] placements = 2 with no model: both scans register on the measured faces; nothing changed."""
     rng = np.random.default_rng(seed)

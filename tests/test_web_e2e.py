@@ -220,7 +220,8 @@ def test_scan_carve_undo_download(bench: dict[str, Any], browser: Any, artifacts
     page.wait_for_selector("#live.ok", timeout=20_000)
     page.wait_for_selector('#status-bar[data-state="idle"]', timeout=30_000)
     assert "NXS-1" in page.inner_text("#scanner-health")
-    assert page.is_visible("#no-versions")
+    # The history arrives by its own request, after the live state: wait for it.
+    page.wait_for_selector("#no-versions", state="visible", timeout=20_000)
     shoot(page, artifacts_dir, "empty-1280x800")
 
     scan_from_page(page, 1)

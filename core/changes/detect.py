@@ -144,7 +144,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     inputs = _check_inputs(reference, scan, seed)
     pose, reg_result = _initial_pose(inputs, scan, seed, registration, transform)
     comparison = _comparison(inputs, _scales(inputs, seed), tolerance, seed)
-    current = _least_changed_pose(comparison, comparison.measure(pose), reg_result, provenance)
+    current, reg_result = _least_changed_pose(comparison, comparison.measure(pose), reg_result, provenance)
     current = _refined(comparison, current, seed)
     current = _sharpened(comparison, current)
     evidence = _sight_evidence(reference, scan, comparison, current)
@@ -267,7 +267,7 @@ def _comparison(inputs: _Inputs, scales: Scales, tolerance: float | None, seed: 
 
 
 def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Registration | None,
-                        provenance: np.ndarray | None = None) -> Pass:
+                        provenance: np.ndarray | None = None) -> tuple[Pass, Registration | None]:
     """Near-symmetric parts: the registration core reports poses that fit
     almost equally well. The right one explains more of the object as
     unchanged, so the pose with the fewest changed points wins.
@@ -276,11 +276,20 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
     of its measured surface count: a wrong pose that lays the scan's
     newly seen surface onto measured surface and its measured surface
     into the guessed underside would otherwise win by hiding differences
-    in the guess."""
-    if reg_result is None or not reg_result.ambiguous:
-        return current
+    in the guess.
+
+    Returns the pass in the chosen pose, and the registration saying so
+    (its transform, candidate and reason those of the chosen pose).
+    """
+    if reg_result is None:
+        return current, reg_result
     mesh = comparison.mesh
     measured = provenance is not None and mesh is not None and not np.isfinite(provenance).all()
+    # A rival from another target (core.registration.result.with_rival) is
+    # judged even when the registration itself was sure of its pose.
+    rival = any(":" in str(alt.get("candidate", "")) for alt in reg_result.alternatives[1:AMBIGUOUS_POSES])
+    if not (reg_result.ambiguous or rival):
+        return current, reg_result
 
     def contradicted(candidate: Pass) -> int:
         if not measured:
@@ -289,15 +298,25 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
         at = np.flatnonzero(candidate.changed)
         return int(np.isfinite(uncertainty_at(mesh, provenance, candidate.points[at])).sum())
 
-    count = contradicted(current)
+    count = first = contradicted(current)
+    chosen = None
     for alt in reg_result.alternatives[1:AMBIGUOUS_POSES]:
         other = comparison.measure(np.asarray(alt["transform"], dtype=np.float64))
         other_count = contradicted(other)
-        logger.info("ambiguous pose %s: %d changed points%s against %d", alt.get("candidate"),
+        logger.info("other pose %s: %d changed points%s against %d", alt.get("candidate"),
                     other_count, " on measured surface" if measured else "", count)
         if other_count < count:
-            current, count = other, other_count
-    return current
+            current, count, chosen = other, other_count, alt
+    if chosen is None:
+        return current, reg_result
+    where = " of measured surface" if measured else ""
+    reason = (f"{chosen['candidate']} leaves {count} points{where} changed, {reg_result.candidate} "
+              f"{first} ({reg_result.reason})")
+    logger.info("pose %s chosen: %s", chosen["candidate"], reason)
+    return current, dataclasses.replace(
+        reg_result, transform=np.asarray(chosen["transform"], dtype=np.float64),
+        candidate=chosen["candidate"], fitness=chosen["fitness"], rmse=chosen["rmse"],
+        decided_by="changes", reason=reason)
 
 
 def _refined(comparison: Comparison, current: Pass, seed: int) -> Pass:

@@ -23,6 +23,7 @@ from core.errors import InputError, ReflectionError
 from core.io.files import quiet_open3d, require_points
 from core.mesh.checks import mesh_checks
 from core.mesh.repair import repair_mesh
+from core.mesh.stored import as_stored
 from core.mesh.solid import from_manifold, manifold_refusal, to_manifold
 from core.points.normals import estimate_normals
 from core.points.sampling import bounding_diagonal, point_spacing
@@ -94,7 +95,9 @@ def reconstruct_watertight(cloud: PointCloud, *, seed: int = 0) -> trimesh.Trime
     if open_side is not None and support is not None:
         # Keep x . open_side <= support: exactly flat where the table was.
         solid = solid.trim_by_plane(list(-open_side), -support)
-    result = _to_trimesh(solid)
+    # As its STL file will hold it: a Poisson fold's coinciding vertices,
+    # joined on reading, would leave the model open (core.mesh.stored).
+    result = as_stored(_to_trimesh(solid))
     _check(result)
     logger.info("reconstructed %d points into %d triangles (Poisson depth %d)",
                 len(points), len(result.faces), depth)

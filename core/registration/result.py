@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, TypedDict
 
@@ -71,9 +72,11 @@ class Registration:
         True when both clouds' normals faced outward and every pair (ICP,
         polish, scores) had to face the same way (:mod:`core.registration.pairs`).
     decided_by : str
-        Why this pose won: ``"score"`` (the best fit, nothing against it) or
+        Why this pose won: ``"score"`` (the best fit, nothing against it),
         ``"lines of sight"`` (a better-fitting pose put points where the other
-        scan saw through empty space, :mod:`core.registration.evidence`).
+        scan saw through empty space, :mod:`core.registration.evidence`) or
+        ``"changes"`` (change detection took another of the poses because it
+        left fewer points changed, :func:`core.changes.detect.detect_changes`).
     reason : str
         The same in words, with the numbers.
     """
@@ -114,3 +117,37 @@ class Registration:
             "alternatives": [
                 {**alt, "transform": np.asarray(alt["transform"]).tolist()} for alt in self.alternatives],
         }
+
+
+def with_rival(registration: Registration, rival: Registration, label: str, *,
+               same_deg: float = 5.0) -> Registration:
+    """``registration`` with another registration's pose among its alternatives.
+
+    Two registrations of one scan onto different parts of one reference (a
+    reconstruction's measured faces alone, and the whole model with its
+    guessed underside) can disagree; neither fit says which is right, since
+    each was scored on its own target. The rival's pose goes in second,
+    named ``"{label}:{candidate}"``, for change detection to judge by what
+    each pose contradicts. A rival within ``same_deg`` and one inlier
+    distance of the winner is the same pose: nothing is added.
+
+    The result is not marked ambiguous: that word is for a part whose
+    poses fit equally well, which the user may be asked about.
+    """
+    best, other = np.asarray(registration.transform), np.asarray(rival.transform)
+    from core.registration.icp import rotation_angle_deg
+
+    turn_deg = rotation_angle_deg(best, other)
+    shift = float(np.linalg.norm(best[:3, 3] - other[:3, 3]))
+    if turn_deg <= same_deg and shift <= max(registration.inlier_distance, rival.inlier_distance):
+        return registration
+    entry = Alternative(candidate=f"{label}:{rival.candidate}", transform=other, score=0.0,
+                        fitness=float(rival.fitness), rmse=float(rival.rmse), rotation_deg=turn_deg,
+                        seen_through=None, contradicted=False)
+    if rival.alternatives:
+        entry["score"] = float(rival.alternatives[0]["score"])
+    alternatives = registration.alternatives
+    head = alternatives[:1] if alternatives else (Alternative(
+        candidate=registration.candidate, transform=best, score=0.0, fitness=float(registration.fitness),
+        rmse=float(registration.rmse), rotation_deg=0.0, seen_through=None, contradicted=False),)
+    return dataclasses.replace(registration, alternatives=(*head, entry, *alternatives[1:]))
