@@ -185,6 +185,7 @@ def run(seed: int, steps: int, views: int, keep: Path | None) -> tuple[Part, lis
     seen_model: list[np.ndarray] = []
     v1_frame: np.ndarray | None = None
     results: list[Scan] = []
+    truths: dict[str, list[list[float]]] = {}
     try:
         with Station(work, workpiece, seed, views) as station:
             plan = [("first", None)] + [(k, "rescan") for k in
@@ -216,6 +217,9 @@ def run(seed: int, steps: int, views: int, keep: Path | None) -> tuple[Part, lis
                     else:
                         _score(record, station.daemon.history.get(state["last_version"]), change,
                                current, pose, v1_frame, seen_model, rng)
+                        if keep is not None:  # the true scan -> version-1 transform, to replay a step
+                            truths[str(record.version)] = (v1_frame @ np.linalg.inv(pose)).tolist()
+                            (work / "truth.json").write_text(json.dumps(truths, indent=1))
                     print(f"step {step} {phase}: {record.what}: version {record.version}, regions "
                           f"{record.regions} (at the change {record.at_change}), found "
                           f"{record.found_volume_mm3:.0f} of {record.true_volume_mm3:.0f} mm³, refinements "

@@ -99,6 +99,9 @@ MIN_SCAN_POINTS = 50
 REFINE_SKIP_FRACTION = 0.1
 #: When the registration is ambiguous, at most this many of its poses are measured.
 AMBIGUOUS_POSES = 3
+#: A rival pose from another target (:func:`core.registration.result.with_rival`)
+#: is taken only when it leaves at most this share of the changed points.
+RIVAL_SHARE = 0.5
 
 
 def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | None = None,
@@ -305,7 +308,13 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
         other_count = contradicted(other)
         logger.info("other pose %s: %d changed points%s against %d", alt.get("candidate"),
                     other_count, " on measured surface" if measured else "", count)
-        if other_count < count:
+        # A rival registered on a guess must be clearly better: on a turned
+        # part the whole model's pose, turned about the axis, hides some of
+        # the carve in the guessed underside (2199 changed points against
+        # the true pose's 2702); a part turned over, registered on its
+        # measured top, is wrong by thousands (801 against 3989).
+        needed = count * (RIVAL_SHARE if ":" in str(alt.get("candidate", "")) else 1.0)
+        if other_count < needed:
             current, count, chosen = other, other_count, alt
     if chosen is None:
         return current, reg_result
