@@ -23,8 +23,8 @@ from core.errors import InputError, ReflectionError
 from core.io.files import quiet_open3d, require_points
 from core.mesh.checks import mesh_checks
 from core.mesh.repair import repair_mesh
-from core.mesh.stored import as_stored
 from core.mesh.solid import from_manifold, manifold_refusal, to_manifold
+from core.mesh.stored import as_stored
 from core.points.normals import estimate_normals
 from core.points.sampling import bounding_diagonal, point_spacing
 from core.types import PointCloud

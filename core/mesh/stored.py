@@ -15,7 +15,6 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-
 #: A pinch's vertices are pulled apart by this many float32 steps (of the
 #: largest coordinate): far below any scanner's noise, far above rounding.
 PINCH_STEPS = 64

@@ -92,9 +92,25 @@ def pca_candidates(source: np.ndarray, target: np.ndarray) -> list[Candidate]:
     return out
 
 
+#: RANSAC's hypotheses are drawn and scored this many at a time.
+RANSAC_BATCH = 512
+#: Stop once this confident that a better sample would have been drawn (as Open3D's criteria).
+RANSAC_CONFIDENCE = 0.999
+#: Corresponding edges of a sampled triangle differ by at most this ratio
+#: (Open3D's ``CorrespondenceCheckerBasedOnEdgeLength(0.9)``).
+EDGE_RATIO = 0.9
+
+
 def fpfh_candidate(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, voxel: float, *,
                    seed: int = 0, max_iterations: int = 100_000) -> Candidate | None:
-    """Open3D's FPFH feature matching with RANSAC, seeded for repeatability.
+    """FPFH feature matching with RANSAC, the same pose for the same inputs and seed.
+
+    Open3D computes the features; the RANSAC is ours. Open3D's
+    ``registration_ransac_based_on_feature_matching`` runs its hypotheses on
+    several threads that each draw their own samples, so the same clouds and
+    seed give different poses from run to run (isl-org/Open3D#7475; seen
+    here: 2.1 mm apart on one pair), and a registration that is right on
+    one run and 180° off on the next.
 
     Parameters
     ----------
@@ -102,6 +118,10 @@ def fpfh_candidate(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCl
         Downsampled at ``voxel`` with normals.
     voxel : float
         Grid size the clouds were downsampled at (data units).
+    seed : int
+        Seeds the samples.
+    max_iterations : int
+        Hypotheses drawn at most.
 
     Returns
     -------
@@ -117,16 +137,90 @@ def fpfh_candidate(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCl
     # ~2 voxels, features from ~5 voxels of neighbourhood.
     param = o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100)
     # Open3D's stubs drop the default of ``indices`` (None: every point).
-    fs = reg.compute_fpfh_feature(source, param)  # type: ignore[call-arg]
-    ft = reg.compute_fpfh_feature(target, param)  # type: ignore[call-arg]
-    distance = 1.5 * voxel
-    o3d.utility.random.seed(int(seed))
-    result = reg.registration_ransac_based_on_feature_matching(
-        source, target, fs, ft, True, distance,
-        reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-         reg.CorrespondenceCheckerBasedOnDistance(distance)],
-        reg.RANSACConvergenceCriteria(max_iterations, 0.999))
-    if len(result.correspondence_set) < 3:
+    fs = np.asarray(reg.compute_fpfh_feature(source, param).data).T  # type: ignore[call-arg]
+    ft = np.asarray(reg.compute_fpfh_feature(target, param).data).T  # type: ignore[call-arg]
+    pairs = feature_pairs(fs, ft)
+    if len(pairs) < 3:
         return None
-    return Candidate("fpfh-ransac", np.asarray(result.transformation, dtype=np.float64))
+    transform = ransac_pose(np.asarray(source.points)[pairs[:, 0]], np.asarray(target.points)[pairs[:, 1]],
+                            1.5 * voxel, seed=seed, max_iterations=max_iterations)
+    return None if transform is None else Candidate("fpfh-ransac", transform)
+
+
+def feature_pairs(source_features: np.ndarray, target_features: np.ndarray) -> np.ndarray:
+    """Mutual nearest neighbours in feature space: ``(k, 2)`` int64 (source index, target index).
+
+    Every source point's nearest target feature when fewer than three pairs
+    are mutual (Open3D's ``mutual_filter`` falls back the same way).
+    """
+    from scipy.spatial import cKDTree
+
+    forward = cKDTree(target_features).query(source_features, k=1)[1]
+    backward = cKDTree(source_features).query(target_features, k=1)[1]
+    ids = np.arange(len(source_features))
+    mutual = backward[forward] == ids
+    keep = ids[mutual] if mutual.sum() >= 3 else ids
+    return np.stack([keep, forward[keep]], axis=1).astype(np.int64)
+
+
+def ransac_pose(source: np.ndarray, target: np.ndarray, distance: float, *, seed: int = 0,
+                max_iterations: int = 100_000) -> np.ndarray | None:
+    """The rigid pose most of the pairs ``source[i] -> target[i]`` agree with, by seeded RANSAC.
+
+    Parameters
+    ----------
+    source, target : (k, 3) float
+        Corresponding points.
+    distance : float
+        A pair is an inlier when the pose puts its source within this of its target.
+
+    Returns
+    -------
+    (4, 4) float64 or None
+        Refitted on the best hypothesis's inliers; None when no sample of
+        three pairs passed the edge-length check.
+    """
+    rng = np.random.default_rng(seed)
+    k = len(source)
+    best_count, best = 0, None
+    drawn, needed = 0, max_iterations
+    while drawn < min(needed, max_iterations):
+        batch = min(RANSAC_BATCH, max_iterations - drawn)
+        drawn += batch
+        picks = rng.integers(0, k, size=(batch, 3))
+        a, b = source[picks], target[picks]  # (batch, 3 points, 3)
+        edges_a = np.linalg.norm(a - np.roll(a, 1, axis=1), axis=2)
+        edges_b = np.linalg.norm(b - np.roll(b, 1, axis=1), axis=2)
+        ok = (np.minimum(edges_a, edges_b) >= EDGE_RATIO * np.maximum(edges_a, edges_b)).all(axis=1)
+        ok &= edges_a.min(axis=1) > 0
+        if not ok.any():
+            continue
+        rotations, shifts = _kabsch(a[ok], b[ok])
+        moved = np.einsum("hij,kj->hki", rotations, source) + shifts[:, None, :]
+        inliers = np.einsum("hki,hki->hk", moved - target, moved - target) <= distance * distance
+        counts = inliers.sum(axis=1)
+        top = int(np.argmax(counts))
+        if counts[top] > best_count:
+            best_count, best = int(counts[top]), inliers[top]
+            # Hypotheses needed to draw an all-inlier sample with this confidence.
+            share = best_count / k
+            miss = 1.0 - share**3
+            needed = drawn if miss <= 0 else int(np.ceil(np.log(1 - RANSAC_CONFIDENCE) / np.log(miss)))
+    if best is None or best_count < 3:
+        return None
+    rotation, shift = _kabsch(source[best][None], target[best][None])
+    transform = np.eye(4)
+    transform[:3, :3], transform[:3, 3] = rotation[0], shift[0]
+    return transform
+
+
+def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rotations and shifts taking each ``a[h]`` onto ``b[h]`` ((h, n, 3) each)."""
+    ca, cb = a.mean(axis=1), b.mean(axis=1)
+    cov = np.einsum("hni,hnj->hij", a - ca[:, None], b - cb[:, None])
+    u, _, vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(np.einsum("hij,hjk->hik", u, vt)))
+    fix = np.ones_like(ca)
+    fix[:, 2] = d
+    rotations = np.einsum("hji,hj,hkj->hik", vt, fix, u)
+    return rotations, cb - np.einsum("hij,hj->hi", rotations, ca)
