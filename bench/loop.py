@@ -81,6 +81,11 @@ class Scan:
     rotation_error_deg: float = float("nan")
     translation_error_mm: float = float("nan")
     error_axis_to_long_axis_deg: float = float("nan")
+    #: Share of the change's surface this scan saw (steps: this step's change;
+    #: re-scans: the step's change before it).
+    change_seen_pct: float = float("nan")
+    #: Re-scans: regions at the step's change before it (what that step's scan did not see).
+    at_last_change: int = 0
     seconds: float = 0.0
     error: str = ""
 
@@ -186,6 +191,7 @@ def run(seed: int, steps: int, views: int, keep: Path | None) -> tuple[Part, lis
     v1_frame: np.ndarray | None = None
     results: list[Scan] = []
     truths: dict[str, list[list[float]]] = {}
+    last_change = None
     try:
         with Station(work, workpiece, seed, views) as station:
             plan = [("first", None)] + [(k, "rescan") for k in
@@ -194,6 +200,7 @@ def run(seed: int, steps: int, views: int, keep: Path | None) -> tuple[Part, lis
                 for phase in ([kind] if kind == "first" else [kind, "rescan"]):
                     change = None
                     if phase in ("removed", "added"):
+                        last_change = None
                         change = make_change(current, int(rng.integers(1 << 30)), kind=phase, depth_mm=DEPTH_MM)
                         current = Part(current.seed, current.kind, current.name, change.solid, change.mesh)
                     if phase != "first":
@@ -216,15 +223,18 @@ def run(seed: int, steps: int, views: int, keep: Path | None) -> tuple[Part, lis
                         record.error = str(state.get("last_error", "failed"))[:120]
                     else:
                         _score(record, station.daemon.history.get(state["last_version"]), change,
-                               current, pose, v1_frame, seen_model, rng)
+                               current, pose, v1_frame, seen_model, rng, last_change=last_change)
                         if keep is not None:  # the true scan -> version-1 transform, to replay a step
                             truths[str(record.version)] = (v1_frame @ np.linalg.inv(pose)).tolist()
                             (work / "truth.json").write_text(json.dumps(truths, indent=1))
+                    if change is not None:
+                        last_change = change
                     print(f"step {step} {phase}: {record.what}: version {record.version}, regions "
                           f"{record.regions} (at the change {record.at_change}), found "
                           f"{record.found_volume_mm3:.0f} of {record.true_volume_mm3:.0f} mm³, refinements "
                           f"{'n/a' if record.refinements is None else record.refinements}, first seen "
-                          f"{record.first_seen_pct:.1f} %, registration off {record.rotation_error_deg:.2f}° "
+                          f"{record.first_seen_pct:.1f} %, change seen {record.change_seen_pct:.0f} %, at the "
+                          f"last change {record.at_last_change}, registration off {record.rotation_error_deg:.2f}° "
                           f"(about an axis {record.error_axis_to_long_axis_deg:.1f}° from the part's "
                           f"least-inertia axis) {record.translation_error_mm:.2f} mm, {seconds:.0f} s "
                           f"{record.error}", flush=True)
@@ -249,7 +259,7 @@ def _save(part: Part, turn: np.ndarray, path: Path) -> None:
 
 
 def _score(record: Scan, version, change, current: Part, pose: np.ndarray, v1_frame: np.ndarray,
-           seen_model: list[np.ndarray], rng: np.random.Generator) -> None:
+           seen_model: list[np.ndarray], rng: np.random.Generator, *, last_change=None) -> None:
     from core.io.files import read_cloud
     from core.registration.icp import rotation_angle_deg
 
@@ -282,14 +292,23 @@ def _score(record: Scan, version, change, current: Part, pose: np.ndarray, v1_fr
     before = seen_by(np.vstack(seen_model), SEEN_MM, samples) if seen_model else np.zeros(len(samples), bool)
     record.first_seen_pct = 100.0 * float((now & ~before).mean())
     seen_model.append(model_points)
-    if change is None:
+    judged = change if change is not None else last_change
+    if judged is None:
         return
     # The change's surface in version 1's frame (the frame every version's model keeps).
-    pts, _ = sample_surface(change.mesh, 30_000, rng)
-    moved = pts[Surface(change.old.mesh).distance(pts) > 0.05]
+    pts, _ = sample_surface(judged.mesh, 30_000, rng)
+    moved = pts[Surface(judged.old.mesh).distance(pts) > 0.05]
+    if len(moved):
+        record.change_seen_pct = 100.0 * float(seen_by(model_points, SEEN_MM, moved).mean())
     moved_v1 = moved @ v1_frame[:3, :3].T + v1_frame[:3, 3]
     size = float(np.ptp(moved, axis=0).max()) if len(moved) else 0.0
     near = NEAR_MM + 0.5 * size
+    if change is None:
+        # A re-scan's region at the change before it: what that step's scan did not see.
+        record.at_last_change = sum(
+            1 for r in regions if len(moved_v1) and float(np.min(np.linalg.norm(
+                moved_v1 - np.asarray(r["centroid"], float), axis=1))) <= near)
+        return
     for r in regions:
         d = float(np.min(np.linalg.norm(moved_v1 - np.asarray(r["centroid"], float), axis=1))) if len(moved_v1) else np.inf
         if d <= near:
@@ -331,6 +350,9 @@ def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured
         [f"every step's region volume within {100 * VOLUME_TARGET:.0f} % of the truth",
          share([r.volume_error <= VOLUME_TARGET for r in steps]),
          verdict(all(r.volume_error <= VOLUME_TARGET for r in steps) if steps else None)],
+        ["every re-scan: no region but at the step's change before it (what that step's scan missed)",
+         share([r.regions == r.at_last_change for r in rescans]),
+         verdict(all(r.regions == r.at_last_change for r in rescans) if rescans else None)],
         ["no region away from the change", share([r.version is not None and r.regions == r.at_change for r in steps]),
          verdict(all(r.version is not None and r.regions == r.at_change for r in steps) if steps else None)],
         ["surface first seen (≥ 1 % of the part) shows as refinements",
@@ -340,7 +362,8 @@ def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured
     rows = [[r.step, r.kind, r.what, r.version, r.regions, r.at_change, r.true_volume_mm3, r.found_volume_mm3,
              "-" if r.model_change_mm3 is None else r.model_change_mm3,
              f"{100 * r.volume_error:.1f} %" if np.isfinite(r.volume_error) else "-",
-             "n/a" if r.refinements is None else r.refinements, r.first_seen_pct,
+             "n/a" if r.refinements is None else r.refinements, r.first_seen_pct, r.change_seen_pct,
+             r.at_last_change if r.kind == "rescan" else "-",
              r.rotation_error_deg, r.translation_error_mm, r.error_axis_to_long_axis_deg, r.seconds,
              {None: "-", True: "pass", False: "FAIL"}[r.passed], r.error] for r in results]
     return "\n".join([
@@ -356,6 +379,9 @@ def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured
         f"whose centroid lies within {NEAR_MM:.0f} mm + half the change's size of its true surface; "
         "*found* = their volume of the change's kind (detection), *model ΔV* = what the model's booleans "
         "did with them; *first seen* = share of the part's surface this scan saw for the first time; "
+        f"*change seen* = share of the change's surface with a scan point within {SEEN_MM} mm (a re-scan: "
+        "of the change before it); *at last change* = a re-scan's regions at the change before it, "
+        "which can be what that step's scan did not see; "
         "*registration off* = the version's stored scan-to-model transform against the true one "
         "(rotation, and displacement at the part's centre); *error axis to long axis* = the angle "
         "between that error rotation's axis and the part's least-inertia axis, in degrees (near 0: turned "
@@ -364,7 +390,8 @@ def markdown(seed: int, part: Part, results: list[Scan], wall_s: float, measured
         table(["target", "measured", ""], targets),
         "",
         table(["step", "scan", "what", "version", "regions", "at change", "true ΔV mm³", "found mm³",
-               "model ΔV mm³", "vol err", "refinements", "first seen %", "registration off °",
+               "model ΔV mm³", "vol err", "refinements", "first seen %", "change seen %",
+               "at last change", "registration off °",
                "registration off mm", "error axis to long axis °", "pedal to version s", "target",
                "error"], rows),
     ])
