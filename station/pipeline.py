@@ -354,7 +354,8 @@ class Pipeline:
 
         # Poisson closed what the scan did not see (the face on the table):
         # a later scan that finds it elsewhere refines the model, it is no change.
-        files["provenance"] = save(work_dir / PROVENANCE_FILE, measured_faces(mesh, cloud.points))
+        values = measured_faces(mesh, cloud.points, normals=cloud.normals)
+        files["provenance"] = save(work_dir / PROVENANCE_FILE, values)
         return NewVersion(parent=None, trigger=scan.trigger, files=files, identity=scan.identity,
                           trigger_detail=scan.trigger_detail, units=scan.units, points=len(cloud),
                           model_format=MODEL_SUFFIX.lstrip("."),

@@ -72,7 +72,8 @@ ON_SURFACE_COS = float(np.cos(np.radians(10.0)))
 
 
 def measured_faces(mesh: trimesh.Trimesh, points: np.ndarray, *, spacing: float | None = None,
-                   sigma: float | None = None, registration_error: float = 0.0) -> np.ndarray:
+                   sigma: float | None = None, registration_error: float = 0.0,
+                   normals: np.ndarray | None = None) -> np.ndarray:
     """How well a scan pins down each face of ``mesh``.
 
     Parameters
@@ -85,6 +86,13 @@ def measured_faces(mesh: trimesh.Trimesh, points: np.ndarray, *, spacing: float 
     registration_error : float
         Added to every point's level of detection (a pose error moves the
         whole scan).
+    normals : (n, 3) float, optional
+        The scan's own unit normals (either sign), in the mesh's frame. A point then
+        vouches only for faces facing as it does, not for a surface that
+        passes through it at a slant: where Poisson closes a bore below the
+        depth the scan saw into, the bowl meets the wall's last points at
+        20-60 degrees to their normals, and was counted measured down to
+        where the bore truly went on.
 
     Returns
     -------
@@ -97,7 +105,14 @@ def measured_faces(mesh: trimesh.Trimesh, points: np.ndarray, *, spacing: float 
         points only touch at its rim is inferred).
     """
     points = np.asarray(points, dtype=np.float64)
-    points = points[np.isfinite(points).all(axis=1)]
+    finite = np.isfinite(points).all(axis=1)
+    if normals is not None:
+        normals = np.asarray(normals, dtype=np.float64)
+        if normals.shape != points.shape:
+            raise ValueError(f"normals must be {points.shape}, got {normals.shape}")
+        finite &= np.isfinite(normals).all(axis=1)
+        normals = normals[finite]
+    points = points[finite]
     faces = len(mesh.faces)
     if len(points) <= NEIGHBOURHOOD_POINTS or faces == 0:
         return np.full(faces, np.inf)
@@ -117,8 +132,12 @@ def measured_faces(mesh: trimesh.Trimesh, points: np.ndarray, *, spacing: float 
     # ... and it must lie on this face or one facing the same way, not on a
     # neighbouring face across an edge (the wall's lowest points do not
     # vouch for the face on the table).
-    normals = np.asarray(mesh.face_normals, dtype=np.float64)
-    same_way = np.einsum("ij,ij->i", normals[point_face[near]], normals[face[covered]]) > SAME_FACE_COS
+    face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
+    same_way = np.einsum("ij,ij->i", face_normals[point_face[near]], face_normals[face[covered]]) > SAME_FACE_COS
+    if normals is not None:
+        # (Either sign: a scan's normals need not be oriented; the closest
+        # face's test above already keeps a wall's far side apart.)
+        same_way &= np.abs(np.einsum("ij,ij->i", normals[near], face_normals[face[covered]])) > SAME_FACE_COS
     value[covered] = np.where(same_way, lod[near], np.inf)
     return _face_median(face, value, faces)
 
@@ -154,7 +173,7 @@ def transfer(old_mesh: trimesh.Trimesh, old_uncertainty: np.ndarray,
 
 def updated(old_mesh: trimesh.Trimesh, old_uncertainty: np.ndarray | None, new_mesh: trimesh.Trimesh,
             points: np.ndarray, *, spacing: float | None = None,
-            registration_error: float = 0.0) -> np.ndarray:
+            registration_error: float = 0.0, normals: np.ndarray | None = None) -> np.ndarray:
     """The new version's values: carried over from the old surface, bettered by the new scan.
 
     ``old_uncertainty`` None means the old model was exact everywhere.
@@ -166,7 +185,7 @@ def updated(old_mesh: trimesh.Trimesh, old_uncertainty: np.ndarray | None, new_m
     else:
         carried = transfer(old_mesh, old_uncertainty, new_mesh)
     return np.fmin(carried, measured_faces(new_mesh, points, spacing=spacing,
-                                           registration_error=registration_error))
+                                           registration_error=registration_error, normals=normals))
 
 
 def uncertainty_at(mesh: trimesh.Trimesh, uncertainty: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -147,6 +147,7 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
                                  tolerance=tolerance, seed=seed, transform=transform,
                                  provenance=measured)
     points = np.asarray(changes.aligned_points)
+    normals = np.asarray(changes.aligned_normals)
     reg_error = float(changes.noise.get("registration_error", 0.0) or 0.0)
     # Changes first, then refinements on the result: a refinement beside a
     # change of the same kind must not be merged into its delta.
@@ -154,7 +155,8 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
     mesh, refined = _apply_labelled(mesh, scan, changes, changes.refinement, changes.refinements)
     applied = any(a.action != "skipped" for a in (*actions, *refined))
     if not applied:
-        flags = provenance_of.updated(model, provenance, model, points, registration_error=reg_error)
+        flags = provenance_of.updated(model, provenance, model, points, registration_error=reg_error,
+                                      normals=normals)
         return MeshReflection(mesh=model, changed=False, regions=tuple(actions),
                               repairs=repaired.steps, checks=mesh_checks(model), changes=changes,
                               refinements=tuple(refined), provenance=flags)
@@ -163,7 +165,8 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
     checks = mesh_checks(mesh)
     if not checks.closed_volume:
         raise ReflectionError(f"the updated model is not a closed volume ({checks.problem})")
-    flags = provenance_of.updated(repaired.mesh, measured, mesh, points, registration_error=reg_error)
+    flags = provenance_of.updated(repaired.mesh, measured, mesh, points, registration_error=reg_error,
+                                  normals=normals)
     return MeshReflection(mesh=mesh, changed=True, regions=tuple(actions),
                           repairs=repaired.steps, checks=checks, changes=changes,
                           refinements=tuple(refined), provenance=flags)

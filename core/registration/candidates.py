@@ -92,6 +92,10 @@ def pca_candidates(source: np.ndarray, target: np.ndarray) -> list[Candidate]:
     return out
 
 
+#: Poses the feature matching offers (sequential RANSAC, :func:`fpfh_candidates`).
+FEATURE_POSES = 3
+#: Fewer feature pairs than this left over: no further pose.
+MIN_FEATURE_PAIRS = 12
 #: RANSAC's hypotheses are drawn and scored this many at a time.
 RANSAC_BATCH = 512
 #: Stop once this confident that a better sample would have been drawn (as Open3D's criteria).
@@ -103,7 +107,15 @@ EDGE_RATIO = 0.9
 
 def fpfh_candidate(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, voxel: float, *,
                    seed: int = 0, max_iterations: int = 100_000) -> Candidate | None:
-    """FPFH feature matching with RANSAC, the same pose for the same inputs and seed.
+    """The best of :func:`fpfh_candidates`, or None."""
+    found = fpfh_candidates(source, target, voxel, seed=seed, max_iterations=max_iterations, poses=1)
+    return found[0] if found else None
+
+
+def fpfh_candidates(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, voxel: float, *,
+                    seed: int = 0, max_iterations: int = 100_000,
+                    poses: int = FEATURE_POSES) -> list[Candidate]:
+    """FPFH feature matching with RANSAC, the same poses for the same inputs and seed.
 
     Open3D computes the features; the RANSAC is ours. Open3D's
     ``registration_ransac_based_on_feature_matching`` runs its hypotheses on
@@ -111,6 +123,12 @@ def fpfh_candidate(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCl
     seed give different poses from run to run (isl-org/Open3D#7475; seen
     here: 2.1 mm apart on one pair), and a registration that is right on
     one run and 180° off on the next.
+
+    Up to ``poses`` poses, by sequential RANSAC: the pairs the best pose
+    explains are set aside and the search runs again on the rest. On a
+    near-symmetric part the true pose and its flip both gather many
+    feature matches, and the one with more need not be the true one; the
+    coarse search scores every pose returned.
 
     Parameters
     ----------
@@ -121,18 +139,19 @@ def fpfh_candidate(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCl
     seed : int
         Seeds the samples.
     max_iterations : int
-        Hypotheses drawn at most.
+        Hypotheses drawn at most, per pose.
 
     Returns
     -------
-    Candidate or None
-        None when there are too few points or matches for RANSAC.
+    list of Candidate
+        ``"fpfh-ransac"``, then ``"fpfh-ransac-2"``, ...; empty when there
+        are too few points or matches for RANSAC.
     """
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     if min(len(source.points), len(target.points)) < 10:
-        return None
+        return []
     # Radii as in Open3D's global registration tutorial: normals from
     # ~2 voxels, features from ~5 voxels of neighbourhood.
     param = o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100)
@@ -140,11 +159,20 @@ def fpfh_candidate(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCl
     fs = np.asarray(reg.compute_fpfh_feature(source, param).data).T  # type: ignore[call-arg]
     ft = np.asarray(reg.compute_fpfh_feature(target, param).data).T  # type: ignore[call-arg]
     pairs = feature_pairs(fs, ft)
-    if len(pairs) < 3:
-        return None
-    transform = ransac_pose(np.asarray(source.points)[pairs[:, 0]], np.asarray(target.points)[pairs[:, 1]],
-                            1.5 * voxel, seed=seed, max_iterations=max_iterations)
-    return None if transform is None else Candidate("fpfh-ransac", transform)
+    a, b = np.asarray(source.points)[pairs[:, 0]], np.asarray(target.points)[pairs[:, 1]]
+    distance = 1.5 * voxel
+    out: list[Candidate] = []
+    left = np.ones(len(pairs), dtype=bool)
+    for k in range(poses):
+        if left.sum() < MIN_FEATURE_PAIRS:
+            break
+        transform = ransac_pose(a[left], b[left], distance, seed=seed + k, max_iterations=max_iterations)
+        if transform is None:
+            break
+        out.append(Candidate("fpfh-ransac" if k == 0 else f"fpfh-ransac-{k + 1}", transform))
+        moved = a @ transform[:3, :3].T + transform[:3, 3]
+        left &= np.linalg.norm(moved - b, axis=1) > distance
+    return out
 
 
 def feature_pairs(source_features: np.ndarray, target_features: np.ndarray) -> np.ndarray:

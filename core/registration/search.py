@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from core.registration.candidates import Candidate, fpfh_candidate, pca_candidates
+from core.registration.candidates import Candidate, fpfh_candidates, pca_candidates
 from core.registration.icp import (
     IcpStage,
     Level,
@@ -85,9 +85,7 @@ def coarse_search(src: Level, tgt: Level, scales: Scales, seed: int,
     """
     lap("coarse grid")
     candidates = pca_candidates(src.points, tgt.points)
-    feature = fpfh_candidate(src.pcd, tgt.pcd, scales.coarse, seed=seed)
-    if feature is not None:
-        candidates.append(feature)
+    candidates.extend(fpfh_candidates(src.pcd, tgt.pcd, scales.coarse, seed=seed))
     lap("fpfh ransac")
     # Centroids of partial views can be a tenth of the object apart, so the
     # first stage reaches far; the second settles on the surface.
