@@ -99,6 +99,12 @@ MIN_SCAN_POINTS = 50
 REFINE_SKIP_FRACTION = 0.1
 #: When the registration is ambiguous, at most this many of its poses are measured.
 AMBIGUOUS_POSES = 3
+#: Another of the registration's poses is taken only when it leaves fewer than
+#: this share of the changed points: a few per cent is noise (unchanged pair
+#: 914075388 scan to scan, 1,300 against 1,355, took the wrong flip and four
+#: false regions), while a near-symmetric part's wrong pose is wrong by
+#: several times (4,029 against 413).
+CLEARLY_FEWER = 0.9
 #: A rival pose from another target (:func:`core.registration.result.with_rival`)
 #: is taken only when it leaves at most this share of the changed points.
 RIVAL_SHARE = 0.5
@@ -313,7 +319,7 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
         # the carve in the guessed underside (2199 changed points against
         # the true pose's 2702); a part turned over, registered on its
         # measured top, is wrong by thousands (801 against 3989).
-        needed = count * (RIVAL_SHARE if ":" in str(alt.get("candidate", "")) else 1.0)
+        needed = count * (RIVAL_SHARE if ":" in str(alt.get("candidate", "")) else CLEARLY_FEWER)
         if other_count < needed:
             current, count, chosen = other, other_count, alt
     if chosen is None:
