@@ -303,20 +303,18 @@ def _score(record: Scan, version, change, current: Part, pose: np.ndarray, v1_fr
     moved_v1 = moved @ v1_frame[:3, :3].T + v1_frame[:3, 3]
     size = float(np.ptp(moved, axis=0).max()) if len(moved) else 0.0
     near = NEAR_MM + 0.5 * size
+    at = [r for r in regions if len(moved_v1) and float(np.min(np.linalg.norm(
+        moved_v1 - np.asarray(r["centroid"], float), axis=1))) <= near]
     if change is None:
         # A re-scan's region at the change before it: what that step's scan did not see.
-        record.at_last_change = sum(
-            1 for r in regions if len(moved_v1) and float(np.min(np.linalg.norm(
-                moved_v1 - np.asarray(r["centroid"], float), axis=1))) <= near)
+        record.at_last_change = len(at)
         return
-    for r in regions:
-        d = float(np.min(np.linalg.norm(moved_v1 - np.asarray(r["centroid"], float), axis=1))) if len(moved_v1) else np.inf
-        if d <= near:
-            record.at_change += 1
-            if r.get("kind") == change.kind:
-                record.found_volume_mm3 += float(r.get("volume") or 0.0)
-                if r.get("model_volume_change") is not None:
-                    record.model_change_mm3 = (record.model_change_mm3 or 0.0) + float(r["model_volume_change"])
+    record.at_change = len(at)
+    for r in at:
+        if r.get("kind") == change.kind:
+            record.found_volume_mm3 += float(r.get("volume") or 0.0)
+            if r.get("model_volume_change") is not None:
+                record.model_change_mm3 = (record.model_change_mm3 or 0.0) + float(r["model_volume_change"])
 
 
 def _axis_angle_deg(error: np.ndarray, direction: np.ndarray) -> float:

@@ -37,6 +37,7 @@ def test_a_distinct_rival_goes_in_second_and_the_winner_stays() -> None:
     assert not got.ambiguous  # nothing here says the part is symmetric
     assert [a["candidate"] for a in got.alternatives] == ["pca+x+y+z", "whole model:fpfh-ransac"]
     assert np.array_equal(got.alternatives[1]["transform"], other)
+    assert got.alternatives[1].get("rival") and not got.alternatives[0].get("rival", False)
     assert got.alternatives[1]["rotation_deg"] > 19.0
     assert got.to_dict()["alternatives"][1]["candidate"] == "whole model:fpfh-ransac"
 

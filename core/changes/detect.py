@@ -296,8 +296,8 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
     measured = provenance is not None and mesh is not None and not np.isfinite(provenance).all()
     # A rival from another target (core.registration.result.with_rival) is
     # judged even when the registration itself was sure of its pose.
-    rival = any(":" in str(alt.get("candidate", "")) for alt in reg_result.alternatives[1:AMBIGUOUS_POSES])
-    if not (reg_result.ambiguous or rival):
+    others = reg_result.alternatives[1:AMBIGUOUS_POSES]
+    if not (reg_result.ambiguous or any(alt.get("rival", False) for alt in others)):
         return current, reg_result
 
     def contradicted(candidate: Pass) -> int:
@@ -309,7 +309,7 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
 
     count = first = contradicted(current)
     chosen = None
-    for alt in reg_result.alternatives[1:AMBIGUOUS_POSES]:
+    for alt in others:
         other = comparison.measure(np.asarray(alt["transform"], dtype=np.float64))
         other_count = contradicted(other)
         logger.info("other pose %s: %d changed points%s against %d", alt.get("candidate"),
@@ -319,7 +319,7 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
         # the carve in the guessed underside (2199 changed points against
         # the true pose's 2702); a part turned over, registered on its
         # measured top, is wrong by thousands (801 against 3989).
-        needed = count * (RIVAL_SHARE if ":" in str(alt.get("candidate", "")) else CLEARLY_FEWER)
+        needed = count * (RIVAL_SHARE if alt.get("rival", False) else CLEARLY_FEWER)
         if other_count < needed:
             current, count, chosen = other, other_count, alt
     if chosen is None:

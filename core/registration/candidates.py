@@ -224,8 +224,8 @@ def ransac_pose(source: np.ndarray, target: np.ndarray, distance: float, *, seed
         if not ok.any():
             continue
         rotations, shifts = _kabsch(a[ok], b[ok])
-        moved = np.einsum("hij,kj->hki", rotations, source) + shifts[:, None, :]
-        inliers = np.einsum("hki,hki->hk", moved - target, moved - target) <= distance * distance
+        residual = np.einsum("hij,kj->hki", rotations, source) + shifts[:, None, :] - target
+        inliers = np.einsum("hki,hki->hk", residual, residual) <= distance * distance
         counts = inliers.sum(axis=1)
         top = int(np.argmax(counts))
         if counts[top] > best_count:

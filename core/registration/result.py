@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, TypedDict
+from typing import Any, NotRequired, TypedDict
 
 import numpy as np
 
@@ -27,6 +27,7 @@ class Alternative(TypedDict):
     rotation_deg: float
     seen_through: float | None
     contradicted: bool
+    rival: NotRequired[bool]  # True: from another registration (:func:`with_rival`)
 
 
 class Ambiguity(TypedDict):
@@ -143,7 +144,7 @@ def with_rival(registration: Registration, rival: Registration, label: str, *,
         return registration
     entry = Alternative(candidate=f"{label}:{rival.candidate}", transform=other, score=0.0,
                         fitness=float(rival.fitness), rmse=float(rival.rmse), rotation_deg=turn_deg,
-                        seen_through=None, contradicted=False)
+                        seen_through=None, contradicted=False, rival=True)
     if rival.alternatives:
         entry["score"] = float(rival.alternatives[0]["score"])
     alternatives = registration.alternatives
