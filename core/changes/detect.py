@@ -378,7 +378,9 @@ def _sight_evidence(reference: Geometry, scan: PointCloud, comparison: Compariso
                          comparison.ref_normals, current.distance, current.changed, radius=s.radius,
                          max_depth=s.max_depth, sigma_scan=s.sigma_scan, sigma_reference=s.sigma_ref,
                          level=float(np.nanmedian(current.lod)) if np.isfinite(current.lod).any() else 0.0,
-                         tree=current.tree, reference_tree=comparison.ref_tree)
+                         tree=current.tree, reference_tree=comparison.ref_tree,
+                         scan_offset=comparison.scan_surface[0],
+                         reference_offset=comparison.reference_surface[0])
 
 
 def _with_evidence(current: Pass, evidence: Evidence) -> Pass:

@@ -183,7 +183,8 @@ def between_scans(reference: PointCloud, scan: PointCloud, pose: np.ndarray, poi
                   normals: np.ndarray, reference_normals: np.ndarray, distance: np.ndarray,
                   changed: np.ndarray, *, radius: float, max_depth: float, sigma_scan: float,
                   sigma_reference: float, level: float = 0.0, tree: cKDTree | None = None,
-                  reference_tree: cKDTree | None = None) -> Evidence | None:
+                  reference_tree: cKDTree | None = None, scan_offset: np.ndarray | None = None,
+                  reference_offset: np.ndarray | None = None) -> Evidence | None:
     """:func:`sight_evidence` for a scan compared with a reference scan, or None without sensor positions.
 
     Parameters
@@ -205,6 +206,10 @@ def between_scans(reference: PointCloud, scan: PointCloud, pose: np.ndarray, poi
     level : float
         The comparison's level of detection (registration error included):
         a point stands below the reference's table only by more than it.
+    scan_offset, reference_offset : (n,), (m,) float, optional
+        Each cloud's own surface along its normals
+        (:func:`core.changes.m3c2.surface_offsets`), when the caller has
+        found them already (a rigid motion keeps them).
     """
     reference_sensors, scan_sensors = sensors_of(reference), sensors_of(scan)
     if reference_sensors is None or scan_sensors is None or len(points) != len(scan):
@@ -216,7 +221,8 @@ def between_scans(reference: PointCloud, scan: PointCloud, pose: np.ndarray, poi
                           reference_normals, reference_sensors, radius=radius, max_depth=max_depth,
                           sigma_scan=sigma_scan, sigma_reference=sigma_reference,
                           candidates=np.asarray(changed, dtype=bool) | np.isnan(distance), tree=tree,
-                          reference_tree=reference_tree,
+                          reference_tree=reference_tree, scan_offset=scan_offset,
+                          reference_offset=reference_offset,
                           table=table_height(reference_points, reference_sensors,
                                              FRONT_SIGMAS * sigma_reference),
                           table_margin=float(level))
@@ -229,7 +235,8 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
                    min_count: int = 3, candidates: np.ndarray | None = None,
                    tree: cKDTree | None = None,
                    reference_tree: cKDTree | None = None, table: float | None = None,
-                   table_margin: float = 0.0) -> Evidence:
+                   table_margin: float = 0.0, scan_offset: np.ndarray | None = None,
+                   reference_offset: np.ndarray | None = None) -> Evidence:
     """Removed and added evidence for the new scan's points (see the module docstring).
 
     Parameters
@@ -259,6 +266,9 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
     table_margin : float
         How far below the table, beyond the evidence margin, a new point
         must stand to count as added there (the registration's slack).
+    scan_offset, reference_offset : (n,), (m,) float, optional
+        Where each point's own surface lies along its normal
+        (:func:`core.changes.m3c2.surface_offsets`); found here when not given.
 
     Returns
     -------
@@ -274,9 +284,9 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
     k_query = max(int(3 * expected_count), 24)
     # A line starts at its point's own surface, not at the noisy point: one
     # outlying origin would otherwise see its whole neighbourhood in front.
-    origin_new = _denoised(points, normals, tree, radius, sigma_scan, k_query)
+    origin_new = _denoised(points, normals, tree, radius, sigma_scan, k_query, scan_offset)
     origin_ref = _denoised(reference_points, reference_normals, reference_tree, radius, sigma_reference,
-                           k_query)
+                           k_query, reference_offset)
     margin = FRONT_SIGMAS * float(np.hypot(sigma_scan, sigma_reference))
     walk = Walk(radius=radius, max_depth=max_depth, margin=margin, min_count=min_count, k_query=k_query)
 
@@ -395,7 +405,8 @@ def _inside_addition(pairs: np.ndarray, origins: np.ndarray, directions: np.ndar
 
 
 def _denoised(points: np.ndarray, normals: np.ndarray, tree: cKDTree, radius: float, sigma: float,
-              k_query: int) -> np.ndarray:
+              k_query: int, offset: np.ndarray | None = None) -> np.ndarray:
     """Each point moved onto its own surface along its normal (:func:`core.changes.m3c2.surface_offsets`)."""
-    offset, _, _ = surface_offsets(points, normals, radius=radius, sigma=sigma, k_query=k_query, tree=tree)
+    if offset is None:
+        offset, _, _ = surface_offsets(points, normals, radius=radius, sigma=sigma, k_query=k_query, tree=tree)
     return points + offset[:, None] * normals

@@ -100,7 +100,8 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
                    expected_count: int = 12, sigma_scan: float = 0.0,
                    sigma_reference: float = 0.0,
                    scan_tree: cKDTree | None = None,
-                   reference_tree: cKDTree | None = None) -> CylinderComparison:
+                   reference_tree: cKDTree | None = None,
+                   scan_surface: SurfaceOffsets | None = None) -> CylinderComparison:
     """Signed scan-to-reference distances by cylinders along the scan normals.
 
     Parameters
@@ -122,6 +123,12 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
         :data:`NOISE_BAND_SIGMAS` of it, points are the surface's own
         scatter: the first window reaches that far, and the scan's own
         points there do not block the walk.
+    scan_tree, reference_tree : cKDTree, optional
+        Each cloud's tree, when the caller has it.
+    scan_surface : SurfaceOffsets, optional
+        The scan's own :func:`surface_offsets` (with at least
+        :func:`query_size` neighbours), when several poses of one scan are
+        compared: a rigid motion keeps them, so they are found once.
 
     Returns
     -------
@@ -142,16 +149,15 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
     band = NOISE_BAND_SIGMAS * float(np.hypot(sigma_scan, sigma_reference))
     own_band = NOISE_BAND_SIGMAS * float(np.sqrt(2.0)) * float(sigma_scan)
     first_half = max(step, band)
-    # Noisy points of the axis' neighbourhood lie up to the band away from a
-    # window's centre, with surface points laterally as near: more neighbours
-    # are needed to catch them (bounded, the cost grows with it).
-    k_query = int(max(int(2.5 * expected_count), 16) * np.clip(band / radius, 1.0, MAX_BAND_QUERY_FACTOR))
+    k_query = query_size(radius, expected_count, sigma_scan, sigma_reference)
 
     # The scan's own surface: the median of its neighbours' axial offsets in
     # a window that spans the noise band, then again in a window centred on
     # that median, so that an outlying point does not drag its own window.
-    scan_offset, n_scan, spread_scan = surface_offsets(scan_points, scan_normals, radius=radius,
-                                                       sigma=sigma_scan, k_query=k_query, tree=scan_tree)
+    if scan_surface is None:
+        scan_surface = surface_offsets(scan_points, scan_normals, radius=radius, sigma=sigma_scan,
+                                       k_query=k_query, tree=scan_tree)
+    scan_offset, n_scan, spread_scan = scan_surface
 
     search = _ReferenceSearch(scan_points, scan_normals, reference_points, reference_normals,
                               reference_tree, scan_tree, scan_offset, radius=radius, step=step,
@@ -174,9 +180,24 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
                               spread_scan=spread_scan, thin=thin)
 
 
+def query_size(radius: float, expected_count: int, sigma_scan: float, sigma_reference: float) -> int:
+    """Neighbours a cylinder query of :func:`compare_clouds` fetches.
+
+    Noisy points of the axis' neighbourhood lie up to the noise band away
+    from a window's centre, with surface points laterally as near: more
+    neighbours are needed to catch them (bounded, the cost grows with it).
+    """
+    band = NOISE_BAND_SIGMAS * float(np.hypot(sigma_scan, sigma_reference))
+    return int(max(int(2.5 * expected_count), 16) * np.clip(band / radius, 1.0, MAX_BAND_QUERY_FACTOR))
+
+
+#: A cloud's own surface along each normal: offset, count, spread (:func:`surface_offsets`).
+SurfaceOffsets = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
 def surface_offsets(points: np.ndarray, normals: np.ndarray, *, radius: float, sigma: float,
                     k_query: int, tree: cKDTree | None = None,
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    ) -> SurfaceOffsets:
     """Where each point's own surface lies along its normal: a cloud's points with the noise averaged out.
 
     The median of the axial offsets of the point's same-facing neighbours

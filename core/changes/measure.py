@@ -16,7 +16,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from core.changes.m3c2 import compare_clouds
+from core.changes.m3c2 import SurfaceOffsets, compare_clouds, query_size, surface_offsets
 from core.changes.mesh_distance import MeshDistance, ScanNeighbours, mesh_distances, scan_neighbours
 from core.points.noise import distance_spread, level_of_detection, registration_error
 
@@ -74,10 +74,35 @@ class Comparison:
     mesh: trimesh.Trimesh | None  # the reference surface when it is a model
 
     @cached_property
+    def scan_tree(self) -> cKDTree:
+        """The scan's tree in its own pose: neighbourhoods within the scan do not depend on the pose."""
+        return cKDTree(self.scan_points)
+
+    @cached_property
     def scan_neighbours(self) -> ScanNeighbours:
         """The scan's averaging neighbourhoods, found once for every pose (rigid motion keeps them)."""
-        return scan_neighbours(self.scan_points, self.scan_normals, cKDTree(self.scan_points),
+        return scan_neighbours(self.scan_points, self.scan_normals, self.scan_tree,
                                self.scales.radius, NEIGHBOURHOOD_POINTS)
+
+    @property
+    def _own_query(self) -> int:
+        # Enough neighbours for the cylinder comparison and for the lines of
+        # sight (core.changes.evidence fetches three neighbourhoods' worth).
+        s = self.scales
+        return max(query_size(s.radius, NEIGHBOURHOOD_POINTS, s.sigma_scan, s.sigma_ref),
+                   3 * NEIGHBOURHOOD_POINTS)
+
+    @cached_property
+    def scan_surface(self) -> SurfaceOffsets:
+        """Where each scan point's own surface lies along its normal, found once for every pose."""
+        return surface_offsets(self.scan_points, self.scan_normals, radius=self.scales.radius,
+                               sigma=self.scales.sigma_scan, k_query=self._own_query, tree=self.scan_tree)
+
+    @cached_property
+    def reference_surface(self) -> SurfaceOffsets:
+        """The reference scan's own surface likewise (lines of sight start on it)."""
+        return surface_offsets(self.ref_points, self.ref_normals, radius=self.scales.radius,
+                               sigma=self.scales.sigma_ref, k_query=self._own_query, tree=self.ref_tree)
 
     def measure(self, pose: np.ndarray) -> Pass:
         """Distances, thresholds and changed points with the scan in ``pose``."""
@@ -95,7 +120,8 @@ class Comparison:
             cmp = compare_clouds(points, normals, self.ref_points, self.ref_normals, radius=s.radius,
                                  max_depth=s.max_depth, expected_count=NEIGHBOURHOOD_POINTS,
                                  sigma_scan=s.sigma_scan, sigma_reference=s.sigma_ref,
-                                 scan_tree=tree, reference_tree=self.ref_tree)
+                                 scan_tree=tree, reference_tree=self.ref_tree,
+                                 scan_surface=self.scan_surface)
             distance, n_ref, n_scan, ref_nrm = (cmp.distance, cmp.n_reference, cmp.n_scan,
                                                 cmp.reference_normals)
             spread_ref, spread_scan, thin = cmp.spread_reference, cmp.spread_scan, cmp.thin
