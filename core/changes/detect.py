@@ -345,7 +345,7 @@ def _refined(comparison: Comparison, current: Pass, seed: int) -> Pass:
                             comparison.ref_normals, max_distance=s.radius, kernel=kernel, seed=seed)
     moved = largest_motion(step, current.points[stable]) if stable.any() else 0.0
     if moved >= REFINE_SKIP_FRACTION * lod_median:
-        return comparison.measure(step @ current.pose)
+        return comparison.moved(current, step)
     return current
 
 

@@ -101,7 +101,8 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
                    sigma_reference: float = 0.0,
                    scan_tree: cKDTree | None = None,
                    reference_tree: cKDTree | None = None,
-                   scan_surface: SurfaceOffsets | None = None) -> CylinderComparison:
+                   scan_surface: SurfaceOffsets | None = None,
+                   only: np.ndarray | None = None) -> CylinderComparison:
     """Signed scan-to-reference distances by cylinders along the scan normals.
 
     Parameters
@@ -129,6 +130,9 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
         The scan's own :func:`surface_offsets` (with at least
         :func:`query_size` neighbours), when several poses of one scan are
         compared: a rigid motion keeps them, so they are found once.
+    only : (k,) int, optional
+        Measure only these scan points; the others are left without data
+        (their own surface and lines still block the walk of the rest).
 
     Returns
     -------
@@ -165,7 +169,8 @@ def compare_clouds(scan_points: np.ndarray, scan_normals: np.ndarray,
                               max_depth=max_depth, min_count=min_count,
                               block_count=max(min_count, expected_count // 4), k_query=k_query,
                               cos_min=cos_min)
-    (distance, n_reference, ref_normal, spread_ref), thin_t = search.run(np.arange(n))
+    (distance, n_reference, ref_normal, spread_ref), thin_t = search.run(
+        np.arange(n) if only is None else np.asarray(only, dtype=np.int64))
     # A line that met only a thin trace of the reference is measured on it;
     # a line that met none stays a gap.
     trace = search.measure_thin(np.flatnonzero(np.isnan(distance)), thin_t, THIN_MIN_COUNT)

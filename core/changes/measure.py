@@ -26,6 +26,13 @@ NEIGHBOURHOOD_POINTS = 12
 #: Scan points with fewer same-facing neighbours within the averaging
 #: radius than the expected count over this are strays: no data.
 STRAY_FRACTION = 4
+#: After a small rigid correction (:meth:`Comparison.moved`), a point whose
+#: predicted distance stays within this share of its LoD is not measured
+#: again: its verdict cannot change by the correction's second-order terms.
+CALM_LOD_SHARE = 0.6
+#: A correction that moves some point by more than this share of the LoD
+#: is no small one: the scan is measured again whole.
+SMALL_MOTION_LOD_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -52,6 +59,7 @@ class Pass:
     reg_error: float
     changed: np.ndarray
     thin: np.ndarray  # measured on a thin reference trace: may extend a region, not start one
+    spread: np.ndarray  # each distance's standard deviation from noise alone
 
 
 @dataclass(frozen=True)
@@ -106,10 +114,52 @@ class Comparison:
 
     def measure(self, pose: np.ndarray) -> Pass:
         """Distances, thresholds and changed points with the scan in ``pose``."""
-        s = self.scales
         points = self.scan_points @ pose[:3, :3].T + pose[:3, 3]
         normals = self.scan_normals @ pose[:3, :3].T
         tree = cKDTree(points)
+        distance, ref_nrm, spread, thin = self._distances(points, normals, tree)
+        return self._pass(pose, points, normals, tree, distance, ref_nrm, spread, thin)
+
+    def moved(self, previous: Pass, step: np.ndarray) -> Pass:
+        """``previous`` after the small rigid correction ``step`` (4, 4), applied after its pose.
+
+        Against a scan, a point that lay well within its level of detection
+        on a surface found at once is not measured again: moving the scan
+        by ``d`` moves its distance along its normal by ``d . n`` (the
+        reference stands still; the cylinder's members change only at its
+        rim), and a gap stays a gap. Only changed points, thin traces and
+        points near their threshold are measured again. A correction larger than
+        :data:`SMALL_MOTION_LOD_SHARE` of the LoD, or a model reference
+        (whose distances are a neighbourhood's median), is measured whole.
+        """
+        pose = step @ previous.pose
+        points = self.scan_points @ pose[:3, :3].T + pose[:3, 3]
+        shift = np.einsum("ij,ij->i", points - previous.points, previous.normals)
+        level = float(np.nanmedian(previous.lod)) if np.isfinite(previous.lod).any() else 0.0
+        if (self.mesh_query is not None or self.tolerance is not None
+                or not float(np.max(np.abs(shift), initial=0.0)) < SMALL_MOTION_LOD_SHARE * level):
+            return self.measure(pose)
+        normals = self.scan_normals @ pose[:3, :3].T
+        tree = cKDTree(points)
+        predicted = previous.distance + shift
+        # A gap stays one: a line that met no surface within the search
+        # depth meets none a fraction of the LoD away (bench/diff_speed seed
+        # 932114848: of 27,137 gaps, measured again, 242 found data and 15
+        # a change, lone points none of which makes a region).
+        calm = (~previous.changed & ~previous.thin
+                & (np.isnan(predicted) | (np.abs(predicted) < CALM_LOD_SHARE * previous.lod)))
+        distance, ref_nrm, spread, thin = self._distances(points, normals, tree, only=np.flatnonzero(~calm))
+        distance[calm], ref_nrm[calm] = predicted[calm], previous.ref_normals[calm]
+        spread[calm] = previous.spread[calm]
+        return self._pass(pose, points, normals, tree, distance, ref_nrm, spread, thin)
+
+    def _distances(self, points: np.ndarray, normals: np.ndarray, tree: cKDTree,
+                   only: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Distance, reference normal, noise spread and thin flag of each point in this pose.
+
+        ``only``: against a scan, the points to measure (the rest without data).
+        """
+        s = self.scales
         if self.mesh_query is not None:
             distance, n_ref, n_scan, ref_nrm, spread_scan = mesh_distances(
                 self.mesh_query, points, normals, tree, s.radius, NEIGHBOURHOOD_POINTS,
@@ -121,7 +171,7 @@ class Comparison:
                                  max_depth=s.max_depth, expected_count=NEIGHBOURHOOD_POINTS,
                                  sigma_scan=s.sigma_scan, sigma_reference=s.sigma_ref,
                                  scan_tree=tree, reference_tree=self.ref_tree,
-                                 scan_surface=self.scan_surface)
+                                 scan_surface=self.scan_surface, only=only)
             distance, n_ref, n_scan, ref_nrm = (cmp.distance, cmp.n_reference, cmp.n_scan,
                                                 cmp.reference_normals)
             spread_ref, spread_scan, thin = cmp.spread_reference, cmp.spread_scan, cmp.thin
@@ -132,16 +182,22 @@ class Comparison:
         # cloud-wide noise, so a lucky quiet neighbourhood is not trusted more.
         local_ref = np.fmax(np.nan_to_num(spread_ref), s.sigma_ref)
         local_scan = np.fmax(np.nan_to_num(spread_scan), s.sigma_scan)
-        lod, reg_error = threshold(distance, local_ref, n_ref, local_scan, n_scan, self.tolerance)
+        return distance, ref_nrm, distance_spread(local_ref, n_ref, local_scan, n_scan), thin
+
+    def _pass(self, pose: np.ndarray, points: np.ndarray, normals: np.ndarray, tree: cKDTree,
+              distance: np.ndarray, ref_nrm: np.ndarray, spread: np.ndarray, thin: np.ndarray) -> Pass:
+        """The pass of these distances: thresholds and changed points."""
+        lod, reg_error = threshold(distance, spread, self.tolerance)
         changed = np.abs(np.nan_to_num(distance)) > lod
-        return Pass(pose, points, normals, tree, distance, ref_nrm, lod, reg_error, changed, thin)
+        return Pass(pose, points, normals, tree, distance, ref_nrm, lod, reg_error, changed, thin, spread)
 
 
-def threshold(distance: np.ndarray, sigma_ref: np.ndarray, n_ref: np.ndarray,
-               sigma_scan: np.ndarray, n_scan: np.ndarray,
-               tolerance: float | None) -> tuple[np.ndarray, float]:
-    """Per-point level of detection (or the tolerance) and the registration error."""
-    spread = distance_spread(sigma_ref, n_ref, sigma_scan, n_scan)
+def threshold(distance: np.ndarray, spread: np.ndarray,
+              tolerance: float | None) -> tuple[np.ndarray, float]:
+    """Per-point level of detection (or the tolerance) and the registration error.
+
+    ``spread``: each distance's standard deviation from noise alone (:func:`distance_spread`).
+    """
     reg_error = registration_error(distance, spread)
     if tolerance is not None:
         return np.full(len(distance), float(tolerance)), reg_error

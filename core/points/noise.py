@@ -67,7 +67,7 @@ def plane_fit_noise(points: np.ndarray, *, k: int = 16, sample: int = 2000, seed
     rng = np.random.default_rng(seed)
     query = points if n <= sample else points[rng.choice(n, sample, replace=False)]
     tree = cKDTree(points)
-    dist, idx = tree.query(query, k=k)
+    dist, idx = tree.query(query, k=k, workers=-1)
     nbr = points[idx]                                   # (m, k, 3)
     centred = nbr - nbr.mean(axis=1, keepdims=True)
     cov = np.einsum("mki,mkj->mij", centred, centred) / k
@@ -144,7 +144,7 @@ def neighbourhood_radius(points: np.ndarray, count: int, *, sample: int = 2000, 
     count = min(count, n - 1)
     rng = np.random.default_rng(seed)
     query = points if n <= sample else points[rng.choice(n, sample, replace=False)]
-    dist, _ = cKDTree(points).query(query, k=count + 1)
+    dist, _ = cKDTree(points).query(query, k=count + 1, workers=-1)
     return float(np.median(dist[:, -1]))
 
 

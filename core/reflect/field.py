@@ -155,7 +155,8 @@ def delta_field(spec: DeltaSpec, patch: SurfacePatch, model: ModelField,
         # Near scanned points the points themselves say where the surface is;
         # lines grazing past them into the voxels around would shave it.
         candidates = np.flatnonzero(empty)
-        clear, _ = patch.tree.query(grid[candidates], k=1, distance_upper_bound=SIGHT_GUARD_CELLS * spec.cell)
+        clear, _ = patch.tree.query(grid[candidates], k=1, distance_upper_bound=SIGHT_GUARD_CELLS * spec.cell,
+                                   workers=-1)
         empty = np.zeros_like(empty)
         empty[candidates[~np.isfinite(clear)]] = True
     lift = LIFT_CELLS * spec.cell
@@ -211,11 +212,11 @@ def unseen_inside(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, feet:
     """
     unseen = np.zeros(len(feet), dtype=bool)
     tree = cKDTree(spec.region_feet)
-    gap_region, _ = tree.query(feet, k=1, distance_upper_bound=spec.fill_radius)
+    gap_region, _ = tree.query(feet, k=1, distance_upper_bound=spec.fill_radius, workers=-1)
     near = np.flatnonzero(np.isfinite(gap_region))
     if len(near) == 0:
         return unseen
-    gap_scan, _ = patch.tree.query(feet[near], k=1, distance_upper_bound=spec.empty_radius)
+    gap_scan, _ = patch.tree.query(feet[near], k=1, distance_upper_bound=spec.empty_radius, workers=-1)
     near = near[~np.isfinite(gap_scan)]
     if len(near) == 0:
         return unseen
@@ -238,7 +239,14 @@ def unseen_inside(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, feet:
 
 def _enclosed(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, tree: cKDTree, origin: np.ndarray,
               normal: np.ndarray, steps: np.ndarray, hit: float) -> np.ndarray:
-    """``(f,)`` bool: the walks from these feet (``(f, 3)`` and their normals) find the gap enclosed."""
+    """``(f,)`` bool: the walks from these feet (``(f, 3)`` and their normals) find the gap enclosed.
+
+    The walk goes out one step at a time, and a direction stops once it
+    has met the region: what lies beyond cannot change its verdict. Most
+    of the cost is projecting the walk onto the model (a glued handle's
+    root: 20 steps of 16 directions from thousands of feet), and most
+    directions round a gap meet the region within a few steps.
+    """
     # A tangent basis per foot.
     helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
     u = np.cross(normal, helper)
@@ -247,19 +255,26 @@ def _enclosed(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, tree: cKD
     angles = 2.0 * np.pi * np.arange(FILL_DIRECTIONS) / FILL_DIRECTIONS
     direction = (np.cos(angles)[None, :, None] * u[:, None, :]
                  + np.sin(angles)[None, :, None] * v[:, None, :])  # (f, d, 3)
-    walk = origin[:, None, None, :] + steps[None, None, :, None] * direction[:, :, None, :]
-    # Back onto the old surface, so the walk follows a curved part.
-    on_surface, _ = model.closest(walk.reshape(-1, 3))
-    shape = (len(origin), FILL_DIRECTIONS, len(steps))
-    met, _ = tree.query(on_surface, k=1, distance_upper_bound=hit)
-    region = np.isfinite(met).reshape(shape).any(axis=2)
-    if spec.kind == "added":
-        # Under an addition only the addition itself may enclose a gap: an
-        # unscanned strip beside it (its shadow) may be old surface still.
-        bounded = region
-    else:
-        scanned, _ = patch.tree.query(on_surface, k=1, distance_upper_bound=spec.empty_radius)
-        bounded = region | np.isfinite(scanned).reshape(shape).any(axis=2)
+    shape = (len(origin), FILL_DIRECTIONS)
+    region = np.zeros(shape, dtype=bool)
+    scanned = np.zeros(shape, dtype=bool)
+    for step in steps:
+        foot, way = np.nonzero(~region)
+        if len(foot) == 0:
+            break
+        # Back onto the old surface, so the walk follows a curved part.
+        on_surface, _ = model.closest(origin[foot] + step * direction[foot, way])
+        met, _ = tree.query(on_surface, k=1, distance_upper_bound=hit, workers=-1)
+        region[foot, way] = np.isfinite(met)
+        if spec.kind != "added":
+            # Scanned surface matters only where the region is not met.
+            look = ~region[foot, way] & ~scanned[foot, way]
+            seen, _ = patch.tree.query(on_surface[look], k=1, distance_upper_bound=spec.empty_radius,
+                                       workers=-1)
+            scanned[foot[look], way[look]] = np.isfinite(seen)
+    # Under an addition only the addition itself may enclose a gap: an
+    # unscanned strip beside it (its shadow) may be old surface still.
+    bounded = region if spec.kind == "added" else region | scanned
     return (_longest_open_run(bounded) <= FILL_OPEN_RUN) & (region.sum(axis=1) >= FILL_REGION_DIRECTIONS)
 
 

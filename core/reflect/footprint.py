@@ -99,9 +99,17 @@ def delta_inputs(kind: str, mask: np.ndarray, points: np.ndarray, normals: np.nd
     own = mask[near]
     region_patch = (SurfacePatch(points=patch_points[own], normals=patch_normals[own], spacing=spacing)
                     if own.sum() >= MIN_PATCH_POINTS else None)
+    fill_radius = max(2.0 * depth, full_radius + band)
+    if kind == "added":
+        # The old surface an addition covers lies among its own feet: a
+        # walk that has crossed the whole footprint has left it. (A handle's
+        # height is its depth: 2 x 19 mm walks from every unseen place on a
+        # 27 mm part, the underside on the table included, were 12 of 33 s.)
+        across = 2.0 * float(np.linalg.norm(feet - feet.mean(axis=0), axis=1).max())
+        fill_radius = min(fill_radius, max(across + full_radius, full_radius + band))
     spec = DeltaSpec(kind=kind, region_feet=feet, lower=lower, upper=upper, cell=cell,
                      full_radius=full_radius, band=band, reach=depth + REACH_SPACINGS * spacing,
-                     fill_radius=max(2.0 * depth, full_radius + band),
+                     fill_radius=fill_radius,
                      empty_radius=EMPTY_SPACINGS * spacing,
                      sight_margin=SIGHT_MARGIN_SPACINGS * spacing)
     return spec, patch, region_patch
@@ -122,9 +130,9 @@ def rim_unseen(spec: DeltaSpec, surface: np.ndarray, scanned: cKDTree) -> float:
     candidates = surface[box]
     if len(candidates) == 0:
         return float("nan")
-    gap, _ = cKDTree(spec.region_feet).query(candidates, k=1)
+    gap, _ = cKDTree(spec.region_feet).query(candidates, k=1, workers=-1)
     ring = candidates[(gap > reach) & (gap <= (1.0 + RIM_RING_RADII) * reach)]
     if len(ring) == 0:
         return float("nan")
-    near, _ = scanned.query(ring, k=1, distance_upper_bound=spec.empty_radius)
+    near, _ = scanned.query(ring, k=1, distance_upper_bound=spec.empty_radius, workers=-1)
     return float(np.mean(~np.isfinite(near)))

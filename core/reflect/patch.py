@@ -74,7 +74,7 @@ class SurfacePatch:
         """Weights ``(q, k)``, offsets from each query ``(q, k, 3)`` and normals of the nearest points."""
         query = np.asarray(query, dtype=np.float64).reshape(-1, 3)
         k = int(min(k, len(self.points)))
-        dist, index = self.tree.query(query, k=k)
+        dist, index = self.tree.query(query, k=k, workers=-1)
         dist = dist.reshape(len(query), k)
         index = index.reshape(len(query), k)
         # The bandwidth grows with the distance to the nearest point, so far
@@ -181,7 +181,7 @@ def refit_normals(points: np.ndarray, normals: np.ndarray, *, k: int = FIELD_NEI
     if len(points) < 3:
         return given.copy()
     k = int(min(k, len(points)))
-    _, index = cKDTree(points).query(points, k=k)
+    _, index = cKDTree(points).query(points, k=k, workers=-1)
     local = points[index] - points[index].mean(axis=1, keepdims=True)
     # Smallest-eigenvalue eigenvector of each 3x3 scatter matrix.
     _, vectors = np.linalg.eigh(np.einsum("mki,mkj->mij", local, local))
@@ -212,7 +212,7 @@ def footprint_weight(query_feet: np.ndarray, region_feet: np.ndarray, *,
     if not band > 0:
         raise ValueError(f"band must be positive, got {band}")
     gap, _ = cKDTree(np.asarray(region_feet, dtype=np.float64)).query(
-        np.asarray(query_feet, dtype=np.float64), k=1, distance_upper_bound=full_radius + band)
+        np.asarray(query_feet, dtype=np.float64), k=1, distance_upper_bound=full_radius + band, workers=-1)
     t = np.clip((np.asarray(gap) - full_radius) / band, 0.0, 1.0)  # inf beyond the bound -> 1
     # Smoothstep, so the blended surface has no crease where the weight ends.
     return 1.0 - t * t * (3.0 - 2.0 * t)

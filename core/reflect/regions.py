@@ -339,7 +339,8 @@ def _nearby_groups(points: np.ndarray, masks: Mapping[int, np.ndarray], kinds: M
         for b in ids[a_pos + 1:]:
             if kinds[a] != kinds[b] or a not in trees or b not in trees:
                 continue
-            gap, _ = trees[a].query(trees[b].data, k=1, distance_upper_bound=max(reach[a], reach[b]))
+            gap, _ = trees[a].query(trees[b].data, k=1, distance_upper_bound=max(reach[a], reach[b]),
+                                    workers=-1)
             if np.isfinite(gap).any():
                 parent[root(b)] = root(a)
     groups: dict[int, list[int]] = {}
@@ -374,7 +375,7 @@ def _local_mean(points: np.ndarray, values: np.ndarray, k: int = FIELD_NEIGHBOUR
     """
     if len(points) == 0:
         return values
-    _, index = cKDTree(points).query(points, k=int(min(k, len(points))))
+    _, index = cKDTree(points).query(points, k=int(min(k, len(points))), workers=-1)
     return values[index.reshape(len(points), -1)].mean(axis=1)
 
 
