@@ -43,9 +43,9 @@ import logging
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 from scipy.spatial import cKDTree
 
 from core.changes.evidence import Evidence, between_scans
@@ -67,6 +67,9 @@ from core.points.sampling import bounding_diagonal, point_spacing, sample_mesh
 from core.registration.align import register
 from core.registration.result import Registration
 from core.types import Geometry, PointCloud
+
+if TYPE_CHECKING:
+    import trimesh  # a scan-to-scan diff never loads it (~0.9 s of imports)
 
 logger = logging.getLogger(__name__)
 

@@ -11,14 +11,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 from scipy.spatial import cKDTree
 
 from core.changes.m3c2 import SurfaceOffsets, compare_clouds, query_size, surface_offsets
 from core.changes.mesh_distance import MeshDistance, ScanNeighbours, mesh_distances, scan_neighbours
 from core.points.noise import distance_spread, level_of_detection, registration_error
+
+if TYPE_CHECKING:
+    import trimesh  # a scan-to-scan diff never loads it (~0.9 s of imports)
 
 #: Points an averaging neighbourhood should hold: the cylinder radius is
 #: the distance that holds this many, so noise averages by sqrt(12).

@@ -14,13 +14,16 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 from scipy.spatial import cKDTree
 
 from core.changes.m3c2 import masked_median
 from core.mesh.raycast import raycasting_scene, tensor
+
+if TYPE_CHECKING:
+    import trimesh  # a scan-to-scan diff never loads it (~0.9 s of imports)
 
 logger = logging.getLogger(__name__)
 

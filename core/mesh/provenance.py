@@ -35,14 +35,17 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 from scipy.spatial import cKDTree
 
 from core.mesh.raycast import raycasting_scene, tensor
 from core.points.noise import distance_spread, level_of_detection, plane_fit_noise
 from core.points.sampling import bounding_diagonal, point_spacing
+
+if TYPE_CHECKING:
+    import trimesh  # imported where used: a scan-to-scan diff never needs it (~0.9 s)
 
 logger = logging.getLogger(__name__)
 
@@ -226,6 +229,8 @@ def measured_surface(mesh: trimesh.Trimesh, uncertainty: np.ndarray | None) -> t
     area = mesh.area_faces
     if float(area[measured].sum()) < MIN_MEASURED_SHARE * float(area.sum()):
         return None
+    import trimesh
+
     parts = mesh.submesh([np.flatnonzero(measured)], append=True)
     return parts if isinstance(parts, trimesh.Trimesh) else None
 
