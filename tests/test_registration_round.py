@@ -10,12 +10,14 @@ caster (:func:`bench.generate.scans.scan`, 0.1 mm noise).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import trimesh
 from conftest import run_seed
 
 from bench.generate import solids as s
-from bench.generate.scans import scan
+from bench.generate.scans import rest_pose, scan
 from core.registration.align import register
 from core.registration.icp import rotation_angle_deg
 from core.registration.spin import AXIS_GAP, REVOLUTION_SHARE, axis_of_revolution
@@ -104,3 +106,59 @@ def test_axis_of_revolution_is_found_and_a_box_has_none() -> None:
     axis = axis_of_revolution(np.asarray(points), block.face_normals[faces])
     assert axis is None or axis.share < REVOLUTION_SHARE or axis.gap > AXIS_GAP
 
+
+
+def shaft_repeating_under_half_a_turn(rng: np.random.Generator) -> trimesh.Trimesh:
+    """A shaft standing on its end with two through cross holes (the same under half a turn) and
+    one small blind hole on one side, the only mark that tells the halves apart."""
+    r, h = float(rng.uniform(9.0, 14.0)), float(rng.uniform(45.0, 70.0))
+    body = s.cylinder_z(r, h, z0=0.0, x=0.0, y=0.0)
+    for z in (0.3 * h, 0.7 * h):
+        body -= s.cylinder_along(np.array([0.0, -2.0 * r, z]), np.array([0.0, 1.0, 0.0]),
+                                 float(rng.uniform(0.15, 0.25) * r), 4.0 * r)
+    mark_r = float(rng.uniform(1.0, 1.6))
+    # Off mid-height: end over end, it would be the same part again.
+    body -= s.cylinder_along(np.array([r - float(rng.uniform(2.0, 3.5)), 0.0, float(rng.uniform(0.38, 0.45)) * h]),
+                             np.array([1.0, 0.0, 0.0]), mark_r, 2.0 * r)
+    return s.mesh_of(s.checked(body, "shaft repeating under half a turn"))
+
+
+def test_a_half_turn_the_features_cannot_tell_is_decided_by_the_changes() -> None:
+    """The registration offers the half turn as a rival; change detection keeps the pose with no change.
+
+    The cross holes put features on features at both halves alike, so the
+    spin search cannot choose; the blind hole, a few hundred points, is a
+    change of its own size at the wrong half (loop seed 64708961: a flanged
+    shaft stayed 180 deg off from step 2 on).
+    """
+    from core.changes.detect import detect_changes
+    from core.types import Geometry
+
+    rng = np.random.default_rng([run_seed(), 164])
+    mesh = shaft_repeating_under_half_a_turn(rng)
+    # The blind hole must not face the table: unseen, nothing tells the halves apart.
+    pose = rest_pose(mesh, rng, show=np.array([1.0, 0.0, 0.0]))
+    cloud = scan(mesh, pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=60_000)
+    truth = np.linalg.inv(pose)
+    changes = detect_changes(Geometry(path=None, mesh=mesh), cloud, seed=run_seed() % 1000)
+    registration = changes.registration
+    assert registration is not None
+    turns = [float(alt["rotation_deg"]) for alt in registration.alternatives[1:]]
+    assert registration.ambiguous and any(abs(t - 180.0) < 5.0 for t in turns), turns
+    assert rotation_angle_deg(changes.transform, truth) < ROTATION_TOLERANCE_DEG, registration.reason
+    assert len(changes.regions) == 0, [(r.kind, r.volume) for r in changes.regions]
+    # Had the registration put the wrong half first, the changes decide.
+    alternatives = registration.alternatives
+    wrong = next(i for i, alt in enumerate(alternatives)
+                 if rotation_angle_deg(np.asarray(alt["transform"]), truth) > 170.0)
+    right = next(i for i, alt in enumerate(alternatives)
+                 if rotation_angle_deg(np.asarray(alt["transform"]), truth) < ROTATION_TOLERANCE_DEG)
+    first = alternatives[wrong]
+    swapped = dataclasses.replace(
+        registration, transform=np.asarray(first["transform"]), candidate=first["candidate"],
+        alternatives=(first, alternatives[right],
+                      *[alt for i, alt in enumerate(alternatives) if i not in (wrong, right)]))
+    decided = detect_changes(Geometry(path=None, mesh=mesh), cloud, registration=swapped)
+    assert decided.registration is not None and decided.registration.decided_by == "changes"
+    assert rotation_angle_deg(decided.transform, truth) < ROTATION_TOLERANCE_DEG, decided.registration.reason
+    assert len(decided.regions) == 0, [(r.kind, r.volume) for r in decided.regions]

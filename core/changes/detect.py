@@ -100,8 +100,10 @@ MIN_SCAN_POINTS = 50
 #: When the stable-part refinement moves no point by more than this
 #: fraction of the LoD, the second detection pass would change nothing.
 REFINE_SKIP_FRACTION = 0.1
-#: When the registration is ambiguous, at most this many of its poses are measured.
-AMBIGUOUS_POSES = 3
+#: When the registration is ambiguous, at most this many of its poses are
+#: measured: a turned part's winner, its rival turn, the rival end over
+#: end (core.registration.spin) and one more.
+AMBIGUOUS_POSES = 4
 #: Another of the registration's poses is taken only when it leaves fewer than
 #: this share of the changed points: a few per cent is noise (unchanged pair
 #: 914075388 scan to scan, 1,300 against 1,355, took the wrong flip and four
@@ -304,10 +306,16 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
         return current, reg_result
 
     def contradicted(candidate: Pass) -> int:
+        # Only points well past their LoD: one in twenty of an unchanged
+        # surface passes the LoD itself, and that noise, thousands of points,
+        # drowned what tells two poses apart (a shaft whose cross holes
+        # repeat under half a turn: the true pose 2,248 changed points, the
+        # half turn 1,816, its misplaced blind hole a few hundred).
+        strong = candidate.changed & (np.abs(np.nan_to_num(candidate.distance)) > STRONG_LODS * candidate.lod)
         if not measured:
-            return int(candidate.changed.sum())
+            return int(strong.sum())
         assert mesh is not None and provenance is not None
-        at = np.flatnonzero(candidate.changed)
+        at = np.flatnonzero(strong)
         return int(np.isfinite(uncertainty_at(mesh, provenance, candidate.points[at])).sum())
 
     count = first = contradicted(current)

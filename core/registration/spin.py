@@ -40,7 +40,7 @@ from core.points.kdtree import KDTree
 from core.points.sampling import random_subset
 from core.registration.candidates import Candidate
 from core.registration.icp import PoseScore
-from core.registration.search import DISTINCT_DEG
+from core.registration.search import DISTINCT_DEG, distinct
 
 logger = logging.getLogger(__name__)
 
@@ -75,6 +75,19 @@ KEEP_FITNESS = 0.5
 #: Poses that differ by a turn about an axis within this of the part's are
 #: the same pose turned.
 SAME_AXIS_DEG = 5.0
+#: Another turn whose feature score (above the median turn's) is at least
+#: this share of the best's is one the features cannot tell from it: the
+#: margin a turn needs to win (:data:`TURN_GAIN`) read the other way. Four
+#: bolt holes and two cross holes repeat under half a turn; only a drilled
+#: hole of a few hundred points says which half, and the features score
+#: both halves alike.
+RIVAL_TURN_SHARE = 1.0 / TURN_GAIN
+#: At most this many such turns are offered.
+MAX_RIVAL_TURNS = 2
+#: A rival refitted by ICP must score at least this share of the winner's
+#: (the registration's own test of an ambiguity, align.AMBIGUOUS_RATIO):
+#: the features may tie where the surface does not (a flange at one end).
+RIVAL_FIT_RATIO = 0.9
 
 
 @dataclass(frozen=True)
@@ -132,6 +145,13 @@ class Spin:
         The target's axis of revolution the turn is about.
     score_before, score_after : float
         Source features on target features (weighted count) before and after.
+    rivals_deg : tuple of float
+        Other turns of the given pose, best first, that put features on
+        features nearly as well (:data:`RIVAL_TURN_SHARE`): the part
+        repeats under them, as far as its features tell. Empty for a
+        search within a window.
+    background : float
+        The median turn's score (noise meets features at any turn).
     """
 
     transform: np.ndarray
@@ -139,6 +159,13 @@ class Spin:
     axis: Axis
     score_before: float
     score_after: float
+    rivals_deg: tuple[float, ...] = ()
+    background: float = 0.0
+
+    @property
+    def score(self) -> float:
+        """Features on features at the pose returned."""
+        return self.score_after if self.turned_deg else self.score_before
 
 
 def axis_of_revolution(points: np.ndarray, normals: np.ndarray) -> Axis | None:
@@ -259,10 +286,40 @@ def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, targe
     gain = TURN_GAIN if window_deg is None else 1.0
     if after - background < gain * max(before - background, 0.0) or after - before < MIN_GAIN_POINTS:
         logger.debug("spin: axis kept (features %.1f at the pose, %.1f at %.1f°)", before, after, angle)
-        return Spin(transform, 0.0, axis, before, before)
+        rivals = () if window_deg is not None else _rival_turns(coarse, scores, 0.0, background)
+        return Spin(transform, 0.0, axis, before, before, rivals, background)
     logger.debug("spin: a turn of %.2f° about the part's axis puts features on features (%.1f -> %.1f)",
                  angle, before, after)
-    return Spin(axis.turn(angle) @ transform, angle, axis, before, after)
+    rivals = () if window_deg is not None else _rival_turns(coarse, scores, angle, background)
+    return Spin(axis.turn(angle) @ transform, angle, axis, before, after, rivals, background)
+
+
+def _apart(a_deg: float, b_deg: float) -> float:
+    """The angle between two turns about one axis, in [0, 180]."""
+    return abs((a_deg - b_deg + 180.0) % 360.0 - 180.0)
+
+
+def _rival_turns(turns_deg: np.ndarray, scores: np.ndarray, chosen_deg: float, background: float,
+                 ) -> tuple[float, ...]:
+    """Turns other than ``chosen_deg`` (in [-180, 180), best first) that are peaks of ``scores`` nearly as high as the best.
+
+    ``turns_deg`` (t,) is the coarse, evenly spaced circle searched, from
+    the pose as given; at most :data:`MAX_RIVAL_TURNS`. None where the
+    features stand no clearer than :data:`MIN_GAIN_POINTS` above the
+    median turn anywhere: nothing repeats that is not there.
+    """
+    top = float(scores.max()) - background
+    if not top >= MIN_GAIN_POINTS:
+        return ()
+    peak = (scores >= np.roll(scores, 1)) & (scores >= np.roll(scores, -1))
+    strong = peak & (scores - background >= RIVAL_TURN_SHARE * top)
+    order = np.flatnonzero(strong)[np.argsort(-scores[strong], kind="stable")]
+    out: list[float] = []
+    for i in order:
+        angle = (float(turns_deg[i]) + 180.0) % 360.0 - 180.0
+        if _apart(angle, chosen_deg) > DISTINCT_DEG and all(_apart(angle, o) > DISTINCT_DEG for o in out):
+            out.append(angle)
+    return tuple(out[:MAX_RIVAL_TURNS])
 
 
 def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
@@ -281,12 +338,17 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
     may have let drift back a little. The turned pose is kept only when
     what it overlaps fits about as closely (:data:`KEEP_RMSE`,
     :data:`KEEP_FITNESS`); the other poses that are it turned about the
-    axis are dropped, the features having decided between them.
+    axis are dropped, the features having decided between them. Turns the
+    features cannot tell from the winner (:data:`RIVAL_TURN_SHARE`: the
+    part repeats under them as far as they see) are refitted and listed
+    after it, so that the registration says it is ambiguous and change
+    detection judges them by what each contradicts.
 
     Returns
     -------
     list of (Candidate, PoseScore)
-        ``final`` with its first pose turned, or as given.
+        ``final`` with its first pose turned, or as given, and its rival
+        turns; the rest best first.
     """
     (src_points, src_normals), (tgt_points, tgt_normals) = source, target
     if axis is None or src_normals is None or tgt_normals is None:
@@ -294,8 +356,33 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
     best, best_score = final[0]
     spin = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, best.transform, axis=axis,
                            distance=inlier, oriented=oriented, seed=seed)
+    top = max(spin.score - spin.background, 0.0)
+    # Features too few to judge a turn by (a few cross-hole walls seen at a
+    # grazing angle): the half turn, the commonest repeat of a turned part
+    # (pairs of holes or flats, a keyway's two ends), is offered anyway.
+    weak = top < MIN_GAIN_POINTS
+    starts = [(f"{best.name}-turned{t:+.0f}", axis.turn(t) @ best.transform)
+              for t in _with_half_turn(spin.rivals_deg, weak)]
+    # End over end: a part whose two ends look alike (plain faces, the same
+    # chamfer) fits the surface as well either way up; its features decide,
+    # turned as they best agree.
+    flipped = _end_over_end(axis, tgt_points) @ best.transform
+    flip = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, flipped, axis=axis,
+                           distance=inlier, oriented=oriented, seed=seed)
+    if weak or flip.score - spin.background >= RIVAL_TURN_SHARE * top:
+        starts.append((f"{best.name}-end-over-end", flip.transform))
+        # Its own rival turns are turns of the pose it was searched from.
+        starts += [(f"{best.name}-end-over-end-turned{t:+.0f}", axis.turn(t) @ flip.transform)
+                   for t in _with_half_turn(tuple(r - flip.turned_deg for r in flip.rivals_deg), weak)]
+    rivals = []
+    for name, start in starts:
+        rival, rival_score = refit(start)
+        if rival_score.score >= RIVAL_FIT_RATIO * best_score.score:
+            rivals.append((Candidate(name, rival.transform), rival_score))
+    if rivals:
+        logger.info("spin: the features cannot tell %s from the winner", ", ".join(c.name for c, _ in rivals))
     if spin.turned_deg == 0.0:
-        return final
+        return _with_rivals(final[0], rivals, final[1:])
     candidate, score = refit(spin.transform)
     again = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, candidate.transform,
                             axis=axis, distance=inlier, oriented=oriented, seed=seed,
@@ -309,14 +396,43 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
         logger.info("spin: the turn by %.1f° fits the surface worse (rmse %.4g against %.4g, overlap "
                     "%.0f%% against %.0f%%); kept", spin.turned_deg, score.rmse, best_score.rmse,
                     100 * score.fitness, 100 * best_score.fitness)
-        return final
+        return _with_rivals(final[0], rivals, final[1:])
     logger.info("spin: turned %.2f° about the part's axis (features on features %.1f -> %.1f; rmse %.4g "
                 "against %.4g)", spin.turned_deg + again.turned_deg, spin.score_before,
                 again.score_after if again.turned_deg else spin.score_after, score.rmse, best_score.rmse)
     # The other poses that differ from it by a turn about the axis are ICP's
     # drift, which the features have just decided against; others stay.
     others = [(c, s) for c, s in final[1:] if not _turn_about(axis, c.transform, candidate.transform)]
-    return [(Candidate(best.name, candidate.transform), score), *others]
+    return _with_rivals((Candidate(best.name, candidate.transform), score), rivals, others)
+
+
+def _with_half_turn(turns_deg: tuple[float, ...], weak: bool) -> tuple[float, ...]:
+    """``turns_deg``, and half a turn when the features were too ``weak`` to offer it."""
+    if weak and all(_apart(t, 180.0) > DISTINCT_DEG for t in turns_deg):
+        return (*turns_deg, 180.0)
+    return turns_deg
+
+
+def _end_over_end(axis: Axis, target_points: np.ndarray) -> np.ndarray:
+    """``(4, 4)``: half a turn about a line across the axis, through the middle of the target's extent along it."""
+    d = axis.direction
+    along = (target_points - axis.point) @ d
+    centre = axis.point + d * 0.5 * (float(along.min()) + float(along.max()))
+    helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    across = np.cross(d, helper)
+    across /= np.linalg.norm(across)
+    rotation = 2.0 * np.outer(across, across) - np.eye(3)
+    out = np.eye(4)
+    out[:3, :3] = rotation
+    out[:3, 3] = centre - rotation @ centre
+    return out
+
+
+def _with_rivals(winner: tuple[Candidate, PoseScore], rivals: list[tuple[Candidate, PoseScore]],
+                 others: list[tuple[Candidate, PoseScore]]) -> list[tuple[Candidate, PoseScore]]:
+    """The winner first, then its rival turns and the other poses best first, none twice."""
+    rest = sorted([*rivals, *others], key=lambda pair: -pair[1].score)
+    return distinct([winner, *rest])
 
 
 def settled(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
