@@ -26,6 +26,11 @@ of its points. So, after ICP:
    clearly, both measured above the median turn's (noise makes features
    that meet at any turn; :data:`TURN_GAIN`, :data:`MIN_GAIN_POINTS`): a
    part with true symmetry (three bolt holes at 120°) keeps the pose ICP found.
+5. **Rivals.** Turns the features cannot tell from the winner, and the
+   winner end over end, are refitted and offered after it
+   (:func:`turned_best`): a part whose features repeat (two cross holes
+   under half a turn) save for one small mark is left to change detection,
+   which keeps the pose that contradicts the least.
 """
 
 from __future__ import annotations
@@ -371,7 +376,7 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
                            distance=inlier, oriented=oriented, seed=seed)
     if weak or flip.score - spin.background >= RIVAL_TURN_SHARE * top:
         starts.append((f"{best.name}-end-over-end", flip.transform))
-        # Its own rival turns are turns of the pose it was searched from.
+        # And its own rival turns (found from the flipped pose, applied after its best turn).
         starts += [(f"{best.name}-end-over-end-turned{t:+.0f}", axis.turn(t) @ flip.transform)
                    for t in _with_half_turn(tuple(r - flip.turned_deg for r in flip.rivals_deg), weak)]
     rivals = []
