@@ -305,13 +305,19 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
     if not (reg_result.ambiguous or any(alt.get("rival", False) for alt in others)):
         return current, reg_result
 
+    # One threshold for every pose, well past the registration's pose's LoD.
+    # A pose's own LoD grows with its misfit (the registration error is in
+    # it), so a wrong pose, off everywhere, counted few points past its own
+    # (a flanged shaft a quarter turn off, against its reconstruction: 1,164
+    # against the true pose's 3,475); and one in twenty of an unchanged
+    # surface passes the LoD itself, noise that drowned what tells two
+    # poses apart (a shaft whose cross holes repeat under half a turn: the
+    # true pose 2,248 changed points, the half turn 1,816, its misplaced
+    # blind hole a few hundred).
+    level = STRONG_LODS * (float(np.nanmedian(current.lod)) if np.isfinite(current.lod).any() else 0.0)
+
     def contradicted(candidate: Pass) -> int:
-        # Only points well past their LoD: one in twenty of an unchanged
-        # surface passes the LoD itself, and that noise, thousands of points,
-        # drowned what tells two poses apart (a shaft whose cross holes
-        # repeat under half a turn: the true pose 2,248 changed points, the
-        # half turn 1,816, its misplaced blind hole a few hundred).
-        strong = candidate.changed & (np.abs(np.nan_to_num(candidate.distance)) > STRONG_LODS * candidate.lod)
+        strong = np.abs(np.nan_to_num(candidate.distance)) > level
         if not measured:
             return int(strong.sum())
         assert mesh is not None and provenance is not None
