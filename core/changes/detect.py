@@ -305,7 +305,7 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
     if not (reg_result.ambiguous or any(alt.get("rival", False) for alt in others)):
         return current, reg_result
 
-    # One threshold for every pose, well past the registration's pose's LoD.
+    # One threshold for every pose, well past the best-fitting pose's LoD.
     # A pose's own LoD grows with its misfit (the registration error is in
     # it), so a wrong pose, off everywhere, counted few points past its own
     # (a flanged shaft a quarter turn off, against its reconstruction: 1,164
@@ -314,7 +314,10 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
     # poses apart (a shaft whose cross holes repeat under half a turn: the
     # true pose 2,248 changed points, the half turn 1,816, its misplaced
     # blind hole a few hundred).
-    level = STRONG_LODS * (float(np.nanmedian(current.lod)) if np.isfinite(current.lod).any() else 0.0)
+    passes = [(None, current), *[(alt, comparison.measure(np.asarray(alt["transform"], dtype=np.float64)))
+                                 for alt in others]]
+    lods = [float(np.nanmedian(p.lod)) for _, p in passes if np.isfinite(p.lod).any()]
+    level = STRONG_LODS * (min(lods) if lods else 0.0)
 
     def contradicted(candidate: Pass) -> int:
         strong = np.abs(np.nan_to_num(candidate.distance)) > level
@@ -326,8 +329,8 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
 
     count = first = contradicted(current)
     chosen = None
-    for alt in others:
-        other = comparison.measure(np.asarray(alt["transform"], dtype=np.float64))
+    for alt, other in passes[1:]:
+        assert alt is not None
         other_count = contradicted(other)
         logger.info("other pose %s: %d changed points%s against %d", alt.get("candidate"),
                     other_count, " on measured surface" if measured else "", count)
