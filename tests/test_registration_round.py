@@ -116,9 +116,9 @@ def shaft_repeating_under_half_a_turn(rng: np.random.Generator) -> trimesh.Trime
     for z in (0.3 * h, 0.7 * h):
         body -= s.cylinder_along(np.array([0.0, -2.0 * r, z]), np.array([0.0, 1.0, 0.0]),
                                  float(rng.uniform(0.15, 0.25) * r), 4.0 * r)
-    mark_r = float(rng.uniform(1.0, 1.6))
+    mark_r = float(rng.uniform(1.5, 2.5))
     # Off mid-height: end over end, it would be the same part again.
-    body -= s.cylinder_along(np.array([r - float(rng.uniform(2.0, 3.5)), 0.0, float(rng.uniform(0.38, 0.45)) * h]),
+    body -= s.cylinder_along(np.array([r - float(rng.uniform(3.0, 5.0)), 0.0, float(rng.uniform(0.38, 0.45)) * h]),
                              np.array([1.0, 0.0, 0.0]), mark_r, 2.0 * r)
     return s.mesh_of(s.checked(body, "shaft repeating under half a turn"))
 

@@ -305,34 +305,38 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
     if not (reg_result.ambiguous or any(alt.get("rival", False) for alt in others)):
         return current, reg_result
 
-    # One threshold for every pose, well past the best-fitting pose's LoD.
-    # A pose's own LoD grows with its misfit (the registration error is in
-    # it), so a wrong pose, off everywhere, counted few points past its own
-    # (a flanged shaft a quarter turn off, against its reconstruction: 1,164
-    # against the true pose's 3,475); and one in twenty of an unchanged
-    # surface passes the LoD itself, noise that drowned what tells two
-    # poses apart (a shaft whose cross holes repeat under half a turn: the
-    # true pose 2,248 changed points, the half turn 1,816, its misplaced
-    # blind hole a few hundred).
+    # What a pose contradicts: the distances' excess over one LoD for every
+    # pose, the best-fitting pose's, summed. A count of points past each
+    # pose's own LoD misled twice: that LoD grows with the pose's misfit
+    # (the registration error is in it), so a wrong pose, off everywhere,
+    # counted few (a flanged shaft a quarter turn off, against its
+    # reconstruction, 1,164 points against the true pose's 3,475); and one
+    # point in twenty of an unchanged surface passes the LoD, noise that
+    # drowned a small mark telling two halves apart (a shaft whose cross
+    # holes repeat under half a turn: the true pose 2,248 points, the half
+    # turn 1,816). Counting only points well past the LoD lost the other
+    # way: at 0.5 mm noise a smooth blob upside down is off by a millimetre
+    # or two everywhere, under three LoDs. The excess weighs each point by
+    # how far past the LoD it lies: noise adds little, a mark its depth.
     passes = [(None, current), *[(alt, comparison.measure(np.asarray(alt["transform"], dtype=np.float64)))
                                  for alt in others]]
     lods = [float(np.nanmedian(p.lod)) for _, p in passes if np.isfinite(p.lod).any()]
-    level = STRONG_LODS * (min(lods) if lods else 0.0)
+    level = min(lods) if lods else 0.0
 
-    def contradicted(candidate: Pass) -> int:
-        strong = np.abs(np.nan_to_num(candidate.distance)) > level
-        if not measured:
-            return int(strong.sum())
-        assert mesh is not None and provenance is not None
-        at = np.flatnonzero(strong)
-        return int(np.isfinite(uncertainty_at(mesh, provenance, candidate.points[at])).sum())
+    def contradicted(candidate: Pass) -> float:
+        excess = np.maximum(np.abs(np.nan_to_num(candidate.distance)) - level, 0.0)
+        if measured:
+            assert mesh is not None and provenance is not None
+            at = np.flatnonzero(excess > 0.0)
+            excess[at[~np.isfinite(uncertainty_at(mesh, provenance, candidate.points[at]))]] = 0.0
+        return float(excess.sum())
 
     count = first = contradicted(current)
     chosen = None
     for alt, other in passes[1:]:
         assert alt is not None
         other_count = contradicted(other)
-        logger.info("other pose %s: %d changed points%s against %d", alt.get("candidate"),
+        logger.info("other pose %s: %.1f of distance past the LoD%s against %.1f", alt.get("candidate"),
                     other_count, " on measured surface" if measured else "", count)
         # A rival registered on a guess must be clearly better: on a turned
         # part the whole model's pose, turned about the axis, hides some of
@@ -345,8 +349,8 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
     if chosen is None:
         return current, reg_result
     where = " of measured surface" if measured else ""
-    reason = (f"{chosen['candidate']} leaves {count} points{where} changed, {reg_result.candidate} "
-              f"{first} ({reg_result.reason})")
+    reason = (f"{chosen['candidate']} leaves {count:.4g} of distance past the LoD{where}, "
+              f"{reg_result.candidate} {first:.4g} ({reg_result.reason})")
     logger.info("pose %s chosen: %s", chosen["candidate"], reason)
     return current, dataclasses.replace(
         reg_result, transform=np.asarray(chosen["transform"], dtype=np.float64),
