@@ -64,7 +64,7 @@ from core.points.noise import (
     plane_fit_noise,
 )
 from core.points.sampling import bounding_diagonal, point_spacing, sample_mesh
-from core.registration.align import register
+from core.registration.align import AMBIGUOUS_RATIO, register
 from core.registration.result import Registration
 from core.types import Geometry, PointCloud
 
@@ -110,6 +110,10 @@ AMBIGUOUS_POSES = 4
 #: false regions), while a near-symmetric part's wrong pose is wrong by
 #: several times (4,029 against 413).
 CLEARLY_FEWER = 0.9
+#: Against a scan, poses are judged on every this-many-th point...
+JUDGE_STRIDE = 4
+#: ...when that leaves at least this many.
+MIN_JUDGED = 5_000
 #: A rival pose from another target (:func:`core.registration.result.with_rival`)
 #: is taken only when it leaves at most this share of the changed points.
 RIVAL_SHARE = 0.5
@@ -284,7 +288,10 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
                         provenance: np.ndarray | None = None) -> tuple[Pass, Registration | None]:
     """Near-symmetric parts: the registration core reports poses that fit
     almost equally well. The right one explains more of the object as
-    unchanged, so the pose with the fewest changed points wins.
+    unchanged, so the pose that contradicts the reference least wins.
+    Against a scan the poses are judged on every
+    :data:`JUDGE_STRIDE`-th point (the cylinder comparison is the cost);
+    the chosen one, if not the registration's, is then measured whole.
 
     Against a model that knows where it was only inferred, only changes
     of its measured surface count: a wrong pose that lays the scan's
@@ -300,8 +307,18 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
     mesh = comparison.mesh
     measured = provenance is not None and mesh is not None and not np.isfinite(provenance).all()
     # A rival from another target (core.registration.result.with_rival) is
-    # judged even when the registration itself was sure of its pose.
-    others = reg_result.alternatives[1:AMBIGUOUS_POSES]
+    # judged even when the registration itself was sure of its pose. Other
+    # poses only when they fit about as well as the winner and the lines of
+    # sight did not rule them out: a pose that lays half the scan where the
+    # reference has no surface contradicts little of it (a block's quarter
+    # turn, scan to scan, 0.42 against the winner's 0.65, half its points
+    # without data, was taken and made a 90,000 mm3 "addition").
+    alternatives = reg_result.alternatives
+    best_score = float(alternatives[0]["score"]) if alternatives else 0.0
+    others = [alt for alt in alternatives[1:]
+              if alt.get("rival", False)
+              or (not alt["contradicted"] and float(alt["score"]) >= AMBIGUOUS_RATIO * best_score)
+              ][:AMBIGUOUS_POSES - 1]
     if not (reg_result.ambiguous or any(alt.get("rival", False) for alt in others)):
         return current, reg_result
 
@@ -318,13 +335,18 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
     # way: at 0.5 mm noise a smooth blob upside down is off by a millimetre
     # or two everywhere, under three LoDs. The excess weighs each point by
     # how far past the LoD it lies: noise adds little, a mark its depth.
-    passes = [(None, current), *[(alt, comparison.measure(np.asarray(alt["transform"], dtype=np.float64)))
-                                 for alt in others]]
-    lods = [float(np.nanmedian(p.lod)) for _, p in passes if np.isfinite(p.lod).any()]
+    n = len(current.points)
+    judged = (np.arange(0, n, JUDGE_STRIDE) if comparison.mesh_query is None and n >= JUDGE_STRIDE * MIN_JUDGED
+              else np.arange(n))
+    sample = None if len(judged) == n else judged
+    passes = [(None, current), *[(alt, comparison.measure(np.asarray(alt["transform"], dtype=np.float64),
+                                                          only=sample)) for alt in others]]
+    lods = [float(np.nanmedian(p.lod[judged])) for _, p in passes if np.isfinite(p.lod[judged]).any()]
     level = min(lods) if lods else 0.0
 
     def contradicted(candidate: Pass) -> float:
-        excess = np.maximum(np.abs(np.nan_to_num(candidate.distance)) - level, 0.0)
+        excess = np.zeros(n)
+        excess[judged] = np.maximum(np.abs(np.nan_to_num(candidate.distance[judged])) - level, 0.0)
         if measured:
             assert mesh is not None and provenance is not None
             at = np.flatnonzero(excess > 0.0)
@@ -348,6 +370,8 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
             current, count, chosen = other, other_count, alt
     if chosen is None:
         return current, reg_result
+    if sample is not None:
+        current = comparison.measure(current.pose)
     where = " of measured surface" if measured else ""
     reason = (f"{chosen['candidate']} leaves {count:.4g} of distance past the LoD{where}, "
               f"{reg_result.candidate} {first:.4g} ({reg_result.reason})")

@@ -115,12 +115,16 @@ class Comparison:
         return surface_offsets(self.ref_points, self.ref_normals, radius=self.scales.radius,
                                sigma=self.scales.sigma_ref, k_query=self._own_query, tree=self.ref_tree)
 
-    def measure(self, pose: np.ndarray) -> Pass:
-        """Distances, thresholds and changed points with the scan in ``pose``."""
+    def measure(self, pose: np.ndarray, only: np.ndarray | None = None) -> Pass:
+        """Distances, thresholds and changed points with the scan in ``pose``.
+
+        ``only`` (k,) int: against a scan, measure just these points (the
+        rest without data, their LoD meaningless); the whole scan otherwise.
+        """
         points = self.scan_points @ pose[:3, :3].T + pose[:3, 3]
         normals = self.scan_normals @ pose[:3, :3].T
         tree = cKDTree(points)
-        distance, ref_nrm, spread, thin = self._distances(points, normals, tree)
+        distance, ref_nrm, spread, thin = self._distances(points, normals, tree, only=only)
         return self._pass(pose, points, normals, tree, distance, ref_nrm, spread, thin)
 
     def moved(self, previous: Pass, step: np.ndarray) -> Pass:
