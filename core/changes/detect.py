@@ -104,9 +104,10 @@ REFINE_SKIP_FRACTION = 0.1
 #: measured: a turned part's winner, its rival turn, the rival end over
 #: end (core.registration.spin) and one more.
 AMBIGUOUS_POSES = 4
-#: Another of the registration's poses is taken only when it leaves fewer than
-#: this share of the changed points: a few per cent is noise (unchanged pair
-#: 914075388 scan to scan, 1,300 against 1,355, took the wrong flip and four
+#: Another of the registration's poses is taken only when it contradicts the
+#: reference less than this share of what the registration's pose does: a
+#: few per cent is noise (unchanged pair 914075388 scan to scan, counted in
+#: changed points then, 1,300 against 1,355, took the wrong flip and four
 #: false regions), while a near-symmetric part's wrong pose is wrong by
 #: several times (4,029 against 413).
 CLEARLY_FEWER = 0.9
@@ -387,7 +388,7 @@ def _refined(comparison: Comparison, current: Pass, seed: int) -> Pass:
     moved no point by more than a small part of the LoD."""
     s = comparison.scales
     stable = stable_points(current.points, current.distance, current.changed, s.radius, current.tree)
-    lod_median = float(np.nanmedian(current.lod)) if np.isfinite(current.lod).any() else 0.0
+    lod_median = current.lod_median
     kernel = max(3.0 * float(np.hypot(s.sigma_scan, s.sigma_ref)), lod_median)
     step = refine_on_stable(current.points[stable], current.normals[stable], comparison.ref_points,
                             comparison.ref_normals, max_distance=s.radius, kernel=kernel, seed=seed)
@@ -425,7 +426,7 @@ def _sight_evidence(reference: Geometry, scan: PointCloud, comparison: Compariso
     return between_scans(reference.cloud, scan, current.pose, current.points, current.normals,
                          comparison.ref_normals, current.distance, current.changed, radius=s.radius,
                          max_depth=s.max_depth, sigma_scan=s.sigma_scan, sigma_reference=s.sigma_ref,
-                         level=float(np.nanmedian(current.lod)) if np.isfinite(current.lod).any() else 0.0,
+                         level=current.lod_median,
                          tree=current.tree, reference_tree=comparison.ref_tree,
                          scan_offset=comparison.scan_surface[0],
                          reference_offset=comparison.reference_surface[0])

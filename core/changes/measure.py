@@ -64,6 +64,11 @@ class Pass:
     thin: np.ndarray  # measured on a thin reference trace: may extend a region, not start one
     spread: np.ndarray  # each distance's standard deviation from noise alone
 
+    @property
+    def lod_median(self) -> float:
+        """The median level of detection (0 when no point has one)."""
+        return float(np.nanmedian(self.lod)) if np.isfinite(self.lod).any() else 0.0
+
 
 @dataclass(frozen=True)
 class Comparison:
@@ -121,11 +126,14 @@ class Comparison:
         ``only`` (k,) int: against a scan, measure just these points (the
         rest without data, their LoD meaningless); the whole scan otherwise.
         """
-        points = self.scan_points @ pose[:3, :3].T + pose[:3, 3]
-        normals = self.scan_normals @ pose[:3, :3].T
-        tree = cKDTree(points)
+        points, normals, tree = self._posed(pose)
         distance, ref_nrm, spread, thin = self._distances(points, normals, tree, only=only)
         return self._pass(pose, points, normals, tree, distance, ref_nrm, spread, thin)
+
+    def _posed(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, cKDTree]:
+        """The scan's points, normals and their tree in ``pose``."""
+        points = self.scan_points @ pose[:3, :3].T + pose[:3, 3]
+        return points, self.scan_normals @ pose[:3, :3].T, cKDTree(points)
 
     def moved(self, previous: Pass, step: np.ndarray) -> Pass:
         """``previous`` after the small rigid correction ``step`` (4, 4), applied after its pose.
@@ -140,14 +148,13 @@ class Comparison:
         (whose distances are a neighbourhood's median), is measured whole.
         """
         pose = step @ previous.pose
-        points = self.scan_points @ pose[:3, :3].T + pose[:3, 3]
-        shift = np.einsum("ij,ij->i", points - previous.points, previous.normals)
-        level = float(np.nanmedian(previous.lod)) if np.isfinite(previous.lod).any() else 0.0
-        if (self.mesh_query is not None or self.tolerance is not None
-                or not float(np.max(np.abs(shift), initial=0.0)) < SMALL_MOTION_LOD_SHARE * level):
+        if self.mesh_query is not None or self.tolerance is not None:
             return self.measure(pose)
-        normals = self.scan_normals @ pose[:3, :3].T
-        tree = cKDTree(points)
+        points, normals, tree = self._posed(pose)
+        shift = np.einsum("ij,ij->i", points - previous.points, previous.normals)
+        if not float(np.max(np.abs(shift), initial=0.0)) < SMALL_MOTION_LOD_SHARE * previous.lod_median:
+            distance, ref_nrm, spread, thin = self._distances(points, normals, tree)
+            return self._pass(pose, points, normals, tree, distance, ref_nrm, spread, thin)
         predicted = previous.distance + shift
         # A gap stays one: a line that met no surface within the search
         # depth meets none a fraction of the LoD away (bench/diff_speed seed
