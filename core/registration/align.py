@@ -131,8 +131,10 @@ AMBIGUOUS_RATIO = 0.9
 #: an 88x36x6 plate). Below MIN_FITNESS of it, the right pose would hardly pass
 #: the overlap check anyway.
 EVIDENCE_RATIO = MIN_FITNESS
-#: ...and this many distinct coarse poses go on to be refined (the right one was
-#: sixth of the 24 PCA frames on that block).
+#: ...and at least this many distinct coarse poses go on to be refined (the right
+#: one was sixth of the 24 PCA frames on that block), up to twice as many while
+#: they score EVIDENCE_RATIO of the best (on a 78x42x11 block the right one was
+#: eleventh: the flips and half turns about other axes all fit better).
 EVIDENCE_KEEP = 8
 #: Above this fraction of the inlier distance, the inliers' point-to-plane
 #: RMS residual says the surfaces only cross, not coincide (a different
@@ -229,7 +231,8 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
         # FPFH needs normals on the source too; ICP only on the target.
         coarse_src, coarse_tgt = level("coarse", scales.coarse, source_normals=True)
         shortlist = coarse_search(coarse_src, coarse_tgt, scales, seed, clock.lap,
-                                  keep=EVIDENCE_KEEP if sight else KEEP_CANDIDATES)
+                                  keep=EVIDENCE_KEEP if sight else KEEP_CANDIDATES,
+                                  at_least=EVIDENCE_RATIO if sight else None)
     else:
         shortlist = [Candidate("init", init)]
 

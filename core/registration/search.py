@@ -78,9 +78,13 @@ def refine(candidates: list[Candidate], src: Level, tgt: Level, stages: list[Icp
 
 
 def coarse_search(src: Level, tgt: Level, scales: Scales, seed: int,
-                  lap: Callable[[str], None], *, keep: int = KEEP_CANDIDATES) -> list[Candidate]:
+                  lap: Callable[[str], None], *, keep: int = KEEP_CANDIDATES,
+                  at_least: float | None = None) -> list[Candidate]:
     """Every candidate, briefly refined and scored on the coarse grid; the best ``keep`` distinct ones.
 
+    With ``at_least``, every distinct pose scoring at least that fraction of
+    the best is kept, ``keep`` or more (up to ``2 * keep``): evidence other
+    than the fit is to judge them.
     ``lap`` is called with each step's name as it ends (the registration's clock).
     """
     lap("coarse grid")
@@ -93,9 +97,15 @@ def coarse_search(src: Level, tgt: Level, scales: Scales, seed: int,
     settle = [IcpStage(3.0 * scales.coarse, 1.5 * scales.coarse, 8)]
     scored = refine(candidates, src, tgt, reach, 2.0 * scales.coarse)
     # Hopeless poses stop here: only the better third settles on the surface.
-    survivors = [c for c, _ in scored[:max(2 * keep, len(scored) // 3)]]
+    # Counted among distinct poses: the copies one good fit gathers (a flat
+    # part's flip reached from five starts) must not crowd out the rest.
+    survivors = [c for c, _ in distinct(scored)[:max(2 * keep, len(scored) // 3)]]
     scored = refine(survivors, src, tgt, settle, 2.0 * scales.coarse)
-    shortlist = distinct(scored)[:keep]
+    poses = distinct(scored)
+    shortlist = poses[:keep]
+    if at_least is not None:
+        floor = at_least * poses[0][1].score
+        shortlist += [cs for cs in poses[keep:2 * keep] if cs[1].score >= floor]
     lap("coarse icp")
     logger.debug("coarse shortlist: %s", [(c.name, round(s.score, 3)) for c, s in shortlist])
     return [c for c, _ in shortlist]
