@@ -20,6 +20,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from core.changes.m3c2 import masked_median
+from core.mesh.edges import row_groups
 from core.mesh.raycast import raycasting_scene, tensor
 
 if TYPE_CHECKING:
@@ -48,10 +49,11 @@ class MeshDistance:
         self.face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
         self.watertight = bool(mesh.is_watertight)
         self.scene = raycasting_scene(self.vertices, self.faces)
-        # Faces with an edge used once lie on an open border.
+        # Faces with an edge used once lie on an open border. (Grouped by one
+        # int64 key per edge: row-wise np.unique took 1.5 s on 400k faces.)
         edges = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        _, inverse, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
-        border_edge = counts[inverse.reshape(-1)] == 1
+        group, counts = row_groups(edges)
+        border_edge = counts[group] == 1
         self.border_face = border_edge.reshape(-1, 3).any(axis=1)
 
     def signed(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -258,8 +258,9 @@ def _enclosed(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, tree: cKD
     shape = (len(origin), FILL_DIRECTIONS)
     region = np.zeros(shape, dtype=bool)
     scanned = np.zeros(shape, dtype=bool)
+    walking = np.ones(len(origin), dtype=bool)
     for step in steps:
-        foot, way = np.nonzero(~region)
+        foot, way = np.nonzero(~region & walking[:, None])
         if len(foot) == 0:
             break
         # Back onto the old surface, so the walk follows a curved part.
@@ -272,6 +273,15 @@ def _enclosed(spec: DeltaSpec, patch: SurfacePatch, model: ModelField, tree: cKD
             seen, _ = patch.tree.query(on_surface[look], k=1, distance_upper_bound=spec.empty_radius,
                                        workers=-1)
             scanned[foot[look], way[look]] = np.isfinite(seen)
+        # A further step only ever adds to what is met, so a foot already
+        # enclosed stays so: it walks no more (most feet under a handle's
+        # root are enclosed within a few steps of the 20).
+        walking &= ~_is_enclosed(spec, region, scanned)
+    return _is_enclosed(spec, region, scanned)
+
+
+def _is_enclosed(spec: DeltaSpec, region: np.ndarray, scanned: np.ndarray) -> np.ndarray:
+    """``(f,)`` bool: the directions met so far (``(f, d)`` each) enclose the foot."""
     # Under an addition only the addition itself may enclose a gap: an
     # unscanned strip beside it (its shadow) may be old surface still.
     bounded = region if spec.kind == "added" else region | scanned
