@@ -21,8 +21,9 @@ metres, the knight in millimetres):
    way (:mod:`core.registration.pairs`): a face is never pulled onto the
    other face of a thin wall.
 4b. When both clouds carry sensor positions, the distinct middle-grid poses
-   scoring at least ``EVIDENCE_RATIO`` of the best (up to ``EVIDENCE_KEEP``
-   came from the coarse search) are judged by the lines of sight
+   scoring at least ``EVIDENCE_RATIO`` of the best (``EVIDENCE_KEEP`` came
+   from the coarse search, up to twice as many while they scored that
+   ratio of its best) are judged by the lines of sight
    (:mod:`core.registration.evidence`): a pose that puts points where the
    other scan looked through empty space (a block kept upside down) is
    ruled out, however well it fits, and reported as such.
