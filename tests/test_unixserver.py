@@ -101,9 +101,28 @@ def test_an_idle_or_half_sent_request_is_cut_off_at_its_deadline(
         assert _read_until_cut(idle) == b"" and _read_until_cut(half) == b""
     assert time.monotonic() - started < TIMEOUT_S + 1.5
     # A request sent in time is answered: its deadline was disarmed.
-    with _connect(server.path) as ok:
-        ok.sendall(b"ping\n")
-        assert _read_all(ok) == b"echo ping\n"
+    assert _ask_when_free(server.path, b"ping\n") == b"echo ping\n"
+
+
+def _ask_when_free(path: Path, request: bytes, *, within_s: float = 3.0) -> bytes:
+    """The answer to ``request``, asked again while the server says it is busy.
+
+    A client sees its connection cut (the deadline shuts the socket down)
+    before the worker that held it has returned its slot, so a connection
+    made at once may still find every worker taken: it is told busy and
+    closed, possibly before the request is written (a broken pipe).
+    """
+    deadline = time.monotonic() + within_s
+    while True:
+        with _connect(path) as sock:
+            try:
+                sock.sendall(request)
+                answer = _read_all(sock)
+            except (BrokenPipeError, ConnectionResetError):
+                answer = b"busy\n"
+        if answer != b"busy\n" or time.monotonic() > deadline:
+            return answer
+        time.sleep(0.05)
 
 
 def test_stop_wakes_the_accept_and_drops_or_keeps_live_connections(tmp_path: Path) -> None:
