@@ -171,6 +171,40 @@ class Evidence:
         return out, tuple(kept)
 
 
+#: The added walk reaches as far as this quantile of the candidate points'
+#: distances to the reference (a stray point far off must not set it)...
+ADDED_REACH_QUANTILE = 0.995
+#: ...plus this many cylinder radii, and never beyond the reference's bounding diagonal.
+ADDED_REACH_RADII = 2.0
+
+
+def added_reach(candidates: np.ndarray, reference_points: np.ndarray, reference_tree: cKDTree | None, *,
+                radius: float, max_depth: float) -> float:
+    """How far along the reference's lines of sight new surface must be looked for.
+
+    As far as the new points the comparison found changed or could not
+    measure stand from the reference's surface (the top of a glued handle's
+    rod, 12 mm over a 35 mm blob whose ``max_depth`` is 7 mm), at least
+    ``max_depth``: an unchanged scan walks no farther than before.
+
+    Parameters
+    ----------
+    candidates : (c, 3) float
+        Those new points, in the reference frame.
+    reference_points : (m, 3) float
+    reference_tree : cKDTree or None
+        Over ``reference_points``.
+    """
+    if len(candidates) == 0 or len(reference_points) == 0:
+        return max_depth
+    tree = reference_tree if reference_tree is not None else cKDTree(reference_points)
+    diagonal = float(np.linalg.norm(np.ptp(reference_points, axis=0)))
+    gap, _ = tree.query(candidates, k=1, distance_upper_bound=diagonal, workers=-1)
+    gap = np.where(np.isfinite(gap), gap, diagonal)
+    reach = float(np.quantile(gap, ADDED_REACH_QUANTILE)) + ADDED_REACH_RADII * radius
+    return float(np.clip(reach, max_depth, max(diagonal, max_depth)))
+
+
 def sensors_of(cloud: PointCloud) -> np.ndarray | None:
     """``(n, 3)`` finite sensor positions of every point of ``cloud``, or None when it has none."""
     sensors = cloud.sensor_positions()
@@ -217,10 +251,13 @@ def between_scans(reference: PointCloud, scan: PointCloud, pose: np.ndarray, poi
     pose = np.asarray(pose, dtype=np.float64)
     sensors = scan_sensors @ pose[:3, :3].T + pose[:3, 3]
     reference_points = np.asarray(reference.points, dtype=np.float64)
+    candidates = np.asarray(changed, dtype=bool) | np.isnan(distance)
     return sight_evidence(points, normals, sensors, reference_points,
                           reference_normals, reference_sensors, radius=radius, max_depth=max_depth,
+                          added_depth=added_reach(points[candidates], reference_points, reference_tree,
+                                                  radius=radius, max_depth=max_depth),
                           sigma_scan=sigma_scan, sigma_reference=sigma_reference,
-                          candidates=np.asarray(changed, dtype=bool) | np.isnan(distance), tree=tree,
+                          candidates=candidates, tree=tree,
                           reference_tree=reference_tree, scan_offset=scan_offset,
                           reference_offset=reference_offset,
                           table=table_height(reference_points, reference_sensors,
@@ -231,7 +268,8 @@ def between_scans(reference: PointCloud, scan: PointCloud, pose: np.ndarray, poi
 def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
                    reference_points: np.ndarray, reference_normals: np.ndarray,
                    reference_sensors: np.ndarray, *, radius: float, max_depth: float,
-                   sigma_scan: float, sigma_reference: float, expected_count: int = 12,
+                   sigma_scan: float, sigma_reference: float, added_depth: float | None = None,
+                   expected_count: int = 12,
                    min_count: int = 3, candidates: np.ndarray | None = None,
                    tree: cKDTree | None = None,
                    reference_tree: cKDTree | None = None, table: float | None = None,
@@ -252,6 +290,10 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         How far from a point along its line a crossing is looked for.
     sigma_scan, sigma_reference : float
         Each scan's noise normal to the surface.
+    added_depth : float, optional
+        How far along a reference line new surface is looked for (an
+        addition can stand taller than any removal goes deep: a glued
+        handle); ``max_depth`` when None (:func:`added_reach`).
     expected_count : int
         About how many points a disc of ``radius`` holds.
     min_count : int
@@ -323,8 +365,9 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
     # the new points crossed are the addition.
     witnesses = np.flatnonzero(ref_ok)
     new_cells = Cells.of(points, normals, radius)
-    _, _, pairs = walk.crossings(origin_ref[witnesses], ref_dirs[witnesses], new_cells, points, normals,
-                                 tree)
+    reach = walk if added_depth is None else dataclasses.replace(walk, max_depth=max(added_depth, max_depth))
+    _, _, pairs = reach.crossings(origin_ref[witnesses], ref_dirs[witnesses], new_cells, points, normals,
+                                  tree)
     added = np.zeros(n, dtype=bool)
     if len(pairs):
         pairs = np.concatenate([pairs, _inside_addition(pairs, origin_ref[witnesses], ref_dirs[witnesses], points,
