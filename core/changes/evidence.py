@@ -50,6 +50,7 @@ from core.changes.m3c2 import surface_offsets
 from core.changes.regions import Region
 from core.changes.sightlines import CHUNK, FACING_COS, Cells, Walk, sight_directions
 from core.changes.table import table_height, table_witness
+from core.points.sampling import bounding_diagonal
 from core.types import PointCloud
 
 logger = logging.getLogger(__name__)
@@ -198,7 +199,7 @@ def added_reach(candidates: np.ndarray, reference_points: np.ndarray, reference_
     if len(candidates) == 0 or len(reference_points) == 0:
         return max_depth
     tree = reference_tree if reference_tree is not None else cKDTree(reference_points)
-    diagonal = float(np.linalg.norm(np.ptp(reference_points, axis=0)))
+    diagonal = bounding_diagonal(reference_points)
     gap, _ = tree.query(candidates, k=1, distance_upper_bound=diagonal, workers=-1)
     gap = np.where(np.isfinite(gap), gap, diagonal)
     reach = float(np.quantile(gap, ADDED_REACH_QUANTILE)) + ADDED_REACH_RADII * radius

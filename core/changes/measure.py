@@ -126,14 +126,18 @@ class Comparison:
         ``only`` (k,) int: against a scan, measure just these points (the
         rest without data, their LoD meaningless); the whole scan otherwise.
         """
-        points, normals, tree = self._posed(pose)
-        distance, ref_nrm, spread, thin = self._distances(points, normals, tree, only=only)
-        return self._pass(pose, points, normals, tree, distance, ref_nrm, spread, thin)
+        return self._measured(pose, *self._posed(pose), only=only)
 
     def _posed(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, cKDTree]:
         """The scan's points, normals and their tree in ``pose``."""
         points = self.scan_points @ pose[:3, :3].T + pose[:3, 3]
         return points, self.scan_normals @ pose[:3, :3].T, cKDTree(points)
+
+    def _measured(self, pose: np.ndarray, points: np.ndarray, normals: np.ndarray, tree: cKDTree,
+                  only: np.ndarray | None = None) -> Pass:
+        """The pass of the scan already put in ``pose`` (:meth:`_posed`)."""
+        distance, ref_nrm, spread, thin = self._distances(points, normals, tree, only=only)
+        return self._pass(pose, points, normals, tree, distance, ref_nrm, spread, thin)
 
     def moved(self, previous: Pass, step: np.ndarray) -> Pass:
         """``previous`` after the small rigid correction ``step`` (4, 4), applied after its pose.
@@ -153,8 +157,7 @@ class Comparison:
         points, normals, tree = self._posed(pose)
         shift = np.einsum("ij,ij->i", points - previous.points, previous.normals)
         if not float(np.max(np.abs(shift), initial=0.0)) < SMALL_MOTION_LOD_SHARE * previous.lod_median:
-            distance, ref_nrm, spread, thin = self._distances(points, normals, tree)
-            return self._pass(pose, points, normals, tree, distance, ref_nrm, spread, thin)
+            return self._measured(pose, points, normals, tree)
         predicted = previous.distance + shift
         # A gap stays one: a line that met no surface within the search
         # depth meets none a fraction of the LoD away (bench/diff_speed seed
