@@ -20,41 +20,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from core.changes.sightlines import FACING_COS
+from core.points.table import TABLE_GAP_FRACTION, TABLE_QUANTILE, table_height
 
-#: A reference rests on the table when its lowest points (this quantile,
-#: against a stray point) lie no lower than its noise allows and no higher
-#: than this share of its height: a scanner sees a box down to a thin slab
-#: over the table, a ball from above only down to about a third of its
-#: height; a cloud far above or through z = 0 is in some other frame.
-TABLE_QUANTILE = 0.001
-TABLE_GAP_FRACTION = 0.5
+__all__ = ["SAW_BOTTOM_SHARE", "TABLE_GAP_FRACTION", "TABLE_QUANTILE", "table_height", "table_witness"]
+
 #: A reference saw the face its part stood on (placements merged) when this
 #: share of its points lies there facing the table; a single placement's
 #: bottom rim, its normals bent by the edge, gives a few tenths of a percent.
 SAW_BOTTOM_SHARE = 0.01
-
-
-def table_height(points: np.ndarray, sensors: np.ndarray, noise: float) -> float | None:
-    """The height of the table a station scan's part rested on: 0.0, or None when the cloud is not so placed.
-
-    A cloud whose lowest points lie well below the turntable frame's table
-    top or far above it, or whose sensor looked from below, was moved into
-    another frame: it says nothing about a table.
-
-    Parameters
-    ----------
-    points, sensors : (m, 3) float
-    noise : float
-        How far below the table the cloud's noise may put a point.
-    """
-    if len(points) == 0:
-        return None
-    lowest = float(np.quantile(points[:, 2], TABLE_QUANTILE))
-    if lowest < -noise or lowest > TABLE_GAP_FRACTION * float(points[:, 2].max()):
-        return None
-    if float(np.median(sensors[:, 2])) <= 0.0:
-        return None
-    return 0.0
 
 
 def table_witness(origins: np.ndarray, normals: np.ndarray, reference_points: np.ndarray,

@@ -419,6 +419,6 @@ def _reason(best: Candidate, best_score: PoseScore, ruled_out: list[tuple[Candid
         return "score", f"{best.name} fits best ({facing}: score {best_score.score:.3f})"
     others = "; ".join(f"{c.name} fits better (score {weighed.scores[c.name]:.3f} on the middle grid) "
                        f"but puts {weighed.evidence[c.name].seen_through:.1%} of the points where the "
-                       f"other scan saw through" for c in beaten)
+                       f"other scan saw through or its table stood" for c in beaten)
     return "lines of sight", (f"{others}; {best.name} (score {mine:.3f}, {facing}) "
                               f"{weighed.evidence[best.name].seen_through:.1%}")

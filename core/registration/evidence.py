@@ -12,6 +12,13 @@ scan looked into, and the second's boss stands where the first looked
 past the top face. In the right pose only a real change (material added
 or removed between the scans) lies there.
 
+The table speaks too (:mod:`core.points.table`): a station scan is in the
+turntable frame, and while it was taken the space below z = 0 was the
+table's. A pose that hangs the other scan's surface below that table (a
+plate turned over and sunk half its thickness into it, where it overlaps
+the other scan's sides and leaves its faces in space no line of sight
+reached) is contradicted there.
+
 Station scans carry each point's sensor position
 (:data:`core.types.SENSOR_FIELDS`); files from other software usually do
 not, and then this evidence is absent and only the normals speak
@@ -27,6 +34,7 @@ import numpy as np
 
 from core.points.freespace import LinesOfSight
 from core.points.kdtree import KDTree
+from core.points.table import table_height
 from core.types import PointCloud
 
 logger = logging.getLogger(__name__)
@@ -81,15 +89,21 @@ class SeenThrough:
         (:data:`core.points.freespace.MIN_VIEWS`).
     surface : KDTree
         Over the cloud's points.
+    table : float or None
+        Height of the table top the cloud's part stood on
+        (:func:`core.points.table.table_height`), None when the cloud is not
+        in a turntable frame: points more than :data:`MARGIN_CELLS` below it
+        stand where the table was.
     """
 
     lower: np.ndarray
     cell: float
     free: np.ndarray
     surface: KDTree
+    table: float | None = None
 
     def share_inside(self, points: np.ndarray) -> float:
-        """Share of ``(n, 3)`` points (this cloud's frame) in crossed cells and off its surface.
+        """Share of ``(n, 3)`` points (this cloud's frame) in crossed cells or below its table, off its surface.
 
         Points on the surface itself never count (:data:`SURFACE_CELLS`).
         """
@@ -100,6 +114,8 @@ class SeenThrough:
         hit = np.zeros(len(points), dtype=bool)
         i = index[inside]
         hit[inside] = self.free[i[:, 0], i[:, 1], i[:, 2]]
+        if self.table is not None:
+            hit |= points[:, 2] < self.table - MARGIN_CELLS * self.cell
         if hit.any():
             gap, _ = self.surface.query(points[hit], k=1, distance_upper_bound=SURFACE_CELLS * self.cell)
             hit[np.flatnonzero(hit)[np.isfinite(gap)]] = False
@@ -142,6 +158,7 @@ def seen_through(lines: LinesOfSight, *, seed: int = 0) -> SeenThrough | None:
     if not cell > 0:
         return None
     margin = MARGIN_CELLS * cell
+    table = table_height(lines.points, lines.sensors, margin)
     # Each line ends REACH_CELLS back from its point: still free space, just less of it.
     offset = lines.sensors - lines.points
     length = np.linalg.norm(offset, axis=1, keepdims=True)
@@ -152,7 +169,7 @@ def seen_through(lines: LinesOfSight, *, seed: int = 0) -> SeenThrough | None:
     axes = [np.arange(a - margin, b + margin + cell, cell) for a, b in zip(lo, hi, strict=True)]
     free = lines.crossed(axes, margin=margin)
     return SeenThrough(lower=np.array([a[0] for a in axes]), cell=cell, free=free,
-                       surface=KDTree(lines.points))
+                       surface=KDTree(lines.points), table=table)
 
 
 @dataclass(frozen=True)
