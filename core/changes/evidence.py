@@ -50,6 +50,7 @@ from core.changes.m3c2 import surface_offsets
 from core.changes.regions import Region
 from core.changes.sightlines import CHUNK, FACING_COS, Cells, Walk, sight_directions
 from core.changes.table import table_height, table_witness
+from core.points.freespace import LinesOfSight
 from core.points.sampling import bounding_diagonal
 from core.types import PointCloud
 
@@ -63,6 +64,14 @@ MIN_LINES = 3
 #: A region is kept when at least this share of its points has evidence of
 #: its kind (its rim, shallower than the evidence margin, rides along).
 KEEP_SHARE = 0.2
+#: An added region short of that share is judged again on the points the
+#: reference could have vouched for at all (:meth:`Evidence.keep`), when at
+#: least this many of its points are proven (a disc's worth: one crossing).
+WITNESS_MIN_PROVEN = 12
+#: The grid those points are looked up on: this many cells per cylinder
+#: radius, and at most this many cells (a region the size of the part).
+WITNESS_CELLS_PER_RADIUS = 2.0
+WITNESS_MAX_CELLS = 2_000_000
 
 
 @dataclass(frozen=True)
@@ -85,6 +94,14 @@ class Evidence:
         The point lies on the face the reference's part stood on (at the
         table, facing it): the reference scanner never saw that face, so
         any distance there was measured to some other surface.
+    origins : (n, 3) float64, optional
+        The new points on their own surface, in the reference frame.
+    reference_lines : LinesOfSight, optional
+        The reference's lines of sight, each used from ``margin`` short of
+        its point: where they passed, the reference could vouch for new
+        surface (:meth:`keep`).
+    radius, margin : float
+        The cylinder radius and the evidence margin the evidence was found with.
     """
 
     removed: np.ndarray
@@ -92,6 +109,10 @@ class Evidence:
     depth: np.ndarray
     normal: np.ndarray
     on_table: np.ndarray | None = None
+    origins: np.ndarray | None = None
+    reference_lines: LinesOfSight | None = None
+    radius: float = 0.0
+    margin: float = 0.0
 
     @property
     def any(self) -> np.ndarray:
@@ -150,6 +171,17 @@ class Evidence:
     def keep(self, labels: np.ndarray, regions: Sequence[Region]) -> tuple[np.ndarray, tuple[Region, ...]]:
         """Only the regions a line of sight vouches for (:data:`KEEP_SHARE` of their points), renumbered.
 
+        An added point is proven by the reference's lines of sight, and
+        those may never have come near it: a block glued where the old scan
+        did not look (its flanks low on a blob, facing the table) is proven
+        only on its top. Unproven points no reference line passed are no
+        evidence either way; unproven points a line passed are evidence
+        against. So an added region short of the share, with at least
+        :data:`WITNESS_MIN_PROVEN` proven points, is kept when its proven
+        points are that share of the points a line passed or proved
+        (:meth:`witnessed`). On unchanged surface that slipped, the lines
+        that measured it pass just in front of it: the share stays low.
+
         Returns
         -------
         labels : (n,) int64
@@ -162,7 +194,16 @@ class Evidence:
         for region in regions:
             members = labels == region.id
             proof = self.removed if region.kind == "removed" else self.added
-            if members.any() and proof[members].mean() >= KEEP_SHARE:
+            share = float(proof[members].mean()) if members.any() else 0.0
+            proven = int(proof[members].sum())
+            if region.kind == "added" and share < KEEP_SHARE and proven >= WITNESS_MIN_PROVEN:
+                could = self.witnessed(members)
+                if could is not None:
+                    share = proven / max(int((could | proof[members]).sum()), 1)
+                    logger.info("evidence: added region of %d points: %d proven, %d a reference line "
+                                "passed or proved", int(members.sum()), proven,
+                                int((could | proof[members]).sum()))
+            if members.any() and share >= KEEP_SHARE:
                 out[members] = len(kept)
                 kept.append(dataclasses.replace(region, id=len(kept)))
             else:
@@ -170,6 +211,33 @@ class Evidence:
                             "(%.0f %% of its points)", region.kind, int(members.sum()),
                             100.0 * float(proof[members].mean()) if members.any() else 0.0)
         return out, tuple(kept)
+
+    def witnessed(self, members: np.ndarray) -> np.ndarray | None:
+        """Which of the masked new points a reference line of sight passed (from two views).
+
+        On a grid over those points' box (:data:`WITNESS_CELLS_PER_RADIUS`),
+        the lines marked as in :meth:`core.points.freespace.LinesOfSight.crossed`;
+        a point takes its nearest grid point's mark. None without the
+        reference's lines.
+
+        Returns
+        -------
+        (k,) bool
+            One per point of ``members`` (an (n,) bool mask).
+        """
+        if self.reference_lines is None or self.origins is None or not self.radius > 0:
+            return None
+        points = self.origins[np.asarray(members, dtype=bool)]
+        if len(points) == 0:
+            return np.zeros(0, dtype=bool)
+        lo, hi = points.min(axis=0) - self.radius, points.max(axis=0) + self.radius
+        cell = self.radius / WITNESS_CELLS_PER_RADIUS
+        cell = max(cell, float(np.prod(hi - lo) / WITNESS_MAX_CELLS) ** (1.0 / 3.0))
+        axes = [np.arange(a, b + cell, cell) for a, b in zip(lo, hi, strict=True)]
+        passed = self.reference_lines.crossed(axes, margin=self.margin)
+        index = np.rint((points - lo) / cell).astype(np.int64)
+        index = np.clip(index, 0, np.array(passed.shape) - 1)
+        return passed[index[:, 0], index[:, 1], index[:, 2]]
 
 
 #: The added walk reaches as far as this quantile of the candidate points'
@@ -263,7 +331,7 @@ def between_scans(reference: PointCloud, scan: PointCloud, pose: np.ndarray, poi
                           reference_offset=reference_offset,
                           table=table_height(reference_points, reference_sensors,
                                              FRONT_SIGMAS * sigma_reference),
-                          table_margin=float(level))
+                          table_margin=float(level), reference_views=reference.fields.get("view"))
 
 
 def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
@@ -275,7 +343,8 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
                    tree: cKDTree | None = None,
                    reference_tree: cKDTree | None = None, table: float | None = None,
                    table_margin: float = 0.0, scan_offset: np.ndarray | None = None,
-                   reference_offset: np.ndarray | None = None) -> Evidence:
+                   reference_offset: np.ndarray | None = None,
+                   reference_views: np.ndarray | None = None) -> Evidence:
     """Removed and added evidence for the new scan's points (see the module docstring).
 
     Parameters
@@ -312,6 +381,9 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
     scan_offset, reference_offset : (n,), (m,) float, optional
         Where each point's own surface lies along its normal
         (:func:`core.changes.m3c2.surface_offsets`); found here when not given.
+    reference_views : (m,) int, optional
+        The view (turntable stop) each reference point was seen in; each
+        sensor position counts as its own view when not given.
 
     Returns
     -------
@@ -406,7 +478,10 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     logger.debug("evidence: %d removed, %d added of %d points (margin %.3g, radius %.3g)",
                  int(removed.sum()), int(added.sum()), n, margin, radius)
-    return Evidence(removed=removed, added=added, depth=depth, normal=normal, on_table=on_table)
+    return Evidence(removed=removed, added=added, depth=depth, normal=normal, on_table=on_table,
+                    origins=origin_new,
+                    reference_lines=LinesOfSight.of(reference_points, reference_sensors, reference_views),
+                    radius=float(radius), margin=margin)
 
 
 def _inside_addition(pairs: np.ndarray, origins: np.ndarray, directions: np.ndarray, points: np.ndarray,
