@@ -100,6 +100,8 @@ class Evidence:
         The reference's lines of sight, each used from ``margin`` short of
         its point: where they passed, the reference could vouch for new
         surface (:meth:`keep`).
+    reference_tree : cKDTree, optional
+        Over the reference's points: where it measured surface, it could too.
     radius, margin : float
         The cylinder radius and the evidence margin the evidence was found with.
     """
@@ -111,6 +113,7 @@ class Evidence:
     on_table: np.ndarray | None = None
     origins: np.ndarray | None = None
     reference_lines: LinesOfSight | None = None
+    reference_tree: cKDTree | None = None
     radius: float = 0.0
     margin: float = 0.0
 
@@ -213,12 +216,16 @@ class Evidence:
         return out, tuple(kept)
 
     def witnessed(self, members: np.ndarray) -> np.ndarray | None:
-        """Which of the masked new points a reference line of sight passed (from two views).
+        """Which of the masked new points the reference could have vouched for.
 
-        On a grid over those points' box (:data:`WITNESS_CELLS_PER_RADIUS`),
-        the lines marked as in :meth:`core.points.freespace.LinesOfSight.crossed`;
-        a point takes its nearest grid point's mark. None without the
-        reference's lines.
+        Those a reference line of sight passed (from two views) and those
+        within the radius of surface the reference measured. The lines: on
+        a grid over the points' box (:data:`WITNESS_CELLS_PER_RADIUS`),
+        marked as in :meth:`core.points.freespace.LinesOfSight.crossed`; a
+        point takes its nearest grid point's mark (a point on unchanged
+        surface is passed only by a third of the time: the lines that
+        measured it start a margin in front of it; the surface test
+        catches the rest). None without the reference's lines.
 
         Returns
         -------
@@ -237,7 +244,11 @@ class Evidence:
         passed = self.reference_lines.crossed(axes, margin=self.margin)
         index = np.rint((points - lo) / cell).astype(np.int64)
         index = np.clip(index, 0, np.array(passed.shape) - 1)
-        return passed[index[:, 0], index[:, 1], index[:, 2]]
+        could = passed[index[:, 0], index[:, 1], index[:, 2]]
+        if self.reference_tree is not None:
+            gap, _ = self.reference_tree.query(points, k=1, distance_upper_bound=self.radius)
+            could |= np.isfinite(gap)
+        return could
 
 
 #: The added walk reaches as far as this quantile of the candidate points'
@@ -479,7 +490,7 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
     logger.debug("evidence: %d removed, %d added of %d points (margin %.3g, radius %.3g)",
                  int(removed.sum()), int(added.sum()), n, margin, radius)
     return Evidence(removed=removed, added=added, depth=depth, normal=normal, on_table=on_table,
-                    origins=origin_new,
+                    origins=origin_new, reference_tree=reference_tree,
                     reference_lines=LinesOfSight.of(reference_points, reference_sensors, reference_views),
                     radius=float(radius), margin=margin)
 
