@@ -80,6 +80,34 @@ def test_addition_found_by_lines_of_sight(case) -> None:
         f"seed {SEED} ({part.name}, {change.description}): IoU {iou:.3f}, regions {kinds}"
 
 
+#: A handle must come out at least this well: its rod, standing before the
+#: background in most old views, is proven only over the old surface.
+HANDLE_IOU = 0.75
+
+
+def test_a_glued_handle_is_found_whole_not_only_where_old_lines_crossed_it(case) -> None:
+    """Most of a handle's rod is unmeasured and unwitnessed: it grows from the proven part."""
+    part, rng, old_pose, old = case
+    for k in range(20):
+        change = make_change(part, SEED + 200 + k, kind="added", tool="handle", depth_mm=(3.0, 6.0))
+        if (old_pose[:3, :3] @ change.normal)[2] > FACING_TABLE_Z:
+            break
+    new_pose = rest_pose(change.mesh, rng, show=change.normal)
+    new = scan(change.mesh, new_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
+    result = detect_changes(Geometry(path=None, cloud=old), new, transform=old_pose @ np.linalg.inv(new_pose))
+    truth = point_truth(to_model(new.points, new_pose), Surface(part.mesh), Surface(change.mesh),
+                        (SIGMA_MM, 3 * SIGMA_MM))
+    old_model = to_model(old.points, old_pose)
+    seen = seen_by(old_model, coverage_radius(old_model, rng), truth.foot) & ~truth.ambiguous
+    changed = truth.changed & seen
+    if changed.sum() < 30:
+        pytest.skip(f"seed {SEED}: the old scan did not see where the handle stands ({change.description})")
+    detected = (result.region >= 0) & seen
+    iou = float((detected & changed).sum() / (detected | changed).sum())
+    assert iou >= HANDLE_IOU and {r.kind for r in result.regions} == {"added"}, \
+        f"seed {SEED} ({part.name}, {change.description}): IoU {iou:.3f}, regions {[r.kind for r in result.regions]}"
+
+
 def test_addition_on_the_face_that_stood_on_the_table(case) -> None:
     """Glued on where the old part met the table: no old line of sight, but that space was the table's."""
     part, rng, old_pose, old = case

@@ -43,6 +43,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from core.changes.cylinders import cylinder_members
@@ -72,6 +74,11 @@ WITNESS_MIN_PROVEN = 12
 #: radius, and at most this many cells (a region the size of the part).
 WITNESS_CELLS_PER_RADIUS = 2.0
 WITNESS_MAX_CELLS = 2_000_000
+#: Proven added points spread to new points joined to them within this many
+#: radii (the scan's own spacing, a few points per radius) that the comparison
+#: could not measure and no reference line or surface could have vouched for
+#: (:func:`_grown_additions`).
+GROW_LINK_RADII = 1.0
 
 
 @dataclass(frozen=True)
@@ -342,7 +349,8 @@ def between_scans(reference: PointCloud, scan: PointCloud, pose: np.ndarray, poi
                           reference_offset=reference_offset,
                           table=table_height(reference_points, reference_sensors,
                                              FRONT_SIGMAS * sigma_reference),
-                          table_margin=float(level), reference_views=reference.fields.get("view"))
+                          table_margin=float(level), reference_views=reference.fields.get("view"),
+                          unmeasured=np.isnan(distance))
 
 
 def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
@@ -355,7 +363,8 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
                    reference_tree: cKDTree | None = None, table: float | None = None,
                    table_margin: float = 0.0, scan_offset: np.ndarray | None = None,
                    reference_offset: np.ndarray | None = None,
-                   reference_views: np.ndarray | None = None) -> Evidence:
+                   reference_views: np.ndarray | None = None,
+                   unmeasured: np.ndarray | None = None) -> Evidence:
     """Removed and added evidence for the new scan's points (see the module docstring).
 
     Parameters
@@ -395,6 +404,12 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
     reference_views : (m,) int, optional
         The view (turntable stop) each reference point was seen in; each
         sensor position counts as its own view when not given.
+    unmeasured : (n,) bool, optional
+        New points the distance comparison found no reference surface for.
+        Proven additions spread into those of them joined to one, standing
+        in front of the old surface, that no reference line or surface could
+        have vouched for (:func:`_grown_additions`): a handle's rod, most of
+        which stands before the background in every old view.
 
     Returns
     -------
@@ -480,6 +495,15 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         added |= beneath
         depth[beneath] = table - origin_new[beneath, 2]
         normal[beneath] = (0.0, 0.0, -1.0)
+    reference_lines = LinesOfSight.of(reference_points, reference_sensors, reference_views)
+    if unmeasured is not None and added.any():
+        grown, grown_depth, grown_normal = _grown_additions(
+            added & ~removed, np.asarray(unmeasured, dtype=bool) & ~removed & ~added
+            & (on_table is None or ~on_table), origin_new, tree, reference_points, reference_normals,
+            reference_tree, reference_lines, radius=radius, margin=margin)
+        added |= grown
+        depth[grown] = grown_depth[grown]
+        normal[grown] = grown_normal[grown]
     # A point with evidence both ways (two layers, registration slack) keeps neither.
     both = removed & added
     removed[both] = added[both] = False
@@ -491,8 +515,90 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
                  int(removed.sum()), int(added.sum()), n, margin, radius)
     return Evidence(removed=removed, added=added, depth=depth, normal=normal, on_table=on_table,
                     origins=origin_new, reference_tree=reference_tree,
-                    reference_lines=LinesOfSight.of(reference_points, reference_sensors, reference_views),
+                    reference_lines=reference_lines,
                     radius=float(radius), margin=margin)
+
+
+def _grown_additions(proven: np.ndarray, open_: np.ndarray, origins: np.ndarray, tree: cKDTree,
+                     reference_points: np.ndarray, reference_normals: np.ndarray,
+                     reference_tree: cKDTree, reference_lines: LinesOfSight | None, *,
+                     radius: float, margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Proven additions spread over the new surface joined to them that nothing could vouch for.
+
+    A glued handle's rod stands, in most old views, before the background:
+    no old line of sight ends behind it, so none crosses it, and only its
+    foot and the stretch over the old surface are proven. The rest is new
+    surface the comparison found no old surface for, joined to proven new
+    surface. Where no old line passed it and no old surface lies within the
+    radius (:meth:`Evidence.witnessed`), nothing says it was there before;
+    it is the same piece of material as the proven part, so it is added
+    too. It must stand in front of the nearest old surface (by more than
+    the margin along that surface's normal), which also gives its height.
+
+    Parameters
+    ----------
+    proven : (n,) bool
+        Added points proven by the lines of sight.
+    open_ : (n,) bool
+        Points it may spread to (unmeasured, not on the table, no evidence of their own).
+    origins : (n, 3) float
+        The new points on their own surface, reference frame.
+
+    Returns
+    -------
+    grown : (n,) bool
+    depth : (n,) float64
+        Height over the nearest old surface where grown, NaN elsewhere.
+    normal : (n, 3) float64
+        That surface's normal where grown, NaN elsewhere.
+    """
+    n = len(origins)
+    grown = np.zeros(n, dtype=bool)
+    depth = np.full(n, np.nan)
+    normal = np.full((n, 3), np.nan)
+    candidates = np.flatnonzero(open_)
+    if len(candidates) == 0 or len(reference_points) == 0:
+        return grown, depth, normal
+    _, nearest = reference_tree.query(origins[candidates], k=1)
+    height = np.einsum("ij,ij->i", origins[candidates] - reference_points[nearest], reference_normals[nearest])
+    front = height > margin
+    candidates, nearest, height = candidates[front], nearest[front], height[front]
+
+    def joined(allowed: np.ndarray) -> np.ndarray:
+        """Of ``allowed`` (indices), those linked to a proven point through allowed points."""
+        nodes = np.concatenate([np.flatnonzero(proven), allowed])
+        if len(allowed) == 0:
+            return allowed
+        pairs = cKDTree(origins[nodes]).query_pairs(GROW_LINK_RADII * radius, output_type="ndarray")
+        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(nodes), len(nodes)))
+        _, component = connected_components(graph, directed=False)
+        seeded = np.zeros(component.max() + 1, dtype=bool)
+        seeded[component[:int(proven.sum())]] = True
+        return allowed[seeded[component[int(proven.sum()):]]]
+
+    # Joined first (cheap), then only those no old line or surface could vouch for, joined again.
+    reach = joined(candidates)
+    if len(reach) and reference_lines is not None:
+        probe = Evidence(removed=proven, added=proven, depth=depth, normal=normal, origins=origins,
+                         reference_lines=reference_lines, reference_tree=reference_tree, radius=radius,
+                         margin=margin)
+        mask = np.zeros(n, dtype=bool)
+        mask[reach] = True
+        could = probe.witnessed(mask)
+        assert could is not None
+        reach = joined(np.flatnonzero(mask)[~could])
+    elif len(reach):
+        gap, _ = reference_tree.query(origins[reach], k=1, distance_upper_bound=radius)
+        reach = joined(reach[~np.isfinite(gap)])
+    if len(reach) == 0:
+        return grown, depth, normal
+    grown[reach] = True
+    at = np.searchsorted(candidates, reach)
+    depth[reach] = height[at]
+    normal[reach] = reference_normals[nearest[at]]
+    logger.debug("evidence: additions grown by %d unmeasured points joined to %d proven", len(reach),
+                 int(proven.sum()))
+    return grown, depth, normal
 
 
 def _inside_addition(pairs: np.ndarray, origins: np.ndarray, directions: np.ndarray, points: np.ndarray,
