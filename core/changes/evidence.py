@@ -53,6 +53,7 @@ from core.changes.regions import Region
 from core.changes.sightlines import CHUNK, FACING_COS, Cells, Walk, sight_directions
 from core.changes.table import table_height, table_witness
 from core.points.freespace import LinesOfSight
+from core.points.kdtree import KDTree
 from core.points.sampling import bounding_diagonal
 from core.types import PointCloud
 
@@ -280,13 +281,17 @@ def added_reach(candidates: np.ndarray, reference_points: np.ndarray, reference_
         Those new points, in the reference frame.
     reference_points : (m, 3) float
     reference_tree : cKDTree or None
-        Over ``reference_points``.
+        Over ``reference_points`` (unused: kept for callers; an Open3D index
+        is built, faster for points far off the surface).
     """
     if len(candidates) == 0 or len(reference_points) == 0:
         return max_depth
-    tree = reference_tree if reference_tree is not None else cKDTree(reference_points)
+    # Open3D's index, not the cKDTree: these points stand millimetres off the
+    # reference, where a k = 1 query of scipy's visits many leaves (52k such
+    # points of a 124k-point block: 1.4 s against 0.15 s).
+    del reference_tree
     diagonal = bounding_diagonal(reference_points)
-    gap, _ = tree.query(candidates, k=1, distance_upper_bound=diagonal, workers=-1)
+    gap, _ = KDTree(reference_points).query(candidates, k=1, distance_upper_bound=diagonal)
     gap = np.where(np.isfinite(gap), gap, diagonal)
     reach = float(np.quantile(gap, ADDED_REACH_QUANTILE)) + ADDED_REACH_RADII * radius
     return float(np.clip(reach, max_depth, max(diagonal, max_depth)))
@@ -559,7 +564,7 @@ def _grown_additions(proven: np.ndarray, open_: np.ndarray, origins: np.ndarray,
     candidates = np.flatnonzero(open_)
     if len(candidates) == 0 or len(reference_points) == 0:
         return grown, depth, normal
-    _, nearest = reference_tree.query(origins[candidates], k=1)
+    _, nearest = KDTree(reference_points).query(origins[candidates], k=1)  # far points: see added_reach
     height = np.einsum("ij,ij->i", origins[candidates] - reference_points[nearest], reference_normals[nearest])
     front = height > margin
     candidates, nearest, height = candidates[front], nearest[front], height[front]
