@@ -108,6 +108,40 @@ def test_a_glued_handle_is_found_whole_not_only_where_old_lines_crossed_it(case)
         f"seed {SEED} ({part.name}, {change.description}): IoU {iou:.3f}, regions {[r.kind for r in result.regions]}"
 
 
+#: A ball carve must come out at least this well, over the points whose old surface the old scan saw.
+CARVE_IOU = 0.8
+MIN_CARVE_POINTS = 100
+
+
+def test_a_ball_carve_is_found_whole_walls_included(case) -> None:
+    """The carve's steep walls, unmeasured and unproven, grow from its proven floor."""
+    part, _, old_pose, old = case
+    rng = np.random.default_rng([SEED, 3])  # its own draws: the module's are shared in file order
+    old_model = to_model(old.points, old_pose)
+    radius = coverage_radius(old_model, rng)
+    for k in range(8):
+        # A carve the old scan saw, big enough for the regions' minimum at this
+        # scan's density (a 42-point carve is below it: too close to call).
+        change = make_change(part, SEED + 300 + k, kind="removed", tool="ball", depth_mm=(2.0, 3.0))
+        if (old_pose[:3, :3] @ change.normal)[2] <= FACING_TABLE_Z:
+            continue
+        new_pose = rest_pose(change.mesh, rng, show=change.normal)
+        new = scan(change.mesh, new_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
+        truth = point_truth(to_model(new.points, new_pose), Surface(part.mesh), Surface(change.mesh),
+                            (SIGMA_MM, 3 * SIGMA_MM))
+        seen = seen_by(old_model, radius, truth.foot) & ~truth.ambiguous
+        changed = truth.changed & seen
+        if changed.sum() >= MIN_CARVE_POINTS:
+            break
+    else:
+        pytest.skip(f"seed {SEED} ({part.name}): no ball carve of {MIN_CARVE_POINTS} seen points in 8 draws")
+    result = detect_changes(Geometry(path=None, cloud=old), new, transform=old_pose @ np.linalg.inv(new_pose))
+    detected = (result.region >= 0) & seen
+    iou = float((detected & changed).sum() / (detected | changed).sum())
+    assert iou >= CARVE_IOU and {r.kind for r in result.regions} == {"removed"}, \
+        f"seed {SEED} ({part.name}, {change.description}): IoU {iou:.3f}, regions {[r.kind for r in result.regions]}"
+
+
 def test_addition_on_the_face_that_stood_on_the_table(case) -> None:
     """Glued on where the old part met the table: no old line of sight, but that space was the table's."""
     part, rng, old_pose, old = case

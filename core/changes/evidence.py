@@ -15,6 +15,11 @@ against each other, and a distance alone does not:
   part rested on (a scan is reported in the turntable frame, the table
   top the plane z = 0): that space was the table's, never the part's, so
   whatever stands there now was glued on the face that stood on it;
+* the same change: new surface joined to proven change that the comparison
+  found no old surface for and that no old line of sight passed or old
+  surface lies near (a handle's rod before the background, a carve's
+  steep walls): nothing says it was there before, and it is one piece
+  with what is proven;
 * neither: no line of sight of one scan meets the other's surface, so
   neither can vouch for a difference there (the inside of a bore the old
   scan never looked into, the face that stood on the table): **no data**,
@@ -75,10 +80,10 @@ WITNESS_MIN_PROVEN = 12
 #: radius, and at most this many cells (a region the size of the part).
 WITNESS_CELLS_PER_RADIUS = 2.0
 WITNESS_MAX_CELLS = 2_000_000
-#: Proven added points spread to new points joined to them within this many
+#: Proven changed points spread to new points joined to them within this many
 #: radii (the scan's own spacing, a few points per radius) that the comparison
 #: could not measure and no reference line or surface could have vouched for
-#: (:func:`_grown_additions`).
+#: (:func:`_grown`).
 GROW_LINK_RADII = 1.0
 
 
@@ -411,10 +416,11 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         sensor position counts as its own view when not given.
     unmeasured : (n,) bool, optional
         New points the distance comparison found no reference surface for.
-        Proven additions spread into those of them joined to one, standing
-        in front of the old surface, that no reference line or surface could
-        have vouched for (:func:`_grown_additions`): a handle's rod, most of
-        which stands before the background in every old view.
+        Proven changes spread into those of them joined to one, standing in
+        front of the old surface (added) or behind it (removed), that no
+        reference line or surface could have vouched for (:func:`_grown`):
+        a handle's rod, most of which stands before the background in every
+        old view; a carve's steep walls.
 
     Returns
     -------
@@ -501,14 +507,20 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         depth[beneath] = table - origin_new[beneath, 2]
         normal[beneath] = (0.0, 0.0, -1.0)
     reference_lines = LinesOfSight.of(reference_points, reference_sensors, reference_views)
-    if unmeasured is not None and added.any():
-        grown, grown_depth, grown_normal = _grown_additions(
-            added & ~removed, np.asarray(unmeasured, dtype=bool) & ~removed & ~added
-            & (on_table is None or ~on_table), origin_new, tree, reference_points, reference_normals,
-            reference_tree, reference_lines, radius=radius, margin=margin)
-        added |= grown
-        depth[grown] = grown_depth[grown]
-        normal[grown] = grown_normal[grown]
+    if unmeasured is not None:
+        open_ = np.asarray(unmeasured, dtype=bool) & ~removed & ~added
+        if on_table is not None:
+            open_ &= ~on_table
+        for proven, sign in ((added & ~removed, 1.0), (removed & ~added, -1.0)):
+            if not proven.any():
+                continue
+            grown, grown_depth, grown_normal = _grown(
+                proven, open_, sign, origin_new, reference_points, reference_normals, reference_tree,
+                reference_lines, radius=radius, margin=margin)
+            (added if sign > 0 else removed)[grown] = True
+            open_ &= ~grown
+            depth[grown] = grown_depth[grown]
+            normal[grown] = grown_normal[grown]
     # A point with evidence both ways (two layers, registration slack) keeps neither.
     both = removed & added
     removed[both] = added[both] = False
@@ -524,28 +536,33 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
                     radius=float(radius), margin=margin)
 
 
-def _grown_additions(proven: np.ndarray, open_: np.ndarray, origins: np.ndarray, tree: cKDTree,
-                     reference_points: np.ndarray, reference_normals: np.ndarray,
-                     reference_tree: cKDTree, reference_lines: LinesOfSight | None, *,
-                     radius: float, margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Proven additions spread over the new surface joined to them that nothing could vouch for.
+def _grown(proven: np.ndarray, open_: np.ndarray, sign: float, origins: np.ndarray,
+          reference_points: np.ndarray, reference_normals: np.ndarray,
+          reference_tree: cKDTree, reference_lines: LinesOfSight | None, *,
+          radius: float, margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Proven changes spread over the new surface joined to them that nothing could vouch for.
 
     A glued handle's rod stands, in most old views, before the background:
     no old line of sight ends behind it, so none crosses it, and only its
-    foot and the stretch over the old surface are proven. The rest is new
-    surface the comparison found no old surface for, joined to proven new
-    surface. Where no old line passed it and no old surface lies within the
-    radius (:meth:`Evidence.witnessed`), nothing says it was there before;
-    it is the same piece of material as the proven part, so it is added
-    too. It must stand in front of the nearest old surface (by more than
-    the margin along that surface's normal), which also gives its height.
+    foot and the stretch over the old surface are proven. A ball carve's
+    steep walls are seen at angles where the new lines cross the old
+    surface too obliquely to count. Either way the rest is new surface the
+    comparison found no old surface for, joined to proven new surface.
+    Where no old line passed it and no old surface lies within the radius
+    (:meth:`Evidence.witnessed`), nothing says it was there before; it is
+    the same change as the proven part, so it joins it. It must stand in
+    front of the nearest old surface (``sign`` +1, added) or behind it
+    (-1, removed) by more than the margin along that surface's normal,
+    which also gives its signed depth.
 
     Parameters
     ----------
     proven : (n,) bool
-        Added points proven by the lines of sight.
+        Points proven changed by the lines of sight, of one kind.
     open_ : (n,) bool
         Points it may spread to (unmeasured, not on the table, no evidence of their own).
+    sign : float
+        +1 for added, -1 for removed.
     origins : (n, 3) float
         The new points on their own surface, reference frame.
 
@@ -553,7 +570,7 @@ def _grown_additions(proven: np.ndarray, open_: np.ndarray, origins: np.ndarray,
     -------
     grown : (n,) bool
     depth : (n,) float64
-        Height over the nearest old surface where grown, NaN elsewhere.
+        Signed offset from the nearest old surface where grown, NaN elsewhere.
     normal : (n, 3) float64
         That surface's normal where grown, NaN elsewhere.
     """
@@ -566,7 +583,7 @@ def _grown_additions(proven: np.ndarray, open_: np.ndarray, origins: np.ndarray,
         return grown, depth, normal
     _, nearest = KDTree(reference_points).query(origins[candidates], k=1)  # far points: see added_reach
     height = np.einsum("ij,ij->i", origins[candidates] - reference_points[nearest], reference_normals[nearest])
-    front = height > margin
+    front = sign * height > margin
     candidates, nearest, height = candidates[front], nearest[front], height[front]
 
     def joined(allowed: np.ndarray) -> np.ndarray:
@@ -601,8 +618,8 @@ def _grown_additions(proven: np.ndarray, open_: np.ndarray, origins: np.ndarray,
     at = np.searchsorted(candidates, reach)
     depth[reach] = height[at]
     normal[reach] = reference_normals[nearest[at]]
-    logger.debug("evidence: additions grown by %d unmeasured points joined to %d proven", len(reach),
-                 int(proven.sum()))
+    logger.debug("evidence: %s grown by %d unmeasured points joined to %d proven",
+                 "added" if sign > 0 else "removed", len(reach), int(proven.sum()))
     return grown, depth, normal
 
 
