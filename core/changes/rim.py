@@ -12,8 +12,19 @@ is a large share of the change and of its volume.
 averaging radius of a changed point, by the median of their
 :data:`OUTLINE_POINTS` nearest raw distances held to the level of
 detection scaled to that smaller sample, and adds those it finds changed
-with the same sign. It never takes a point out of a change (see there) and
-never starts one: points farther from a change keep their decision.
+with the same sign. It never starts a change: points farther from one keep
+their decision.
+
+The same blur spills a change over its rim: just outside a carve the disc
+reaches into it and the median rises past the level of detection, so the
+change grows a band of unchanged surface a disc wide (a slot 11 x 4.8 mm
+against its model: 49 such points beside 204 truly changed). The changed
+points within one radius of an unchanged one are looked at again too: one
+whose finer median is under half the outline's threshold and whose
+averaged distance is within twice it is taken out (:data:`TRIM_SHARE`,
+:data:`TRIM_AVERAGED`). Only shallow points: deep in a narrow slot made
+deeper the old surface nearest a point is a flank, not the mouth above it,
+and its own raw distance understates what the averaged comparison found.
 """
 
 from __future__ import annotations
@@ -31,6 +42,14 @@ from core.changes.m3c2 import masked_median
 OUTLINE_POINTS = 5
 #: Neighbours whose normals differ by more than this (cosine) are another surface.
 SAME_FACING_COS = 0.5
+#: A changed point at the outline is taken out when its finer median is
+#: under this share of the outline's threshold (with 0.1 mm noise about 1.5
+#: sigma of a five-point median from unchanged surface, a fifth of what a
+#: point changed by three sigma shows)...
+TRIM_SHARE = 0.5
+#: ...and its averaged distance is within this many thresholds (a shallow
+#: point: the spill of a disc, not the floor of a deepened slot).
+TRIM_AVERAGED = 2.0
 
 
 def plane_distances(points: np.ndarray, normals: np.ndarray, ref_points: np.ndarray,
@@ -72,7 +91,7 @@ def sharpen_outline(tree: cKDTree, normals: np.ndarray, raw: Callable[[np.ndarra
                     distance: np.ndarray,
                     changed: np.ndarray, lod: np.ndarray, radius: float,
                     averaged_points: int) -> np.ndarray:
-    """``changed`` grown by the unchanged points along each change's outline that a finer scale finds changed.
+    """``changed`` with its outline decided again at a finer scale: grown where it is changed, trimmed where not.
 
     Parameters
     ----------
@@ -106,16 +125,18 @@ def sharpen_outline(tree: cKDTree, normals: np.ndarray, raw: Callable[[np.ndarra
     changed = np.asarray(changed, dtype=bool)
     if not changed.any() or n <= OUTLINE_POINTS:
         return changed
-    band = _band(tree, changed, has_data, radius)
-    if not band.any():
+    outside = _band(tree, changed, has_data, radius)
+    inside = _band(tree, ~changed & has_data, changed, radius)
+    idx = np.flatnonzero(outside | inside)
+    if len(idx) == 0:
         return changed
-    idx = np.flatnonzero(band)
     points = tree.data
     _, near = tree.query(points[idx], k=OUTLINE_POINTS, workers=-1)
     asked, inverse = np.unique(near, return_inverse=True)
     vals = np.asarray(raw(asked), dtype=np.float64)[inverse.reshape(near.shape)]
     use = ~np.isnan(vals) & (np.einsum("nkj,nj->nk", normals[near], normals[idx]) > SAME_FACING_COS)
     fine = masked_median(vals, use)
+    enough = use.sum(axis=1) >= 3
     # The cloud's typical level of detection, not the point's own: across an
     # outline the averaged disc's spread measures the change, not the noise.
     finite = np.isfinite(lod)
@@ -124,22 +145,28 @@ def sharpen_outline(tree: cKDTree, normals: np.ndarray, raw: Callable[[np.ndarra
     # The finer median decides whether the point changed, the averaged
     # distance keeps deciding which way: a point never changes sign here.
     same_sign = np.sign(fine) == np.sign(distance[idx])
-    decided = (np.abs(np.nan_to_num(fine)) > threshold) & same_sign & (use.sum(axis=1) >= 3)
-    # Only ever grow a change: deep in a narrow slot the old surface nearest
-    # a point is a flank, not the mouth above it, and the point's own raw
-    # distance understates what the averaged comparison found.
+    grow = outside[idx] & (np.abs(np.nan_to_num(fine)) > threshold) & same_sign & enough
+    trim = (inside[idx] & enough & (np.abs(np.nan_to_num(fine)) < TRIM_SHARE * threshold)
+            & (np.abs(distance[idx]) < TRIM_AVERAGED * threshold))
     out = changed.copy()
-    out[idx] |= decided
+    out[idx[grow]] = True
+    out[idx[trim]] = False
     return out
 
 
-def _band(tree: cKDTree, changed: np.ndarray, has_data: np.ndarray, radius: float) -> np.ndarray:
-    """Unchanged points with data within ``radius`` of a changed point."""
+def _band(tree: cKDTree, source: np.ndarray, candidates: np.ndarray, radius: float) -> np.ndarray:
+    """Points of ``candidates`` not in ``source`` within ``radius`` of a ``source`` point (masks, (n,) bool).
+
+    ``_band(tree, changed, has_data, r)``: the unchanged points with data along
+    a change's outline; ``_band(tree, unchanged_with_data, changed, r)``: the
+    changed points along it.
+    """
     points = tree.data
-    quiet = has_data & ~changed
-    if not quiet.any():
-        return np.zeros(len(changed), dtype=bool)
-    changed_tree = cKDTree(points[changed])
-    near_changed = np.isfinite(changed_tree.query(points, k=1, distance_upper_bound=radius,
-                                                  workers=-1)[0])
-    return quiet & near_changed
+    quiet = candidates & ~source
+    if not quiet.any() or not source.any():
+        return np.zeros(len(source), dtype=bool)
+    source_tree = cKDTree(points[source])
+    near = np.isfinite(source_tree.query(points[quiet], k=1, distance_upper_bound=radius, workers=-1)[0])
+    out = np.zeros(len(source), dtype=bool)
+    out[np.flatnonzero(quiet)[near]] = True
+    return out
