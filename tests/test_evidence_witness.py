@@ -73,3 +73,29 @@ def test_a_removed_region_keeps_the_plain_share() -> None:
     region = bump(new[0][:, 0], new[0][:, 1]) > 0.2
     _, kept = ev.keep(np.where(region, 0, -1), (_region("removed"),))
     assert kept == ()
+
+
+def test_a_removal_grows_over_its_unmeasured_walls_but_not_over_unseen_surface_beyond() -> None:
+    # The reference saw the plane only where x < -2. The new scan has a pit at
+    # x = -3 (proven by its lines) and, for x > 0, surface falling away
+    # (z = -0.4 x): first seen now, behind the old plane's last points,
+    # unmeasured. Joined to the pit through its unmeasured far side, it must not
+    # become part of the removal (a carve on a blob spread over its unseen
+    # underside: 156 mm3 became 881).
+    from test_evidence import RADIUS_MM, SIGMA_MM, pit
+
+    from core.changes.evidence import GROW_REMOVED_RADII, sight_evidence
+
+    def surface(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return pit(x + 3.0, y) + np.where(x > 0.0, -0.4 * x, 0.0)
+
+    old = scan_of(flat, seed=31, extent_mm=16.0)
+    old = tuple(a[old[0][:, 0] < -2.0] for a in old)
+    points, normals, sensors = scan_of(surface, seed=32, extent_mm=16.0)
+    carved = -pit(points[:, 0] + 3.0, points[:, 1])
+    unmeasured = (points[:, 0] > -2.0) | (carved > 0.3)
+    ev = sight_evidence(points, normals, sensors, *old, radius=RADIUS_MM, max_depth=6.0,
+                        sigma_scan=SIGMA_MM, sigma_reference=SIGMA_MM, unmeasured=unmeasured)
+    assert ev.removed[carved > 0.5].mean() > 0.5  # the pit is proven
+    beyond = points[:, 0] > GROW_REMOVED_RADII * RADIUS_MM
+    assert not ev.removed[beyond].any(), int(ev.removed[beyond].sum())

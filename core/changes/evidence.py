@@ -85,6 +85,14 @@ WITNESS_MAX_CELLS = 2_000_000
 #: could not measure and no reference line or surface could have vouched for
 #: (:func:`_grown`).
 GROW_LINK_RADII = 1.0
+#: A removal grows only this many radii from its proven points, and no deeper
+#: than they are: the new scan's view of surface the old one never saw (a
+#: blob's underside curving away) lies behind the old surface's last ring,
+#: and a carve joined to it through its unmeasured wall spread over the
+#: underside (a 156 mm3 file stroke became 881 mm3). An addition is not
+#: bounded: a handle's rod stands far past its proven foot, and unseen
+#: convex surface is never in front of the old.
+GROW_REMOVED_RADII = 3.0
 
 
 @dataclass(frozen=True)
@@ -516,7 +524,9 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
                 continue
             grown, grown_depth, grown_normal = _grown(
                 proven, open_, sign, origin_new, reference_points, reference_normals, reference_tree,
-                reference_lines, radius=radius, margin=margin)
+                reference_lines, radius=radius, margin=margin,
+                bound=None if sign > 0 else (GROW_REMOVED_RADII * radius,
+                                             float(np.nanmax(np.abs(depth[proven]))) + margin))
             (added if sign > 0 else removed)[grown] = True
             open_ &= ~grown
             depth[grown] = grown_depth[grown]
@@ -539,7 +549,8 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
 def _grown(proven: np.ndarray, open_: np.ndarray, sign: float, origins: np.ndarray,
           reference_points: np.ndarray, reference_normals: np.ndarray,
           reference_tree: cKDTree, reference_lines: LinesOfSight | None, *,
-          radius: float, margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+          radius: float, margin: float,
+          bound: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Proven changes spread over the new surface joined to them that nothing could vouch for.
 
     A glued handle's rod stands, in most old views, before the background:
@@ -565,6 +576,9 @@ def _grown(proven: np.ndarray, open_: np.ndarray, sign: float, origins: np.ndarr
         +1 for added, -1 for removed.
     origins : (n, 3) float
         The new points on their own surface, reference frame.
+    bound : (distance, depth), optional
+        Grow only this far from a proven point and this deep at most
+        (:data:`GROW_REMOVED_RADII`); unbounded when None.
 
     Returns
     -------
@@ -584,6 +598,9 @@ def _grown(proven: np.ndarray, open_: np.ndarray, sign: float, origins: np.ndarr
     _, nearest = KDTree(reference_points).query(origins[candidates], k=1)  # far points: see added_reach
     height = np.einsum("ij,ij->i", origins[candidates] - reference_points[nearest], reference_normals[nearest])
     front = sign * height > margin
+    if bound is not None:
+        near_proven, _ = cKDTree(origins[proven]).query(origins[candidates], k=1, distance_upper_bound=bound[0])
+        front &= np.isfinite(near_proven) & (np.abs(height) <= bound[1])
     candidates, nearest, height = candidates[front], nearest[front], height[front]
 
     def joined(allowed: np.ndarray) -> np.ndarray:
