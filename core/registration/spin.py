@@ -408,6 +408,12 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
     # The other poses that differ from it by a turn about the axis are ICP's
     # drift, which the features have just decided against; others stay.
     others = [(c, s) for c, s in final[1:] if not _turn_about(axis, c.transform, candidate.transform)]
+    # The pose as ICP left it stays as a rival: the features are a percent or
+    # two of the points and can agree best at a wrong turn (a flanged shaft's
+    # bolt holes, the true pose 0.24° off scoring 0.6 against 12 for a turn of
+    # 166°). It fits the surface as well, so the registration says it is
+    # ambiguous and change detection keeps whichever contradicts less.
+    rivals.append((Candidate(f"{best.name}-unturned", best.transform), best_score))
     return _with_rivals((Candidate(best.name, candidate.transform), score), rivals, others)
 
 
