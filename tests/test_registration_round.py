@@ -162,3 +162,23 @@ def test_a_half_turn_the_features_cannot_tell_is_decided_by_the_changes() -> Non
     assert decided.registration is not None and decided.registration.decided_by == "changes"
     assert rotation_angle_deg(decided.transform, truth) < ROTATION_TOLERANCE_DEG, decided.registration.reason
     assert len(decided.regions) == 0, [(r.kind, r.volume) for r in decided.regions]
+
+
+
+def test_a_flanged_shaft_the_features_would_turn_wrong_is_kept_right() -> None:
+    """A regression case from the change benchmark (its master seed 777106178, case 616055910).
+
+    A shaft 88 x Ø31 with cross holes and a flange of bolt holes, a file
+    stroke on it, scanned in a new rest pose and compared with its model
+    by ``station diff``'s own code path (:func:`bench.changes.run_case`).
+    The winner came into the spin 0.24° off; its features agreed best at a
+    turn of 166° (12.1 against 0.6) and the turned pose made two false
+    added regions at the bolt holes. The unturned pose stays a rival, and
+    change detection keeps it.
+    """
+    from bench.changes import run_case
+
+    rows = {row.reference: row for row in run_case(616055910, points=45_000)}
+    model = rows["model"]
+    assert model.false_regions == 0 and model.iou is not None and model.iou >= 0.85, \
+        (model.iou, model.false_regions, model.regions)
