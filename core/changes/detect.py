@@ -366,7 +366,9 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
         # the carve in the guessed underside (2199 changed points against
         # the true pose's 2702); a part turned over, registered on its
         # measured top, is wrong by thousands (801 against 3989).
-        needed = count * (RIVAL_SHARE if alt.get("rival", False) else CLEARLY_FEWER)
+        # A pose the registration's features turned away from likewise.
+        clearly = alt.get("rival", False) or alt.get("overruled", False)
+        needed = count * (RIVAL_SHARE if clearly else CLEARLY_FEWER)
         if other_count < needed:
             current, count, chosen = other, other_count, alt
     if chosen is None:

@@ -274,7 +274,8 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     final = turned_best(final, axis, (src_points, src_normals), (tgt_points, tgt_normals),
                         lambda pose: refine([Candidate("turned", pose)], fine_src, fine_tgt,
                                             [IcpStage(2.0 * inlier, inlier, 15)], inlier)[0],
-                        inlier=inlier, oriented=oriented, seed=seed)
+                        inlier=inlier, oriented=oriented, seed=seed,
+                        keep_unturned="face_id" in target.fields or "face_id" in source.fields)
     clock.lap("spin")
     final, polished = _polish_best(final, src_points, src_normals if oriented else None, tgt_points,
                                    tgt_tree, fine_src, fine_tgt, scales, inlier, seed)
@@ -385,10 +386,13 @@ def _result(final: list[tuple[Candidate, PoseScore]], ruled_out: list[tuple[Cand
 
     def alternative(c: Candidate, s: PoseScore) -> Alternative:
         found = weighed.evidence.get(c.name)
-        return Alternative(candidate=c.name, transform=c.transform, score=s.score, fitness=s.fitness,
-                           rmse=s.rmse, rotation_deg=rotation_angle_deg(best.transform, c.transform),
-                           seen_through=None if found is None else found.seen_through,
-                           contradicted=c.name in weighed.ruled_out)
+        entry = Alternative(candidate=c.name, transform=c.transform, score=s.score, fitness=s.fitness,
+                            rmse=s.rmse, rotation_deg=rotation_angle_deg(best.transform, c.transform),
+                            seen_through=None if found is None else found.seen_through,
+                            contradicted=c.name in weighed.ruled_out)
+        if c.overruled:
+            entry["overruled"] = True
+        return entry
 
     alternatives = tuple(alternative(c, s) for c, s in [*final, *ruled_out])
     ambiguity = None

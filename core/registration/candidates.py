@@ -36,10 +36,15 @@ class Candidate:
         ``"pca+x-y-z"`` (source axes 1, 2, 3 go to the target's signed axes)
         or ``"fpfh-ransac"``.
     transform : (4, 4) float64
+    overruled : bool
+        A pose the registration's own evidence turned away from (the pose
+        ICP left a turned part in, before its features turned it): offered
+        to change detection, which takes it only when it is clearly better.
     """
 
     name: str
     transform: np.ndarray
+    overruled: bool = False
 
 
 def principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -28,6 +28,7 @@ class Alternative(TypedDict):
     seen_through: float | None
     contradicted: bool
     rival: NotRequired[bool]  # True: from another registration (:func:`with_rival`)
+    overruled: NotRequired[bool]  # True: the features turned away from it (core.registration.spin)
 
 
 class Ambiguity(TypedDict):

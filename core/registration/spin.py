@@ -330,7 +330,7 @@ def _rival_turns(turns_deg: np.ndarray, scores: np.ndarray, chosen_deg: float, b
 def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
                 source: tuple[np.ndarray, np.ndarray | None], target: tuple[np.ndarray, np.ndarray | None],
                 refit: Callable[[np.ndarray], tuple[Candidate, PoseScore]], *, inlier: float,
-                oriented: bool, seed: int) -> list[tuple[Candidate, PoseScore]]:
+                oriented: bool, seed: int, keep_unturned: bool = False) -> list[tuple[Candidate, PoseScore]]:
     """The registration's winner turned about the part's axis where its features say (:func:`spin_about_axis`).
 
     ``axis`` is the target's (:func:`part_axis`); None (not a surface of
@@ -348,6 +348,15 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
     part repeats under them as far as they see) are refitted and listed
     after it, so that the registration says it is ambiguous and change
     detection judges them by what each contradicts.
+
+    With ``keep_unturned`` (one side is a model's sample), the winner as
+    ICP left it is listed too when the features turn it, marked
+    ``overruled``: against a model, change detection measures every point
+    against exact surface and tells a wrong turn from the right one
+    reliably. Scan to scan it does not: a turn 105° off, laying more of
+    the scan where the other has no data, left 264 of distance past the
+    level of detection against the features' pose's 2,163 (a stepped
+    shaft 105 x Ø62), so there the features' decision stands.
 
     Returns
     -------
@@ -412,8 +421,12 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
     # two of the points and can agree best at a wrong turn (a flanged shaft's
     # bolt holes, the true pose 0.24° off scoring 0.6 against 12 for a turn of
     # 166°). It fits the surface as well, so the registration says it is
-    # ambiguous and change detection keeps whichever contradicts less.
-    rivals.append((Candidate(f"{best.name}-unturned", best.transform), best_score))
+    # ambiguous and change detection keeps it if it contradicts clearly less
+    # (scan to scan a wrong turn can lay more of the scan where the reference
+    # has no data and so contradict somewhat less: a turned blob part 46° off
+    # left 125 against the true pose's 193).
+    if keep_unturned:
+        rivals.append((Candidate(f"{best.name}-unturned", best.transform, overruled=True), best_score))
     return _with_rivals((Candidate(best.name, candidate.transform), score), rivals, others)
 
 
