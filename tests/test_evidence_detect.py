@@ -45,6 +45,37 @@ def case():
     return part, rng, old_pose, old
 
 
+def _off_the_table(part, old_pose, first_seed: int, draws: int, **kind):
+    """The first change drawn (seeds from ``first_seed``) whose spot did not face the old table, else the last."""
+    for k in range(draws):
+        change = make_change(part, first_seed + k, **kind)
+        if (old_pose[:3, :3] @ change.normal)[2] > FACING_TABLE_Z:
+            break
+    return change
+
+
+def _compared(part, rng, old_pose, old, change):
+    """``change`` scanned in a new rest pose showing it, compared with the old scan at the true pose.
+
+    Returns the result, the new points whose old surface the old scan saw
+    (out of the 1-3 sigma band) and those of them truly changed.
+    """
+    new_pose = rest_pose(change.mesh, rng, show=change.normal)
+    new = scan(change.mesh, new_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
+    result = detect_changes(Geometry(path=None, cloud=old), new, transform=old_pose @ np.linalg.inv(new_pose))
+    truth = point_truth(to_model(new.points, new_pose), Surface(part.mesh), Surface(change.mesh),
+                        (SIGMA_MM, 3 * SIGMA_MM))
+    old_model = to_model(old.points, old_pose)
+    seen = seen_by(old_model, coverage_radius(old_model, rng), truth.foot) & ~truth.ambiguous
+    return result, seen, truth.changed & seen
+
+
+def _iou(result, seen: np.ndarray, changed: np.ndarray) -> float:
+    """Points in a region against the truly changed, over the points scored (``seen``)."""
+    detected = (result.region >= 0) & seen
+    return float((detected & changed).sum() / (detected | changed).sum())
+
+
 def test_unchanged_pair_with_lines_of_sight_gives_no_region(case) -> None:
     part, rng, old_pose, old = case
     new_pose = rest_pose(part.mesh, rng)
@@ -57,22 +88,11 @@ def test_addition_found_by_lines_of_sight(case) -> None:
     part, rng, old_pose, old = case
     # The first addition drawn whose spot the old scan did not have on the
     # table (where it never looked there is no evidence, by design).
-    for k in range(10):
-        change = make_change(part, SEED + k, kind="added", depth_mm=(1.5, 3.0))
-        if (old_pose[:3, :3] @ change.normal)[2] > FACING_TABLE_Z:
-            break
-    new_pose = rest_pose(change.mesh, rng, show=change.normal)
-    new = scan(change.mesh, new_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
-    result = detect_changes(Geometry(path=None, cloud=old), new, transform=old_pose @ np.linalg.inv(new_pose))
-    truth = point_truth(to_model(new.points, new_pose), Surface(part.mesh), Surface(change.mesh),
-                        (SIGMA_MM, 3 * SIGMA_MM))
-    old_model = to_model(old.points, old_pose)
-    seen = seen_by(old_model, coverage_radius(old_model, rng), truth.foot) & ~truth.ambiguous
-    changed = truth.changed & seen
+    change = _off_the_table(part, old_pose, SEED, 10, kind="added", depth_mm=(1.5, 3.0))
+    result, seen, changed = _compared(part, rng, old_pose, old, change)
     if changed.sum() < 30:
         pytest.skip(f"seed {SEED}: the old scan did not see where the addition stands ({change.description})")
-    detected = (result.region >= 0) & seen
-    iou = float((detected & changed).sum() / (detected | changed).sum())
+    iou = _iou(result, seen, changed)
     kinds = [r.kind for r in result.regions]
     # Found as added and nothing else; a handle may come out as one region or as
     # its two feet (CI seed 48213977: IoU 0.959 in two regions), so the count is not held.
@@ -88,22 +108,11 @@ HANDLE_IOU = 0.75
 def test_a_glued_handle_is_found_whole_not_only_where_old_lines_crossed_it(case) -> None:
     """Most of a handle's rod is unmeasured and unwitnessed: it grows from the proven part."""
     part, rng, old_pose, old = case
-    for k in range(20):
-        change = make_change(part, SEED + 200 + k, kind="added", tool="handle", depth_mm=(3.0, 6.0))
-        if (old_pose[:3, :3] @ change.normal)[2] > FACING_TABLE_Z:
-            break
-    new_pose = rest_pose(change.mesh, rng, show=change.normal)
-    new = scan(change.mesh, new_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
-    result = detect_changes(Geometry(path=None, cloud=old), new, transform=old_pose @ np.linalg.inv(new_pose))
-    truth = point_truth(to_model(new.points, new_pose), Surface(part.mesh), Surface(change.mesh),
-                        (SIGMA_MM, 3 * SIGMA_MM))
-    old_model = to_model(old.points, old_pose)
-    seen = seen_by(old_model, coverage_radius(old_model, rng), truth.foot) & ~truth.ambiguous
-    changed = truth.changed & seen
+    change = _off_the_table(part, old_pose, SEED + 200, 20, kind="added", tool="handle", depth_mm=(3.0, 6.0))
+    result, seen, changed = _compared(part, rng, old_pose, old, change)
     if changed.sum() < 30:
         pytest.skip(f"seed {SEED}: the old scan did not see where the handle stands ({change.description})")
-    detected = (result.region >= 0) & seen
-    iou = float((detected & changed).sum() / (detected | changed).sum())
+    iou = _iou(result, seen, changed)
     assert iou >= HANDLE_IOU and {r.kind for r in result.regions} == {"added"}, \
         f"seed {SEED} ({part.name}, {change.description}): IoU {iou:.3f}, regions {[r.kind for r in result.regions]}"
 
@@ -136,8 +145,7 @@ def test_a_ball_carve_is_found_whole_walls_included(case) -> None:
     else:
         pytest.skip(f"seed {SEED} ({part.name}): no ball carve of {MIN_CARVE_POINTS} seen points in 8 draws")
     result = detect_changes(Geometry(path=None, cloud=old), new, transform=old_pose @ np.linalg.inv(new_pose))
-    detected = (result.region >= 0) & seen
-    iou = float((detected & changed).sum() / (detected | changed).sum())
+    iou = _iou(result, seen, changed)
     assert iou >= CARVE_IOU and {r.kind for r in result.regions} == {"removed"}, \
         f"seed {SEED} ({part.name}, {change.description}): IoU {iou:.3f}, regions {[r.kind for r in result.regions]}"
 

@@ -46,14 +46,19 @@ def _averaged(tree: cKDTree, raw: np.ndarray) -> np.ndarray:
     return raw[near].mean(axis=1)
 
 
-def test_the_spill_past_a_rim_is_trimmed_and_the_change_kept() -> None:
-    rng = np.random.default_rng([run_seed(), 181])
+def _compared(rng: np.random.Generator):
+    """A dent's points, normals, truth, raw and averaged distances, level of detection and what passes it."""
     points, true_depth, raw, sigma, _ = _dent(rng)
     tree = cKDTree(points)
     normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
     averaged = _averaged(tree, raw)
     lod = np.full(len(points), 2.0 * sigma)
-    changed = np.abs(averaged) > lod
+    return tree, normals, true_depth, raw, averaged, lod, np.abs(averaged) > lod, sigma
+
+
+def test_the_spill_past_a_rim_is_trimmed_and_the_change_kept() -> None:
+    rng = np.random.default_rng([run_seed(), 181])
+    tree, normals, true_depth, raw, averaged, lod, changed, sigma = _compared(rng)
     # Scored as the benchmark does: changed past three sigma, unchanged within one.
     truly_changed, truly_unchanged = true_depth > 3 * sigma, true_depth < sigma
     spill = changed & truly_unchanged
@@ -67,17 +72,12 @@ def test_the_spill_past_a_rim_is_trimmed_and_the_change_kept() -> None:
 
 def test_a_deep_point_whose_own_distance_understates_it_is_not_trimmed() -> None:
     rng = np.random.default_rng([run_seed(), 182])
-    points, true_depth, raw, sigma, _ = _dent(rng)
-    tree = cKDTree(points)
-    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
-    averaged = _averaged(tree, raw)
-    lod = np.full(len(points), 2.0 * sigma)
-    changed = np.abs(averaged) > lod
+    tree, normals, true_depth, raw, averaged, lod, changed, sigma = _compared(rng)
     inside = true_depth > 3 * sigma
     # Deep in a narrow slot made deeper: the averaged comparison found 1.5 mm,
     # the point's own nearest old surface (a flank) says next to nothing.
     deep = inside & changed
     averaged = np.where(deep, -1.5, averaged)
-    flank = np.where(deep, rng.normal(0.0, sigma, len(points)), raw)
+    flank = np.where(deep, rng.normal(0.0, sigma, len(raw)), raw)
     out = sharpen_outline(tree, normals, lambda i: flank[i], averaged, changed, lod, 1.2, AVERAGED_POINTS)
     assert out[deep].all()
