@@ -255,21 +255,35 @@ class Evidence:
         """
         if self.reference_lines is None or self.origins is None or not self.radius > 0:
             return None
-        points = self.origins[np.asarray(members, dtype=bool)]
-        if len(points) == 0:
-            return np.zeros(0, dtype=bool)
-        lo, hi = points.min(axis=0) - self.radius, points.max(axis=0) + self.radius
-        cell = self.radius / WITNESS_CELLS_PER_RADIUS
-        cell = max(cell, float(np.prod(hi - lo) / WITNESS_MAX_CELLS) ** (1.0 / 3.0))
-        axes = [np.arange(a, b + cell, cell) for a, b in zip(lo, hi, strict=True)]
-        passed = self.reference_lines.crossed(axes, margin=self.margin)
-        index = np.rint((points - lo) / cell).astype(np.int64)
-        index = np.clip(index, 0, np.array(passed.shape) - 1)
-        could = passed[index[:, 0], index[:, 1], index[:, 2]]
-        if self.reference_tree is not None:
-            gap, _ = self.reference_tree.query(points, k=1, distance_upper_bound=self.radius)
-            could |= np.isfinite(gap)
-        return could
+        return witnessed_points(self.origins[np.asarray(members, dtype=bool)], self.reference_lines,
+                                self.reference_tree, radius=self.radius, margin=self.margin)
+
+
+def witnessed_points(points: np.ndarray, reference_lines: LinesOfSight, reference_tree: cKDTree | None, *,
+                     radius: float, margin: float) -> np.ndarray:
+    """Which of ``(k, 3)`` points (reference frame) the reference could have vouched for.
+
+    See :meth:`Evidence.witnessed`: a reference line of sight (used from
+    ``margin`` short of its point) passed them, from two views, or
+    reference surface lies within ``radius``.
+
+    Returns
+    -------
+    (k,) bool
+    """
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    lo, hi = points.min(axis=0) - radius, points.max(axis=0) + radius
+    cell = radius / WITNESS_CELLS_PER_RADIUS
+    cell = max(cell, float(np.prod(hi - lo) / WITNESS_MAX_CELLS) ** (1.0 / 3.0))
+    axes = [np.arange(a, b + cell, cell) for a, b in zip(lo, hi, strict=True)]
+    passed = reference_lines.crossed(axes, margin=margin)
+    index = np.clip(np.rint((points - lo) / cell).astype(np.int64), 0, np.array(passed.shape) - 1)
+    could = passed[index[:, 0], index[:, 1], index[:, 2]]
+    if reference_tree is not None:
+        gap, _ = reference_tree.query(points, k=1, distance_upper_bound=radius)
+        could |= np.isfinite(gap)
+    return could
 
 
 #: The added walk reaches as far as this quantile of the candidate points'
@@ -618,14 +632,8 @@ def _grown(proven: np.ndarray, open_: np.ndarray, sign: float, origins: np.ndarr
     # Joined first (cheap), then only those no old line or surface could vouch for, joined again.
     reach = joined(candidates)
     if len(reach) and reference_lines is not None:
-        probe = Evidence(removed=proven, added=proven, depth=depth, normal=normal, origins=origins,
-                         reference_lines=reference_lines, reference_tree=reference_tree, radius=radius,
-                         margin=margin)
-        mask = np.zeros(n, dtype=bool)
-        mask[reach] = True
-        could = probe.witnessed(mask)
-        assert could is not None
-        reach = joined(np.flatnonzero(mask)[~could])
+        could = witnessed_points(origins[reach], reference_lines, reference_tree, radius=radius, margin=margin)
+        reach = joined(reach[~could])
     elif len(reach):
         gap, _ = reference_tree.query(origins[reach], k=1, distance_upper_bound=radius)
         reach = joined(reach[~np.isfinite(gap)])
