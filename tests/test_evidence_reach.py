@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import numpy as np
 from conftest import run_seed
-from scipy.spatial import cKDTree
 
 from core.changes.evidence import ADDED_REACH_RADII, added_reach
 
@@ -36,7 +35,7 @@ def test_the_reach_covers_a_rod_taller_than_max_depth_and_ignores_a_stray() -> N
     # A rod standing on the middle of the plate, and one stray point far above.
     rod = np.column_stack([np.full(4000, size / 2), np.full(4000, size / 2), t * height])
     candidates = np.vstack([rod, [[size / 2, size / 2, 10.0 * size]]])
-    reach = added_reach(candidates, reference, cKDTree(reference), radius=RADIUS_MM, max_depth=max_depth)
+    reach = added_reach(candidates, reference, radius=RADIUS_MM, max_depth=max_depth)
     assert reach >= 0.99 * height, (reach, height)
     assert reach <= height + (ADDED_REACH_RADII + 1.0) * RADIUS_MM, (reach, height)
 
@@ -46,6 +45,5 @@ def test_a_scan_with_nothing_standing_off_keeps_max_depth() -> None:
     reference = _plate(rng, float(rng.uniform(30.0, 50.0)))
     max_depth = 0.2 * float(np.linalg.norm(np.ptp(reference, axis=0)))
     near = reference[rng.choice(len(reference), 500, replace=False)] + [0.0, 0.0, 0.3]
-    tree = cKDTree(reference)
-    assert added_reach(near, reference, tree, radius=RADIUS_MM, max_depth=max_depth) == max_depth
-    assert added_reach(np.zeros((0, 3)), reference, tree, radius=RADIUS_MM, max_depth=max_depth) == max_depth
+    assert added_reach(near, reference, radius=RADIUS_MM, max_depth=max_depth) == max_depth
+    assert added_reach(np.zeros((0, 3)), reference, radius=RADIUS_MM, max_depth=max_depth) == max_depth

@@ -293,8 +293,8 @@ ADDED_REACH_QUANTILE = 0.995
 ADDED_REACH_RADII = 2.0
 
 
-def added_reach(candidates: np.ndarray, reference_points: np.ndarray, reference_tree: cKDTree | None, *,
-                radius: float, max_depth: float) -> float:
+def added_reach(candidates: np.ndarray, reference_points: np.ndarray, *, radius: float, max_depth: float,
+                reference_index: KDTree | None = None) -> float:
     """How far along the reference's lines of sight new surface must be looked for.
 
     As far as the new points the comparison found changed or could not
@@ -307,18 +307,17 @@ def added_reach(candidates: np.ndarray, reference_points: np.ndarray, reference_
     candidates : (c, 3) float
         Those new points, in the reference frame.
     reference_points : (m, 3) float
-    reference_tree : cKDTree or None
-        Over ``reference_points`` (unused: kept for callers; an Open3D index
-        is built, faster for points far off the surface).
+    reference_index : KDTree, optional
+        Open3D's index over ``reference_points`` (built when not given): not
+        scipy's cKDTree, whose k = 1 query visits many leaves for points
+        millimetres off the surface (52k such points of a 124k-point block:
+        1.4 s against 0.15 s).
     """
     if len(candidates) == 0 or len(reference_points) == 0:
         return max_depth
-    # Open3D's index, not the cKDTree: these points stand millimetres off the
-    # reference, where a k = 1 query of scipy's visits many leaves (52k such
-    # points of a 124k-point block: 1.4 s against 0.15 s).
-    del reference_tree
+    index = reference_index if reference_index is not None else KDTree(reference_points)
     diagonal = bounding_diagonal(reference_points)
-    gap, _ = KDTree(reference_points).query(candidates, k=1, distance_upper_bound=diagonal)
+    gap, _ = index.query(candidates, k=1, distance_upper_bound=diagonal)
     gap = np.where(np.isfinite(gap), gap, diagonal)
     reach = float(np.quantile(gap, ADDED_REACH_QUANTILE)) + ADDED_REACH_RADII * radius
     return float(np.clip(reach, max_depth, max(diagonal, max_depth)))
@@ -371,10 +370,12 @@ def between_scans(reference: PointCloud, scan: PointCloud, pose: np.ndarray, poi
     sensors = scan_sensors @ pose[:3, :3].T + pose[:3, 3]
     reference_points = np.asarray(reference.points, dtype=np.float64)
     candidates = np.asarray(changed, dtype=bool) | np.isnan(distance)
+    index = KDTree(reference_points)  # for points far off the reference (added_reach)
     return sight_evidence(points, normals, sensors, reference_points,
                           reference_normals, reference_sensors, radius=radius, max_depth=max_depth,
-                          added_depth=added_reach(points[candidates], reference_points, reference_tree,
-                                                  radius=radius, max_depth=max_depth),
+                          added_depth=added_reach(points[candidates], reference_points, radius=radius,
+                                                  max_depth=max_depth, reference_index=index),
+                          reference_index=index,
                           sigma_scan=sigma_scan, sigma_reference=sigma_reference,
                           candidates=candidates, tree=tree,
                           reference_tree=reference_tree, scan_offset=scan_offset,
@@ -396,7 +397,8 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
                    table_margin: float = 0.0, scan_offset: np.ndarray | None = None,
                    reference_offset: np.ndarray | None = None,
                    reference_views: np.ndarray | None = None,
-                   unmeasured: np.ndarray | None = None) -> Evidence:
+                   unmeasured: np.ndarray | None = None,
+                   reference_index: KDTree | None = None) -> Evidence:
     """Removed and added evidence for the new scan's points (see the module docstring).
 
     Parameters
@@ -443,6 +445,9 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         reference line or surface could have vouched for (:func:`_grown`):
         a handle's rod, most of which stands before the background in every
         old view; a carve's steep walls.
+    reference_index : KDTree, optional
+        Open3D's index over ``reference_points`` for the growth's nearest
+        old surface (:func:`added_reach`); built when needed and not given.
 
     Returns
     -------
@@ -533,12 +538,13 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
         open_ = np.asarray(unmeasured, dtype=bool) & ~removed & ~added
         if on_table is not None:
             open_ &= ~on_table
+        index = reference_index if reference_index is not None else KDTree(reference_points)
         for proven, sign in ((added & ~removed, 1.0), (removed & ~added, -1.0)):
             if not proven.any():
                 continue
             grown, grown_depth, grown_normal = _grown(
                 proven, open_, sign, origin_new, reference_points, reference_normals, reference_tree,
-                reference_lines, radius=radius, margin=margin,
+                reference_lines, index, radius=radius, margin=margin,
                 bound=None if sign > 0 else (GROW_REMOVED_RADII * radius,
                                              float(np.nanmax(np.abs(depth[proven]))) + margin))
             (added if sign > 0 else removed)[grown] = True
@@ -562,7 +568,7 @@ def sight_evidence(points: np.ndarray, normals: np.ndarray, sensors: np.ndarray,
 
 def _grown(proven: np.ndarray, open_: np.ndarray, sign: float, origins: np.ndarray,
           reference_points: np.ndarray, reference_normals: np.ndarray,
-          reference_tree: cKDTree, reference_lines: LinesOfSight | None, *,
+          reference_tree: cKDTree, reference_lines: LinesOfSight | None, reference_index: KDTree, *,
           radius: float, margin: float,
           bound: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Proven changes spread over the new surface joined to them that nothing could vouch for.
@@ -609,7 +615,7 @@ def _grown(proven: np.ndarray, open_: np.ndarray, sign: float, origins: np.ndarr
     candidates = np.flatnonzero(open_)
     if len(candidates) == 0 or len(reference_points) == 0:
         return grown, depth, normal
-    _, nearest = KDTree(reference_points).query(origins[candidates], k=1)  # far points: see added_reach
+    _, nearest = reference_index.query(origins[candidates], k=1)  # far points: see added_reach
     height = np.einsum("ij,ij->i", origins[candidates] - reference_points[nearest], reference_normals[nearest])
     front = sign * height > margin
     if bound is not None:

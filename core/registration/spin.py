@@ -422,9 +422,7 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
     # bolt holes, the true pose 0.24° off scoring 0.6 against 12 for a turn of
     # 166°). It fits the surface as well, so the registration says it is
     # ambiguous and change detection keeps it if it contradicts clearly less
-    # (scan to scan a wrong turn can lay more of the scan where the reference
-    # has no data and so contradict somewhat less: a turned blob part 46° off
-    # left 125 against the true pose's 193).
+    # (RIVAL_SHARE); only against a model (see the docstring).
     if keep_unturned:
         rivals.append((Candidate(f"{best.name}-unturned", best.transform, overruled=True), best_score))
     return _with_rivals((Candidate(best.name, candidate.transform), score), rivals, others)
