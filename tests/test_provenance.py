@@ -116,6 +116,29 @@ def test_measured_surface_keeps_the_measured_faces_alone() -> None:
     assert provenance.measured_surface(dense, few) is None
 
 
+def test_a_point_inside_is_judged_by_the_face_its_line_of_sight_leaves_through() -> None:
+    """A point inside the old model contradicts the face between it and the sensor, not the closest."""
+    rng = np.random.default_rng(SEED)
+    size = rng.uniform(8.0, 20.0, 3)
+    box = trimesh.creation.box(extents=size).subdivide().subdivide()
+    box.apply_translation(size / 2)  # [0, size]
+    # The top inferred (a reconstruction's guess), the rest measured.
+    values = np.where(box.face_normals[:, 2] > 0.99, np.inf, 0.05)
+    wall = rng.uniform(0.2, min(0.2 * size[0], size[2] / 6.0))  # closest to the measured side x = 0
+    point = np.array([[wall, size[1] / 2, size[2] - 2.0 * wall - 1.0]])
+    inside = np.array([-1.0])
+    above = point + [0.0, 0.0, 100.0]
+    beside = point - [100.0, 0.0, 0.0]
+    assert provenance.uncertainty_at(box, values, point)[0] == 0.05
+    assert np.isinf(provenance.uncertainty_seen(box, values, point, inside, above))[0]
+    assert provenance.uncertainty_seen(box, values, point, inside, beside)[0] == 0.05
+    # In front of the old surface, or seen from nowhere known: the closest face.
+    outside = point - [wall + 1.0, 0.0, 0.0]
+    assert provenance.uncertainty_seen(box, values, outside, -inside, outside + [0.0, 0.0, 100.0])[0] == 0.05
+    assert provenance.uncertainty_seen(box, values, point, inside, None)[0] == 0.05
+    assert provenance.uncertainty_seen(box, values, point, inside, np.full((1, 3), np.nan))[0] == 0.05
+
+
 @pytest.mark.parametrize("seed", [SEED])
 def test_reconstructed_model_refined_where_first_seen_and_the_carve_a_change(tmp_path: Path,
                                                                                  seed: int) -> None:

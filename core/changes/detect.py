@@ -58,7 +58,7 @@ from core.changes.regions import Region, area_per_point, group_regions
 from core.changes.result import ChangeResult, NoiseFigures
 from core.changes.rim import plane_distances, sharpen_outline
 from core.errors import InputError
-from core.mesh.provenance import uncertainty_at
+from core.mesh.provenance import uncertainty_seen
 from core.points.noise import (
     neighbourhood_radius,
     plane_fit_noise,
@@ -163,13 +163,14 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     inputs = _check_inputs(reference, scan, seed)
     pose, reg_result = _initial_pose(inputs, scan, seed, registration, transform)
     comparison = _comparison(inputs, _scales(inputs, seed), tolerance, seed)
-    current, reg_result = _least_changed_pose(comparison, comparison.measure(pose), reg_result, provenance)
+    current, reg_result = _least_changed_pose(comparison, comparison.measure(pose), reg_result, provenance,
+                                              scan.sensor_positions())
     current = _refined(comparison, current, seed)
     current = _sharpened(comparison, current)
     evidence = _sight_evidence(reference, scan, comparison, current)
     if evidence is not None:
         current = _with_evidence(current, evidence)
-    grouping = _group(comparison, current, provenance, evidence)
+    grouping = _group(comparison, current, provenance, evidence, _sensors_in_reference(scan, current.pose))
     if evidence is not None:
         labels, regions = evidence.keep(grouping.labels, grouping.regions)
         grouping = dataclasses.replace(grouping, labels=labels, regions=regions)
@@ -286,7 +287,8 @@ def _comparison(inputs: _Inputs, scales: Scales, tolerance: float | None, seed: 
 
 
 def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Registration | None,
-                        provenance: np.ndarray | None = None) -> tuple[Pass, Registration | None]:
+                        provenance: np.ndarray | None = None, sensors: np.ndarray | None = None,
+                        ) -> tuple[Pass, Registration | None]:
     """Near-symmetric parts: the registration core reports poses that fit
     almost equally well. The right one explains more of the object as
     unchanged, so the pose that contradicts the reference least wins.
@@ -351,7 +353,9 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
         if measured:
             assert mesh is not None and provenance is not None
             at = np.flatnonzero(excess > 0.0)
-            excess[at[~np.isfinite(uncertainty_at(mesh, provenance, candidate.points[at]))]] = 0.0
+            seen_from = None if sensors is None else _moved(sensors[at], candidate.pose)
+            excess[at[~np.isfinite(uncertainty_seen(mesh, provenance, candidate.points[at],
+                                                    candidate.distance[at], seen_from))]] = 0.0
         return float(excess.sum())
 
     count = first = contradicted(current)
@@ -452,8 +456,13 @@ class _Grouping:
 
 
 def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None,
-           evidence: Evidence | None = None) -> _Grouping:
-    """Changed points grouped into regions; those within a model's uncertainty become refinements."""
+           evidence: Evidence | None = None, sensors: np.ndarray | None = None) -> _Grouping:
+    """Changed points grouped into regions; those within a model's uncertainty become refinements.
+
+    ``sensors`` ``(n, 3)``: where each point was seen from, in the
+    reference's frame (None: unknown); a point inside the old model is then
+    judged by the face its line of sight left the model through.
+    """
     radius = comparison.scales.radius
     mesh_query = comparison.mesh_query
     points, distance = current.points, current.distance
@@ -485,8 +494,20 @@ def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None,
         return _Grouping(labels, regions, None, ())
     # The old surface was known to within its uncertainty, the new
     # distance to within its LoD: only beyond both is it contradicted.
-    within = np.abs(np.nan_to_num(distance)) <= uncertainty_at(mesh, provenance, points) + current.lod
+    within = np.abs(np.nan_to_num(distance)) <= uncertainty_seen(mesh, provenance, points, distance,
+                                                                 sensors) + current.lod
     return _Grouping(*split_refinements(labels, regions, within))
+
+
+def _sensors_in_reference(scan: PointCloud, pose: np.ndarray) -> np.ndarray | None:
+    """``(n, 3)`` the scan's sensor positions moved by ``pose`` (SCAN to REFERENCE), or None."""
+    sensors = scan.sensor_positions()
+    return None if sensors is None else _moved(sensors, pose)
+
+
+def _moved(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """``(n, 3)`` points under a ``(4, 4)`` pose."""
+    return points @ pose[:3, :3].T + pose[:3, 3]
 
 
 def _result(reference: Geometry, comparison: Comparison, current: Pass, grouping: _Grouping,

@@ -50,7 +50,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 __all__ = ["PROVENANCE_FILE", "load", "measured_faces", "measured_surface", "save", "transfer",
-           "uncertainty_at", "updated"]
+           "uncertainty_at", "uncertainty_seen", "updated"]
 
 #: The version file that holds the values (one float32 per face of the model file, inf = inferred).
 PROVENANCE_FILE = "provenance.npy"
@@ -200,6 +200,53 @@ def uncertainty_at(mesh: trimesh.Trimesh, uncertainty: np.ndarray, points: np.nd
         return np.zeros(0)
     _, face, _ = _closest(mesh, np.asarray(points, dtype=np.float64))
     return uncertainty[face]
+
+
+def uncertainty_seen(mesh: trimesh.Trimesh, uncertainty: np.ndarray, points: np.ndarray,
+                     distance: np.ndarray, sensors: np.ndarray | None) -> np.ndarray:
+    """``(n,)`` the uncertainty of the old surface each point contradicts (inf: inferred).
+
+    A point inside the old model (``distance < 0``) seen from a known
+    sensor position contradicts the old surface its line of sight left the
+    old material through: the model claimed material all along that line,
+    and that face is where the sensor should have stopped. The closest face
+    can be another: a bore a reconstruction filled half way down (its fill
+    inferred) lies closest to the measured walls above it, so the true wall
+    seen through the fill, 4 mm behind it, read as measured surface removed.
+    Elsewhere (in front of the old surface, no sensor position, or a line
+    that never leaves the old material) the closest face's value.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    uncertainty : (f,) float
+        Per face, inf where inferred.
+    points : (n, 3) float
+        In the mesh's frame.
+    distance : (n,) float
+        Signed distance to the old surface (negative inside), NaN without data.
+    sensors : (n, 3) float or None
+        Where the sensor saw each point from, in the mesh's frame (NaN rows: unknown).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    values = uncertainty_at(mesh, uncertainty, points)
+    if sensors is None or len(points) == 0:
+        return values
+    sensors = np.asarray(sensors, dtype=np.float64)
+    sight = sensors - points
+    reach = np.linalg.norm(sight, axis=1)
+    inside = np.flatnonzero((np.nan_to_num(np.asarray(distance, dtype=np.float64)) < 0.0)
+                            & np.isfinite(reach) & (reach > 0.0))
+    if len(inside) == 0:
+        return values
+    direction = sight[inside] / reach[inside, None]
+    scene = raycasting_scene(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    hit = scene.cast_rays(tensor(np.hstack([points[inside], direction])))
+    t = hit["t_hit"].numpy().astype(np.float64)
+    face = hit["primitive_ids"].numpy().astype(np.int64)
+    left = np.isfinite(t) & (t < reach[inside])
+    values[inside[left]] = np.asarray(uncertainty, dtype=np.float64)[face[left]]
+    return values
 
 
 def measured_surface(mesh: trimesh.Trimesh, uncertainty: np.ndarray | None) -> trimesh.Trimesh | None:
