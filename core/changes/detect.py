@@ -111,6 +111,14 @@ AMBIGUOUS_POSES = 4
 #: false regions), while a near-symmetric part's wrong pose is wrong by
 #: several times (4,029 against 413).
 CLEARLY_FEWER = 0.9
+#: A point's say in judging a pose is its distance past the LoD, up to this
+#: many LoDs: beyond that it is as likely the measurement's artefact as the
+#: pose's fault (a scan-to-scan cylinder inside a bore reaching the far wall).
+#: Uncapped, 162 such points of an unchanged turned part in its true pose
+#: (2,679 of its 2,937) outweighed the 414 region points a turn of 111°
+#: made, whose distances were mostly unmeasured before the lines of sight
+#: filled them in (423551228: 4 false regions, 1,778 mm3).
+EXCESS_CAP_LODS = 5.0
 #: Against a scan, poses are judged on every this-many-th point...
 JUDGE_STRIDE = 4
 #: ...when that leaves at least this many.
@@ -349,7 +357,8 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
 
     def contradicted(candidate: Pass) -> float:
         excess = np.zeros(n)
-        excess[judged] = np.maximum(np.abs(np.nan_to_num(candidate.distance[judged])) - level, 0.0)
+        excess[judged] = np.clip(np.abs(np.nan_to_num(candidate.distance[judged])) - level, 0.0,
+                                 EXCESS_CAP_LODS * level)
         if measured:
             assert mesh is not None and provenance is not None
             at = np.flatnonzero(excess > 0.0)
