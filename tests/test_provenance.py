@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import run_seed
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from core.io.files import read_mesh
@@ -127,16 +128,47 @@ def test_a_point_inside_is_judged_by_the_face_its_line_of_sight_leaves_through()
     wall = rng.uniform(0.2, min(0.2 * size[0], size[2] / 6.0))  # closest to the measured side x = 0
     point = np.array([[wall, size[1] / 2, size[2] - 2.0 * wall - 1.0]])
     inside = np.array([-1.0])
-    above = point + [0.0, 0.0, 100.0]
-    beside = point - [100.0, 0.0, 0.0]
+    up = np.array([0.0, 0.0, 100.0])
+    above = point + up
+    beside = point - np.array([100.0, 0.0, 0.0])
     assert provenance.uncertainty_at(box, values, point)[0] == 0.05
     assert np.isinf(provenance.uncertainty_seen(box, values, point, inside, above))[0]
     assert provenance.uncertainty_seen(box, values, point, inside, beside)[0] == 0.05
     # In front of the old surface, or seen from nowhere known: the closest face.
-    outside = point - [wall + 1.0, 0.0, 0.0]
-    assert provenance.uncertainty_seen(box, values, outside, -inside, outside + [0.0, 0.0, 100.0])[0] == 0.05
+    outside = point - np.array([wall + 1.0, 0.0, 0.0])
+    assert provenance.uncertainty_seen(box, values, outside, -inside, outside + up)[0] == 0.05
     assert provenance.uncertainty_seen(box, values, point, inside, None)[0] == 0.05
     assert provenance.uncertainty_seen(box, values, point, inside, np.full((1, 3), np.nan))[0] == 0.05
+
+
+def test_unseen_surface_beside_a_change_is_no_longer_known() -> None:
+    """A change may go on where the scan did not look: old surface near it that this scan missed turns inferred."""
+    rng = np.random.default_rng(SEED)
+    size = rng.uniform(20.0, 40.0, 3)
+    box = trimesh.creation.box(extents=size).subdivide_to_size(1.0)
+    box.apply_translation(size / 2)
+    old = np.full(len(box.faces), 0.05)
+    top = size[2]
+    # The new scan saw the top face for x < half; a change region on it, ending at the edge of what was seen.
+    half = size[0] / 2
+    grid = np.stack(np.meshgrid(np.arange(0.25, half, 0.5), np.arange(0.25, size[1], 0.5)), -1).reshape(-1, 2)
+    seen = np.column_stack([grid, top + rng.normal(0.0, 0.05, len(grid))])  # a scan's noise
+    length = rng.uniform(3.0, 0.8 * half)
+    region = seen[(seen[:, 0] > half - length) & (np.abs(seen[:, 1] - size[1] / 2) < 1.5)]
+    normals = np.tile([0.0, 0.0, 1.0], (len(seen), 1))
+    values = provenance.updated(box, old, box, seen, normals=normals, changed=[region])
+    unchanged = provenance.updated(box, old, box, seen, normals=normals)
+    centres, up = box.triangles_center, box.face_normals[:, 2] > 0.99
+    reach = provenance.stale_reach(region)
+    gap, _ = cKDTree(region).query(centres)
+    beyond = up & (centres[:, 0] > half + 1.0)
+    # Unseen old surface near the change: inferred; far from it, and all the scan saw: as without the change.
+    assert np.isinf(values[beyond & (gap < 0.8 * reach)]).all()
+    stale = values != unchanged
+    assert stale.any() and (gap[stale] < reach + 1.0).all() and (unchanged[stale] == 0.05).all()
+    far = beyond & (gap > 1.2 * reach)
+    assert far.any() and (values[far] == 0.05).all()
+    assert (values[up & (centres[:, 0] < half - 1.0)] == unchanged[up & (centres[:, 0] < half - 1.0)]).all()
 
 
 @pytest.mark.parametrize("seed", [SEED])

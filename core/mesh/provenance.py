@@ -34,6 +34,7 @@ the part, not a guess.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -49,7 +50,7 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PROVENANCE_FILE", "load", "measured_faces", "measured_surface", "save", "transfer",
+__all__ = ["PROVENANCE_FILE", "load", "measured_faces", "measured_surface", "save", "stale_reach", "transfer",
            "uncertainty_at", "uncertainty_seen", "updated"]
 
 #: The version file that holds the values (one float32 per face of the model file, inf = inferred).
@@ -176,10 +177,18 @@ def transfer(old_mesh: trimesh.Trimesh, old_uncertainty: np.ndarray,
 
 def updated(old_mesh: trimesh.Trimesh, old_uncertainty: np.ndarray | None, new_mesh: trimesh.Trimesh,
             points: np.ndarray, *, spacing: float | None = None,
-            registration_error: float = 0.0, normals: np.ndarray | None = None) -> np.ndarray:
+            registration_error: float = 0.0, normals: np.ndarray | None = None,
+            changed: Sequence[np.ndarray] = ()) -> np.ndarray:
     """The new version's values: carried over from the old surface, bettered by the new scan.
 
     ``old_uncertainty`` None means the old model was exact everywhere.
+    ``changed`` holds each change region's scan points ``(k, 3)``: the
+    user worked there, and may have gone on where this scan did not look
+    (a file stroke seen for 41 % of its length), so old surface within
+    :func:`stale_reach` of a region that this scan has no point near is no
+    longer known: inferred, so that the next scan seeing the rest of the
+    stroke refines the model there instead of reporting a change to an
+    untouched part.
     """
     if old_uncertainty is None:
         old_uncertainty = np.zeros(len(old_mesh.faces))
@@ -187,8 +196,35 @@ def updated(old_mesh: trimesh.Trimesh, old_uncertainty: np.ndarray | None, new_m
         carried = np.asarray(old_uncertainty, dtype=np.float64).copy()
     else:
         carried = transfer(old_mesh, old_uncertainty, new_mesh)
-    return np.fmin(carried, measured_faces(new_mesh, points, spacing=spacing,
-                                           registration_error=registration_error, normals=normals))
+    measured = measured_faces(new_mesh, points, spacing=spacing, registration_error=registration_error,
+                              normals=normals)
+    regions = [np.asarray(r, dtype=np.float64) for r in changed if len(r)]
+    if regions:
+        # Not looked at: no scan point near the face at all (a face the
+        # scan lies on but does not pin down within its LoD was looked at).
+        centres = np.asarray(new_mesh.triangles_center, dtype=np.float64)
+        scanned = np.asarray(points, dtype=np.float64)
+        scanned = scanned[np.isfinite(scanned).all(axis=1)]
+        reach = MEASURED_SPACINGS * (float(spacing) if spacing else point_spacing(scanned))
+        near, _ = cKDTree(scanned).query(centres, k=1, distance_upper_bound=reach, workers=-1)
+        unseen = np.flatnonzero(~np.isfinite(near))
+        for region in regions:
+            gap, _ = cKDTree(region).query(centres[unseen], k=1, distance_upper_bound=stale_reach(region))
+            carried[unseen[np.isfinite(gap)]] = np.inf
+    return np.fmin(carried, measured)
+
+
+def stale_reach(region: np.ndarray) -> float:
+    """How far from a change region ``(k, 3)`` unseen old surface is no longer known: its own extent.
+
+    A change may go on where the scanner did not look for about as far
+    again as it was seen; its bounding diagonal, not a constant, so that a
+    small mark stales little and a long stroke seen in part stales its
+    likely remainder.
+    """
+    if len(region) < 2:
+        return 0.0
+    return float(np.linalg.norm(region.max(axis=0) - region.min(axis=0)))
 
 
 def uncertainty_at(mesh: trimesh.Trimesh, uncertainty: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -165,8 +165,10 @@ def reflect_mesh(model: trimesh.Trimesh, scan: PointCloud | Sequence[PointCloud]
     checks = mesh_checks(mesh)
     if not checks.closed_volume:
         raise ReflectionError(f"the updated model is not a closed volume ({checks.problem})")
+    region = np.asarray(changes.region)
+    done = [points[region == a.id] for a in actions if a.action != "skipped"]
     flags = provenance_of.updated(repaired.mesh, measured, mesh, points, registration_error=reg_error,
-                                  normals=normals)
+                                  normals=normals, changed=done)
     return MeshReflection(mesh=mesh, changed=True, regions=tuple(actions),
                           repairs=repaired.steps, checks=checks, changes=changes,
                           refinements=tuple(refined), provenance=flags)
