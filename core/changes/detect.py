@@ -41,7 +41,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -57,6 +57,7 @@ from core.changes.refinements import split_refinements
 from core.changes.regions import Region, area_per_point, group_regions
 from core.changes.result import ChangeResult, NoiseFigures
 from core.changes.rim import plane_distances, sharpen_outline
+from core.changes.strays import STRAY_SIGMAS, join_strays
 from core.errors import InputError
 from core.mesh.provenance import uncertainty_seen
 from core.points.noise import (
@@ -178,6 +179,8 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     evidence = _sight_evidence(reference, scan, comparison, current)
     if evidence is not None:
         current = _with_evidence(current, evidence)
+    # After the lines of sight: what they prove is a measurement, a stray only extends it.
+    current = _strays_joined(comparison, current)
     grouping = _group(comparison, current, provenance, evidence, _sensors_in_reference(scan, current.pose))
     if evidence is not None:
         labels, regions = evidence.keep(grouping.labels, grouping.regions)
@@ -413,8 +416,13 @@ def _refined(comparison: Comparison, current: Pass, seed: int) -> Pass:
     return current
 
 
-def _sharpened(comparison: Comparison, current: Pass) -> Pass:
-    """``current`` with each change's outline decided at a finer scale (:mod:`core.changes.rim`)."""
+def _raw(comparison: Comparison, current: Pass, *, same_facing: bool = True,
+         ) -> Callable[[np.ndarray], np.ndarray]:
+    """``raw(indices)``: those points' own signed distances, not averaged (NaN: none).
+
+    Against a scan, to the nearest reference point facing the same way
+    (``same_facing``) or to the nearest one.
+    """
     s = comparison.scales
     points, normals = current.points, current.normals
     mesh_query, ref_tree = comparison.mesh_query, comparison.ref_tree
@@ -425,11 +433,39 @@ def _sharpened(comparison: Comparison, current: Pass) -> Pass:
             return np.where(beyond, np.nan, distance)
         assert ref_tree is not None
         return plane_distances(points[indices], normals[indices], comparison.ref_points,
-                               comparison.ref_normals, ref_tree, s.max_depth)
+                               comparison.ref_normals, ref_tree, s.max_depth, same_facing=same_facing)
 
-    changed = sharpen_outline(current.tree, normals, raw, current.distance, current.changed,
-                              current.lod, s.radius, NEIGHBOURHOOD_POINTS)
+    return raw
+
+
+def _sharpened(comparison: Comparison, current: Pass) -> Pass:
+    """``current`` with each change's outline decided at a finer scale (:mod:`core.changes.rim`)."""
+    s = comparison.scales
+    changed = sharpen_outline(current.tree, current.normals, _raw(comparison, current), current.distance,
+                              current.changed, current.lod, s.radius, NEIGHBOURHOOD_POINTS)
     return dataclasses.replace(current, changed=changed)
+
+
+def _strays_joined(comparison: Comparison, current: Pass) -> Pass:
+    """``current`` with the sparse points deep in a change joined to it (:mod:`core.changes.strays`)."""
+    s = comparison.scales
+    floor = current.lod_median + STRAY_SIGMAS * float(np.hypot(s.sigma_scan, s.sigma_ref)) + current.reg_error
+    # A wall's sparse points face across the old surface they lie behind.
+    distance, changed, links = join_strays(current.tree, current.distance, current.changed,
+                                           _raw(comparison, current, same_facing=False), radius=s.radius,
+                                           floor=floor)
+    joined = np.flatnonzero(changed & ~current.changed)
+    ref_normals = current.ref_normals
+    if len(joined) and comparison.ref_tree is not None:
+        # Measured along the nearest reference point's normal (a model gives every point its face's).
+        ref_normals = ref_normals.copy()
+        _, nearest = comparison.ref_tree.query(current.points[joined], k=1)
+        ref_normals[joined] = comparison.ref_normals[nearest]
+    # A stray extends a change, never makes one: it counts towards no region's minimums.
+    thin = current.thin.copy()
+    thin[joined] = True
+    return dataclasses.replace(current, distance=distance, changed=changed, ref_normals=ref_normals,
+                               thin=thin, links=links)
 
 
 def _sight_evidence(reference: Geometry, scan: PointCloud, comparison: Comparison,
@@ -497,7 +533,8 @@ def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None,
                                     seeds=~current.thin,
                                     strong=np.abs(np.nan_to_num(distance)) > STRONG_LODS * current.lod,
                                     min_strong_area=MIN_STRONG_DISCS * np.pi * radius**2,
-                                    facing_back=cos_signed < -UNDERSIDE_COS, proven_area=proven)
+                                    facing_back=cos_signed < -UNDERSIDE_COS, proven_area=proven,
+                                    links=current.links)
     mesh = comparison.mesh
     if provenance is None or mesh is None:
         return _Grouping(labels, regions, None, ())

@@ -63,6 +63,9 @@ class Pass:
     changed: np.ndarray
     thin: np.ndarray  # measured on a thin reference trace: may extend a region, not start one
     spread: np.ndarray  # each distance's standard deviation from noise alone
+    #: (k, 2) point index pairs a region's components are joined by beyond the
+    #: link radius (a stray and the change it joined, :mod:`core.changes.strays`).
+    links: np.ndarray | None = None
 
     @property
     def lod_median(self) -> float:

@@ -105,7 +105,8 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
                   seeds: np.ndarray | None = None, strong: np.ndarray | None = None,
                   min_strong_area: float | None = None,
                   facing_back: np.ndarray | None = None,
-                  proven_area: np.ndarray | None = None) -> tuple[np.ndarray, tuple[Region, ...]]:
+                  proven_area: np.ndarray | None = None,
+                  links: np.ndarray | None = None) -> tuple[np.ndarray, tuple[Region, ...]]:
     """Connected components of changed points of one sign, small ones dropped.
 
     Parameters
@@ -172,6 +173,9 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         point is no noise, and where its area exceeds its footprint (a
         glued handle's rod stands across the old surface, projecting onto
         it as a thin strip) that area counts towards the minimums.
+    links : (k, 2) int, optional
+        Point index pairs that are connected whatever their distance (a
+        sparse stray and the change it joined, :mod:`core.changes.strays`).
 
     Returns
     -------
@@ -195,7 +199,8 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         quiet=quiet, quiet_idx=quiet_idx,
         quiet_tree=cKDTree(points[quiet_idx]) if len(quiet_idx) else None,
         link_radius=link_radius, min_area=min_area, min_points=min_points,
-        reference_normals=reference_normals, cell=cell, bridge_radius=bridge_radius, column=column)
+        reference_normals=reference_normals, cell=cell, bridge_radius=bridge_radius, column=column,
+        links=np.zeros((0, 2), dtype=np.int64) if links is None else np.asarray(links, dtype=np.int64))
     candidates: list[_Candidate] = []
     for kind, mask in (("removed", changed & (distance < 0)), ("added", changed & (distance > 0))):
         idx = np.flatnonzero(mask)
@@ -237,6 +242,7 @@ class _Grouping:
     cell: float
     bridge_radius: float
     column: ColumnDepth | None
+    links: np.ndarray  # (k, 2) point pairs connected whatever their distance
 
     def candidates(self, kind: str, idx: np.ndarray) -> list[_Candidate]:
         """The measured components of the changed points ``idx`` (all of ``kind``) that pass the minimums."""
@@ -255,6 +261,11 @@ class _Grouping:
     def _components(self, idx: np.ndarray) -> tuple[int, np.ndarray]:
         """Components of points closer than the link radius, bridged across unseen gaps."""
         pairs = cKDTree(self.points[idx]).query_pairs(self.link_radius, output_type="ndarray")
+        if len(self.links):
+            position = np.full(len(self.points), -1, dtype=np.int64)
+            position[idx] = np.arange(len(idx))
+            linked = position[self.links]
+            pairs = np.vstack([pairs.reshape(-1, 2), linked[(linked >= 0).all(axis=1)]])
         graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(idx), len(idx)))
         count, comp = connected_components(graph, directed=False)
         if self.bridge_radius > self.link_radius and count > 1:
