@@ -179,8 +179,12 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
     evidence = _sight_evidence(reference, scan, comparison, current)
     if evidence is not None:
         current = _with_evidence(current, evidence)
-    # After the lines of sight: what they prove is a measurement, a stray only extends it.
-    current = _strays_joined(comparison, current)
+    if comparison.mesh_query is not None:
+        # Only against a model: its surface is everywhere, so a stray's own distance is to
+        # what stood there. An old scan has holes of its own (the face it never saw), and a
+        # chain of strays walked into one: 7,000 points of unseen surface joined a file
+        # stroke of 200 and sank it. Between scans the lines of sight fill such gaps.
+        current = _strays_joined(comparison, current)
     grouping = _group(comparison, current, provenance, evidence, _sensors_in_reference(scan, current.pose))
     if evidence is not None:
         labels, regions = evidence.keep(grouping.labels, grouping.regions)
