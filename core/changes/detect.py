@@ -523,10 +523,14 @@ def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None,
     depth = np.nan_to_num(distance) * (1.0 if mesh_query is not None else np.abs(cos_signed))
     area = area_per_point(points, tree=current.tree)
     footprint = area * cos_signed
-    # An addition's own surface where the lines of sight prove it: a handle's
-    # rod stands across the old surface, its footprint a thin strip. (A
-    # removal's floor faces as the old surface did: its footprint is its area.)
-    proven = None if evidence is None else np.where(evidence.added & (np.nan_to_num(distance) > 0), area, 0.0)
+    # A change's own surface where the lines of sight prove it: a handle's
+    # rod stands across the old surface, its footprint a thin strip; so does
+    # a pocket's wall, seen as a sparse line of points 4 mm deep that the
+    # floor's region did not reach (a removal's floor faces as the old
+    # surface did: its footprint is its area already).
+    signed = np.nan_to_num(distance)
+    proven = None if evidence is None else np.where((evidence.added & (signed > 0))
+                                                    | (evidence.removed & (signed < 0)), area, 0.0)
     labels, regions = group_regions(points, distance, current.changed, footprint, depth,
                                     link_radius=radius, min_area=MIN_REGION_DISCS * np.pi * radius**2,
                                     min_points=NEIGHBOURHOOD_POINTS,
