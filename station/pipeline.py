@@ -56,6 +56,7 @@ from station.version_regions import volumes, with_model_change
 
 if TYPE_CHECKING:  # the stages' result types; their modules are imported when a stage first runs
     from core.changes.detect import ChangeResult
+    from core.changes.witness import EarlierScan
     from core.reflect.mesh import RegionAction
     from core.registration.result import Registration
 
@@ -129,7 +130,8 @@ class Pipeline:
         stage("registering")
         registration, first_pose, cloud = self._register(steps, scans, reference, provenance)
         stage("detecting")
-        changes = self._detect(steps, scans, reference, cloud, registration, provenance)
+        changes = self._detect(steps, scans, reference, cloud, registration, provenance,
+                               _head_witness(head) if provenance is not None else None)
         # Detection may have taken another of the registration's poses (and says why).
         registration = changes.registration or registration
         title = (f"new scan vs version {head.id}'s model" if head is not None
@@ -231,17 +233,21 @@ class Pipeline:
 
     def _detect(self, steps: PipelineSteps, scans: list[CapturedScan], reference: Geometry,
                 cloud: PointCloud, registration: Registration, provenance: np.ndarray | None,
-                ) -> ChangeResult:
-        """The change between ``reference`` and the (registered or merged) ``cloud``."""
+                witness: EarlierScan | None = None) -> ChangeResult:
+        """The change between ``reference`` and the (registered or merged) ``cloud``.
+
+        ``witness``: the head's scan placed in the model's frame (an
+        addition where it saw empty space is a change even on inferred surface).
+        """
         assert steps.detect is not None
         scan = scans[0]
         if len(scans) == 1:
             changes = steps.detect(reference, cloud, tolerance=self.tolerance, seed=self.seed,
-                                   registration=registration, provenance=provenance)
+                                   registration=registration, provenance=provenance, witness=witness)
         else:
             # The merged points are in the reference's frame already.
             changes = steps.detect(reference, cloud, tolerance=self.tolerance, seed=self.seed,
-                                   transform=np.eye(4), provenance=provenance)
+                                   transform=np.eye(4), provenance=provenance, witness=witness)
         if changes.units is None and scan.units:
             # Model files rarely say their units; the scanner does.
             changes = dataclasses.replace(changes, units=scan.units)
@@ -369,6 +375,26 @@ def _head_provenance(head: Version | None, reference: Geometry) -> np.ndarray | 
     from core.mesh.provenance import load
 
     return load(head.file("provenance"), reference.mesh)
+
+
+def _head_witness(head: Version | None) -> EarlierScan | None:
+    """The head's scan placed in its model's frame (:mod:`core.changes.witness`), None without one.
+
+    Every version's model shares the first one's frame, and a version's
+    transform takes its scan there (none for a model reconstructed from it).
+    """
+    if head is None or "scan" not in head.files:
+        return None
+    from core.changes.witness import EarlierScan
+    from core.io.files import read_cloud
+
+    try:
+        cloud = read_cloud(head.file("scan"))
+    except (InputError, OSError) as exc:
+        logger.warning("version %s's scan cannot be read for what it saw: %s", head.id, exc)
+        return None
+    pose = np.eye(4) if head.transform is None else np.asarray(head.transform, dtype=np.float64)
+    return EarlierScan.of(cloud, pose)
 
 
 def _write_scans(scans: list[CapturedScan], work_dir: Path) -> dict[str, Path]:

@@ -28,6 +28,7 @@ if TYPE_CHECKING:  # the stages' result types; their modules are imported when a
 
     from core.cad.reflect import CadReflection
     from core.changes.detect import ChangeResult
+    from core.changes.witness import EarlierScan
     from core.reflect.mesh import MeshReflection
 
 #: ``stage(name)``: called as each step starts ("registering", "detecting", "reflecting", "rendering").
@@ -69,7 +70,8 @@ class DetectStep(Protocol):
     def __call__(self, reference: Geometry, scan: PointCloud, *, tolerance: float | None = None,
                  seed: int = 0, registration: Registration | None = None,
                  transform: np.ndarray | None = None,
-                 provenance: np.ndarray | None = None) -> ChangeResult: ...
+                 provenance: np.ndarray | None = None,
+                 witness: EarlierScan | None = None) -> ChangeResult: ...
 
 
 class ReflectMeshStep(Protocol):

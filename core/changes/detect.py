@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core.changes.evidence import Evidence, between_scans
+from core.changes.evidence import FRONT_SIGMAS, Evidence, between_scans
 from core.changes.measure import NEIGHBOURHOOD_POINTS, Comparison, Pass, Scales
 from core.changes.mesh_distance import MeshDistance
 from core.changes.normals import noise_scale_normals, outward_normals
@@ -58,6 +58,7 @@ from core.changes.regions import Region, area_per_point, group_regions
 from core.changes.result import ChangeResult, NoiseFigures
 from core.changes.rim import plane_distances, sharpen_outline
 from core.changes.strays import STRAY_SIGMAS, join_strays
+from core.changes.witness import EarlierScan
 from core.errors import InputError
 from core.mesh.provenance import uncertainty_seen
 from core.points.noise import (
@@ -132,7 +133,8 @@ RIVAL_SHARE = 0.5
 def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | None = None,
                    seed: int = 0, registration: Registration | None = None,
                    transform: np.ndarray | None = None,
-                   provenance: np.ndarray | None = None) -> ChangeResult:
+                   provenance: np.ndarray | None = None,
+                   witness: EarlierScan | None = None) -> ChangeResult:
     """Find material removed and added between ``reference`` and ``scan``.
 
     Parameters
@@ -154,6 +156,11 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
         Per face of a mesh reference, the uncertainty of its position
         (:mod:`core.mesh.provenance`, infinite where inferred); regions that
         mostly stay within it become refinements. None: the model is exact.
+    witness : EarlierScan, optional
+        With ``provenance``: the scan the model was last measured from
+        (:mod:`core.changes.witness`). An addition standing where it saw
+        empty space (its lines of sight, below its table) is a change even
+        on inferred surface (:func:`core.changes.refinements.split_refinements`).
 
     Returns
     -------
@@ -185,7 +192,8 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
         # chain of strays walked into one: 7,000 points of unseen surface joined a file
         # stroke of 200 and sank it. Between scans the lines of sight fill such gaps.
         current = _strays_joined(comparison, current)
-    grouping = _group(comparison, current, provenance, evidence, _sensors_in_reference(scan, current.pose))
+    grouping = _group(comparison, current, provenance, evidence, _sensors_in_reference(scan, current.pose),
+                      witness)
     if evidence is not None:
         labels, regions = evidence.keep(grouping.labels, grouping.regions)
         grouping = dataclasses.replace(grouping, labels=labels, regions=regions)
@@ -505,7 +513,8 @@ class _Grouping:
 
 
 def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None,
-           evidence: Evidence | None = None, sensors: np.ndarray | None = None) -> _Grouping:
+           evidence: Evidence | None = None, sensors: np.ndarray | None = None,
+           witness: EarlierScan | None = None) -> _Grouping:
     """Changed points grouped into regions; those within a model's uncertainty become refinements.
 
     ``sensors`` ``(n, 3)``: where each point was seen from, in the
@@ -531,26 +540,49 @@ def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None,
     signed = np.nan_to_num(distance)
     proven = None if evidence is None else np.where((evidence.added & (signed > 0))
                                                     | (evidence.removed & (signed < 0)), area, 0.0)
-    labels, regions = group_regions(points, distance, current.changed, footprint, depth,
-                                    link_radius=radius, min_area=MIN_REGION_DISCS * np.pi * radius**2,
-                                    min_points=NEIGHBOURHOOD_POINTS,
-                                    reference_normals=current.ref_normals,
-                                    cell=2.0 * point_spacing(points),
-                                    bridge_radius=BRIDGE_RADII * radius,
-                                    column=mesh_query.column if mesh_query is not None else None,
-                                    seeds=~current.thin,
-                                    strong=np.abs(np.nan_to_num(distance)) > STRONG_LODS * current.lod,
-                                    min_strong_area=MIN_STRONG_DISCS * np.pi * radius**2,
-                                    facing_back=cos_signed < -UNDERSIDE_COS, proven_area=proven,
-                                    links=current.links)
+
+    def grouped(changed: np.ndarray) -> tuple[np.ndarray, tuple[Region, ...]]:
+        return group_regions(points, distance, changed, footprint, depth,
+                             link_radius=radius, min_area=MIN_REGION_DISCS * np.pi * radius**2,
+                             min_points=NEIGHBOURHOOD_POINTS,
+                             reference_normals=current.ref_normals,
+                             cell=2.0 * point_spacing(points),
+                             bridge_radius=BRIDGE_RADII * radius,
+                             column=mesh_query.column if mesh_query is not None else None,
+                             seeds=~current.thin,
+                             strong=np.abs(np.nan_to_num(distance)) > STRONG_LODS * current.lod,
+                             min_strong_area=MIN_STRONG_DISCS * np.pi * radius**2,
+                             facing_back=cos_signed < -UNDERSIDE_COS, proven_area=proven,
+                             links=current.links)
+
     mesh = comparison.mesh
     if provenance is None or mesh is None:
-        return _Grouping(labels, regions, None, ())
+        return _Grouping(*grouped(current.changed), None, ())
     # The old surface was known to within its uncertainty, the new
     # distance to within its LoD: only beyond both is it contradicted.
     within = np.abs(np.nan_to_num(distance)) <= uncertainty_seen(mesh, provenance, points, distance,
                                                                  sensors) + current.lod
-    return _Grouping(*split_refinements(labels, regions, within))
+    # New surface standing clearly proud of guessed surface where the earlier
+    # scan saw empty space was put there since: it is grouped on its own, so
+    # first-seen surface joined to it (the rest of a base a block was glued
+    # on) stays a refinement and the block is a change.
+    emptied = np.zeros(len(points), dtype=bool)
+    if witness is not None:
+        proud = np.flatnonzero(current.changed & within & (signed > radius + current.lod))
+        if len(proud):
+            emptied[proud] = witness.empty_at(points[proud], margin=radius,
+                                              noise=FRONT_SIGMAS * comparison.scales.sigma_scan)
+    labels, regions = grouped(current.changed & ~emptied)
+    labels, regions, refinement, refinements = split_refinements(labels, regions, within)
+    if emptied.any():
+        added_labels, added = grouped(emptied)
+        labels = labels.copy()
+        at = added_labels >= 0
+        labels[at] = added_labels[at] + len(regions)
+        regions = (*regions, *(dataclasses.replace(r, id=r.id + len(regions)) for r in added))
+        logger.info("%d addition(s) where the earlier scan saw empty space: changes, not refinements",
+                    len(added))
+    return _Grouping(labels, regions, refinement, refinements)
 
 
 def _sensors_in_reference(scan: PointCloud, pose: np.ndarray) -> np.ndarray | None:

@@ -5,6 +5,10 @@ Against a model that says how well each of its faces was measured
 old surface by no more than that uncertainty plus their level of detection
 proved a guess wrong (a reconstruction's closed underside, a face seen only
 at a grazing angle): it is carried into the model and reported apart.
+
+New surface standing where an earlier scan saw empty space is no
+refinement, whatever the guess (:mod:`core.changes.witness`); change
+detection groups it apart before this split.
 """
 
 from __future__ import annotations
