@@ -562,26 +562,37 @@ def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None,
     # distance to within its LoD: only beyond both is it contradicted.
     within = np.abs(np.nan_to_num(distance)) <= uncertainty_seen(mesh, provenance, points, distance,
                                                                  sensors) + current.lod
-    # New surface standing clearly proud of guessed surface where the earlier
-    # scan saw empty space was put there since: it is grouped on its own, so
-    # first-seen surface joined to it (the rest of a base a block was glued
-    # on) stays a refinement and the block is a change.
-    emptied = np.zeros(len(points), dtype=bool)
-    if witness is not None:
-        proud = np.flatnonzero(current.changed & within & (signed > radius + current.lod))
-        if len(proud):
-            emptied[proud] = witness.empty_at(points[proud], margin=radius,
-                                              noise=FRONT_SIGMAS * comparison.scales.sigma_scan)
-    labels, regions = grouped(current.changed & ~emptied)
+    labels, regions = grouped(current.changed)
     labels, regions, refinement, refinements = split_refinements(labels, regions, within)
-    if emptied.any():
-        added_labels, added = grouped(emptied)
-        labels = labels.copy()
-        at = added_labels >= 0
-        labels[at] = added_labels[at] + len(regions)
-        regions = (*regions, *(dataclasses.replace(r, id=r.id + len(regions)) for r in added))
-        logger.info("%d addition(s) where the earlier scan saw empty space: changes, not refinements",
-                    len(added))
+    if witness is None or not any(r.kind == "added" for r in refinements):
+        return _Grouping(labels, regions, refinement, refinements)
+    # New surface standing clearly proud of guessed surface where the earlier
+    # scan saw empty space was put there since: within an added refinement it
+    # is regrouped as a change of its own, and the rest, first-seen surface
+    # joined to it (the rest of a base a block was glued on), as refinements.
+    open_ = np.isin(refinement, [r.id for r in refinements if r.kind == "added"])
+    proud = np.flatnonzero(open_ & (signed > radius + current.lod))
+    emptied = np.zeros(len(points), dtype=bool)
+    if len(proud):
+        emptied[proud] = witness.empty_at(points[proud], margin=radius,
+                                          noise=FRONT_SIGMAS * comparison.scales.sigma_scan)
+    added_labels, added = grouped(emptied)
+    if not added:
+        return _Grouping(labels, regions, refinement, refinements)
+    taken = added_labels >= 0
+    rest_labels, rest = grouped(open_ & ~taken)
+    labels = labels.copy()
+    labels[taken] = added_labels[taken] + len(regions)
+    regions = (*regions, *(dataclasses.replace(r, id=r.id + len(regions)) for r in added))
+    kept = [r for r in refinements if r.kind != "added"]
+    renumber = np.full(len(refinements) + 1, -1, dtype=np.int64)  # the last entry: no refinement
+    renumber[np.array([r.id for r in kept], dtype=np.int64)] = np.arange(len(kept))
+    refinement = renumber[np.where(refinement >= 0, refinement, -1)]
+    refinement[rest_labels >= 0] = rest_labels[rest_labels >= 0] + len(kept)
+    refinements = (*(dataclasses.replace(r, id=int(renumber[r.id])) for r in kept),
+                   *(dataclasses.replace(r, id=r.id + len(kept)) for r in rest))
+    logger.info("%d addition(s) where the earlier scan saw empty space: changes, not refinements",
+                len(added))
     return _Grouping(labels, regions, refinement, refinements)
 
 
