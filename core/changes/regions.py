@@ -168,11 +168,15 @@ def group_regions(points: np.ndarray, distance: np.ndarray, changed: np.ndarray,
         underside of an overhang); the height grid counts the air under them
         as no material (see :func:`grid_measure`).
     proven_area : (n,) float, optional
-        The new surface's own area at points whose addition the lines of
+        The new surface's own area at points whose change the lines of
         sight prove (:mod:`core.changes.evidence`), zero elsewhere. Such a
         point is no noise, and where its area exceeds its footprint (a
         glued handle's rod stands across the old surface, projecting onto
-        it as a thin strip) that area counts towards the minimums.
+        it as a thin strip) that area counts towards the minimums. A
+        component whose strong points' proven area alone reaches
+        ``min_strong_area`` needs no ``min_points``: a drilled hole's wall
+        5-7 mm down is seen as fragments of 6-8 points that the lines of
+        sight each prove, beyond a bridge from the hole's mouth.
     links : (k, 2) int, optional
         Point index pairs that are connected whatever their distance (a
         sparse stray and the change it joined, :mod:`core.changes.strays`).
@@ -254,7 +258,9 @@ class _Grouping:
         # A component whose deep points alone make a region is held to the
         # smaller minimum; any other to the area minimum.
         minimum = np.where(strong >= self.min_strong_area, self.min_strong_area, self.min_area)
-        passing = ((area >= self.min_area) | (strong >= self.min_strong_area)) & (sizes >= self.min_points)
+        proven = np.bincount(comp, weights=self.proven[idx] * self.strong[idx], minlength=count)
+        enough = (sizes >= self.min_points) | (proven >= self.min_strong_area)
+        passing = ((area >= self.min_area) | (strong >= self.min_strong_area)) & enough
         found = (self._measured(kind, idx[comp == c], float(minimum[c])) for c in np.flatnonzero(passing))
         return [c for c in found if c is not None]
 
@@ -277,7 +283,47 @@ class _Grouping:
                                             >= self.min_points)
             count, comp = bridge_components(self.points, idx, comp, self.bridge_radius,
                                             self.link_radius, self.quiet_tree, big)
+            # A chain of fragments down a wall joins one link at a time.
+            while True:
+                joined, comp = self._proven_fragments_joined(idx, count, comp)
+                if joined == count:
+                    break
+                count = joined
         return int(count), comp
+
+    def _proven_fragments_joined(self, idx: np.ndarray, count: int, comp: np.ndarray) -> tuple[int, np.ndarray]:
+        """Components whose points the lines of sight all prove, far past the LoD, joined to the change beside them.
+
+        The bridge's quiet-surface test keeps two changes apart across stable
+        surface; a drilled hole's wall seen in fragments beyond the rim of
+        its mouth fails it, though every one of its points is proven removed
+        5-7 mm down: each such fragment joins the nearest component that is
+        a change on its own, within the bridge radius.
+        """
+        if count < 2 or not self.proven[idx].any():
+            return count, comp
+        own = np.bincount(comp, weights=self._own(idx), minlength=count)
+        big = (own >= self.min_area) & (np.bincount(comp, weights=self.weight[idx], minlength=count)
+                                        >= self.min_points)
+        sure = (self.proven[idx] > 0) & self.strong[idx]
+        all_sure = np.bincount(comp, weights=sure, minlength=count) == np.bincount(comp, minlength=count)
+        fragments = np.flatnonzero(all_sure & ~big)
+        if not big.any() or len(fragments) == 0:
+            return count, comp
+        anchors = np.flatnonzero(big[comp])
+        members = np.flatnonzero(np.isin(comp, fragments))
+        gap, nearest = cKDTree(self.points[idx[anchors]]).query(self.points[idx[members]], k=1,
+                                                                 distance_upper_bound=self.bridge_radius)
+        target = np.arange(count)
+        close = np.isfinite(gap)
+        # Each fragment goes whole to the component of its closest anchor.
+        order = np.argsort(np.where(close, gap, np.inf))
+        for i in order[close[order]]:
+            fragment = comp[members[i]]
+            if target[fragment] == fragment:
+                target[fragment] = comp[anchors[nearest[i]]]
+        _, comp = np.unique(target[comp], return_inverse=True)
+        return int(comp.max()) + 1, comp.astype(np.int64)
 
     def _own(self, idx: np.ndarray) -> np.ndarray:
         """(m,) area each of the points ``idx`` adds to its component's minimums."""
