@@ -160,7 +160,7 @@ def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | 
         With ``provenance``: the scan the model was last measured from
         (:mod:`core.changes.witness`). An addition standing where it saw
         empty space (its lines of sight, below its table) is a change even
-        on inferred surface (:func:`core.changes.refinements.split_refinements`).
+        on inferred surface: it is regrouped out of its refinement.
 
     Returns
     -------

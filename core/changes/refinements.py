@@ -7,8 +7,8 @@ proved a guess wrong (a reconstruction's closed underside, a face seen only
 at a grazing angle): it is carried into the model and reported apart.
 
 New surface standing where an earlier scan saw empty space is no
-refinement, whatever the guess (:mod:`core.changes.witness`); change
-detection groups it apart before this split.
+refinement, whatever the guess (:mod:`core.changes.witness`): change
+detection regroups it out of an added refinement after this split.
 """
 
 from __future__ import annotations
