@@ -18,15 +18,16 @@ from conftest import run_seed
 from test_provenance import bored_block, captured, face_down
 
 from core.changes.witness import EarlierScan
-from core.io.files import read_cloud
+from core.io.files import read_cloud, read_mesh
 from core.types import PointCloud
+from simulators.workpiece import Workpiece
 from station.history import History
 from station.pipeline import Pipeline
 
 SEED = run_seed()
-#: Measured against the reconstruction's guessed base, which Poisson rounds in by a fraction of a
-#: millimetre under an 8 mm block: the volume is checked loosely, the kind strictly.
-VOLUME_TOLERANCE = 0.40
+#: As in test_provenance. The truth is what the block adds to version 1's model: the region is
+#: measured from the base Poisson guessed, which lies a fraction of a millimetre off the true one.
+VOLUME_TOLERANCE = 0.20
 
 
 def test_a_block_glued_on_the_face_that_stood_on_the_table_is_an_addition(tmp_path: Path) -> None:
@@ -37,13 +38,14 @@ def test_a_block_glued_on_the_face_that_stood_on_the_table_is_an_addition(tmp_pa
     # Under the base, towards the -x half (the bore and the notch are in the +x half).
     centre = np.array([lo[0] + size[0] / 2 + rng.uniform(2, 4), rng.uniform(-2, 2), lo[2] - size[2] / 2 + 0.5])
     glued = part.add_box(centre, size)
-    truth = glued.volume - part.volume
     z_down, z_up = np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, 1.0])
     with History(f"sqlite:///{tmp_path / 'h.sqlite3'}", tmp_path / "data") as history:
         pipeline = Pipeline(history, seed=0)
         pose = face_down(part.mesh, z_down, rng.uniform(0, 360))
         first = pipeline.process(captured(part, pose, SEED + 1), tmp_path / "w1", lambda _: None)
         v1 = history.commit(first)
+        model = Workpiece.from_mesh(read_mesh(v1.file("model")))  # in the first scan's frame
+        truth = model.add_box(pose[:3, :3] @ centre + pose[:3, 3], size, rotation=pose[:3, :3]).volume - model.volume
         new = pipeline.process(captured(glued, face_down(glued.mesh, z_up, rng.uniform(0, 360)), SEED + 2),
                                tmp_path / "w2", lambda _: None)
         where = f"seed {SEED}: regions {new.regions}, refinements {new.summary['refinements']}"

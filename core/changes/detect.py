@@ -332,6 +332,7 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
         return current, reg_result
     mesh = comparison.mesh
     measured = provenance is not None and mesh is not None and not np.isfinite(provenance).all()
+    scene = None if comparison.mesh_query is None else comparison.mesh_query.scene  # the model's, built once
     # A rival from another target (core.registration.result.with_rival) is
     # judged even when the registration itself was sure of its pose. Other
     # poses only when they fit about as well as the winner and the lines of
@@ -379,7 +380,8 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
             at = np.flatnonzero(excess > 0.0)
             seen_from = None if sensors is None else _moved(sensors[at], candidate.pose)
             excess[at[~np.isfinite(uncertainty_seen(mesh, provenance, candidate.points[at],
-                                                    candidate.distance[at], seen_from))]] = 0.0
+                                                    candidate.distance[at], seen_from,
+                                                    scene=scene))]] = 0.0
         return float(excess.sum())
 
     count = first = contradicted(current)
@@ -428,12 +430,11 @@ def _refined(comparison: Comparison, current: Pass, seed: int) -> Pass:
     return current
 
 
-def _raw(comparison: Comparison, current: Pass, *, same_facing: bool = True,
-         ) -> Callable[[np.ndarray], np.ndarray]:
+def _raw(comparison: Comparison, current: Pass) -> Callable[[np.ndarray], np.ndarray]:
     """``raw(indices)``: those points' own signed distances, not averaged (NaN: none).
 
-    Against a scan, to the nearest reference point facing the same way
-    (``same_facing``) or to the nearest one.
+    Against a model to the closest face; against a scan to the nearest
+    reference point facing the same way.
     """
     s = comparison.scales
     points, normals = current.points, current.normals
@@ -445,7 +446,7 @@ def _raw(comparison: Comparison, current: Pass, *, same_facing: bool = True,
             return np.where(beyond, np.nan, distance)
         assert ref_tree is not None
         return plane_distances(points[indices], normals[indices], comparison.ref_points,
-                               comparison.ref_normals, ref_tree, s.max_depth, same_facing=same_facing)
+                               comparison.ref_normals, ref_tree, s.max_depth)
 
     return raw
 
@@ -462,22 +463,15 @@ def _strays_joined(comparison: Comparison, current: Pass) -> Pass:
     """``current`` with the sparse points deep in a change joined to it (:mod:`core.changes.strays`)."""
     s = comparison.scales
     floor = current.lod_median + STRAY_SIGMAS * float(np.hypot(s.sigma_scan, s.sigma_ref)) + current.reg_error
-    # A wall's sparse points face across the old surface they lie behind.
+    # Against a model only (see detect_changes): a stray's own distance is to its
+    # closest face, whose normal ``ref_normals`` holds already.
     distance, changed, links = join_strays(current.tree, current.distance, current.changed,
-                                           _raw(comparison, current, same_facing=False), radius=s.radius,
-                                           floor=floor)
+                                           _raw(comparison, current), radius=s.radius, floor=floor)
     joined = np.flatnonzero(changed & ~current.changed)
-    ref_normals = current.ref_normals
-    if len(joined) and comparison.ref_tree is not None:
-        # Measured along the nearest reference point's normal (a model gives every point its face's).
-        ref_normals = ref_normals.copy()
-        _, nearest = comparison.ref_tree.query(current.points[joined], k=1)
-        ref_normals[joined] = comparison.ref_normals[nearest]
     # A stray extends a change, never makes one: it counts towards no region's minimums.
     thin = current.thin.copy()
     thin[joined] = True
-    return dataclasses.replace(current, distance=distance, changed=changed, ref_normals=ref_normals,
-                               thin=thin, links=links)
+    return dataclasses.replace(current, distance=distance, changed=changed, thin=thin, links=links)
 
 
 def _sight_evidence(reference: Geometry, scan: PointCloud, comparison: Comparison,
@@ -540,14 +534,14 @@ def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None,
     signed = np.nan_to_num(distance)
     proven = None if evidence is None else np.where((evidence.added & (signed > 0))
                                                     | (evidence.removed & (signed < 0)), area, 0.0)
+    cell = 2.0 * point_spacing(points)
 
     def grouped(changed: np.ndarray) -> tuple[np.ndarray, tuple[Region, ...]]:
         return group_regions(points, distance, changed, footprint, depth,
                              link_radius=radius, min_area=MIN_REGION_DISCS * np.pi * radius**2,
                              min_points=NEIGHBOURHOOD_POINTS,
                              reference_normals=current.ref_normals,
-                             cell=2.0 * point_spacing(points),
-                             bridge_radius=BRIDGE_RADII * radius,
+                             cell=cell, bridge_radius=BRIDGE_RADII * radius,
                              column=mesh_query.column if mesh_query is not None else None,
                              seeds=~current.thin,
                              strong=np.abs(np.nan_to_num(distance)) > STRONG_LODS * current.lod,
@@ -560,8 +554,9 @@ def _group(comparison: Comparison, current: Pass, provenance: np.ndarray | None,
         return _Grouping(*grouped(current.changed), None, ())
     # The old surface was known to within its uncertainty, the new
     # distance to within its LoD: only beyond both is it contradicted.
+    scene = None if mesh_query is None else mesh_query.scene  # the model's, built once
     within = np.abs(np.nan_to_num(distance)) <= uncertainty_seen(mesh, provenance, points, distance,
-                                                                 sensors) + current.lod
+                                                                 sensors, scene=scene) + current.lod
     labels, regions = grouped(current.changed)
     labels, regions, refinement, refinements = split_refinements(labels, regions, within)
     if witness is None or not any(r.kind == "added" for r in refinements):

@@ -278,11 +278,8 @@ class _Grouping:
             # Every join takes in a component that is a change on its own:
             # joining fragments below the minimum to each other would let
             # noise pass it, so no join can make a region of its own.
-            own = np.bincount(comp, weights=self._own(idx), minlength=count)
-            big = (own >= self.min_area) & (np.bincount(comp, weights=self.weight[idx], minlength=count)
-                                            >= self.min_points)
             count, comp = bridge_components(self.points, idx, comp, self.bridge_radius,
-                                            self.link_radius, self.quiet_tree, big)
+                                            self.link_radius, self.quiet_tree, self._big(idx, count, comp))
             # A chain of fragments down a wall joins one link at a time.
             while True:
                 joined, comp = self._proven_fragments_joined(idx, count, comp)
@@ -302,9 +299,7 @@ class _Grouping:
         """
         if count < 2 or not self.proven[idx].any():
             return count, comp
-        own = np.bincount(comp, weights=self._own(idx), minlength=count)
-        big = (own >= self.min_area) & (np.bincount(comp, weights=self.weight[idx], minlength=count)
-                                        >= self.min_points)
+        big = self._big(idx, count, comp)
         sure = (self.proven[idx] > 0) & self.strong[idx]
         all_sure = np.bincount(comp, weights=sure, minlength=count) == np.bincount(comp, minlength=count)
         fragments = np.flatnonzero(all_sure & ~big)
@@ -324,6 +319,12 @@ class _Grouping:
                 target[fragment] = comp[anchors[nearest[i]]]
         _, comp = np.unique(target[comp], return_inverse=True)
         return int(comp.max()) + 1, comp.astype(np.int64)
+
+    def _big(self, idx: np.ndarray, count: int, comp: np.ndarray) -> np.ndarray:
+        """(count,) bool: components of the points ``idx`` that are a change on their own (area and points)."""
+        own = np.bincount(comp, weights=self._own(idx), minlength=count)
+        return (own >= self.min_area) & (np.bincount(comp, weights=self.weight[idx], minlength=count)
+                                         >= self.min_points)
 
     def _own(self, idx: np.ndarray) -> np.ndarray:
         """(m,) area each of the points ``idx`` adds to its component's minimums."""

@@ -53,8 +53,7 @@ TRIM_AVERAGED = 2.0
 
 
 def plane_distances(points: np.ndarray, normals: np.ndarray, ref_points: np.ndarray,
-                    ref_normals: np.ndarray, ref_tree: cKDTree, max_distance: float, *,
-                    same_facing: bool = True) -> np.ndarray:
+                    ref_normals: np.ndarray, ref_tree: cKDTree, max_distance: float) -> np.ndarray:
     """Each point's raw signed distance to the reference cloud's surface.
 
     Parameters
@@ -67,9 +66,6 @@ def plane_distances(points: np.ndarray, normals: np.ndarray, ref_points: np.ndar
         Over ``ref_points``.
     max_distance : float
         Farther than this from any reference point: no data.
-    same_facing : bool
-        Only reference points facing as the point does (False: the nearest
-        whatever it faces; a drilled hole's wall lies behind the old top face).
 
     Returns
     -------
@@ -82,9 +78,8 @@ def plane_distances(points: np.ndarray, normals: np.ndarray, ref_points: np.ndar
     dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
     found = np.isfinite(dist)
     safe = np.where(found, idx, 0)
-    usable = found
-    if same_facing:
-        usable = found & (np.einsum("nkj,nj->nk", ref_normals[safe], normals) > SAME_FACING_COS)
+    facing = np.einsum("nkj,nj->nk", ref_normals[safe], normals) > SAME_FACING_COS
+    usable = found & facing
     first = np.argmax(usable, axis=1)
     rows = np.arange(len(points))
     nearest = safe[rows, first]

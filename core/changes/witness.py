@@ -14,6 +14,7 @@ block glued on the face that stood on the table).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -39,34 +40,39 @@ LINE_REACH_SPACINGS = 2.0
 class EarlierScan:
     """A scan the reference model was measured from, and the pose that places it in the model's frame.
 
+    Its lines of sight and point spacing are worked out when first asked
+    for: most detections have no added refinement to ask about.
+
     Attributes
     ----------
     cloud : PointCloud
         The scan in its own (turntable) frame, with sensor positions.
     pose : (4, 4) float64
         Its frame to the model's.
-    lines : LinesOfSight
-        Its points and sensor positions in the model's frame.
-    spacing : float
-        Its typical point spacing (:func:`core.points.sampling.point_spacing`).
     """
 
     cloud: PointCloud
     pose: np.ndarray
-    lines: LinesOfSight
-    spacing: float
 
     @classmethod
     def of(cls, cloud: PointCloud, pose: np.ndarray) -> EarlierScan | None:
-        """``cloud`` moved by ``pose`` into the model's frame; None without sensor positions."""
-        sensors = cloud.sensor_positions()
-        if sensors is None or len(cloud) == 0:
+        """``cloud`` with ``pose`` into the model's frame; None without sensor positions."""
+        if cloud.sensor_positions() is None or len(cloud) == 0:
             return None
-        pose = np.asarray(pose, dtype=np.float64)
-        rotation, shift = pose[:3, :3], pose[:3, 3]
-        lines = LinesOfSight.of(cloud.points @ rotation.T + shift, sensors @ rotation.T + shift,
-                                cloud.fields.get("view"))
-        return None if lines is None else cls(cloud, pose, lines, float(point_spacing(cloud.points)))
+        return cls(cloud, np.asarray(pose, dtype=np.float64))
+
+    @cached_property
+    def lines(self) -> LinesOfSight:
+        """Its points and sensor positions in the model's frame."""
+        moved = self.cloud.transformed(self.pose)
+        lines = LinesOfSight.of(moved.points, moved.sensor_positions(), moved.fields.get("view"))
+        assert lines is not None  # of() took only clouds with sensor positions
+        return lines
+
+    @cached_property
+    def spacing(self) -> float:
+        """Its typical point spacing (:func:`core.points.sampling.point_spacing`)."""
+        return float(point_spacing(self.cloud.points))
 
     def empty_at(self, points: np.ndarray, *, margin: float, noise: float) -> np.ndarray:
         """Which of ``(k, 3)`` points (model frame) stand where this scan saw empty space.

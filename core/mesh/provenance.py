@@ -46,6 +46,7 @@ from core.points.noise import distance_spread, level_of_detection, plane_fit_noi
 from core.points.sampling import bounding_diagonal, point_spacing
 
 if TYPE_CHECKING:
+    import open3d as o3d
     import trimesh  # imported where used: a scan-to-scan diff never needs it (~0.9 s)
 
 logger = logging.getLogger(__name__)
@@ -239,7 +240,8 @@ def uncertainty_at(mesh: trimesh.Trimesh, uncertainty: np.ndarray, points: np.nd
 
 
 def uncertainty_seen(mesh: trimesh.Trimesh, uncertainty: np.ndarray, points: np.ndarray,
-                     distance: np.ndarray, sensors: np.ndarray | None) -> np.ndarray:
+                     distance: np.ndarray, sensors: np.ndarray | None, *,
+                     scene: o3d.t.geometry.RaycastingScene | None = None) -> np.ndarray:
     """``(n,)`` the uncertainty of the old surface each point contradicts (inf: inferred).
 
     A point inside the old model (``distance < 0``) seen from a known
@@ -263,6 +265,9 @@ def uncertainty_seen(mesh: trimesh.Trimesh, uncertainty: np.ndarray, points: np.
         Signed distance to the old surface (negative inside), NaN without data.
     sensors : (n, 3) float or None
         Where the sensor saw each point from, in the mesh's frame (NaN rows: unknown).
+    scene : RaycastingScene, optional
+        Over ``mesh`` (:func:`core.mesh.raycast.raycasting_scene`), built when not given: a
+        caller judging several poses against one model builds it once.
     """
     points = np.asarray(points, dtype=np.float64)
     values = uncertainty_at(mesh, uncertainty, points)
@@ -276,7 +281,8 @@ def uncertainty_seen(mesh: trimesh.Trimesh, uncertainty: np.ndarray, points: np.
     if len(inside) == 0:
         return values
     direction = sight[inside] / reach[inside, None]
-    scene = raycasting_scene(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    if scene is None:
+        scene = raycasting_scene(np.asarray(mesh.vertices), np.asarray(mesh.faces))
     hit = scene.cast_rays(tensor(np.hstack([points[inside], direction])))
     t = hit["t_hit"].numpy().astype(np.float64)
     face = hit["primitive_ids"].numpy().astype(np.int64)
