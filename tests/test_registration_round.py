@@ -182,3 +182,22 @@ def test_a_flanged_shaft_the_features_would_turn_wrong_is_kept_right() -> None:
     model = rows["model"]
     assert model.false_regions == 0 and model.iou is not None and model.iou >= 0.85, \
         (model.iou, model.false_regions, model.regions)
+
+
+def test_an_unchanged_shaft_whose_cross_hole_walls_went_unseen_is_registered_both_ways() -> None:
+    """A regression case from the change benchmark (its master seed 198459961, case 534166028).
+
+    A shaft 109 x Ø49 with one through cross hole and a groove, unchanged,
+    scanned in two rest poses. The hole's walls gave no features; ICP left
+    it 9° off against its model (an "added" region of 79 mm³ where the
+    scan's skin lay over the model's hole), and scan to scan 82° off, where
+    grazing normals in the groove agreed: three false regions. The
+    features now count only points whose neighbours' plane breaks the
+    symmetry too, and the lines of sight into the hole's mouth offer the
+    turns that put the mouths together (core.registration.turn_evidence).
+    """
+    from bench.changes import run_case
+
+    rows = {row.reference: row for row in run_case(534166028, points=45_000)}
+    for reference in ("model", "scan"):
+        assert rows[reference].exit == 0 and rows[reference].regions == 0, (reference, rows[reference].regions)

@@ -343,10 +343,12 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
     alternatives = reg_result.alternatives
     best_score = float(alternatives[0]["score"]) if alternatives else 0.0
     others = [alt for alt in alternatives[1:]
-              if alt.get("rival", False)
-              or (not alt["contradicted"] and float(alt["score"]) >= AMBIGUOUS_RATIO * best_score)
-              ][:AMBIGUOUS_POSES - 1]
-    if not (reg_result.ambiguous or any(alt.get("rival", False) for alt in others)):
+              if alt.get("rival", False) or alt.get("sighted", False)
+              or (not alt["contradicted"] and float(alt["score"]) >= AMBIGUOUS_RATIO * best_score)]
+    # A turn the lines of sight offered (core.registration.turn_evidence) is
+    # judged before runners-up that merely fit as well.
+    others = sorted(others, key=lambda alt: not alt.get("sighted", False))[:AMBIGUOUS_POSES - 1]
+    if not (reg_result.ambiguous or any(alt.get("rival", False) or alt.get("sighted", False) for alt in others)):
         return current, reg_result
 
     # What a pose contradicts: the distances' excess over one LoD for every

@@ -54,6 +54,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -64,7 +65,7 @@ from core.points.normals import estimate_normals
 from core.points.sampling import density_for_spacing, random_subset
 from core.registration.candidates import Candidate
 from core.registration.checks import check_not_scatter
-from core.registration.evidence import Weighed, lines_of, weigh
+from core.registration.evidence import SeenThrough, Weighed, lines_of, seen_through, weigh
 from core.registration.icp import (
     IcpStage,
     Level,
@@ -202,6 +203,15 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     # Where each scanner looked from: evidence against near-symmetric poses.
     src_lines, tgt_lines = lines_of(source, exclude_source), lines_of(target)
     sight = src_lines is not None and tgt_lines is not None and init is None
+    grids: list[tuple[SeenThrough | None, SeenThrough | None]] = []
+
+    def free() -> tuple[SeenThrough | None, SeenThrough | None]:
+        """The space each cloud's lines of sight crossed, made once when first asked."""
+        if not grids:
+            grids.append((None if src_lines is None else seen_through(src_lines, seed=seed),
+                          None if tgt_lines is None else seen_through(tgt_lines, seed=seed)))
+        return grids[0]
+
     clock.lap("scatter check")
     # One tree over the raw target serves the scale estimate and the polish.
     tgt_tree = KDTree(tgt_points)
@@ -245,7 +255,7 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
                      runner_up_points=MIDDLE_RUNNER_UP_POINTS if sight else None)
     clock.lap("middle icp")
     # Poses the lines of sight contradict go no further (reported, not refined).
-    refined, ruled_out, weighed = _judged(refined, middle_src, middle_tgt, src_lines, tgt_lines, seed)
+    refined, ruled_out, weighed = _judged(refined, middle_src, middle_tgt, src_lines, tgt_lines, seed, free)
     clock.lap("lines of sight")
     best_middle = refined[0][1].score
     # Only poses still in the running get the (dearer) fine stage.
@@ -275,7 +285,7 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
                         lambda pose: refine([Candidate("turned", pose)], fine_src, fine_tgt,
                                             [IcpStage(2.0 * inlier, inlier, 15)], inlier)[0],
                         inlier=inlier, oriented=oriented, seed=seed,
-                        keep_unturned="face_id" in target.fields or "face_id" in source.fields)
+                        keep_unturned="face_id" in target.fields or "face_id" in source.fields, free=free)
     clock.lap("spin")
     final, polished = _polish_best(final, src_points, src_normals if oriented else None, tgt_points,
                                    tgt_tree, fine_src, fine_tgt, scales, inlier, seed)
@@ -288,6 +298,7 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
 
 def _judged(refined: list[tuple[Candidate, PoseScore]], src: Level, tgt: Level,
             src_lines: LinesOfSight | None, tgt_lines: LinesOfSight | None, seed: int,
+            free: Callable[[], tuple[SeenThrough | None, SeenThrough | None]],
             ) -> tuple[list[tuple[Candidate, PoseScore]], list[tuple[Candidate, PoseScore]], Weighed]:
     """The middle-grid poses the lines of sight allow, those they rule out, and what they said.
 
@@ -301,7 +312,7 @@ def _judged(refined: list[tuple[Candidate, PoseScore]], src: Level, tgt: Level,
     if src_lines is None or tgt_lines is None or len(plausible) < 2:
         return refined, [], Weighed({}, [], {})
     weighed = weigh([(c.name, c.transform, s.score) for c, s in plausible], src.points, tgt.points,
-                    src_lines, tgt_lines, seed=seed)
+                    src_lines, tgt_lines, seed=seed, free=free())
     return ([(c, s) for c, s in poses if c.name not in weighed.ruled_out],
             [(c, s) for c, s in poses if c.name in weighed.ruled_out], weighed)
 
@@ -392,6 +403,8 @@ def _result(final: list[tuple[Candidate, PoseScore]], ruled_out: list[tuple[Cand
                             contradicted=c.name in weighed.ruled_out)
         if c.overruled:
             entry["overruled"] = True
+        if c.sighted:
+            entry["sighted"] = True
         return entry
 
     alternatives = tuple(alternative(c, s) for c, s in [*final, *ruled_out])

@@ -40,11 +40,17 @@ class Candidate:
         A pose the registration's own evidence turned away from (the pose
         ICP left a turned part in, before its features turned it): offered
         to change detection, which takes it only when it is clearly better.
+    sighted : bool
+        A turn of a turned part offered because the lines of sight
+        contradict it clearly less than the winner
+        (:mod:`core.registration.turn_evidence`): change detection judges it
+        before the other runners-up.
     """
 
     name: str
     transform: np.ndarray
     overruled: bool = False
+    sighted: bool = False
 
 
 def principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

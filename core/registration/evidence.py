@@ -109,6 +109,10 @@ class SeenThrough:
         """
         if len(points) == 0:
             return 0.0
+        return float(self.inside(points).mean())
+
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        """``(n,) bool``: which of ``(n, 3)`` points :meth:`share_inside` counts."""
         index = np.rint((points - self.lower) / self.cell).astype(np.int64)
         inside = np.all((index >= 0) & (index < np.array(self.free.shape)), axis=1)
         hit = np.zeros(len(points), dtype=bool)
@@ -119,7 +123,7 @@ class SeenThrough:
         if hit.any():
             gap, _ = self.surface.query(points[hit], k=1, distance_upper_bound=SURFACE_CELLS * self.cell)
             hit[np.flatnonzero(hit)[np.isfinite(gap)]] = False
-        return float(hit.mean())
+        return hit
 
 
 def lines_of(cloud: PointCloud, exclude: np.ndarray | None = None, *,
@@ -247,7 +251,8 @@ class Weighed:
 
 
 def weigh(poses: list[tuple[str, np.ndarray, float]], source: np.ndarray, target: np.ndarray,
-          source_lines: LinesOfSight, target_lines: LinesOfSight, *, seed: int = 0) -> Weighed:
+          source_lines: LinesOfSight, target_lines: LinesOfSight, *, seed: int = 0,
+          free: tuple[SeenThrough | None, SeenThrough | None] | None = None) -> Weighed:
     """Each named pose's :class:`PoseEvidence`, and which of them it rules out.
 
     Parameters
@@ -256,9 +261,11 @@ def weigh(poses: list[tuple[str, np.ndarray, float]], source: np.ndarray, target
     source, target : (n, 3), (m, 3) float
         Points of each cloud (random subsets of at most :data:`MAX_TESTED` are used).
     source_lines, target_lines : LinesOfSight
+    free : (SeenThrough or None, SeenThrough or None), optional
+        The two lines' :func:`seen_through` grids with this ``seed``, if made already.
     """
-    source_free = seen_through(source_lines, seed=seed)
-    target_free = seen_through(target_lines, seed=seed)
+    source_free, target_free = free if free is not None else (seen_through(source_lines, seed=seed),
+                                                              seen_through(target_lines, seed=seed))
     scores = {name: score for name, _, score in poses}
     if source_free is None or target_free is None:
         return Weighed({}, [], scores)

@@ -29,6 +29,7 @@ class Alternative(TypedDict):
     contradicted: bool
     rival: NotRequired[bool]  # True: from another registration (:func:`with_rival`)
     overruled: NotRequired[bool]  # True: the features turned away from it (core.registration.spin)
+    sighted: NotRequired[bool]  # True: offered by the lines of sight (core.registration.turn_evidence)
 
 
 class Ambiguity(TypedDict):

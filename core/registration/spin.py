@@ -44,8 +44,14 @@ import numpy as np
 from core.points.kdtree import KDTree
 from core.points.sampling import random_subset
 from core.registration.candidates import Candidate
+from core.registration.evidence import SeenThrough
 from core.registration.icp import PoseScore
 from core.registration.search import DISTINCT_DEG, distinct
+from core.registration.turn_evidence import (
+    QuietTurns,
+    least_contradicted_turns,
+    most_overlapping_turn,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -57,6 +63,8 @@ REVOLUTION_SHARE = 0.7
 #: The best axis's residual against the next: a sphere or a plane has more
 #: than one rotation that leaves it in place, and no single axis to turn about.
 AXIS_GAP = 0.1
+#: A feature's neighbours whose plane must break the symmetry too (:func:`feature_points`).
+PLANE_NEIGHBOURS = 16
 #: Features needed on each side for a turn to be judged at all.
 MIN_FEATURES = 20
 #: Points the fits and the scores use at most (subsampled at random).
@@ -70,6 +78,9 @@ FINE_STEP_DEG = 0.25
 TURN_GAIN = 1.5
 #: ...and at least this many source features more lie on target features.
 MIN_GAIN_POINTS = 10.0
+#: Within a window about a pose the features turned to (the drift of a
+#: refit or of the polish), half as many make a gain.
+WINDOW_GAIN_POINTS = 0.5 * MIN_GAIN_POINTS
 #: Feature pairs must face the same way this well (cosine).
 FACING_COS = 0.7
 #: A turned and refitted pose must fit what it overlaps about as closely as
@@ -89,6 +100,16 @@ SAME_AXIS_DEG = 5.0
 RIVAL_TURN_SHARE = 1.0 / TURN_GAIN
 #: At most this many such turns are offered.
 MAX_RIVAL_TURNS = 2
+#: Where the features are too few to judge a turn by, a turn the lines of
+#: sight offered (core.registration.turn_evidence) wins outright when it puts
+#: at least this many fewer tested points into seen-through space than ICP's
+#: pose (of up to 2 x 20,000 tested; the median turn of an unchanged shaft
+#: puts ~25 there, noise at a hole's rim): less only makes it a rival.
+OVERRULE_FEWER_POINTS = 20
+#: With neither features nor lines of sight to tell, a turn that lays at
+#: least this share more of the source within the inlier distance of the
+#: target wins (the turn ICP left is chance; this one compares the most).
+OVERLAP_GAIN = 0.02
 #: A rival refitted by ICP must score at least this share of the winner's
 #: (the registration's own test of an ambiguity, align.AMBIGUOUS_RATIO):
 #: the features may tie where the surface does not (a flange at one end).
@@ -267,8 +288,8 @@ def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, targe
     src = random_subset(len(source_points), MAX_POINTS, rng)
     moved = source_points[src] @ transform[:3, :3].T + transform[:3, 3]
     moved_normals = source_normals[src] @ transform[:3, :3].T
-    src_feature = axis.off_surface(moved, moved_normals)
-    tgt_feature = axis.off_surface(tgt_points, tgt_normals)
+    src_feature = feature_points(axis, moved, moved_normals)
+    tgt_feature = feature_points(axis, tgt_points, tgt_normals)
     if src_feature.sum() < MIN_FEATURES or tgt_feature.sum() < MIN_FEATURES:
         return unchanged
     pick = random_subset(int(src_feature.sum()), MAX_FEATURES, rng)
@@ -289,7 +310,8 @@ def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, targe
     # alike: only what stands above the typical turn's score is a match.
     # About a refitted pose (a window) any clear gain is the turn ICP let drift.
     gain = TURN_GAIN if window_deg is None else 1.0
-    if after - background < gain * max(before - background, 0.0) or after - before < MIN_GAIN_POINTS:
+    least = MIN_GAIN_POINTS if window_deg is None else WINDOW_GAIN_POINTS
+    if after - background < gain * max(before - background, 0.0) or after - before < least:
         logger.debug("spin: axis kept (features %.1f at the pose, %.1f at %.1f°)", before, after, angle)
         rivals = () if window_deg is not None else _rival_turns(coarse, scores, 0.0, background)
         return Spin(transform, 0.0, axis, before, before, rivals, background)
@@ -297,6 +319,27 @@ def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, targe
                  angle, before, after)
     rivals = () if window_deg is not None else _rival_turns(coarse, scores, angle, background)
     return Spin(axis.turn(angle) @ transform, angle, axis, before, after, rivals, background)
+
+
+def feature_points(axis: Axis, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """``(n,) bool``: points off the surface of revolution by their normals and by their neighbours' plane.
+
+    A scanner's normals go astray where it saw a surface at a grazing angle
+    or across a narrow groove; off by 20-50°, they make features of a
+    surface of revolution, in places that move with the scan (an unchanged
+    shaft: 95 such points agreeing at a turn 82° off, against 42 real ones
+    at the true turn). A hole's wall or a flat is off the surface by both
+    its normals and the plane through its :data:`PLANE_NEIGHBOURS` nearest points.
+    """
+    feature = axis.off_surface(points, normals)
+    at = np.flatnonzero(feature)
+    if len(at) == 0 or len(points) < PLANE_NEIGHBOURS:
+        return feature
+    _, index = KDTree(points).query(points[at], k=PLANE_NEIGHBOURS)
+    local = points[index] - points[index].mean(axis=1, keepdims=True)
+    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    feature[at] = axis.off_surface(points[at], vectors[:, :, 0])
+    return feature
 
 
 def _apart(a_deg: float, b_deg: float) -> float:
@@ -330,7 +373,9 @@ def _rival_turns(turns_deg: np.ndarray, scores: np.ndarray, chosen_deg: float, b
 def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
                 source: tuple[np.ndarray, np.ndarray | None], target: tuple[np.ndarray, np.ndarray | None],
                 refit: Callable[[np.ndarray], tuple[Candidate, PoseScore]], *, inlier: float,
-                oriented: bool, seed: int, keep_unturned: bool = False) -> list[tuple[Candidate, PoseScore]]:
+                oriented: bool, seed: int, keep_unturned: bool = False,
+                free: Callable[[], tuple[SeenThrough | None, SeenThrough | None]] | None = None,
+                ) -> list[tuple[Candidate, PoseScore]]:
     """The registration's winner turned about the part's axis where its features say (:func:`spin_about_axis`).
 
     ``axis`` is the target's (:func:`part_axis`); None (not a surface of
@@ -357,6 +402,12 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
     the scan where the other has no data, left 264 of distance past the
     level of detection against the features' pose's 2,163 (a stepped
     shaft 105 x Ø62), so there the features' decision stands.
+
+    ``free`` gives the two clouds' seen-through space (either may be None)
+    when asked: turns the lines of sight contradict clearly less than the
+    winner (:func:`core.registration.turn_evidence.least_contradicted_turns`:
+    a cross hole whose walls the features missed, its mouth seen) are
+    refitted and offered as rivals too, marked ``sighted``.
 
     Returns
     -------
@@ -388,14 +439,58 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
         # And its own rival turns (found from the flipped pose, applied after its best turn).
         starts += [(f"{best.name}-end-over-end-turned{t:+.0f}", axis.turn(t) @ flip.transform)
                    for t in _with_half_turn(tuple(r - flip.turned_deg for r in flip.rivals_deg), weak)]
+    sighted: dict[str, int] = {}
+    quiet = QuietTurns(0)
+    if free is not None:
+        quiet = least_contradicted_turns(axis.turn, src_points, tgt_points, best.transform, free(), seed=seed)
+        taken = [0.0, spin.turned_deg, *_with_half_turn(spin.rivals_deg, weak)]
+        for t, count in zip(quiet.turns_deg, quiet.counts, strict=True):
+            if all(_apart(t, o) > DISTINCT_DEG for o in taken):
+                name = f"{best.name}-sighted{t:+.0f}"
+                starts.append((name, axis.turn(t) @ best.transform))
+                sighted[name] = count
+                taken.append(t)
     rivals = []
     for name, start in starts:
         rival, rival_score = refit(start)
-        if rival_score.score >= RIVAL_FIT_RATIO * best_score.score:
-            rivals.append((Candidate(name, rival.transform), rival_score))
+        # A turn the lines of sight offered may overlap less (scan to scan,
+        # ICP's pose lays the two scans' unseen undersides together): what it
+        # overlaps must fit as closely, as for a turn the features make.
+        fits = (rival_score.score >= RIVAL_FIT_RATIO * best_score.score
+                or (name in sighted and rival_score.rmse <= KEEP_RMSE * best_score.rmse
+                    and rival_score.fitness >= KEEP_FITNESS * best_score.fitness))
+        if fits:
+            rivals.append((Candidate(name, rival.transform, sighted=name in sighted), rival_score))
     if rivals:
         logger.info("spin: the features cannot tell %s from the winner", ", ".join(c.name for c, _ in rivals))
     if spin.turned_deg == 0.0:
+        # Features too few to say how the part is turned leave ICP's turn to
+        # chance, or worse: scan to scan it lays the two scans' unseen
+        # undersides together. Then a turn the lines of sight clearly prefer
+        # wins, and ICP's pose is the overruled rival.
+        clear = [(c, sc) for c, sc in rivals
+                 if c.name in sighted and quiet.given - sighted[c.name] >= OVERRULE_FEWER_POINTS]
+        winner = None
+        if weak and clear:
+            winner = min(clear, key=lambda pair: sighted[pair[0].name])
+            logger.info("spin: %s puts %d tested points into seen-through space, the pose as fitted %d: "
+                        "turned", winner[0].name, sighted[winner[0].name], quiet.given)
+        elif weak:
+            # Nothing tells the turn: the one that leaves the least without
+            # the other's data (turn_evidence.most_overlapping_turn).
+            overlap = most_overlapping_turn(axis.turn, src_points, tgt_points, best.transform, inlier, seed=seed)
+            if overlap.share - overlap.given >= OVERLAP_GAIN and abs(overlap.turn_deg) > DISTINCT_DEG:
+                candidate, score = refit(axis.turn(overlap.turn_deg) @ best.transform)
+                if score.rmse <= KEEP_RMSE * best_score.rmse:
+                    winner = (Candidate(f"{best.name}-overlap{overlap.turn_deg:+.0f}", candidate.transform), score)
+                    logger.info("spin: no features to turn by; a turn of %.0f° lays %.1f%% of the points on the "
+                                "other's against %.1f%%", overlap.turn_deg, 100 * overlap.share,
+                                100 * overlap.given)
+        if winner is not None:
+            rest = [r for r in rivals if r[0] is not winner[0]]
+            rest.append((Candidate(f"{best.name}-unturned", best.transform, overruled=True), best_score))
+            return _with_rivals(winner, rest, [(c, sc) for c, sc in final[1:]
+                                               if not _turn_about(axis, c.transform, winner[0].transform)])
         return _with_rivals(final[0], rivals, final[1:])
     candidate, score = refit(spin.transform)
     again = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, candidate.transform,
