@@ -191,10 +191,11 @@ def test_an_unchanged_shaft_whose_cross_hole_walls_went_unseen_is_registered_bot
     scanned in two rest poses. The hole's walls gave no features; ICP left
     it 9° off against its model (an "added" region of 79 mm³ where the
     scan's skin lay over the model's hole), and scan to scan 82° off, where
-    grazing normals in the groove agreed: three false regions. The
-    features now count only points whose neighbours' plane breaks the
-    symmetry too, and the lines of sight into the hole's mouth offer the
-    turns that put the mouths together (core.registration.turn_evidence).
+    grazing normals in the groove agreed: three false regions. The lines
+    of sight into the hole's mouths now offer the turns that put the mouths
+    together, and a turn quieter on both scans' sides overrules the
+    features' (core.registration.turn_evidence); against the model the
+    scan's side alone speaks.
     """
     from bench.changes import run_case
 

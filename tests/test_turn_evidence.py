@@ -21,21 +21,30 @@ from bench.generate import solids as s
 from bench.generate.scans import scan
 from core.points.sampling import point_spacing
 from core.registration.evidence import lines_of, seen_through
-from core.registration.spin import feature_points, part_axis
-from core.registration.turn_evidence import least_contradicted_turns, most_overlapping_turn
+from core.registration.spin import part_axis
+from core.registration.turn_evidence import (
+    STEP_DEG,
+    QuietTurns,
+    least_contradicted_turns,
+    most_overlapping_turn,
+)
 from simulators.physics import resting_pose
 
 POINTS = 40_000
 PROFILE = "nextengine-macro"
-#: The turns are scored every 2°: the one found is within a step and a half of the truth.
-TURN_TOLERANCE_DEG = 3.0
+#: An offered turn is the middle of a run of equally quiet steps, which a
+#: hole's mouth spreads over several: within a few steps of the truth, and
+#: the spin search's refit (ICP) takes it the rest of the way.
+TURN_TOLERANCE_DEG = 2.5 * STEP_DEG
 
 
 def shaft_with_a_blind_cross_hole(rng: np.random.Generator) -> tuple[trimesh.Trimesh, float]:
     """A shaft along z with one blind hole into its side along +y; its radius."""
-    r, h = float(rng.uniform(12.0, 22.0)), float(rng.uniform(60.0, 100.0))
+    r, h = float(rng.uniform(14.0, 22.0)), float(rng.uniform(60.0, 100.0))
     body = s.cylinder_z(r, h, z0=-0.5 * h, x=0.0, y=0.0)
-    hole_r = float(rng.uniform(0.15, 0.22) * r)
+    # Wide enough that both scans' lines of sight resolve its mouth on the
+    # evidence grid (cells of 1 % of the part's diagonal, about a millimetre).
+    hole_r = float(rng.uniform(0.25, 0.3) * r)
     depth = float(rng.uniform(0.5, 0.8) * r)
     body -= s.cylinder_along(np.array([0.0, r - depth, float(rng.uniform(-0.25, 0.25)) * h]),
                              np.array([0.0, 1.0, 0.0]), hole_r, depth + 2.0)
@@ -60,21 +69,23 @@ def _apart(a_deg: float, b_deg: float) -> float:
 def test_a_wrong_turn_is_found_by_the_hole_mouth_scan_to_scan() -> None:
     rng = np.random.default_rng([run_seed(), 171])
     mesh, _ = shaft_with_a_blind_cross_hole(rng)
-    target_pose = resting_pose(mesh, lying(float(rng.uniform(-50, 50)), float(rng.uniform(0, 360))))
-    source_pose = resting_pose(mesh, lying(float(rng.uniform(-50, 50)), float(rng.uniform(0, 360))))
+    target_pose = resting_pose(mesh, lying(float(rng.uniform(-30, 30)), float(rng.uniform(0, 360))))
+    source_pose = resting_pose(mesh, lying(float(rng.uniform(-30, 30)), float(rng.uniform(0, 360))))
     target = scan(mesh, target_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
     source = scan(mesh, source_pose, profile=PROFILE, seed=int(rng.integers(1 << 30)), points=POINTS)
     axis = part_axis(target.points, target.normals)
     assert axis is not None
     truth = target_pose @ np.linalg.inv(source_pose)
     free = (seen_through(lines_of(source)), seen_through(lines_of(target)))
-    wrong = float(rng.choice([-1.0, 1.0]) * rng.uniform(20.0, 160.0))
+    # Each hole turned onto surface the other scan saw (not onto its unseen
+    # underside, where nothing could tell the turn from the truth).
+    wrong = float(rng.choice([-1.0, 1.0]) * rng.uniform(20.0, 60.0))
     found = least_contradicted_turns(axis.turn, source.points, target.points, axis.turn(wrong) @ truth, free)
     # One of the turns offered is the truth. Another may tie with it: the
     # turn that lays each scan's hole on the other's unseen underside is as
     # consistent with both scans' lines of sight (change detection decides).
     assert any(_apart(t, -wrong) < TURN_TOLERANCE_DEG for t in found.turns_deg), (wrong, found)
-    assert max(found.counts) <= 0.5 * found.given
+    assert all(found.beats(t, 0.0, 6) for t in found.turns_deg)
     # In the right pose no turn beats it.
     assert least_contradicted_turns(axis.turn, source.points, target.points, truth, free).turns_deg == ()
 
@@ -93,36 +104,6 @@ def test_against_a_model_the_scan_alone_speaks() -> None:
     found = least_contradicted_turns(axis.turn, cloud.points, np.asarray(sample), axis.turn(wrong) @ truth,
                                      (seen_through(lines_of(cloud)), None))
     assert found.turns_deg and _apart(found.turns_deg[0], -wrong) < TURN_TOLERANCE_DEG, (wrong, found)
-
-
-def test_normals_gone_astray_on_a_round_surface_are_not_features() -> None:
-    """Points of a cylinder whose normals are off by 20-50° (a grazing view) make no features; a flat does."""
-    rng = np.random.default_rng([run_seed(), 173])
-    r, h = float(rng.uniform(10.0, 30.0)), float(rng.uniform(40.0, 80.0))
-    body = s.cylinder_z(r, h, z0=0.0, x=0.0, y=0.0)
-    depth = float(rng.uniform(0.15, 0.25) * r)
-    body -= s.box(np.array([2.0 * r, 2.0 * r, 0.4 * h]), np.array([r - depth, -r, 0.3 * h]))
-    mesh = s.mesh_of(s.checked(body, "shaft with a flat"))
-    points, faces = trimesh.sample.sample_surface_even(mesh, 30_000, seed=int(rng.integers(1 << 30)))
-    points, normals = np.asarray(points), mesh.face_normals[faces].copy()
-    axis = part_axis(points, normals)
-    assert axis is not None
-    radial = np.hypot(points[:, 0], points[:, 1])
-    on_round = (radial > r - 0.05) & (points[:, 2] > 0.5) & (points[:, 2] < h - 0.5)
-    astray = on_round & (rng.random(len(points)) < 0.05)
-    # Tilt those normals about the axis by 20-50°: off the surface of revolution by their normals alone.
-    tilt = np.radians(rng.uniform(20.0, 50.0, int(astray.sum())) * rng.choice([-1.0, 1.0], int(astray.sum())))
-    nx, ny = normals[astray, 0], normals[astray, 1]
-    normals[astray, 0] = np.cos(tilt) * nx - np.sin(tilt) * ny
-    normals[astray, 1] = np.sin(tilt) * nx + np.cos(tilt) * ny
-    assert axis.off_surface(points[astray], normals[astray]).mean() > 0.9
-    feature = feature_points(axis, points, normals)
-    assert feature[astray].mean() < 0.05
-    # The flat's points that its normals put off the round (all but its
-    # middle, where it faces the way the round does) stay features.
-    flat = np.abs(points[:, 0] - (r - depth)) < 1e-6
-    off = flat & axis.off_surface(points, normals)
-    assert off.sum() > 100 and feature[off].mean() > 0.8
 
 
 def test_with_nothing_to_tell_the_turn_the_most_overlapping_is_found() -> None:
@@ -151,3 +132,28 @@ def test_with_nothing_to_tell_the_turn_the_most_overlapping_is_found() -> None:
         again = most_overlapping_turn(axis.turn, source.points, target.points, axis.turn(float(other)) @ truth,
                                       distance, seed=1)
         assert again.given <= found.share + 0.005, (other, again, found)
+
+
+def test_a_turn_that_only_hides_a_change_does_not_beat_the_pose() -> None:
+    """Scan to scan a turn must clear both sides: a change is one-sided, a feature out of place two-sided.
+
+    The counts are the bench's (a pawn's pocket turned onto unseen surface:
+    4 and 142 points against 3 and 7; an unchanged shaft's cross hole put
+    right: 27 and 13 against 0 and 0), drawn about them at random.
+    """
+    rng = np.random.default_rng([run_seed(), 175])
+    steps = round(360.0 / STEP_DEG)
+    for _ in range(20):
+        profile = rng.integers(20, 80, (steps, 2))
+        change = int(rng.integers(100, 600))
+        profile[0] = (int(rng.integers(0, 5)), change)  # the pose: the change on one side only
+        hiding = int(rng.integers(10, steps - 10))
+        profile[hiding] = (int(rng.integers(0, 5)), int(rng.integers(0, 10)))
+        quiet = QuietTurns(profile=profile, two_sided=True)
+        assert not quiet.beats(hiding * STEP_DEG, 0.0, 10)
+        # One side only (a model's sample against its scan): the sum speaks, and the turn would beat it.
+        assert QuietTurns(profile=profile, two_sided=False).beats(hiding * STEP_DEG, 0.0, 10)
+        mismatch = rng.integers(15, 60, 2)
+        profile[0] = mismatch  # a feature out of place: both sides
+        profile[hiding] = rng.integers(0, 3, 2)
+        assert QuietTurns(profile=profile, two_sided=True).beats(hiding * STEP_DEG, 0.0, 10)

@@ -387,6 +387,7 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
         return float(excess.sum())
 
     count = first = contradicted(current)
+    sighted_winner = bool(alternatives and alternatives[0].get("sighted", False))
     chosen = None
     for alt, other in passes[1:]:
         assert alt is not None
@@ -399,7 +400,11 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
         # the true pose's 2702); a part turned over, registered on its
         # measured top, is wrong by thousands (801 against 3989).
         # A pose the registration's features turned away from likewise.
-        clearly = alt.get("rival", False) or alt.get("overruled", False)
+        # And a winner the lines of sight chose over the other turns of a
+        # turned part (core.registration.turn_evidence): distances scan to
+        # scan cannot see a hole's mouth laid on surface the other scan never
+        # saw, which is what they ruled out.
+        clearly = alt.get("rival", False) or alt.get("overruled", False) or sighted_winner
         needed = count * (RIVAL_SHARE if clearly else CLEARLY_FEWER)
         if other_count < needed:
             current, count, chosen = other, other_count, alt

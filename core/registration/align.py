@@ -387,7 +387,7 @@ def _polish_best(final: list[tuple[Candidate, PoseScore]], src_points: np.ndarra
     # Overlap and residual are reported for the pose returned; the score the
     # ambiguity test compares stays the fine stage's, like the runner-ups'.
     score = PoseScore(best_score.score, rescored.fitness, rescored.rmse)
-    return [(Candidate(best.name, pose), score), *final[1:]], True
+    return [(dataclasses.replace(best, transform=pose), score), *final[1:]], True
 
 
 def _result(final: list[tuple[Candidate, PoseScore]], ruled_out: list[tuple[Candidate, PoseScore]],

@@ -35,6 +35,7 @@ of its points. So, after ICP:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -63,8 +64,6 @@ REVOLUTION_SHARE = 0.7
 #: The best axis's residual against the next: a sphere or a plane has more
 #: than one rotation that leaves it in place, and no single axis to turn about.
 AXIS_GAP = 0.1
-#: A feature's neighbours whose plane must break the symmetry too (:func:`feature_points`).
-PLANE_NEIGHBOURS = 16
 #: Features needed on each side for a turn to be judged at all.
 MIN_FEATURES = 20
 #: Points the fits and the scores use at most (subsampled at random).
@@ -100,12 +99,13 @@ SAME_AXIS_DEG = 5.0
 RIVAL_TURN_SHARE = 1.0 / TURN_GAIN
 #: At most this many such turns are offered.
 MAX_RIVAL_TURNS = 2
-#: Where the features are too few to judge a turn by, a turn the lines of
-#: sight offered (core.registration.turn_evidence) wins outright when it puts
-#: at least this many fewer tested points into seen-through space than ICP's
-#: pose (of up to 2 x 20,000 tested; the median turn of an unchanged shaft
-#: puts ~25 there, noise at a hole's rim): less only makes it a rival.
-OVERRULE_FEWER_POINTS = 20
+#: A turn the lines of sight offered (core.registration.turn_evidence) wins
+#: outright (where the features are too few to judge a turn by, or scan to
+#: scan over the features' turn) when it beats the pose it replaces
+#: (QuietTurns.beats) by at least this many of up to 2 x 20,000 tested
+#: points (an unchanged shaft's mismatched cross hole: 38 against 0); less
+#: only makes it a rival.
+OVERRULE_FEWER_POINTS = 10
 #: With neither features nor lines of sight to tell, a turn that lays at
 #: least this share more of the source within the inlier distance of the
 #: target wins (the turn ICP left is chance; this one compares the most).
@@ -288,8 +288,8 @@ def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, targe
     src = random_subset(len(source_points), MAX_POINTS, rng)
     moved = source_points[src] @ transform[:3, :3].T + transform[:3, 3]
     moved_normals = source_normals[src] @ transform[:3, :3].T
-    src_feature = feature_points(axis, moved, moved_normals)
-    tgt_feature = feature_points(axis, tgt_points, tgt_normals)
+    src_feature = axis.off_surface(moved, moved_normals)
+    tgt_feature = axis.off_surface(tgt_points, tgt_normals)
     if src_feature.sum() < MIN_FEATURES or tgt_feature.sum() < MIN_FEATURES:
         return unchanged
     pick = random_subset(int(src_feature.sum()), MAX_FEATURES, rng)
@@ -319,27 +319,6 @@ def spin_about_axis(source_points: np.ndarray, source_normals: np.ndarray, targe
                  angle, before, after)
     rivals = () if window_deg is not None else _rival_turns(coarse, scores, angle, background)
     return Spin(axis.turn(angle) @ transform, angle, axis, before, after, rivals, background)
-
-
-def feature_points(axis: Axis, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """``(n,) bool``: points off the surface of revolution by their normals and by their neighbours' plane.
-
-    A scanner's normals go astray where it saw a surface at a grazing angle
-    or across a narrow groove; off by 20-50°, they make features of a
-    surface of revolution, in places that move with the scan (an unchanged
-    shaft: 95 such points agreeing at a turn 82° off, against 42 real ones
-    at the true turn). A hole's wall or a flat is off the surface by both
-    its normals and the plane through its :data:`PLANE_NEIGHBOURS` nearest points.
-    """
-    feature = axis.off_surface(points, normals)
-    at = np.flatnonzero(feature)
-    if len(at) == 0 or len(points) < PLANE_NEIGHBOURS:
-        return feature
-    _, index = KDTree(points).query(points[at], k=PLANE_NEIGHBOURS)
-    local = points[index] - points[index].mean(axis=1, keepdims=True)
-    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
-    feature[at] = axis.off_surface(points[at], vectors[:, :, 0])
-    return feature
 
 
 def _apart(a_deg: float, b_deg: float) -> float:
@@ -407,7 +386,15 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
     when asked: turns the lines of sight contradict clearly less than the
     winner (:func:`core.registration.turn_evidence.least_contradicted_turns`:
     a cross hole whose walls the features missed, its mouth seen) are
-    refitted and offered as rivals too, marked ``sighted``.
+    refitted and offered as rivals too, marked ``sighted`` (a rival turn the
+    features offered already is marked so). One wins outright when it beats
+    the pose it would replace by :data:`OVERRULE_FEWER_POINTS`
+    (:meth:`~core.registration.turn_evidence.QuietTurns.beats`): ICP's pose
+    where the features are too weak to judge, or scan to scan, both scans'
+    lines speaking, the features' own turn; that pose is then the
+    ``overruled`` rival. With neither features nor lines of sight to tell,
+    the turn that lays :data:`OVERLAP_GAIN` more of the source on the target
+    wins (:func:`~core.registration.turn_evidence.most_overlapping_turn`).
 
     Returns
     -------
@@ -439,17 +426,23 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
         # And its own rival turns (found from the flipped pose, applied after its best turn).
         starts += [(f"{best.name}-end-over-end-turned{t:+.0f}", axis.turn(t) @ flip.transform)
                    for t in _with_half_turn(tuple(r - flip.turned_deg for r in flip.rivals_deg), weak)]
-    sighted: dict[str, int] = {}
-    quiet = QuietTurns(0)
+    sighted: dict[str, float] = {}  # name: its turn
+    quiet = QuietTurns()
     if free is not None:
         quiet = least_contradicted_turns(axis.turn, src_points, tgt_points, best.transform, free(), seed=seed)
-        taken = [0.0, spin.turned_deg, *_with_half_turn(spin.rivals_deg, weak)]
-        for t, count in zip(quiet.turns_deg, quiet.counts, strict=True):
-            if all(_apart(t, o) > DISTINCT_DEG for o in taken):
-                name = f"{best.name}-sighted{t:+.0f}"
-                starts.append((name, axis.turn(t) @ best.transform))
-                sighted[name] = count
-                taken.append(t)
+        # A turn the features offered already is that rival, now sighted too.
+        offered = dict(zip(_with_half_turn(spin.rivals_deg, weak), starts, strict=False))
+        for t in quiet.turns_deg:
+            if _apart(t, 0.0) <= DISTINCT_DEG or _apart(t, spin.turned_deg) <= DISTINCT_DEG:
+                continue
+            same = [start for o, start in offered.items() if _apart(t, o) <= DISTINCT_DEG]
+            if same:
+                sighted[same[0][0]] = t
+                continue
+            name = f"{best.name}-sighted{t:+.0f}"
+            starts.append((name, axis.turn(t) @ best.transform))
+            sighted[name] = t
+            offered[t] = starts[-1]
     rivals = []
     for name, start in starts:
         rival, rival_score = refit(start)
@@ -464,17 +457,17 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
     if rivals:
         logger.info("spin: the features cannot tell %s from the winner", ", ".join(c.name for c, _ in rivals))
     if spin.turned_deg == 0.0:
+        winner = None
+        clear = _clearly_quieter(rivals, sighted, quiet, 0.0)
         # Features too few to say how the part is turned leave ICP's turn to
         # chance, or worse: scan to scan it lays the two scans' unseen
         # undersides together. Then a turn the lines of sight clearly prefer
-        # wins, and ICP's pose is the overruled rival.
-        clear = [(c, sc) for c, sc in rivals
-                 if c.name in sighted and quiet.given - sighted[c.name] >= OVERRULE_FEWER_POINTS]
-        winner = None
-        if weak and clear:
-            winner = min(clear, key=lambda pair: sighted[pair[0].name])
+        # wins, and ICP's pose is the overruled rival; scan to scan (both
+        # sides speaking) it wins over the features' pose too.
+        if clear and (weak or quiet.two_sided):
+            winner = clear[0]
             logger.info("spin: %s puts %d tested points into seen-through space, the pose as fitted %d: "
-                        "turned", winner[0].name, sighted[winner[0].name], quiet.given)
+                        "turned", winner[0].name, quiet.count(sighted[winner[0].name]), quiet.count(0.0))
         elif weak:
             # Nothing tells the turn: the one that leaves the least without
             # the other's data (turn_evidence.most_overlapping_turn).
@@ -487,10 +480,8 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
                                 "other's against %.1f%%", overlap.turn_deg, 100 * overlap.share,
                                 100 * overlap.given)
         if winner is not None:
-            rest = [r for r in rivals if r[0] is not winner[0]]
-            rest.append((Candidate(f"{best.name}-unturned", best.transform, overruled=True), best_score))
-            return _with_rivals(winner, rest, [(c, sc) for c, sc in final[1:]
-                                               if not _turn_about(axis, c.transform, winner[0].transform)])
+            return _overruling(winner, rivals, [(Candidate(f"{best.name}-unturned", best.transform,
+                                                           overruled=True), best_score)], final[1:], axis)
         return _with_rivals(final[0], rivals, final[1:])
     candidate, score = refit(spin.transform)
     again = spin_about_axis(src_points, src_normals, tgt_points, tgt_normals, candidate.transform,
@@ -518,9 +509,38 @@ def turned_best(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
     # 166°). It fits the surface as well, so the registration says it is
     # ambiguous and change detection keeps it if it contradicts clearly less
     # (RIVAL_SHARE); only against a model (see the docstring).
+    unturned = [(Candidate(f"{best.name}-unturned", best.transform, overruled=True), best_score)]
+    # Scan to scan, where both scans' lines of sight put a turn's surfaces
+    # clearly less in each other's seen-through space than the features'
+    # turn does, the lines of sight win: grazing normals in a groove made
+    # features agreeing 82° off on an unchanged shaft whose cross hole's
+    # mouths the lines of sight put together.
+    clear = _clearly_quieter(rivals, sighted, quiet, spin.turned_deg) if quiet.two_sided else []
+    if clear:
+        logger.info("spin: %s puts %d tested points into seen-through space, the features' turn %d: turned",
+                    clear[0][0].name, quiet.count(sighted[clear[0][0].name]), quiet.count(spin.turned_deg))
+        featured = (Candidate(f"{best.name}-featured", candidate.transform, overruled=True), score)
+        return _overruling(clear[0], rivals, [featured, *(unturned if keep_unturned else [])], others, axis)
     if keep_unturned:
-        rivals.append((Candidate(f"{best.name}-unturned", best.transform, overruled=True), best_score))
+        rivals.extend(unturned)
     return _with_rivals((Candidate(best.name, candidate.transform), score), rivals, others)
+
+
+def _clearly_quieter(rivals: list[tuple[Candidate, PoseScore]], sighted: dict[str, float], quiet: QuietTurns,
+                     than_deg: float) -> list[tuple[Candidate, PoseScore]]:
+    """The sighted rivals whose turns clearly beat the turn ``than_deg`` (:meth:`QuietTurns.beats`), least first."""
+    clear = [(c, sc) for c, sc in rivals
+             if c.name in sighted and quiet.beats(sighted[c.name], than_deg, OVERRULE_FEWER_POINTS)]
+    return sorted(clear, key=lambda pair: quiet.count(sighted[pair[0].name]))
+
+
+def _overruling(winner: tuple[Candidate, PoseScore], rivals: list[tuple[Candidate, PoseScore]],
+                overruled: list[tuple[Candidate, PoseScore]], others: list[tuple[Candidate, PoseScore]],
+                axis: Axis) -> list[tuple[Candidate, PoseScore]]:
+    """``winner`` first; the other rivals and the ``overruled`` poses after it; other poses that are not it turned."""
+    rest = [r for r in rivals if r[0] is not winner[0]] + overruled
+    return _with_rivals(winner, rest, [(c, sc) for c, sc in others
+                                       if not _turn_about(axis, c.transform, winner[0].transform)])
 
 
 def _with_half_turn(turns_deg: tuple[float, ...], weak: bool) -> tuple[float, ...]:
@@ -572,7 +592,7 @@ def settled(final: list[tuple[Candidate, PoseScore]], axis: Axis | None,
     if spin.turned_deg == 0.0:
         return final
     logger.info("spin: the polished pose turned back %.2f° about the part's axis", spin.turned_deg)
-    return [(Candidate(best.name, spin.transform), best_score), *final[1:]]
+    return [(dataclasses.replace(best, transform=spin.transform), best_score), *final[1:]]
 
 
 def _turn_about(axis: Axis, pose: np.ndarray, other: np.ndarray) -> bool:

@@ -22,8 +22,8 @@ were turned away that way. A change contradicts on one side only
 (material added stands where the old scan looked through; material removed
 leaves the old surface where the new scan looked through), a feature out
 of place on both: each scan's skin lies over the other's hole. So between
-two scans a turn is scored by the lesser of its two sides' counts, and a
-change scores nothing either way. Against a model's sample (no lines of
+two scans a turn beats another only when it clears both sides, not only
+the sum (:meth:`QuietTurns.beats`). Against a model's sample (no lines of
 sight of its own) the scan's side speaks alone, and change detection,
 measuring every point against exact surface, judges what is offered.
 Only turns that clearly beat the pose given are returned
@@ -32,9 +32,10 @@ Only turns that clearly beat the pose given are returned
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
@@ -106,18 +107,45 @@ class QuietTurns:
 
     Attributes
     ----------
-    given : int
-        Contradicted tested points of the pose as given (see
-        :func:`least_contradicted_turns` for how the two sides count).
+    profile : (t, 2) int64
+        Every :data:`STEP_DEG` from the given pose: the two sides' counts
+        (:func:`contradicted_by_turn`). Empty when no side could speak.
     turns_deg : tuple of float
-        Turns (degrees in [-180, 180)) that clearly beat it, least contradicted first.
-    counts : tuple of int
-        Their contradicted points.
+        Turns (degrees in [-180, 180)) that clearly beat the given pose
+        (:meth:`beats`), least contradicted first.
+    two_sided : bool
+        Both clouds had seen-through space.
     """
 
-    given: int
+    profile: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
     turns_deg: tuple[float, ...] = ()
-    counts: tuple[int, ...] = ()
+    two_sided: bool = False
+
+    def sides(self, angle_deg: float) -> np.ndarray:
+        """``(2,)``: the two sides' counts at the step nearest ``angle_deg``."""
+        return self.profile[round((angle_deg % 360.0) / STEP_DEG) % len(self.profile)]
+
+    def count(self, angle_deg: float) -> int:
+        """Both sides' counts together at the step nearest ``angle_deg`` (0 with no profile)."""
+        return int(self.sides(angle_deg).sum()) if len(self.profile) else 0
+
+    def beats(self, angle_deg: float, than_deg: float, fewer: int) -> bool:
+        """Whether the turn ``angle_deg`` is clearly less contradicted than ``than_deg``.
+
+        Both sides together at most :data:`QUIET_SHARE` of the other turn's
+        and ``fewer`` under it; where both sides speak, each side so by
+        half of ``fewer``: a feature put right clears both sides, a change
+        hidden on surface the other scan never saw only its own (a pawn's
+        pocket: 142 points on one side, 4 on the other, in the pose it was
+        turned from).
+        """
+        if not len(self.profile):
+            return False
+        a, b = self.sides(angle_deg), self.sides(than_deg)
+        if self.two_sided:
+            return bool(np.all(a <= QUIET_SHARE * b) and np.all(b - a >= 0.5 * fewer))
+        total_a, total_b = int(a.sum()), int(b.sum())
+        return total_a <= QUIET_SHARE * total_b and total_b - total_a >= fewer
 
 
 def least_contradicted_turns(turn: Callable[[float], np.ndarray], source: np.ndarray, target: np.ndarray,
@@ -126,27 +154,24 @@ def least_contradicted_turns(turn: Callable[[float], np.ndarray], source: np.nda
     """The turns about the axis that the lines of sight contradict clearly less than ``transform`` itself.
 
     See :func:`contradicted_by_turn` for the arguments; at most
-    :data:`MAX_TESTED` points of each cloud are tested. A turn's count is
-    the lesser of its two sides' where both clouds have seen-through space,
-    the one side's otherwise (see the module docstring). The turns at most
-    :data:`QUIET_SHARE` of the given pose's count and
-    :data:`MIN_FEWER_POINTS` under it form runs round the circle; each run
-    offers its least contradicted turn (the middle of a tie: a hole's
-    mouth matches over a few steps), at least ``DISTINCT_DEG`` from the
-    pose, at most :data:`MAX_TURNS` of them. None when neither side has
+    :data:`MAX_TESTED` points of each cloud are tested. The turns that
+    beat the given pose (:meth:`QuietTurns.beats` by
+    :data:`MIN_FEWER_POINTS`) form runs round the circle; each run offers
+    its least contradicted turn (the middle of a tie: a hole's mouth
+    matches over a few steps), at least ``DISTINCT_DEG`` from the pose, at
+    most :data:`MAX_TURNS` of them. Nothing when neither side has
     seen-through space.
     """
     if free[0] is None and free[1] is None:
-        return QuietTurns(0)
+        return QuietTurns()
     rng = np.random.default_rng(seed)
     source = np.asarray(source, dtype=np.float64)[random_subset(len(source), MAX_TESTED, rng)]
     target = np.asarray(target, dtype=np.float64)[random_subset(len(target), MAX_TESTED, rng)]
     turns = np.arange(0.0, 360.0, STEP_DEG)
-    sides = contradicted_by_turn(turn, turns, source, target, transform, free)
-    # Both sides speaking: the lesser (a change is one-sided, a feature out of place two-sided).
-    counts = sides.min(axis=1) if free[0] is not None and free[1] is not None else sides.sum(axis=1)
-    given = int(counts[0])
-    quiet = counts <= min(QUIET_SHARE * given, given - MIN_FEWER_POINTS)
+    profile = contradicted_by_turn(turn, turns, source, target, transform, free)
+    judged = QuietTurns(profile=profile, two_sided=free[0] is not None and free[1] is not None)
+    counts = profile.sum(axis=1)
+    quiet = np.array([judged.beats(float(t), 0.0, MIN_FEWER_POINTS) for t in turns])
     found: list[tuple[int, float]] = []
     for run in _runs(quiet):
         least = run[counts[run] == counts[run].min()]
@@ -155,10 +180,10 @@ def least_contradicted_turns(turn: Callable[[float], np.ndarray], source: np.nda
             found.append((int(counts[run].min()), angle))
     found.sort()
     found = found[:MAX_TURNS]
-    for count, angle in found:
-        logger.debug("lines of sight: a turn of %.0f° contradicts %d points against the pose's %d",
-                     angle, count, given)
-    return QuietTurns(given, tuple(a for _, a in found), tuple(c for c, _ in found))
+    for _, angle in found:
+        logger.debug("lines of sight: a turn of %.0f° contradicts %s points against the pose's %s",
+                     angle, judged.sides(angle).tolist(), profile[0].tolist())
+    return dataclasses.replace(judged, turns_deg=tuple(a for _, a in found))
 
 
 @dataclass(frozen=True)
