@@ -202,3 +202,21 @@ def test_an_unchanged_shaft_whose_cross_hole_walls_went_unseen_is_registered_bot
     rows = {row.reference: row for row in run_case(534166028, points=45_000)}
     for reference in ("model", "scan"):
         assert rows[reference].exit == 0 and rows[reference].regions == 0, (reference, rows[reference].regions)
+
+
+def test_a_block_turned_over_whose_right_pose_settled_off_is_slid_back() -> None:
+    """A regression case from the change benchmark (its master seed 454383463, case 768488831).
+
+    A filleted block 85 x 34 x 26 with a pocket, a blind bore and a slot,
+    a handle glued on, scanned turned over. Its right rotation came out of
+    the middle ICP 2.3 mm off vertically (its two scans share only their
+    sides), fitting worse than two flips and ruled out by nothing: the
+    flip won, five regions of 6,654 mm³ against the handle's 358. The lines
+    of sight slide it back (core.registration.evidence.slid_by_sight),
+    which rules the flips out.
+    """
+    from bench.changes import run_case
+
+    scan = next(row for row in run_case(768488831, points=45_000) if row.reference == "scan")
+    assert scan.exit == 0 and scan.false_regions == 0 and scan.iou is not None and scan.iou >= 0.85, \
+        (scan.iou, scan.false_regions, scan.regions)

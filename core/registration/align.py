@@ -26,7 +26,11 @@ metres, the knight in millimetres):
    ratio of its best) are judged by the lines of sight
    (:mod:`core.registration.evidence`): a pose that puts points where the
    other scan looked through empty space (a block kept upside down) is
-   ruled out, however well it fits, and reported as such.
+   ruled out, however well it fits, and reported as such. A pose they let
+   stand is first slid to the translation they contradict least, when that
+   clearly contradicts less (a part turned over, whose right rotation ICP
+   left millimetres off where only its sides meet), and all are weighed
+   again from there.
 5. The best fine score wins; a different pose (rotation more than
    :data:`~core.registration.search.DISTINCT_DEG` away) scoring within ``AMBIGUOUS_RATIO`` of it marks
    the result ambiguous (a symmetric part: ask the user).
@@ -65,7 +69,14 @@ from core.points.normals import estimate_normals
 from core.points.sampling import density_for_spacing, random_subset
 from core.registration.candidates import Candidate
 from core.registration.checks import check_not_scatter
-from core.registration.evidence import SeenThrough, Weighed, lines_of, seen_through, weigh
+from core.registration.evidence import (
+    SeenThrough,
+    Weighed,
+    lines_of,
+    seen_through,
+    slid_by_sight,
+    weigh,
+)
 from core.registration.icp import (
     IcpStage,
     Level,
@@ -313,6 +324,24 @@ def _judged(refined: list[tuple[Candidate, PoseScore]], src: Level, tgt: Level,
         return refined, [], Weighed({}, [], {})
     weighed = weigh([(c.name, c.transform, s.score) for c, s in plausible], src.points, tgt.points,
                     src_lines, tgt_lines, seed=seed, free=free())
+    # A pose the lines of sight let stand may still sit off where the two
+    # scans' overlap hardly fixes it (a part turned over: only its sides
+    # meet); the translation they contradict least puts it right, and the
+    # poses are weighed again from there (the ruled-out ones as they were).
+    source_free, target_free = free()
+    if source_free is not None and target_free is not None:
+        slid: dict[str, np.ndarray] = {}
+        for c, _ in plausible:
+            moved = None if c.name in weighed.ruled_out else slid_by_sight(
+                c.transform, src.points, tgt.points, source_free, target_free, seed=seed)
+            if moved is not None:
+                slid[c.name] = moved
+        if slid:
+            poses = [(dataclasses.replace(c, transform=slid[c.name]) if c.name in slid else c, s)
+                     for c, s in poses]
+            plausible = [(c, s) for c, s in poses if s.score >= EVIDENCE_RATIO * best]
+            weighed = weigh([(c.name, c.transform, s.score) for c, s in plausible], src.points, tgt.points,
+                            src_lines, tgt_lines, seed=seed, free=free())
     return ([(c, s) for c, s in poses if c.name not in weighed.ruled_out],
             [(c, s) for c, s in poses if c.name in weighed.ruled_out], weighed)
 

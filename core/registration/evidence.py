@@ -278,3 +278,83 @@ def weigh(poses: list[tuple[str, np.ndarray, float]], source: np.ndarray, target
     logger.debug("lines of sight: %s; ruled out %s",
                  {n: round(e.seen_through, 4) for n, e in found.items()}, ruled_out)
     return Weighed(found, ruled_out, scores)
+
+
+#: A pose is slid (:func:`slid_by_sight`) by a pattern search: steps of
+#: these many grid cells along each axis of the target's frame, the coarser
+#: first, the search moving to the best neighbour while it contradicts less...
+SLIDE_STEPS_CELLS = (1.0, 0.5)
+#: ...at most this far from where it started (cells) and this many moves...
+SLIDE_MAX_CELLS = 4.0
+SLIDE_MAX_MOVES = 24
+#: ...on at most this many points of each cloud...
+SLIDE_TESTED = 2500
+#: ...and the slide is kept when it puts at most this share of the pose's
+#: contradicted points into seen-through space, and at least
+#: :data:`SLIDE_MIN_SHARE` of the tested points fewer.
+SLIDE_KEEP_SHARE = 0.5
+SLIDE_MIN_SHARE = 0.005
+
+
+def slid_by_sight(transform: np.ndarray, source: np.ndarray, target: np.ndarray,
+                  source_free: SeenThrough, target_free: SeenThrough, *, seed: int = 0) -> np.ndarray | None:
+    """The pose moved by the translation the lines of sight contradict least, if clearly less.
+
+    A part turned over between two scans shares only its sides with
+    itself, and the right pose's ICP may settle millimetres off along a
+    direction those sides hardly fix (a filleted block 85 x 34 x 26 turned
+    over: 2.3 mm off vertically, where the two scans' tops and bottoms
+    never meet), fitting worse than the flips that lay one top on the
+    other and ruled out by nothing. The lines of sight fix it: 2.3 mm off,
+    the pose put 5,300 points into space the other scan looked through,
+    at the truth 500 (a glued handle's). So each axis of the target's
+    frame is searched in steps of a cell, then half a cell, moving to the
+    neighbour that contradicts least while one does (a local search over
+    the translation only; ICP sets the rotation), counting both sides.
+
+    Parameters
+    ----------
+    transform : (4, 4) float
+    source, target : (n, 3), (m, 3) float
+        Points of each cloud in its own frame (subsets will do).
+    source_free, target_free : SeenThrough
+
+    Returns
+    -------
+    (4, 4) float or None
+        The slid pose; None when no slide clearly beats the pose
+        (:data:`SLIDE_KEEP_SHARE`, :data:`SLIDE_MIN_SHARE`).
+    """
+    rng = np.random.default_rng(seed)
+    source, target = (p if len(p) <= SLIDE_TESTED else p[rng.choice(len(p), SLIDE_TESTED, replace=False)]
+                      for p in (np.asarray(source, dtype=np.float64), np.asarray(target, dtype=np.float64)))
+    rot = transform[:3, :3]
+    moved_source = source @ rot.T
+
+    def count(shift: np.ndarray) -> int:
+        return int(target_free.inside(moved_source + shift).sum()) + int(source_free.inside((target - shift) @ rot).sum())
+
+    cell = max(source_free.cell, target_free.cell)
+    start = np.asarray(transform[:3, 3], dtype=np.float64)
+    shift = start.copy()
+    given = best = count(shift)
+    moves = 0
+    # A local search, not a global one: the right pose's basin is the one the
+    # pose sits beside (the other side's ridges of a block are minima too).
+    for step_cells in SLIDE_STEPS_CELLS:
+        while moves < SLIDE_MAX_MOVES:
+            trials = [shift + sign * step_cells * cell * np.eye(3)[axis] for axis in range(3) for sign in (-1.0, 1.0)]
+            trials = [t for t in trials if np.linalg.norm(t - start) <= SLIDE_MAX_CELLS * cell]
+            counts = [count(t) for t in trials]
+            if not counts or min(counts) >= best:
+                break
+            best, shift = min(counts), trials[int(np.argmin(counts))]
+            moves += 1
+    tested = len(source) + len(target)
+    if best > SLIDE_KEEP_SHARE * given or given - best < SLIDE_MIN_SHARE * tested:
+        return None
+    logger.debug("lines of sight: slid the pose by %s (%d contradicted points of %d, was %d)",
+                 np.round(shift - transform[:3, 3], 3).tolist(), best, tested, given)
+    out = np.array(transform, dtype=np.float64, copy=True)
+    out[:3, 3] = shift
+    return out
