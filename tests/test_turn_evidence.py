@@ -151,9 +151,14 @@ def test_a_turn_that_only_hides_a_change_does_not_beat_the_pose() -> None:
         profile[hiding] = (int(rng.integers(0, 5)), int(rng.integers(0, 10)))
         quiet = QuietTurns(profile=profile, two_sided=True)
         assert not quiet.beats(hiding * STEP_DEG, 0.0, 10)
+        # Nor when the other side's noise falls too (a ball carve on a plain shaft: 9 -> 2 and 46 -> 8).
+        noisy = profile.copy()
+        noisy[0] = (int(rng.integers(8, 12)), change)
+        noisy[hiding] = (int(rng.integers(0, 3)), int(rng.integers(0, 10)))
+        assert not QuietTurns(profile=noisy, two_sided=True).beats(hiding * STEP_DEG, 0.0, 10)
         # One side only (a model's sample against its scan): the sum speaks, and the turn would beat it.
         assert QuietTurns(profile=profile, two_sided=False).beats(hiding * STEP_DEG, 0.0, 10)
-        mismatch = rng.integers(15, 60, 2)
-        profile[0] = mismatch  # a feature out of place: both sides
+        first = int(rng.integers(15, 60))
+        profile[0] = (first, int(first * rng.uniform(0.5, 1.0)))  # a feature out of place: both sides alike
         profile[hiding] = rng.integers(0, 3, 2)
         assert QuietTurns(profile=profile, two_sided=True).beats(hiding * STEP_DEG, 0.0, 10)

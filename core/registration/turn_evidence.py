@@ -56,6 +56,13 @@ QUIET_SHARE = 0.5
 #: ...and at least this many fewer of the tested points (noise at cells the
 #: grid cannot resolve, the rim of a hole, is a few points at any turn).
 MIN_FEWER_POINTS = 6
+#: Between two scans, the side that clears less must clear at least this
+#: share of what the other clears: a feature out of place lays each scan's
+#: skin over the other's hole about alike (drops balanced 0.6-0.98 on a
+#: shaft's blind cross hole, tests/test_turn_evidence.py), a change hidden
+#: on surface the other scan never saw clears its own side (a ball carve on
+#: a plain shaft: 38 points on one side, 7 of noise on the other, 0.18).
+BALANCE_SHARE = 1.0 / 3.0
 #: At most this many turns are offered.
 MAX_TURNS = 2
 #: Source points tested for overlap at most (a random subset), and the
@@ -134,16 +141,19 @@ class QuietTurns:
 
         Both sides together at most :data:`QUIET_SHARE` of the other turn's
         and ``fewer`` under it; where both sides speak, each side so by
-        half of ``fewer``: a feature put right clears both sides, a change
-        hidden on surface the other scan never saw only its own (a pawn's
-        pocket: 142 points on one side, 4 on the other, in the pose it was
-        turned from).
+        half of ``fewer`` and by at least :data:`BALANCE_SHARE` of the
+        other side's drop: a feature put right clears both sides about
+        alike, a change hidden on surface the other scan never saw only its
+        own (a pawn's pocket: 142 points on one side, 4 on the other, in the
+        pose it was turned from).
         """
         if not len(self.profile):
             return False
         a, b = self.sides(angle_deg), self.sides(than_deg)
         if self.two_sided:
-            return bool(np.all(a <= QUIET_SHARE * b) and np.all(b - a >= 0.5 * fewer))
+            drop = b - a
+            return bool(np.all(a <= QUIET_SHARE * b) and np.all(drop >= 0.5 * fewer)
+                        and drop.min() >= BALANCE_SHARE * drop.max())
         total_a, total_b = int(a.sum()), int(b.sum())
         return total_a <= QUIET_SHARE * total_b and total_b - total_a >= fewer
 
