@@ -220,3 +220,18 @@ def test_a_block_turned_over_whose_right_pose_settled_off_is_slid_back() -> None
     scan = next(row for row in run_case(768488831, points=45_000) if row.reference == "scan")
     assert scan.exit == 0 and scan.false_regions == 0 and scan.iou is not None and scan.iou >= 0.85, \
         (scan.iou, scan.false_regions, scan.regions)
+
+
+def test_a_half_turn_that_fits_as_well_loses_to_the_lines_of_sight() -> None:
+    """A regression case from the change benchmark (its master seed 806749199, case 579558579).
+
+    A channel block 87 x 32 x 15 with a slot and a rib, unchanged, at
+    0.5 mm noise. The half turn fit 0.496 and the right pose 0.484; the lines
+    of sight said 2.5 % + 3.8 % against 1.4 % + 2.1 %, and distances took the
+    half turn: a 2,539 mm³ "addition". Near ties now go to the pose the
+    lines of sight contradict clearly less (core.registration.align._sighted_tie).
+    """
+    from bench.changes import run_case
+
+    scan = next(row for row in run_case(579558579, points=45_000) if row.reference == "scan")
+    assert scan.exit == 0 and scan.regions == 0, (scan.regions, scan.region_volume_mm3)

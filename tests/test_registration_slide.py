@@ -81,3 +81,50 @@ def test_the_right_pose_is_not_slid() -> None:
     rng = np.random.default_rng([run_seed(), 182])
     source, target, source_free, target_free, truth = _scans(rng)
     assert slid_by_sight(truth, source, target, source_free, target_free, seed=run_seed() % 1000) is None
+
+
+def _rotation_z(angle_deg: float) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = _rz(np.radians(angle_deg))
+    return pose
+
+
+def test_a_near_tie_goes_to_the_pose_the_lines_of_sight_contradict_clearly_less() -> None:
+    """The rule of core.registration.align._sighted_tie on drawn shares (the bench's: 2.5 % + 3.8 % against 1.4 % + 2.1 %)."""
+    from core.registration.align import AMBIGUOUS_RATIO, TIE_MIN_SHARE, TIE_SHARE, _sighted_tie
+    from core.registration.candidates import Candidate
+    from core.registration.evidence import PoseEvidence, Weighed
+    from core.registration.icp import PoseScore
+    from core.registration.turn_evidence import BALANCE_SHARE
+
+    rng = np.random.default_rng([run_seed(), 183])
+    for _ in range(50):
+        best_score = float(rng.uniform(0.3, 0.9))
+        tie_score = best_score * float(rng.uniform(AMBIGUOUS_RATIO, 1.0))
+        winner = (float(rng.uniform(0.01, 0.05)), float(rng.uniform(0.01, 0.05)))
+        share = float(rng.uniform(0.1, 0.9))
+        quieter = (winner[0] * share, winner[1] * share)
+        final = [(Candidate("fits best", _rotation_z(0.0)), PoseScore(best_score, 0.8, 0.1)),
+                 (Candidate("half turn", _rotation_z(float(rng.uniform(20.0, 180.0)))), PoseScore(tie_score, 0.8, 0.1))]
+
+        scores = {"fits best": best_score, "half turn": tie_score}
+
+        def weighed(sides: tuple[float, float], winner: tuple[float, float] = winner,
+                    scores: dict[str, float] = scores) -> Weighed:
+            return Weighed({"fits best": PoseEvidence(*winner), "half turn": PoseEvidence(*sides)}, [], scores)
+
+        turned = _sighted_tie(final, weighed(quieter))
+        clear = (share <= TIE_SHARE and sum(winner) * (1.0 - share) >= TIE_MIN_SHARE
+                 and min(winner) >= BALANCE_SHARE * max(winner))
+        assert [c.name for c, _ in turned] == (["half turn", "fits best"] if clear else ["fits best", "half turn"])
+        if clear:
+            assert turned[1][0].overruled and turned[0][0].won_by_sight == "fits best"
+        # A pose contradicted more on either side never wins the tie (a change hidden on one side, say).
+        one_sided = (quieter[0], winner[1] * float(rng.uniform(1.01, 2.0)))
+        assert [c.name for c, _ in _sighted_tie(final, weighed(one_sided))] == ["fits best", "half turn"]
+        # Nor one that clears one side alone (a glued block hidden: 2.3 % -> 0.9 %, 0.2 % -> 0.1 %).
+        hiding = (winner[0] * 0.3, winner[1] * (1.0 - 0.2 * BALANCE_SHARE * 0.7 * winner[0] / winner[1]))
+        assert [c.name for c, _ in _sighted_tie(final, weighed(hiding))] == ["fits best", "half turn"]
+        # Nor does a pose that does not fit about as well.
+        final[1] = (final[1][0], PoseScore(best_score * AMBIGUOUS_RATIO * 0.9, 0.8, 0.1))
+        assert _sighted_tie(final, weighed(quieter))[0][0].name == "fits best"

@@ -100,6 +100,7 @@ from core.registration.pairs import normals_oriented
 from core.registration.polish import SiteNormals, polish
 from core.registration.result import Alternative, Ambiguity, Registration
 from core.registration.search import (
+    DISTINCT_DEG,
     KEEP_CANDIDATES,
     coarse_search,
     distinct,
@@ -107,6 +108,7 @@ from core.registration.search import (
     widen_for_noise,
 )
 from core.registration.spin import part_axis, settled, turned_best
+from core.registration.turn_evidence import BALANCE_SHARE
 from core.types import Geometry, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -149,6 +151,18 @@ EVIDENCE_RATIO = MIN_FITNESS
 #: they score EVIDENCE_RATIO of the best (on a 78x42x11 block the right one was
 #: eleventh: the flips and half turns about other axes all fit better).
 EVIDENCE_KEEP = 8
+#: Of two poses that fit about as well (``AMBIGUOUS_RATIO``), the one the
+#: lines of sight contradict clearly less wins: both sides lower, about
+#: alike (:data:`~core.registration.turn_evidence.BALANCE_SHARE`), both
+#: together at most this share of the other's...
+TIE_SHARE = 0.6
+#: ...and at least this share of the tested points fewer (the right pose's
+#: own share is 0.1-0.7 % at 0.1 mm noise, cells at edges the grid cannot
+#: resolve). A channel block at 0.5 mm noise, unchanged: the half turn fit
+#: 0.496, the right pose 0.484, and their lines of sight said 3.8 % and
+#: 2.1 % (340 and 281 points against 165 and 184); distances took the half
+#: turn and made a 2,539 mm3 "addition".
+TIE_MIN_SHARE = 0.005
 #: Above this fraction of the inlier distance, the inliers' point-to-plane
 #: RMS residual says the surfaces only cross, not coincide (a different
 #: object: residuals spread evenly over the window give ~0.45).
@@ -279,6 +293,7 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
     final = distinct(refine(finalists, fine_src, fine_tgt, fine_stages, scales.inlier,
                             runner_up_points=RUNNER_UP_POINTS))
     final, inlier = widen_for_noise(final, fine_src, fine_tgt, scales.inlier)
+    final = _sighted_tie(final, weighed)
     clock.lap("fine icp")
     best_score = final[0][1]
     if best_score.fitness < MIN_FITNESS:
@@ -305,6 +320,39 @@ def _register(source: PointCloud, target: PointCloud, seed: int, exclude_source:
                     oriented=oriented, seed=seed)
     clock.lap("spin after polish")
     return _result(final, ruled_out, weighed, oriented, scales, inlier, polished, clock)
+
+
+def _sighted_tie(final: list[tuple[Candidate, PoseScore]], weighed: Weighed) -> list[tuple[Candidate, PoseScore]]:
+    """``final`` with a near tie the lines of sight clearly prefer put first (:data:`TIE_SHARE`).
+
+    The pose it displaces stays second, marked ``overruled``: change
+    detection takes it back only when it is clearly better.
+    """
+    best, best_score = final[0]
+    mine = weighed.evidence.get(best.name)
+    if mine is None:
+        return final
+    theirs = (mine.source_seen_through, mine.target_seen_through)
+    for i, (c, s) in enumerate(final[1:], start=1):
+        found = weighed.evidence.get(c.name)
+        if (found is None or s.score < AMBIGUOUS_RATIO * best_score.score
+                or rotation_angle_deg(best.transform, c.transform) <= DISTINCT_DEG):
+            continue
+        sides = (found.source_seen_through, found.target_seen_through)
+        drops = [b - a for a, b in zip(sides, theirs, strict=True)]
+        # Both sides must clear, about alike: a change contradicts one side
+        # only, and a pose that hides it there clears that side alone (a vase
+        # with a glued block: 2.3 % -> 0.9 % on the block's side, 0.2 % -> 0.1 %
+        # on the other).
+        if (min(drops) >= 0.0 and sum(sides) <= TIE_SHARE * sum(theirs) and sum(drops) >= TIE_MIN_SHARE
+                and min(drops) >= BALANCE_SHARE * max(drops)):
+            logger.info("lines of sight: %s (score %.3f) contradicted %.1f%% + %.1f%%, %s (score %.3f) "
+                        "%.1f%% + %.1f%%: %s wins the tie", c.name, s.score, 100 * sides[0], 100 * sides[1],
+                        best.name, best_score.score, 100 * theirs[0], 100 * theirs[1], c.name)
+            return [(dataclasses.replace(c, won_by_sight=best.name), s),
+                    (dataclasses.replace(best, overruled=True), best_score),
+                    *[pair for j, pair in enumerate(final[1:], start=1) if j != i]]
+    return final
 
 
 def _judged(refined: list[tuple[Candidate, PoseScore]], src: Level, tgt: Level,
@@ -460,6 +508,13 @@ def _reason(best: Candidate, best_score: PoseScore, ruled_out: list[tuple[Candid
     """Why ``best`` won: ``("score" | "lines of sight", the same in words)``."""
     facing = "pairs facing the same way" if normals_used else "pairs by distance (normals not oriented)"
     mine = weighed.scores.get(best.name)
+    if best.won_by_sight and best.name in weighed.evidence and best.won_by_sight in weighed.evidence:
+        other, own = weighed.evidence[best.won_by_sight], weighed.evidence[best.name]
+        return "lines of sight", (
+            f"{best.won_by_sight} fits about as well but puts {other.source_seen_through:.1%} and "
+            f"{other.target_seen_through:.1%} of the points where the other scan saw through or its table "
+            f"stood; {best.name} (score {best_score.score:.3f}, {facing}) {own.source_seen_through:.1%} and "
+            f"{own.target_seen_through:.1%}")
     beaten = [c for c, _ in ruled_out if mine is not None and weighed.scores[c.name] > mine]
     if mine is None or not beaten:
         return "score", f"{best.name} fits best ({facing}: score {best_score.score:.3f})"

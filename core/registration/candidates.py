@@ -45,12 +45,16 @@ class Candidate:
         contradict it clearly less than the winner
         (:mod:`core.registration.turn_evidence`): change detection judges it
         before the other runners-up.
+    won_by_sight : str
+        The name of a pose that fit about as well and that the lines of
+        sight contradicted clearly more (empty: none).
     """
 
     name: str
     transform: np.ndarray
     overruled: bool = False
     sighted: bool = False
+    won_by_sight: str = ""
 
 
 def principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
