@@ -235,3 +235,20 @@ def test_a_half_turn_that_fits_as_well_loses_to_the_lines_of_sight() -> None:
 
     scan = next(row for row in run_case(579558579, points=45_000) if row.reference == "scan")
     assert scan.exit == 0 and scan.regions == 0, (scan.regions, scan.region_volume_mm3)
+
+
+def test_distances_do_not_take_a_half_turn_the_lines_of_sight_contradict() -> None:
+    """A regression case from the change benchmark (its master seed 213077148, case 444384714).
+
+    A chamfered block 90 x 63 x 24 with a slot and a blind bore, a ball
+    carved into it. The registration found the right pose (0.016 % of its
+    points seen through); change detection took the half turn, whose
+    distances past the LoD were 81 against 105 but whose lines of sight said
+    0.32 %: four false regions, IoU 0.14. Such a pose must now leave half
+    as much (core.changes.detect.SEEN_THROUGH_FACTOR).
+    """
+    from bench.changes import run_case
+
+    scan = next(row for row in run_case(444384714, points=45_000) if row.reference == "scan")
+    assert scan.exit == 0 and scan.false_regions == 0 and scan.iou is not None and scan.iou >= 0.85, \
+        (scan.iou, scan.false_regions, scan.regions)

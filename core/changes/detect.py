@@ -67,7 +67,7 @@ from core.points.noise import (
 )
 from core.points.sampling import bounding_diagonal, point_spacing, sample_mesh
 from core.registration.align import AMBIGUOUS_RATIO, register
-from core.registration.result import Registration
+from core.registration.result import Alternative, Registration
 from core.types import Geometry, PointCloud
 
 if TYPE_CHECKING:
@@ -128,6 +128,15 @@ MIN_JUDGED = 5_000
 #: A rival pose from another target (:func:`core.registration.result.with_rival`)
 #: is taken only when it leaves at most this share of the changed points.
 RIVAL_SHARE = 0.5
+#: ...and so is a pose whose lines of sight (the registration's
+#: ``seen_through`` share) contradict the reference at least this many times
+#: as much as the registration's pose, and by this share of the points: a
+#: chamfered block 90 x 63 x 24 with a ball carve, scan to scan, was put in a
+#: half turn whose distances past the LoD were 81 against the true pose's
+#: 105, while the lines of sight put 0.32 % of its points where the other
+#: scan looked through against 0.016 % (four false regions).
+SEEN_THROUGH_FACTOR = 2.0
+SEEN_THROUGH_MIN_SHARE = 0.002
 
 
 def detect_changes(reference: Geometry, scan: PointCloud, *, tolerance: float | None = None,
@@ -388,6 +397,14 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
 
     count = first = contradicted(current)
     sighted_winner = bool(alternatives and alternatives[0].get("sighted", False))
+    winner_seen = alternatives[0].get("seen_through") if alternatives else None
+
+    def seen_more(alt: Alternative) -> bool:
+        """The lines of sight contradict ``alt`` clearly more than the registration's pose."""
+        theirs = alt.get("seen_through")
+        return (winner_seen is not None and theirs is not None
+                and theirs >= SEEN_THROUGH_FACTOR * winner_seen and theirs - winner_seen >= SEEN_THROUGH_MIN_SHARE)
+
     chosen = None
     for alt, other in passes[1:]:
         assert alt is not None
@@ -403,8 +420,9 @@ def _least_changed_pose(comparison: Comparison, current: Pass, reg_result: Regis
         # And a winner the lines of sight chose over the other turns of a
         # turned part (core.registration.turn_evidence): distances scan to
         # scan cannot see a hole's mouth laid on surface the other scan never
-        # saw, which is what they ruled out.
-        clearly = alt.get("rival", False) or alt.get("overruled", False) or sighted_winner
+        # saw, which is what they ruled out. And a pose the lines of sight
+        # contradict clearly more (SEEN_THROUGH_FACTOR).
+        clearly = alt.get("rival", False) or alt.get("overruled", False) or sighted_winner or seen_more(alt)
         needed = count * (RIVAL_SHARE if clearly else CLEARLY_FEWER)
         if other_count < needed:
             current, count, chosen = other, other_count, alt
