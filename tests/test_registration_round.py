@@ -252,3 +252,20 @@ def test_distances_do_not_take_a_half_turn_the_lines_of_sight_contradict() -> No
     scan = next(row for row in run_case(444384714, points=45_000) if row.reference == "scan")
     assert scan.exit == 0 and scan.false_regions == 0 and scan.iou is not None and scan.iou >= 0.85, \
         (scan.iou, scan.false_regions, scan.regions)
+
+
+def test_a_near_tie_inside_the_grid_noise_is_left_to_the_score() -> None:
+    """A regression case from the change benchmark (its master seed 901388416, case 565163453).
+
+    A turned shaft 91 x Ø36 with a cross hole and a flat, a block glued
+    on. The right pose fit 0.898 with 0.9 % + 0.4 % of its points seen
+    through (the block's, and cells at edges); a wrong one fit 0.820 with
+    0.4 % + 0.1 %, and the lines of sight gave it the tie: three regions,
+    IoU 0.21. A tie now needs the displaced pose contradicted past the
+    floor a right pose shows (core.registration.evidence.CONTRADICTION_FLOOR).
+    """
+    from bench.changes import run_case
+
+    scan = next(row for row in run_case(565163453, points=45_000) if row.reference == "scan")
+    assert scan.exit == 0 and scan.false_regions == 0 and scan.iou is not None and scan.iou >= 0.85, \
+        (scan.iou, scan.false_regions, scan.regions)

@@ -93,7 +93,7 @@ def test_a_near_tie_goes_to_the_pose_the_lines_of_sight_contradict_clearly_less(
     """The rule of core.registration.align._sighted_tie on drawn shares (the bench's: 2.5 % + 3.8 % against 1.4 % + 2.1 %)."""
     from core.registration.align import AMBIGUOUS_RATIO, TIE_MIN_SHARE, TIE_SHARE, _sighted_tie
     from core.registration.candidates import Candidate
-    from core.registration.evidence import PoseEvidence, Weighed
+    from core.registration.evidence import CONTRADICTION_FLOOR, PoseEvidence, Weighed
     from core.registration.icp import PoseScore
     from core.registration.turn_evidence import BALANCE_SHARE
 
@@ -101,7 +101,7 @@ def test_a_near_tie_goes_to_the_pose_the_lines_of_sight_contradict_clearly_less(
     for _ in range(50):
         best_score = float(rng.uniform(0.3, 0.9))
         tie_score = best_score * float(rng.uniform(AMBIGUOUS_RATIO, 1.0))
-        winner = (float(rng.uniform(0.01, 0.05)), float(rng.uniform(0.01, 0.05)))
+        winner = (float(rng.uniform(0.003, 0.05)), float(rng.uniform(0.003, 0.05)))
         share = float(rng.uniform(0.1, 0.9))
         quieter = (winner[0] * share, winner[1] * share)
         final = [(Candidate("fits best", _rotation_z(0.0)), PoseScore(best_score, 0.8, 0.1)),
@@ -115,7 +115,7 @@ def test_a_near_tie_goes_to_the_pose_the_lines_of_sight_contradict_clearly_less(
 
         turned = _sighted_tie(final, weighed(quieter))
         clear = (share <= TIE_SHARE and sum(winner) * (1.0 - share) >= TIE_MIN_SHARE
-                 and min(winner) >= BALANCE_SHARE * max(winner))
+                 and min(winner) >= BALANCE_SHARE * max(winner) and max(winner) > CONTRADICTION_FLOOR)
         assert [c.name for c, _ in turned] == (["half turn", "fits best"] if clear else ["fits best", "half turn"])
         if clear:
             assert turned[1][0].overruled and turned[0][0].won_by_sight == "fits best"

@@ -70,6 +70,7 @@ from core.points.sampling import density_for_spacing, random_subset
 from core.registration.candidates import Candidate
 from core.registration.checks import check_not_scatter
 from core.registration.evidence import (
+    CONTRADICTION_FLOOR,
     SeenThrough,
     Weighed,
     lines_of,
@@ -344,8 +345,12 @@ def _sighted_tie(final: list[tuple[Candidate, PoseScore]], weighed: Weighed) -> 
         # only, and a pose that hides it there clears that side alone (a vase
         # with a glued block: 2.3 % -> 0.9 % on the block's side, 0.2 % -> 0.1 %
         # on the other).
+        # And the pose displaced must be contradicted past what a right pose
+        # shows at cells the grid cannot resolve (CONTRADICTION_FLOOR): a
+        # turned shaft with a glued block went from 0.9 % + 0.4 % to a wrong
+        # 0.4 % + 0.1 %.
         if (min(drops) >= 0.0 and sum(sides) <= TIE_SHARE * sum(theirs) and sum(drops) >= TIE_MIN_SHARE
-                and min(drops) >= BALANCE_SHARE * max(drops)):
+                and min(drops) >= BALANCE_SHARE * max(drops) and max(theirs) > CONTRADICTION_FLOOR):
             logger.info("lines of sight: %s (score %.3f) contradicted %.1f%% + %.1f%%, %s (score %.3f) "
                         "%.1f%% + %.1f%%: %s wins the tie", c.name, s.score, 100 * sides[0], 100 * sides[1],
                         best.name, best_score.score, 100 * theirs[0], 100 * theirs[1], c.name)
