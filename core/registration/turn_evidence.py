@@ -65,6 +65,8 @@ MIN_FEWER_POINTS = 6
 BALANCE_SHARE = 1.0 / 3.0
 #: At most this many turns are offered.
 MAX_TURNS = 2
+#: At most this many points (turns x tested points) go through a grid at once.
+TURNS_PER_QUERY_POINTS = 600_000
 #: Source points tested for overlap at most (a random subset), and the
 #: most cells of the grid the target is binned on.
 OVERLAP_TESTED = 10_000
@@ -98,13 +100,17 @@ def contradicted_by_turn(turn: Callable[[float], np.ndarray], turns_deg: np.ndar
     """
     source_free, target_free = free
     counts = np.zeros((len(turns_deg), 2), dtype=np.int64)
-    for i, angle in enumerate(turns_deg):
-        pose = turn(float(angle)) @ transform
-        rot, shift = pose[:3, :3], pose[:3, 3]
+    # Turns go through the grids a chunk at a time: one lookup (and one
+    # kd-tree query of the hits) per chunk, not per turn.
+    chunk = max(1, TURNS_PER_QUERY_POINTS // max(len(source), len(target), 1))
+    for start in range(0, len(turns_deg), chunk):
+        poses = [turn(float(angle)) @ transform for angle in turns_deg[start:start + chunk]]
         if target_free is not None:
-            counts[i, 0] = int(target_free.inside(source @ rot.T + shift).sum())
+            moved = np.concatenate([source @ pose[:3, :3].T + pose[:3, 3] for pose in poses])
+            counts[start:start + len(poses), 0] = target_free.inside(moved).reshape(len(poses), -1).sum(axis=1)
         if source_free is not None:
-            counts[i, 1] = int(source_free.inside((target - shift) @ rot).sum())
+            moved = np.concatenate([(target - pose[:3, 3]) @ pose[:3, :3] for pose in poses])
+            counts[start:start + len(poses), 1] = source_free.inside(moved).reshape(len(poses), -1).sum(axis=1)
     return counts
 
 
