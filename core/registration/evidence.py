@@ -28,6 +28,7 @@ not, and then this evidence is absent and only the normals speak
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -215,6 +216,46 @@ def contradicted(evidence: list[PoseEvidence]) -> list[bool]:
     return [e.seen_through > limit for e in evidence]
 
 
+#: At most this many points (poses x tested points) go through a grid at
+#: once (:func:`contradicted_sides`): one lookup, and one kd-tree query of
+#: the hits, per batch rather than per pose.
+BATCH_POINTS = 600_000
+
+
+def contradicted_sides(transforms: Sequence[np.ndarray], source: np.ndarray, target: np.ndarray,
+                       free: tuple[SeenThrough | None, SeenThrough | None]) -> np.ndarray:
+    """Per pose, the points each cloud puts into the other's seen-through space, ``(k, 2)`` counts.
+
+    Parameters
+    ----------
+    transforms : sequence of k (4, 4) float
+        Poses, SOURCE to TARGET.
+    source, target : (n, 3), (m, 3) float
+        Points of each cloud (subsets will do) in their own frames.
+    free : (SeenThrough or None, SeenThrough or None)
+        The source's and the target's seen-through space, each in its own
+        frame; a side without one counts 0.
+
+    Returns
+    -------
+    counts : (k, 2) int64
+        Source points in the target's seen-through space, and target
+        points in the source's (:meth:`SeenThrough.inside`).
+    """
+    source_free, target_free = free
+    counts = np.zeros((len(transforms), 2), dtype=np.int64)
+    chunk = max(1, BATCH_POINTS // max(len(source), len(target), 1))
+    for start in range(0, len(transforms), chunk):
+        poses = transforms[start:start + chunk]
+        if target_free is not None:
+            moved = np.concatenate([source @ pose[:3, :3].T + pose[:3, 3] for pose in poses])
+            counts[start:start + len(poses), 0] = target_free.inside(moved).reshape(len(poses), -1).sum(axis=1)
+        if source_free is not None:
+            moved = np.concatenate([(target - pose[:3, 3]) @ pose[:3, :3] for pose in poses])
+            counts[start:start + len(poses), 1] = source_free.inside(moved).reshape(len(poses), -1).sum(axis=1)
+    return counts
+
+
 def pose_evidence(transform: np.ndarray, source: np.ndarray, target: np.ndarray,
                   source_free: SeenThrough, target_free: SeenThrough) -> PoseEvidence:
     """Both clouds' contradictions of ``transform`` (see :class:`PoseEvidence`).
@@ -226,9 +267,9 @@ def pose_evidence(transform: np.ndarray, source: np.ndarray, target: np.ndarray,
         Points of each cloud (subsets will do) in their own frames.
     source_free, target_free : SeenThrough
     """
-    rot, shift = transform[:3, :3], transform[:3, 3]
-    return PoseEvidence(source_seen_through=target_free.share_inside(source @ rot.T + shift),
-                        target_seen_through=source_free.share_inside((target - shift) @ rot))
+    (in_target, in_source), = contradicted_sides([transform], source, target, (source_free, target_free))
+    return PoseEvidence(source_seen_through=float(in_target) / len(source) if len(source) else 0.0,
+                        target_seen_through=float(in_source) / len(target) if len(target) else 0.0)
 
 
 @dataclass(frozen=True)
@@ -328,16 +369,17 @@ def slid_by_sight(transform: np.ndarray, source: np.ndarray, target: np.ndarray,
     rng = np.random.default_rng(seed)
     source, target = (p if len(p) <= SLIDE_TESTED else p[rng.choice(len(p), SLIDE_TESTED, replace=False)]
                       for p in (np.asarray(source, dtype=np.float64), np.asarray(target, dtype=np.float64)))
-    rot = transform[:3, :3]
-    moved_source = source @ rot.T
+    free = (source_free, target_free)
 
-    def count(shift: np.ndarray) -> int:
-        return int(target_free.inside(moved_source + shift).sum()) + int(source_free.inside((target - shift) @ rot).sum())
+    def posed(shift: np.ndarray) -> np.ndarray:
+        pose = np.array(transform, dtype=np.float64, copy=True)
+        pose[:3, 3] = shift
+        return pose
 
     cell = max(source_free.cell, target_free.cell)
     start = np.asarray(transform[:3, 3], dtype=np.float64)
     shift = start.copy()
-    given = best = count(shift)
+    given = best = int(contradicted_sides([posed(shift)], source, target, free).sum())
     moves = 0
     # A local search, not a global one: the right pose's basin is the one the
     # pose sits beside (the other side's ridges of a block are minima too).
@@ -345,16 +387,16 @@ def slid_by_sight(transform: np.ndarray, source: np.ndarray, target: np.ndarray,
         while moves < SLIDE_MAX_MOVES:
             trials = [shift + sign * step_cells * cell * np.eye(3)[axis] for axis in range(3) for sign in (-1.0, 1.0)]
             trials = [t for t in trials if np.linalg.norm(t - start) <= SLIDE_MAX_CELLS * cell]
-            counts = [count(t) for t in trials]
-            if not counts or min(counts) >= best:
+            if not trials:
                 break
-            best, shift = min(counts), trials[int(np.argmin(counts))]
+            counts = contradicted_sides([posed(t) for t in trials], source, target, free).sum(axis=1)
+            if int(counts.min()) >= best:
+                break
+            best, shift = int(counts.min()), trials[int(np.argmin(counts))]
             moves += 1
     tested = len(source) + len(target)
     if best > SLIDE_KEEP_SHARE * given or given - best < SLIDE_MIN_SHARE * tested:
         return None
     logger.debug("lines of sight: slid the pose by %s (%d contradicted points of %d, was %d)",
                  np.round(shift - transform[:3, 3], 3).tolist(), best, tested, given)
-    out = np.array(transform, dtype=np.float64, copy=True)
-    out[:3, 3] = shift
-    return out
+    return posed(shift)

@@ -41,7 +41,7 @@ import numpy as np
 from scipy import ndimage
 
 from core.points.sampling import random_subset
-from core.registration.evidence import SeenThrough
+from core.registration.evidence import SeenThrough, contradicted_sides
 from core.registration.search import DISTINCT_DEG
 
 logger = logging.getLogger(__name__)
@@ -65,8 +65,6 @@ MIN_FEWER_POINTS = 6
 BALANCE_SHARE = 1.0 / 3.0
 #: At most this many turns are offered.
 MAX_TURNS = 2
-#: At most this many points (turns x tested points) go through a grid at once.
-TURNS_PER_QUERY_POINTS = 600_000
 #: Source points tested for overlap at most (a random subset), and the
 #: most cells of the grid the target is binned on.
 OVERLAP_TESTED = 10_000
@@ -98,20 +96,7 @@ def contradicted_by_turn(turn: Callable[[float], np.ndarray], turns_deg: np.ndar
         Per turn: source points in the target's seen-through space, and
         target points in the source's.
     """
-    source_free, target_free = free
-    counts = np.zeros((len(turns_deg), 2), dtype=np.int64)
-    # Turns go through the grids a chunk at a time: one lookup (and one
-    # kd-tree query of the hits) per chunk, not per turn.
-    chunk = max(1, TURNS_PER_QUERY_POINTS // max(len(source), len(target), 1))
-    for start in range(0, len(turns_deg), chunk):
-        poses = [turn(float(angle)) @ transform for angle in turns_deg[start:start + chunk]]
-        if target_free is not None:
-            moved = np.concatenate([source @ pose[:3, :3].T + pose[:3, 3] for pose in poses])
-            counts[start:start + len(poses), 0] = target_free.inside(moved).reshape(len(poses), -1).sum(axis=1)
-        if source_free is not None:
-            moved = np.concatenate([(target - pose[:3, 3]) @ pose[:3, :3] for pose in poses])
-            counts[start:start + len(poses), 1] = source_free.inside(moved).reshape(len(poses), -1).sum(axis=1)
-    return counts
+    return contradicted_sides([turn(float(angle)) @ transform for angle in turns_deg], source, target, free)
 
 
 @dataclass(frozen=True)
@@ -289,9 +274,4 @@ def _runs(mask: np.ndarray) -> list[np.ndarray]:
     if current:
         runs.append(np.array(current))
     return runs
-
-
-def _apart(a_deg: float, b_deg: float) -> float:
-    """The angle between two turns about one axis, in [0, 180]."""
-    return abs((a_deg - b_deg + 180.0) % 360.0 - 180.0)
 
